@@ -1,0 +1,64 @@
+"""The ``dsafe`` command line.
+
+Every module in :mod:`dsafe_agents.commands` is one subcommand (``fit_dynamics.py``
+is ``dsafe fit-dynamics``). A command module defines ``add_arguments(parser)``
+and ``run(args) -> int``, and its docstring's first line is the help text.
+Command modules import their heavy dependencies (torch, zarr, ...) inside
+``run`` so that ``dsafe --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+import dsafe_agents.commands as _commands
+
+
+def _command_modules() -> dict[str, object]:
+    mods = {}
+    for info in sorted(pkgutil.iter_modules(_commands.__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue
+        mods[info.name.replace("_", "-")] = importlib.import_module(f"{_commands.__name__}.{info.name}")
+    return mods
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``dsafe`` parser with one subparser per command module."""
+    parser = argparse.ArgumentParser(
+        prog="dsafe",
+        description="Diffusion-SAFE: shared-autonomy driving with diffusion models (paper reproduction).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, mod in _command_modules().items():
+        doc = (mod.__doc__ or "").strip().splitlines()
+        p = sub.add_parser(
+            name,
+            help=doc[0] if doc else name,
+            description=(mod.__doc__ or "").strip(),
+            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        )
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``dsafe`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

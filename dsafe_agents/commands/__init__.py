@@ -1,0 +1,1 @@
+"""Subcommands of ``dsafe``: one module each (see :mod:`dsafe_agents.cli`)."""

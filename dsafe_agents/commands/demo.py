@@ -1,0 +1,81 @@
+"""Drive one episode headless with a centreline-following controller and draw the track, obstacles and SDF.
+
+Writes ``OUT/demo_track.png``: the safety certificate V (signed distance,
+world units) with the driven path, and the top-down render of the episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("outputs"), help="output folder")
+    parser.add_argument("--seed", type=int, default=0, help="track / episode seed")
+    parser.add_argument("--max-steps", type=int, default=1000, help="episode step limit (10 Hz)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    import dsafe_env  # noqa: F401  (registers the env)
+    from dsafe_agents.drivers import CenterlineDriver
+
+    if args.max_steps < 1:
+        raise SystemExit(f"--max-steps must be >= 1, got {args.max_steps}")
+    env = gym.make("DSafeCarRacing-v0", render_mode="rgb_array", max_episode_steps=args.max_steps)
+    driver = CenterlineDriver()
+    obs, info = env.reset(seed=args.seed)
+    driver.reset(env, seed=args.seed)
+    path = [obs["state"][:2].copy()]
+    collisions = off_road = steps = 0
+    total = 0.0
+    done = False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(driver.act(obs, info))
+        path.append(obs["state"][:2].copy())
+        collisions += info["collision"]
+        off_road += info["off_road"]
+        total += reward
+        steps += 1
+        done = terminated or truncated
+    path = np.asarray(path)
+    u = env.unwrapped
+    u.set_overlay("path", path, color=(255, 200, 0))
+    frame = env.render()
+    cert = u.certificate
+    x0, x1, y0, y1 = cert.extent
+    args.out.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(1, 2, figsize=(14, 6))
+    lim = 3 * u.track_half_width  # colour range: the road and its surroundings
+    im = axes[0].imshow(cert.grid, origin="lower", extent=(x0, x1, y0, y1), cmap="RdBu", vmin=-lim, vmax=lim)
+    axes[0].contour(cert.grid, levels=[0.0], colors="k", linewidths=0.5, origin="lower", extent=(x0, x1, y0, y1))
+    for ob in u.obstacles:
+        c = np.vstack([ob.corners(), ob.corners()[:1]])
+        axes[0].plot(c[:, 0], c[:, 1], color="red", lw=1)
+    axes[0].plot(path[:, 0], path[:, 1], color="orange", lw=1, label="driven path")
+    axes[0].set_title("safety certificate V (world units), zero contour in black")
+    axes[0].legend(loc="lower right")
+    fig.colorbar(im, ax=axes[0], shrink=0.8)
+    axes[1].imshow(frame)
+    axes[1].set_title("top-down render")
+    axes[1].axis("off")
+    fig.suptitle(f"DSafeCarRacing-v0, seed {args.seed}: {steps} steps, progress {info['progress']:.0%}")
+    fig.tight_layout()
+    out = args.out / "demo_track.png"
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    env.close()
+    print(
+        f"seed {args.seed}: {steps} steps ({steps / 10:.1f} s simulated), return {total:.1f}, "
+        f"progress {info['progress']:.1%}, lap complete {info['lap_complete']}, "
+        f"collision steps {collisions}, off-road steps {off_road}"
+    )
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,463 @@
+"""DSafeCarRacing-v0: Gymnasium's CarRacing with obstacles, a 10 Hz control period,
+a ``Dict(image, state)`` observation and a signed-distance safety certificate.
+
+## Description
+The simulation of the Diffusion-SAFE paper (Sec. II-B): CarRacing's procedural
+track generator and Box2D car dynamics, unchanged, with rectangular obstacles
+on the road and a map-based safety certificate ``V`` (Sec. II-F). The car is
+driven with a two-dimensional action at 10 Hz; every ``step`` runs the Box2D
+physics for five 50 Hz substeps and renders the observation once.
+
+## Action space
+``Box(-1, 1, (2,), float32)``: ``[a_s, a_v]``.
+
+* ``a_s`` steering. **Sign: as in CarRacing, ``a_s = +1`` steers right
+  (clockwise, the heading decreases), ``a_s = -1`` steers left.**
+* ``a_v`` one longitudinal command: ``a_v > 0`` is throttle (``gas = a_v``),
+  ``a_v < 0`` is braking (``brake = brake_scale * |a_v|``, default 0.8 so that
+  a full brake does not lock the wheels, as in CarRacing's own keyboard play).
+
+Actions outside ``[-1, 1]`` are clipped; NaN, infinite or mis-shaped actions
+raise ``ValueError``.
+
+## Observation space
+``Dict(image=Box(0, 255, (96, 96, 3), uint8), state=Box(-inf, inf, (5,), float32))``
+
+* ``image``: an ego-centric top-down patch, 96x96 pixels of 0.5 world units,
+  the car near the bottom (row 76) pointing up; road grey, grass green,
+  obstacles red, the car blue.
+* ``state = [x, y, theta, vx, vy]`` in the world frame. ``theta`` is the
+  heading of the car's forward axis in radians, in ``[-pi, pi)`` (CarRacing's
+  hull angle plus pi/2), ``(vx, vy)`` the world-frame velocity.
+
+## Safety certificate
+``env.unwrapped.certificate`` is a :class:`~dsafe_env.certificate.SafetyCertificate`:
+the signed distance (world units) to the edge of the drivable surface, the
+track minus the obstacles, positive on the road, zero on its edge, negative on
+grass and inside obstacles. The car is treated as a point: obstacles enter the
+certificate grown by ``collision_margin`` (the car's half width), so that
+``V(p) > 0`` exactly when the car's centre is on the road and the car does not
+touch an obstacle. It is rebuilt at every ``reset`` on a grid over the track's
+bounding box plus ``sdf_margin``.
+
+``env.unwrapped.track_centerline`` (``(N, 2)``, driving order) and
+``env.unwrapped.track_half_width`` describe the road; ``env.unwrapped.obstacles``
+lists the :class:`~dsafe_env.obstacles.Obstacle` blocks.
+
+## Rewards
+CarRacing's: ``+1000/N`` for every new track tile visited (``N`` tiles), ``-0.1``
+per 50 Hz physics frame (so ``-0.5`` per step), ``-100`` and termination when
+the car leaves the playfield. Obstacles and grass add no reward term.
+
+## Info
+On every ``reset`` and ``step``: ``sdf`` (``V`` at the car), ``on_road`` and
+``off_road`` (the car's centre on / off the road surface), ``collision`` (the
+car touched an obstacle during this step, checked at every physics substep),
+``progress`` (fraction of tiles visited), ``lap_complete``, ``speed``
+(world units per second).
+
+## Episode end
+Terminates when the lap is complete, when the car leaves the playfield, on a
+collision if ``terminate_on_collision``, and after ``terminate_off_road``
+consecutive off-road steps if that is set. Truncated after 1000 steps (100 s)
+by ``gym.make``.
+
+## Arguments
+See :class:`DSafeCarRacing`. All pass through ``gym.make``; unknown or invalid
+ones raise ``ValueError`` naming the argument.
+
+## Rendering
+``"rgb_array"`` returns the whole track from above (north up) with the car,
+the obstacles and any overlays set with :meth:`DSafeCarRacing.set_overlay`;
+``"human"`` shows the same in a pygame window with the observation inset.
+Both work headless when the caller sets ``SDL_VIDEODRIVER=dummy``.
+
+## Version history
+* v0: first version (Gymnasium 1.x CarRacing track and car dynamics).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.box2d.car_dynamics import Car
+from gymnasium.envs.box2d.car_racing import (
+    FPS,
+    GRASS_DIM,
+    PLAYFIELD,
+    TRACK_WIDTH,
+    CarRacing,
+    FrictionDetector,
+)
+
+from dsafe_env.certificate import SafetyCertificate
+from dsafe_env.obstacles import Obstacle, place_obstacles
+from dsafe_env.raster import fill_triangles, quads_to_triangles
+from dsafe_env.rendering import EgoCamera, Overlay, color_map, top_down
+
+CONTROL_PERIOD = 0.1  # seconds per env step (10 Hz, Sec. II-B)
+SUBSTEPS = round(CONTROL_PERIOD * FPS)  # CarRacing's 50 Hz physics frames per step
+MAX_TRACK_TRIES = 100
+
+_DEFAULTS: dict[str, Any] = dict(
+    num_obstacles=6,
+    obstacle_length=4.0,
+    obstacle_width=3.0,
+    obstacle_spacing=40.0,
+    start_clearance=60.0,
+    collision_margin=1.2,
+    sdf_resolution=0.5,
+    sdf_margin=20.0,
+    terminate_on_collision=False,
+    terminate_off_road=None,
+    lap_complete_percent=0.95,
+    brake_scale=0.8,
+)
+
+
+def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
+    """Wrap angles to ``[-pi, pi)``."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+class DSafeCarRacing(CarRacing):
+    """CarRacing with obstacles and a safety certificate (see the module docstring).
+
+    Args:
+        render_mode: ``None``, ``"human"`` or ``"rgb_array"``.
+        num_obstacles: obstacles per episode (>= 0), placed from the seed.
+        obstacle_length: block size along the track (world units, > 0).
+        obstacle_width: block size across the track (> 0, at most the road's half width).
+        obstacle_spacing: minimum arc length between two obstacles (> 0).
+        start_clearance: no obstacle within this arc length of the start (>= 0).
+        collision_margin: the car's half width; a collision is the car's centre
+            closer than this to a block (>= 0).
+        sdf_resolution: certificate grid cell size (world units, > 0).
+        sdf_margin: grid margin around the track's bounding box (>= 2 cells).
+        terminate_on_collision: end the episode on the first collision.
+        terminate_off_road: end after this many consecutive off-road steps (``None``: never).
+        lap_complete_percent: fraction of tiles a finished lap must have visited, in (0, 1].
+        brake_scale: braking strength of ``a_v = -1``, in (0, 1].
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": round(1 / CONTROL_PERIOD)}
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        unknown = sorted(set(kwargs) - set(_DEFAULTS))
+        if unknown:
+            raise ValueError(
+                f"unknown argument(s) {unknown} for DSafeCarRacing; expected some of {sorted(_DEFAULTS)}"
+            )
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        cfg = {**_DEFAULTS, **kwargs}
+        self._validate(cfg)
+        self.config = cfg
+        super().__init__(render_mode=render_mode, lap_complete_percent=cfg["lap_complete_percent"])
+        gym.utils.EzPickle.__init__(self, render_mode, **kwargs)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.observation_space = spaces.Dict(
+            image=spaces.Box(0, 255, shape=(96, 96, 3), dtype=np.uint8),
+            state=spaces.Box(-np.inf, np.inf, shape=(5,), dtype=np.float32),
+        )
+        self.camera = EgoCamera()
+        self.certificate: SafetyCertificate | None = None
+        self.track_centerline = np.zeros((0, 2))
+        self.track_headings = np.zeros((0,))
+        self.track_half_width = float(TRACK_WIDTH)
+        self.obstacles: list[Obstacle] = []
+        self.overlays: dict[str, Overlay] = {}
+        self.road_mask: np.ndarray | None = None
+        self._map_image: np.ndarray | None = None
+        self._obstacle_arr = np.zeros((0, 5))
+        self._off_road_steps = 0
+        self._lap_complete = False
+
+    @staticmethod
+    def _validate(cfg: dict[str, Any]) -> None:
+        def positive(name: str) -> None:
+            v = cfg[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+
+        def non_negative(name: str) -> None:
+            v = cfg[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a non-negative number, got {v!r}")
+
+        n = cfg["num_obstacles"]
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"num_obstacles must be a non-negative integer, got {n!r}")
+        for name in ("obstacle_length", "obstacle_width", "obstacle_spacing", "sdf_resolution", "sdf_margin"):
+            positive(name)
+        for name in ("start_clearance", "collision_margin"):
+            non_negative(name)
+        if cfg["obstacle_width"] > TRACK_WIDTH:
+            raise ValueError(
+                f"obstacle_width must be at most the road's half width {TRACK_WIDTH:.2f} "
+                f"so that a drivable gap remains, got {cfg['obstacle_width']!r}"
+            )
+        if cfg["sdf_margin"] < 2 * cfg["sdf_resolution"]:
+            raise ValueError(
+                f"sdf_margin must be at least two cells ({2 * cfg['sdf_resolution']}), got {cfg['sdf_margin']!r}"
+            )
+        t = cfg["terminate_off_road"]
+        if t is not None and (isinstance(t, bool) or not isinstance(t, (int, np.integer)) or t < 1):
+            raise ValueError(f"terminate_off_road must be None or an integer >= 1, got {t!r}")
+        if not isinstance(cfg["terminate_on_collision"], (bool, np.bool_)):
+            raise ValueError(f"terminate_on_collision must be a bool, got {cfg['terminate_on_collision']!r}")
+        lcp = cfg["lap_complete_percent"]
+        if isinstance(lcp, bool) or not isinstance(lcp, (int, float)) or not 0 < lcp <= 1:
+            raise ValueError(f"lap_complete_percent must be in (0, 1], got {lcp!r}")
+        bs = cfg["brake_scale"]
+        if isinstance(bs, bool) or not isinstance(bs, (int, float)) or not 0 < bs <= 1:
+            raise ValueError(f"brake_scale must be in (0, 1], got {bs!r}")
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        gym.Env.reset(self, seed=seed)
+        self._destroy()
+        self.world.contactListener_bug_workaround = FrictionDetector(self, self.lap_complete_percent)
+        self.world.contactListener = self.world.contactListener_bug_workaround
+        self.reward = 0.0
+        self.prev_reward = 0.0
+        self.tile_visited_count = 0
+        self.t = 0.0
+        self.new_lap = False
+        self.road_poly = []
+        self._off_road_steps = 0
+        self._lap_complete = False
+        # CarRacing's generator fails now and then; each retry draws from the
+        # same seeded generator, so the track is still a function of the seed.
+        for _ in range(MAX_TRACK_TRIES):
+            try:
+                if self._create_track():
+                    break
+            except AssertionError:
+                pass
+        else:
+            raise RuntimeError(f"CarRacing failed to generate a track in {MAX_TRACK_TRIES} tries (seed {seed})")
+        track = np.asarray(self.track, dtype=np.float64)
+        self.track_centerline = track[:, 2:4].copy()
+        self.track_headings = np.asarray(wrap_angle(track[:, 1] + np.pi / 2))
+        cfg = self.config
+        self.obstacles = place_obstacles(
+            self.np_random,
+            self.track_centerline,
+            self.track_headings,
+            self.track_half_width,
+            int(cfg["num_obstacles"]),
+            float(cfg["obstacle_length"]),
+            float(cfg["obstacle_width"]),
+            float(cfg["start_clearance"]),
+            float(cfg["obstacle_spacing"]),
+        )
+        self._obstacle_arr = np.array([o.as_array() for o in self.obstacles]).reshape(-1, 5)
+        self._build_maps(track)
+        self.car = Car(self.world, *self.track[0][1:4])
+        self.overlays = {}
+        obs = self._observation()
+        info = self._info(collision=self._obstacle_clearance(self._car_xy()) < cfg["collision_margin"])
+        if self.render_mode == "human":
+            self.render()
+        return obs, info
+
+    def _road_quads(self, track: np.ndarray) -> np.ndarray:
+        """CarRacing's road tiles as ``(N, 4, 2)`` quads (same corners as its ``_create_track``)."""
+        beta1, x1, y1 = track[:, 1], track[:, 2], track[:, 3]
+        beta2, x2, y2 = np.roll(beta1, 1), np.roll(x1, 1), np.roll(y1, 1)
+        w = TRACK_WIDTH
+        c1 = np.stack([x1 - w * np.cos(beta1), y1 - w * np.sin(beta1)], -1)
+        c2 = np.stack([x1 + w * np.cos(beta1), y1 + w * np.sin(beta1)], -1)
+        c3 = np.stack([x2 + w * np.cos(beta2), y2 + w * np.sin(beta2)], -1)
+        c4 = np.stack([x2 - w * np.cos(beta2), y2 - w * np.sin(beta2)], -1)
+        return np.stack([c1, c2, c3, c4], axis=1)
+
+    def _build_maps(self, track: np.ndarray) -> None:
+        """Rasterise road and obstacles; build the certificate and the colour map."""
+        res = float(self.config["sdf_resolution"])
+        margin = float(self.config["sdf_margin"])
+        quads = self._road_quads(track)
+        lo = np.floor((quads.reshape(-1, 2).min(0) - margin) / res) * res
+        hi = np.ceil((quads.reshape(-1, 2).max(0) + margin) / res) * res
+        shape = (int(round((hi[1] - lo[1]) / res)) + 1, int(round((hi[0] - lo[0]) / res)) + 1)
+        origin = (float(lo[0]), float(lo[1]))
+        road = np.zeros(shape, dtype=bool)
+        fill_triangles(road, quads_to_triangles(quads), origin, res)
+        blocks = np.zeros(shape, dtype=bool)
+        grown = np.zeros(shape, dtype=bool)
+        m = float(self.config["collision_margin"])
+        for ob in self.obstacles:
+            fill_triangles(blocks, quads_to_triangles(ob.corners()[None]), origin, res)
+            # grown block: the exact rounded rectangle {p : d(p, block) < margin}
+            r = max(ob.length, ob.width) / 2 + m + res
+            i0 = max(int((ob.x - r - origin[0]) / res), 0)
+            i1 = min(int((ob.x + r - origin[0]) / res) + 2, shape[1])
+            j0 = max(int((ob.y - r - origin[1]) / res), 0)
+            j1 = min(int((ob.y + r - origin[1]) / res) + 2, shape[0])
+            xs = origin[0] + res * np.arange(i0, i1)
+            ys = origin[1] + res * np.arange(j0, j1)
+            pts = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1)
+            grown[j0:j1, i0:i1] |= ob.signed_distance(pts) < m
+        grown |= blocks
+        self.road_mask = road
+        self.certificate = SafetyCertificate.from_mask(road & ~grown, origin, res, outside_value=-margin)
+        self._map_image = color_map(road, blocks, origin, res, GRASS_DIM)
+
+    # ------------------------------------------------------------------- step
+    def step(self, action: np.ndarray):
+        if self.car is None or self.certificate is None:
+            raise RuntimeError("DSafeCarRacing.step() called before reset(): call env.reset() first")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,):
+            raise ValueError(f"action must have shape (2,) = [steer, longitudinal], got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        a = np.clip(a, -1.0, 1.0)
+        steer, lon = float(a[0]), float(a[1])
+        gas, brake = max(lon, 0.0), max(-lon, 0.0) * float(self.config["brake_scale"])
+        margin = float(self.config["collision_margin"])
+        collision = False
+        terminated = False
+        left_playfield = False
+        dt = 1.0 / FPS
+        for _ in range(SUBSTEPS):
+            self.car.steer(-steer)
+            self.car.gas(gas)
+            self.car.brake(brake)
+            self.car.step(dt)
+            self.world.Step(dt, 6 * 30, 2 * 30)
+            self.t += dt
+            self.reward -= 0.1
+            xy = self._car_xy()
+            collision |= bool(self._obstacle_clearance(xy) < margin)
+            if abs(xy[0]) > PLAYFIELD or abs(xy[1]) > PLAYFIELD:
+                left_playfield = True
+                break
+        self.car.fuel_spent = 0.0
+        step_reward = self.reward - self.prev_reward
+        self.prev_reward = self.reward
+        if self.tile_visited_count == len(self.track) or self.new_lap:
+            self._lap_complete = True
+            terminated = True
+        if left_playfield:
+            terminated = True
+            step_reward = -100.0
+        info = self._info(collision=collision)
+        self._off_road_steps = self._off_road_steps + 1 if info["off_road"] else 0
+        if collision and self.config["terminate_on_collision"]:
+            terminated = True
+        limit = self.config["terminate_off_road"]
+        if limit is not None and self._off_road_steps >= limit:
+            terminated = True
+        obs = self._observation()
+        if self.render_mode == "human":
+            self.render()
+        return obs, float(step_reward), terminated, False, info
+
+    # ------------------------------------------------------------- internals
+    def _car_xy(self) -> np.ndarray:
+        p = self.car.hull.position
+        return np.array([p[0], p[1]])
+
+    def car_state(self) -> np.ndarray:
+        """``[x, y, theta, vx, vy]`` (float64) of the car now."""
+        hull = self.car.hull
+        v = hull.linearVelocity
+        return np.array(
+            [hull.position[0], hull.position[1], float(wrap_angle(hull.angle + np.pi / 2)), v[0], v[1]]
+        )
+
+    def _obstacle_clearance(self, xy: np.ndarray) -> float:
+        """Exact distance from ``xy`` to the nearest obstacle block (negative inside, inf if none)."""
+        o = self._obstacle_arr
+        if len(o) == 0:
+            return math.inf
+        c, s = np.cos(o[:, 2]), np.sin(o[:, 2])
+        dx, dy = xy[0] - o[:, 0], xy[1] - o[:, 1]
+        lx = np.abs(c * dx + s * dy) - o[:, 3] / 2
+        ly = np.abs(-s * dx + c * dy) - o[:, 4] / 2
+        d = np.hypot(np.maximum(lx, 0), np.maximum(ly, 0)) + np.minimum(np.maximum(lx, ly), 0)
+        return float(d.min())
+
+    def _on_road_surface(self, xy: np.ndarray) -> bool:
+        cert = self.certificate
+        i, j = np.rint(cert.world_to_grid(xy)).astype(int)
+        h, w = self.road_mask.shape
+        return bool(0 <= i < w and 0 <= j < h and self.road_mask[j, i])
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        s = self.car_state()
+        cert = self.certificate
+        image = self.camera.render(self._map_image, cert.origin, cert.resolution, (s[0], s[1], s[2]))
+        return {"image": image, "state": s.astype(np.float32)}
+
+    def _info(self, collision: bool) -> dict[str, Any]:
+        s = self.car_state()
+        on_road = self._on_road_surface(s[:2])
+        return {
+            "sdf": float(self.certificate.value(s[:2])),
+            "on_road": on_road,
+            "off_road": not on_road,
+            "collision": bool(collision),
+            "progress": self.tile_visited_count / max(len(self.track), 1),
+            "lap_complete": self._lap_complete,
+            "speed": float(np.hypot(s[3], s[4])),
+        }
+
+    # -------------------------------------------------------------- overlays
+    def set_overlay(
+        self,
+        name: str,
+        data: np.ndarray | None,
+        kind: str = "line",
+        color: tuple[int, int, int] = (255, 255, 0),
+        width: int = 2,
+    ) -> None:
+        """Draw ``data`` over the top-down render until replaced or removed (``data=None``).
+
+        ``kind``: ``"line"`` or ``"points"`` for ``(N, 2)`` world points (a
+        planned trajectory), ``"car"`` for a ``(3,)`` pose (a ghost car).
+        """
+        if data is None:
+            self.overlays.pop(name, None)
+        else:
+            self.overlays[name] = Overlay(kind, data, color, width)
+
+    def clear_overlays(self) -> None:
+        """Remove every overlay."""
+        self.overlays.clear()
+
+    # ------------------------------------------------------------- rendering
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if self.certificate is None:
+            return None
+        s = self.car_state()
+        cert = self.certificate
+        frame = top_down(self._map_image, cert.origin, cert.resolution, (s[0], s[1], s[2]), self.overlays)
+        if self.render_mode == "rgb_array":
+            return frame
+        import pygame
+
+        if self.screen is None:
+            pygame.init()
+            pygame.display.init()
+            self.screen = pygame.display.set_mode((frame.shape[1], frame.shape[0]))
+            self.clock = pygame.time.Clock()
+        if self.screen.get_size() != (frame.shape[1], frame.shape[0]):
+            self.screen = pygame.display.set_mode((frame.shape[1], frame.shape[0]))
+        pygame.event.pump()
+        self.screen.blit(pygame.surfarray.make_surface(frame.transpose(1, 0, 2)), (0, 0))
+        ego = self._observation()["image"]
+        inset = pygame.transform.scale(pygame.surfarray.make_surface(ego.transpose(1, 0, 2)), (192, 192))
+        self.screen.blit(inset, (8, 8))
+        pygame.display.flip()
+        self.clock.tick(self.metadata["render_fps"])
+        return None

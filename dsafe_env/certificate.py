@@ -1,0 +1,251 @@
+"""The map-based safety certificate ``V`` (paper Sec. II-F, Fig. 3).
+
+``V`` is a signed distance field (SDF) of the drivable surface, sampled on a
+regular grid in world units:
+
+* ``V(p) > 0`` on the drivable surface (track minus obstacles),
+* ``V(p) = 0`` on its edge,
+* ``V(p) < 0`` on grass and inside obstacles.
+
+The grid comes from an exact Euclidean distance transform
+(:func:`scipy.ndimage.distance_transform_edt`) of a boolean drivable mask, and
+is queried with bilinear interpolation so that ``V`` and its spatial gradient
+are continuous inside a cell. Two query paths share the same grid:
+
+* :meth:`SafetyCertificate.value` / :meth:`SafetyCertificate.gradient` in numpy,
+* :meth:`SafetyCertificate.value_torch`, differentiable with respect to the
+  positions (used by the risk score, Eq. 3-4, and the safety guidance, Eq. 5/12).
+
+Positions outside the grid get :attr:`SafetyCertificate.outside_value` (a
+negative constant) and zero gradient, so a rollout that leaves the map can
+never produce a NaN or an infinite guidance step.
+
+Grid convention: sample ``grid[j, i]`` sits at world position
+``(origin[0] + i * resolution, origin[1] + j * resolution)``; a mask cell is
+the square of side ``resolution`` centred on its sample.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+
+if TYPE_CHECKING:  # torch is imported lazily: `import dsafe_env` stays light.
+    import torch
+
+
+def signed_distance_grid(mask: np.ndarray, resolution: float) -> np.ndarray:
+    """Signed distance (world units) of every cell centre to the edge of ``mask``.
+
+    Uses two exact Euclidean distance transforms (inside and outside). The
+    edge of a boolean raster lies half a cell from the centres of the cells on
+    either side of it, so half a cell is subtracted: the zero crossing then
+    falls exactly on the edge between a True and a False cell.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    if mask.ndim != 2:
+        raise ValueError(f"mask must be 2-D, got shape {mask.shape}")
+    if not mask.any():
+        raise ValueError("mask has no drivable cell: the certificate would be negative everywhere")
+    if mask.all():
+        raise ValueError("mask has no non-drivable cell: the certificate has no edge")
+    out: dict[int, np.ndarray] = {}
+
+    def run(key: int, m: np.ndarray) -> None:
+        # feature transform only: the index of the nearest cell of the other label
+        out[key] = distance_transform_edt(m, return_distances=False, return_indices=True)
+
+    # scipy's EDT releases the GIL for most of its work: the inside and the
+    # outside transforms run side by side on two cores.
+    worker = threading.Thread(target=run, args=(1, ~mask))
+    worker.start()
+    run(0, mask)
+    worker.join()
+    # Inside and outside cells are disjoint: one distance computation serves both.
+    nearest = np.where(mask[None], out[0], out[1])
+    h, w = mask.shape
+    dj = nearest[0] - np.arange(h, dtype=nearest.dtype)[:, None]
+    di = nearest[1] - np.arange(w, dtype=nearest.dtype)[None, :]
+    dist = np.sqrt((dj * dj + di * di).astype(np.float32))
+    dist -= 0.5
+    dist *= np.float32(resolution)
+    return np.where(mask, dist, -dist)
+
+
+@dataclass(eq=False)
+class SafetyCertificate:
+    """Signed-distance safety certificate on a grid (Sec. II-F).
+
+    Attributes:
+        grid: ``(H, W)`` float32 signed distances in world units.
+        origin: world position ``(x, y)`` of sample ``grid[0, 0]``.
+        resolution: world units per cell (> 0).
+        outside_value: value returned outside the grid (negative).
+    """
+
+    grid: np.ndarray
+    origin: tuple[float, float]
+    resolution: float
+    outside_value: float
+    _torch_cache: dict[Any, Any] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        self.grid = np.ascontiguousarray(self.grid, dtype=np.float32)
+        if self.grid.ndim != 2 or min(self.grid.shape) < 2:
+            raise ValueError(f"grid must be 2-D with at least 2x2 cells, got shape {self.grid.shape}")
+        if not np.all(np.isfinite(self.grid)):
+            raise ValueError("grid contains non-finite values")
+        if not (np.isfinite(self.resolution) and self.resolution > 0):
+            raise ValueError(f"resolution must be a positive number, got {self.resolution!r}")
+        if not (np.isfinite(self.outside_value) and self.outside_value < 0):
+            raise ValueError(f"outside_value must be negative, got {self.outside_value!r}")
+        self.origin = (float(self.origin[0]), float(self.origin[1]))
+        self.resolution = float(self.resolution)
+        self.outside_value = float(self.outside_value)
+
+    # ------------------------------------------------------------------ build
+    @classmethod
+    def from_mask(
+        cls,
+        mask: np.ndarray,
+        origin: tuple[float, float],
+        resolution: float,
+        outside_value: float | None = None,
+    ) -> SafetyCertificate:
+        """Build the certificate of a boolean drivable mask (``mask[j, i]``).
+
+        ``outside_value`` defaults to the most negative value on the grid's
+        border: a point outside the grid is at least that far from the road.
+        """
+        if not (np.isfinite(resolution) and resolution > 0):
+            raise ValueError(f"resolution must be a positive number, got {resolution!r}")
+        grid = signed_distance_grid(mask, resolution)
+        if outside_value is None:
+            border = np.concatenate([grid[0], grid[-1], grid[:, 0], grid[:, -1]])
+            outside_value = min(float(border.min()), -float(resolution))
+        return cls(grid=grid, origin=origin, resolution=resolution, outside_value=outside_value)
+
+    # ------------------------------------------------------------ transforms
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Grid shape ``(H, W)``."""
+        return self.grid.shape  # type: ignore[return-value]
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """World extent of the samples ``(x_min, x_max, y_min, y_max)``."""
+        h, w = self.grid.shape
+        x0, y0 = self.origin
+        return (x0, x0 + (w - 1) * self.resolution, y0, y0 + (h - 1) * self.resolution)
+
+    def world_to_grid(self, p: np.ndarray) -> np.ndarray:
+        """Continuous grid coordinates ``(i, j)`` (column, row) of world points ``(..., 2)``."""
+        p = np.asarray(p, dtype=np.float64)
+        return (p - np.asarray(self.origin)) / self.resolution
+
+    def grid_to_world(self, ij: np.ndarray) -> np.ndarray:
+        """World points of continuous grid coordinates ``(..., 2)`` as ``(i, j)``."""
+        return np.asarray(ij, dtype=np.float64) * self.resolution + np.asarray(self.origin)
+
+    # --------------------------------------------------------- numpy queries
+    def _corners(self, p: np.ndarray):
+        p = np.asarray(p, dtype=np.float64)
+        if p.shape[-1:] != (2,):
+            raise ValueError(f"positions must have shape (..., 2), got {p.shape}")
+        h, w = self.grid.shape
+        f = self.world_to_grid(p)
+        fi, fj = f[..., 0], f[..., 1]
+        inside = (fi >= 0) & (fi <= w - 1) & (fj >= 0) & (fj <= h - 1)
+        fi_c = np.clip(np.nan_to_num(fi), 0, w - 1)
+        fj_c = np.clip(np.nan_to_num(fj), 0, h - 1)
+        i0 = np.minimum(fi_c.astype(np.int64), w - 2)
+        j0 = np.minimum(fj_c.astype(np.int64), h - 2)
+        return inside, i0, j0, fi_c - i0, fj_c - j0
+
+    def value(self, p: np.ndarray) -> np.ndarray | float:
+        """Bilinear ``V(p)`` for world positions of shape ``(..., 2)``."""
+        inside, i0, j0, t, u = self._corners(p)
+        g = self.grid
+        v = (
+            (1 - t) * (1 - u) * g[j0, i0]
+            + t * (1 - u) * g[j0, i0 + 1]
+            + (1 - t) * u * g[j0 + 1, i0]
+            + t * u * g[j0 + 1, i0 + 1]
+        )
+        v = np.where(inside, v, self.outside_value)
+        return float(v) if v.ndim == 0 else v
+
+    def gradient(self, p: np.ndarray) -> np.ndarray:
+        """Spatial gradient ``(dV/dx, dV/dy)`` of the bilinear ``V`` at ``(..., 2)``; zero outside."""
+        inside, i0, j0, t, u = self._corners(p)
+        g = self.grid
+        g00, g10 = g[j0, i0], g[j0, i0 + 1]
+        g01, g11 = g[j0 + 1, i0], g[j0 + 1, i0 + 1]
+        dx = ((1 - u) * (g10 - g00) + u * (g11 - g01)) / self.resolution
+        dy = ((1 - t) * (g01 - g00) + t * (g11 - g10)) / self.resolution
+        return np.where(inside[..., None], np.stack([dx, dy], axis=-1), 0.0)
+
+    # --------------------------------------------------------- torch queries
+    def _torch_grid(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+        import torch
+
+        key = (dtype, device)
+        if key not in self._torch_cache:
+            self._torch_cache[key] = torch.as_tensor(self.grid, dtype=dtype, device=device)
+        return self._torch_cache[key]
+
+    def value_torch(self, p: torch.Tensor) -> torch.Tensor:
+        """Bilinear ``V(p)`` for a tensor of positions ``(..., 2)``, differentiable in ``p``.
+
+        Outside the grid the result is :attr:`outside_value` with zero gradient.
+        """
+        import torch
+
+        if p.shape[-1] != 2:
+            raise ValueError(f"positions must have shape (..., 2), got {tuple(p.shape)}")
+        g = self._torch_grid(p.dtype, p.device)
+        h, w = g.shape
+        fi = (p[..., 0] - self.origin[0]) / self.resolution
+        fj = (p[..., 1] - self.origin[1]) / self.resolution
+        inside = (fi >= 0) & (fi <= w - 1) & (fj >= 0) & (fj <= h - 1)
+        # Clamp before indexing so that outside points (and NaN) index safely;
+        # torch.where below then cuts their gradient to zero.
+        fi_c = torch.nan_to_num(fi).clamp(0, w - 1)
+        fj_c = torch.nan_to_num(fj).clamp(0, h - 1)
+        i0 = fi_c.detach().floor().long().clamp(max=w - 2)
+        j0 = fj_c.detach().floor().long().clamp(max=h - 2)
+        t = fi_c - i0.to(p.dtype)
+        u = fj_c - j0.to(p.dtype)
+        flat = g.reshape(-1)
+        idx = j0 * w + i0
+        g00 = flat[idx]
+        g10 = flat[idx + 1]
+        g01 = flat[idx + w]
+        g11 = flat[idx + w + 1]
+        v = (1 - t) * (1 - u) * g00 + t * (1 - u) * g10 + (1 - t) * u * g01 + t * u * g11
+        return torch.where(inside, v, torch.full_like(v, self.outside_value))
+
+    # ---------------------------------------------------------------- misc
+    def state_dict(self) -> dict[str, Any]:
+        """Plain arrays and numbers, e.g. for ``np.savez``."""
+        return {
+            "grid": self.grid,
+            "origin": np.asarray(self.origin),
+            "resolution": self.resolution,
+            "outside_value": self.outside_value,
+        }
+
+    @classmethod
+    def from_state_dict(cls, d: dict[str, Any]) -> SafetyCertificate:
+        """Inverse of :meth:`state_dict`."""
+        origin = np.asarray(d["origin"], dtype=np.float64)
+        return cls(
+            grid=np.asarray(d["grid"]),
+            origin=(float(origin[0]), float(origin[1])),
+            resolution=float(d["resolution"]),
+            outside_value=float(d["outside_value"]),
+        )

@@ -1,0 +1,155 @@
+"""Rendering of DSafeCarRacing: the ego-centric observation patch and the top-down view.
+
+CarRacing redraws hundreds of polygons into a 1000x800 window every physics
+frame and then downsamples it to 96x96; that is ~97% of its step time. Here a
+colour map of the whole track is rasterised once per episode, on the
+certificate's grid, and the 96x96 observation is a rotated nearest-neighbour
+crop of it (the paper's "virtual top-down camera", Sec. III-B): a few numpy
+gathers per step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+ROAD_COLOR = np.array([102, 102, 102], dtype=np.uint8)
+GRASS_COLOR = np.array([102, 204, 102], dtype=np.uint8)
+GRASS_PATCH_COLOR = np.array([102, 230, 102], dtype=np.uint8)
+OBSTACLE_COLOR = np.array([220, 20, 20], dtype=np.uint8)
+CAR_COLOR = np.array([20, 40, 220], dtype=np.uint8)
+
+# Car footprint in its own frame (forward, left), world units, from CarRacing's hull.
+CAR_REAR, CAR_FRONT, CAR_HALF_WIDTH = -2.4, 2.6, 1.2
+
+
+@dataclass
+class Overlay:
+    """Something drawn over the top-down render: a polyline, points or a ghost car.
+
+    ``kind`` is ``"line"`` (``data`` is ``(N, 2)`` world points), ``"points"``
+    (``(N, 2)``) or ``"car"`` (``(3,)`` pose ``x, y, theta``).
+    """
+
+    kind: str
+    data: np.ndarray
+    color: tuple[int, int, int] = (255, 255, 0)
+    width: int = 2
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("line", "points", "car"):
+            raise ValueError(f"overlay kind must be 'line', 'points' or 'car', got {self.kind!r}")
+        self.data = np.asarray(self.data, dtype=np.float64)
+        if self.kind == "car" and self.data.shape != (3,):
+            raise ValueError(f"a 'car' overlay needs a pose of shape (3,), got {self.data.shape}")
+        if self.kind != "car" and (self.data.ndim != 2 or self.data.shape[1] != 2):
+            raise ValueError(f"a '{self.kind}' overlay needs points of shape (N, 2), got {self.data.shape}")
+
+
+def color_map(
+    road: np.ndarray, obstacles: np.ndarray, origin: tuple[float, float], resolution: float, grass_dim: float
+) -> np.ndarray:
+    """RGB colour image ``(H, W, 3)`` of the track on the grid (row 0 = lowest y)."""
+    h, w = road.shape
+    xs = origin[0] + resolution * np.arange(w)
+    ys = origin[1] + resolution * np.arange(h)
+    patch = ((np.floor(ys / grass_dim).astype(np.int64) % 2 == 0)[:, None]
+             & (np.floor(xs / grass_dim).astype(np.int64) % 2 == 0)[None, :])
+    img = np.where(patch[..., None], GRASS_PATCH_COLOR, GRASS_COLOR)
+    img[road] = ROAD_COLOR
+    img[obstacles] = OBSTACLE_COLOR
+    return img.astype(np.uint8)
+
+
+def car_polygon(x: float, y: float, theta: float) -> np.ndarray:
+    """World corners ``(4, 2)`` of the car's footprint at pose ``(x, y, theta)``."""
+    fwd = np.array([np.cos(theta), np.sin(theta)])
+    left = np.array([-fwd[1], fwd[0]])
+    ctr = np.array([x, y])
+    return np.stack([
+        ctr + CAR_REAR * fwd - CAR_HALF_WIDTH * left,
+        ctr + CAR_FRONT * fwd - CAR_HALF_WIDTH * left,
+        ctr + CAR_FRONT * fwd + CAR_HALF_WIDTH * left,
+        ctr + CAR_REAR * fwd + CAR_HALF_WIDTH * left,
+    ])
+
+
+class EgoCamera:
+    """Rotated crop of the colour map ahead of the car, with the car near the bottom.
+
+    The patch is ``size x size`` pixels of ``pixel_size`` world units; the car
+    sits at row ``anchor_row`` (from the top), centred, pointing up.
+    """
+
+    def __init__(self, size: int = 96, pixel_size: float = 0.5, anchor_row: float = 76.0) -> None:
+        self.size = size
+        self.pixel_size = pixel_size
+        rows, cols = np.mgrid[0:size, 0:size].astype(np.float64)
+        self._forward = (anchor_row - rows) * pixel_size  # metres ahead of the car
+        self._right = (cols - (size - 1) / 2) * pixel_size  # metres to the right
+        fwd, right = self._forward, self._right
+        self._car_mask = (
+            (fwd >= CAR_REAR) & (fwd <= CAR_FRONT) & (np.abs(right) <= CAR_HALF_WIDTH)
+        )
+
+    def render(
+        self,
+        image: np.ndarray,
+        origin: tuple[float, float],
+        resolution: float,
+        pose: tuple[float, float, float],
+        fill: np.ndarray = GRASS_COLOR,
+    ) -> np.ndarray:
+        """The ``(size, size, 3)`` uint8 observation at ``pose = (x, y, theta)``."""
+        x, y, theta = pose
+        c, s = np.cos(theta), np.sin(theta)
+        # right-hand vector of a car heading (c, s) is (s, -c)
+        wx = x + self._forward * c + self._right * s
+        wy = y + self._forward * s - self._right * c
+        h, w = image.shape[:2]
+        i = np.rint((wx - origin[0]) / resolution).astype(np.int64)
+        j = np.rint((wy - origin[1]) / resolution).astype(np.int64)
+        valid = (i >= 0) & (i < w) & (j >= 0) & (j < h)
+        out = np.empty((self.size, self.size, 3), dtype=np.uint8)
+        out[...] = fill
+        out[valid] = image[j[valid], i[valid]]
+        out[self._car_mask] = CAR_COLOR
+        return out
+
+
+def top_down(
+    image: np.ndarray,
+    origin: tuple[float, float],
+    resolution: float,
+    car_pose: tuple[float, float, float] | None,
+    overlays: dict[str, Overlay],
+    max_side: int = 800,
+) -> np.ndarray:
+    """The whole map from above (north up) with the car and overlays, ``(H', W', 3)`` uint8."""
+    import pygame
+
+    h, w = image.shape[:2]
+    stride = max(1, int(np.ceil(max(h, w) / max_side)))
+    view = np.ascontiguousarray(image[::-1][::stride, ::stride])
+    vh = view.shape[0]
+    surf = pygame.surfarray.make_surface(view.transpose(1, 0, 2))
+
+    def to_px(p: np.ndarray) -> list[tuple[float, float]]:
+        p = np.atleast_2d(p)
+        u = (p[:, 0] - origin[0]) / resolution / stride
+        v = (vh - 1) - (p[:, 1] - origin[1]) / resolution / stride
+        return list(zip(u.tolist(), v.tolist()))
+
+    for ov in overlays.values():
+        color = tuple(int(c) for c in ov.color)
+        if ov.kind == "line" and len(ov.data) >= 2:
+            pygame.draw.lines(surf, color, False, to_px(ov.data), ov.width)
+        elif ov.kind == "points":
+            for u, v in to_px(ov.data):
+                pygame.draw.circle(surf, color, (u, v), max(1, ov.width))
+        elif ov.kind == "car":
+            pygame.draw.polygon(surf, color, to_px(car_polygon(*ov.data)), max(1, ov.width))
+    if car_pose is not None:
+        pygame.draw.polygon(surf, tuple(int(c) for c in CAR_COLOR), to_px(car_polygon(*car_pose)))
+    return np.ascontiguousarray(pygame.surfarray.array3d(surf).transpose(1, 0, 2))
