@@ -139,7 +139,7 @@ def top_down(
         p = np.atleast_2d(p)
         u = (p[:, 0] - origin[0]) / resolution / stride
         v = (vh - 1) - (p[:, 1] - origin[1]) / resolution / stride
-        return list(zip(u.tolist(), v.tolist()))
+        return list(zip(u.tolist(), v.tolist(), strict=True))
 
     for ov in overlays.values():
         color = tuple(int(c) for c in ov.color)
