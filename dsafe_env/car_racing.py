@@ -21,7 +21,11 @@ Actions outside ``[-1, 1]`` are clipped; NaN, infinite or mis-shaped actions
 raise ``ValueError``.
 
 ## Observation space
-``Dict(image=Box(0, 255, (96, 96, 3), uint8), state=Box(-inf, inf, (5,), float32))``
+``Dict(image=Box(0, 255, (96, 96, 3), uint8), state=Box(-STATE_BOUND, STATE_BOUND, (5,), float32))``
+
+(``STATE_BOUND = [353.3, 353.3, pi, 1000, 1000]``: finite bounds the state never
+reaches, rather than infinite ones, so that Gymnasium's env checker has
+nothing to warn about.)
 
 * ``image``: an ego-centric top-down patch, 96x96 pixels of 0.5 world units,
   the car near the bottom (row 76) pointing up; road grey, grass green,
@@ -102,6 +106,10 @@ from dsafe_env.rendering import EgoCamera, Overlay, color_map, top_down
 CONTROL_PERIOD = 0.1  # seconds per env step (10 Hz, Sec. II-B)
 SUBSTEPS = round(CONTROL_PERIOD * FPS)  # CarRacing's 50 Hz physics frames per step
 MAX_TRACK_TRIES = 100
+# Finite, never-reached bounds of [x, y, theta, vx, vy] (an infinite Box makes
+# Gymnasium's env checker warn): the episode ends within one substep of the
+# car leaving the playfield, and the car's top speed is about 100 units/s.
+STATE_BOUND = np.array([PLAYFIELD + 20, PLAYFIELD + 20, np.pi, 1000.0, 1000.0], dtype=np.float32)
 
 _DEFAULTS: dict[str, Any] = dict(
     num_obstacles=6,
@@ -162,7 +170,7 @@ class DSafeCarRacing(CarRacing):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self.observation_space = spaces.Dict(
             image=spaces.Box(0, 255, shape=(96, 96, 3), dtype=np.uint8),
-            state=spaces.Box(-np.inf, np.inf, shape=(5,), dtype=np.float32),
+            state=spaces.Box(-STATE_BOUND, STATE_BOUND, dtype=np.float32),
         )
         self.camera = EgoCamera()
         self.certificate: SafetyCertificate | None = None
