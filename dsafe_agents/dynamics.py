@@ -1,0 +1,239 @@
+"""The differentiable kinematic surrogate ``F_hat`` (paper Sec. II-D, II-F).
+
+A kinematic bicycle (the equation lives in :mod:`dsafe_env.kinematics`, shared
+with the map-track environment) whose parameters are identified from recorded
+rollouts by gradient descent on the multi-step position error. The surrogate
+is used for every inference-time rollout: the horizon certificate of the risk
+trigger (Eq. 3-4) and the safety guidance of the copilot (Eq. 5, Alg. 1).
+
+Inputs are env states ``[x, y, theta, vx, vy]`` and action plans
+``[a_s, a_v]``; outputs are the poses ``[x, y, theta]`` after each action.
+The front-wheel angle at the start of a plan is taken as the steady state of
+the previous action when it is known (``prev_action``), else straight.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, fields
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+from dsafe_env.kinematics import BicycleParams, bicycle_rollout, model_state
+
+FORMAT_VERSION = 1
+DEFAULT_PATH = Path(__file__).parent / "defaults" / "bicycle.json"
+# Positive parameters are fitted in log space, the steering lag in logit space;
+# the wheelbase is CarRacing's geometry and stays fixed (only steer_max / wheelbase
+# is identifiable from trajectories).
+_LOG_PARAMS = ("steer_max", "accel", "brake", "drag", "understeer")
+_UNDERSTEER_FLOOR = 1e-6
+
+
+class BicycleModel(torch.nn.Module):
+    """Kinematic bicycle surrogate with learnable parameters (``F_hat`` of Sec. II-F)."""
+
+    def __init__(self, params: BicycleParams | None = None) -> None:
+        super().__init__()
+        p = params or BicycleParams()
+        self.wheelbase = float(p.wheelbase)
+        self.dt = float(p.dt)
+        for name in _LOG_PARAMS:
+            v = max(getattr(p, name), _UNDERSTEER_FLOOR if name == "understeer" else 1e-9)
+            self.register_parameter(f"log_{name}", torch.nn.Parameter(torch.tensor(math.log(v), dtype=torch.float64)))
+        lag = min(max(p.steer_lag, 1e-4), 1 - 1e-4)
+        self.logit_steer_lag = torch.nn.Parameter(torch.tensor(math.log(lag / (1 - lag)), dtype=torch.float64))
+
+    # --------------------------------------------------------------- params
+    def _params(self, dtype: torch.dtype) -> SimpleNamespace:
+        ns = SimpleNamespace(wheelbase=self.wheelbase, dt=self.dt)
+        for name in _LOG_PARAMS:
+            setattr(ns, name, getattr(self, f"log_{name}").exp().to(dtype))
+        ns.steer_lag = torch.sigmoid(self.logit_steer_lag).to(dtype)
+        return ns
+
+    def to_params(self) -> BicycleParams:
+        """The current parameters as plain floats."""
+        with torch.no_grad():
+            ns = self._params(torch.float64)
+            values = {f.name: float(getattr(ns, f.name)) for f in fields(BicycleParams)}
+        return BicycleParams(**values)
+
+    # -------------------------------------------------------------- rollout
+    def rollout(
+        self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Poses ``(..., T, 3)`` = ``[x, y, theta]`` after each of ``actions`` ``(..., T, 2)``.
+
+        ``state`` is ``(..., 5)`` env states (broadcast against the plans'
+        batch dims), ``prev_action`` ``(..., 2)`` the action applied before
+        the plan starts. Differentiable with respect to ``actions`` and the
+        parameters.
+        """
+        state = torch.as_tensor(state)
+        actions = torch.as_tensor(actions)
+        dtype = actions.dtype if actions.is_floating_point() else torch.float32
+        actions = actions.to(dtype)
+        if state.shape[-1] != 5:
+            raise ValueError(f"state must have shape (..., 5) = [x, y, theta, vx, vy], got {tuple(state.shape)}")
+        if actions.ndim < 2 or actions.shape[-1] != 2:
+            raise ValueError(f"actions must have shape (..., T, 2), got {tuple(actions.shape)}")
+        if not torch.isfinite(state).all():
+            raise ValueError("state contains NaN or infinite values")
+        p = self._params(dtype)
+        delta0 = 0.0 if prev_action is None else -p.steer_max * torch.as_tensor(prev_action, dtype=dtype)[..., 0]
+        q0 = model_state(state.to(dtype), delta0)
+        batch = torch.broadcast_shapes(q0.shape[:-1], actions.shape[:-2])
+        q0 = q0.expand(*batch, 5)
+        actions = actions.expand(*batch, *actions.shape[-2:])
+        return bicycle_rollout(q0, actions, p)[..., :3]
+
+    def forward(self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None = None):
+        return self.rollout(state, actions, prev_action)
+
+    # ------------------------------------------------------------------- io
+    def save(self, path: str | Path, report: dict | None = None) -> None:
+        """Write the parameters (and an optional fit report) as JSON, atomically."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        doc = {"format_version": FORMAT_VERSION, "kind": "bicycle", "params": self.to_params().as_dict()}
+        if report is not None:
+            doc["report"] = report
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f, indent=2)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> BicycleModel:
+        """Read a model written by :meth:`save`; clear errors for other files."""
+        path = Path(path)
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}: not a readable bicycle-model JSON file ({e})") from e
+        kind = doc.get("kind") if isinstance(doc, dict) else None
+        if kind != "bicycle":
+            raise ValueError(f"{path}: not a bicycle-model file (kind={kind!r})")
+        if doc.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"{path}: format version {doc.get('format_version')!r}, expected {FORMAT_VERSION}")
+        try:
+            params = BicycleParams(**doc["params"])
+        except TypeError as e:
+            raise ValueError(f"{path}: bad parameters ({e})") from e
+        return cls(params)
+
+    @classmethod
+    def default(cls) -> BicycleModel:
+        """The shipped fitted model, or CarRacing-like defaults if none is shipped."""
+        return cls.load(DEFAULT_PATH) if DEFAULT_PATH.exists() else cls()
+
+
+# -------------------------------------------------------------------- fitting
+@dataclass
+class FitConfig:
+    """Identification of the surrogate's parameters from recorded rollouts.
+
+    Attributes:
+        horizon: rollout length of the fitting loss (steps; 15 = the copilot's plan).
+        iterations: Adam steps.
+        batch_size: windows per step.
+        lr: Adam learning rate (on log / logit parameters).
+        heading_weight: weight of the squared heading error (rad^2) against position error (units^2).
+        seed: window sampling seed.
+    """
+
+    horizon: int = 15
+    iterations: int = 400
+    batch_size: int = 256
+    lr: float = 0.05
+    heading_weight: float = 10.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "iterations", "batch_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"FitConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        if not self.lr > 0:
+            raise ValueError(f"FitConfig.lr must be > 0, got {self.lr!r}")
+
+
+def window_starts(episode_ends: np.ndarray, horizon: int) -> np.ndarray:
+    """Global indices ``t`` with ``t - 1`` and ``t + horizon`` inside the same episode."""
+    starts, begin = [], 0
+    for end in np.asarray(episode_ends, dtype=np.int64):
+        if end - begin > horizon + 1:
+            starts.append(np.arange(begin + 1, end - horizon))
+        begin = int(end)
+    if not starts:
+        raise ValueError(f"no episode is longer than horizon + 2 = {horizon + 2} steps")
+    return np.concatenate(starts)
+
+
+def _windows(states: torch.Tensor, actions: torch.Tensor, t: torch.Tensor, horizon: int):
+    idx = t[:, None] + torch.arange(horizon)[None, :]
+    return states[t], actions[idx], actions[t - 1], states[idx + 1]
+
+
+def pose_errors(model: BicycleModel, states: np.ndarray, actions: np.ndarray, starts: np.ndarray, horizon: int):
+    """Position error ``(n, horizon)`` and absolute heading error of the surrogate on recorded windows."""
+    s = torch.as_tensor(states, dtype=torch.float64)
+    a = torch.as_tensor(actions, dtype=torch.float64)
+    t = torch.as_tensor(starts)
+    with torch.no_grad():
+        s0, plan, prev, target = _windows(s, a, t, horizon)
+        pred = model.rollout(s0, plan, prev)
+    pos = torch.linalg.norm(pred[..., :2] - target[..., :2], dim=-1)
+    head = torch.remainder(pred[..., 2] - target[..., 2] + math.pi, 2 * math.pi) - math.pi
+    return pos.numpy(), head.abs().numpy()
+
+
+def fit_bicycle(
+    states: np.ndarray,
+    actions: np.ndarray,
+    episode_ends: np.ndarray,
+    config: FitConfig | None = None,
+    init: BicycleParams | None = None,
+    progress: bool = False,
+) -> BicycleModel:
+    """Identify the bicycle parameters from recorded ``states`` ``(T, 5)`` and ``actions`` ``(T, 2)``.
+
+    Minimises the mean squared position error (plus weighted heading error)
+    of ``config.horizon``-step rollouts started at random recorded states.
+    """
+    cfg = config or FitConfig()
+    states = np.asarray(states, dtype=np.float64)
+    actions = np.asarray(actions, dtype=np.float64)
+    if states.ndim != 2 or states.shape[1] != 5 or actions.shape != (len(states), 2):
+        raise ValueError(f"expected states (T, 5) and actions (T, 2), got {states.shape} and {actions.shape}")
+    starts = window_starts(episode_ends, cfg.horizon)
+    model = BicycleModel(init)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    s = torch.as_tensor(states)
+    a = torch.as_tensor(actions)
+    st = torch.as_tensor(starts)
+    iterator = range(cfg.iterations)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc="fit dynamics", unit="it")
+    for _ in iterator:
+        t = st[torch.randint(len(st), (min(cfg.batch_size, len(st)),), generator=gen)]
+        s0, plan, prev, target = _windows(s, a, t, cfg.horizon)
+        pred = model.rollout(s0, plan, prev)
+        pos = ((pred[..., :2] - target[..., :2]) ** 2).sum(-1)
+        head = (torch.remainder(pred[..., 2] - target[..., 2] + math.pi, 2 * math.pi) - math.pi) ** 2
+        loss = (pos + cfg.heading_weight * head).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if progress:
+            iterator.set_postfix(loss=f"{loss.item():.3f}")
+    return model

@@ -1,0 +1,113 @@
+"""The kinematic surrogate F_hat: equation, gradients, fitting against the simulator, files."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import dsafe_env  # noqa: F401
+from dsafe_agents.drivers import CenterlineDriver
+from dsafe_agents.dynamics import BicycleModel, FitConfig, fit_bicycle, pose_errors, window_starts
+from dsafe_env.kinematics import BicycleParams, bicycle_rollout, model_state
+
+
+def test_numpy_and_torch_rollouts_agree_and_steering_sign():
+    p = BicycleParams()
+    q0 = model_state(np.array([0.0, 0.0, 0.0, 10.0, 0.0]))
+    right = np.tile([1.0, 0.0], (10, 1))
+    out_np = bicycle_rollout(q0, right, p)
+    out_t = bicycle_rollout(torch.tensor(q0), torch.tensor(right), p)
+    np.testing.assert_allclose(out_np, out_t.numpy(), atol=1e-12)
+    assert out_np[-1, 2] < 0 and out_np[-1, 1] < 0  # a_s = +1 turns right (clockwise)
+
+
+def test_rollout_broadcasts_one_state_over_many_plans():
+    m = BicycleModel()
+    plans = torch.zeros(7, 15, 2)
+    out = m.rollout(torch.tensor([1.0, 2.0, 0.5, 10.0, 0.0]), plans)
+    assert out.shape == (7, 15, 3)
+    np.testing.assert_allclose(out[0].detach().numpy(), out[6].detach().numpy())
+
+
+def test_autograd_gradient_equals_finite_differences():
+    m = BicycleModel(BicycleParams(understeer=1e-3))
+    state = torch.tensor([0.0, 0.0, 0.3, 20.0, 1.0], dtype=torch.float64)
+    plan = torch.tensor(np.random.default_rng(0).uniform(-0.5, 0.5, (1, 12, 2)), dtype=torch.float64)
+
+    def f(a):
+        out = m.rollout(state, a, torch.tensor([0.2, 0.0], dtype=torch.float64))
+        return (out[..., 0] * 0.3 + out[..., 1] ** 2 * 0.01 + torch.sin(out[..., 2])).sum()
+
+    a = plan.clone().requires_grad_(True)
+    f(a).backward()
+    fd = torch.zeros_like(plan)
+    h = 1e-6
+    for idx in np.ndindex(*plan.shape):
+        e = torch.zeros_like(plan)
+        e[idx] = h
+        fd[idx] = (f(plan + e) - f(plan - e)) / (2 * h)
+    np.testing.assert_allclose(a.grad.numpy(), fd.detach().numpy(), rtol=1e-4, atol=1e-6)
+
+
+def _recorded(seeds, steps=300):
+    rng = np.random.default_rng(0)
+    states, actions, ends = [], [], []
+    for seed in seeds:
+        env = gym.make("DSafeCarRacing-v0", num_obstacles=0)
+        driver = CenterlineDriver(target_speed=float(rng.uniform(20, 35)))
+        obs, info = env.reset(seed=seed)
+        driver.reset(env)
+        noise = np.zeros(2)
+        for _ in range(steps):
+            noise = 0.9 * noise + 0.1 * rng.normal(0, 0.3, 2)
+            a = np.clip(driver.act(obs, info) + noise, -1, 1).astype(np.float32)
+            states.append(obs["state"].astype(np.float64))
+            actions.append(a)
+            obs, _, term, trunc, info = env.step(a)
+            if term or trunc:
+                break
+        ends.append(len(states))
+    return np.array(states), np.array(actions), np.array(ends)
+
+
+def test_fitted_surrogate_matches_the_simulator_on_held_out_episodes():
+    s, a, e = _recorded([0, 1, 2, 3])
+    sv, av, ev = _recorded([10, 11])
+    model = fit_bicycle(s, a, e, FitConfig(iterations=250, seed=0))
+    fitted, _ = pose_errors(model, sv, av, window_starts(ev, 15), 15)
+    default, _ = pose_errors(BicycleModel(), sv, av, window_starts(ev, 15), 15)
+    # documented figure (docs/guidance.md): about 1.7 units mean after 1.5 s on smooth driving
+    assert fitted[:, -1].mean() < 3.0
+    assert fitted[:, -1].mean() < 0.5 * default[:, -1].mean()
+
+
+def test_save_load_round_trip_and_bad_files(tmp_path):
+    m = BicycleModel(BicycleParams(accel=33.0, steer_lag=0.3, understeer=2e-4))
+    path = tmp_path / "bicycle.json"
+    m.save(path, report={"note": "test"})
+    back = BicycleModel.load(path)
+    for k, v in m.to_params().as_dict().items():
+        assert getattr(back.to_params(), k) == pytest.approx(v, rel=1e-9)
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json"):
+        BicycleModel.load(tmp_path / "bad.json")
+    (tmp_path / "other.json").write_text('{"kind": "unet"}')
+    with pytest.raises(ValueError, match="not a bicycle"):
+        BicycleModel.load(tmp_path / "other.json")
+    (tmp_path / "old.json").write_text('{"kind": "bicycle", "format_version": 99, "params": {}}')
+    with pytest.raises(ValueError, match="format version"):
+        BicycleModel.load(tmp_path / "old.json")
+
+
+def test_bad_input():
+    m = BicycleModel()
+    with pytest.raises(ValueError, match="state"):
+        m.rollout(torch.zeros(4), torch.zeros(3, 2))
+    with pytest.raises(ValueError, match="actions"):
+        m.rollout(torch.zeros(5), torch.zeros(3))
+    with pytest.raises(ValueError, match="NaN"):
+        m.rollout(torch.tensor([0.0, float("nan"), 0, 0, 0]), torch.zeros(3, 2))
+    with pytest.raises(ValueError, match="steer_lag"):
+        BicycleParams(steer_lag=0.0)
+    with pytest.raises(ValueError, match="horizon"):
+        FitConfig(horizon=0)
