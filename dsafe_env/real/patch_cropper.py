@@ -1,0 +1,138 @@
+"""Rotated ego patches from the global top-down photograph (paper Sec. III-B, Fig. 7 middle).
+
+The paper's "virtual top-down camera": the motion-capture pose is projected
+into the photograph through the homography, and a ``60 x 60`` pixel patch
+centred there and rotated by the heading is cropped, giving a
+simulation-style observation without an onboard camera. Here the crop and
+the resize to the models' input size (``96 x 96``) are one bilinear
+resampling of the photo.
+
+Orientation is that of :class:`~dsafe_env.rendering.EgoCamera`: the car's
+heading points up the patch and the car's right is the patch's right, also
+when the photograph is mirrored with respect to the world (image rows go down
+while world ``y`` goes up, the usual case). The local directions come from
+the homography's Jacobian at the pose, so a tilted photo is handled too.
+
+The simulator's :class:`~dsafe_env.rendering.EgoCamera` samples a colour map
+on the certificate's world grid with nearest-neighbour lookups; this class
+samples a photograph in pixel space, bilinearly, because a 60 px patch is
+upsampled to 96 px. The two share the convention, not the code: they sample
+different spaces with different filters.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dsafe_env.real.homography import Homography
+
+
+class PatchCropper:
+    """Crop rotated patches of a photograph at world poses (module docstring).
+
+    Args:
+        image: the global photograph, ``(H, W, 3)`` uint8 (row 0 at the top).
+        homography: world-to-pixel map of the photograph.
+        patch_size: side of the cropped square in photo pixels (paper: 60).
+        output_size: side of the returned patch (the models' 96).
+        anchor_row: row of the returned patch (from the top, in output pixels)
+            where the pose sits; default the centre (the paper's crop). Use
+            ``76`` for the simulator's layout (car near the bottom).
+        interpolation: ``"bilinear"`` or ``"nearest"``.
+        fill: RGB of the parts of a patch that fall off the photograph.
+    """
+
+    def __init__(
+        self,
+        image: np.ndarray,
+        homography: Homography,
+        patch_size: int = 60,
+        output_size: int = 96,
+        anchor_row: float | None = None,
+        interpolation: str = "bilinear",
+        fill: tuple[int, int, int] = (0, 0, 0),
+    ) -> None:
+        img = np.asarray(image)
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise ValueError(f"image must be an (H, W, 3) uint8 array, got shape {img.shape} dtype {img.dtype}")
+        if not isinstance(homography, Homography):
+            raise ValueError(f"homography must be a Homography, got {type(homography).__name__}")
+        for name, v in (("patch_size", patch_size), ("output_size", output_size)):
+            if isinstance(v, bool) or int(v) != v or v < 2:
+                raise ValueError(f"{name} must be an integer >= 2, got {v!r}")
+        if interpolation not in ("bilinear", "nearest"):
+            raise ValueError(f"interpolation must be 'bilinear' or 'nearest', got {interpolation!r}")
+        fill_arr = np.asarray(fill)
+        if fill_arr.shape != (3,) or not np.all((fill_arr >= 0) & (fill_arr <= 255)):
+            raise ValueError(f"fill must be an RGB triple in [0, 255], got {fill!r}")
+        out = int(output_size)
+        anchor = (out - 1) / 2 if anchor_row is None else float(anchor_row)
+        if not (np.isfinite(anchor) and 0 <= anchor <= out - 1):
+            raise ValueError(f"anchor_row must be in [0, {out - 1}], got {anchor_row!r}")
+        self.image = np.ascontiguousarray(img)
+        self.homography = homography
+        self.patch_size = int(patch_size)
+        self.output_size = out
+        self.anchor_row = anchor
+        self.interpolation = interpolation
+        self.fill = fill_arr.astype(np.float32)
+        self._flat = self.image.reshape(-1, 3)
+        # offsets (photo pixels) of each output pixel from the pose: forward and to the right
+        step = self.patch_size / out
+        rows, cols = np.mgrid[0:out, 0:out].astype(np.float32)
+        self._fwd = ((anchor - rows) * step).ravel()
+        self._right = ((cols - (out - 1) / 2) * step).ravel()
+
+    def pixel_frame(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixel centre ``(u, v)`` of a pose ``(x, y, theta)`` and unit forward / right vectors in the photo."""
+        pose = np.asarray(pose, dtype=np.float64).reshape(-1)
+        if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+            raise ValueError(f"pose must be a finite (x, y, theta), got {pose.tolist()}")
+        x, y, th = pose
+        centre = self.homography.world_to_pixel(np.array([x, y]))
+        h, w = self.image.shape[:2]
+        if not (-0.5 <= centre[0] <= w - 0.5 and -0.5 <= centre[1] <= h - 0.5):
+            raise ValueError(f"pose ({x:.3f}, {y:.3f}) maps to pixel ({centre[0]:.1f}, {centre[1]:.1f}), "
+                             f"outside the {w}x{h} photograph")
+        jac = self.homography.jacobian(np.array([x, y]))
+        c, s = np.cos(th), np.sin(th)
+        fwd = jac @ np.array([c, s])
+        fwd /= np.linalg.norm(fwd)
+        right = jac @ np.array([s, -c])
+        right -= (right @ fwd) * fwd  # a rigid (possibly mirrored) frame in pixel space
+        right /= np.linalg.norm(right)
+        return centre, fwd, right
+
+    def crop(self, pose: np.ndarray) -> np.ndarray:
+        """The ``(output_size, output_size, 3)`` uint8 patch at world pose ``(x, y, theta)``."""
+        centre, fwd, right = self.pixel_frame(pose)
+        f32 = np.float32
+        u = f32(centre[0]) + self._fwd * f32(fwd[0]) + self._right * f32(right[0])
+        v = f32(centre[1]) + self._fwd * f32(fwd[1]) + self._right * f32(right[1])
+        h, w = self.image.shape[:2]
+        n = self.output_size
+        if self.interpolation == "nearest":
+            iu = np.rint(u).astype(np.int64)
+            iv = np.rint(v).astype(np.int64)
+            ok = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+            out = np.empty((n * n, 3), dtype=np.uint8)
+            out[:] = self.fill.astype(np.uint8)
+            out[ok] = self._flat[iv[ok] * w + iu[ok]]
+            return out.reshape(n, n, 3)
+        u0 = np.floor(u)
+        v0 = np.floor(v)
+        tu = (u - u0)[:, None]
+        tv = (v - v0)[:, None]
+        u0 = u0.astype(np.int64)
+        v0 = v0.astype(np.int64)
+        acc = np.zeros((n * n, 3), dtype=np.float32)
+        for du, dv, wgt in ((0, 0, (1 - tu) * (1 - tv)), (1, 0, tu * (1 - tv)),
+                            (0, 1, (1 - tu) * tv), (1, 1, tu * tv)):
+            iu, iv = u0 + du, v0 + dv
+            ok = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+            idx = np.where(ok, iv * w + iu, 0)
+            px = np.where(ok[:, None], self._flat[idx], self.fill)
+            acc += wgt * px
+        return np.clip(np.rint(acc), 0, 255).astype(np.uint8).reshape(n, n, 3)
+
+    __call__ = crop
