@@ -1,0 +1,59 @@
+"""Profile the expert and every human preset over many seeds: clean laps, collisions, off-road episodes, lap time.
+
+    .venv/bin/python benchmarks/drivers.py              # 50 seeds (0..49), every driver
+    .venv/bin/python benchmarks/drivers.py --seeds 10 --drivers expert human:distracted
+
+A *clean lap* is a completed lap with no collision step and no off-road step.
+The figures go into docs/drivers.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+
+def main(argv: list[str] | None = None) -> int:
+    import gymnasium as gym
+    from tqdm import tqdm
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents.data.rollout import run_episode
+    from dsafe_agents.drivers import PRESETS, make_driver
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", type=int, default=50, help="number of seeds")
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--drivers", nargs="+", default=["expert"] + [f"human:{k}" for k in PRESETS])
+    args = p.parse_args(argv)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    env = gym.make("DSafeCarRacing-v0")
+    print(f"DSafeCarRacing-v0 default kwargs, seeds {seeds.start}..{seeds.stop - 1} ({args.seeds} episodes per driver)")
+    header = (f"{'driver':<20} {'clean lap':>9} {'lap done':>8} {'collision ep':>12} {'off-road ep':>11} "
+              f"{'lap time s':>10} {'mean speed':>10} {'steps/s':>8}")
+    rows = []
+    for spec in args.drivers:
+        driver = make_driver(spec)
+        t0 = time.perf_counter()
+        eps = [run_episode(env, driver, s) for s in tqdm(seeds, desc=spec, leave=False)]
+        wall = time.perf_counter() - t0
+        steps = sum(e.steps for e in eps)
+        laps = [e.lap_time for e in eps if e.lap_complete]
+        rows.append(
+            f"{spec:<20} {np.mean([e.clean_lap for e in eps]):>9.0%} {np.mean([e.lap_complete for e in eps]):>8.0%} "
+            f"{np.mean([e.collision_steps > 0 for e in eps]):>12.0%} {np.mean([e.off_road_steps > 0 for e in eps]):>11.0%} "
+            f"{(np.mean(laps) if laps else float('nan')):>10.1f} {np.mean([e.mean_speed for e in eps]):>10.1f} "
+            f"{steps / wall:>8.0f}"
+        )
+        print(rows[-1] if len(rows) > 1 else header + "\n" + rows[-1], flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
