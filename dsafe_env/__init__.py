@@ -17,3 +17,6 @@ if "DSafeCarRacing-v0" not in registry:
         entry_point="dsafe_env.car_racing:DSafeCarRacing",
         max_episode_steps=1000,
     )
+
+if "DSafeMapTrack-v0" not in registry:
+    register(id="DSafeMapTrack-v0", entry_point="dsafe_env.map_track:DSafeMapTrack", max_episode_steps=1000)

@@ -1,0 +1,413 @@
+"""DSafeMapTrack-v0: a kinematic car on a track map built from a top-down photograph.
+
+## Description
+The real-world setting of the Diffusion-SAFE paper (Sec. III) as a Gymnasium
+environment: the track is a :class:`~dsafe_env.real.track_map.TrackMap`
+segmented from a top-down photograph of a taped track (Fig. 3, middle), the
+safety certificate is the signed distance field of that map (Fig. 3,
+bottom), and the car is the kinematic bicycle of
+:mod:`dsafe_env.kinematics` (the agents' surrogate ``F_hat``) with seeded
+process noise on its speed and heading rate, stepped at 10 Hz.
+
+Observation, action and info are those of ``DSafeCarRacing-v0``, so that the
+shared-autonomy wrapper and the models trained in simulation run on it
+unchanged. Without a ``track_map`` argument the map is segmented from the
+package's synthetic photograph (:func:`~dsafe_env.real.synthetic.synthetic_track_photo`,
+CarRacing-sized: road half width 40/6 units).
+
+## Action space
+``Box(-1, 1, (2,), float32)``: ``[a_s, a_v]``; **``a_s = +1`` steers right**
+(the heading decreases), ``a_v > 0`` accelerates, ``a_v < 0`` brakes (the
+bicycle's ``accel`` and ``brake``). Actions outside ``[-1, 1]`` are clipped;
+NaN, infinite or mis-shaped actions raise ``ValueError``.
+
+## Observation space
+``Dict(image=Box(0, 255, (96, 96, 3), uint8), state=Box(-B, B, (5,), float32))``
+
+* ``image``: the ego-centric patch of :class:`~dsafe_env.rendering.EgoCamera`
+  (96x96 pixels of 0.5 world units, the car at row 76 pointing up), drawn
+  from the map in DSafeCarRacing's colours: road grey, off-road green,
+  obstacles red, the car blue.
+* ``state = [x, y, theta, vx, vy]``: world position, heading in ``[-pi, pi)``,
+  world-frame velocity. ``B`` is finite and never reached (the map's extent
+  plus 1000 units; speeds 10^4).
+
+## Safety certificate
+``env.unwrapped.certificate`` is the :class:`~dsafe_env.certificate.SafetyCertificate`
+of the map: the road minus the obstacles grown by ``collision_margin`` (the
+car is a point), as in ``DSafeCarRacing-v0``. ``track_centerline`` (driving
+order), ``track_headings``, ``track_half_width`` and ``obstacles`` come from
+the map.
+
+## Rewards
+As CarRacing's: ``+1000/N`` for every centreline point (of ``N``) first
+reached, ``-0.5`` per step (CarRacing's ``-0.1`` per 50 Hz frame), ``-100``
+and termination when the car leaves the map's grid.
+
+## Info
+On every ``reset`` and ``step``: ``sdf`` (``V`` at the car), ``on_road`` and
+``off_road`` (the car's centre on the road surface or not), ``collision`` (the
+car's centre came within ``collision_margin`` of an obstacle along the step's
+path), ``progress`` (fraction of centreline points reached), ``lap_complete``,
+``speed`` (world units per second).
+
+## Episode end
+Terminates when the lap is complete (``lap_complete_percent`` of the points
+reached and the car back within the first 5% of the lap), when the car leaves
+the map, on a collision if ``terminate_on_collision``, and after
+``terminate_off_road`` consecutive off-road steps if that is set. Truncated
+after 1000 steps (100 s) by ``gym.make``.
+
+## Arguments
+See :class:`DSafeMapTrack`. Unknown or invalid ones raise ``ValueError``
+naming the argument. ``reset(options={"start_pose": (x, y, theta)})`` starts
+elsewhere (a pose off the map raises ``ValueError``);
+``options={"start_index": k}`` at centreline point ``k``.
+
+## Rendering
+``"rgb_array"`` returns the whole map from above with the car, obstacles and
+overlays (:meth:`DSafeMapTrack.set_overlay`); ``"human"`` shows it in a pygame
+window with the observation inset. Headless with ``SDL_VIDEODRIVER=dummy``.
+
+## Version history
+* v0: first version.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from dsafe_env.certificate import SafetyCertificate
+from dsafe_env.kinematics import BicycleParams, bicycle_step
+from dsafe_env.obstacles import Obstacle
+from dsafe_env.real.track_map import TrackMap
+from dsafe_env.rendering import EgoCamera, Overlay, top_down
+
+CONTROL_PERIOD = 0.1  # seconds per step (10 Hz, as DSafeCarRacing-v0)
+STEP_PENALTY = 0.5  # CarRacing's 0.1 per 50 Hz frame
+LAP_START_FRACTION = 0.05  # the "start line" stretch that closes a lap
+
+_DEFAULTS: dict[str, Any] = dict(
+    track_map=None,
+    map_seed=0,
+    collision_margin=1.2,
+    speed_noise=0.3,
+    heading_rate_noise=0.05,
+    bicycle=None,
+    random_start=False,
+    start_speed=0.0,
+    terminate_on_collision=False,
+    terminate_off_road=None,
+    lap_complete_percent=0.95,
+)
+
+
+def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
+    """Wrap angles to ``[-pi, pi)``."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+@functools.lru_cache(maxsize=4)
+def default_track_map(seed: int = 0) -> TrackMap:
+    """The map segmented from the package's synthetic photograph (seeded), at 0.5 units per cell."""
+    from dsafe_env.real.synthetic import synthetic_track_photo
+
+    photo = synthetic_track_photo(seed=seed)
+    return TrackMap.from_image(photo.image, photo.homography, resolution=0.5)
+
+
+class DSafeMapTrack(gym.Env):
+    """A kinematic car on a photo-derived track map (see the module docstring).
+
+    Args:
+        render_mode: ``None``, ``"human"`` or ``"rgb_array"``.
+        track_map: a :class:`TrackMap`, the path of one saved with :meth:`TrackMap.save`,
+            or ``None`` for the synthetic photograph's map.
+        map_seed: seed of the synthetic photograph when ``track_map`` is ``None`` (int >= 0).
+        collision_margin: the car's half width; obstacles are grown by it (>= 0).
+        speed_noise: std of the speed noise added after each step (world units / s, >= 0).
+        heading_rate_noise: std of the heading-rate noise (rad / s, >= 0); the heading
+            moves by ``dt`` times a draw.
+        bicycle: :class:`BicycleParams` (or a dict of its fields) of the car; its ``dt`` must be 0.1.
+        random_start: start at a centreline point drawn from the seed instead of point 0.
+        start_speed: initial forward speed (>= 0).
+        terminate_on_collision: end the episode on the first collision.
+        terminate_off_road: end after this many consecutive off-road steps (``None``: never).
+        lap_complete_percent: fraction of centreline points a finished lap must have reached, in (0, 1].
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": round(1 / CONTROL_PERIOD)}
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        unknown = sorted(set(kwargs) - set(_DEFAULTS))
+        if unknown:
+            raise ValueError(
+                f"unknown argument(s) {unknown} for DSafeMapTrack; expected some of {sorted(_DEFAULTS)}"
+            )
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        cfg = {**_DEFAULTS, **kwargs}
+        self.params = self._validate(cfg)
+        self.config = cfg
+        self.track_map = self._load_map(cfg)
+        self.certificate: SafetyCertificate = self.track_map.build_certificate(float(cfg["collision_margin"]))
+        self.track_centerline = self.track_map.centerline.copy()
+        self.track_headings = self.track_map.headings()
+        self.track_half_width = float(self.track_map.half_width)
+        self.obstacles: list[Obstacle] = list(self.track_map.obstacles)
+        self.road_mask = self.track_map.road_mask
+        self._map_image = self.track_map.color_image()
+        self.camera = EgoCamera()
+        x0, x1, y0, y1 = self.track_map.extent
+        reach = max(abs(x0), abs(x1), abs(y0), abs(y1)) + 1000.0
+        bound = np.array([reach, reach, np.pi, 1e4, 1e4], dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.observation_space = spaces.Dict(
+            image=spaces.Box(0, 255, shape=(96, 96, 3), dtype=np.uint8),
+            state=spaces.Box(-bound, bound, dtype=np.float32),
+        )
+        self.overlays: dict[str, Overlay] = {}
+        self._q: np.ndarray | None = None  # bicycle state [x, y, theta, v, delta]
+        self._visited = np.zeros(len(self.track_centerline), dtype=bool)
+        self._off_road_steps = 0
+        self._lap_complete = False
+        self.screen = None
+        self.clock = None
+
+    @staticmethod
+    def _validate(cfg: dict[str, Any]) -> BicycleParams:
+        def number(name: str, positive: bool = False) -> None:
+            v = cfg[name]
+            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+            if not ok or v < 0 or (positive and v == 0):
+                kind = "positive" if positive else "non-negative"
+                raise ValueError(f"{name} must be a {kind} number, got {v!r}")
+
+        for name in ("collision_margin", "speed_noise", "heading_rate_noise", "start_speed"):
+            number(name)
+        seed = cfg["map_seed"]
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"map_seed must be a non-negative integer, got {seed!r}")
+        for name in ("random_start", "terminate_on_collision"):
+            if not isinstance(cfg[name], (bool, np.bool_)):
+                raise ValueError(f"{name} must be a bool, got {cfg[name]!r}")
+        t = cfg["terminate_off_road"]
+        if t is not None and (isinstance(t, bool) or not isinstance(t, (int, np.integer)) or t < 1):
+            raise ValueError(f"terminate_off_road must be None or an integer >= 1, got {t!r}")
+        lcp = cfg["lap_complete_percent"]
+        if isinstance(lcp, bool) or not isinstance(lcp, (int, float)) or not 0 < lcp <= 1:
+            raise ValueError(f"lap_complete_percent must be in (0, 1], got {lcp!r}")
+        b = cfg["bicycle"]
+        if b is None:
+            params = BicycleParams()
+        elif isinstance(b, BicycleParams):
+            params = b
+        elif isinstance(b, dict):
+            try:
+                params = BicycleParams(**b)
+            except TypeError as e:
+                raise ValueError(f"bicycle: {e}") from None
+        else:
+            raise ValueError(f"bicycle must be None, a BicycleParams or a dict, got {type(b).__name__}")
+        if abs(params.dt - CONTROL_PERIOD) > 1e-9:
+            raise ValueError(f"bicycle.dt must be the control period {CONTROL_PERIOD} s, got {params.dt!r}")
+        return params
+
+    @staticmethod
+    def _load_map(cfg: dict[str, Any]) -> TrackMap:
+        m = cfg["track_map"]
+        if m is None:
+            return default_track_map(int(cfg["map_seed"]))
+        if isinstance(m, TrackMap):
+            return m
+        if isinstance(m, (str, Path)):
+            if not Path(m).is_file():
+                raise ValueError(f"track_map file {str(m)!r} does not exist")
+            return TrackMap.load(m)
+        raise ValueError(f"track_map must be None, a TrackMap or the path of a saved one, got {type(m).__name__}")
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"start_pose", "start_index"})
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; expected 'start_pose' or 'start_index'")
+        n = len(self.track_centerline)
+        if "start_pose" in options:
+            pose = np.asarray(options["start_pose"], dtype=np.float64).reshape(-1)
+            if pose.shape != (3,):
+                raise ValueError(f"start_pose must be (x, y, theta), got {options['start_pose']!r}")
+            self.track_map.check_inside(pose[:2], "start_pose")
+            x, y, th = pose
+        else:
+            if "start_index" in options:
+                k = options["start_index"]
+                if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < n:
+                    raise ValueError(f"start_index must be an integer in [0, {n}), got {k!r}")
+            elif self.config["random_start"]:
+                k = int(self.np_random.integers(n))
+            else:
+                k = 0
+            (x, y), th = self.track_centerline[k], self.track_headings[k]
+        self._q = np.array([x, y, float(wrap_angle(th)), float(self.config["start_speed"]), 0.0])
+        self._visited[:] = False
+        self._visited[self._nearest_index(self._q[:2])] = True
+        self._off_road_steps = 0
+        self._lap_complete = False
+        self.overlays = {}
+        clearance = float(self.track_map.obstacle_clearance(self._q[:2]))
+        info = self._info(collision=clearance < float(self.config["collision_margin"]))
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), info
+
+    # ------------------------------------------------------------------- step
+    def step(self, action: np.ndarray):
+        if self._q is None:
+            raise RuntimeError("DSafeMapTrack.step() called before reset(): call env.reset() first")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,):
+            raise ValueError(f"action must have shape (2,) = [steer, longitudinal], got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        a = np.clip(a, -1.0, 1.0)
+        start = self._q[:2].copy()
+        q = bicycle_step(self._q, a, self.params)
+        cfg = self.config
+        eps = self.np_random.standard_normal(2)
+        q[3] = max(q[3] + float(cfg["speed_noise"]) * eps[0], 0.0)
+        q[2] = float(wrap_angle(q[2] + CONTROL_PERIOD * float(cfg["heading_rate_noise"]) * eps[1]))
+        self._q = q
+        collision = self._path_collides(start, q[:2])
+        reward = -STEP_PENALTY
+        terminated = False
+        if not self.track_map.contains(q[:2]):
+            terminated = True
+            reward = -100.0
+        else:
+            k = self._nearest_index(q[:2])
+            near = np.linalg.norm(self.track_centerline[k] - q[:2]) <= self.track_half_width
+            if near and not self._visited[k]:
+                self._visited[k] = True
+                reward += 1000.0 / len(self._visited)
+            n = len(self._visited)
+            if self._visited.mean() >= cfg["lap_complete_percent"] and near and k < LAP_START_FRACTION * n:
+                self._lap_complete = True
+                terminated = True
+        info = self._info(collision=collision)
+        self._off_road_steps = self._off_road_steps + 1 if info["off_road"] else 0
+        if collision and cfg["terminate_on_collision"]:
+            terminated = True
+        limit = cfg["terminate_off_road"]
+        if limit is not None and self._off_road_steps >= limit:
+            terminated = True
+        obs = self._observation()
+        if self.render_mode == "human":
+            self.render()
+        return obs, float(reward), terminated, False, info
+
+    # ------------------------------------------------------------- internals
+    def car_state(self) -> np.ndarray:
+        """``[x, y, theta, vx, vy]`` (float64) of the car now."""
+        if self._q is None:
+            raise RuntimeError("car_state() called before reset()")
+        x, y, th, v, _ = self._q
+        return np.array([x, y, th, v * math.cos(th), v * math.sin(th)])
+
+    def _nearest_index(self, xy: np.ndarray) -> int:
+        return int(np.argmin(np.sum((self.track_centerline - xy) ** 2, axis=1)))
+
+    def _path_collides(self, p0: np.ndarray, p1: np.ndarray) -> bool:
+        """Whether the straight path ``p0 -> p1`` comes within ``collision_margin`` of an obstacle."""
+        if not self.obstacles and not self.track_map.obstacle_mask.any():
+            return False
+        n = int(np.ceil(np.linalg.norm(p1 - p0) / self.track_map.resolution)) + 1
+        pts = p0 + np.linspace(0.0, 1.0, n + 1)[1:, None] * (p1 - p0)
+        clearance = np.asarray(self.track_map.obstacle_clearance(pts))
+        return bool(np.min(clearance) < float(self.config["collision_margin"]))
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        s = self.car_state()
+        cert = self.certificate
+        image = self.camera.render(self._map_image, cert.origin, cert.resolution, (s[0], s[1], s[2]))
+        return {"image": image, "state": s.astype(np.float32)}
+
+    def _info(self, collision: bool) -> dict[str, Any]:
+        s = self.car_state()
+        on_road = self.track_map.on_road(s[:2])
+        return {
+            "sdf": float(self.certificate.value(s[:2])),
+            "on_road": on_road,
+            "off_road": not on_road,
+            "collision": bool(collision),
+            "progress": float(self._visited.mean()),
+            "lap_complete": self._lap_complete,
+            "speed": float(abs(self._q[3])),
+        }
+
+    # -------------------------------------------------------------- overlays
+    def set_overlay(
+        self,
+        name: str,
+        data: np.ndarray | None,
+        kind: str = "line",
+        color: tuple[int, int, int] = (255, 255, 0),
+        width: int = 2,
+    ) -> None:
+        """Draw ``data`` over the top-down render until replaced or removed (``data=None``).
+
+        ``kind``: ``"line"`` or ``"points"`` for ``(N, 2)`` world points, ``"car"`` for a ``(3,)`` pose.
+        """
+        if data is None:
+            self.overlays.pop(name, None)
+        else:
+            self.overlays[name] = Overlay(kind, data, color, width)
+
+    def clear_overlays(self) -> None:
+        """Remove every overlay."""
+        self.overlays.clear()
+
+    # ------------------------------------------------------------- rendering
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if self._q is None:
+            return None
+        s = self.car_state()
+        cert = self.certificate
+        frame = top_down(self._map_image, cert.origin, cert.resolution, (s[0], s[1], s[2]), self.overlays)
+        if self.render_mode == "rgb_array":
+            return frame
+        import pygame
+
+        if self.screen is None or self.screen.get_size() != (frame.shape[1], frame.shape[0]):
+            pygame.init()
+            pygame.display.init()
+            self.screen = pygame.display.set_mode((frame.shape[1], frame.shape[0]))
+            self.clock = pygame.time.Clock()
+        pygame.event.pump()
+        self.screen.blit(pygame.surfarray.make_surface(frame.transpose(1, 0, 2)), (0, 0))
+        ego = self._observation()["image"]
+        inset = pygame.transform.scale(pygame.surfarray.make_surface(ego.transpose(1, 0, 2)), (192, 192))
+        self.screen.blit(inset, (8, 8))
+        pygame.display.flip()
+        self.clock.tick(self.metadata["render_fps"])
+        return None
+
+    def close(self) -> None:
+        if self.screen is not None:
+            import pygame
+
+            pygame.display.quit()
+            pygame.quit()
+            self.screen = None
