@@ -73,13 +73,14 @@ class BicycleModel(torch.nn.Module):
 
         ``state`` is ``(..., 5)`` env states (broadcast against the plans'
         batch dims), ``prev_action`` ``(..., 2)`` the action applied before
-        the plan starts. Differentiable with respect to ``actions`` and the
-        parameters.
+        the plan starts. Actions are clipped to [-1, 1] as the env clips them
+        (so guidance gains nothing by pushing past the limits). Differentiable
+        with respect to ``actions`` and the parameters.
         """
         state = torch.as_tensor(state)
         actions = torch.as_tensor(actions)
         dtype = actions.dtype if actions.is_floating_point() else torch.float32
-        actions = actions.to(dtype)
+        actions = actions.to(dtype).clamp(-1.0, 1.0)
         if state.shape[-1] != 5:
             raise ValueError(f"state must have shape (..., 5) = [x, y, theta, vx, vy], got {tuple(state.shape)}")
         if actions.ndim < 2 or actions.shape[-1] != 2:

@@ -1,0 +1,161 @@
+"""Risk trigger (Eq. 3-4), safety guidance (Eq. 5, 12) and partial diffusion (Eq. 13, Alg. 1).
+
+Uses an analytic epsilon model (the exact score of a Gaussian plan distribution) so the tests are fast
+and deterministic without a trained network.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from dsafe_agents.diffusion.schedule import CosineSchedule
+from dsafe_agents.dynamics import BicycleModel
+from dsafe_agents.guidance import GuidanceConfig, SafetyGuidance, guidance_weight, safety_cost
+from dsafe_agents.handover import diffusion_step_of_ratio, guided_plan, partial_diffusion
+from dsafe_agents.risk import RiskConfig, assess_risk, horizon_certificate, risk_score
+from dsafe_env.certificate import SafetyCertificate
+
+
+class GaussianCopilot:
+    """Plans ~ N(mean, s^2 I) in action space; predict_noise is the exact E[eps | x_k]."""
+
+    def __init__(self, mean, s=0.05, K=50):
+        self.schedule = CosineSchedule(K)
+        self.mean = torch.as_tensor(mean, dtype=torch.float32)
+        self.s = s
+        self.config = type("Cfg", (), {"t_pred": self.mean.shape[0]})()
+        self.calls = 0
+
+    def encode_condition(self, obs_window):
+        return None
+
+    def predict_noise(self, cond, x, k):
+        self.calls += 1
+        ab = float(self.schedule.alpha_bars[k])
+        return np.sqrt(1 - ab) * (x - np.sqrt(ab) * self.mean) / (ab * self.s**2 + 1 - ab)
+
+    def normalize_actions(self, a):
+        return a
+
+    def unnormalize_actions(self, x):
+        return x
+
+
+def straight_road(half_width=5.0, res=0.5):
+    """Drivable strip |y| < half_width along x in [-20, 200]."""
+    xs = np.arange(-30, 210 + res, res)
+    ys = np.arange(-30, 30 + res, res)
+    mask = (np.abs(ys)[:, None] < half_width) & (xs[None, :] > -20) & (xs[None, :] < 200)
+    return SafetyCertificate.from_mask(mask, (xs[0], ys[0]), res)
+
+
+STATE = torch.tensor([0.0, 0.0, 0.0, 20.0, 0.0])
+RIGHT = torch.tensor([[0.6, 0.0]] * 15)
+STRAIGHT = torch.tensor([[0.0, 0.0]] * 15)
+
+
+def test_horizon_certificate_and_risk_score_on_hand_made_samples():
+    cert, dyn = straight_road(), BicycleModel()
+    plans = torch.cat([STRAIGHT.expand(10, 15, 2), RIGHT.expand(5, 15, 2)])
+    r = horizon_certificate(cert, dyn, STATE, plans)
+    assert torch.all(r[:10] > 0) and torch.all(r[10:] <= 0)
+    assert float(r[0]) == pytest.approx(5.0, abs=0.5)  # straight down the middle: min V = half width
+    assert risk_score(r) == pytest.approx(5 / 15)
+    assert not assess_risk(plans, cert, dyn, STATE, RiskConfig(15, 0.5)).triggered
+    a = assess_risk(plans, cert, dyn, STATE, RiskConfig(15, 0.3))
+    assert a.triggered and a.score == pytest.approx(1 / 3) and a.positions.shape == (15, 15, 2)
+
+
+def test_guidance_weight_schedule():
+    assert guidance_weight(50, 50, 0.2) == pytest.approx(0.2)
+    assert guidance_weight(25, 50, 0.2) == pytest.approx(0.1)
+    assert guidance_weight(0, 50, 0.2) == 0.0
+
+
+@pytest.mark.parametrize("cost", ["sum", "hinge"])
+def test_guidance_raises_safety_of_a_plan_that_leaves_the_road(cost):
+    cert, dyn = straight_road(), BicycleModel()
+    cop = GaussianCopilot(RIGHT, s=0.2)
+    res = {}
+    for scale in (0.0, 0.2):
+        plan, g = guided_plan(
+            cop, None, STATE, cert, dyn, rho=1.0, config=GuidanceConfig(scale=scale, cost=cost),
+            generator=torch.Generator().manual_seed(0), n=8,
+        )
+        res[scale] = (safety_cost(cert, dyn, STATE, plan), horizon_certificate(cert, dyn, STATE, plan))
+    j0, r0 = res[0.0]
+    j1, r1 = res[0.2]
+    assert torch.all(r0 <= 0)  # unguided copilot prior drives off the road
+    assert torch.all(j1 > j0)
+    assert torch.all(r1 > 0)  # guided plans stay on the road
+
+
+def test_rho_zero_returns_the_human_plan_without_a_model_call():
+    cop = GaussianCopilot(RIGHT)
+    human = torch.tensor(np.random.default_rng(0).uniform(-1, 1, (30, 2)), dtype=torch.float32)
+    out = partial_diffusion(cop, None, 0.0, human)
+    assert cop.calls == 0
+    torch.testing.assert_close(out[0], human[:15])  # the first copilot-horizon actions
+
+
+@pytest.mark.parametrize("rho, steps", [(0.02, 1), (0.3, 15), (0.5, 25), (1.0, 50)])
+def test_noise_to_k_rho_then_denoise_from_k_rho(rho, steps):
+    cop = GaussianCopilot(RIGHT)
+    assert diffusion_step_of_ratio(rho, 50) == steps
+    partial_diffusion(cop, None, rho, STRAIGHT, generator=torch.Generator().manual_seed(0))
+    assert cop.calls == steps
+
+
+def test_rho_one_ignores_the_human_plan():
+    a = partial_diffusion(GaussianCopilot(RIGHT), None, 1.0, STRAIGHT, generator=torch.Generator().manual_seed(3))
+    b = partial_diffusion(GaussianCopilot(RIGHT), None, 1.0, -STRAIGHT + 0.5, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(a, b)
+
+
+def test_deviation_from_the_human_plan_grows_with_rho():
+    human = torch.tensor([[-0.5, 0.4]] * 15)
+    devs = []
+    for rho in (0.0, 0.2, 0.4, 0.6, 0.8, 1.0):
+        cop = GaussianCopilot(RIGHT, s=0.3)
+        out = partial_diffusion(cop, None, rho, human, generator=torch.Generator().manual_seed(1), n=64)
+        devs.append(float((out - human).norm(dim=-1).mean()))
+    assert devs[0] == 0.0
+    assert all(b > a for a, b in zip(devs, devs[1:], strict=False))
+    assert devs[-1] == pytest.approx(float((RIGHT - human).norm(dim=-1).mean()), rel=0.1)  # rho = 1: the copilot mode
+
+
+def test_non_finite_gradient_is_skipped_and_counted():
+    class NaNCertificate:
+        def value_torch(self, p):
+            return p[..., 0] * float("nan")
+
+    cop = GaussianCopilot(RIGHT)
+    g = SafetyGuidance(NaNCertificate(), BicycleModel(), STATE, cop.unnormalize_actions, 50, GuidanceConfig())
+    out = partial_diffusion(cop, None, 1.0, guidance=g, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(out).all()
+    assert g.skipped_steps == 50
+
+
+def test_bad_input():
+    cop = GaussianCopilot(RIGHT)
+    with pytest.raises(ValueError, match="rho"):
+        partial_diffusion(cop, None, 1.5, STRAIGHT)
+    with pytest.raises(ValueError, match="rho"):
+        partial_diffusion(cop, None, -0.1, STRAIGHT)
+    with pytest.raises(ValueError, match="human plan"):
+        partial_diffusion(cop, None, 0.5, None)
+    with pytest.raises(ValueError, match="NaN"):
+        partial_diffusion(cop, None, 0.5, STRAIGHT * float("nan"))
+    with pytest.raises(ValueError, match="num_samples"):
+        RiskConfig(num_samples=0)
+    for eta in (0.0, 1.0, 1.5):
+        with pytest.raises(ValueError, match="eta"):
+            RiskConfig(threshold=eta)
+    with pytest.raises(ValueError, match="state"):
+        SafetyGuidance(straight_road(), BicycleModel(), [0, float("nan"), 0, 0, 0], cop.unnormalize_actions, 50)
+    with pytest.raises(ValueError, match="NaN"):
+        horizon_certificate(straight_road(), BicycleModel(), STATE, STRAIGHT * float("nan"))
+    with pytest.raises(ValueError, match="NaN"):
+        horizon_certificate(straight_road(), BicycleModel(), STATE * float("nan"), STRAIGHT)
+    with pytest.raises(ValueError, match="cost"):
+        GuidanceConfig(cost="max")
