@@ -43,7 +43,9 @@ def rollout_positions(dynamics: Any, state: Any, plans: Any, prev_action: Any = 
     return dynamics.rollout(state, plans, prev)[..., :2]
 
 
-def horizon_certificate(certificate: Any, dynamics: Any, state: Any, plans: Any, prev_action: Any = None) -> torch.Tensor:
+def horizon_certificate(
+    certificate: Any, dynamics: Any, state: Any, plans: Any, prev_action: Any = None
+) -> torch.Tensor:
     """Eq. 3: ``R(s_t, A) = min_k V(p_{t+k})`` over the plan's horizon, one value per plan ``(...,)``."""
     return certificate.value_torch(rollout_positions(dynamics, state, plans, prev_action)).min(dim=-1).values
 

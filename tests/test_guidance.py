@@ -107,8 +107,9 @@ def test_noise_to_k_rho_then_denoise_from_k_rho(rho, steps):
 
 
 def test_rho_one_ignores_the_human_plan():
-    a = partial_diffusion(GaussianCopilot(RIGHT), None, 1.0, STRAIGHT, generator=torch.Generator().manual_seed(3))
-    b = partial_diffusion(GaussianCopilot(RIGHT), None, 1.0, -STRAIGHT + 0.5, generator=torch.Generator().manual_seed(3))
+    gen = torch.Generator
+    a = partial_diffusion(GaussianCopilot(RIGHT), None, 1.0, STRAIGHT, generator=gen().manual_seed(3))
+    b = partial_diffusion(GaussianCopilot(RIGHT), None, 1.0, -STRAIGHT + 0.5, generator=gen().manual_seed(3))
     torch.testing.assert_close(a, b)
 
 
