@@ -1,0 +1,27 @@
+"""Diffusion machinery: the cosine schedule, DDPM forward/reverse processes and the 1-D U-Net ε_θ."""
+
+from dsafe_agents.diffusion.sampling import (
+    epsilon_loss,
+    posterior_mean,
+    q_sample,
+    q_step,
+    reverse_step,
+    sample_loop,
+    tweedie_x0,
+)
+from dsafe_agents.diffusion.schedule import CosineSchedule, ScheduleConfig
+from dsafe_agents.diffusion.unet import ConditionalUnet1D, UNetConfig
+
+__all__ = [
+    "CosineSchedule",
+    "ConditionalUnet1D",
+    "ScheduleConfig",
+    "UNetConfig",
+    "epsilon_loss",
+    "posterior_mean",
+    "q_sample",
+    "q_step",
+    "reverse_step",
+    "sample_loop",
+    "tweedie_x0",
+]

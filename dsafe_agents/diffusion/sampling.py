@@ -1,0 +1,125 @@
+"""DDPM forward process, ε-prediction loss, reverse step and sampling loop (Sec. II-D, II-E).
+
+All functions work on plans ``x`` of any shape ``(B, ...)`` (here ``(B, t_pred, 2)``
+in normalised action space) and a step ``k`` that is either a Python int (the same
+step for the whole batch) or a long tensor ``(B,)``. Step indexing follows
+:mod:`dsafe_agents.diffusion.schedule`: ``k = 1..K`` for noisy plans, ``k = 0`` clean.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from dsafe_agents.diffusion.schedule import CosineSchedule
+
+EpsFn = Callable[[torch.Tensor, int], torch.Tensor]
+Guidance = Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor]
+
+
+def _at(coef: torch.Tensor, k: int | torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``coef[k]`` shaped to broadcast against ``x`` (scalar for int k, (B,1,..) for tensor k)."""
+    if isinstance(k, torch.Tensor) and k.ndim > 0:
+        c = coef.to(x.device)[k.to(x.device).long()]
+        return c.to(x.dtype).reshape(-1, *([1] * (x.ndim - 1)))
+    return coef[int(k)].to(device=x.device, dtype=x.dtype)
+
+
+def q_sample(x0: torch.Tensor, k: int | torch.Tensor, noise: torch.Tensor, schedule: CosineSchedule) -> torch.Tensor:
+    """Closed-form forward process (Eq. 13): ``x^k = √ᾱ_k x^0 + √(1 − ᾱ_k) ξ``.
+
+    ``k = 0`` returns ``x0`` unchanged (ᾱ_0 = 1), so partial diffusion with ρ = 0 keeps the plan.
+    """
+    schedule.check_step(k, allow_zero=True)
+    return _at(schedule.sqrt_alpha_bars, k, x0) * x0 + _at(schedule.sqrt_one_minus_alpha_bars, k, x0) * noise
+
+
+def q_step(x_prev: torch.Tensor, k: int | torch.Tensor, noise: torch.Tensor, schedule: CosineSchedule) -> torch.Tensor:
+    """One forward step ``x^k = √α_k x^{k-1} + √β_k ξ`` (the single-step kernel that Eq. 13 composes)."""
+    schedule.check_step(k)
+    return _at(schedule.alphas, k, x_prev).sqrt() * x_prev + _at(schedule.betas, k, x_prev).sqrt() * noise
+
+
+def tweedie_x0(x_k: torch.Tensor, eps: torch.Tensor, k: int | torch.Tensor, schedule: CosineSchedule) -> torch.Tensor:
+    """Tweedie one-step clean-plan estimate (Eq. 10): ``x^{0|k} = (x^k − √(1 − ᾱ_k) ε) / √ᾱ_k``."""
+    schedule.check_step(k, allow_zero=True)
+    return (x_k - _at(schedule.sqrt_one_minus_alpha_bars, k, x_k) * eps) / _at(schedule.sqrt_alpha_bars, k, x_k)
+
+
+def posterior_mean(
+    x_k: torch.Tensor, eps: torch.Tensor, k: int | torch.Tensor, schedule: CosineSchedule
+) -> torch.Tensor:
+    """DDPM posterior mean (Eq. 11): ``μ = α_k (x^k − γ_k ε)`` with Eq. 7's α_k = 1/√α_k, γ_k = β_k/√(1−ᾱ_k)."""
+    schedule.check_step(k)
+    return _at(schedule.mean_coef, k, x_k) * (x_k - _at(schedule.gammas, k, x_k) * eps)
+
+
+def reverse_step(
+    x_k: torch.Tensor, eps: torch.Tensor, k: int | torch.Tensor, noise: torch.Tensor, schedule: CosineSchedule
+) -> torch.Tensor:
+    """One reverse (denoising) step (Eq. 7): ``x^{k-1} = α_k (x^k − γ_k ε) + σ_k z``.
+
+    ``σ_1 = 0``, so the last step (k = 1) returns the posterior mean whatever ``noise`` is.
+    """
+    return posterior_mean(x_k, eps, k, schedule) + _at(schedule.sigmas, k, x_k) * noise
+
+
+def epsilon_loss(
+    eps_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    x0: torch.Tensor,
+    schedule: CosineSchedule,
+    generator: torch.Generator | None = None,
+    reduction: str = "mean",
+) -> torch.Tensor:
+    """The ε-prediction (simplified ELBO) loss ``E_{k,ξ} ||ξ − ε_θ(x^k, k)||²`` (Ho et al.; Sec. II-G).
+
+    Draws ``k ~ U{1..K}`` per sample and ``ξ ~ N(0, I)`` from ``generator``, forms ``x^k`` with
+    :func:`q_sample` (Eq. 13) and compares ``eps_fn(x^k, k)`` with ``ξ``. ``eps_fn`` takes a long
+    tensor of steps ``(B,)``. ``reduction="none"`` returns the per-sample loss ``(B,)``.
+    """
+    b = x0.shape[0]
+    k = torch.randint(1, schedule.K + 1, (b,), generator=generator, device=x0.device)
+    noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
+    pred = eps_fn(q_sample(x0, k, noise, schedule), k)
+    per = ((pred - noise) ** 2).reshape(b, -1).mean(1)
+    if reduction == "none":
+        return per
+    if reduction != "mean":
+        raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
+    return per.mean()
+
+
+def sample_loop(
+    eps_fn: EpsFn,
+    x_start: torch.Tensor,
+    k_start: int,
+    schedule: CosineSchedule,
+    generator: torch.Generator | None = None,
+    guidance: Guidance | None = None,
+) -> torch.Tensor:
+    """Run the reverse chain k = k_start, ..., 1 from ``x_start = x^{k_start}`` and return ``x^0``.
+
+    ``x_start`` is pure noise for ``k_start = K`` (Eq. 7-9) or a forward-noised plan from
+    :func:`q_sample` for partial diffusion (Eq. 13, Sec. II-E); ``k_start = 0`` returns
+    ``x_start``. ``eps_fn(x_k, k)`` is called under ``torch.no_grad()`` with an int step.
+
+    ``guidance``, if given, is called as ``guidance(x_k, x0_hat, k)`` with the Tweedie
+    estimate ``x0_hat`` (Eq. 10, detached), outside ``no_grad`` so it may differentiate
+    through a rollout; its return value is added to the posterior mean before the noise,
+    which is Eq. 12 when it returns ``λ(k) ∇J_safe(x0_hat)``.
+    """
+    if int(k_start) != k_start or not 0 <= k_start <= schedule.K:
+        raise ValueError(f"k_start must be an integer in 0..{schedule.K}, got {k_start!r}")
+    x = x_start
+    for k in range(int(k_start), 0, -1):
+        with torch.no_grad():
+            eps = eps_fn(x, k)
+            mean = posterior_mean(x, eps, k, schedule)
+        if guidance is not None:
+            with torch.no_grad():
+                x0_hat = tweedie_x0(x, eps, k, schedule)
+            mean = mean + guidance(x, x0_hat, k).detach()
+        noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        x = mean + _at(schedule.sigmas, k, x) * noise
+    return x

@@ -1,0 +1,36 @@
+"""The observation encoder: an MLP over the flattened observation window → conditioning vector C.
+
+Computed once per plan and reused at every reverse step (FiLM in every U-Net block reads it),
+so the U-Net itself stays small (Sec. II-D).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from dsafe_agents.diffusion.unet import Mish
+
+
+class ObservationEncoder(nn.Module):
+    """``(B, t_obs, F)`` per-step features → ``(B, cond_dim)`` via Linear-Mish-Linear-Mish-Linear."""
+
+    def __init__(self, t_obs: int, feature_dim: int, cond_dim: int = 128, hidden: int = 256) -> None:
+        super().__init__()
+        if min(t_obs, feature_dim, cond_dim, hidden) < 1:
+            raise ValueError(
+                f"t_obs, feature_dim, cond_dim, hidden must be >= 1, got {t_obs}, {feature_dim}, {cond_dim}, {hidden}"
+            )
+        self.t_obs, self.feature_dim = t_obs, feature_dim
+        self.net = nn.Sequential(
+            nn.Linear(t_obs * feature_dim, hidden),
+            Mish(),
+            nn.Linear(hidden, hidden),
+            Mish(),
+            nn.Linear(hidden, cond_dim),
+        )
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        if features.shape[1:] != (self.t_obs, self.feature_dim):
+            raise ValueError(f"expected features (B, {self.t_obs}, {self.feature_dim}), got {tuple(features.shape)}")
+        return self.net(features.flatten(1))

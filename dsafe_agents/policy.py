@@ -1,0 +1,412 @@
+"""The conditional diffusion policy shared by the evaluator and the copilot (Sec. II-C, II-D).
+
+A policy is an observation encoder (MLP over the window, → conditioning ``C``) and a 1-D
+U-Net ε_θ(C, x^k, k) over action plans ``(t_pred, 2)``, with the cosine schedule. Plans are
+denoised in a normalised action space (each action dimension min-max scaled to [-1, 1] with
+the training data's range); :meth:`DiffusionPolicy.sample` returns real action units.
+
+**Observation window** (what ``sample`` / ``encode_condition`` take): a mapping with
+
+* ``"state"``: ``(t_obs, 5)`` env states ``[x, y, theta, vx, vy]`` for steps ``t-t_obs+1 .. t``;
+* ``"latent"``: ``(t_obs, latent_dim)`` visual latents z of the same steps (from
+  :meth:`dsafe_agents.models.encoder.VisualAutoencoder.encode`), or instead ``"image"``:
+  ``(t_obs, 96, 96, 3)`` uint8, encoded with the policy's embedded encoder; not needed
+  when ``use_vision=False``;
+* ``"past_action"``: ``(t_obs, 2)`` the human actions ``a_{t-t_obs} .. a_{t-1}`` (evaluator
+  only; may also be passed as ``action_window``).
+
+Every array may carry a leading batch dimension ``B``; numpy arrays or tensors. Per step the
+model sees the state features ``[x, y, cos θ, sin θ, vx, vy]`` (``[cos θ, sin θ, vx, vy]``
+without position: θ enters as cos/sin so that the ±π wrap is no jump) z-scored with training
+statistics, the z-scored latent and the normalised past action.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from dsafe_agents.diffusion.sampling import Guidance, epsilon_loss, sample_loop
+from dsafe_agents.diffusion.schedule import CosineSchedule
+from dsafe_agents.diffusion.unet import ConditionalUnet1D, UNetConfig
+from dsafe_agents.models.checkpoint import load_checkpoint, save_checkpoint
+from dsafe_agents.models.encoder import VisualAutoencoder
+from dsafe_agents.models.obs_encoder import ObservationEncoder
+
+POLICY_FORMAT = "dsafe-diffusion-policy"
+POLICY_FORMAT_VERSION = 1
+STATE_DIM = 5
+ACTION_DIM = 2
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Windows, ablation switches and architecture of a diffusion policy.
+
+    Attributes:
+        t_obs: observation-history length (steps at 10 Hz).
+        t_pred: predicted plan length.
+        use_position: condition on the planar position p (Tables I-II "w/o position" sets False).
+        use_vision: condition on the visual latent z ("w/o vis." sets False).
+        use_action_history: condition on the past human actions A^H_t (the evaluator, Eq. 1;
+            "w/o action" sets False). The copilot never does (Eq. 2).
+        latent_dim: size of the visual latent z (paper: 128).
+        num_diffusion_steps: K (paper: 50).
+        cond_dim: size of the conditioning vector C from the observation encoder.
+        obs_hidden: hidden width of the observation-encoder MLP.
+        clip_sample: clamp the final plan to the training action range ([-1, 1] normalised).
+        unet: the 1-D U-Net's architecture.
+    """
+
+    t_obs: int = 10
+    t_pred: int = 15
+    use_position: bool = True
+    use_vision: bool = True
+    use_action_history: bool = False
+    latent_dim: int = 128
+    num_diffusion_steps: int = 50
+    cond_dim: int = 128
+    obs_hidden: int = 256
+    clip_sample: bool = True
+    unet: UNetConfig = field(default_factory=UNetConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("t_obs", "t_pred", "latent_dim", "num_diffusion_steps", "cond_dim", "obs_hidden"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if isinstance(self.unet, Mapping):
+            object.__setattr__(self, "unet", UNetConfig(**self.unet))
+
+    @property
+    def state_feature_dim(self) -> int:
+        """Per-step state features: [x, y, cos θ, sin θ, vx, vy], without x, y if not use_position."""
+        return 6 if self.use_position else 4
+
+    @property
+    def feature_dim(self) -> int:
+        """Per-step input width of the observation encoder."""
+        return (
+            self.state_feature_dim
+            + (self.latent_dim if self.use_vision else 0)
+            + (ACTION_DIM if self.use_action_history else 0)
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["unet"]["channels"] = list(d["unet"]["channels"])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PolicyConfig:
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+        return cls(**dict(d))
+
+
+def state_features(state: torch.Tensor, use_position: bool = True) -> torch.Tensor:
+    """``(..., 5)`` ``[x, y, θ, vx, vy]`` → ``(..., 6)`` ``[x, y, cos θ, sin θ, vx, vy]`` (or ``(..., 4)``)."""
+    th = state[..., 2:3]
+    parts = [state[..., 0:2]] if use_position else []
+    parts += [th.cos(), th.sin(), state[..., 3:5]]
+    return torch.cat(parts, dim=-1)
+
+
+@dataclass
+class Normalizer:
+    """Normalisation statistics, saved in every checkpoint.
+
+    Attributes:
+        action_min, action_max: ``(2,)`` per-dimension action range → [-1, 1].
+        state_mean, state_std: ``(6,)`` z-score of the full state features ``[x, y, cos, sin, vx, vy]``.
+        latent_mean, latent_std: ``(latent_dim,)`` z-score of the visual latents.
+    """
+
+    action_min: torch.Tensor
+    action_max: torch.Tensor
+    state_mean: torch.Tensor
+    state_std: torch.Tensor
+    latent_mean: torch.Tensor
+    latent_std: torch.Tensor
+
+    MIN_RANGE: ClassVar[float] = 1e-2
+    MIN_STD: ClassVar[float] = 1e-3
+
+    @classmethod
+    def identity(cls, latent_dim: int = 128) -> Normalizer:
+        """Actions in [-1, 1], features unscaled (a fresh, untrained policy)."""
+        return cls(
+            -torch.ones(ACTION_DIM),
+            torch.ones(ACTION_DIM),
+            torch.zeros(6),
+            torch.ones(6),
+            torch.zeros(latent_dim),
+            torch.ones(latent_dim),
+        )
+
+    @classmethod
+    def fit(cls, state: torch.Tensor, action: torch.Tensor, latent: torch.Tensor | None, latent_dim: int = 128):
+        """Statistics from training data: ``state (N, 5)``, ``action (N, 2)``, ``latent (N, D)`` or None."""
+        state = torch.as_tensor(state, dtype=torch.float32).reshape(-1, STATE_DIM)
+        action = torch.as_tensor(action, dtype=torch.float32).reshape(-1, ACTION_DIM)
+        if not (torch.isfinite(state).all() and torch.isfinite(action).all()):
+            raise ValueError("training states/actions contain NaN or inf")
+        f = state_features(state)
+        amin, amax = action.min(0).values, action.max(0).values
+        mid, half = (amin + amax) / 2, ((amax - amin) / 2).clamp(min=cls.MIN_RANGE / 2)
+        if latent is None:
+            lm, ls = torch.zeros(latent_dim), torch.ones(latent_dim)
+        else:
+            latent = torch.as_tensor(latent, dtype=torch.float32).reshape(-1, latent_dim)
+            lm, ls = latent.mean(0), latent.std(0).clamp(min=cls.MIN_STD)
+        return cls(mid - half, mid + half, f.mean(0), f.std(0).clamp(min=cls.MIN_STD), lm, ls)
+
+    def to_dict(self) -> dict[str, torch.Tensor]:
+        return {f.name: getattr(self, f.name).detach().cpu().float().clone() for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Normalizer:
+        return cls(**{f.name: torch.as_tensor(d[f.name], dtype=torch.float32) for f in fields(cls)})
+
+
+def _as_tensor(x: Any, name: str) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x
+    try:
+        return torch.as_tensor(np.asarray(x))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name}: cannot convert {type(x).__name__} to a tensor") from e
+
+
+class DiffusionPolicy(nn.Module):
+    """Conditional DDPM over action plans; subclassed by :class:`Evaluator` and :class:`Copilot`."""
+
+    KIND: ClassVar[str] = "policy"
+    CONFIG_CLS: ClassVar[type[PolicyConfig]] = PolicyConfig
+    _REGISTRY: ClassVar[dict[str, type[DiffusionPolicy]]] = {}
+
+    def __init_subclass__(cls, **kw: Any) -> None:
+        super().__init_subclass__(**kw)
+        DiffusionPolicy._REGISTRY[cls.KIND] = cls
+
+    def __init__(
+        self,
+        config: PolicyConfig | None = None,
+        stats: Normalizer | None = None,
+        encoder: VisualAutoencoder | None = None,
+    ) -> None:
+        super().__init__()
+        cfg = self.config = config if config is not None else self.CONFIG_CLS()
+        if not isinstance(cfg, self.CONFIG_CLS):
+            raise ValueError(f"{type(self).__name__} needs a {self.CONFIG_CLS.__name__}, got {type(cfg).__name__}")
+        self.schedule = CosineSchedule(cfg.num_diffusion_steps)
+        self.obs_encoder = ObservationEncoder(cfg.t_obs, cfg.feature_dim, cfg.cond_dim, cfg.obs_hidden)
+        self.unet = ConditionalUnet1D(ACTION_DIM, cfg.cond_dim, cfg.unet)
+        if encoder is not None and encoder.config.latent_dim != cfg.latent_dim:
+            raise ValueError(f"encoder latent_dim {encoder.config.latent_dim} != config latent_dim {cfg.latent_dim}")
+        self.encoder = encoder
+        self.set_stats(stats if stats is not None else Normalizer.identity(cfg.latent_dim))
+        self.train_info: dict[str, Any] = {}
+
+    # ------------------------------------------------------------ normalisation
+    def set_stats(self, stats: Normalizer) -> None:
+        """Install normalisation statistics (as non-persistent buffers, so ``.to()`` moves them)."""
+        if stats.latent_mean.shape != (self.config.latent_dim,):
+            raise ValueError(
+                f"latent stats of shape {tuple(stats.latent_mean.shape)}, expected ({self.config.latent_dim},)"
+            )
+        for k, v in stats.to_dict().items():
+            self.register_buffer(k, v, persistent=False)
+
+    @property
+    def stats(self) -> Normalizer:
+        return Normalizer(**{f.name: getattr(self, f.name) for f in fields(Normalizer)})
+
+    def normalize_actions(self, a: torch.Tensor) -> torch.Tensor:
+        """Real action units → normalised [-1, 1] (per-dimension min-max of the training data)."""
+        a = torch.as_tensor(a, dtype=torch.float32)
+        return 2 * (a - self.action_min) / (self.action_max - self.action_min) - 1
+
+    def unnormalize_actions(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised plans → real action units (inverse of :meth:`normalize_actions`)."""
+        return (x + 1) / 2 * (self.action_max - self.action_min) + self.action_min
+
+    # --------------------------------------------------------------- windows
+    def _window(self, obs_window: Mapping[str, Any], action_window: Any = None) -> tuple[torch.Tensor, bool]:
+        """Validate an observation window; return the normalised features ``(B, t_obs, F)`` and batchedness."""
+        cfg = self.config
+        if not isinstance(obs_window, Mapping) or "state" not in obs_window:
+            raise ValueError("obs_window must be a mapping with at least a 'state' entry")
+        state = _as_tensor(obs_window["state"], "state").float()
+        batched = state.ndim == 3
+        if not batched:
+            state = state.unsqueeze(0)
+        if state.ndim != 3 or state.shape[1:] != (cfg.t_obs, STATE_DIM):
+            raise ValueError(
+                f"state window: expected (t_obs={cfg.t_obs}, 5) or (B, {cfg.t_obs}, 5), got "
+                f"{tuple(_as_tensor(obs_window['state'], 'state').shape)}"
+            )
+        b = state.shape[0]
+        parts = [(state_features(state, True) - self.state_mean) / self.state_std]
+        if not cfg.use_position:
+            parts[0] = parts[0][..., 2:]
+        if cfg.use_vision:
+            parts.append(self._latent_window(obs_window, b, batched))
+        if cfg.use_action_history:
+            a = action_window if action_window is not None else obs_window.get("past_action")
+            if a is None:
+                raise ValueError(
+                    "this model conditions on past actions: pass action_window or obs_window['past_action']"
+                )
+            a = _as_tensor(a, "past_action").float()
+            a = a if batched else a.unsqueeze(0)
+            if a.shape != (b, cfg.t_obs, ACTION_DIM):
+                raise ValueError(f"past_action window: expected {(b, cfg.t_obs, ACTION_DIM)}, got {tuple(a.shape)}")
+            parts.append(self.normalize_actions(a))
+        names = ("state", "latent" if cfg.use_vision else "past_action", "past_action")
+        for name, p in zip(names, parts, strict=False):
+            if not torch.isfinite(p).all():
+                raise ValueError(f"observation window: {name} contains NaN or inf")
+        feats = torch.cat(parts, dim=-1)
+        return feats, batched
+
+    def _latent_window(self, obs_window: Mapping[str, Any], b: int, batched: bool) -> torch.Tensor:
+        cfg = self.config
+        if "latent" in obs_window:
+            z = _as_tensor(obs_window["latent"], "latent").float()
+            z = z if batched else z.unsqueeze(0)
+            if z.shape != (b, cfg.t_obs, cfg.latent_dim):
+                raise ValueError(f"latent window: expected {(b, cfg.t_obs, cfg.latent_dim)}, got {tuple(z.shape)}")
+        elif "image" in obs_window:
+            if self.encoder is None:
+                raise ValueError("obs_window has 'image' but this policy has no visual encoder; pass 'latent'")
+            img = _as_tensor(obs_window["image"], "image")
+            img = img if batched else img.unsqueeze(0)
+            if img.shape != (b, cfg.t_obs, 96, 96, 3):
+                raise ValueError(f"image window: expected {(b, cfg.t_obs, 96, 96, 3)}, got {tuple(img.shape)}")
+            z = self.encoder.encode(img.reshape(-1, 96, 96, 3)).reshape(b, cfg.t_obs, cfg.latent_dim)
+        else:
+            raise ValueError("this model conditions on vision: obs_window needs 'latent' (or 'image')")
+        return (z - self.latent_mean) / self.latent_std
+
+    # ------------------------------------------------------------- the model
+    def encode_condition(self, obs_window: Mapping[str, Any], action_window: Any = None) -> torch.Tensor:
+        """The conditioning vector C ``(B, cond_dim)`` (B = 1 for an unbatched window); compute once per plan."""
+        feats, _ = self._window(obs_window, action_window)
+        return self.obs_encoder(feats)
+
+    def predict_noise(self, cond: torch.Tensor, x_k: torch.Tensor, k: int | torch.Tensor) -> torch.Tensor:
+        """ε_θ(C, x^k, k) on normalised plans ``x_k (M, t_pred, 2)``.
+
+        ``cond`` is ``(B, cond_dim)`` with ``M`` a multiple of ``B``: rows ``b*n .. b*n+n-1`` of
+        ``x_k`` (``n = M / B``) are the samples of condition ``b``.
+        """
+        m, b = x_k.shape[0], cond.shape[0]
+        if m != b:
+            if m % b:
+                raise ValueError(f"x_k batch {m} is not a multiple of the condition batch {b}")
+            cond = cond.repeat_interleave(m // b, dim=0) if b > 1 else cond
+        return self.unet(x_k, k, cond)
+
+    def eps_fn(self, cond: torch.Tensor):
+        """``(x_k, k) -> ε`` closure over a fixed condition, for :func:`~dsafe_agents.diffusion.sample_loop`."""
+        return lambda x, k: self.predict_noise(cond, x, k)
+
+    def denoise(
+        self,
+        cond: torch.Tensor,
+        x_start: torch.Tensor,
+        k_start: int | None = None,
+        generator: torch.Generator | None = None,
+        guidance: Guidance | None = None,
+    ) -> torch.Tensor:
+        """Reverse chain from ``x_start = x^{k_start}`` (normalised; default k_start = K) → normalised ``x^0``."""
+        k_start = self.schedule.K if k_start is None else k_start
+        x0 = sample_loop(self.eps_fn(cond), x_start, k_start, self.schedule, generator, guidance)
+        return x0.clamp(-1, 1) if self.config.clip_sample else x0
+
+    @torch.no_grad()
+    def sample(
+        self,
+        obs_window: Mapping[str, Any],
+        action_window: Any = None,
+        n: int = 15,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Draw ``n`` plans in real action units: ``(n, t_pred, 2)``, or ``(B, n, t_pred, 2)`` for batched windows.
+
+        All samples (and all windows of a batch) are denoised together; the only loop is over k.
+        """
+        if isinstance(n, bool) or int(n) != n or n < 1:
+            raise ValueError(f"n must be an integer >= 1, got {n!r}")
+        feats, batched = self._window(obs_window, action_window)
+        cond = self.obs_encoder(feats)
+        b, t = cond.shape[0], self.config.t_pred
+        dev = cond.device
+        x = torch.randn((b * n, t, ACTION_DIM), generator=generator, device=dev)
+        a = self.unnormalize_actions(self.denoise(cond, x, None, generator)).reshape(b, n, t, ACTION_DIM)
+        return a if batched else a[0]
+
+    def loss(self, batch: Mapping[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
+        """ε-prediction loss (Sec. II-G) of a training batch: window keys plus ``future_action (B, t_pred, 2)``."""
+        cond = self.encode_condition(batch)
+        x0 = self.normalize_actions(batch["future_action"])
+        if x0.shape[1:] != (self.config.t_pred, ACTION_DIM):
+            raise ValueError(f"future_action: expected (B, {self.config.t_pred}, 2), got {tuple(x0.shape)}")
+        return epsilon_loss(lambda x, k: self.unet(x, k, cond), x0, self.schedule, generator)
+
+    # ----------------------------------------------------------- checkpoints
+    def to_payload(self) -> dict[str, Any]:
+        """The checkpoint dict: plain config, tensors, embedded encoder, format version."""
+        return {
+            "format": POLICY_FORMAT,
+            "format_version": POLICY_FORMAT_VERSION,
+            "kind": self.KIND,
+            "config": self.config.to_dict(),
+            "obs_encoder": {k: v.detach().cpu().clone() for k, v in self.obs_encoder.state_dict().items()},
+            "unet": {k: v.detach().cpu().clone() for k, v in self.unet.state_dict().items()},
+            "stats": self.stats.to_dict(),
+            "encoder": None if self.encoder is None else self.encoder.to_payload(),
+            "train_info": dict(self.train_info),
+        }
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the checkpoint atomically (temp file + rename)."""
+        return save_checkpoint(self.to_payload(), path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> DiffusionPolicy:
+        """Load with ``torch.load(weights_only=True)``; ValueError naming the file for a wrong/corrupt file."""
+        payload = load_checkpoint(path, POLICY_FORMAT, POLICY_FORMAT_VERSION)
+        kind = payload.get("kind")
+        target = cls if cls.KIND != DiffusionPolicy.KIND else DiffusionPolicy._REGISTRY.get(kind)
+        if target is None or kind != target.KIND:
+            raise ValueError(f"{path}: is a {kind!r} checkpoint, expected {cls.KIND!r}")
+        try:
+            config = target.CONFIG_CLS.from_dict(payload["config"])
+            enc = payload.get("encoder")
+            encoder = None if enc is None else VisualAutoencoder.from_payload(enc, f"{path} (embedded encoder)")
+            model = target(config, Normalizer.from_dict(payload["stats"]), encoder)
+            model.obs_encoder.load_state_dict(payload["obs_encoder"])
+            model.unet.load_state_dict(payload["unet"])
+        except (KeyError, TypeError, RuntimeError) as e:
+            raise ValueError(f"{path}: damaged {kind} checkpoint: {e}") from e
+        model.train_info = dict(payload.get("train_info", {}))
+        return model.eval()
+
+
+def load_policy(path: str | os.PathLike) -> DiffusionPolicy:
+    """Load an evaluator or a copilot checkpoint, whichever the file holds."""
+    import dsafe_agents.copilot  # noqa: F401  (registers the kinds)
+    import dsafe_agents.evaluator  # noqa: F401
+
+    return DiffusionPolicy.load(path)

@@ -1,0 +1,27 @@
+"""Training of the visual encoder and the two diffusion policies."""
+
+from dsafe_agents.training.data import WindowTensors, cached_latents, encode_images
+from dsafe_agents.training.loop import (
+    TrainConfig,
+    fit_stats,
+    policy_val_loss,
+    reconstruction_mse,
+    train_encoder,
+    train_policy,
+)
+from dsafe_agents.training.schedule import EMA, cosine_warmup_factor, cosine_warmup_scheduler
+
+__all__ = [
+    "EMA",
+    "TrainConfig",
+    "WindowTensors",
+    "cached_latents",
+    "cosine_warmup_factor",
+    "cosine_warmup_scheduler",
+    "encode_images",
+    "fit_stats",
+    "policy_val_loss",
+    "reconstruction_mse",
+    "train_encoder",
+    "train_policy",
+]

@@ -1,0 +1,229 @@
+"""Training loops: the diffusion policies (ε-prediction, Sec. II-G) and the visual autoencoder (MSE).
+
+AdamW, cosine learning rate with linear warm-up, EMA weights (used for validation and saved),
+a tqdm bar with the loss, validation on held-out episodes, and a seeded run (the batch order,
+the diffusion steps and noise all come from one ``torch.Generator``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from dsafe_agents.models.encoder import VisualAutoencoder, images_to_tensor
+from dsafe_agents.policy import DiffusionPolicy, Normalizer
+from dsafe_agents.training.data import WindowTensors
+from dsafe_agents.training.schedule import EMA, cosine_warmup_scheduler
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (defaults sized for a few minutes on 2 CPU cores).
+
+    Attributes:
+        steps: optimiser steps.
+        batch_size: windows (or images) per step.
+        lr: peak AdamW learning rate.
+        weight_decay: AdamW weight decay.
+        warmup_steps: linear warm-up steps before the cosine decay.
+        ema_decay: maximum EMA decay (the decay warms up from 0.1).
+        val_every: steps between validation losses (0: only at the end).
+        val_max: at most this many validation windows/images per evaluation.
+        grad_clip: clip the gradient norm to this (0: no clipping).
+        seed: seeds the initialisation, the batch order and the diffusion noise.
+        progress: show a tqdm bar.
+    """
+
+    steps: int = 3000
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-6
+    warmup_steps: int = 100
+    ema_decay: float = 0.999
+    val_every: int = 500
+    val_max: int = 4096
+    grad_clip: float = 1.0
+    seed: int = 0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "val_max"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        for name in ("warmup_steps", "val_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr!r}")
+        if self.weight_decay < 0 or self.grad_clip < 0:
+            raise ValueError(f"weight_decay and grad_clip must be >= 0, got {self.weight_decay}, {self.grad_clip}")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
+
+
+def fit_stats(policy: DiffusionPolicy, train: WindowTensors) -> Normalizer:
+    """Normalisation statistics of the training windows, installed into ``policy``."""
+    s, a, z = train.flat_states_actions()
+    stats = Normalizer.fit(s, a, z if policy.config.use_vision else None, policy.config.latent_dim)
+    policy.set_stats(stats)
+    return stats
+
+
+@torch.no_grad()
+def policy_val_loss(
+    policy: DiffusionPolicy, data: WindowTensors, max_windows: int = 4096, seed: int = 1234, batch_size: int = 1024
+) -> float:
+    """Mean ε-loss over (up to ``max_windows``, evenly spaced) windows with fixed noise: comparable across calls."""
+    n = len(data)
+    idx = torch.linspace(0, n - 1, min(n, max_windows)).round().long().unique()
+    g = torch.Generator().manual_seed(seed)
+    total = 0.0
+    for i in range(0, len(idx), batch_size):
+        sel = idx[i : i + batch_size]
+        total += float(policy.loss(data.batch(sel), g)) * len(sel)
+    return total / len(idx)
+
+
+def _model_params(policy: DiffusionPolicy) -> list[torch.nn.Parameter]:
+    return list(policy.obs_encoder.parameters()) + list(policy.unet.parameters())
+
+
+def train_policy(
+    policy: DiffusionPolicy,
+    train: WindowTensors,
+    val: WindowTensors | None = None,
+    config: TrainConfig | None = None,
+    fit_normalization: bool = True,
+) -> dict[str, Any]:
+    """Train ``policy`` in place by ε-prediction; on return it holds the EMA weights.
+
+    Returns the history: ``train_loss`` [(step, loss)] averaged per logging interval,
+    ``val_loss`` [(step, loss)] of the EMA weights, ``wall_s`` and sizes; also stored in
+    ``policy.train_info``.
+    """
+    cfg = config or TrainConfig()
+    torch.manual_seed(cfg.seed)
+    g = torch.Generator().manual_seed(cfg.seed)
+    if fit_normalization:
+        fit_stats(policy, train)
+    params = _model_params(policy)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = cosine_warmup_scheduler(opt, cfg.warmup_steps, cfg.steps)
+    ema = EMA(policy, cfg.ema_decay)
+    hist: dict[str, Any] = {"train_loss": [], "val_loss": []}
+    from tqdm import tqdm
+
+    n = len(train)
+    bs = min(cfg.batch_size, n)
+    t0 = time.perf_counter()
+    run, cnt = 0.0, 0
+    log_every = max(1, min(100, cfg.steps // 20))
+    policy.train()
+    bar = tqdm(range(cfg.steps), desc=f"train {policy.KIND}", disable=not cfg.progress, mininterval=0.5)
+    for step in bar:
+        idx = torch.randint(0, n, (bs,), generator=g)
+        loss = policy.loss(train.batch(idx), g)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite training loss at step {step}: {float(loss)}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        sched.step()
+        ema.update(policy)
+        run += float(loss)
+        cnt += 1
+        if cnt == log_every or step == cfg.steps - 1:
+            hist["train_loss"].append((step + 1, run / cnt))
+            bar.set_postfix(loss=f"{run / cnt:.4f}", lr=f"{sched.get_last_lr()[0]:.1e}")
+            run, cnt = 0.0, 0
+        last = step == cfg.steps - 1
+        if val is not None and len(val) and (last or (cfg.val_every and (step + 1) % cfg.val_every == 0)):
+            vl = policy_val_loss(ema.model, val, cfg.val_max)
+            hist["val_loss"].append((step + 1, vl))
+            bar.write(f"step {step + 1}: val loss (EMA) {vl:.4f}")
+    ema.copy_to(policy)
+    policy.eval()
+    hist.update(
+        wall_s=time.perf_counter() - t0,
+        train_windows=n,
+        val_windows=0 if val is None else len(val),
+        train_episodes=int(train.episode.unique().numel()),
+        val_episodes=0 if val is None else int(val.episode.unique().numel()),
+        config=asdict(cfg),
+    )
+    policy.train_info.update(hist)
+    return hist
+
+
+@torch.no_grad()
+def reconstruction_mse(model: VisualAutoencoder, images: Any, batch_size: int = 256, max_images: int = 4096) -> float:
+    """Mean squared reconstruction error (pixels in [0, 1]) over up to ``max_images`` evenly spaced images."""
+    n = images.shape[0]
+    idx = np.unique(np.linspace(0, n - 1, min(n, max_images)).round().astype(int))
+    model.eval()
+    total = 0.0
+    for i in range(0, len(idx), batch_size):
+        x = images_to_tensor(np.asarray(images[idx[i : i + batch_size]]))
+        total += float(F.mse_loss(model(x), x, reduction="sum")) / x[0].numel()
+    return total / len(idx)
+
+
+def train_encoder(
+    model: VisualAutoencoder,
+    images: np.ndarray,
+    val_images: np.ndarray | None = None,
+    config: TrainConfig | None = None,
+) -> dict[str, Any]:
+    """Train the autoencoder in place on uint8 images ``(N, 96, 96, 3)`` with MSE; ends on the EMA weights."""
+    cfg = config or TrainConfig(steps=1500, batch_size=64, lr=1e-3, val_every=500)
+    torch.manual_seed(cfg.seed)
+    g = torch.Generator().manual_seed(cfg.seed)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = cosine_warmup_scheduler(opt, cfg.warmup_steps, cfg.steps)
+    ema = EMA(model, cfg.ema_decay)
+    from tqdm import tqdm
+
+    n = images.shape[0]
+    bs = min(cfg.batch_size, n)
+    hist: dict[str, Any] = {"train_loss": [], "val_mse": []}
+    t0 = time.perf_counter()
+    run, cnt = 0.0, 0
+    log_every = max(1, min(100, cfg.steps // 20))
+    model.train()
+    bar = tqdm(range(cfg.steps), desc="train encoder", disable=not cfg.progress, mininterval=0.5)
+    for step in bar:
+        idx = torch.randint(0, n, (bs,), generator=g).numpy()
+        x = images_to_tensor(images[np.sort(idx)])
+        loss = F.mse_loss(model(x), x)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        ema.update(model)
+        run += float(loss)
+        cnt += 1
+        if cnt == log_every or step == cfg.steps - 1:
+            hist["train_loss"].append((step + 1, run / cnt))
+            bar.set_postfix(mse=f"{run / cnt:.5f}")
+            run, cnt = 0.0, 0
+        last = step == cfg.steps - 1
+        if val_images is not None and len(val_images) and (last or (cfg.val_every and (step + 1) % cfg.val_every == 0)):
+            vm = reconstruction_mse(ema.model, val_images, max_images=cfg.val_max)
+            hist["val_mse"].append((step + 1, vm))
+            bar.write(f"step {step + 1}: held-out reconstruction MSE (EMA) {vm:.5f}")
+    ema.copy_to(model)
+    model.eval()
+    hist.update(
+        wall_s=time.perf_counter() - t0,
+        train_images=n,
+        val_images=0 if val_images is None else len(val_images),
+        config=asdict(cfg),
+    )
+    return hist
