@@ -47,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
         laps = [e.lap_time for e in eps if e.lap_complete]
         rows.append(
             f"{spec:<20} {np.mean([e.clean_lap for e in eps]):>9.0%} {np.mean([e.lap_complete for e in eps]):>8.0%} "
-            f"{np.mean([e.collision_steps > 0 for e in eps]):>12.0%} {np.mean([e.off_road_steps > 0 for e in eps]):>11.0%} "
+            f"{np.mean([e.collision_steps > 0 for e in eps]):>12.0%} "
+            f"{np.mean([e.off_road_steps > 0 for e in eps]):>11.0%} "
             f"{(np.mean(laps) if laps else float('nan')):>10.1f} {np.mean([e.mean_speed for e in eps]):>10.1f} "
             f"{steps / wall:>8.0f}"
         )

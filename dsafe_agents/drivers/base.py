@@ -46,7 +46,9 @@ def check_action(action: Any, driver: Any, step: int) -> np.ndarray:
     try:
         a = np.asarray(action, dtype=np.float64)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"driver {driver_name(driver)!r} returned a non-numeric action at step {step}: {action!r}") from e
+        raise ValueError(
+            f"driver {driver_name(driver)!r} returned a non-numeric action at step {step}: {action!r}"
+        ) from e
     if a.shape != (2,):
         raise ValueError(
             f"driver {driver_name(driver)!r} returned an action of shape {a.shape} at step {step}; "

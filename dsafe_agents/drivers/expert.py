@@ -23,7 +23,8 @@ class ExpertConfig:
         speed_gain: throttle per unit/s of speed deficit (> 0).
         brake_gain: brake per unit/s of excess speed (> 0; CarRacing's brakes are strong, so small).
         speed_preview: the speed target is the profile's minimum over this many seconds ahead (s, >= 0).
-        turn_throttle: throttle cap at full steering lock (rear-wheel drive: full gas in a bend spins the car), in [0, 1].
+        turn_throttle: throttle cap at full steering lock, in [0, 1] (rear-wheel drive: full gas in a
+            bend spins the car).
         turn_brake: brake cap at full steering lock, in [0, 1].
     """
 

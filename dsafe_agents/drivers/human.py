@@ -96,7 +96,9 @@ class HumanConfig:
                 raise ValueError(f"HumanConfig.{name} must be a non-negative number, got {v!r}")
         lo, hi = self.lapse_duration if len(self.lapse_duration) == 2 else (-1.0, -2.0)
         if not 0 <= lo <= hi:
-            raise ValueError(f"HumanConfig.lapse_duration must be (min, max) with 0 <= min <= max, got {self.lapse_duration!r}")
+            raise ValueError(
+                f"HumanConfig.lapse_duration must be (min, max) with 0 <= min <= max, got {self.lapse_duration!r}"
+            )
         if not 0 <= self.prediction <= 1:
             raise ValueError(f"HumanConfig.prediction must be in [0, 1], got {self.prediction!r}")
         if not 0 <= self.late_obstacle_prob <= 1:

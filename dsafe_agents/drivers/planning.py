@@ -64,7 +64,10 @@ class PlanConfig:
 
 
 def resample_loop(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """Resample a closed polyline every ``spacing`` units: returns ``(points (K, 2), arc length of the input points)``."""
+    """Resample a closed polyline every ``spacing`` units.
+
+    Returns ``(points (K, 2), arc length of the input points (N,))``.
+    """
     seg = np.linalg.norm(np.diff(points, axis=0, append=points[:1]), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     total = s[-1]

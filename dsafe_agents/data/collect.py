@@ -1,0 +1,90 @@
+"""Collect demonstrations into a store: seeds, round-robin drivers, curation, resume."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from dsafe_agents.data.rollout import Episode, run_episode
+from dsafe_agents.data.store import DemoWriter
+
+
+def collect(
+    out: str | Path,
+    drivers: list[str],
+    episodes: int,
+    seed: int = 0,
+    only_safe: bool = False,
+    env_id: str = "DSafeCarRacing-v0",
+    env_kwargs: dict | None = None,
+    max_attempts: int | None = None,
+    progress: bool = True,
+    on_episode: Any = None,
+) -> dict:
+    """Drive episodes and append them to the store at ``out`` until it holds ``episodes`` of this collection.
+
+    Attempt ``k`` (0, 1, ...) drives seed ``seed + k`` with ``drivers[k % len(drivers)]``
+    (a mixed dataset when several are given). With ``only_safe`` an episode
+    with a collision or an off-road step is dropped (D_copilot, Sec. II-G).
+    Run again with the same arguments, it resumes where it stopped: every
+    finished episode is already in the store.
+
+    Returns a summary: ``kept``, ``dropped``, ``attempts``, ``episodes`` (in this collection), ``steps``.
+
+    Raises:
+        ValueError: bad arguments; StoreError (a ValueError) for a store that cannot be appended to.
+    """
+    import gymnasium as gym
+    from tqdm import tqdm
+
+    import dsafe_env  # noqa: F401  (registers the env)
+    from dsafe_agents.drivers import make_driver
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if not drivers:
+        raise ValueError("at least one driver is needed")
+    built = [make_driver(d) for d in drivers]  # validates the names before touching the store
+    if max_attempts is None:
+        max_attempts = 20 * episodes
+    writer = DemoWriter.open(out, env_id, env_kwargs)
+    names = [getattr(d, "name", spec) for d, spec in zip(built, drivers, strict=True)]
+    params = [d.params() if hasattr(d, "params") else {} for d in built]
+    driver_ids = [writer.driver_index(n, p) for n, p in zip(names, params, strict=True)]
+    segment = writer.collection_index({"drivers": list(drivers), "seed": int(seed), "only_safe": bool(only_safe)})
+    seeds = writer.root["meta/episode_seeds"][:]
+    segs = writer.root["meta/episode_segment"][:]
+    attempts = writer.attempts(segment)
+    mine = seeds[segs == segment]
+    if len(mine):  # the attempts counter is written after the episode: trust the store if it is ahead
+        attempts = max(attempts, int(mine.max()) - seed + 1)
+    have = writer.segment_episodes(segment)
+    env = gym.make(env_id, **(env_kwargs or {}))
+    kept = dropped = steps = 0
+    bar = tqdm(total=episodes, initial=min(have, episodes), disable=not progress, unit="ep", desc=str(out))
+    try:
+        while have < episodes:
+            if attempts >= max_attempts:
+                raise RuntimeError(f"gave up after {attempts} attempts with {have}/{episodes} episodes kept "
+                                   f"(--only-safe={only_safe}); raise --max-attempts or use a safer driver")
+            k = attempts % len(built)
+            ep: Episode = run_episode(env, built[k], seed + attempts, record=True)
+            keep = ep.safe or not only_safe
+            if keep:
+                writer.append(ep, driver=driver_ids[k], segment=segment)
+                have += 1
+                kept += 1
+                steps += ep.steps
+                bar.update(1)
+            else:
+                dropped += 1
+            attempts += 1
+            writer.set_attempts(segment, attempts)
+            bar.set_postfix(dropped=dropped, steps=writer.n_steps)
+            if on_episode is not None:
+                on_episode(ep, keep)
+    finally:
+        bar.close()
+        env.close()
+    return {"kept": kept, "dropped": dropped, "attempts": attempts, "episodes": have, "steps": steps,
+            "store_episodes": writer.n_episodes, "store_steps": writer.n_steps}
