@@ -58,32 +58,29 @@ def main() -> None:
     print(f"ratio             : {ours / base:8.1f} x   (goal >= 5x)")
 
     env = DSafeCarRacing()
-    build, reset = [], []
-    original = env._build_maps
-
-    def timed_build(track):
-        t = time.perf_counter()
-        original(track)
-        build.append(time.perf_counter() - t)
-
-    env._build_maps = timed_build
     from dsafe_env.certificate import SafetyCertificate
 
-    sdf_only = []
+    raster, sdf, reset = [], [], []
     for s in range(args.resets):
         t = time.perf_counter()
         env.reset(seed=1000 + s)
         reset.append(time.perf_counter() - t)
-        mask = env.certificate.grid > 0
+        track = np.asarray(env.track, dtype=np.float64)
         t = time.perf_counter()
-        SafetyCertificate.from_mask(mask, env.certificate.origin, env.certificate.resolution)
-        sdf_only.append(time.perf_counter() - t)
+        origin, road, _, grown = env._rasterise(track)
+        t1 = time.perf_counter()
+        SafetyCertificate.from_mask(road & ~grown, origin, env.certificate.resolution)
+        t2 = time.perf_counter()
+        raster.append(t1 - t)
+        sdf.append(t2 - t1)
+    build = np.add(raster, sdf)
     ms = lambda xs: f"median {1e3 * np.median(xs):6.1f} ms, p95 {1e3 * np.percentile(xs, 95):6.1f} ms"  # noqa: E731
     h, w = env.certificate.shape
-    print(f"grid {h}x{w} cells at {env.certificate.resolution} units/cell")
-    print(f"SDF (EDT) alone              : {ms(sdf_only)}   (goal < 50 ms)")
-    print(f"rasterise + SDF + colour map : {ms(build)}")
-    print(f"whole reset (incl. Box2D)    : {ms(reset)}")
+    print(f"grid {h}x{w} cells at {env.certificate.resolution} units/cell, {args.resets} tracks")
+    print(f"rasterise road + obstacles : {ms(raster)}")
+    print(f"signed distance (2 EDTs)   : {ms(sdf)}")
+    print(f"SDF build (the two above)  : {ms(build)}   (goal < 50 ms)")
+    print(f"whole reset (Box2D track, obstacles, SDF, colour map): {ms(reset)}")
 
 
 if __name__ == "__main__":

@@ -285,8 +285,8 @@ class DSafeCarRacing(CarRacing):
         c4 = np.stack([x2 - w * np.cos(beta2), y2 - w * np.sin(beta2)], -1)
         return np.stack([c1, c2, c3, c4], axis=1)
 
-    def _build_maps(self, track: np.ndarray) -> None:
-        """Rasterise road and obstacles; build the certificate and the colour map."""
+    def _rasterise(self, track: np.ndarray):
+        """Road, obstacle blocks and grown blocks as boolean masks on the certificate's grid."""
         res = float(self.config["sdf_resolution"])
         margin = float(self.config["sdf_margin"])
         quads = self._road_quads(track)
@@ -312,8 +312,16 @@ class DSafeCarRacing(CarRacing):
             pts = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1)
             grown[j0:j1, i0:i1] |= ob.signed_distance(pts) < m
         grown |= blocks
+        return origin, road, blocks, grown
+
+    def _build_maps(self, track: np.ndarray) -> None:
+        """Rasterise road and obstacles; build the certificate and the colour map."""
+        res = float(self.config["sdf_resolution"])
+        origin, road, blocks, grown = self._rasterise(track)
         self.road_mask = road
-        self.certificate = SafetyCertificate.from_mask(road & ~grown, origin, res, outside_value=-margin)
+        self.certificate = SafetyCertificate.from_mask(
+            road & ~grown, origin, res, outside_value=-float(self.config["sdf_margin"])
+        )
         self._map_image = color_map(road, blocks, origin, res, GRASS_DIM)
 
     # ------------------------------------------------------------------- step

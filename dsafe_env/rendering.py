@@ -56,10 +56,12 @@ def color_map(
     ys = origin[1] + resolution * np.arange(h)
     patch = ((np.floor(ys / grass_dim).astype(np.int64) % 2 == 0)[:, None]
              & (np.floor(xs / grass_dim).astype(np.int64) % 2 == 0)[None, :])
-    img = np.where(patch[..., None], GRASS_PATCH_COLOR, GRASS_COLOR)
-    img[road] = ROAD_COLOR
-    img[obstacles] = OBSTACLE_COLOR
-    return img.astype(np.uint8)
+    # one palette lookup: 0 grass, 1 grass patch, 2 road, 3 obstacle
+    label = patch.view(np.uint8).copy()
+    label[road] = 2
+    label[obstacles] = 3
+    palette = np.stack([GRASS_COLOR, GRASS_PATCH_COLOR, ROAD_COLOR, OBSTACLE_COLOR])
+    return palette[label]
 
 
 def car_polygon(x: float, y: float, theta: float) -> np.ndarray:
