@@ -13,9 +13,10 @@ copilot's (``15``). Partial diffusion uses the human plan's **first** copilot
 than the copilot horizon is padded by repeating its last action.
 
 The ``copilot`` argument is anything with ``schedule``, ``config.t_pred``,
-``encode_condition(obs_window)``, ``predict_noise(cond, x_k, k)``,
-``normalize_actions`` and ``unnormalize_actions`` (the diffusion copilot of
-:mod:`dsafe_agents.copilot`).
+``encode_condition(obs_window)``, ``denoise(cond, x_start, k_start, generator,
+guidance)`` (the reverse chain of Eq. 7 / 12 from ``x^{k_start}`` to ``x^0``),
+``normalize_actions`` and ``unnormalize_actions``: the diffusion copilot of
+:mod:`dsafe_agents.copilot`.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 
 import torch
 
-from dsafe_agents.diffusion.sampling import q_sample, sample_loop
+from dsafe_agents.diffusion.sampling import q_sample
 from dsafe_agents.guidance import GuidanceConfig, SafetyGuidance
 
 
@@ -81,11 +82,7 @@ def partial_diffusion(
     else:
         x0 = copilot.normalize_actions(human_plan)
         x = q_sample(x0, k_rho, noise, sched)  # Eq. 13 / Alg. 1 line 3
-
-    def eps_fn(x_k: torch.Tensor, k: int) -> torch.Tensor:
-        return copilot.predict_noise(condition, x_k, k)
-
-    x = sample_loop(eps_fn, x, k_rho, sched, generator=generator, guidance=guidance)
+    x = copilot.denoise(condition, x, k_rho, generator, guidance)  # Alg. 1 lines 6-13
     return copilot.unnormalize_actions(x)
 
 

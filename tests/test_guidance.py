@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from dsafe_agents.diffusion.sampling import sample_loop
 from dsafe_agents.diffusion.schedule import CosineSchedule
 from dsafe_agents.dynamics import BicycleModel
 from dsafe_agents.guidance import GuidanceConfig, SafetyGuidance, guidance_weight, safety_cost
@@ -33,6 +34,10 @@ class GaussianCopilot:
         self.calls += 1
         ab = float(self.schedule.alpha_bars[k])
         return np.sqrt(1 - ab) * (x - np.sqrt(ab) * self.mean) / (ab * self.s**2 + 1 - ab)
+
+    def denoise(self, cond, x_start, k_start, generator=None, guidance=None):
+        eps_fn = lambda x, k: self.predict_noise(cond, x, k)  # noqa: E731
+        return sample_loop(eps_fn, x_start, k_start, self.schedule, generator, guidance)
 
     def normalize_actions(self, a):
         return a
