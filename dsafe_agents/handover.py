@@ -26,6 +26,7 @@ from typing import Any
 import torch
 
 from dsafe_agents.diffusion.sampling import q_sample
+from dsafe_agents.diffusion.strided import strided_sample_loop
 from dsafe_agents.guidance import GuidanceConfig, SafetyGuidance
 
 
@@ -52,12 +53,15 @@ def partial_diffusion(
     guidance: SafetyGuidance | None = None,
     generator: torch.Generator | None = None,
     n: int = 1,
+    num_steps: int | None = None,
 ) -> torch.Tensor:
     """Algorithm 1: noise ``human_plan`` to ``k_ρ`` (Eq. 13) and run the (guided) reverse chain to 0.
 
     Returns ``(n, t_pred, 2)`` plans in real action units. ``human_plan`` is
     ``(T, 2)`` or ``(n, T, 2)``; it may be omitted only for ``ρ = 1``.
     ``condition`` is the copilot's encoded observation window (computed once).
+    ``num_steps`` (the faster path) runs the chain from ``k_ρ`` in that many
+    strided DDIM updates instead of ``k_ρ`` DDPM steps.
     """
     sched = copilot.schedule
     k_rho = diffusion_step_of_ratio(rho, sched.K)
@@ -82,7 +86,13 @@ def partial_diffusion(
     else:
         x0 = copilot.normalize_actions(human_plan)
         x = q_sample(x0, k_rho, noise, sched)  # Eq. 13 / Alg. 1 line 3
-    x = copilot.denoise(condition, x, k_rho, generator, guidance)  # Alg. 1 lines 6-13
+    if num_steps is None:
+        x = copilot.denoise(condition, x, k_rho, generator, guidance)  # Alg. 1 lines 6-13
+    else:
+        eps_fn = copilot.eps_fn(condition)
+        x = strided_sample_loop(eps_fn, x, k_rho, sched, num_steps, generator, guidance)
+        if getattr(copilot.config, "clip_sample", False):
+            x = x.clamp(-1, 1)
     return copilot.unnormalize_actions(x)
 
 
@@ -98,6 +108,7 @@ def guided_plan(
     prev_action: Any = None,
     generator: torch.Generator | None = None,
     n: int = 1,
+    num_steps: int | None = None,
 ) -> tuple[torch.Tensor, SafetyGuidance]:
     """The safety-guided copilot plan ``p^guide(· | O_t; ρ)`` (Eq. 6, Alg. 1), and its guidance record.
 
@@ -109,5 +120,5 @@ def guided_plan(
     guidance = SafetyGuidance(
         certificate, dynamics, state, copilot.unnormalize_actions, copilot.schedule.K, config, prev_action
     )
-    plan = partial_diffusion(copilot, cond, rho, human_plan, guidance, generator, n)
+    plan = partial_diffusion(copilot, cond, rho, human_plan, guidance, generator, n, num_steps)
     return plan, guidance

@@ -35,6 +35,9 @@ class GaussianCopilot:
         ab = float(self.schedule.alpha_bars[k])
         return np.sqrt(1 - ab) * (x - np.sqrt(ab) * self.mean) / (ab * self.s**2 + 1 - ab)
 
+    def eps_fn(self, cond):
+        return lambda x, k: self.predict_noise(cond, x, k)
+
     def denoise(self, cond, x_start, k_start, generator=None, guidance=None):
         eps_fn = lambda x, k: self.predict_noise(cond, x, k)  # noqa: E731
         return sample_loop(eps_fn, x_start, k_start, self.schedule, generator, guidance)
@@ -165,3 +168,27 @@ def test_bad_input():
         horizon_certificate(straight_road(), BicycleModel(), STATE * float("nan"), STRAIGHT)
     with pytest.raises(ValueError, match="cost"):
         GuidanceConfig(cost="max")
+
+
+def test_strided_steps_and_sampler_match_the_target_distribution():
+    from dsafe_agents.diffusion.strided import strided_sample_loop, strided_steps
+
+    assert strided_steps(50, 10) == [50, 45, 40, 35, 30, 25, 20, 15, 10, 5, 0]
+    assert strided_steps(3, 10) == [3, 2, 1, 0]
+    assert strided_steps(0, 10) == [0]
+    cop = GaussianCopilot(RIGHT, s=0.3)
+    x = torch.randn(4000, 15, 2, generator=torch.Generator().manual_seed(0))
+    out = strided_sample_loop(cop.eps_fn(None), x, 50, cop.schedule, num_steps=10)
+    assert cop.calls == 10
+    torch.testing.assert_close(out.mean(0), RIGHT, atol=0.03, rtol=0)
+    assert 0.2 < float(out.std(0).mean()) < 0.33  # deterministic DDIM in 10 steps: a little narrower than 0.3
+
+
+def test_strided_guided_plan_stays_on_the_road():
+    cert, dyn = straight_road(), BicycleModel()
+    for steps, expect_safe in ((10, True),):
+        plan, _ = guided_plan(
+            GaussianCopilot(RIGHT, s=0.2), None, STATE, cert, dyn, rho=1.0, config=GuidanceConfig(),
+            generator=torch.Generator().manual_seed(0), n=8, num_steps=steps,
+        )
+        assert bool(torch.all(horizon_certificate(cert, dyn, STATE, plan) > 0)) == expect_safe
