@@ -343,3 +343,30 @@ def stack_samples(samples: list[SyncedSample]) -> dict[str, np.ndarray]:
     if samples and samples[0].image is not None:
         out["image"] = np.stack([s.image for s in samples]).astype(np.uint8)
     return out
+
+
+def recording_arrays(samples: list[SyncedSample], track_map, collision_margin: float = 0.0) -> dict[str, np.ndarray]:
+    """The rows of a demonstration dataset (Sec. II-G / III-C layout) from synchronised samples on a map.
+
+    ``image`` ``(T, 96, 96, 3)`` uint8, ``state`` ``(T, 5)`` and ``action`` ``(T, 2)`` float32, and per row
+    the certificate ``sdf`` at the pose, ``on_road`` and ``collision`` (the pose within
+    ``collision_margin`` of an obstacle), as ``DSafeMapTrack-v0``'s info would report them.
+    ``track_map`` is a :class:`~dsafe_env.real.track_map.TrackMap`.
+    """
+    if not samples:
+        raise ValueError("no synchronised samples: nothing to record")
+    if any(s.image is None for s in samples):
+        raise ValueError("samples have no images: give the StreamSynchronizer an image_fn (a PatchCropper)")
+    arr = stack_samples(samples)
+    if arr["image"].shape[1:] != (96, 96, 3):
+        raise ValueError(f"images must be 96x96x3 (the models' input), got {arr['image'].shape[1:]}")
+    xy = arr["pose"][:, :2]
+    cert = track_map.build_certificate(collision_margin)
+    return {
+        "image": arr["image"],
+        "state": arr["state"],
+        "action": arr["action"],
+        "sdf": np.asarray(cert.value(xy), dtype=np.float32).reshape(-1),
+        "on_road": np.array([track_map.on_road(p) for p in xy], dtype=bool),
+        "collision": np.asarray(track_map.obstacle_clearance(xy) < collision_margin, dtype=bool).reshape(-1),
+    }
