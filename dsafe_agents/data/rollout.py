@@ -9,6 +9,7 @@ including the last.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -59,8 +60,18 @@ class Episode:
         return self.steps * 0.1
 
 
-def run_episode(env: Any, driver: Any, seed: int, record: bool = False, max_steps: int | None = None) -> Episode:
+def run_episode(
+    env: Any,
+    driver: Any,
+    seed: int,
+    record: bool = False,
+    max_steps: int | None = None,
+    stop: Callable[[], bool] | None = None,
+) -> Episode:
     """Reset ``env`` with ``seed``, drive it with ``driver`` until the episode ends, return the :class:`Episode`.
+
+    ``max_steps`` ends it early; so does ``stop()`` returning true (checked after every step,
+    e.g. a person pressing Escape).
 
     Raises:
         ValueError: the driver returned a NaN or mis-shaped action (names the driver and the step).
@@ -86,6 +97,7 @@ def run_episode(env: Any, driver: Any, seed: int, record: bool = False, max_step
         ep.off_road_steps += bool(info["off_road"])
         speed += float(info["speed"])
         done = terminated or truncated or (max_steps is not None and ep.steps >= max_steps)
+        done = done or (stop is not None and bool(stop()))
     ep.lap_complete = bool(info["lap_complete"])
     ep.progress = float(info["progress"])
     ep.mean_speed = speed / max(ep.steps, 1)

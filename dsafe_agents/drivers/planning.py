@@ -171,19 +171,31 @@ class Plan:
         self.kappa = kappa
         self.speed = speed_profile(kappa, np.abs(d) > 0.5, cfg)
         self._index: int | None = None
+        self.distance = 0.0
+        self.lost_distance = 2.0 * smap.half_width
 
     def __len__(self) -> int:
         return len(self.points)
 
     def locate(self, xy: np.ndarray) -> int:
-        """Index of the path point nearest ``xy``, searched near the previous one (global on the first call)."""
+        """Index of the path point nearest ``xy``, searched near the previous one.
+
+        The search is global on the first call and whenever the car is farther
+        from the path than the road is wide (lost, e.g. after a spin on the grass).
+        ``self.distance`` is then the car's distance to that point.
+        """
         k = len(self.points)
-        if self._index is None:
-            i = int(np.argmin(np.sum((self.points - xy) ** 2, axis=1)))
-        else:
+        i = None
+        if self._index is not None:
             span = int(40 / self.cfg.spacing)
             idx = (self._index + np.arange(-span // 4, span)) % k
-            i = int(idx[np.argmin(np.sum((self.points[idx] - xy) ** 2, axis=1))])
+            d2 = np.sum((self.points[idx] - xy) ** 2, axis=1)
+            j = int(np.argmin(d2))
+            if d2[j] <= self.lost_distance**2:
+                i = int(idx[j])
+        if i is None:
+            i = int(np.argmin(np.sum((self.points - xy) ** 2, axis=1)))
+        self.distance = float(np.linalg.norm(self.points[i] - xy))
         self._index = i
         return i
 

@@ -1,0 +1,65 @@
+"""Drive DSafeCarRacing-v0 by hand (keyboard or Xbox-style gamepad) and record the runs into a demonstration store.
+
+    .venv/bin/python examples/play.py --input keyboard --episodes 3 --out data/mine.zarr
+    .venv/bin/python examples/play.py --input joystick --seed 100 --out data/mine.zarr
+
+Keyboard: arrows steer / gas / brake; gamepad: left stick steers, right trigger
+gas, left trigger brake (see dsafe_agents/drivers/manual.py). Escape or closing
+the window ends the session; the episode in progress is kept only if
+--keep-partial is given. Each finished episode is appended to --out (the same
+store format as ``dsafe collect``) before the next starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+
+def main(argv: list[str] | None = None) -> int:
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents.data.rollout import run_episode
+    from dsafe_agents.data.store import DemoWriter
+    from dsafe_agents.drivers.manual import JoystickDriver, KeyboardDriver
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--input", choices=["keyboard", "joystick"], default="keyboard")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 each)")
+    p.add_argument("--out", default=None, help="store to record into (none: just drive)")
+    p.add_argument("--env-kwargs", default="{}", help="JSON dict of env arguments")
+    p.add_argument("--keep-partial", action="store_true", help="also record an episode ended with Escape")
+    p.add_argument("--max-steps", type=int, default=None, help="end each episode after this many steps")
+    args = p.parse_args(argv)
+    env_kwargs = json.loads(args.env_kwargs)
+    driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
+    env = gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs)
+    writer = DemoWriter.open(args.out, "DSafeCarRacing-v0", env_kwargs) if args.out else None
+    if writer is not None:
+        driver_id = writer.driver_index(driver.name, driver.params())
+        segment = writer.collection_index({"drivers": [driver.name], "seed": args.seed, "only_safe": False,
+                                           "source": "examples/play.py"})
+    for k in range(args.episodes):
+        seed = args.seed + k
+        ep = run_episode(env, driver, seed, record=writer is not None, max_steps=args.max_steps,
+                         stop=lambda: driver.quit_requested)
+        print(f"seed {seed}: {ep.steps} steps, lap complete {ep.lap_complete}, progress {ep.progress:.0%}, "
+              f"collision steps {ep.collision_steps}, off-road steps {ep.off_road_steps}")
+        quit_now = driver.quit_requested
+        if writer is not None and (not quit_now or args.keep_partial) and ep.steps > 0:
+            writer.append(ep, driver=driver_id, segment=segment)
+            print(f"  recorded into {args.out} ({writer.n_episodes} episodes)")
+        if quit_now:
+            break
+    env.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
