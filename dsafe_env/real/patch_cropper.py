@@ -75,8 +75,12 @@ class PatchCropper:
         self.output_size = out
         self.anchor_row = anchor
         self.interpolation = interpolation
-        self.fill = fill_arr.astype(np.float32)
-        self._flat = self.image.reshape(-1, 3)
+        self.fill = fill_arr.astype(np.uint8)
+        # a one-pixel border of the fill colour: samples off the photo clip onto it (no masking per crop)
+        padded = np.empty((img.shape[0] + 2, img.shape[1] + 2, 3), dtype=np.uint8)
+        padded[...] = self.fill
+        padded[1:-1, 1:-1] = img
+        self._flat = padded.reshape(-1, 3).astype(np.float32 if interpolation == "bilinear" else np.uint8)
         # offsets (photo pixels) of each output pixel from the pose: forward and to the right
         step = self.patch_size / out
         rows, cols = np.mgrid[0:out, 0:out].astype(np.float32)
@@ -111,28 +115,27 @@ class PatchCropper:
         v = f32(centre[1]) + self._fwd * f32(fwd[1]) + self._right * f32(right[1])
         h, w = self.image.shape[:2]
         n = self.output_size
+        stride = w + 2
+        # padded coordinates: the photo spans [1, w] x [1, h], the fill border 0 and w + 1
+        us = np.clip(u + f32(1), 0, w + 1)
+        vs = np.clip(v + f32(1), 0, h + 1)
         if self.interpolation == "nearest":
-            iu = np.rint(u).astype(np.int64)
-            iv = np.rint(v).astype(np.int64)
-            ok = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
-            out = np.empty((n * n, 3), dtype=np.uint8)
-            out[:] = self.fill.astype(np.uint8)
-            out[ok] = self._flat[iv[ok] * w + iu[ok]]
-            return out.reshape(n, n, 3)
-        u0 = np.floor(u)
-        v0 = np.floor(v)
-        tu = (u - u0)[:, None]
-        tv = (v - v0)[:, None]
-        u0 = u0.astype(np.int64)
-        v0 = v0.astype(np.int64)
-        acc = np.zeros((n * n, 3), dtype=np.float32)
-        for du, dv, wgt in ((0, 0, (1 - tu) * (1 - tv)), (1, 0, tu * (1 - tv)),
-                            (0, 1, (1 - tu) * tv), (1, 1, tu * tv)):
-            iu, iv = u0 + du, v0 + dv
-            ok = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
-            idx = np.where(ok, iv * w + iu, 0)
-            px = np.where(ok[:, None], self._flat[idx], self.fill)
-            acc += wgt * px
-        return np.clip(np.rint(acc), 0, 255).astype(np.uint8).reshape(n, n, 3)
+            idx = np.rint(vs).astype(np.int64) * stride + np.rint(us).astype(np.int64)
+            return np.take(self._flat, idx, axis=0).reshape(n, n, 3)
+        u0 = np.minimum(np.floor(us), f32(w))
+        v0 = np.minimum(np.floor(vs), f32(h))
+        tu = (us - u0)[:, None]
+        tv = (vs - v0)[:, None]
+        idx = v0.astype(np.int64) * stride + u0.astype(np.int64)
+        f = self._flat
+        # np.take: several times faster than fancy indexing for row gathers
+        a, b = np.take(f, idx, axis=0), np.take(f, idx + 1, axis=0)
+        c, d = np.take(f, idx + stride, axis=0), np.take(f, idx + stride + 1, axis=0)
+        top = a + tu * (b - a)
+        out = c + tu * (d - c)
+        out -= top
+        out *= tv
+        out += top
+        return np.rint(out, out=out).astype(np.uint8).reshape(n, n, 3)
 
     __call__ = crop
