@@ -90,3 +90,24 @@ def test_bad_input(photo):
         PatchCropper(img, h, interpolation="cubic")
     with pytest.raises(ValueError, match="anchor_row"):
         PatchCropper(img, h, anchor_row=200)
+
+
+def test_like_ego_camera_matches_the_simulated_observation():
+    """On the synthetic photo, the cropper's tape lines sit where DSafeMapTrack-v0's road edges are."""
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401
+    from dsafe_env.real.synthetic import synthetic_track_photo
+
+    photo = synthetic_track_photo(seed=0)  # the photo DSafeMapTrack-v0's default map is segmented from
+    env = gym.make("DSafeMapTrack-v0")
+    obs, _ = env.reset(seed=0, options={"start_index": 100})
+    pose = env.unwrapped.car_state()[:3]
+    crop = PatchCropper.like_ego_camera(photo.image, photo.homography, at=pose[:2]).crop(pose)
+    row = 40
+    sim_road = np.nonzero(np.all(obs["image"][row] == (102, 102, 102), axis=-1))[0]
+    tape = np.nonzero(np.all(np.abs(crop[row].astype(int) - (35, 80, 200)) < 60, axis=-1))[0]
+    assert len(sim_road) > 10 and len(tape) >= 2
+    # tape lies just outside the road, on both sides, within two pixels (1 world unit)
+    assert abs(tape[tape < 48].max() - (sim_road.min() - 1)) <= 2.5
+    assert abs(tape[tape > 48].min() - (sim_road.max() + 1)) <= 2.5

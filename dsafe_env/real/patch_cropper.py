@@ -87,6 +87,23 @@ class PatchCropper:
         self._fwd = ((anchor - rows) * step).ravel()
         self._right = ((cols - (out - 1) / 2) * step).ravel()
 
+    @classmethod
+    def like_ego_camera(
+        cls, image: np.ndarray, homography: Homography, at: np.ndarray, pixel_size: float = 0.5,
+        output_size: int = 96, anchor_row: float = 76.0, **kwargs,
+    ) -> PatchCropper:
+        """A cropper with the simulator's field of view (:class:`~dsafe_env.rendering.EgoCamera`'s defaults).
+
+        The patch covers ``output_size * pixel_size`` world units (48) with the
+        pose at row 76, at the photo's scale near the world point ``at``: what a
+        model trained on ``DSafeCarRacing-v0`` images expects, if the world is
+        in CarRacing-sized units. (The paper's 60 px is its photo's scale.)
+        """
+        jac = homography.jacobian(np.asarray(at, dtype=np.float64))
+        px_per_unit = float(np.sqrt(abs(np.linalg.det(jac))))
+        patch = max(2, int(round(output_size * pixel_size * px_per_unit)))
+        return cls(image, homography, patch_size=patch, output_size=output_size, anchor_row=anchor_row, **kwargs)
+
     def pixel_frame(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pixel centre ``(u, v)`` of a pose ``(x, y, theta)`` and unit forward / right vectors in the photo."""
         pose = np.asarray(pose, dtype=np.float64).reshape(-1)
