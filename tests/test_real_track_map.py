@@ -165,3 +165,20 @@ def test_bad_arguments(photo, track):
     with pytest.raises(ValueError, match="collision_margin"):
         track.build_certificate(-1.0)
     assert isinstance(track.homography, Homography)
+
+
+def test_bundled_example_photo_and_markers():
+    """examples/real_track: a JPEG of the synthetic photo and four hand-clicked markers."""
+    import json
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parents[1] / "examples" / "real_track"
+    markers = json.loads((here / "markers.json").read_text())
+    hom = Homography.from_correspondences(np.array(markers["world"]), np.array(markers["pixel"]))
+    m = TrackMap.from_image(here / "track.jpg", hom, resolution=RES)
+    truth = synthetic_track_photo(seed=markers["synthetic_seed"])
+    assert iou(m.segmentation.drivable, truth.drivable_px()) >= 0.95
+    assert len(m.obstacles) == len(truth.obstacles)
+    # the clicked markers give a homography within a pixel of the true one on the track
+    pts = truth.centerline
+    assert np.abs(hom.world_to_pixel(pts) - truth.homography.world_to_pixel(pts)).max() < 1.0
