@@ -11,7 +11,7 @@ from dsafe_agents.data.store import DemoWriter
 
 def collect(
     out: str | Path,
-    drivers: list[str],
+    drivers: list[Any],
     episodes: int,
     seed: int = 0,
     only_safe: bool = False,
@@ -24,7 +24,8 @@ def collect(
     """Drive episodes and append them to the store at ``out`` until it holds ``episodes`` of this collection.
 
     Attempt ``k`` (0, 1, ...) drives seed ``seed + k`` with ``drivers[k % len(drivers)]``
-    (a mixed dataset when several are given). With ``only_safe`` an episode
+    (a mixed dataset when several are given); a driver is a name for
+    :func:`~dsafe_agents.drivers.make_driver` or a driver object. With ``only_safe`` an episode
     with a collision or an off-road step is dropped (D_copilot, Sec. II-G).
     Run again with the same arguments, it resumes where it stopped: every
     finished episode is already in the store.
@@ -38,20 +39,21 @@ def collect(
     from tqdm import tqdm
 
     import dsafe_env  # noqa: F401  (registers the env)
-    from dsafe_agents.drivers import make_driver
+    from dsafe_agents.drivers import as_driver, driver_name, make_driver
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if not drivers:
         raise ValueError("at least one driver is needed")
-    built = [make_driver(d) for d in drivers]  # validates the names before touching the store
+    built = [make_driver(d) if isinstance(d, str) else as_driver(d) for d in drivers]  # before touching the store
+    specs = [d if isinstance(d, str) else driver_name(b) for d, b in zip(drivers, built, strict=True)]
     if max_attempts is None:
         max_attempts = 20 * episodes
     writer = DemoWriter.open(out, env_id, env_kwargs)
-    names = [getattr(d, "name", spec) for d, spec in zip(built, drivers, strict=True)]
+    names = [driver_name(d) for d in built]
     params = [d.params() if hasattr(d, "params") else {} for d in built]
     driver_ids = [writer.driver_index(n, p) for n, p in zip(names, params, strict=True)]
-    segment = writer.collection_index({"drivers": list(drivers), "seed": int(seed), "only_safe": bool(only_safe)})
+    segment = writer.collection_index({"drivers": specs, "seed": int(seed), "only_safe": bool(only_safe)})
     seeds = writer.root["meta/episode_seeds"][:]
     segs = writer.root["meta/episode_segment"][:]
     attempts = writer.attempts(segment)

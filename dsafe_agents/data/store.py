@@ -224,8 +224,15 @@ class DemoWriter:
     def segment_episodes(self, segment: int) -> int:
         return int(np.sum(self.root["meta/episode_segment"][:] == segment))
 
-    def append(self, episode, driver: int, segment: int = 0) -> None:
-        """Append one recorded :class:`~dsafe_agents.data.rollout.Episode` (``record=True``)."""
+    def append(self, episode, driver: int, segment: int) -> None:
+        """Append one recorded :class:`~dsafe_agents.data.rollout.Episode` (``record=True``).
+
+        ``driver`` and ``segment`` come from :meth:`driver_index` and :meth:`collection_index`.
+        """
+        n_drivers, n_cols = len(self.root.attrs["drivers"]), len(self.root.attrs["collections"])
+        if not 0 <= driver < n_drivers or not 0 <= segment < n_cols:
+            raise ValueError(f"driver {driver} / segment {segment} not registered (the store has {n_drivers} "
+                             f"drivers and {n_cols} collections): use driver_index() and collection_index()")
         data = episode.data
         t = len(data.get("action", ()))
         if t == 0:
