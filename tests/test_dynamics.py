@@ -111,3 +111,23 @@ def test_bad_input():
         BicycleParams(steer_lag=0.0)
     with pytest.raises(ValueError, match="horizon"):
         FitConfig(horizon=0)
+
+
+def test_fit_dynamics_command_on_a_collected_store(tmp_path, capsys):
+    from dsafe_agents.cli import main
+    from dsafe_agents.data.collect import collect
+
+    store = tmp_path / "demo.zarr"
+    collect(store, ["expert"], episodes=3, seed=0, progress=False)
+    out = tmp_path / "bicycle.json"
+    assert main(["fit-dynamics", "--data", str(store), "--out", str(out), "--iterations", "60",
+                 "--val-fraction", "0.34"]) == 0
+    text = capsys.readouterr().out
+    assert "after 1.5 s" in text and "after 3 s" in text
+    model = BicycleModel.load(out)
+    import json
+
+    report = json.loads(out.read_text())["report"]
+    assert report["episodes"] == 3
+    assert report["fitted_pos_err_1.5s_mean"] < report["default_pos_err_1.5s_mean"]
+    assert model.to_params() != BicycleParams()
