@@ -137,7 +137,7 @@ def train_policy(
         opt.step()
         sched.step()
         ema.update(policy)
-        run += float(loss)
+        run += loss.item()
         cnt += 1
         if cnt == log_every or step == cfg.steps - 1:
             hist["train_loss"].append((step + 1, run / cnt))
@@ -207,7 +207,7 @@ def train_encoder(
         opt.step()
         sched.step()
         ema.update(model)
-        run += float(loss)
+        run += loss.item()
         cnt += 1
         if cnt == log_every or step == cfg.steps - 1:
             hist["train_loss"].append((step + 1, run / cnt))
