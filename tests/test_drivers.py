@@ -197,3 +197,27 @@ def test_joystick_driver_maps_stick_and_triggers():
     np.testing.assert_allclose(j.act(), [-0.5, -0.5], atol=1e-6)
     _post(pygame, pygame.JOYAXISMOTION, joy=1, instance_id=1, axis=0, value=1.0)  # another pad: ignored
     np.testing.assert_allclose(j.act(), [-0.5, -0.5], atol=1e-6)
+
+
+def test_play_example_records_a_keyboard_run(tmp_path):
+    import importlib.util
+
+    import pygame
+
+    from dsafe_agents.data.store import open_store
+
+    spec = importlib.util.spec_from_file_location("play", os.path.join(os.path.dirname(__file__), "..", "examples",
+                                                                          "play.py"))
+    play = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(play)
+    pygame.display.init()
+    pygame.event.clear()
+    pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_UP))  # the person holds the gas
+    out = tmp_path / "mine.zarr"
+    argv = ["--input", "keyboard", "--episodes", "1", "--max-steps", "6", "--seed", "5", "--out", str(out)]
+    assert play.main(argv) == 0
+    root = open_store(out)
+    np.testing.assert_array_equal(root["meta/episode_ends"][:], [6])
+    np.testing.assert_array_equal(root["meta/episode_seeds"][:], [5])
+    np.testing.assert_array_equal(root["data/action"][:, 1], np.ones(6))
+    assert root.attrs["drivers"][0]["name"] == "keyboard"
