@@ -182,3 +182,22 @@ def test_bundled_example_photo_and_markers():
     # the clicked markers give a homography within a pixel of the true one on the track
     pts = truth.centerline
     assert np.abs(hom.world_to_pixel(pts) - truth.homography.world_to_pixel(pts)).max() < 1.0
+
+
+def test_map_from_photo_command(tmp_path, capsys):
+    from pathlib import Path
+
+    from dsafe_agents.cli import main
+
+    here = Path(__file__).resolve().parents[1] / "examples" / "real_track"
+    out = tmp_path / "map.npz"
+    assert main(["map-from-photo", str(here / "track.jpg"), "--markers", str(here / "markers.json"),
+                 "--resolution", "1.0", "--out", str(out)]) == 0
+    m = TrackMap.load(out)
+    assert m.resolution == 1.0 and len(m.obstacles) == 4
+    assert Homography.load(out.with_suffix(".homography.json")).matrix.shape == (3, 3)
+    # a wrong tape colour: a clear message and exit code 2, nothing written
+    bad = tmp_path / "bad.npz"
+    assert main(["map-from-photo", str(here / "track.jpg"), "--scale", "0.25", "--tape-color", "0,200,0",
+                 "--out", str(bad)]) == 2
+    assert "no tape pixel" in capsys.readouterr().out and not bad.exists()

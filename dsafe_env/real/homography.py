@@ -80,7 +80,7 @@ def _check_general_position(p: np.ndarray, name: str) -> None:
                 raise ValueError(f"{name}: points {idx} are collinear; with four points no three may be on a line")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Homography:
     """World-to-pixel homography ``H`` (3x3, ``H[2, 2] = 1``) of a top-down photograph (Sec. III-B).
 

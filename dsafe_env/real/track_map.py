@@ -137,9 +137,13 @@ class TrackMap:
         direction: str = "ccw",
         start_point: tuple[float, float] | None = None,
         centerline_spacing: float | None = None,
-        **extra,
+        homography: Homography | None = None,
+        segmentation: PixelSegmentation | None = None,
     ) -> TrackMap:
-        """A map from world-grid masks; the centreline is extracted when not given (module docstring)."""
+        """A map from world-grid masks; the centreline is extracted when not given (module docstring).
+
+        ``homography`` and ``segmentation`` are kept as provenance (see :meth:`from_image`).
+        """
         if not (np.isfinite(resolution) and resolution > 0):
             raise ValueError(f"resolution must be a positive number, got {resolution!r}")
         road = np.asarray(road_mask, dtype=bool)
@@ -154,7 +158,8 @@ class TrackMap:
         if half_width <= 0:
             raise ValueError("the centreline does not run on the road (median signed distance <= 0)")
         return cls(road, obst, origin, resolution, centerline, half_width,
-                   obstacles=fit_obstacles(obst, origin, resolution), **extra)
+                   obstacles=fit_obstacles(obst, origin, resolution), homography=homography,
+                   segmentation=segmentation)
 
     @classmethod
     def from_image(
