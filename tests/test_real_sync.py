@@ -153,3 +153,12 @@ def test_bad_config_and_shapes():
         sync.add_action(0.0, [1.0])
     with pytest.raises(ValueError, match="equal lengths"):
         synchronize([0.0], np.zeros((2, 3)), [], np.zeros((0, 2)))
+
+
+def test_actions_older_than_the_latency_bound_are_dropped():
+    sync = StreamSynchronizer(SyncConfig(max_action_latency=0.5))
+    for ti in np.arange(0.0, 2.0, 0.01):
+        sync.add_pose(ti, [ti, 0.0, 0.0])
+    assert sync.add_action(1.2, [0.0, 0.0]) == [] and sync.stats.actions_dropped_late == 1
+    assert sync.buffered_poses < 100  # the pose buffer stays bounded without actions
+    assert len(sync.add_action(1.7, [0.0, 0.0])) == 1

@@ -240,6 +240,11 @@ class StreamSynchronizer:
         """Actions received but not yet decided."""
         return len(self._act_t)
 
+    @property
+    def buffered_poses(self) -> int:
+        """Poses held for future actions (bounded by ``max_action_latency``)."""
+        return len(self._pose_t)
+
     # ------------------------------------------------------------ internals
     def _emit(self, final_time: float) -> list[SyncedSample]:
         cfg = self.config
