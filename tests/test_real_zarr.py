@@ -41,6 +41,9 @@ def test_store_has_the_simulator_layout(recording, tmp_path):
         assert root[f"data/{name}"].shape == (n + 10, *shape) and root[f"data/{name}"].dtype == np.dtype(dtype)
     assert root.attrs["env_id"] == REAL_ENV_ID and root.attrs["env_kwargs"]["map"] == "synthetic-7"
     assert root.attrs["real_sync_stats"][0]["tuples_emitted"] == stats.tuples_emitted
+    np.testing.assert_array_equal(root["meta/episode_segment"][:], [0, 0])
+    assert root.attrs["collections"][0]["spec"]["map"] == "synthetic-7"
+    assert root.attrs["collections"][0]["attempts"] == 2
     state = root["data/state"][:n]
     np.testing.assert_allclose(state[:, 3], 10.0, atol=0.5)  # finite-difference speed along x
     np.testing.assert_array_equal(root["data/image"][5], cropper.crop(samples[5].pose))

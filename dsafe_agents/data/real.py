@@ -62,7 +62,11 @@ def write_real_episode(
     episode = real_episode(samples, track_map, collision_margin, seed=seed, driver=driver)
     writer = DemoWriter.open(path, REAL_ENV_ID, {"map": map_name, "collision_margin": float(collision_margin)})
     index = writer.n_episodes
-    writer.append(episode, driver=writer.driver_index(driver, driver_params or {}))
+    driver_idx = writer.driver_index(driver, driver_params or {})
+    # one "collection" per (map, driver): recorded sessions of a lab, counted like dsafe collect's
+    segment = writer.collection_index({"source": REAL_ENV_ID, "map": map_name, "driver": driver})
+    writer.append(episode, driver=driver_idx, segment=segment)
+    writer.set_attempts(segment, writer.attempts(segment) + 1)
     log = list(writer.root.attrs.get("real_sync_stats", []))
     log.append({"episode": index, **(stats.as_dict() if stats is not None else {})})
     writer.root.attrs["real_sync_stats"] = log
