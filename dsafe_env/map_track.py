@@ -164,6 +164,7 @@ class DSafeMapTrack(gym.Env):
         self.track_half_width = float(self.track_map.half_width)
         self.obstacles: list[Obstacle] = list(self.track_map.obstacles)
         self.road_mask = self.track_map.road_mask
+        self._has_obstacles = bool(self.track_map.obstacle_mask.any())
         self._map_image = self.track_map.color_image()
         self.camera = EgoCamera()
         x0, x1, y0, y1 = self.track_map.extent
@@ -328,7 +329,7 @@ class DSafeMapTrack(gym.Env):
 
     def _path_collides(self, p0: np.ndarray, p1: np.ndarray) -> bool:
         """Whether the straight path ``p0 -> p1`` comes within ``collision_margin`` of an obstacle."""
-        if not self.obstacles and not self.track_map.obstacle_mask.any():
+        if not self._has_obstacles:
             return False
         n = int(np.ceil(np.linalg.norm(p1 - p0) / self.track_map.resolution)) + 1
         pts = p0 + np.linspace(0.0, 1.0, n + 1)[1:, None] * (p1 - p0)
