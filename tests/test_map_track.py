@@ -172,3 +172,17 @@ def test_bad_reset_and_step_input():
         env.step(np.array([np.nan, 0.0]))
     with pytest.raises(ValueError, match="shape"):
         env.step(np.zeros(3))
+
+
+def test_a_map_without_obstacles():
+    from dsafe_env.real import SyntheticTrackConfig, TrackMap, synthetic_track_photo
+
+    photo = synthetic_track_photo(SyntheticTrackConfig(num_obstacles=0, pixels_per_unit=2.0), seed=2)
+    track = TrackMap.from_image(photo.image, photo.homography, resolution=1.0)
+    env = gym.make("DSafeMapTrack-v0", track_map=track)
+    obs, info = env.reset(seed=0)
+    assert env.unwrapped.obstacles == [] and not info["collision"]
+    for _ in range(10):
+        obs, _, _, _, info = env.step(np.array([0.0, 1.0], dtype=np.float32))
+        assert not info["collision"] and info["on_road"]
+    assert env.observation_space.contains(obs)
