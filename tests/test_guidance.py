@@ -7,46 +7,13 @@ and deterministic without a trained network.
 import numpy as np
 import pytest
 import torch
+from fakes import GaussianCopilot
 
-from dsafe_agents.diffusion.sampling import sample_loop
-from dsafe_agents.diffusion.schedule import CosineSchedule
 from dsafe_agents.dynamics import BicycleModel
 from dsafe_agents.guidance import GuidanceConfig, SafetyGuidance, guidance_weight, safety_cost
 from dsafe_agents.handover import diffusion_step_of_ratio, guided_plan, partial_diffusion
 from dsafe_agents.risk import RiskConfig, assess_risk, horizon_certificate, risk_score
 from dsafe_env.certificate import SafetyCertificate
-
-
-class GaussianCopilot:
-    """Plans ~ N(mean, s^2 I) in action space; predict_noise is the exact E[eps | x_k]."""
-
-    def __init__(self, mean, s=0.05, K=50):
-        self.schedule = CosineSchedule(K)
-        self.mean = torch.as_tensor(mean, dtype=torch.float32)
-        self.s = s
-        self.config = type("Cfg", (), {"t_pred": self.mean.shape[0]})()
-        self.calls = 0
-
-    def encode_condition(self, obs_window):
-        return None
-
-    def predict_noise(self, cond, x, k):
-        self.calls += 1
-        ab = float(self.schedule.alpha_bars[k])
-        return np.sqrt(1 - ab) * (x - np.sqrt(ab) * self.mean) / (ab * self.s**2 + 1 - ab)
-
-    def eps_fn(self, cond):
-        return lambda x, k: self.predict_noise(cond, x, k)
-
-    def denoise(self, cond, x_start, k_start, generator=None, guidance=None):
-        eps_fn = lambda x, k: self.predict_noise(cond, x, k)  # noqa: E731
-        return sample_loop(eps_fn, x_start, k_start, self.schedule, generator, guidance)
-
-    def normalize_actions(self, a):
-        return a
-
-    def unnormalize_actions(self, x):
-        return x
 
 
 def straight_road(half_width=5.0, res=0.5):

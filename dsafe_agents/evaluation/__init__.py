@@ -1,0 +1,1 @@
+"""Evaluation: the paper's handover metrics (Sec. IV-A) and the handover benchmark (Table III)."""

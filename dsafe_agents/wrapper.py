@@ -1,0 +1,413 @@
+"""SharedAutonomyWrapper: any agent or script becomes the "human" of Diffusion-SAFE (Sec. II-A, II-E).
+
+```python
+env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"))     # the package's default models
+obs, info = env.reset(seed=0)
+obs, reward, terminated, truncated, info = env.step(human_action)
+info["executed_action"], info["assist"]["phase"], info["assist"]["rho"]
+```
+
+Every ``t_exec`` steps (a replanning instant) the wrapper samples ``N``
+human-intent plans from the evaluator (Eq. 1, 8), scores the risk (Eq. 3-4)
+and, while assistance is active, plans with the safety-guided copilot from
+the partially noised human plan (Eq. 12-13, Alg. 1). Between replans it
+executes the current plan's next action. Phases:
+
+* ``human``: the human's action is executed; a risk score above ``η``
+  triggers assistance.
+* ``handover``: ρ ramps linearly from ``ρ_min`` to 1 over ``ramp_replans``
+  replans; the executed action is the copilot plan's (never a mix of the two).
+  The handover window of the metrics ends when ρ reaches 1.
+* ``copilot``: ρ = 1, the guided copilot drives.
+* ``handback``: after the risk has stayed below ``release_threshold`` for
+  ``release_time`` seconds, control returns to the human by the reverse ramp
+  of ρ (default; ``handback="instant"`` gives it back at once). The reverse
+  ramp is the default for the reason the paper gives for the forward one: a
+  jump from copilot to human commands is the same abrupt transition that
+  hard switching is penalised for, and partial diffusion with falling ρ hands
+  authority back through plans that move towards the human's intent.
+
+Methods (``method=``): ``diffusion_safe`` (the paper), ``no_guidance``
+(λ0 = 0), ``hard_switch`` (ρ jumps 0 → 1), ``simple_blend``
+(``a = k a^H + (1 - k) a^C`` with ``k = 1 - ρ`` falling over the same window,
+the action-level mixing of Sec. IV-C), ``human_only`` (risk is still scored
+and logged, nothing is changed) and ``copilot_only`` (the guided copilot
+drives from the first step).
+
+A model failure (an exception or a non-finite plan) never reaches the env:
+the wrapper continues the last finite copilot plan, or brakes straight when
+there is none, and says so in ``info["assist"]["fallback"]``. Every emitted
+action is clipped into the action space.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from dsafe_agents.diffusion.strided import sample_policy
+from dsafe_agents.guidance import GuidanceConfig
+from dsafe_agents.handover import guided_plan
+from dsafe_agents.risk import RiskConfig, assess_risk
+
+METHODS = ("diffusion_safe", "no_guidance", "hard_switch", "simple_blend", "human_only", "copilot_only")
+PHASES = ("human", "handover", "copilot", "handback")
+DEFAULTS_DIR = Path(__file__).parent / "defaults"
+BRAKE_STRAIGHT = np.array([0.0, -1.0], dtype=np.float32)
+CONTROL_PERIOD = 0.1  # seconds per env step (the DSafeCarRacing contract)
+
+
+@dataclass
+class SharedAutonomyConfig:
+    """Settings of the shared-autonomy loop; the paper's values where it gives them (Sec. II-E, II-G).
+
+    Attributes:
+        method: one of ``METHODS`` (see the module docstring).
+        risk_threshold: η in (0, 1): assistance triggers when the risk score exceeds it (paper 0.5).
+        num_samples: N evaluator samples per risk assessment (paper 15).
+        rho_min: ρ at the first assisted replan, in [0, 1] (paper 0.3, Fig. 5b).
+        ramp_replans: replans over which ρ rises from ρ_min to 1 (>= 1; 1 = straight to 1). With
+            ``t_exec = 2`` the default 4 gives a 0.6-0.8 s handover, as in the paper's Fig. 6 (2.1 s → 2.9 s).
+        t_exec: steps executed between two replanning instants (>= 1, at most the copilot's t_pred).
+        guidance: the copilot's safety guidance (λ0 = 0.2); ``no_guidance`` forces λ0 = 0.
+        sampler_steps: reverse steps per plan: ``None`` is the full K-step DDPM chain of the paper, an
+            int the strided DDIM faster path (see ``benchmarks/replan_latency.py``).
+        release_threshold: the risk score under which the copilot may hand control back, in [0, 1).
+        release_time: seconds the risk must stay under ``release_threshold`` before handing back (> 0);
+            ``None`` never hands back (the paper stops at full takeover).
+        handback: ``"ramp"`` (ρ falls back to 0 over ``ramp_replans`` replans) or ``"instant"``.
+        seed: seed of the wrapper's sampling generator when ``reset`` gets no seed.
+    """
+
+    method: str = "diffusion_safe"
+    risk_threshold: float = 0.5
+    num_samples: int = 15
+    rho_min: float = 0.3
+    ramp_replans: int = 4
+    t_exec: int = 2
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    sampler_steps: int | None = None
+    release_threshold: float = 0.1
+    release_time: float | None = 2.0
+    handback: str = "ramp"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.guidance, dict):
+            self.guidance = GuidanceConfig(**self.guidance)
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        RiskConfig(self.num_samples, self.risk_threshold)  # validates N and η
+        if not 0.0 <= self.rho_min <= 1.0:
+            raise ValueError(f"rho_min must be in [0, 1], got {self.rho_min!r}")
+        for name in ("ramp_replans", "t_exec"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.sampler_steps is not None and (int(self.sampler_steps) != self.sampler_steps or self.sampler_steps < 1):
+            raise ValueError(f"sampler_steps must be None or an integer >= 1, got {self.sampler_steps!r}")
+        if not 0.0 <= self.release_threshold < 1.0:
+            raise ValueError(f"release_threshold must be in [0, 1), got {self.release_threshold!r}")
+        if self.release_time is not None and not self.release_time > 0:
+            raise ValueError(f"release_time must be None or > 0 seconds, got {self.release_time!r}")
+        if self.handback not in ("ramp", "instant"):
+            raise ValueError(f"handback must be 'ramp' or 'instant', got {self.handback!r}")
+
+    @property
+    def risk(self) -> RiskConfig:
+        return RiskConfig(self.num_samples, self.risk_threshold)
+
+    @property
+    def effective_guidance(self) -> GuidanceConfig:
+        """The guidance actually used: λ0 = 0 for ``no_guidance``."""
+        if self.method == "no_guidance":
+            return GuidanceConfig(**{**asdict(self.guidance), "scale": 0.0})
+        return self.guidance
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def load_default_models():
+    """The shipped evaluator, copilot and dynamics surrogate (package data ``dsafe_agents/defaults``)."""
+    from dsafe_agents.copilot import Copilot
+    from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.evaluator import Evaluator
+
+    ev, cp = DEFAULTS_DIR / "evaluator.pt", DEFAULTS_DIR / "copilot.pt"
+    if not (ev.exists() and cp.exists()):
+        raise FileNotFoundError(
+            f"no shipped default models in {DEFAULTS_DIR}: pass trained ones, e.g. "
+            "SharedAutonomyWrapper(env, evaluator=Evaluator.load(path), copilot=Copilot.load(path)), "
+            "after `dsafe train evaluator|copilot --data ... --out ...`"
+        )
+    return Evaluator.load(ev), Copilot.load(cp), BicycleModel.default()
+
+
+class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Diffusion-SAFE shared autonomy around an env with the DSafeCarRacing contract (see module docstring).
+
+    Args:
+        env: the env (``gym.make("DSafeCarRacing-v0")`` or ``DSafeMapTrack-v0``).
+        evaluator: human-intent model with ``sample(obs_window, action_window, n, generator)``; default shipped.
+        copilot: the diffusion copilot (``encode_condition``, ``denoise``, ...); default shipped.
+        dynamics: the surrogate ``F_hat`` (``rollout``); default the shipped fitted one.
+        method: shortcut for ``config.method``.
+        config: :class:`SharedAutonomyConfig`.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        evaluator: Any = None,
+        copilot: Any = None,
+        dynamics: Any = None,
+        method: str | None = None,
+        config: SharedAutonomyConfig | None = None,
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self, evaluator=evaluator, copilot=copilot, dynamics=dynamics, method=method, config=config
+        )
+        gym.Wrapper.__init__(self, env)
+        cfg = config or SharedAutonomyConfig()
+        if method is not None:
+            cfg = SharedAutonomyConfig(**{**asdict(cfg), "method": method})
+        self.config = cfg
+        if evaluator is None or copilot is None:
+            d_ev, d_cp, d_dyn = load_default_models()
+            evaluator = evaluator if evaluator is not None else d_ev
+            copilot = copilot if copilot is not None else d_cp
+            dynamics = dynamics if dynamics is not None else d_dyn
+        if dynamics is None:
+            from dsafe_agents.dynamics import BicycleModel
+
+            dynamics = BicycleModel.default()
+        self.evaluator, self.copilot, self.dynamics = evaluator, copilot, dynamics
+        if cfg.t_exec > int(copilot.config.t_pred):
+            raise ValueError(f"t_exec={cfg.t_exec} exceeds the copilot's plan horizon t_pred={copilot.config.t_pred}")
+        self._history = max(int(evaluator.config.t_obs), int(copilot.config.t_obs))
+        self._generator = torch.Generator()
+        self.fallbacks = 0
+        self._reset_state()
+
+    # ------------------------------------------------------------------ state
+    def _reset_state(self) -> None:
+        self._states: deque[np.ndarray] = deque(maxlen=self._history)
+        self._latents: dict[int, deque[np.ndarray]] = {}
+        self._actions: deque[np.ndarray] = deque(maxlen=self._history)
+        self._obs: dict[str, np.ndarray] | None = None
+        self._t = 0
+        self.phase = "human"
+        self.rho = 0.0
+        self._ramp_index = 0
+        self._calm_steps = 0
+        self._plan: np.ndarray | None = None
+        self._plan_step = 0
+        self._last_safe_plan: np.ndarray | None = None
+        self._last_safe_step = 0
+        self._human_plan: np.ndarray | None = None
+        self._risk = 0.0
+        self._prev_executed: np.ndarray | None = None
+        self._ever_triggered = False
+
+    def _encoders(self) -> list[Any]:
+        out = []
+        for m in (self.evaluator, self.copilot):
+            enc = getattr(m, "encoder", None)
+            if getattr(m.config, "use_vision", False) and enc is not None and all(enc is not e for e in out):
+                out.append(enc)
+        return out
+
+    def _record_observation(self, obs: dict[str, np.ndarray]) -> None:
+        self._obs = obs
+        self._states.append(np.asarray(obs["state"], dtype=np.float32))
+        for enc in self._encoders():
+            z = enc.encode(obs["image"][None])[0].numpy()
+            self._latents.setdefault(id(enc), deque(maxlen=self._history)).append(z)
+
+    def _window(self, model: Any, with_actions: bool) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+        """The model's ``t_obs`` window, padded at the episode start by repeating the first frame."""
+        t = int(model.config.t_obs)
+
+        def last(seq: deque, n: int) -> np.ndarray:
+            items = list(seq)[-n:]
+            return np.stack([items[0]] * (n - len(items)) + items)
+
+        w = {"state": last(self._states, t)}
+        if getattr(model.config, "use_vision", False):
+            enc = getattr(model, "encoder", None)
+            if enc is None:
+                raise ValueError(f"{type(model).__name__} conditions on vision but has no embedded encoder")
+            w["latent"] = last(self._latents[id(enc)], t)
+        actions = None
+        if with_actions and getattr(model.config, "use_action_history", False):
+            actions = last(self._actions, t)
+        return w, actions
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._generator.manual_seed(self.config.seed if seed is None else int(seed) + 7919 * (self.config.seed + 1))
+        self._reset_state()
+        self._record_observation(obs)
+        info = dict(info)
+        info["assist"] = self._assist_info(triggered=False, fallback=None)
+        return obs, info
+
+    def step(self, human_action: Any):
+        if self._obs is None:
+            raise RuntimeError("SharedAutonomyWrapper.step() called before reset()")
+        a_h = np.asarray(human_action, dtype=np.float32)
+        if a_h.shape != (2,):
+            raise ValueError(f"human action must have shape (2,) = [steer, longitudinal], got shape {a_h.shape}")
+        if not np.all(np.isfinite(a_h)):
+            raise ValueError(f"human action must be finite, got {a_h.tolist()}")
+        a_h = np.clip(a_h, -1.0, 1.0)
+        if not self._actions:
+            self._actions.append(a_h)  # pad the history before the first action with the first action
+        triggered, fallback = False, None
+        if self._t % self.config.t_exec == 0:
+            triggered, fallback = self._replan(a_h)
+        executed, fb = self._executed_action(a_h)
+        fallback = "; ".join(m for m in (fallback, fb) if m) or None
+        executed = np.clip(executed, self.action_space.low, self.action_space.high).astype(np.float32)
+        obs, reward, terminated, truncated, info = self.env.step(executed)
+        self._t += 1
+        self._plan_step += 1
+        self._actions.append(a_h)
+        self._prev_executed = executed
+        self._record_observation(obs)
+        info = dict(info)
+        info["human_action"] = a_h
+        info["executed_action"] = executed
+        info["assist"] = self._assist_info(triggered, fallback)
+        return obs, reward, terminated, truncated, info
+
+    # -------------------------------------------------------------- the loop
+    def _replan(self, a_h: np.ndarray) -> tuple[bool, str | None]:
+        """Risk assessment, phase and ρ update and, while active, a new copilot plan."""
+        cfg = self.config
+        state = self._states[-1]
+        cert = self.env.unwrapped.certificate
+        prev = self._prev_executed
+        fallback = None
+        triggered = False
+        try:
+            w, acts = self._window(self.evaluator, with_actions=True)
+            plans = sample_policy(self.evaluator, w, acts, cfg.num_samples, self._generator, cfg.sampler_steps)
+            plans = torch.as_tensor(plans, dtype=torch.float32)
+            if not torch.isfinite(plans).all():
+                raise FloatingPointError("evaluator returned non-finite plans")
+            assessment = assess_risk(plans, cert, self.dynamics, state, cfg.risk, prev)
+            self._risk = assessment.score
+            # the human plan to hand over from: the sample that agrees best with what the human does now
+            first = torch.as_tensor(a_h)
+            best = int(torch.argmin((plans[:, 0, :] - first).norm(dim=-1)))
+            self._human_plan = plans[best].numpy()
+            risky = assessment.triggered
+        except Exception as e:  # a model failure must never stop the car safely being driven
+            fallback = f"evaluator: {type(e).__name__}: {e}"
+            risky = self.phase != "human"  # keep the current phase; do not trigger on a failure
+        triggered = self._advance_phase(risky)
+        if self.phase == "human" or cfg.method == "human_only":
+            self._plan = None
+            return triggered, fallback
+        try:
+            self._plan = self._copilot_plan(state, prev)
+            self._plan_step = 0
+            self._last_safe_plan, self._last_safe_step = self._plan, 0
+        except Exception as e:
+            fallback = fallback or f"copilot: {type(e).__name__}: {e}"
+            self._plan = None
+        return triggered, fallback
+
+    def _advance_phase(self, risky: bool) -> bool:
+        """Phase machine of the module docstring; returns whether assistance was triggered at this replan."""
+        cfg = self.config
+        n = cfg.ramp_replans
+        up = 1.0 if n == 1 else (1.0 - cfg.rho_min) / (n - 1)  # ρ change per replan on a ramp
+        instant = cfg.method == "hard_switch" or n == 1
+        if cfg.method == "copilot_only":
+            self.phase, self.rho = "copilot", 1.0
+            return False
+        if cfg.method == "human_only":  # record when assistance would have come, change nothing
+            first = risky and not self._ever_triggered
+            self._ever_triggered |= risky
+            return first
+        if risky and self.phase in ("human", "handback"):
+            first = self.phase == "human"
+            if instant:
+                self.phase, self.rho = "copilot", 1.0
+            else:  # a new handover starts at ρ_min; a hand-back that meets risk again ramps up from its ρ
+                self.phase, self.rho = "handover", (cfg.rho_min if first else self.rho)
+            self._calm_steps = 0
+            self._ever_triggered = True
+            return first
+        if self.phase == "handover":
+            self.rho = min(1.0, self.rho + up)
+            if self.rho >= 1.0 - 1e-9:
+                self.phase, self.rho = "copilot", 1.0
+        elif self.phase == "copilot":
+            self._calm_steps = self._calm_steps + cfg.t_exec if self._risk < cfg.release_threshold else 0
+            if cfg.release_time is not None and self._calm_steps * CONTROL_PERIOD >= cfg.release_time - 1e-9:
+                self._calm_steps = 0
+                if instant or cfg.handback == "instant":
+                    self.phase, self.rho = "human", 0.0
+                else:
+                    self.phase, self.rho = "handback", 1.0 - up
+        elif self.phase == "handback":
+            self.rho -= up
+            if self.rho < cfg.rho_min - 1e-9:
+                self.phase, self.rho = "human", 0.0
+        return False
+
+    def _copilot_plan(self, state: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
+        cfg = self.config
+        cert = self.env.unwrapped.certificate
+        w, _ = self._window(self.copilot, with_actions=False)
+        rho = 1.0 if cfg.method in ("simple_blend", "hard_switch", "copilot_only") else self.rho
+        human = None if rho >= 1.0 else torch.as_tensor(self._human_plan)
+        plan, _ = guided_plan(
+            self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance,
+            prev, self._generator, 1, cfg.sampler_steps,
+        )
+        plan = plan[0].detach().numpy()
+        if not np.all(np.isfinite(plan)):
+            raise FloatingPointError("copilot returned a non-finite plan")
+        return plan
+
+    def _executed_action(self, a_h: np.ndarray) -> tuple[np.ndarray, str | None]:
+        cfg = self.config
+        if self.phase == "human" or cfg.method == "human_only":
+            return a_h, None
+        plan, step, fallback = self._plan, self._plan_step, None
+        if plan is None or step >= len(plan):
+            fallback = "continuing the last finite copilot plan"
+            plan, step = self._last_safe_plan, self._plan_step
+            if plan is None or step >= len(plan):
+                self.fallbacks += 1
+                return BRAKE_STRAIGHT.copy(), "braking straight: no finite copilot plan"
+            self.fallbacks += 1
+        a_c = plan[step]
+        if cfg.method == "simple_blend":
+            k = 1.0 - self.rho  # the human's weight falls as ρ rises (Sec. IV-C)
+            return k * a_h + (1.0 - k) * a_c, fallback
+        return a_c, fallback
+
+    def _assist_info(self, triggered: bool, fallback: str | None) -> dict[str, Any]:
+        return {
+            "active": self.phase != "human" and self.config.method != "human_only",
+            "phase": self.phase,
+            "rho": float(self.rho),
+            "risk": float(self._risk),
+            "triggered": bool(triggered),
+            "plan": None if self._plan is None else self._plan.copy(),
+            "human_plan": None if self._human_plan is None else self._human_plan.copy(),
+            "fallback": fallback,
+        }

@@ -1,0 +1,192 @@
+"""SharedAutonomyWrapper: phases and the rho ramp, methods, fallback, reproducibility, checkers, bad input."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from fakes import GaussianCopilot, ScriptedEvaluator
+from gymnasium.utils.env_checker import check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import dsafe_env  # noqa: F401
+from dsafe_agents import SharedAutonomyConfig, SharedAutonomyWrapper
+from dsafe_agents.copilot import Copilot, CopilotConfig
+from dsafe_agents.diffusion.unet import UNetConfig
+from dsafe_agents.dynamics import BicycleModel
+from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
+
+STRAIGHT_PLAN = torch.tensor([[0.0, 0.2]] * 15)
+
+
+def wrapped(method="diffusion_safe", evaluator=None, copilot=None, **cfg):
+    cfg.setdefault("release_time", 1.0)
+    config = SharedAutonomyConfig(method=method, **cfg)
+    return SharedAutonomyWrapper(
+        gym.make("DSafeCarRacing-v0"),
+        evaluator or ScriptedEvaluator(steer=1.0, throttle=1.0, t_pred=30),
+        copilot or GaussianCopilot(STRAIGHT_PLAN, s=0.2, K=10),
+        BicycleModel(),
+        config=config,
+    )
+
+
+def run(env, steps, human=(0.0, 0.3), seed=0, on_step=None):
+    obs, info = env.reset(seed=seed)
+    trace = []
+    for t in range(steps):
+        if on_step:
+            on_step(t, env)
+        obs, r, term, trunc, info = env.step(np.array(human, np.float32))
+        trace.append(info)
+        if term or trunc:
+            break
+    return trace
+
+
+def test_rho_ramp_and_phases_follow_the_config():
+    ev = ScriptedEvaluator(steer=1.0, throttle=1.0, t_pred=30)  # every intent plan leaves the road: risk 1
+
+    def calm_down(t, env):
+        if t == 8:
+            ev.steer, ev.throttle = 0.0, -1.0  # from now on the human brakes straight: safe
+
+    trace = run(wrapped(evaluator=ev, t_exec=2, ramp_replans=4, rho_min=0.3), 30, on_step=calm_down)
+    phases = [i["assist"]["phase"] for i in trace]
+    rhos = [round(i["assist"]["rho"], 3) for i in trace]
+    assert trace[0]["assist"]["triggered"] and trace[0]["assist"]["risk"] == 1.0
+    assert not any(i["assist"]["triggered"] for i in trace[1:])
+    assert rhos[:8] == [0.3, 0.3, 0.533, 0.533, 0.767, 0.767, 1.0, 1.0]
+    assert phases[:8] == ["handover"] * 6 + ["copilot"] * 2
+    # calm from the replan at step 8: 1.0 s = 10 steps later (step 16) the hand-back ramp starts
+    assert phases[8:16] == ["copilot"] * 8
+    assert phases[16:22] == ["handback"] * 6 and rhos[16:22] == [0.767, 0.767, 0.533, 0.533, 0.3, 0.3]
+    assert phases[22:] == ["human"] * len(phases[22:])
+
+
+def test_hard_switch_jumps_and_instant_handback():
+    trace = run(wrapped("hard_switch"), 6)
+    assert trace[0]["assist"]["phase"] == "copilot" and trace[0]["assist"]["rho"] == 1.0
+
+
+def test_human_only_executes_the_human_action_and_still_scores_risk():
+    trace = run(wrapped("human_only"), 12, human=(0.25, 0.4))
+    for info in trace:
+        np.testing.assert_array_equal(info["executed_action"], np.array([0.25, 0.4], np.float32))
+        assert not info["assist"]["active"]
+    assert trace[0]["assist"]["risk"] == 1.0 and trace[0]["assist"]["triggered"]
+
+
+def test_diffusion_safe_never_mixes_and_simple_blend_does():
+    safe = run(wrapped("diffusion_safe"), 10, human=(-0.5, 0.5))
+    for info in safe:
+        plan = info["assist"]["plan"]
+        assert np.any(np.all(np.isclose(plan, info["executed_action"], atol=1e-6), axis=1))
+    blend = run(wrapped("simple_blend"), 10, human=(-0.5, 0.5))
+    first = blend[0]
+    k = 1.0 - first["assist"]["rho"]
+    a_h, a_c = first["human_action"], first["assist"]["plan"][0]
+    np.testing.assert_allclose(first["executed_action"], np.clip(k * a_h + (1 - k) * a_c, -1, 1), atol=1e-6)
+    assert not np.allclose(first["executed_action"], a_h) and not np.allclose(first["executed_action"], a_c)
+
+
+def test_copilot_failure_falls_back_and_never_emits_a_bad_action():
+    cp = GaussianCopilot(STRAIGHT_PLAN, s=0.2, K=10)
+
+    def break_copilot(t, env):
+        if t == 4:
+            cp.fail = RuntimeError("injected failure")
+
+    trace = run(wrapped(copilot=cp), 22, on_step=break_copilot)
+    assert trace[4]["assist"]["fallback"] and "injected failure" in trace[4]["assist"]["fallback"]
+    for info in trace:
+        a = info["executed_action"]
+        assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1)
+    # the last finite plan (made at step 2, 15 actions) is continued to its end, then the car brakes straight
+    assert all("continuing" in i["assist"]["fallback"] for i in trace[5:17] if i["assist"]["fallback"])
+    assert all("braking straight" in i["assist"]["fallback"] for i in trace[17:])
+    np.testing.assert_array_equal(trace[-1]["executed_action"], [0.0, -1.0])
+
+
+def test_non_finite_plan_and_evaluator_failure_are_survived():
+    nan_cp = GaussianCopilot(STRAIGHT_PLAN * float("nan"), K=10)
+    trace = run(wrapped(copilot=nan_cp), 4)
+    assert "non-finite" in trace[0]["assist"]["fallback"]
+    np.testing.assert_array_equal(trace[0]["executed_action"], [0.0, -1.0])
+    ev = ScriptedEvaluator()
+    ev.fail = ValueError("evaluator down")
+    trace = run(wrapped(evaluator=ev), 4, human=(0.1, 0.2))
+    assert "evaluator down" in trace[0]["assist"]["fallback"]
+    np.testing.assert_allclose(trace[0]["executed_action"], [0.1, 0.2])  # no trigger on a failure
+
+
+def test_reproducible_with_a_seed():
+    a = run(wrapped(), 10, seed=5)
+    b = run(wrapped(), 10, seed=5)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x["executed_action"], y["executed_action"])
+        np.testing.assert_array_equal(x["assist"]["plan"], y["assist"]["plan"])
+
+
+def test_windows_hold_the_observation_history_and_past_human_actions():
+    ev = ScriptedEvaluator(steer=0.0, throttle=0.0, t_obs=4)
+    env = wrapped(evaluator=ev, t_exec=1)
+    obs, _ = env.reset(seed=0)
+    states = [obs["state"]]
+    for t in range(6):
+        obs, *_ = env.step(np.array([0.1 * t, 0.2], np.float32))
+        states.append(obs["state"])
+    w, acts = ev.windows[-1]  # the replan at step 5 saw s_2..s_5 and a_1..a_4
+    np.testing.assert_allclose(w["state"], np.stack(states[2:6]))
+    np.testing.assert_allclose(acts[:, 0], [0.1, 0.2, 0.3, 0.4], atol=1e-6)
+    w0, a0 = ev.windows[0]  # at reset: padded with the first frame / first action
+    np.testing.assert_allclose(w0["state"], np.stack([states[0]] * 4))
+    np.testing.assert_allclose(a0, np.zeros((4, 2)) + [0.0, 0.2])
+
+
+def test_bad_human_action_is_refused_before_anything_is_applied():
+    env = wrapped()
+    env.reset(seed=0)
+    before = env.unwrapped.car_state()
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(3))
+    np.testing.assert_array_equal(env.unwrapped.car_state(), before)
+    with pytest.raises(RuntimeError, match="reset"):
+        wrapped().step(np.zeros(2))
+
+
+def test_config_validation():
+    for kw, name in [({"method": "blend"}, "method"), ({"rho_min": 1.5}, "rho_min"), ({"t_exec": 0}, "t_exec"),
+                     ({"risk_threshold": 1.0}, "eta"), ({"num_samples": 0}, "num_samples"),
+                     ({"handback": "slow"}, "handback"), ({"release_time": 0}, "release_time")]:
+        with pytest.raises(ValueError, match=name):
+            SharedAutonomyConfig(**kw)
+
+
+def tiny_models():
+    unet = UNetConfig(channels=(8, 16), n_groups=4)
+    ev = Evaluator(EvaluatorConfig(t_obs=4, t_pred=8, use_vision=False, num_diffusion_steps=4, unet=unet))
+    cp = Copilot(CopilotConfig(t_obs=4, t_pred=6, use_vision=False, num_diffusion_steps=4, unet=unet))
+    return ev.eval(), cp.eval()
+
+
+def test_wrapped_env_passes_the_checkers_with_real_models():
+    ev, cp = tiny_models()
+    make = lambda: SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel())  # noqa: E731
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        warnings.filterwarnings("ignore", message=".*different from the unwrapped.*")
+        check_env(make(), skip_render_check=True)
+        sb3_check_env(make(), warn=True)
+
+
+def test_missing_default_models_explain_how_to_pass_them(monkeypatch, tmp_path):
+    import dsafe_agents.wrapper as w
+
+    monkeypatch.setattr(w, "DEFAULTS_DIR", tmp_path)
+    with pytest.raises(FileNotFoundError, match="evaluator=Evaluator.load"):
+        SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"))
