@@ -213,6 +213,8 @@ class DiffusionPolicy(nn.Module):
         self.unet = ConditionalUnet1D(ACTION_DIM, cfg.cond_dim, cfg.unet)
         if encoder is not None and encoder.config.latent_dim != cfg.latent_dim:
             raise ValueError(f"encoder latent_dim {encoder.config.latent_dim} != config latent_dim {cfg.latent_dim}")
+        if encoder is not None:
+            encoder.eval().requires_grad_(False)  # frozen: trained separately (Sec. II-G)
         self.encoder = encoder
         self.set_stats(stats if stats is not None else Normalizer.identity(cfg.latent_dim))
         self.train_info: dict[str, Any] = {}

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from dsafe_agents.diffusion import (
-    CosineSchedule,
     ConditionalUnet1D,
+    CosineSchedule,
     UNetConfig,
     epsilon_loss,
     posterior_mean,

@@ -118,7 +118,8 @@ def test_save_load_round_trips_samples(tmp_path, evaluator, copilot):
     assert torch.equal(s1, s2)
     assert ev2.config == evaluator.config and ev2.train_info == {"steps": 3}
     assert torch.equal(ev2.action_min, evaluator.action_min)
-    assert torch.equal(ev2.encoder.encode(np.zeros((1, 96, 96, 3), np.uint8)), enc.encode(np.zeros((96, 96, 3), np.uint8)))
+    img = np.zeros((96, 96, 3), np.uint8)
+    assert torch.equal(ev2.encoder.encode(img[None]), enc.encode(img))
     pc = copilot.save(tmp_path / "co.pt")
     assert isinstance(load_policy(pc), Copilot) and isinstance(load_policy(p), Evaluator)
 

@@ -126,3 +126,42 @@ def cached_latents(
         np.save(f, z)
     os.replace(tmp, path)
     return z
+
+
+def file_key(path: Path) -> str:
+    """Identity of a file or store for caches: resolved path, size and modification time."""
+    p = Path(path).resolve()
+    st = p.stat()
+    return f"{p}|{st.st_size}|{st.st_mtime_ns}"
+
+
+def encoder_fingerprint(encoder: Any) -> str:
+    """A hash of the encoder's weights: the same encoder, standalone or embedded in a policy, has one key."""
+    h = hashlib.sha1()
+    for k, v in sorted(encoder.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def store_latents(encoder: Any, root: Any, store_path: Path, cache_dir: Path, progress: bool = False) -> np.ndarray:
+    """Latents of every row of a demonstration store (cached, keyed by the weights, see :func:`cached_latents`)."""
+    images = root["data/image"]
+    ends = np.asarray(root["meta/episode_ends"][:])
+    total = int(ends[-1]) if len(ends) else 0
+    enc_key = encoder_fingerprint(encoder)
+    store_key = f"{Path(store_path).resolve()}|{total}|{hashlib.sha1(ends.tobytes()).hexdigest()}"
+    z = cached_latents(encoder, enc_key, _Rows(images, total), store_key, cache_dir, progress)
+    return z
+
+
+class _Rows:
+    """The first ``n`` rows of an array, with ``shape`` and slicing (for a store with trimmed tails)."""
+
+    def __init__(self, arr: Any, n: int) -> None:
+        self.arr, self.n = arr, n
+        self.shape = (n, *arr.shape[1:])
+
+    def __getitem__(self, s: slice) -> np.ndarray:
+        start, stop, _ = s.indices(self.n)
+        return np.asarray(self.arr[start:stop])

@@ -156,7 +156,7 @@ def train_policy(
         val_windows=0 if val is None else len(val),
         train_episodes=int(train.episode.unique().numel()),
         val_episodes=0 if val is None else int(val.episode.unique().numel()),
-        config=asdict(cfg),
+        train_config=asdict(cfg),
     )
     policy.train_info.update(hist)
     return hist
@@ -224,6 +224,6 @@ def train_encoder(
         wall_s=time.perf_counter() - t0,
         train_images=n,
         val_images=0 if val_images is None else len(val_images),
-        config=asdict(cfg),
+        train_config=asdict(cfg),
     )
     return hist

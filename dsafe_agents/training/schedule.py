@@ -51,7 +51,10 @@ class EMA:
     def update(self, model: nn.Module) -> None:
         d = self.decay
         for pe, p in zip(self.model.parameters(), model.parameters(), strict=True):
-            pe.mul_(d).add_(p.detach(), alpha=1 - d)
+            if p.requires_grad:  # frozen parts (e.g. an embedded encoder) are copied, not averaged
+                pe.mul_(d).add_(p.detach(), alpha=1 - d)
+            else:
+                pe.copy_(p)
         for be, b in zip(self.model.buffers(), model.buffers(), strict=True):
             be.copy_(b)
         self.updates += 1
