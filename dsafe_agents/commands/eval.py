@@ -239,7 +239,11 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     cls = Evaluator if args.model == "evaluator" else Copilot
     try:
-        policy = cls.load(args.checkpoint)
+        from dsafe_agents.baselines.base import is_baseline_checkpoint, load_baseline
+
+        # an LSTM-GMM / BET checkpoint (issue 7) is a drop-in evaluator/copilot: same windows and sample()
+        policy = load_baseline(args.checkpoint, args.model) if is_baseline_checkpoint(args.checkpoint) \
+            else cls.load(args.checkpoint)
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(str(e)) from e
     root = open_store(args.data)

@@ -32,6 +32,8 @@ def _common(p: argparse.ArgumentParser, steps: int, batch: int, lr: float) -> No
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from dsafe_agents.baselines.cli import add_model_arguments
+
     sub = parser.add_subparsers(dest="model", metavar="MODEL", required=True)
     enc = sub.add_parser("encoder", help="the visual autoencoder (MSE reconstruction)",
                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -51,6 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         if kind == "evaluator":
             p.add_argument("--no-action-history", action="store_true", help="ablation: no past human actions")
         p.add_argument("--channels", type=int, nargs="+", default=[32, 64], help="U-Net channels per level")
+        add_model_arguments(p)  # --model diffusion|lstm_gmm|bet (issue 7 baselines)
         p.add_argument("--latent-cache", type=Path, default=Path("runs/latent_cache"),
                        help="folder for the precomputed latents of a store")
         _common(p, steps=3000, batch=256, lr=3e-3)
@@ -230,14 +233,25 @@ def _run_policy(args: argparse.Namespace) -> int:
     print(f"{args.model}: {len(train)} training windows from {len(train_eps)} episodes, "
           f"{0 if val is None else len(val)} validation windows from {len(val_eps)} episodes")
     torch.manual_seed(args.seed)
-    policy = cls(pcfg, encoder=encoder)
-    hist = train_policy(policy, train, val, cfg)
+    if args.backbone == "diffusion":
+        policy = cls(pcfg, encoder=encoder)
+        hist = train_policy(policy, train, val, cfg)
+    else:  # a Sec. IV-B baseline with the same role, windows and switches
+        from dsafe_agents.baselines import train_baseline
+        from dsafe_agents.baselines.cli import baseline_from_policy_config
+
+        try:
+            policy = baseline_from_policy_config(args.backbone, args.model, pcfg, encoder, args)
+        except ValueError as e:
+            raise SystemExit(f"bad model option: {e}") from e
+        hist = train_baseline(policy, train, val, cfg)
     policy.train_info.update(data=str(args.data), train_episodes=train_eps, val_episodes=val_eps,
                              encoder=None if args.encoder is None else str(args.encoder), seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     ckpt = policy.save(args.out / f"{args.model}.pt")
-    _loss_plot(hist, args.out / "loss.png", f"{args.model} ε-prediction loss")
-    _write_json({"config": pcfg.to_dict(), **policy.train_info}, args.out / "metrics.json")
+    loss_name = "ε-prediction loss" if args.backbone == "diffusion" else f"{policy.KIND} loss"
+    _loss_plot(hist, args.out / "loss.png", f"{args.model} {loss_name}")
+    _write_json({"config": policy.config.to_dict(), **policy.train_info}, args.out / "metrics.json")
     vl = hist["val_loss"][-1][1] if hist["val_loss"] else float("nan")
     print(f"final train loss {hist['train_loss'][-1][1]:.4f}, validation loss (EMA) {vl:.4f}, "
           f"wall {hist['wall_s']:.0f} s")
