@@ -36,6 +36,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--threads", type=int, default=1, help="torch threads")
         p.add_argument("--latent-cache", type=Path, default=Path("runs/latent_cache"), help="latent cache folder")
         p.add_argument("--out", type=Path, default=None, help="write metrics.json here")
+        if kind == "copilot":  # issue 7: F1 of unsafe-plan detection (dsafe_agents.baselines.metrics)
+            p.add_argument("--f1-tracks", type=int, default=0,
+                           help="also run the F1 trials on this many tracks (episodes) of --f1-data (0: skip)")
+            p.add_argument("--f1-trials", type=int, default=10, help="trials per track")
+            p.add_argument("--f1-data", type=Path, default=None, help="human store for the trials (default: --data)")
+            p.add_argument("--guided", action="store_true", help="F1 trials with safety-guided plans (diffusion)")
         p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -223,6 +229,23 @@ def _eval_copilot(policy, args, root) -> int:
           f"{m['recorded_collision_rate']:.3f}, off-road {m['recorded_off_road_rate']:.3f}")
     print(f"sampling time for one window x {args.samples} plans (K=50 steps, {m['threads']} thread(s)): "
           f"{m['sample_time_s'] * 1e3:.1f} ms")
+    if args.f1_tracks > 0:
+        from dsafe_agents.baselines.metrics import copilot_trials
+        from dsafe_agents.data.store import open_store
+
+        f1_data = args.f1_data or args.data
+        try:
+            t = copilot_trials(policy, f1_data, open_store(f1_data), tracks=args.f1_tracks, trials=args.f1_trials,
+                               guided=args.guided, seed=args.seed, latent_cache=args.latent_cache,
+                               dynamics=dyn, progress=not args.no_progress)
+        except ValueError as e:
+            raise SystemExit(str(e)) from e
+        m["f1_trials"] = {k: v for k, v in t.items() if k != "per_trial"}
+        print(f"F1 of unsafe-plan detection on {t['tracks']} tracks x {args.f1_trials} trials of {f1_data} "
+              f"({'guided' if args.guided else 'unguided'} plans executed in the simulator): F1 {t['f1']:.3f} "
+              f"(precision {t['precision']:.3f}, recall {t['recall']:.3f}); executed collision "
+              f"{t['collision_rate']:.3f} ± {t['collision_rate_std']:.3f}, off-road "
+              f"{t['off_road_rate']:.3f} ± {t['off_road_rate_std']:.3f} over tracks")
     _report(args, m)
     return 0
 

@@ -1,0 +1,128 @@
+"""Component metrics (F1, per-track spread, trial instants); `dsafe ablate` and `dsafe eval` on a tiny store."""
+
+import json
+import math
+import os
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+import numpy as np
+import pytest
+import torch
+
+from dsafe_agents.baselines.metrics import _unsafe_ahead, f1_scores, mean_std, trial_instants
+from dsafe_agents.evaluator import min_ade_k, min_aoe_k
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
+def test_f1_hand_computed():
+    pred = [True, True, False, False, True, False]
+    truth = [True, False, True, False, True, False]
+    s = f1_scores(pred, truth)
+    assert (s["tp"], s["fp"], s["fn"], s["tn"]) == (2, 1, 1, 2)
+    assert s["precision"] == pytest.approx(2 / 3) and s["recall"] == pytest.approx(2 / 3)
+    assert s["f1"] == pytest.approx(2 / 3)
+    s = f1_scores([True, True, True], [True, False, False])
+    assert s["f1"] == pytest.approx(2 * 1 / (2 * 1 + 2))
+    none = f1_scores([False, False], [False, False])  # nothing to detect, nothing flagged: undefined, not 1
+    assert math.isnan(none["f1"]) and math.isnan(none["precision"]) and none["tn"] == 2
+    with pytest.raises(ValueError, match="same length"):
+        f1_scores([True], [True, False])
+
+
+def test_mean_std_and_metric_picks():
+    assert mean_std([1.0, 3.0, float("nan")]) == (2.0, 1.0)
+    assert all(math.isnan(v) for v in mean_std([]))
+    # minADE over K samples is the best sample's mean error; minAOE wraps the angle difference
+    true = torch.zeros(1, 2, 2)
+    pred = torch.stack([torch.full((2, 2), 3.0), torch.tensor([[0.0, 1.0], [0.0, 3.0]])])[None]  # (1, 2, 2, 2)
+    assert float(min_ade_k(pred, true)) == pytest.approx(2.0)  # second sample: (1 + 3) / 2
+    th = torch.tensor([[[math.pi - 0.1, -math.pi + 0.1], [1.0, 1.0]]])
+    assert float(min_aoe_k(th, torch.tensor([[math.pi, math.pi]]))) == pytest.approx(0.1, abs=1e-6)
+
+
+def test_trial_instants_and_unsafe_ahead():
+    sdf = np.ones(30)
+    sdf[20] = -0.5
+    ahead = _unsafe_ahead(sdf, np.zeros(30, bool), 3)
+    assert np.flatnonzero(ahead).tolist() == [17, 18, 19]
+    ts = trial_instants(ahead, 2, 26, 4, 0.5)
+    assert len(ts) == 4 and np.isin([17, 19], ts).all() and ts.min() >= 2 and ts.max() <= 26
+    assert trial_instants(ahead, 2, 26, 4, 0.0).tolist() == [2, 10, 18, 26]
+    assert len(trial_instants(ahead, 5, 4, 3, 0.5)) == 0
+    with pytest.raises(ValueError, match="risky_fraction"):
+        trial_instants(ahead, 0, 5, 2, 1.5)
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory):
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents.data.rollout import run_episode
+    from dsafe_agents.data.store import DemoWriter
+    from dsafe_agents.drivers import CenterlineDriver
+
+    path = tmp_path_factory.mktemp("store") / "tiny.zarr"
+    env = gym.make("DSafeCarRacing-v0")
+    w = DemoWriter.open(path, "DSafeCarRacing-v0", {})
+    d, s = w.driver_index("centerline", {}), w.collection_index({"test": 1})
+    for seed in range(3):
+        w.append(run_episode(env, CenterlineDriver(), seed, record=True, max_steps=60), d, s)
+    env.close()
+    return path
+
+
+def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys):
+    from dsafe_agents.cli import main
+
+    out = tmp_path / "abl"
+    argv = ["ablate", "--out", str(out), "--eval-data", str(tiny_store), "--copilot-data", str(tiny_store),
+            "--steps", "2", "--batch-size", "8", "--encoder-steps", "2", "--encoder-images", "40",
+            "--eval-windows", "4", "--tracks", "2", "--trials", "2", "--tables", "4", "5", "--no-progress"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert '"budget_name": "quick"' in text and '"steps": 2' in text  # prints the config it ran with
+    md = (out / "tables.md").read_text()
+    for row in ("| Ours |", "| LSTM-GMM |", "| BET |", "| Ours (guided) |", "| Ours (unguided) |"):
+        assert row in md
+    assert "Table IV" in md and "Table V" in md and "Table I:" in md  # Table IV needs the default evaluator
+    rec = json.loads((out / "records" / "copilot_bet_default.json").read_text())
+    assert rec["backbone"] == "bet" and rec["tracks"] == 2 and rec["trials"] == 4
+    assert rec["tp"] + rec["fp"] + rec["fn"] + rec["tn"] == 4 and rec["replay_error_max"] < 1e-6
+    ev = json.loads((out / "records" / "evaluator_lstm_gmm_default.json").read_text())
+    assert ev["config"]["t_obs"] == 20 and ev["config"]["num_modes"] == 5 and ev["minADE_K"] > 0
+    assert ev["tracks"] == len(ev["minADE_K_per_track"]) >= 1
+    assert ev["minADE_K"] == pytest.approx(np.mean(ev["minADE_K_per_track"]))
+    meta = json.loads((out / "ablate.json").read_text())
+    assert meta["config"]["budget"]["trials"] == 2 and meta["stage_wall_s_total"] > 0
+    # a second run reuses every finished stage
+    assert main(argv) == 0
+    assert json.loads((out / "ablate.json").read_text())["wall_s_this_invocation"] < meta["wall_s_this_invocation"]
+    capsys.readouterr()
+    # the baselines are drop-in checkpoints for `dsafe eval`, F1 trials included
+    ck = out / "copilot" / "lstm_gmm_default" / "copilot.pt"
+    assert main(["eval", "copilot", "--checkpoint", str(ck), "--data", str(tiny_store), "--windows", "4",
+                 "--samples", "2", "--latent-cache", str(out / "latent_cache"), "--f1-tracks", "1",
+                 "--f1-trials", "2", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "collision rate" in text and "F1 of unsafe-plan detection on 1 tracks x 2 trials" in text
+    ck = out / "evaluator" / "bet_default" / "evaluator.pt"
+    assert main(["eval", "evaluator", "--checkpoint", str(ck), "--data", str(tiny_store), "--windows", "4",
+                 "--latent-cache", str(out / "latent_cache"), "--no-progress"]) == 0
+    assert "minADE-15" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="expected a 'copilot'"):
+        main(["eval", "copilot", "--checkpoint", str(ck), "--data", str(tiny_store), "--no-progress"])
+    with pytest.raises(SystemExit, match="safety guidance needs a diffusion copilot"):
+        main(["eval", "copilot", "--checkpoint", str(out / "copilot" / "bet_default" / "copilot.pt"),
+              "--data", str(tiny_store), "--windows", "2", "--samples", "1", "--f1-tracks", "1", "--guided",
+              "--latent-cache", str(out / "latent_cache"), "--no-progress"])
+    with pytest.raises(SystemExit, match="budget steps must be an integer >= 1, got 0"):
+        main([*argv[:argv.index("--steps")], "--steps", "0", "--no-progress"])
