@@ -3,7 +3,11 @@
     .venv/bin/python benchmarks/drivers.py              # 50 seeds (0..49), every driver
     .venv/bin/python benchmarks/drivers.py --seeds 10 --drivers expert human:distracted
 
-A *clean lap* is a completed lap with no collision step and no off-road step.
+A *clean lap* is a completed lap with no collision step and no off-road step;
+*collision ep* / *off-road ep* the share of episodes with at least one such
+step; *lap time* the mean over completed laps; *min V* the median over
+episodes of the episode's lowest certificate value at the car (its closest call,
+world units). *steps/s* includes the driver and depends on the machine's load.
 The figures go into docs/drivers.md.
 """
 
@@ -36,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     env = gym.make("DSafeCarRacing-v0")
     print(f"DSafeCarRacing-v0 default kwargs, seeds {seeds.start}..{seeds.stop - 1} ({args.seeds} episodes per driver)")
     header = (f"{'driver':<20} {'clean lap':>9} {'lap done':>8} {'collision ep':>12} {'off-road ep':>11} "
-              f"{'lap time s':>10} {'mean speed':>10} {'steps/s':>8}")
+              f"{'lap time s':>10} {'mean speed':>10} {'min V':>6} {'steps/s':>8}")
     rows = []
     for spec in args.drivers:
         driver = make_driver(spec)
@@ -50,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{np.mean([e.collision_steps > 0 for e in eps]):>12.0%} "
             f"{np.mean([e.off_road_steps > 0 for e in eps]):>11.0%} "
             f"{(np.mean(laps) if laps else float('nan')):>10.1f} {np.mean([e.mean_speed for e in eps]):>10.1f} "
+            f"{np.median([e.min_sdf for e in eps]):>6.2f} "
             f"{steps / wall:>8.0f}"
         )
         print(rows[-1] if len(rows) > 1 else header + "\n" + rows[-1], flush=True)

@@ -31,6 +31,7 @@ class Episode:
         lap_complete: the lap was finished.
         progress: fraction of track tiles visited.
         mean_speed: mean speed over the steps (units/s).
+        min_sdf: the lowest certificate value ``V`` at the car over the steps (its closest call).
         data: ``image``, ``state``, ``action``, ``sdf``, ``on_road``, ``collision`` (empty if not recorded).
     """
 
@@ -42,6 +43,7 @@ class Episode:
     lap_complete: bool = False
     progress: float = 0.0
     mean_speed: float = 0.0
+    min_sdf: float = float("inf")
     data: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
@@ -96,6 +98,7 @@ def run_episode(
         ep.collision_steps += bool(info["collision"])
         ep.off_road_steps += bool(info["off_road"])
         speed += float(info["speed"])
+        ep.min_sdf = min(ep.min_sdf, float(info["sdf"]))
         done = terminated or truncated or (max_steps is not None and ep.steps >= max_steps)
         done = done or (stop is not None and bool(stop()))
     ep.lap_complete = bool(info["lap_complete"])

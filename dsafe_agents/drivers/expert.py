@@ -31,7 +31,7 @@ class ExpertConfig:
     """
 
     plan: PlanConfig = field(default_factory=PlanConfig)
-    lookahead_base: float = 5.0
+    lookahead_base: float = 4.0
     lookahead_time: float = 0.35
     steer_gain: float = 1.0
     speed_gain: float = 0.15

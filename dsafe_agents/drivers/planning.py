@@ -115,19 +115,20 @@ def avoidance_offsets(
     if not cfg.avoid_obstacles:
         return d, s_obs
     hw = smap.half_width
+    candidates = np.linspace(-hw, hw, 4 * int(np.ceil(hw)) + 1)[1:-1]
     for n, (ox, oy, _h, length, width) in enumerate(smap.obstacles):
         j = int(np.argmin(np.sum((base - [ox, oy]) ** 2, axis=1)))
         s_obs[n] = s[j]
-        lat = float(np.dot([ox - base[j, 0], oy - base[j, 1]], normals[j]))
-        reach = width / 2 + smap.collision_margin + cfg.extra_margin
-        right = (-hw + cfg.extra_margin, lat - reach)  # free interval right of the block
-        left = (lat + reach, hw - cfg.extra_margin)
-        lo, hi = left if left[1] - left[0] >= right[1] - right[0] else right
-        target = 0.5 * (lo + hi)
+        ds = (s - s[j] + total / 2) % total - total / 2  # signed arc distance to the block
+        # the offset whose line past the block keeps the most clearance (min V over the block's span):
+        # the middle of the roomier gap, measured on the certificate, so a block turned in a bend counts
+        span = np.nonzero(np.abs(ds) <= max(length, width) / 2 + smap.collision_margin + cfg.extra_margin)[0]
+        pts = base[span][None] + candidates[:, None, None] * normals[span][None]
+        clearance = smap.certificate.value(pts).min(axis=1)
+        target = float(candidates[int(np.argmax(clearance))])
         plateau = length / 2 + cfg.hold
         late = np.inf if react_distance is None else float(react_distance[n])
         ramp_in = cfg.ramp if not np.isfinite(late) else max(min(cfg.ramp, late - plateau), 2.0)
-        ds = (s - s[j] + total / 2) % total - total / 2  # signed arc distance to the block
         w = np.zeros(k)
         w[np.abs(ds) <= plateau] = 1.0
         before = (ds < -plateau) & (ds >= -plateau - ramp_in)
