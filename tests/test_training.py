@@ -129,6 +129,24 @@ def test_train_encoder_reduces_reconstruction_error():
     assert h["val_mse"][-1][1] == pytest.approx(after)
 
 
+def test_obstacle_weighted_mse():
+    from dsafe_agents.training.loop import obstacle_mask, reconstruction_errors, weighted_mse
+
+    img = np.full((1, 96, 96, 3), 102, np.uint8)
+    img[0, 10:14, 20:24] = (220, 20, 20)  # a 4x4 obstacle
+    img[0, 70:80, 45:50] = (20, 40, 220)  # the blue car is not an obstacle
+    x = torch.as_tensor(img).permute(0, 3, 1, 2).float() / 255
+    assert int(obstacle_mask(x).sum()) == 16
+    rec = x.clone()
+    rec[:, :, 10:14, 20:24] = 0.4  # erase the obstacle
+    plain = float(((rec - x) ** 2).mean())
+    assert float(weighted_mse(rec, x, 1.0)) == pytest.approx(plain)
+    assert float(weighted_mse(rec, x, 30.0)) == pytest.approx(30 * plain)
+    model = VisualAutoencoder(EncoderConfig(latent_dim=4, channels=(4, 4, 4, 4)))
+    e = reconstruction_errors(model, img)
+    assert e["obstacle_mse"] > 0 and e["mse"] > 0
+
+
 def test_latent_cache_hit(tmp_path, monkeypatch):
     import dsafe_agents.training.data as data
 

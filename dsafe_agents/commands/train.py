@@ -40,6 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     enc.add_argument("--data", type=Path, nargs="+", required=True, help="demonstration store(s)")
     enc.add_argument("--max-images", type=int, default=20000, help="training images (evenly spaced rows)")
     enc.add_argument("--latent-dim", type=int, default=128, help="size of z")
+    enc.add_argument("--obstacle-weight", type=float, default=30.0,
+                     help="weight of obstacle pixels in the MSE (1: plain MSE); keeps the small obstacles in z")
     _common(enc, steps=1500, batch=64, lr=1e-3)
     for kind in ("evaluator", "copilot"):
         p = sub.add_parser(kind, help=f"the {kind} diffusion policy",
@@ -107,7 +109,8 @@ def _run_encoder(args: argparse.Namespace) -> int:
     from dsafe_agents.data.store import episode_ranges, open_store
     from dsafe_agents.data.windows import split_episodes
     from dsafe_agents.models import EncoderConfig, VisualAutoencoder
-    from dsafe_agents.training import reconstruction_mse, train_encoder
+    from dsafe_agents.training import train_encoder
+    from dsafe_agents.training.loop import reconstruction_errors
 
     cfg = _train_config(args)
     tr_rows, va_rows = [], []
@@ -139,16 +142,23 @@ def _run_encoder(args: argparse.Namespace) -> int:
           f"({sum(len(r) for r in va_rows)} rows of held-out episodes)")
     torch.manual_seed(args.seed)
     model = VisualAutoencoder(EncoderConfig(latent_dim=args.latent_dim))
-    hist = train_encoder(model, train_imgs, val_imgs if len(val_imgs) else None, cfg)
-    val_mse = reconstruction_mse(model, val_imgs) if len(val_imgs) else float("nan")
+    try:
+        hist = train_encoder(model, train_imgs, val_imgs if len(val_imgs) else None, cfg, args.obstacle_weight)
+    except ValueError as e:
+        raise SystemExit(f"bad option: {e}") from e
+    errs = reconstruction_errors(model, val_imgs) if len(val_imgs) else {"mse": float("nan"),
+                                                                         "obstacle_mse": float("nan")}
+    val_mse = errs["mse"]
     args.out.mkdir(parents=True, exist_ok=True)
-    info = {"data": [str(p) for p in args.data], **hist, "val_mse_history": hist["val_mse"], "val_mse": val_mse}
+    info = {"data": [str(p) for p in args.data], **hist, "val_mse_history": hist["val_mse"], "val_mse": val_mse,
+            "val_obstacle_mse": errs["obstacle_mse"]}
     model.save(args.out / "encoder.pt", {k: v for k, v in info.items() if k not in ("train_loss",)})
     _recon_figure(model, val_imgs if len(val_imgs) else train_imgs, args.out / "reconstructions.png", val_mse)
     _loss_plot({"train_loss": hist["train_loss"], "val_loss": hist["val_mse"]}, args.out / "loss.png",
                "visual autoencoder (MSE)")
     _write_json(info, args.out / "metrics.json")
-    print(f"held-out reconstruction MSE {val_mse:.5f} (pixels in [0, 1]); train wall {hist['wall_s']:.0f} s")
+    print(f"held-out reconstruction MSE {val_mse:.5f} (pixels in [0, 1]), on obstacle pixels "
+          f"{errs['obstacle_mse']:.5f}; train wall {hist['wall_s']:.0f} s")
     print(f"wrote {args.out / 'encoder.pt'}, {args.out / 'reconstructions.png'}")
     return 0
 

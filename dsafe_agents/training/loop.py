@@ -162,17 +162,49 @@ def train_policy(
     return hist
 
 
+def obstacle_mask(x: torch.Tensor) -> torch.Tensor:
+    """Pixels of the obstacles' red (``(B, 3, H, W)`` in [0, 1] → ``(B, 1, H, W)`` bool).
+
+    Red dominates green and blue by 0.3 only on obstacles (road, grass and the blue car are not).
+    """
+    return ((x[:, 0] - torch.maximum(x[:, 1], x[:, 2])) > 0.3).unsqueeze(1)
+
+
+def weighted_mse(rec: torch.Tensor, x: torch.Tensor, obstacle_weight: float = 1.0) -> torch.Tensor:
+    """MSE with obstacle pixels weighted ``obstacle_weight`` times (1: the plain MSE of Sec. II-G).
+
+    Obstacles cover well under 1% of a patch, so under the plain MSE the 128-d bottleneck drops
+    them; weighting their pixels keeps them in z, which the copilot needs to plan around them.
+    """
+    se = (rec - x) ** 2
+    if obstacle_weight == 1.0:
+        return se.mean()
+    w = 1.0 + (obstacle_weight - 1.0) * obstacle_mask(x).float()
+    return (se * w).mean()
+
+
 @torch.no_grad()
-def reconstruction_mse(model: VisualAutoencoder, images: Any, batch_size: int = 256, max_images: int = 4096) -> float:
-    """Mean squared reconstruction error (pixels in [0, 1]) over up to ``max_images`` evenly spaced images."""
+def reconstruction_errors(model: VisualAutoencoder, images: Any, batch_size: int = 256,
+                          max_images: int = 4096) -> dict[str, float]:
+    """``mse`` over all pixels (in [0, 1]) and ``obstacle_mse`` over obstacle pixels only, on up to
+    ``max_images`` evenly spaced images."""
     n = images.shape[0]
     idx = np.unique(np.linspace(0, n - 1, min(n, max_images)).round().astype(int))
     model.eval()
-    total = 0.0
+    total, ob_se, ob_n = 0.0, 0.0, 0.0
     for i in range(0, len(idx), batch_size):
         x = images_to_tensor(np.asarray(images[idx[i : i + batch_size]]))
-        total += float(F.mse_loss(model(x), x, reduction="sum")) / x[0].numel()
-    return total / len(idx)
+        rec = model(x)
+        total += float(F.mse_loss(rec, x, reduction="sum")) / x[0].numel()
+        m = obstacle_mask(x)
+        ob_se += float((((rec - x) ** 2) * m).sum())
+        ob_n += float(m.sum()) * 3
+    return {"mse": total / len(idx), "obstacle_mse": ob_se / ob_n if ob_n else float("nan")}
+
+
+def reconstruction_mse(model: VisualAutoencoder, images: Any, batch_size: int = 256, max_images: int = 4096) -> float:
+    """Mean squared reconstruction error (pixels in [0, 1]) over up to ``max_images`` evenly spaced images."""
+    return reconstruction_errors(model, images, batch_size, max_images)["mse"]
 
 
 def train_encoder(
@@ -180,8 +212,14 @@ def train_encoder(
     images: np.ndarray,
     val_images: np.ndarray | None = None,
     config: TrainConfig | None = None,
+    obstacle_weight: float = 1.0,
 ) -> dict[str, Any]:
-    """Train the autoencoder in place on uint8 images ``(N, 96, 96, 3)`` with MSE; ends on the EMA weights."""
+    """Train the autoencoder in place on uint8 images ``(N, 96, 96, 3)`` with MSE; ends on the EMA weights.
+
+    ``obstacle_weight`` > 1 weights obstacle pixels in the MSE (:func:`weighted_mse`).
+    """
+    if not obstacle_weight >= 1.0:
+        raise ValueError(f"obstacle_weight must be >= 1, got {obstacle_weight!r}")
     cfg = config or TrainConfig(steps=1500, batch_size=64, lr=1e-3, val_every=500)
     torch.manual_seed(cfg.seed)
     g = torch.Generator().manual_seed(cfg.seed)
@@ -201,7 +239,7 @@ def train_encoder(
     for step in bar:
         idx = torch.randint(0, n, (bs,), generator=g).numpy()
         x = images_to_tensor(images[np.sort(idx)])
-        loss = F.mse_loss(model(x), x)
+        loss = weighted_mse(model(x), x, obstacle_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

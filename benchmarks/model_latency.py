@@ -1,0 +1,93 @@
+"""Per-forward and per-plan wall time of the evaluator and copilot U-Nets and of the visual encoder.
+
+Prints median and p90 (ms) of: one ε_θ forward pass (the evaluator on a batch of N
+plans of t_pred = 30, the copilot on 1 and on N plans of t_pred = 15), the condition
+encoding (once per plan), one full K-step plan (``sample``), and one encoder call on
+a single 96×96 image (once per control step). Latency does not depend on the
+weights: without checkpoints it times freshly initialised default models.
+
+Usage: ``python benchmarks/model_latency.py [--threads 2] [--repeats 50] [--evaluator ckpt] [--copilot ckpt]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dsafe_agents.copilot import Copilot
+from dsafe_agents.evaluator import Evaluator
+from dsafe_agents.models.encoder import VisualAutoencoder
+
+
+def timed(fn, repeats: int) -> np.ndarray:
+    for _ in range(3):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return np.array(out) * 1e3
+
+
+def window(policy, rng: np.random.Generator) -> dict:
+    c = policy.config
+    w = {"state": rng.normal(size=(c.t_obs, 5)).astype(np.float32)}
+    if c.use_vision:
+        w["latent"] = rng.normal(size=(c.t_obs, c.latent_dim)).astype(np.float32)
+    if c.use_action_history:
+        w["past_action"] = rng.uniform(-1, 1, size=(c.t_obs, 2)).astype(np.float32)
+    return w
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=50, help="repeats of each forward-pass timing")
+    ap.add_argument("--plan-repeats", type=int, default=10, help="repeats of each full-plan timing")
+    ap.add_argument("--samples", type=int, default=15, help="N evaluator samples per decision")
+    ap.add_argument("--evaluator", type=Path, default=None)
+    ap.add_argument("--copilot", type=Path, default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    ev = (Evaluator.load(args.evaluator) if args.evaluator else Evaluator()).eval()
+    co = (Copilot.load(args.copilot) if args.copilot else Copilot()).eval()
+    enc = co.encoder or VisualAutoencoder().eval()
+    n = args.samples
+    print(f"torch {torch.__version__}, {args.threads} thread(s), {platform.processor() or platform.machine()}")
+    for name, m in (("evaluator", ev), ("copilot", co)):
+        c = m.config
+        params = sum(p.numel() for p in m.obs_encoder.parameters()) + sum(p.numel() for p in m.unet.parameters())
+        print(f"{name}: t_obs={c.t_obs} t_pred={c.t_pred} K={c.num_diffusion_steps} unet={c.unet} params={params}")
+    rows = []
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for name, m, b in (("evaluator", ev, n), ("copilot", co, 1), ("copilot", co, n)):
+            w = window(m, rng)
+            cond = m.encode_condition(w)
+            x = torch.randn(b, m.config.t_pred, 2)
+            rows.append((f"{name} eps forward, batch {b}", timed(lambda m=m, c=cond, x=x: m.predict_noise(c, x, 25),
+                                                                  args.repeats)))
+            if b != 1 or name == "copilot":
+                rows.append((f"{name} encode_condition", timed(lambda m=m, w=w: m.encode_condition(w), args.repeats)))
+                rows.append((f"{name} sample n={b} (K steps)",
+                             timed(lambda m=m, w=w, b=b: m.sample(w, n=b, generator=g), args.plan_repeats)))
+        img = rng.integers(0, 255, size=(96, 96, 3), dtype=np.uint8)
+        rows.append(("encoder.encode, 1 image", timed(lambda: enc.encode(img), args.repeats)))
+    seen = set()
+    for label, t in rows:
+        if label in seen:
+            continue
+        seen.add(label)
+        print(f"{label:40s} median {np.median(t):8.3f} ms   p90 {np.percentile(t, 90):8.3f} ms")
+
+
+if __name__ == "__main__":
+    main()
