@@ -99,7 +99,7 @@ def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys):
     assert rec["tp"] + rec["fp"] + rec["fn"] + rec["tn"] == 4 and rec["replay_error_max"] < 1e-6
     ev = json.loads((out / "records" / "evaluator_lstm_gmm_default.json").read_text())
     assert ev["config"]["t_obs"] == 20 and ev["config"]["num_modes"] == 5 and ev["minADE_K"] > 0
-    assert ev["tracks"] == len(ev["minADE_K_per_track"]) >= 1
+    assert ev["tracks"] == len(ev["minADE_K_per_track"]) >= 1 and ev["recorded_actions_ADE"] >= 0
     assert ev["minADE_K"] == pytest.approx(np.mean(ev["minADE_K_per_track"]))
     meta = json.loads((out / "ablate.json").read_text())
     assert meta["config"]["budget"]["trials"] == 2 and meta["stage_wall_s_total"] > 0

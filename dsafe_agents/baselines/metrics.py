@@ -4,6 +4,8 @@
 on the held-out episodes' windows, computed by the ``dsafe eval evaluator`` code (its window
 selection, sampling and surrogate rollout), then averaged per episode (each episode is one
 track) and reported as mean ± std over tracks; the sampling time is one window's K samples.
+The recorded future actions rolled out through the same surrogate give the floor of the metric
+(``recorded_actions_ADE`` / ``_AOE``: the surrogate's own error, which no model can beat).
 
 **Copilot** (Tables II, V), the definition used here. On each of ``tracks`` episodes of a
 *human* store (every episode is its own track: seed → track and obstacles), ``trials``
@@ -82,8 +84,11 @@ def evaluator_metrics(
     fut = wins.tensors["future_state"].double()
     with torch.no_grad():
         poses = dyn.rollout(st[:, None], plans.double(), prev[:, None])
+        rec = dyn.rollout(st, wins.tensors["future_action"].double(), prev)  # recorded actions: surrogate floor
     ade = min_ade_k(poses[..., :2], fut[..., :2]).numpy()
     aoe = min_aoe_k(poses[..., 2], fut[..., 2]).numpy()
+    floor_ade = min_ade_k(rec[:, None, :, :2], fut[..., :2]).numpy()
+    floor_aoe = min_aoe_k(rec[:, None, :, 2], fut[..., 2]).numpy()
     ep = wins.episode.numpy()
     tracks = sorted(set(ep.tolist()))
     per_ade = [float(ade[ep == e].mean()) for e in tracks]
@@ -94,6 +99,7 @@ def evaluator_metrics(
         "minADE_K": ma, "minADE_K_std": sa, "minAOE_K": mo, "minAOE_K_std": so,
         "minADE_K_per_track": per_ade, "minAOE_K_per_track": per_aoe,
         "sample_time_s": mt, "sample_time_s_std": stt,
+        "recorded_actions_ADE": float(floor_ade.mean()), "recorded_actions_AOE": float(floor_aoe.mean()),
     }
 
 
