@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     env = gym.make("DSafeCarRacing-v0")
     print(f"DSafeCarRacing-v0 default kwargs, seeds {seeds.start}..{seeds.stop - 1} ({args.seeds} episodes per driver)")
-    header = (f"{'driver':<20} {'clean lap':>9} {'lap done':>8} {'collision ep':>12} {'off-road ep':>11} "
+    header = (f"{'driver':<28} {'clean lap':>9} {'lap done':>8} {'collision ep':>12} {'off-road ep':>11} "
               f"{'lap time s':>10} {'mean speed':>10} {'min V':>6} {'steps/s':>8}")
     rows = []
     for spec in args.drivers:
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         steps = sum(e.steps for e in eps)
         laps = [e.lap_time for e in eps if e.lap_complete]
         rows.append(
-            f"{spec:<20} {np.mean([e.clean_lap for e in eps]):>9.0%} {np.mean([e.lap_complete for e in eps]):>8.0%} "
+            f"{spec:<28} {np.mean([e.clean_lap for e in eps]):>9.0%} {np.mean([e.lap_complete for e in eps]):>8.0%} "
             f"{np.mean([e.collision_steps > 0 for e in eps]):>12.0%} "
             f"{np.mean([e.off_road_steps > 0 for e in eps]):>11.0%} "
             f"{(np.mean(laps) if laps else float('nan')):>10.1f} {np.mean([e.mean_speed for e in eps]):>10.1f} "
