@@ -99,6 +99,8 @@ def test_window_latents_images_and_episode_selection(hand_store):
     np.testing.assert_array_equal(s["latent"].numpy(), latents[[3, 3]])
     assert s["image"].dtype == torch.uint8 and s["image"].shape == (2, 96, 96, 3)
     np.testing.assert_array_equal(ds[4]["image"][:, 0, 0, 0], [6, 7])
+    mem = WindowDataset(hand_store, t_obs=2, t_pred=1, episodes=[1], include_images=True, images_in_memory=True)
+    np.testing.assert_array_equal(mem[4]["image"].numpy(), ds[4]["image"].numpy())
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=5)))
     assert batch["future_action"].shape == (5, 1, 2)
     with pytest.raises(ValueError, match="latents must have shape"):

@@ -56,7 +56,10 @@ class WindowDataset(torch.utils.data.Dataset):
         t_pred: predicted future actions (>= 1).
         episodes: indices of the episodes to use (default all), e.g. from :func:`split_episodes`.
         latents: optional ``(T_total, D)`` array aligned with the store's rows (``data/*``).
-        include_images: add the ``image`` window (read from the store lazily).
+        include_images: add the ``image`` window (read from the store lazily, about 150 random
+            windows/s; the store's chunks hold 64 frames).
+        images_in_memory: with ``include_images``, read all images once into memory
+            (27,648 bytes a frame) for fast random access.
     """
 
     def __init__(
@@ -67,6 +70,7 @@ class WindowDataset(torch.utils.data.Dataset):
         episodes: Sequence[int] | None = None,
         latents: np.ndarray | None = None,
         include_images: bool = False,
+        images_in_memory: bool = False,
     ) -> None:
         for name, v in (("t_obs", t_obs), ("t_pred", t_pred)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -93,6 +97,8 @@ class WindowDataset(torch.utils.data.Dataset):
                 raise ValueError(f"latents must have shape (T_total={total}, D), got {latents.shape}")
         self._latents = latents
         self._images = self.root["data/image"] if include_images else None
+        if self._images is not None and images_in_memory:
+            self._images = np.asarray(self._images[:total])
         sel = ranges[episodes]
         lengths = sel[:, 1] - sel[:, 0]
         self._ep = np.repeat(np.asarray(episodes), lengths)
