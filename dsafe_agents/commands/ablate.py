@@ -110,6 +110,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-guided", action="store_true",
                         help="copilot tables with unguided diffusion plans only (default: guided, and the default "
                              "copilot also unguided)")
+    parser.add_argument("--dynamics", type=Path, default=None,
+                        help="bicycle-model JSON of F_hat (from `dsafe fit-dynamics`) for rollouts, the certificate "
+                             "check and guidance (default: BicycleModel.default())")
+    parser.add_argument("--fit-dynamics", action="store_true",
+                        help="first identify F_hat on both stores with `dsafe fit-dynamics` (OUT/bicycle_fitted.json) "
+                             "and use it instead of --dynamics")
     parser.add_argument("--seed", type=int, default=0, help="seed of splits, initialisations and sampling")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -143,6 +149,19 @@ class _Runner:
         self.out = args.out
         self.cache = self.out / "latent_cache"
         self.walls: dict[str, float] = {}
+        from dsafe_agents.dynamics import BicycleModel
+
+        if args.fit_dynamics:
+            args.dynamics = self.out / "bicycle_fitted.json"
+            if not args.dynamics.is_file():
+                t0 = time.perf_counter()
+                from dsafe_agents.cli import main
+
+                if main(["fit-dynamics", "--data", str(args.eval_data), str(args.copilot_data), "--out",
+                         str(args.dynamics), "--seed", str(args.seed)]):
+                    raise SystemExit("dsafe fit-dynamics failed")
+                self.walls["fit-dynamics"] = time.perf_counter() - t0
+        self.dynamics = BicycleModel.load(args.dynamics) if args.dynamics else BicycleModel.default()
 
     def _cli(self, argv: list[str]) -> None:
         from dsafe_agents.cli import main
@@ -206,10 +225,11 @@ class _Runner:
         if role == "evaluator":
             m = evaluator_metrics(model, self.args.eval_data, root, windows=self.b.eval_windows,
                                   samples=self.b.samples, episodes="val", seed=self.args.seed,
-                                  latent_cache=self.cache, progress=progress)
+                                  latent_cache=self.cache, dynamics=self.dynamics, progress=progress)
         else:
             m = copilot_trials(model, self.args.eval_data, root, tracks=self.b.tracks, trials=self.b.trials,
-                               guided=guided, seed=self.args.seed, latent_cache=self.cache, progress=progress)
+                               guided=guided, seed=self.args.seed, latent_cache=self.cache,
+                               dynamics=self.dynamics, progress=progress)
         wall = time.perf_counter() - t0
         self.walls[f"eval/{role}/{key}"] = wall
         rec = {"role": role, "key": key, "checkpoint": str(ckpt), "backbone": getattr(model, "KIND", "diffusion"),
@@ -310,6 +330,8 @@ def run(args: argparse.Namespace) -> int:
     config = {"command": "dsafe ablate " + " ".join(_argv_of(args)), "budget_name": args.budget,
               "budget": asdict(budget), "tables": args.tables, "guided": guided, "seed": args.seed,
               "eval_data": str(args.eval_data), "copilot_data": str(args.copilot_data),
+              "dynamics": "fitted by dsafe fit-dynamics on both stores" if args.fit_dynamics else
+              (str(args.dynamics) if args.dynamics else "BicycleModel.default()"),
               "torch_threads": 1, "torch": torch.__version__, "machine": platform.processor() or platform.machine()}
     print("ablation config:", json.dumps(config, indent=2), flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -356,4 +378,8 @@ def _argv_of(args: argparse.Namespace) -> list[str]:
             out += [f"--{k.replace('_', '-')}", str(getattr(args, k))]
     out += ["--eval-data", str(args.eval_data), "--copilot-data", str(args.copilot_data), "--tables", *args.tables,
             "--seed", str(args.seed)]
+    if args.fit_dynamics:
+        out.append("--fit-dynamics")
+    elif args.dynamics:
+        out += ["--dynamics", str(args.dynamics)]
     return out + (["--no-guided"] if args.no_guided else [])
