@@ -138,6 +138,39 @@ def _report(args, metrics: dict) -> None:
         print(f"wrote {args.out / f'eval_{args.model}.json'}")
 
 
+def _plans_figure(xy, true_xy, state, path: Path, title: str, n: int = 4) -> None:
+    """Rolled-out sampled plans (thin) and the recorded future (black) of ``n`` windows, in the car's frame."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    idx = np.linspace(0, len(xy) - 1, n).round().astype(int)
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.4))
+    for ax, i in zip(np.atleast_1d(axes), idx, strict=True):
+        x0, y0, th = (float(v) for v in state[i, :3])
+        c, s = np.cos(th), np.sin(th)
+
+        def ego(p, x0=x0, y0=y0, c=c, s=s):  # forward = up, right = right
+            d = p - np.array([x0, y0])
+            return np.stack([d[..., 0] * s - d[..., 1] * c, d[..., 0] * c + d[..., 1] * s], -1)
+
+        for k in range(xy.shape[1]):
+            e = ego(xy[i, k])
+            ax.plot(e[:, 0], e[:, 1], lw=0.8, alpha=0.6)
+        e = ego(true_xy[i])
+        ax.plot(e[:, 0], e[:, 1], "k-", lw=2, label="recorded")
+        ax.plot([0], [0], "bs")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"window {i}", fontsize=8)
+    np.atleast_1d(axes)[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
 def _eval_evaluator(policy, args, root) -> int:
     import numpy as np
     import torch
@@ -170,6 +203,11 @@ def _eval_evaluator(policy, args, root) -> int:
     print(f"minADE-{args.samples}: {m['minADE_K']:.3f} ± {m['minADE_K_std']:.3f} world units "
           f"(horizon {policy.config.t_pred} steps)")
     print(f"minAOE-{args.samples}: {m['minAOE_K']:.3f} ± {m['minAOE_K_std']:.3f} rad")
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        _plans_figure(poses[..., :2].numpy(), fut[..., :2].numpy(), st.numpy(), args.out / "evaluator_samples.png",
+                      f"evaluator: {args.samples} sampled intent plans (through the surrogate) vs the recorded future, "
+                      f"car frame (world units)")
     print(f"reference, the recorded future actions through the same surrogate: ADE {m['recorded_actions_ADE']:.3f}, "
           f"AOE {m['recorded_actions_AOE']:.3f} rad")
     print(f"sampling time for one window x {args.samples} samples (K=50 steps, {m['threads']} thread(s)): "
@@ -225,6 +263,12 @@ def _eval_copilot(policy, args, root) -> int:
     print(f"copilot {args.checkpoint} on {len(wins)} windows of {len(eps)} episodes of {args.data}, "
           f"{args.samples} plans each ({len(coll)} rollouts through the surrogate)")
     print(f"collision rate {m['collision_rate']:.3f}, off-road rate {m['off_road_rate']:.3f} (Eq. 14)")
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        _plans_figure(xy, wins.tensors["future_state"][..., :2].double().numpy(), st.numpy(),
+                      args.out / "copilot_samples.png",
+                      f"copilot: {args.samples} sampled plans (through the surrogate) vs the recorded expert future, "
+                      f"car frame (world units)")
     print(f"reference, the recorded expert actions through the same surrogate: collision "
           f"{m['recorded_collision_rate']:.3f}, off-road {m['recorded_off_road_rate']:.3f}")
     print(f"sampling time for one window x {args.samples} plans (K=50 steps, {m['threads']} thread(s)): "
