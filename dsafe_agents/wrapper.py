@@ -237,6 +237,8 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
         def last(seq: deque, n: int) -> np.ndarray:
             items = list(seq)[-n:]
+            if not items:  # no action yet (a context taken right after reset): zeros
+                return np.zeros((n, 2), dtype=np.float32)
             return np.stack([items[0]] * (n - len(items)) + items)
 
         w = {"state": last(self._states, t)}
@@ -249,6 +251,22 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if with_actions and getattr(model.config, "use_action_history", False):
             actions = last(self._actions, t)
         return w, actions
+
+    def decision_context(self) -> dict[str, Any]:
+        """What the next replan would see: state, the models' windows, the last human plan, the last action.
+
+        For analyses that re-plan from a recorded situation (e.g. the ρ sweeps of the benchmark).
+        """
+        ev_w, ev_a = self._window(self.evaluator, with_actions=True)
+        cp_w, _ = self._window(self.copilot, with_actions=False)
+        return {
+            "state": self._states[-1].copy(),
+            "evaluator_window": ev_w,
+            "action_window": ev_a,
+            "copilot_window": cp_w,
+            "human_plan": None if self._human_plan is None else self._human_plan.copy(),
+            "prev_action": None if self._prev_executed is None else self._prev_executed.copy(),
+        }
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):

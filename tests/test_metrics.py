@@ -33,6 +33,7 @@ def test_window_from_trigger_to_full_takeover():
     assert handover_window(tr, rho) == (2, 6)
     assert handover_window([0, 0, 0], [0, 0, 0]) is None
     assert handover_window([0, 1, 0], [0, 0.3, 0.5]) == (1, 2)  # episode ended before rho = 1
+    assert handover_window([0, 1, 0, 0, 0, 0], [0, 1, 1, 1, 1, 1], min_length=3) == (1, 3)  # hard switch
 
 
 def test_outcome_of_a_hand_made_trace():
@@ -40,7 +41,8 @@ def test_outcome_of_a_hand_made_trace():
     out = handover_outcome(tr, rho, sdf, col, ex, hu)
     assert out.success and out.failure is None and out.length == 5
     window = ex[2:7]
-    assert out.jerk == pytest.approx(np.mean(np.linalg.norm(np.diff(window, axis=0), axis=1)))
+    lead = ex[1:7]  # jerk includes the step into the window
+    assert out.jerk == pytest.approx(np.mean(np.linalg.norm(np.diff(lead, axis=0), axis=1)))
     assert out.fidelity == pytest.approx(-np.mean(np.linalg.norm(window - hu[2:7], axis=1)))
     sdf2 = list(sdf)
     sdf2[4] = -0.1
@@ -49,3 +51,13 @@ def test_outcome_of_a_hand_made_trace():
     col2[5] = 1
     assert handover_outcome(tr, rho, sdf2, col2, ex, hu).failure == "collision"
     assert handover_outcome([0] * 8, rho, sdf, col, ex, hu) is None
+
+
+def test_a_hard_switch_is_scored_over_the_nominal_window_with_its_jump():
+    triggered = [0, 0, 1, 0, 0, 0]
+    rho = [0, 0, 1.0, 1.0, 1.0, 1.0]
+    sdf = [1.0, 1.0, 1.0, 1.0, -0.5, 1.0]
+    ex = np.array([[0.0, 0.5], [0.0, 0.5], [0.8, -0.4], [0.8, -0.4], [0.8, -0.4], [0.8, -0.4]])
+    out = handover_outcome(triggered, rho, sdf, [0] * 6, ex, np.zeros((6, 2)), min_length=3)
+    assert (out.start, out.end) == (2, 4) and out.failure == "off_road"  # V <= 0 at step 4, inside the window
+    assert out.jerk == pytest.approx(np.linalg.norm([0.8, -0.9]) / 3)

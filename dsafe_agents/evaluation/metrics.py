@@ -7,6 +7,13 @@ for every step of that window; a failed one counts as a *collision* if the
 car touched an obstacle in the window and as *off-road* otherwise, so
 Success + Off-road + Collision = 100 % as in Table III.
 
+Two choices make the methods comparable. (i) The window lasts at least
+``min_length`` steps (the nominal length of the ρ ramp): a hard switch reaches
+ρ = 1 at the trigger itself, and a one-step window would hide both its jerk
+and what happens right after it. (ii) Jerk also counts the step from the last
+human-driven action into the window (``lead_in``), which is where a hard
+switch jumps.
+
 Smoothness is the mean absolute jerk of the executed actions over the window
 (Eq. 15); fidelity is minus the mean distance between the executed action and
 the human's commanded action at the same step (Eq. 16): the human-intent
@@ -53,10 +60,11 @@ class HandoverOutcome:
         return self.end - self.start + 1
 
 
-def handover_window(triggered: np.ndarray, rho: np.ndarray) -> tuple[int, int] | None:
+def handover_window(triggered: np.ndarray, rho: np.ndarray, min_length: int = 1) -> tuple[int, int] | None:
     """``(start, end)`` of the first handover: the first trigger to the first step with ρ = 1 after it.
 
-    If ρ never reaches 1 (the episode ended first), the window ends at the last step.
+    The window is stretched to at least ``min_length`` steps; it is cut at the last step of the episode
+    (also when ρ never reaches 1).
     """
     trig = np.flatnonzero(np.asarray(triggered, dtype=bool))
     if len(trig) == 0:
@@ -64,7 +72,7 @@ def handover_window(triggered: np.ndarray, rho: np.ndarray) -> tuple[int, int] |
     start = int(trig[0])
     full = np.flatnonzero(np.asarray(rho[start:], dtype=np.float64) >= 1.0 - 1e-9)
     end = start + int(full[0]) if len(full) else len(rho) - 1
-    return start, end
+    return start, min(max(end, start + min_length - 1), len(rho) - 1)
 
 
 def handover_outcome(
@@ -74,13 +82,16 @@ def handover_outcome(
     collision: np.ndarray,
     executed: np.ndarray,
     human: np.ndarray,
+    min_length: int = 1,
+    lead_in: int = 1,
 ) -> HandoverOutcome | None:
     """Metrics of the first handover of an episode trace (per-step arrays), or None if none was triggered.
 
     ``sdf[t]`` is ``V`` at the car after step ``t``'s action, ``collision[t]`` whether that step touched an
-    obstacle, ``executed[t]`` / ``human[t]`` the applied and the commanded action of step ``t``.
+    obstacle, ``executed[t]`` / ``human[t]`` the applied and the commanded action of step ``t``. Jerk
+    includes the ``lead_in`` steps before the window.
     """
-    win = handover_window(triggered, rho)
+    win = handover_window(triggered, rho, min_length)
     if win is None:
         return None
     s, e = win
@@ -90,5 +101,6 @@ def handover_outcome(
     success = not (unsafe.any() or hit)
     failure = None if success else ("collision" if hit else "off_road")
     ex = np.asarray(executed[sl])
-    jk = jerk(ex) if len(ex) >= 2 else 0.0
+    ex_jerk = np.asarray(executed[max(0, s - lead_in): e + 1])
+    jk = jerk(ex_jerk) if len(ex_jerk) >= 2 else 0.0
     return HandoverOutcome(s, e, success, failure, jk, fidelity(ex, np.asarray(human[sl])))

@@ -1,0 +1,151 @@
+"""Run the headless handover benchmark (Table III), the trigger analysis, the rho sweeps, command traces and a video.
+
+Writes to ``--out``: ``records.json`` / ``records.csv`` (one row per episode),
+``table_iii.md``, ``trigger.md``, ``config.json``, and unless disabled the
+figures ``rho_sweep.png``, ``unsafe_vs_rho.png``, ``rho_min_tradeoff.png``,
+``command_traces.png`` and the GIF ``handover.gif``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--episodes", type=int, default=100, help="track seeds per human preset")
+    parser.add_argument("--humans", default="distracted,aggressive,novice", help="comma-separated human presets")
+    parser.add_argument("--methods", default="all", help="comma-separated methods, or 'all' (the four handovers)")
+    parser.add_argument("--out", type=Path, default=Path("outputs/handover"), help="output folder")
+    parser.add_argument("--evaluator", type=Path, default=None, help="evaluator checkpoint (default: shipped)")
+    parser.add_argument("--copilot", type=Path, default=None, help="copilot checkpoint (default: shipped)")
+    parser.add_argument("--dynamics", type=Path, default=None, help="fitted surrogate JSON (default: shipped)")
+    parser.add_argument("--seed", type=int, default=100_000, help="first track seed (unseen in training)")
+    parser.add_argument("--max-steps", type=int, default=600, help="step limit per episode (10 Hz)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes")
+    parser.add_argument("--sampler-steps", type=int, default=None,
+                        help="strided reverse steps per plan (default: the full K-step chain)")
+    parser.add_argument("--rho-min", type=float, default=0.3, help="rho_min of the ramp")
+    parser.add_argument("--ramp-replans", type=int, default=4, help="replans from rho_min to 1")
+    parser.add_argument("--guidance-scale", type=float, default=0.2, help="lambda_0 of the guidance")
+    parser.add_argument("--no-figures", action="store_true", help="skip the rho sweeps, traces and video")
+    parser.add_argument("--sweep-triggers", type=int, default=12, help="trigger situations replanned in the sweeps")
+    parser.add_argument("--rho-min-values", default="0.1,0.3,0.5,0.7,1.0",
+                        help="rho_min values of the trade-off figure ('' to skip)")
+
+
+def _models(args: argparse.Namespace):
+    from dsafe_agents.copilot import Copilot
+    from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.evaluator import Evaluator
+    from dsafe_agents.wrapper import load_default_models
+
+    if args.evaluator is None or args.copilot is None:
+        ev, cp, dyn = load_default_models()
+    else:
+        ev, cp, dyn = None, None, None
+    ev = Evaluator.load(args.evaluator) if args.evaluator else ev
+    cp = Copilot.load(args.copilot) if args.copilot else cp
+    dyn = BicycleModel.load(args.dynamics) if args.dynamics else (dyn or BicycleModel.default())
+    return ev, cp, dyn
+
+
+def run(args: argparse.Namespace) -> int:
+    import csv
+    import dataclasses
+    import json
+    import platform
+    import time
+
+    import numpy as np
+    import torch
+
+    from dsafe_agents.evaluation import plots
+    from dsafe_agents.evaluation.benchmark import (
+        HANDOVER_METHODS,
+        BenchmarkConfig,
+        assisted_episode,
+        run_benchmark,
+        table_iii,
+        trigger_table,
+    )
+    from dsafe_agents.guidance import GuidanceConfig
+    from dsafe_agents.wrapper import SharedAutonomyConfig
+
+    methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)
+    assist = SharedAutonomyConfig(
+        rho_min=args.rho_min, ramp_replans=args.ramp_replans, sampler_steps=args.sampler_steps,
+        guidance=GuidanceConfig(scale=args.guidance_scale),
+    )
+    cfg = BenchmarkConfig(
+        episodes=args.episodes, humans=tuple(h for h in args.humans.split(",") if h), methods=methods,
+        seed=args.seed, max_steps=args.max_steps, workers=args.workers, assist=assist,
+    )
+    models = _models(args)
+    args.out.mkdir(parents=True, exist_ok=True)
+    print(f"config: {json.dumps(cfg.to_dict(), default=str)}")
+    t0 = time.perf_counter()
+    res = run_benchmark(cfg, models)
+    wall = time.perf_counter() - t0
+    records = res["records"]
+    (args.out / "records.json").write_text(json.dumps(records, indent=1, default=float))
+    keys = sorted({k for r in records for k in r})
+    with open(args.out / "records.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(records)
+    machine = f"{platform.machine()}, {torch.get_num_threads()} torch threads, {cfg.workers} workers"
+    header = (f"`dsafe benchmark --episodes {cfg.episodes} --humans {','.join(cfg.humans)} --methods {args.methods}`"
+              f" — seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1}, {machine}, {wall / 60:.1f} min\n\n")
+    t3, tt = table_iii(records, methods), trigger_table(records, methods)
+    (args.out / "table_iii.md").write_text(header + t3 + "\n")
+    (args.out / "trigger.md").write_text(header + tt + "\n")
+    (args.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, default=str))
+    print("\nTable III (triggered handover episodes):\n" + t3)
+    print("\nTrigger against the unassisted counterfactual:\n" + tt)
+    if not args.no_figures:
+        _figures(args, cfg, models, records, res["contexts"], plots, assisted_episode, dataclasses, np)
+    print(f"\nwrote {args.out} in {wall / 60:.1f} min of episodes")
+    return 0
+
+
+def _figures(args, cfg, models, records, contexts, plots, assisted_episode, dataclasses, np) -> None:
+    """The sweeps, the ρ_min trade-off, the command traces and the GIF."""
+    from dsafe_agents.evaluation.benchmark import run_benchmark
+
+    ctx = [c for c in contexts if c["method"] == "diffusion_safe"][: args.sweep_triggers]
+    if ctx:
+        rhos = np.linspace(0.0, 1.0, 6)
+        sweep = plots.rho_sweep(ctx, models, rhos, cfg.assist.guidance, sampler_steps=cfg.assist.sampler_steps,
+                                env_kwargs=cfg.env_kwargs)
+        for p in plots.plot_rho_sweep(rhos, sweep, args.out):
+            print(f"wrote {p}")
+    values = [float(v) for v in args.rho_min_values.split(",") if v]
+    triggered = [r for r in records if r["method"] == "diffusion_safe" and r["triggered"]]
+    if values and triggered:
+        rows = []
+        sub = dataclasses.replace(cfg, episodes=max(1, min(cfg.episodes, 4)), methods=("diffusion_safe",))
+        for v in values:
+            assist = dataclasses.replace(cfg.assist, rho_min=v)
+            recs = run_benchmark(dataclasses.replace(sub, assist=assist), models, progress=False)["records"]
+            trig = [r for r in recs if r["triggered"]]
+            if trig:
+                rows.append({"rho_min": v, "jerk": float(np.mean([r["jerk"] for r in trig])),
+                             "unsafe": float(np.mean([not r["success"] for r in trig])), "n": len(trig)})
+        if rows:
+            print(f"wrote {plots.plot_rho_min(rows, args.out)}  ({rows})")
+    pairs = {(r["human"], r["seed"]) for r in records if r["method"] == "diffusion_safe" and r["triggered"]}
+    pairs &= {(r["human"], r["seed"]) for r in records if r["method"] == "simple_blend" and r["triggered"]}
+    if pairs:
+        human, seed = sorted(pairs)[0]
+        traces = {}
+        for m in ("diffusion_safe", "simple_blend"):
+            res = assisted_episode(m, human, seed, models, cfg, render=(m == "diffusion_safe"))
+            rec = res["record"]
+            traces[m] = {"executed": res["trace"]["executed"], "human": res["trace"]["human"],
+                         "window": (rec["trigger_step"], rec["window_end"])}
+            if m == "diffusion_safe":
+                s, e = rec["trigger_step"], rec["window_end"]
+                frames = res["frames"][max(0, s - 20): e + 25]
+                print(f"wrote {plots.write_gif(frames, args.out / 'handover.gif')}")
+        print(f"wrote {plots.plot_command_traces(traces, args.out, f'human:{human}, seed {seed}')}")

@@ -1,0 +1,301 @@
+"""The headless handover benchmark (paper Sec. IV-C, Table III) and its trigger analysis.
+
+For every (human preset, track seed) the human drives once unassisted (the
+counterfactual: would it have failed, and when?) and once under each
+handover method. Table III is computed over the episodes in which assistance
+was triggered, with the metrics of :mod:`dsafe_agents.evaluation.metrics`.
+Beyond the paper, the trigger is checked against the counterfactual:
+
+* a *false takeover*: assistance triggered, but the unassisted human stayed safe;
+* a *miss*: the unassisted human failed and no trigger came before the failure;
+* *lead time*: seconds from the trigger to the counterfactual failure.
+
+Episodes stop ``after_window`` steps after the handover window (the metrics
+are about the handover), at ``max_steps``, or when the env ends them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dsafe_agents.evaluation.metrics import handover_outcome
+from dsafe_agents.wrapper import CONTROL_PERIOD, METHODS, SharedAutonomyConfig
+
+HANDOVER_METHODS = ("diffusion_safe", "no_guidance", "hard_switch", "simple_blend")
+
+
+@dataclass
+class BenchmarkConfig:
+    """Settings of ``dsafe benchmark``.
+
+    Attributes:
+        episodes: track seeds per human preset.
+        humans: human presets (``dsafe_agents.drivers.PRESETS``) that drive.
+        methods: handover methods (``SharedAutonomyWrapper`` methods).
+        seed: first track seed; seeds ``seed .. seed + episodes - 1`` are used for every human. The default
+            is far from the collection seeds of the datasets (0-based), so tracks are unseen.
+        max_steps: step limit of an episode (10 Hz).
+        after_window: steps driven after the handover window before the episode stops.
+        workers: worker processes (1 runs in this process).
+        assist: the shared-autonomy settings every method runs with.
+        env_kwargs: kwargs of ``gym.make("DSafeCarRacing-v0", ...)``.
+    """
+
+    episodes: int = 100
+    humans: tuple[str, ...] = ("distracted", "aggressive", "novice")
+    methods: tuple[str, ...] = HANDOVER_METHODS
+    seed: int = 100_000
+    max_steps: int = 600
+    after_window: int = 20
+    workers: int = 2
+    assist: SharedAutonomyConfig = field(default_factory=SharedAutonomyConfig)
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from dsafe_agents.drivers import PRESETS
+
+        if isinstance(self.assist, dict):
+            self.assist = SharedAutonomyConfig(**self.assist)
+        for name in ("episodes", "max_steps", "workers"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.after_window < 0:
+            raise ValueError(f"after_window must be >= 0, got {self.after_window!r}")
+        self.humans = tuple(self.humans)
+        self.methods = tuple(self.methods)
+        for h in self.humans:
+            if h not in PRESETS:
+                raise ValueError(f"unknown human preset {h!r}; expected some of {sorted(PRESETS)}")
+        for m in self.methods:
+            if m not in METHODS:
+                raise ValueError(f"unknown method {m!r}; expected some of {METHODS}")
+        if not self.humans or not self.methods:
+            raise ValueError("at least one human preset and one method are needed")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def nominal_window(assist: SharedAutonomyConfig) -> int:
+    """Steps of a full ρ ramp, trigger to ρ = 1 included: every method is scored over at least this window."""
+    return (assist.ramp_replans - 1) * assist.t_exec + 1
+
+
+def unassisted_failure(human: str, seed: int, max_steps: int, env_kwargs: dict[str, Any]) -> int | None:
+    """Step index at which the human, driving alone, first leaves the safe set (V <= 0 or a collision)."""
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents.drivers import make_driver
+
+    env = gym.make("DSafeCarRacing-v0", max_episode_steps=max_steps, **env_kwargs)
+    driver = make_driver(f"human:{human}")
+    obs, info = env.reset(seed=seed)
+    driver.reset(env, seed=seed)
+    for t in range(max_steps):
+        obs, _, term, trunc, info = env.step(driver.act(obs, info))
+        if info["sdf"] <= 0 or info["collision"]:
+            return t
+        if term or trunc:
+            break
+    return None
+
+
+def assisted_episode(
+    method: str,
+    human: str,
+    seed: int,
+    models: tuple[Any, Any, Any],
+    config: BenchmarkConfig,
+    render: bool = False,
+) -> dict[str, Any]:
+    """One episode under ``method``: per-step trace, handover outcome, the decision context at the trigger."""
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents.drivers import make_driver
+    from dsafe_agents.wrapper import SharedAutonomyWrapper
+
+    ev, cp, dyn = models
+    assist = SharedAutonomyConfig(**{**asdict(config.assist), "method": method})
+    base = gym.make(
+        "DSafeCarRacing-v0", max_episode_steps=config.max_steps, render_mode="rgb_array" if render else None,
+        **config.env_kwargs,
+    )
+    env = SharedAutonomyWrapper(base, ev, cp, dyn, config=assist)
+    driver = make_driver(f"human:{human}")
+    obs, info = env.reset(seed=seed)
+    driver.reset(env, seed=seed)
+    keys = ("triggered", "rho", "sdf", "collision", "off_road")
+    trace: dict[str, list] = {k: [] for k in (*keys, "executed", "human", "phase", "risk", "xy", "plan")}
+    frames, context, stop_at = [], None, None
+    start = time.perf_counter()
+    for t in range(config.max_steps):
+        before = env.decision_context() if context is None else None
+        obs, _, term, trunc, info = env.step(driver.act(obs, info))
+        a = info["assist"]
+        if a["triggered"] and context is None:
+            context = {**before, "human_plan": a["human_plan"], "step": t}  # what the trigger's replan saw
+        for k, v in (("triggered", a["triggered"]), ("rho", a["rho"]), ("sdf", info["sdf"]),
+                     ("collision", info["collision"]), ("off_road", info["off_road"])):
+            trace[k].append(v)
+        trace["executed"].append(info["executed_action"])
+        trace["human"].append(info["human_action"])
+        trace["phase"].append(a["phase"])
+        trace["risk"].append(a["risk"])
+        trace["xy"].append(obs["state"][:2].copy())
+        trace["plan"].append(a["plan"])
+        if render:
+            frames.append(_frame(env, a))
+        if stop_at is None and context is not None and a["rho"] >= 1.0 - 1e-9:
+            stop_at = max(t, context["step"] + nominal_window(assist) - 1) + config.after_window
+        if (stop_at is not None and t >= stop_at) or term or trunc:
+            break
+    wall = time.perf_counter() - start
+    out = handover_outcome(
+        np.array(trace["triggered"]), np.array(trace["rho"]), np.array(trace["sdf"]), np.array(trace["collision"]),
+        np.array(trace["executed"]), np.array(trace["human"]), min_length=nominal_window(assist),
+    )
+    record: dict[str, Any] = {
+        "method": method, "human": human, "seed": int(seed), "steps": len(trace["rho"]), "wall_s": round(wall, 2),
+        "triggered": out is not None, "fallbacks": int(env.fallbacks),
+        "episode_collision": bool(np.any(trace["collision"])),
+        "episode_unsafe": bool(np.any(np.array(trace["sdf"]) <= 0)),
+    }
+    if out is not None:
+        record.update(trigger_step=out.start, window_end=out.end, window_steps=out.length, success=out.success,
+                      failure=out.failure, jerk=out.jerk, fidelity=out.fidelity)
+    env.close()
+    return {"record": record, "trace": trace, "context": context, "frames": frames}
+
+
+def _frame(env: Any, assist: dict[str, Any]) -> np.ndarray:
+    """Top-down frame with the copilot plan (rolled out through F_hat) and the human plan drawn over it."""
+    import torch
+
+    u = env.unwrapped
+    state = torch.as_tensor(u.car_state(), dtype=torch.float32)
+    for name, plan, color in (("copilot plan", assist["plan"], (40, 120, 255)),
+                              ("human plan", assist["human_plan"], (255, 140, 0))):
+        if plan is None or not assist["active"]:
+            u.set_overlay(name, None)
+            continue
+        with torch.no_grad():
+            xy = env.dynamics.rollout(state, torch.as_tensor(plan, dtype=torch.float32))[..., :2].numpy()
+        u.set_overlay(name, xy, color=color, width=2)
+    return env.render()
+
+
+def _job(args: tuple) -> dict[str, Any]:
+    kind, human, seed, method, config = args
+    if kind == "counterfactual":
+        return {"kind": kind, "human": human, "seed": seed,
+                "failure_step": unassisted_failure(human, seed, config.max_steps, config.env_kwargs)}
+    res = assisted_episode(method, human, seed, _WORKER_MODELS, config)
+    return {"kind": kind, "record": res["record"], "context": res["context"]}
+
+
+_WORKER_MODELS: tuple[Any, Any, Any] | None = None
+
+
+def _init_worker(models: tuple[Any, Any, Any], threads: int) -> None:
+    import torch
+
+    global _WORKER_MODELS
+    torch.set_num_threads(threads)
+    _WORKER_MODELS = models
+
+
+def run_benchmark(config: BenchmarkConfig, models: tuple[Any, Any, Any], progress: bool = True) -> dict[str, Any]:
+    """Run every counterfactual and assisted episode; returns records, contexts and the trigger analysis."""
+    from tqdm import tqdm
+
+    seeds = [config.seed + i for i in range(config.episodes)]
+    jobs = [("counterfactual", h, s, None, config) for h in config.humans for s in seeds]
+    jobs += [("assisted", h, s, m, config) for h in config.humans for s in seeds for m in config.methods]
+    results = []
+    bar = tqdm(total=len(jobs), desc="benchmark episodes", unit="ep", disable=not progress)
+    if config.workers == 1:
+        _init_worker(models, 1)
+        for j in jobs:
+            results.append(_job(j))
+            bar.update()
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(config.workers, initializer=_init_worker, initargs=(models, 1)) as pool:
+            for r in pool.imap_unordered(_job, jobs):
+                results.append(r)
+                bar.update()
+    bar.close()
+    failures = {(r["human"], r["seed"]): r["failure_step"] for r in results if r["kind"] == "counterfactual"}
+    records, contexts = [], []
+    for r in results:
+        if r["kind"] != "assisted":
+            continue
+        rec = r["record"]
+        f = failures[(rec["human"], rec["seed"])]
+        rec["unassisted_failure_step"] = f
+        if rec["triggered"]:
+            rec["false_takeover"] = f is None
+            early = f is not None and f >= rec["trigger_step"]
+            rec["lead_time_s"] = (f - rec["trigger_step"]) * CONTROL_PERIOD if early else None
+        rec["miss"] = f is not None and (not rec["triggered"] or rec["trigger_step"] > f)
+        records.append(rec)
+        if r["context"] is not None:
+            contexts.append({"method": rec["method"], "human": rec["human"], "seed": rec["seed"], **r["context"]})
+    records.sort(key=lambda r: (r["method"], r["human"], r["seed"]))
+    return {"records": records, "contexts": contexts, "failures": {f"{h}:{s}": v for (h, s), v in failures.items()}}
+
+
+def _mean_std(xs: list[float]) -> str:
+    if not xs:
+        return "–"
+    return f"{np.mean(xs):.2f} ± {np.std(xs):.2f}"
+
+
+def table_iii(records: list[dict[str, Any]], methods: tuple[str, ...]) -> str:
+    """Markdown table in the shape of Table III over the triggered episodes of each method."""
+    lines = [
+        "| Method | Triggered | Success (%) ↑ | Off-Rd. (%) ↓ | Collision (%) ↓ | Jerk ↓ | Fidelity ↑ |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for m in methods:
+        trig = [r for r in records if r["method"] == m and r["triggered"]]
+        n = len(trig)
+        if n == 0:
+            lines.append(f"| {m} | 0 | – | – | – | – | – |")
+            continue
+        succ = 100.0 * sum(r["success"] for r in trig) / n
+        off = 100.0 * sum(r["failure"] == "off_road" for r in trig) / n
+        col = 100.0 * sum(r["failure"] == "collision" for r in trig) / n
+        lines.append(
+            f"| {m} | {n} | {succ:.1f} | {off:.1f} | {col:.1f} | {_mean_std([r['jerk'] for r in trig])} | "
+            f"{_mean_std([r['fidelity'] for r in trig])} |"
+        )
+    return "\n".join(lines)
+
+
+def trigger_table(records: list[dict[str, Any]], methods: tuple[str, ...]) -> str:
+    """False takeovers, misses and lead time of the trigger against the unassisted counterfactual."""
+    lines = [
+        "| Method | Episodes | Unassisted failures | Triggered | False takeovers (%) | Misses (%) | Lead time (s) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for m in methods:
+        rs = [r for r in records if r["method"] == m]
+        fails = [r for r in rs if r["unassisted_failure_step"] is not None]
+        trig = [r for r in rs if r["triggered"]]
+        false = [r for r in trig if r["false_takeover"]]
+        misses = [r for r in fails if r["miss"]]
+        leads = [r["lead_time_s"] for r in trig if r.get("lead_time_s") is not None]
+        ft = f"{100 * len(false) / len(trig):.1f}" if trig else "–"
+        ms = f"{100 * len(misses) / len(fails):.1f}" if fails else "–"
+        lines.append(f"| {m} | {len(rs)} | {len(fails)} | {len(trig)} | {ft} | {ms} | {_mean_std(leads)} |")
+    return "\n".join(lines)

@@ -1,0 +1,165 @@
+"""Figures of the handover benchmark: ρ sweeps (Fig. 4b, 5a), ρ_min trade-off (Fig. 5b), command traces
+(Fig. 10) and a handover episode as a GIF (Fig. 6, 9).
+
+The ρ sweep replans from the situations recorded at each trigger of the
+benchmark: for every ρ it runs partial diffusion from the recorded human
+plan, with and without guidance, and measures the plans' mean distance to
+the human plan and to the guided copilot's own plan (ρ = 1), and the
+fraction of plans whose surrogate rollout leaves the safe set (R <= 0, Eq. 3).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def rho_sweep(
+    contexts: list[dict[str, Any]],
+    models: tuple[Any, Any, Any],
+    rhos: np.ndarray,
+    guidance: Any,
+    samples: int = 8,
+    sampler_steps: int | None = None,
+    seed: int = 0,
+    env_kwargs: dict[str, Any] | None = None,
+) -> dict[str, np.ndarray]:
+    """Deviation from the human / copilot plan and unsafe rate against ρ, with and without guidance."""
+    import dataclasses
+
+    import gymnasium as gym
+    import torch
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents.handover import fit_horizon, guided_plan
+    from dsafe_agents.risk import horizon_certificate
+
+    _, cp, dyn = models
+    off = dataclasses.replace(guidance, scale=0.0)
+    env = gym.make("DSafeCarRacing-v0", **(env_kwargs or {}))
+    gen = torch.Generator().manual_seed(seed)
+    keys = ("ade_human", "ade_copilot", "unsafe_guided", "unsafe_plain")
+    out = {k: np.zeros((len(contexts), len(rhos))) for k in keys}
+    for i, c in enumerate(contexts):
+        env.reset(seed=c["seed"])
+        cert = env.unwrapped.certificate
+        human = fit_horizon(torch.as_tensor(c["human_plan"], dtype=torch.float32), cp.config.t_pred)
+        args = (cp, c["copilot_window"], c["state"], cert, dyn)
+        ref, _ = guided_plan(*args, 1.0, None, guidance, c["prev_action"], gen, samples, sampler_steps)
+        ref = ref.mean(0)
+        for j, rho in enumerate(rhos):
+            for key, cfg in (("unsafe_guided", guidance), ("unsafe_plain", off)):
+                plans, _ = guided_plan(*args, float(rho), human, cfg, c["prev_action"], gen, samples, sampler_steps)
+                r = horizon_certificate(cert, dyn, c["state"], plans, c["prev_action"]).detach()
+                out[key][i, j] = float((r <= 0).float().mean())
+                if key == "unsafe_guided":
+                    out["ade_human"][i, j] = float((plans - human).norm(dim=-1).mean())
+                    out["ade_copilot"][i, j] = float((plans - ref).norm(dim=-1).mean())
+    env.close()
+    return out
+
+
+def plot_rho_sweep(rhos: np.ndarray, sweep: dict[str, np.ndarray], out_dir: Path) -> list[Path]:
+    """Fig. 4b (deviation against ρ) and Fig. 5a (unsafe rate against ρ, with and without guidance)."""
+    plt = _plt()
+    paths = []
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for key, label, color in (("ade_human", "to the human plan", "tab:blue"), ("ade_copilot", "to the copilot plan",
+                                                                               "tab:red")):
+        m, s = sweep[key].mean(0), sweep[key].std(0)
+        ax.plot(rhos, m, "o-", color=color, label=label)
+        ax.fill_between(rhos, m - s, m + s, color=color, alpha=0.15)
+    ax.set_xlabel("forward-diffusion ratio ρ")
+    ax.set_ylabel("mean action distance")
+    ax.set_title(f"partial diffusion: deviation vs ρ ({len(sweep['ade_human'])} triggers)")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(out_dir / "rho_sweep.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for key, label, color in (("unsafe_guided", "with guidance", "tab:blue"), ("unsafe_plain", "without guidance",
+                                                                               "tab:red")):
+        ax.plot(rhos, 100 * sweep[key].mean(0), "o-", color=color, label=label)
+    ax.set_xlabel("forward-diffusion ratio ρ")
+    ax.set_ylabel("unsafe plans (%)")
+    ax.set_title("safety violation rate vs ρ (surrogate rollout, R ≤ 0)")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(out_dir / "unsafe_vs_rho.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+def plot_rho_min(rows: list[dict[str, float]], out_dir: Path) -> Path:
+    """Fig. 5b: handover jerk and unsafe (failed-handover) rate against ρ_min."""
+    plt = _plt()
+    x = [r["rho_min"] for r in rows]
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot(x, [r["jerk"] for r in rows], "o-", color="tab:blue", label="jerk (Eq. 15)")
+    ax.set_xlabel("ρ_min")
+    ax.set_ylabel("jerk", color="tab:blue")
+    ax2 = ax.twinx()
+    ax2.plot(x, [100 * r["unsafe"] for r in rows], "s-", color="tab:red", label="unsafe handovers")
+    ax2.set_ylabel("unsafe handovers (%)", color="tab:red")
+    ax.set_title("ρ_min trade-off")
+    fig.tight_layout()
+    path = out_dir / "rho_min_tradeoff.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_command_traces(traces: dict[str, dict[str, Any]], out_dir: Path, title: str) -> Path:
+    """Fig. 10: steering and longitudinal commands over the handover window, one line per method."""
+    plt = _plt()
+    fig, axes = plt.subplots(2, 1, figsize=(6, 4.5), sharex=True)
+    colors = {"diffusion_safe": "tab:blue", "simple_blend": "tab:orange", "hard_switch": "tab:green",
+              "no_guidance": "tab:purple"}
+    for method, tr in traces.items():
+        ex = np.asarray(tr["executed"])
+        s, e = tr["window"]
+        lo, hi = max(0, s - 10), min(len(ex), e + 11)
+        t = (np.arange(lo, hi) - s) * 0.1
+        for d, ax in enumerate(axes):
+            ax.plot(t, ex[lo:hi, d], color=colors.get(method), label=method)
+        axes[0].axvline((e - s) * 0.1, color=colors.get(method), ls=":", lw=0.8)
+    hum = np.asarray(next(iter(traces.values()))["human"])
+    s, e = next(iter(traces.values()))["window"]
+    lo, hi = max(0, s - 10), min(len(hum), e + 11)
+    for d, ax in enumerate(axes):
+        ax.plot((np.arange(lo, hi) - s) * 0.1, hum[lo:hi, d], color="grey", ls="--", label="human command")
+        ax.axvline(0, color="k", lw=0.8)
+    axes[0].set_ylabel("steering a_s")
+    axes[1].set_ylabel("longitudinal a_v")
+    axes[1].set_xlabel("time from trigger (s); dotted: ρ reaches 1")
+    axes[0].legend(fontsize=7, loc="best")
+    axes[0].set_title(title)
+    fig.tight_layout()
+    path = out_dir / "command_traces.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_gif(frames: list[np.ndarray], path: Path, fps: int = 10, max_side: int = 480) -> Path:
+    """Save frames as a GIF, downscaled so that the longer side is at most ``max_side`` pixels."""
+    import imageio.v2 as imageio
+
+    if not frames:
+        raise ValueError("no frames to write")
+    stride = max(1, int(np.ceil(max(frames[0].shape[:2]) / max_side)))
+    imageio.mimsave(path, [f[::stride, ::stride] for f in frames], duration=1.0 / fps, loop=0)
+    return path

@@ -1,0 +1,37 @@
+"""dsafe benchmark end to end on tiny untrained models: records, Table III, trigger analysis, figures."""
+
+import json
+
+import torch
+
+from dsafe_agents.cli import main
+from dsafe_agents.copilot import Copilot, CopilotConfig
+from dsafe_agents.diffusion.unet import UNetConfig
+from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
+
+
+def test_benchmark_command_writes_tables_records_and_figures(tmp_path, capsys):
+    torch.manual_seed(0)
+    unet = UNetConfig(channels=(8, 16), n_groups=4)
+    ev = tmp_path / "ev.pt"
+    cp = tmp_path / "cp.pt"
+    Evaluator(EvaluatorConfig(t_obs=4, t_pred=12, use_vision=False, num_diffusion_steps=3, unet=unet)).save(ev)
+    Copilot(CopilotConfig(t_obs=4, t_pred=8, use_vision=False, num_diffusion_steps=3, unet=unet)).save(cp)
+    out = tmp_path / "bench"
+    rc = main(["benchmark", "--episodes", "1", "--humans", "aggressive", "--methods", "diffusion_safe,simple_blend",
+               "--evaluator", str(ev), "--copilot", str(cp), "--workers", "1", "--max-steps", "120",
+               "--out", str(out), "--sweep-triggers", "1", "--rho-min-values", "0.3"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "Table III" in text and "| diffusion_safe |" in text
+    records = json.loads((out / "records.json").read_text())
+    assert {r["method"] for r in records} == {"diffusion_safe", "simple_blend"}
+    for r in records:
+        assert r["seed"] == 100_000 and r["human"] == "aggressive"
+        if r["triggered"]:
+            assert r["window_steps"] >= 7 and r["failure"] in (None, "off_road", "collision")
+            assert (r["failure"] is None) == r["success"]
+    for name in ("table_iii.md", "trigger.md", "records.csv", "config.json"):
+        assert (out / name).stat().st_size > 0
+    if any(r["triggered"] for r in records if r["method"] == "diffusion_safe"):
+        assert (out / "rho_sweep.png").exists() and (out / "unsafe_vs_rho.png").exists()
