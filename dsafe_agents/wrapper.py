@@ -268,6 +268,28 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "prev_action": None if self._prev_executed is None else self._prev_executed.copy(),
         }
 
+    def draw_plans(self, assist: dict[str, Any] | None = None) -> None:
+        """Overlay the copilot plan (blue), the human-intent plan (orange) and its end pose as a shadow car.
+
+        Plans are rolled out from the car's state through ``F_hat``; they show only while assistance is
+        active. Pass ``info["assist"]`` of the last step (default: the wrapper's current plans).
+        """
+        u = self.env.unwrapped
+        a = assist if assist is not None else self._assist_info(False, None)
+        state = torch.as_tensor(u.car_state(), dtype=torch.float32)
+        for name, plan, color in (("copilot plan", a["plan"], (40, 120, 255)),
+                                  ("human plan", a["human_plan"], (255, 140, 0))):
+            if plan is None or not a["active"]:
+                u.set_overlay(name, None)
+                if name == "human plan":
+                    u.set_overlay("shadow car", None)
+                continue
+            with torch.no_grad():
+                poses = self.dynamics.rollout(state, torch.as_tensor(plan, dtype=torch.float32)).numpy()
+            u.set_overlay(name, poses[:, :2], color=color, width=2)
+            if name == "human plan":
+                u.set_overlay("shadow car", poses[-1], kind="car", color=color, width=1)
+
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)

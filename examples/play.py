@@ -2,12 +2,18 @@
 
     .venv/bin/python examples/play.py --input keyboard --episodes 3 --out data/mine.zarr
     .venv/bin/python examples/play.py --input joystick --seed 100 --out data/mine.zarr
+    .venv/bin/python examples/play.py --assist            # drive with the Diffusion-SAFE copilot watching
 
 Keyboard: arrows steer / gas / brake; gamepad: left stick steers, right trigger
 gas, left trigger brake (see dsafe_agents/drivers/manual.py). Escape or closing
 the window ends the session; the episode in progress is kept only if
 --keep-partial is given. Each finished episode is appended to --out (the same
 store format as ``dsafe collect``) before the next starts.
+
+With --assist the env is wrapped in SharedAutonomyWrapper (shipped models, or
+--evaluator/--copilot checkpoints): the window draws the predicted human plan
+and its shadow car (orange) and the copilot plan (blue) while assistance is
+active, and its title shows the phase, the risk score and rho.
 """
 
 from __future__ import annotations
@@ -36,7 +42,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--env-kwargs", default="{}", help="JSON dict of env arguments")
     p.add_argument("--keep-partial", action="store_true", help="also record an episode ended with Escape")
     p.add_argument("--max-steps", type=int, default=None, help="end each episode after this many steps")
+    p.add_argument("--assist", action="store_true", help="drive under the SharedAutonomyWrapper")
+    p.add_argument("--method", default="diffusion_safe", help="handover method with --assist")
+    p.add_argument("--evaluator", default=None, help="evaluator checkpoint for --assist (default: shipped)")
+    p.add_argument("--copilot", default=None, help="copilot checkpoint for --assist (default: shipped)")
     args = p.parse_args(argv)
+    if args.assist:
+        if args.out:
+            p.error("--assist drives with the copilot's help; record unassisted runs without --assist")
+        return play_assisted(args, json.loads(args.env_kwargs))
     env_kwargs = json.loads(args.env_kwargs)
     driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
     env = gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs)
@@ -56,6 +70,40 @@ def main(argv: list[str] | None = None) -> int:
             writer.append(ep, driver=driver_id, segment=segment)
             print(f"  recorded into {args.out} ({writer.n_episodes} episodes)")
         if quit_now:
+            break
+    env.close()
+    return 0
+
+
+def play_assisted(args: argparse.Namespace, env_kwargs: dict) -> int:
+    """Drive by hand under the shared-autonomy wrapper, with its plans drawn and its state in the title."""
+    import gymnasium as gym
+    import pygame
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents import SharedAutonomyWrapper
+    from dsafe_agents.copilot import Copilot
+    from dsafe_agents.drivers.manual import JoystickDriver, KeyboardDriver
+    from dsafe_agents.evaluator import Evaluator
+
+    driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
+    ev = Evaluator.load(args.evaluator) if args.evaluator else None
+    cp = Copilot.load(args.copilot) if args.copilot else None
+    env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs), ev, cp,
+                                method=args.method)
+    for k in range(args.episodes):
+        obs, info = env.reset(seed=args.seed + k)
+        driver.reset(env, seed=args.seed + k)
+        steps, done = 0, False
+        while not done and not driver.quit_requested:
+            obs, _, term, trunc, info = env.step(driver.act(obs, info))
+            a = info["assist"]
+            env.draw_plans(a)
+            pygame.display.set_caption(f"{a['phase']}  risk {a['risk']:.2f}  rho {a['rho']:.2f}")
+            steps += 1
+            done = term or trunc or (args.max_steps is not None and steps >= args.max_steps)
+        print(f"seed {args.seed + k}: {steps} steps, progress {info['progress']:.0%}")
+        if driver.quit_requested:
             break
     env.close()
     return 0

@@ -190,3 +190,19 @@ def test_missing_default_models_explain_how_to_pass_them(monkeypatch, tmp_path):
     monkeypatch.setattr(w, "DEFAULTS_DIR", tmp_path)
     with pytest.raises(FileNotFoundError, match="evaluator=Evaluator.load"):
         SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"))
+
+
+def test_play_example_with_assist_runs_headless(tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    ev, cp = tiny_models()
+    ev.save(tmp_path / "ev.pt")
+    cp.save(tmp_path / "cp.pt")
+    path = Path(__file__).parent.parent / "examples" / "play.py"
+    spec = importlib.util.spec_from_file_location("play_example", path)
+    play = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(play)
+    assert play.main(["--assist", "--evaluator", str(tmp_path / "ev.pt"), "--copilot", str(tmp_path / "cp.pt"),
+                      "--max-steps", "6"]) == 0
+    assert "6 steps" in capsys.readouterr().out

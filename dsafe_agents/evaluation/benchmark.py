@@ -175,19 +175,8 @@ def assisted_episode(
 
 
 def _frame(env: Any, assist: dict[str, Any]) -> np.ndarray:
-    """Top-down frame with the copilot plan (rolled out through F_hat) and the human plan drawn over it."""
-    import torch
-
-    u = env.unwrapped
-    state = torch.as_tensor(u.car_state(), dtype=torch.float32)
-    for name, plan, color in (("copilot plan", assist["plan"], (40, 120, 255)),
-                              ("human plan", assist["human_plan"], (255, 140, 0))):
-        if plan is None or not assist["active"]:
-            u.set_overlay(name, None)
-            continue
-        with torch.no_grad():
-            xy = env.dynamics.rollout(state, torch.as_tensor(plan, dtype=torch.float32))[..., :2].numpy()
-        u.set_overlay(name, xy, color=color, width=2)
+    """Top-down frame with the copilot plan, the human plan and the shadow car drawn over it."""
+    env.draw_plans(assist)
     return env.render()
 
 
