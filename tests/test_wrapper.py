@@ -206,3 +206,20 @@ def test_play_example_with_assist_runs_headless(tmp_path, capsys):
     assert play.main(["--assist", "--evaluator", str(tmp_path / "ev.pt"), "--copilot", str(tmp_path / "cp.pt"),
                       "--max-steps", "6"]) == 0
     assert "6 steps" in capsys.readouterr().out
+
+
+def test_sb3_agent_learns_under_assist(tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    ev, cp = tiny_models()
+    ev.save(tmp_path / "ev.pt")
+    cp.save(tmp_path / "cp.pt")
+    path = Path(__file__).parent.parent / "examples" / "train_sb3_under_assist.py"
+    spec = importlib.util.spec_from_file_location("under_assist", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "ppo.zip"
+    assert mod.main(["--timesteps", "64", "--evaluator", str(tmp_path / "ev.pt"), "--copilot", str(tmp_path / "cp.pt"),
+                     "--out", str(out)]) == 0
+    assert out.exists() and "copilot active" in capsys.readouterr().out
