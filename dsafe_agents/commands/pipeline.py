@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
 
     def has_episodes(n: int):
         def check(p: Path) -> None:
-            if len(open_store(p)["meta/episode_ends"]) < n:
+            if open_store(p)["meta/episode_ends"].shape[0] < n:
                 raise ValueError(f"{p}: fewer than {n} episodes")
 
         return check
@@ -129,11 +129,11 @@ def run(args: argparse.Namespace) -> int:
               ["train", kind, "--data", str(data), "--encoder", str(enc), "--out", str(ckpt.parent), "--steps",
                str(size["policy_steps"]), "--seed", str(s), "--latent-cache", str(cache), "--no-progress"])
     for kind, data in (("evaluator", evd), ("copilot", cop)):
-        metrics = out / "eval" / f"{kind}.json"
+        metrics = out / "eval" / f"eval_{kind}.json"
         stage(f"eval {kind}", metrics.exists(),
               ["eval", kind, "--checkpoint", str(out / kind / f"{kind}.pt"), "--data", str(data), "--dynamics",
-               str(dyn), "--windows", str(size["eval_windows"]), "--latent-cache", str(cache), "--out", str(metrics),
-               "--no-progress"])
+               str(dyn), "--windows", str(size["eval_windows"]), "--latent-cache", str(cache),
+               "--out", str(metrics.parent), "--no-progress"])
         manifest.setdefault("metrics", {})[kind] = json.loads(metrics.read_text())
     if not args.skip_benchmark:
         bench = out / "handover"
@@ -148,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
         manifest.setdefault("metrics", {})["table_iii"] = (bench / "table_iii.md").read_text()
     for name, p in (("copilot", cop), ("eval", evd)):
         root = open_store(p)
-        manifest.setdefault("data", {})[name] = {"episodes": len(root["meta/episode_ends"]),
+        manifest.setdefault("data", {})[name] = {"episodes": root["meta/episode_ends"].shape[0],
                                                 "steps": int(root["meta/episode_ends"][-1])}
     save_manifest()
     print(f"[pipeline] done: {out} (manifest.json)")
