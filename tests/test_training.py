@@ -89,6 +89,8 @@ def test_train_policy_learns_and_is_reproducible():
     assert [s for s, _ in h["val_loss"]] == [75, 150]
     assert h["train_windows"] == 256 and h["train_episodes"] == 8 and h["wall_s"] > 0
     assert p1.train_info["val_loss"] == h["val_loss"]
+    assert h["best_val_loss"] == min(v for _, v in h["val_loss"])  # keep_best: the best EMA weights are kept
+    assert policy_val_loss(p1, val) == pytest.approx(h["best_val_loss"], rel=1e-5)
     p2 = _tiny_copilot()
     train_policy(p2, train, val, cfg)
     for a, b in zip(p1.state_dict().values(), p2.state_dict().values(), strict=True):

@@ -35,6 +35,8 @@ class TrainConfig:
         val_every: steps between validation losses (0: only at the end).
         val_max: at most this many validation windows/images per evaluation.
         grad_clip: clip the gradient norm to this (0: no clipping).
+        keep_best: end on the EMA weights of the lowest validation loss (early stopping against
+            over-fitting the few training episodes), not those of the last step.
         seed: seeds the initialisation, the batch order and the diffusion noise.
         progress: show a tqdm bar.
     """
@@ -48,6 +50,7 @@ class TrainConfig:
     val_every: int = 500
     val_max: int = 4096
     grad_clip: float = 1.0
+    keep_best: bool = True
     seed: int = 0
     progress: bool = True
 
@@ -103,7 +106,8 @@ def train_policy(
     """Train ``policy`` in place by ε-prediction; on return it holds the EMA weights.
 
     Returns the history: ``train_loss`` [(step, loss)] averaged per logging interval,
-    ``val_loss`` [(step, loss)] of the EMA weights, ``wall_s`` and sizes; also stored in
+    ``val_loss`` [(step, loss)] of the EMA weights, ``best_step`` / ``best_val_loss`` (the
+    weights kept with ``keep_best``), ``wall_s`` and sizes; also stored in
     ``policy.train_info``.
     """
     cfg = config or TrainConfig()
@@ -123,6 +127,7 @@ def train_policy(
     t0 = time.perf_counter()
     run, cnt = 0.0, 0
     log_every = max(1, min(100, cfg.steps // 20))
+    best: tuple[float, int, list[torch.Tensor]] | None = None
     policy.train()
     bar = tqdm(range(cfg.steps), desc=f"train {policy.KIND}", disable=not cfg.progress, mininterval=0.5)
     for step in bar:
@@ -148,6 +153,13 @@ def train_policy(
             vl = policy_val_loss(ema.model, val, cfg.val_max)
             hist["val_loss"].append((step + 1, vl))
             bar.write(f"step {step + 1}: val loss (EMA) {vl:.4f}")
+            if cfg.keep_best and (best is None or vl < best[0]):
+                best = (vl, step + 1, [p.detach().clone() for p in ema.model.parameters()])
+    if best is not None:
+        with torch.no_grad():
+            for pe, pb in zip(ema.model.parameters(), best[2], strict=True):
+                pe.copy_(pb)
+        hist.update(best_val_loss=best[0], best_step=best[1])
     ema.copy_to(policy)
     policy.eval()
     hist.update(
@@ -261,6 +273,7 @@ def train_encoder(
     hist.update(
         wall_s=time.perf_counter() - t0,
         train_images=n,
+        obstacle_weight=obstacle_weight,
         val_images=0 if val_images is None else len(val_images),
         train_config=asdict(cfg),
     )
