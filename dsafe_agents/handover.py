@@ -89,9 +89,9 @@ def partial_diffusion(
     if num_steps is None:
         x = copilot.denoise(condition, x, k_rho, generator, guidance)  # Alg. 1 lines 6-13
     else:
-        eps_fn = copilot.eps_fn(condition)
-        x = strided_sample_loop(eps_fn, x, k_rho, sched, num_steps, generator, guidance)
-        if getattr(copilot.config, "clip_sample", False):
+        clip = bool(getattr(copilot.config, "clip_sample", False))
+        x = strided_sample_loop(copilot.eps_fn(condition), x, k_rho, sched, num_steps, generator, guidance, clip=clip)
+        if clip:
             x = x.clamp(-1, 1)
     return copilot.unnormalize_actions(x)
 

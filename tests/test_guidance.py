@@ -159,3 +159,15 @@ def test_strided_guided_plan_stays_on_the_road():
             generator=torch.Generator().manual_seed(0), n=8, num_steps=steps,
         )
         assert bool(torch.all(horizon_certificate(cert, dyn, STATE, plan) > 0)) == expect_safe
+
+
+def test_strided_chain_clips_the_first_jump_from_pure_noise():
+    from dsafe_agents.diffusion.strided import strided_sample_loop
+
+    cop = GaussianCopilot(RIGHT * 0.5, s=0.3)
+    noisy = lambda x, k: cop.predict_noise(None, x, k) * 1.05  # noqa: E731  (a slightly wrong network)
+    x = torch.randn(256, 15, 2, generator=torch.Generator().manual_seed(0))
+    raw = strided_sample_loop(noisy, x, 50, cop.schedule, num_steps=10)
+    clipped = strided_sample_loop(noisy, x, 50, cop.schedule, num_steps=10, clip=True)
+    err = lambda out: float((out.mean(0) - RIGHT * 0.5).abs().max())  # noqa: E731
+    assert err(clipped) < 0.1 < err(raw)

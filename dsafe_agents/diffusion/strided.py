@@ -8,7 +8,12 @@ al., 2021) jumps from step ``k`` to any ``k' < k`` with the same trained
     x^{k'}  = √ᾱ_{k'} x^{0|k} + √(1 − ᾱ_{k'} − σ²) ε + σ z,
     σ       = η √((1 − ᾱ_{k'}) / (1 − ᾱ_k)) √(1 − ᾱ_k / ᾱ_{k'})
 
-``eta = 0`` is deterministic DDIM, ``eta = 1`` matches DDPM's variance. The
+``eta = 0`` is deterministic DDIM, ``eta = 1`` matches DDPM's variance. With
+``clip`` the Tweedie estimate is clamped to the normalised action range and ε
+recomputed from it: the cosine schedule's ``ᾱ_K`` is about 1e-6, so the first
+jump divides the network's residual error by ``√ᾱ_K ≈ 1e-3`` and an unclipped
+estimate is far outside the data (measured: first-action error 0.35 unclipped
+against 0.01 for the full DDPM chain on held-out expert windows). The
 guidance term (Eq. 12's ``λ(k) ∇J``) is added to every strided update, so the
 guided copilot and partial diffusion (start at ``k_ρ``) work unchanged. Its
 effect on plan quality and handover success is measured by the benchmarks,
@@ -47,6 +52,7 @@ def strided_sample_loop(
     generator: torch.Generator | None = None,
     guidance: Guidance | None = None,
     eta: float = 0.0,
+    clip: bool = False,
 ) -> torch.Tensor:
     """Reverse chain from ``x^{k_start}`` to ``x^0`` in ``num_steps`` strided DDIM updates."""
     if int(k_start) != k_start or not 0 <= k_start <= schedule.K:
@@ -60,6 +66,9 @@ def strided_sample_loop(
         with torch.no_grad():
             eps = eps_fn(x, k)
             x0 = tweedie_x0(x, eps, k, schedule)
+            if clip:
+                x0 = x0.clamp(-1.0, 1.0)
+                eps = (x - ab[k].sqrt() * x0) / (1 - ab[k]).sqrt()
         a_k, a_n = ab[k], ab[k_next]
         sigma = eta * torch.sqrt((1 - a_n) / (1 - a_k)) * torch.sqrt(1 - a_k / a_n)
         x_new = a_n.sqrt() * x0 + torch.sqrt((1 - a_n - sigma**2).clamp(min=0)) * eps
@@ -89,7 +98,8 @@ def sample_policy(
     with torch.no_grad():
         cond = policy.encode_condition(obs_window, action_window)
         x = torch.randn((cond.shape[0] * n, policy.config.t_pred, 2), generator=generator)
-        x0 = strided_sample_loop(policy.eps_fn(cond), x, policy.schedule.K, policy.schedule, num_steps, generator)
+        x0 = strided_sample_loop(policy.eps_fn(cond), x, policy.schedule.K, policy.schedule, num_steps, generator,
+                                 clip=bool(policy.config.clip_sample))
         if policy.config.clip_sample:
             x0 = x0.clamp(-1, 1)
         a = policy.unnormalize_actions(x0)
