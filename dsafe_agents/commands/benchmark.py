@@ -32,6 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sweep-triggers", type=int, default=12, help="trigger situations replanned in the sweeps")
     parser.add_argument("--rho-min-values", default="0.1,0.3,0.5,0.7,1.0",
                         help="rho_min values of the trade-off figure ('' to skip)")
+    parser.add_argument("--rho-min-episodes", type=int, default=4,
+                        help="track seeds per human for each rho_min value of the trade-off figure")
+    parser.add_argument("--guidance-normalize", action="store_true",
+                        help="divide each plan's guidance gradient by its RMS (see docs/guidance.md)")
+    parser.add_argument("--guidance-cost", choices=["sum", "hinge"], default="sum", help="safety cost of the guidance")
 
 
 def _models(args: argparse.Namespace):
@@ -75,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)
     assist = SharedAutonomyConfig(
         rho_min=args.rho_min, ramp_replans=args.ramp_replans, sampler_steps=args.sampler_steps,
-        guidance=GuidanceConfig(scale=args.guidance_scale),
+        guidance=GuidanceConfig(scale=args.guidance_scale, cost=args.guidance_cost, normalize=args.guidance_normalize),
     )
     cfg = BenchmarkConfig(
         episodes=args.episodes, humans=tuple(h for h in args.humans.split(",") if h), methods=methods,
@@ -124,7 +129,8 @@ def _figures(args, cfg, models, records, contexts, plots, assisted_episode, data
     triggered = [r for r in records if r["method"] == "diffusion_safe" and r["triggered"]]
     if values and triggered:
         rows = []
-        sub = dataclasses.replace(cfg, episodes=max(1, min(cfg.episodes, 4)), methods=("diffusion_safe",))
+        sub = dataclasses.replace(cfg, episodes=max(1, min(cfg.episodes, args.rho_min_episodes)),
+                                  methods=("diffusion_safe",))
         for v in values:
             assist = dataclasses.replace(cfg.assist, rho_min=v)
             recs = run_benchmark(dataclasses.replace(sub, assist=assist), models, progress=False)["records"]

@@ -1,7 +1,12 @@
-"""Drive one episode headless with a centreline-following controller and draw the track, obstacles and SDF.
+"""The main job, headless: the handover benchmark with the shipped models, plus a picture of the track and SDF.
 
-Writes ``OUT/demo_track.png``: the safety certificate V (signed distance,
-world units) with the driven path, and the top-down render of the episode.
+1. Drives one episode with a centreline-following controller and writes
+   ``OUT/demo_track.png``: the safety certificate V (signed distance, world
+   units) with the driven path, and the top-down render.
+2. With the shipped default models (``dsafe_agents/defaults``), runs
+   ``dsafe benchmark`` on a fixed set of unseen track seeds and writes the
+   Table III-style table, the rho sweeps, the command traces and a handover
+   GIF to ``OUT/handover`` (``--env-only`` skips it).
 """
 
 from __future__ import annotations
@@ -14,9 +19,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs"), help="output folder")
     parser.add_argument("--seed", type=int, default=0, help="track / episode seed")
     parser.add_argument("--max-steps", type=int, default=1000, help="episode step limit (10 Hz)")
+    parser.add_argument("--env-only", action="store_true", help="only the track picture, no benchmark")
+    parser.add_argument("--episodes", type=int, default=3, help="benchmark track seeds per human preset")
+    parser.add_argument("--humans", default="distracted,aggressive,novice", help="benchmark human presets")
+    parser.add_argument("--workers", type=int, default=2, help="benchmark worker processes")
+    parser.add_argument("--sampler-steps", type=int, default=10, help="strided reverse steps per plan")
 
 
 def run(args: argparse.Namespace) -> int:
+    track_picture(args)
+    if args.env_only:
+        return 0
+    from dsafe_agents.cli import main as dsafe
+    from dsafe_agents.wrapper import load_default_models
+
+    try:
+        load_default_models()
+    except FileNotFoundError as e:
+        print(f"skipping the handover benchmark: {e}")
+        return 0
+    return dsafe([
+        "benchmark", "--episodes", str(args.episodes), "--humans", args.humans, "--methods", "all",
+        "--workers", str(args.workers), "--sampler-steps", str(args.sampler_steps), "--max-steps", "500",
+        "--sweep-triggers", "8", "--rho-min-values", "0.1,0.3,0.6,1.0", "--rho-min-episodes", "1",
+        "--out", str(args.out / "handover"),
+    ])
+
+
+def track_picture(args: argparse.Namespace) -> None:
+    """One centreline-following episode; the certificate with the path and the top-down render."""
     import gymnasium as gym
     import matplotlib
 
@@ -78,4 +109,3 @@ def run(args: argparse.Namespace) -> int:
         f"collision steps {collisions}, off-road steps {off_road}"
     )
     print(f"wrote {out}")
-    return 0
