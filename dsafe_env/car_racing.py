@@ -72,7 +72,8 @@ ones raise ``ValueError`` naming the argument.
 
 ## Rendering
 ``"rgb_array"`` returns the whole track from above (north up) with the car,
-the obstacles and any overlays set with :meth:`DSafeCarRacing.set_overlay`;
+the obstacles and any overlays set with :meth:`DSafeCarRacing.set_overlay`
+(``env.unwrapped.render_focus = 40.0`` shows a 80x80-unit view around the car instead);
 ``"human"`` shows the same in a pygame window with the observation inset.
 Both work headless when the caller sets ``SDL_VIDEODRIVER=dummy``.
 
@@ -179,6 +180,7 @@ class DSafeCarRacing(CarRacing):
         self.track_half_width = float(TRACK_WIDTH)
         self.obstacles: list[Obstacle] = []
         self.overlays: dict[str, Overlay] = {}
+        self.render_focus: float | None = None  # half size (world units) of a view around the car; None: whole map
         self.road_mask: np.ndarray | None = None
         self._map_image: np.ndarray | None = None
         self._obstacle_arr = np.zeros((0, 5))
@@ -457,7 +459,9 @@ class DSafeCarRacing(CarRacing):
             return None
         s = self.car_state()
         cert = self.certificate
-        frame = top_down(self._map_image, cert.origin, cert.resolution, (s[0], s[1], s[2]), self.overlays)
+        frame = top_down(
+            self._map_image, cert.origin, cert.resolution, (s[0], s[1], s[2]), self.overlays, focus=self.render_focus
+        )
         if self.render_mode == "rgb_array":
             return frame
         import pygame

@@ -127,20 +127,37 @@ def top_down(
     car_pose: tuple[float, float, float] | None,
     overlays: dict[str, Overlay],
     max_side: int = 800,
+    focus: float | None = None,
 ) -> np.ndarray:
-    """The whole map from above (north up) with the car and overlays, ``(H', W', 3)`` uint8."""
+    """The map from above (north up) with the car and overlays, ``(H', W', 3)`` uint8.
+
+    ``focus`` (world units): show only a square of that half size around the car, twice enlarged,
+    instead of the whole map.
+    """
     import pygame
 
     h, w = image.shape[:2]
-    stride = max(1, int(np.ceil(max(h, w) / max_side)))
-    view = np.ascontiguousarray(image[::-1][::stride, ::stride])
+    if focus is not None and car_pose is not None:
+        r = int(round(focus / resolution))
+        ci = int(round((car_pose[0] - origin[0]) / resolution))
+        cj = int(round((car_pose[1] - origin[1]) / resolution))
+        i0, i1 = max(0, ci - r), min(w, ci + r)
+        j0, j1 = max(0, cj - r), min(h, cj + r)
+        image = image[j0:j1, i0:i1]
+        origin = (origin[0] + i0 * resolution, origin[1] + j0 * resolution)
+        scale = 2.0
+        view = np.ascontiguousarray(np.repeat(np.repeat(image[::-1], 2, axis=0), 2, axis=1))
+    else:
+        stride = max(1, int(np.ceil(max(h, w) / max_side)))
+        scale = 1.0 / stride
+        view = np.ascontiguousarray(image[::-1][::stride, ::stride])
     vh = view.shape[0]
     surf = pygame.surfarray.make_surface(view.transpose(1, 0, 2))
 
     def to_px(p: np.ndarray) -> list[tuple[float, float]]:
         p = np.atleast_2d(p)
-        u = (p[:, 0] - origin[0]) / resolution / stride
-        v = (vh - 1) - (p[:, 1] - origin[1]) / resolution / stride
+        u = (p[:, 0] - origin[0]) / resolution * scale
+        v = (vh - 1) - (p[:, 1] - origin[1]) / resolution * scale
         return list(zip(u.tolist(), v.tolist(), strict=True))
 
     for ov in overlays.values():

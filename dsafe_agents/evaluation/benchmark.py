@@ -176,6 +176,7 @@ def assisted_episode(
 
 def _frame(env: Any, assist: dict[str, Any]) -> np.ndarray:
     """Top-down frame with the copilot plan, the human plan and the shadow car drawn over it."""
+    env.unwrapped.render_focus = 45.0
     env.draw_plans(assist)
     return env.render()
 
