@@ -141,10 +141,14 @@ def top_down(
         r = int(round(focus / resolution))
         ci = int(round((car_pose[0] - origin[0]) / resolution))
         cj = int(round((car_pose[1] - origin[1]) / resolution))
+        crop = np.empty((2 * r, 2 * r, 3), dtype=np.uint8)
+        crop[...] = GRASS_COLOR  # always the same size: the map's edge is padded with grass
         i0, i1 = max(0, ci - r), min(w, ci + r)
         j0, j1 = max(0, cj - r), min(h, cj + r)
-        image = image[j0:j1, i0:i1]
-        origin = (origin[0] + i0 * resolution, origin[1] + j0 * resolution)
+        if i1 > i0 and j1 > j0:
+            crop[j0 - (cj - r): j1 - (cj - r), i0 - (ci - r): i1 - (ci - r)] = image[j0:j1, i0:i1]
+        image = crop
+        origin = (origin[0] + (ci - r) * resolution, origin[1] + (cj - r) * resolution)
         scale = 2.0
         view = np.ascontiguousarray(np.repeat(np.repeat(image[::-1], 2, axis=0), 2, axis=1))
     else:

@@ -290,3 +290,14 @@ def test_failed_track_generation_is_retried_then_reported(monkeypatch):
     monkeypatch.setattr(DSafeCarRacing, "_create_track", lambda self: False)
     with pytest.raises(RuntimeError, match="failed to generate"):
         DSafeCarRacing().reset(seed=7)
+
+
+def test_focused_render_has_a_constant_size_even_at_the_map_edge():
+    env = make(render_mode="rgb_array")
+    env.reset(seed=0)
+    env.unwrapped.render_focus = 45.0
+    shapes = set()
+    for _ in range(40):
+        env.step(np.array([0.0, 1.0], np.float32))  # straight off the road towards the map's edge
+        shapes.add(env.render().shape)
+    assert shapes == {(360, 360, 3)}
