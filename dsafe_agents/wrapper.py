@@ -44,13 +44,13 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
+from dsafe_agents.defaults import DEFAULTS_DIR
 from dsafe_agents.diffusion.strided import sample_policy
 from dsafe_agents.guidance import GuidanceConfig
 from dsafe_agents.handover import guided_plan
@@ -58,7 +58,6 @@ from dsafe_agents.risk import RiskConfig, assess_risk
 
 METHODS = ("diffusion_safe", "no_guidance", "hard_switch", "simple_blend", "human_only", "copilot_only")
 PHASES = ("human", "handover", "copilot", "handback")
-DEFAULTS_DIR = Path(__file__).parent / "defaults"
 BRAKE_STRAIGHT = np.array([0.0, -1.0], dtype=np.float32)
 CONTROL_PERIOD = 0.1  # seconds per env step (the DSafeCarRacing contract)
 
