@@ -21,16 +21,21 @@ class RiskConfig:
     Attributes:
         num_samples: N, evaluator samples per assessment (paper: 15; >= 1).
         threshold: η in (0, 1); assistance triggers when the risk score exceeds it (paper: 0.5).
+        horizon: steps of each plan that Eq. 3 scores; ``None`` is the whole plan (the paper's
+            t_pred = 30). A shorter one keeps the check where the surrogate is accurate.
     """
 
     num_samples: int = 15
     threshold: float = 0.5
+    horizon: int | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.num_samples, bool) or int(self.num_samples) != self.num_samples or self.num_samples < 1:
             raise ValueError(f"num_samples (N) must be an integer >= 1, got {self.num_samples!r}")
         if not 0 < self.threshold < 1:
             raise ValueError(f"threshold (eta) must be in (0, 1), got {self.threshold!r}")
+        if self.horizon is not None and (int(self.horizon) != self.horizon or self.horizon < 1):
+            raise ValueError(f"risk horizon must be None or an integer >= 1, got {self.horizon!r}")
 
 
 def rollout_positions(dynamics: Any, state: Any, plans: Any, prev_action: Any = None) -> torch.Tensor:
@@ -81,6 +86,8 @@ def assess_risk(
     plans = torch.as_tensor(plans, dtype=torch.float32)
     if plans.ndim != 3 or plans.shape[-1] != 2:
         raise ValueError(f"plans must have shape (N, T, 2), got {tuple(plans.shape)}")
+    if config.horizon is not None:
+        plans = plans[:, : config.horizon]
     with torch.no_grad():
         pos = rollout_positions(dynamics, state, plans, prev_action)
         r = certificate.value_torch(pos).min(dim=-1).values

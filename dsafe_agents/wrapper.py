@@ -70,6 +70,8 @@ class SharedAutonomyConfig:
         method: one of ``METHODS`` (see the module docstring).
         risk_threshold: η in (0, 1): assistance triggers when the risk score exceeds it (paper 0.5).
         num_samples: N evaluator samples per risk assessment (paper 15).
+        risk_horizon: steps of each human-intent plan the risk score checks (``None``: all t_pred = 30, the
+            paper); see ``docs/guidance.md`` for why a shorter one can trigger better with this surrogate.
         rho_min: ρ at the first assisted replan, in [0, 1] (paper 0.3, Fig. 5b).
         ramp_replans: replans over which ρ rises from ρ_min to 1 (>= 1; 1 = straight to 1). With
             ``t_exec = 2`` the default 4 gives a 0.6-0.8 s handover, as in the paper's Fig. 6 (2.1 s → 2.9 s).
@@ -87,6 +89,7 @@ class SharedAutonomyConfig:
     method: str = "diffusion_safe"
     risk_threshold: float = 0.5
     num_samples: int = 15
+    risk_horizon: int | None = None
     rho_min: float = 0.3
     ramp_replans: int = 4
     t_exec: int = 2
@@ -102,7 +105,7 @@ class SharedAutonomyConfig:
             self.guidance = GuidanceConfig(**self.guidance)
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-        RiskConfig(self.num_samples, self.risk_threshold)  # validates N and η
+        RiskConfig(self.num_samples, self.risk_threshold, self.risk_horizon)  # validates N, η and the horizon
         if not 0.0 <= self.rho_min <= 1.0:
             raise ValueError(f"rho_min must be in [0, 1], got {self.rho_min!r}")
         for name in ("ramp_replans", "t_exec"):
@@ -120,7 +123,7 @@ class SharedAutonomyConfig:
 
     @property
     def risk(self) -> RiskConfig:
-        return RiskConfig(self.num_samples, self.risk_threshold)
+        return RiskConfig(self.num_samples, self.risk_threshold, self.risk_horizon)
 
     @property
     def effective_guidance(self) -> GuidanceConfig:

@@ -171,3 +171,12 @@ def test_strided_chain_clips_the_first_jump_from_pure_noise():
     clipped = strided_sample_loop(noisy, x, 50, cop.schedule, num_steps=10, clip=True)
     err = lambda out: float((out.mean(0) - RIGHT * 0.5).abs().max())  # noqa: E731
     assert err(clipped) < 0.1 < err(raw)
+
+
+def test_risk_horizon_scores_only_the_first_steps():
+    cert, dyn = straight_road(), BicycleModel()
+    late_turn = torch.cat([STRAIGHT[:10], RIGHT[:10] * 1.6]).expand(15, 20, 2)  # leaves the road after step 10
+    assert assess_risk(late_turn, cert, dyn, STATE, RiskConfig(15, 0.5)).score == 1.0
+    assert assess_risk(late_turn, cert, dyn, STATE, RiskConfig(15, 0.5, horizon=8)).score == 0.0
+    with pytest.raises(ValueError, match="horizon"):
+        RiskConfig(horizon=0)

@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sampler-steps", type=int, default=None,
                         help="strided reverse steps per plan (default: the full K-step chain)")
     parser.add_argument("--rho-min", type=float, default=0.3, help="rho_min of the ramp")
+    parser.add_argument("--risk-horizon", type=int, default=None,
+                        help="steps of each intent plan the risk score checks (default: the whole plan)")
     parser.add_argument("--ramp-replans", type=int, default=4, help="replans from rho_min to 1")
     parser.add_argument("--guidance-scale", type=float, default=0.2, help="lambda_0 of the guidance")
     parser.add_argument("--no-figures", action="store_true", help="skip the rho sweeps, traces and video")
@@ -80,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
     methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)
     assist = SharedAutonomyConfig(
         rho_min=args.rho_min, ramp_replans=args.ramp_replans, sampler_steps=args.sampler_steps,
+        risk_horizon=args.risk_horizon,
         guidance=GuidanceConfig(scale=args.guidance_scale, cost=args.guidance_cost, normalize=args.guidance_normalize),
     )
     cfg = BenchmarkConfig(
