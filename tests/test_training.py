@@ -78,7 +78,8 @@ def _tiny_copilot(seed=0):
 
 def test_train_policy_learns_and_is_reproducible():
     train, val = _synthetic(), _synthetic(seed=1)
-    cfg = TrainConfig(steps=150, batch_size=64, lr=5e-3, warmup_steps=10, val_every=75, progress=False)
+    cfg = TrainConfig(steps=150, batch_size=64, lr=5e-3, warmup_steps=10, val_every=75, progress=False,
+                      keep_best=True)
     p1 = _tiny_copilot()
     from dsafe_agents.training import fit_stats
 

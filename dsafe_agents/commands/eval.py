@@ -188,6 +188,13 @@ def _eval_evaluator(policy, args, root) -> int:
         rec = dyn.rollout(st, wins.tensors["future_action"].double(), prev)  # recorded actions: surrogate floor
     ade = min_ade_k(poses[..., :2], fut[..., :2]).numpy()
     aoe = min_aoe_k(poses[..., 2], fut[..., 2]).numpy()
+    with torch.no_grad():  # a trivial reference: hold the last human action for the whole horizon
+        hold = dyn.rollout(st, prev[:, None].expand(-1, policy.config.t_pred, 2), prev)
+    hold_ade = min_ade_k(hold[:, None, :, :2], fut[..., :2]).numpy()
+    hold_aoe = min_aoe_k(hold[:, None, :, 2], fut[..., 2]).numpy()
+    # the evaluator's own error: its plans against the recorded plan, both through the surrogate
+    ade_sur = min_ade_k(poses[..., :2], rec[..., :2]).numpy()
+    aoe_sur = min_aoe_k(poses[..., 2], rec[..., 2]).numpy()
     floor_ade = min_ade_k(rec[:, None, :, :2], fut[..., :2]).numpy()
     floor_aoe = min_aoe_k(rec[:, None, :, 2], fut[..., 2]).numpy()
     m = {
@@ -196,6 +203,8 @@ def _eval_evaluator(policy, args, root) -> int:
         "minADE_K": float(ade.mean()), "minADE_K_std": float(ade.std()),
         "minAOE_K": float(aoe.mean()), "minAOE_K_std": float(aoe.std()),
         "recorded_actions_ADE": float(floor_ade.mean()), "recorded_actions_AOE": float(floor_aoe.mean()),
+        "hold_last_action_ADE": float(hold_ade.mean()), "hold_last_action_AOE": float(hold_aoe.mean()),
+        "minADE_K_vs_recorded_rollout": float(ade_sur.mean()), "minAOE_K_vs_recorded_rollout": float(aoe_sur.mean()),
         "sample_time_s": float(np.median(times)), "sample_time_s_std": float(np.std(times)),
         "threads": torch.get_num_threads(),
     }
@@ -210,6 +219,10 @@ def _eval_evaluator(policy, args, root) -> int:
                       f"car frame (world units)")
     print(f"reference, the recorded future actions through the same surrogate: ADE {m['recorded_actions_ADE']:.3f}, "
           f"AOE {m['recorded_actions_AOE']:.3f} rad")
+    print(f"reference, holding the last human action: ADE {m['hold_last_action_ADE']:.3f}, "
+          f"AOE {m['hold_last_action_AOE']:.3f} rad")
+    print(f"against the recorded actions' own surrogate rollout (the evaluator's error alone): minADE-{args.samples} "
+          f"{m['minADE_K_vs_recorded_rollout']:.3f}, minAOE-{args.samples} {m['minAOE_K_vs_recorded_rollout']:.3f} rad")
     print(f"sampling time for one window x {args.samples} samples (K=50 steps, {m['threads']} thread(s)): "
           f"{m['sample_time_s'] * 1e3:.1f} ms")
     _report(args, m)

@@ -26,8 +26,8 @@ def _common(p: argparse.ArgumentParser, steps: int, batch: int, lr: float) -> No
     p.add_argument("--warmup-steps", type=int, default=100, help="linear warm-up steps")
     p.add_argument("--val-fraction", type=float, default=0.1, help="fraction of episodes held out")
     p.add_argument("--val-every", type=int, default=500, help="steps between validations")
-    p.add_argument("--keep-last", action="store_true",
-                   help="(policies) save the last EMA weights, not those of the best validation loss")
+    p.add_argument("--keep-best", action="store_true",
+                   help="(policies) save the EMA weights of the best validation loss, not the last ones")
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the initialisation and the noise")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small models)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -100,7 +100,7 @@ def _train_config(args: argparse.Namespace):
     try:
         return TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                            val_every=args.val_every, seed=args.seed, progress=not args.no_progress,
-                           keep_best=not args.keep_last)
+                           keep_best=args.keep_best)
     except ValueError as e:
         raise SystemExit(f"bad training option: {e}") from e
 

@@ -35,8 +35,9 @@ class TrainConfig:
         val_every: steps between validation losses (0: only at the end).
         val_max: at most this many validation windows/images per evaluation.
         grad_clip: clip the gradient norm to this (0: no clipping).
-        keep_best: end on the EMA weights of the lowest validation loss (early stopping against
-            over-fitting the few training episodes), not those of the last step.
+        keep_best: end on the EMA weights of the lowest validation loss instead of the last step's.
+            Off by default: the validation ε-loss is not plan quality (a copilot kept at its best
+            validation loss had higher rollout collision / off-road rates than the last weights).
         seed: seeds the initialisation, the batch order and the diffusion noise.
         progress: show a tqdm bar.
     """
@@ -50,7 +51,7 @@ class TrainConfig:
     val_every: int = 500
     val_max: int = 4096
     grad_clip: float = 1.0
-    keep_best: bool = True
+    keep_best: bool = False
     seed: int = 0
     progress: bool = True
 
