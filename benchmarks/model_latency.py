@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dsafe_agents.copilot import Copilot
-from dsafe_agents.evaluator import Evaluator
+from dsafe_agents.copilot import Copilot, CopilotConfig
+from dsafe_agents.diffusion import UNetConfig
+from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
 from dsafe_agents.models.encoder import VisualAutoencoder
 
 
@@ -53,12 +54,17 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=15, help="N evaluator samples per decision")
     ap.add_argument("--evaluator", type=Path, default=None)
     ap.add_argument("--copilot", type=Path, default=None)
+    ap.add_argument("--channels", type=int, nargs="+", default=None, help="U-Net channels of fresh models")
+    ap.add_argument("--trace", action="store_true", help="also time the U-Net traced and frozen with torch.jit")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    ev = (Evaluator.load(args.evaluator) if args.evaluator else Evaluator()).eval()
-    co = (Copilot.load(args.copilot) if args.copilot else Copilot()).eval()
+    if args.channels and (args.evaluator or args.copilot):
+        raise SystemExit("--channels builds fresh models: leave out --evaluator / --copilot")
+    kw = {"unet": UNetConfig(channels=tuple(args.channels))} if args.channels else {}
+    ev = (Evaluator.load(args.evaluator) if args.evaluator else Evaluator(EvaluatorConfig(**kw))).eval()
+    co = (Copilot.load(args.copilot) if args.copilot else Copilot(CopilotConfig(**kw))).eval()
     enc = co.encoder or VisualAutoencoder().eval()
     n = args.samples
     print(f"torch {torch.__version__}, {args.threads} thread(s), {platform.processor() or platform.machine()}")
@@ -75,10 +81,21 @@ def main() -> None:
             x = torch.randn(b, m.config.t_pred, 2)
             rows.append((f"{name} eps forward, batch {b}", timed(lambda m=m, c=cond, x=x: m.predict_noise(c, x, 25),
                                                                   args.repeats)))
+            if args.trace:
+                kk = torch.full((b,), 25)
+                cc = cond.expand(b, -1).contiguous()
+                traced = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(m.unet, (x, kk, cc))))
+                rows.append((f"{name} eps forward, batch {b}, jit", timed(lambda t=traced, x=x, k=kk, c=cc: t(x, k, c),
+                                                                          args.repeats)))
             if b != 1 or name == "copilot":
                 rows.append((f"{name} encode_condition", timed(lambda m=m, w=w: m.encode_condition(w), args.repeats)))
                 rows.append((f"{name} sample n={b} (K steps)",
                              timed(lambda m=m, w=w, b=b: m.sample(w, n=b, generator=g), args.plan_repeats)))
+        from dsafe_agents.diffusion.unet import Mish
+
+        h = torch.randn(n, 64, 30)
+        rows.append(("torch.nn.Mish on 15x64x30", timed(lambda: torch.nn.functional.mish(h), args.repeats)))
+        rows.append(("unet.Mish (one exp) on 15x64x30", timed(lambda: Mish()(h), args.repeats)))
         img = rng.integers(0, 255, size=(96, 96, 3), dtype=np.uint8)
         rows.append(("encoder.encode, 1 image", timed(lambda: enc.encode(img), args.repeats)))
     seen = set()
