@@ -71,12 +71,16 @@ class SharedAutonomyConfig:
         risk_threshold: η in (0, 1): assistance triggers when the risk score exceeds it (paper 0.5).
         num_samples: N evaluator samples per risk assessment (paper 15).
         risk_horizon: steps of each human-intent plan the risk score checks (``None``: all t_pred = 30, the
-            paper); see ``docs/guidance.md`` for why a shorter one can trigger better with this surrogate.
+            paper). Default 15 (1.5 s): with the fitted surrogate's 3 s error (about 12 units, more than the
+            road's half width) a 30-step check finds risk in the expert's own driving (measured risk ≈ 0.8 on
+            clean expert laps); see ``docs/guidance.md``.
         rho_min: ρ at the first assisted replan, in [0, 1] (paper 0.3, Fig. 5b).
         ramp_replans: replans over which ρ rises from ρ_min to 1 (>= 1; 1 = straight to 1). With
             ``t_exec = 2`` the default 4 gives a 0.6-0.8 s handover, as in the paper's Fig. 6 (2.1 s → 2.9 s).
         t_exec: steps executed between two replanning instants (>= 1, at most the copilot's t_pred).
-        guidance: the copilot's safety guidance (λ0 = 0.2); ``no_guidance`` forces λ0 = 0.
+        guidance: the copilot's safety guidance (λ0 = 0.2, Eq. 5 cost, gradient normalised per plan: the
+            literal Eq. 12 step on this certificate's units drove plans off the road, see ``docs/guidance.md``);
+            ``no_guidance`` forces λ0 = 0.
         sampler_steps: reverse steps per plan: ``None`` is the full K-step DDPM chain of the paper, an
             int the strided DDIM faster path (see ``benchmarks/replan_latency.py``).
         release_threshold: the risk score under which the copilot may hand control back, in [0, 1).
@@ -89,11 +93,11 @@ class SharedAutonomyConfig:
     method: str = "diffusion_safe"
     risk_threshold: float = 0.5
     num_samples: int = 15
-    risk_horizon: int | None = None
+    risk_horizon: int | None = 15
     rho_min: float = 0.3
     ramp_replans: int = 4
     t_exec: int = 2
-    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    guidance: GuidanceConfig = field(default_factory=lambda: GuidanceConfig(normalize=True))
     sampler_steps: int | None = None
     release_threshold: float = 0.1
     release_time: float | None = 2.0

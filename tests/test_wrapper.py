@@ -51,8 +51,10 @@ def test_rho_ramp_and_phases_follow_the_config():
     def calm_down(t, env):
         if t == 8:
             ev.steer, ev.throttle = 0.0, -1.0  # from now on the human brakes straight: safe
+            ev.config.t_pred = 2  # (a two-step plan cannot leave the road from on it)
 
-    trace = run(wrapped(evaluator=ev, t_exec=2, ramp_replans=4, rho_min=0.3), 30, on_step=calm_down)
+    brake = GaussianCopilot(torch.tensor([[0.0, -1.0]] * 15), s=0.05, K=10)  # the car stays at the start
+    trace = run(wrapped(evaluator=ev, copilot=brake, t_exec=2, ramp_replans=4, rho_min=0.3), 30, on_step=calm_down)
     phases = [i["assist"]["phase"] for i in trace]
     rhos = [round(i["assist"]["rho"], 3) for i in trace]
     assert trace[0]["assist"]["triggered"] and trace[0]["assist"]["risk"] == 1.0

@@ -26,8 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sampler-steps", type=int, default=None,
                         help="strided reverse steps per plan (default: the full K-step chain)")
     parser.add_argument("--rho-min", type=float, default=0.3, help="rho_min of the ramp")
-    parser.add_argument("--risk-horizon", type=int, default=None,
-                        help="steps of each intent plan the risk score checks (default: the whole plan)")
+    parser.add_argument("--risk-horizon", type=int, default=15,
+                        help="steps of each intent plan the risk score checks (0: the whole plan, the paper)")
     parser.add_argument("--ramp-replans", type=int, default=4, help="replans from rho_min to 1")
     parser.add_argument("--guidance-scale", type=float, default=0.2, help="lambda_0 of the guidance")
     parser.add_argument("--no-figures", action="store_true", help="skip the rho sweeps, traces and video")
@@ -36,8 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rho_min values of the trade-off figure ('' to skip)")
     parser.add_argument("--rho-min-episodes", type=int, default=4,
                         help="track seeds per human for each rho_min value of the trade-off figure")
-    parser.add_argument("--guidance-normalize", action="store_true",
-                        help="divide each plan's guidance gradient by its RMS (see docs/guidance.md)")
+    parser.add_argument("--guidance-raw", action="store_true",
+                        help="the literal Eq. 12 step instead of the per-plan normalised gradient (docs/guidance.md)")
     parser.add_argument("--guidance-cost", choices=["sum", "hinge"], default="sum", help="safety cost of the guidance")
 
 
@@ -82,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
     methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)
     assist = SharedAutonomyConfig(
         rho_min=args.rho_min, ramp_replans=args.ramp_replans, sampler_steps=args.sampler_steps,
-        risk_horizon=args.risk_horizon,
-        guidance=GuidanceConfig(scale=args.guidance_scale, cost=args.guidance_cost, normalize=args.guidance_normalize),
+        risk_horizon=args.risk_horizon or None,
+        guidance=GuidanceConfig(scale=args.guidance_scale, cost=args.guidance_cost, normalize=not args.guidance_raw),
     )
     cfg = BenchmarkConfig(
         episodes=args.episodes, humans=tuple(h for h in args.humans.split(",") if h), methods=methods,
