@@ -1,0 +1,44 @@
+"""The shipped default models: they load, plan finitely, and still measure what the manifest recorded."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import dsafe_env  # noqa: F401
+from dsafe_agents import SharedAutonomyWrapper
+from dsafe_agents.defaults import DEFAULTS_DIR, quick_check, sha256
+from dsafe_agents.wrapper import load_default_models
+
+
+@pytest.fixture(scope="module")
+def manifest():
+    return json.loads((DEFAULTS_DIR / "manifest.json").read_text())
+
+
+def test_shipped_files_match_the_manifest(manifest):
+    for name, meta in manifest["files"].items():
+        path = DEFAULTS_DIR / name
+        assert path.stat().st_size == meta["bytes"] and sha256(path) == meta["sha256"], name
+    assert manifest["total_bytes"] < 10_000_000  # a few MB keeps the repository light
+
+
+def test_default_wrapper_plans_finite_actions():
+    env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"))
+    obs, info = env.reset(seed=123)
+    for _ in range(6):
+        obs, _, _, _, info = env.step(np.array([0.0, 0.5], np.float32))
+        assert np.all(np.isfinite(info["executed_action"]))
+    ev, cp, dyn = load_default_models()
+    ctx = env.decision_context()
+    plans = ev.sample(ctx["evaluator_window"], ctx["action_window"], n=4, generator=torch.Generator().manual_seed(0))
+    assert plans.shape == (4, ev.config.t_pred, 2) and torch.isfinite(plans).all()
+
+
+def test_quick_check_reproduces_the_manifest(manifest):
+    torch.set_num_threads(1)
+    now = quick_check(*load_default_models())
+    for key, value in manifest["quick_check"].items():
+        assert now[key] == pytest.approx(value, abs=0.05), key
