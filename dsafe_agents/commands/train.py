@@ -91,6 +91,7 @@ def _write_json(obj: dict, path: Path) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     with os.fdopen(fd, "w") as f:
         json.dump(obj, f, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    os.chmod(tmp, 0o644)  # mkstemp creates 0600; a checkpoint is an ordinary file
     os.replace(tmp, path)
 
 

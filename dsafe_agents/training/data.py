@@ -124,6 +124,7 @@ def cached_latents(
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".latents.", suffix=".npy")
     with os.fdopen(fd, "wb") as f:
         np.save(f, z)
+    os.chmod(tmp, 0o644)  # mkstemp creates 0600; a checkpoint is an ordinary file
     os.replace(tmp, path)
     return z
 
