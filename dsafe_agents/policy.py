@@ -406,6 +406,16 @@ class DiffusionPolicy(nn.Module):
         return model.eval()
 
 
+    @classmethod
+    def load_default(cls) -> DiffusionPolicy:
+        """The checkpoint shipped with the package (``dsafe_agents/defaults/<kind>.pt``, see ``dsafe ship``)."""
+        from dsafe_agents.defaults import DEFAULTS_DIR
+
+        if cls.KIND == DiffusionPolicy.KIND:
+            raise ValueError("load_default needs a concrete kind: Evaluator.load_default() or Copilot.load_default()")
+        return cls.load(DEFAULTS_DIR / f"{cls.KIND}.pt")
+
+
 def load_policy(path: str | os.PathLike) -> DiffusionPolicy:
     """Load an evaluator or a copilot checkpoint, whichever the file holds."""
     import dsafe_agents.copilot  # noqa: F401  (registers the kinds)

@@ -42,3 +42,13 @@ def test_quick_check_reproduces_the_manifest(manifest):
     now = quick_check(*load_default_models())
     for key, value in manifest["quick_check"].items():
         assert now[key] == pytest.approx(value, abs=0.05), key
+
+
+def test_load_default_of_each_kind():
+    from dsafe_agents.copilot import Copilot
+    from dsafe_agents.evaluator import Evaluator
+    from dsafe_agents.policy import DiffusionPolicy
+
+    assert Evaluator.load_default().config.t_pred == 30 and Copilot.load_default().config.t_pred == 15
+    with pytest.raises(ValueError, match="concrete kind"):
+        DiffusionPolicy.load_default()
