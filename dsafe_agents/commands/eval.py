@@ -84,8 +84,13 @@ def _windows(policy, args, root):
             raise SystemExit(f"{args.checkpoint}: conditions on vision but embeds no encoder")
         latents = store_latents(policy.encoder, root, args.data, args.latent_cache, not args.no_progress)
     ds = WindowDataset(root, cfg.t_obs, cfg.t_pred, eps, latents)
-    lengths = ranges[ds._ep, 1] - ranges[ds._ep, 0]
-    ok = np.nonzero(ds._t + cfg.t_pred <= lengths - 1)[0]
+    # WindowDataset holds one window per step of each selected episode, in order (its docstring)
+    lengths = np.concatenate([np.full(int(ranges[e, 1] - ranges[e, 0]), int(ranges[e, 1] - ranges[e, 0]))
+                              for e in eps])
+    steps = np.concatenate([np.arange(int(ranges[e, 1] - ranges[e, 0])) for e in eps])
+    if len(steps) != len(ds):
+        raise RuntimeError(f"window dataset of {len(ds)} windows for {len(steps)} episode steps")
+    ok = np.nonzero(steps + cfg.t_pred <= lengths - 1)[0]
     if len(ok) == 0:
         raise SystemExit("no test window with a full recorded future in the selected episodes")
     pick = ok[np.unique(np.linspace(0, len(ok) - 1, min(args.windows, len(ok))).round().astype(int))]
