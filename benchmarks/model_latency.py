@@ -91,6 +91,11 @@ def main() -> None:
                 rows.append((f"{name} encode_condition", timed(lambda m=m, w=w: m.encode_condition(w), args.repeats)))
                 rows.append((f"{name} sample n={b} (K steps)",
                              timed(lambda m=m, w=w, b=b: m.sample(w, n=b, generator=g), args.plan_repeats)))
+                if args.trace:
+                    m.enable_jit()
+                    rows.append((f"{name} sample n={b} (K steps), jit",
+                                 timed(lambda m=m, w=w, b=b: m.sample(w, n=b, generator=g), args.plan_repeats)))
+                    m.enable_jit(False)
         from dsafe_agents.diffusion.unet import Mish
 
         h = torch.randn(n, 64, 30)

@@ -24,6 +24,7 @@ statistics, the z-scored latent and the normalised past action.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -218,6 +219,7 @@ class DiffusionPolicy(nn.Module):
         self.encoder = encoder
         self.set_stats(stats if stats is not None else Normalizer.identity(cfg.latent_dim))
         self.train_info: dict[str, Any] = {}
+        self._jit: dict[tuple, Any] | None = None
 
     # ------------------------------------------------------------ normalisation
     def set_stats(self, stats: Normalizer) -> None:
@@ -317,7 +319,32 @@ class DiffusionPolicy(nn.Module):
             if m % b:
                 raise ValueError(f"x_k batch {m} is not a multiple of the condition batch {b}")
             cond = cond.repeat_interleave(m // b, dim=0) if b > 1 else cond
+        if self._jit is not None and not torch.is_grad_enabled():
+            return self._traced(cond, x_k, k)
         return self.unet(x_k, k, cond)
+
+    def enable_jit(self, enabled: bool = True) -> None:
+        """Run inference-time ε_θ calls (under ``no_grad``) through a U-Net traced and frozen with
+        :mod:`torch.jit`, one trace per input shape: about 2-4× faster small-batch forwards on CPU
+        (``benchmarks/model_latency.py --trace``). The trace bakes in the current weights: call
+        this after loading, and again after changing the weights. Training is unaffected."""
+        self._jit = {} if enabled else None
+
+    def _traced(self, cond: torch.Tensor, x_k: torch.Tensor, k: int | torch.Tensor) -> torch.Tensor:
+        m = x_k.shape[0]
+        cond = cond.expand(m, -1)
+        kt = k.to(torch.long) if isinstance(k, torch.Tensor) and k.ndim == 1 else torch.full((m,), int(k))
+        key = (tuple(x_k.shape), x_k.dtype, x_k.device)
+        fn = self._jit.get(key)
+        if fn is None:
+            was = self.unet.training
+            self.unet.eval()
+            with warnings.catch_warnings():  # torch.jit is deprecated in favour of torch.compile, still works
+                warnings.simplefilter("ignore")
+                fn = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(self.unet, (x_k, kt, cond))))
+            self.unet.train(was)
+            self._jit[key] = fn
+        return fn(x_k, kt, cond)
 
     def eps_fn(self, cond: torch.Tensor):
         """``(x_k, k) -> ε`` closure over a fixed condition, for :func:`~dsafe_agents.diffusion.sample_loop`."""

@@ -235,3 +235,19 @@ def test_encoder_shapes_and_errors(tmp_path):
     p = enc.save(tmp_path / "e.pt", {"val_mse": 0.1})
     e2 = VisualAutoencoder.load(p)
     assert torch.equal(e2.encode(imgs), z) and e2.train_info == {"val_mse": 0.1}
+
+
+def test_jit_inference_matches_eager(copilot):
+    w = window(4, actions=False)
+    eager = copilot.sample(w, n=3, generator=torch.Generator().manual_seed(7))
+    copilot.enable_jit()
+    traced = copilot.sample(w, n=3, generator=torch.Generator().manual_seed(7))
+    assert torch.allclose(eager, traced, atol=1e-4)
+    assert len(copilot._jit) == 1  # one trace for the one shape, reused at every step
+    cond = copilot.encode_condition(window(4, batch=2, actions=False))
+    x = torch.randn(6, 5, 2)
+    with torch.no_grad():
+        assert torch.allclose(copilot.predict_noise(cond, x, torch.arange(1, 7)),
+                              copilot.unet(x, torch.arange(1, 7), cond.repeat_interleave(3, 0)), atol=1e-5)
+    copilot.enable_jit(False)
+    assert copilot._jit is None
