@@ -83,6 +83,10 @@ class SharedAutonomyConfig:
             ``no_guidance`` forces λ0 = 0.
         sampler_steps: reverse steps per plan: ``None`` is the full K-step DDPM chain of the paper, an
             int the strided DDIM faster path (see ``benchmarks/replan_latency.py``).
+        trigger_replans: consecutive replans whose risk exceeds η before assistance starts (>= 1; the
+            paper: 1). 2 filters out one-off spikes of the N-sample estimate.
+        warmup_steps: no trigger during the first steps of an episode, while the windows are still
+            padded with the first frame (>= 0; the paper: 0).
         release_threshold: the risk score under which the copilot may hand control back, in [0, 1).
         release_time: seconds the risk must stay under ``release_threshold`` before handing back (> 0);
             ``None`` never hands back (the paper stops at full takeover).
@@ -99,6 +103,8 @@ class SharedAutonomyConfig:
     t_exec: int = 2
     guidance: GuidanceConfig = field(default_factory=lambda: GuidanceConfig(normalize=True))
     sampler_steps: int | None = None
+    trigger_replans: int = 1
+    warmup_steps: int = 0
     release_threshold: float = 0.1
     release_time: float | None = 2.0
     handback: str = "ramp"
@@ -112,7 +118,9 @@ class SharedAutonomyConfig:
         RiskConfig(self.num_samples, self.risk_threshold, self.risk_horizon)  # validates N, η and the horizon
         if not 0.0 <= self.rho_min <= 1.0:
             raise ValueError(f"rho_min must be in [0, 1], got {self.rho_min!r}")
-        for name in ("ramp_replans", "t_exec"):
+        if isinstance(self.warmup_steps, bool) or int(self.warmup_steps) != self.warmup_steps or self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be an integer >= 0, got {self.warmup_steps!r}")
+        for name in ("ramp_replans", "t_exec", "trigger_replans"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
@@ -221,6 +229,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._risk = 0.0
         self._prev_executed: np.ndarray | None = None
         self._ever_triggered = False
+        self._risky_run = 0
 
     def _encoders(self) -> list[Any]:
         out = []
@@ -356,7 +365,8 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             first = torch.as_tensor(a_h)
             best = int(torch.argmin((plans[:, 0, :] - first).norm(dim=-1)))
             self._human_plan = plans[best].numpy()
-            risky = assessment.triggered
+            self._risky_run = self._risky_run + 1 if assessment.triggered else 0
+            risky = self._risky_run >= cfg.trigger_replans and self._t >= cfg.warmup_steps
         except Exception as e:  # a model failure must never stop the car safely being driven
             fallback = f"evaluator: {type(e).__name__}: {e}"
             risky = self.phase != "human"  # keep the current phase; do not trigger on a failure

@@ -225,3 +225,13 @@ def test_sb3_agent_learns_under_assist(tmp_path, capsys):
     assert mod.main(["--timesteps", "64", "--evaluator", str(tmp_path / "ev.pt"), "--copilot", str(tmp_path / "cp.pt"),
                      "--out", str(out)]) == 0
     assert out.exists() and "copilot active" in capsys.readouterr().out
+
+
+def test_trigger_debounce_and_warmup():
+    brake = GaussianCopilot(torch.tensor([[0.0, -1.0]] * 15), s=0.05, K=10)
+    first = lambda trace: next(t for t, i in enumerate(trace) if i["assist"]["triggered"])  # noqa: E731
+    assert first(run(wrapped(copilot=brake), 8)) == 0
+    assert first(run(wrapped(copilot=brake, trigger_replans=2), 8)) == 2  # the second risky replan in a row
+    assert first(run(wrapped(copilot=brake, warmup_steps=5), 10)) == 6  # the first replan after the warm-up
+    with pytest.raises(ValueError, match="warmup_steps"):
+        SharedAutonomyConfig(warmup_steps=-1)

@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--risk-horizon", type=int, default=15,
                         help="steps of each intent plan the risk score checks (0: the whole plan, the paper)")
     parser.add_argument("--ramp-replans", type=int, default=4, help="replans from rho_min to 1")
+    parser.add_argument("--trigger-replans", type=int, default=1, help="consecutive risky replans before a trigger")
+    parser.add_argument("--warmup-steps", type=int, default=0, help="no trigger during the first steps")
+    parser.add_argument("--risk-threshold", type=float, default=0.5, help="eta")
     parser.add_argument("--guidance-scale", type=float, default=0.2, help="lambda_0 of the guidance")
     parser.add_argument("--no-figures", action="store_true", help="skip the rho sweeps, traces and video")
     parser.add_argument("--sweep-triggers", type=int, default=12, help="trigger situations replanned in the sweeps")
@@ -82,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
     methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)
     assist = SharedAutonomyConfig(
         rho_min=args.rho_min, ramp_replans=args.ramp_replans, sampler_steps=args.sampler_steps,
-        risk_horizon=args.risk_horizon or None,
+        risk_horizon=args.risk_horizon or None, trigger_replans=args.trigger_replans,
+        warmup_steps=args.warmup_steps, risk_threshold=args.risk_threshold,
         guidance=GuidanceConfig(scale=args.guidance_scale, cost=args.guidance_cost, normalize=not args.guidance_raw),
     )
     cfg = BenchmarkConfig(
