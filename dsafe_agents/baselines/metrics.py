@@ -200,7 +200,7 @@ def copilot_trials(
             a, b = int(ranges[e, 0]), int(ranges[e, 1])
             ahead = _unsafe_ahead(sdf_all[a:b], coll_all[a:b], cfg.t_pred)
             ts = trial_instants(ahead, cfg.t_obs, b - a - 1 - cfg.t_pred, trials, risky_fraction)
-            base = int(np.searchsorted(ds._ep, e))
+            base = int(sum(ranges[j, 1] - ranges[j, 0] for j in eps if j < e))  # first window of episode e
             env.reset(seed=int(seeds[e]))
             u = env.unwrapped
             for t in ts:
