@@ -102,7 +102,7 @@ from gymnasium.envs.box2d.car_racing import (
 from dsafe_env.certificate import SafetyCertificate
 from dsafe_env.obstacles import Obstacle, place_obstacles
 from dsafe_env.raster import fill_triangles, quads_to_triangles
-from dsafe_env.rendering import EgoCamera, Overlay, color_map, top_down
+from dsafe_env.rendering import EgoCamera, Overlay, TopDownView, color_map
 
 CONTROL_PERIOD = 0.1  # seconds per env step (10 Hz, Sec. II-B)
 SUBSTEPS = round(CONTROL_PERIOD * FPS)  # CarRacing's 50 Hz physics frames per step
@@ -133,7 +133,7 @@ def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
-class DSafeCarRacing(CarRacing):
+class DSafeCarRacing(TopDownView, CarRacing):
     """CarRacing with obstacles and a safety certificate (see the module docstring).
 
     Args:
@@ -426,58 +426,3 @@ class DSafeCarRacing(CarRacing):
             "lap_complete": self._lap_complete,
             "speed": float(np.hypot(s[3], s[4])),
         }
-
-    # -------------------------------------------------------------- overlays
-    def set_overlay(
-        self,
-        name: str,
-        data: np.ndarray | None,
-        kind: str = "line",
-        color: tuple[int, int, int] = (255, 255, 0),
-        width: int = 2,
-    ) -> None:
-        """Draw ``data`` over the top-down render until replaced or removed (``data=None``).
-
-        ``kind``: ``"line"`` or ``"points"`` for ``(N, 2)`` world points (a
-        planned trajectory), ``"car"`` for a ``(3,)`` pose (a ghost car).
-        """
-        if data is None:
-            self.overlays.pop(name, None)
-        else:
-            self.overlays[name] = Overlay(kind, data, color, width)
-
-    def clear_overlays(self) -> None:
-        """Remove every overlay."""
-        self.overlays.clear()
-
-    # ------------------------------------------------------------- rendering
-    def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
-            return None
-        if self.certificate is None:
-            return None
-        s = self.car_state()
-        cert = self.certificate
-        frame = top_down(
-            self._map_image, cert.origin, cert.resolution, (s[0], s[1], s[2]), self.overlays, focus=self.render_focus
-        )
-        if self.render_mode == "rgb_array":
-            return frame
-        import pygame
-
-        if self.screen is None:
-            pygame.init()
-            pygame.display.init()
-            self.screen = pygame.display.set_mode((frame.shape[1], frame.shape[0]))
-            self.clock = pygame.time.Clock()
-        if self.screen.get_size() != (frame.shape[1], frame.shape[0]):
-            self.screen = pygame.display.set_mode((frame.shape[1], frame.shape[0]))
-        pygame.event.pump()
-        self.screen.blit(pygame.surfarray.make_surface(frame.transpose(1, 0, 2)), (0, 0))
-        ego = self._observation()["image"]
-        inset = pygame.transform.scale(pygame.surfarray.make_surface(ego.transpose(1, 0, 2)), (192, 192))
-        self.screen.blit(inset, (8, 8))
-        pygame.display.flip()
-        self.clock.tick(self.metadata["render_fps"])
-        return None

@@ -88,7 +88,7 @@ from dsafe_env.certificate import SafetyCertificate
 from dsafe_env.kinematics import BicycleParams, bicycle_step
 from dsafe_env.obstacles import Obstacle
 from dsafe_env.real.track_map import TrackMap
-from dsafe_env.rendering import EgoCamera, Overlay, top_down
+from dsafe_env.rendering import EgoCamera, Overlay, TopDownView
 
 CONTROL_PERIOD = 0.1  # seconds per step (10 Hz, as DSafeCarRacing-v0)
 STEP_PENALTY = 0.5  # CarRacing's 0.1 per 50 Hz frame
@@ -123,7 +123,7 @@ def default_track_map(seed: int = 0) -> TrackMap:
     return TrackMap.from_image(photo.image, photo.homography, resolution=0.5)
 
 
-class DSafeMapTrack(gym.Env):
+class DSafeMapTrack(TopDownView, gym.Env):
     """A kinematic car on a photo-derived track map (see the module docstring).
 
     Args:
@@ -176,6 +176,7 @@ class DSafeMapTrack(gym.Env):
             state=spaces.Box(-bound, bound, dtype=np.float32),
         )
         self.overlays: dict[str, Overlay] = {}
+        self.render_focus: float | None = None  # half size (world units) of a view around the car; None: whole map
         self._q: np.ndarray | None = None  # bicycle state [x, y, theta, v, delta]
         self._visited = np.zeros(len(self.track_centerline), dtype=bool)
         self._off_road_steps = 0
@@ -355,55 +356,8 @@ class DSafeMapTrack(gym.Env):
             "speed": float(abs(self._q[3])),
         }
 
-    # -------------------------------------------------------------- overlays
-    def set_overlay(
-        self,
-        name: str,
-        data: np.ndarray | None,
-        kind: str = "line",
-        color: tuple[int, int, int] = (255, 255, 0),
-        width: int = 2,
-    ) -> None:
-        """Draw ``data`` over the top-down render until replaced or removed (``data=None``).
-
-        ``kind``: ``"line"`` or ``"points"`` for ``(N, 2)`` world points, ``"car"`` for a ``(3,)`` pose.
-        """
-        if data is None:
-            self.overlays.pop(name, None)
-        else:
-            self.overlays[name] = Overlay(kind, data, color, width)
-
-    def clear_overlays(self) -> None:
-        """Remove every overlay."""
-        self.overlays.clear()
-
-    # ------------------------------------------------------------- rendering
-    def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
-            return None
-        if self._q is None:
-            return None
-        s = self.car_state()
-        cert = self.certificate
-        frame = top_down(self._map_image, cert.origin, cert.resolution, (s[0], s[1], s[2]), self.overlays)
-        if self.render_mode == "rgb_array":
-            return frame
-        import pygame
-
-        if self.screen is None or self.screen.get_size() != (frame.shape[1], frame.shape[0]):
-            pygame.init()
-            pygame.display.init()
-            self.screen = pygame.display.set_mode((frame.shape[1], frame.shape[0]))
-            self.clock = pygame.time.Clock()
-        pygame.event.pump()
-        self.screen.blit(pygame.surfarray.make_surface(frame.transpose(1, 0, 2)), (0, 0))
-        ego = self._observation()["image"]
-        inset = pygame.transform.scale(pygame.surfarray.make_surface(ego.transpose(1, 0, 2)), (192, 192))
-        self.screen.blit(inset, (8, 8))
-        pygame.display.flip()
-        self.clock.tick(self.metadata["render_fps"])
-        return None
+    def _can_render(self) -> bool:
+        return self._q is not None
 
     def close(self) -> None:
         if self.screen is not None:

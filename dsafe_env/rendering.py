@@ -176,3 +176,69 @@ def top_down(
     if car_pose is not None:
         pygame.draw.polygon(surf, tuple(int(c) for c in CAR_COLOR), to_px(car_polygon(*car_pose)))
     return np.ascontiguousarray(pygame.surfarray.array3d(surf).transpose(1, 0, 2))
+
+
+class TopDownView:
+    """Overlays and the ``human`` / ``rgb_array`` renders shared by the envs of this package.
+
+    The env provides ``certificate``, ``_map_image`` (colour map on the certificate's grid),
+    ``car_state()``, ``_observation()``, ``render_mode``, ``metadata``, ``screen`` and ``clock``, and
+    initialises ``overlays = {}`` and ``render_focus = None``; ``_can_render()`` says whether a
+    frame can be drawn yet (after ``reset``).
+    """
+
+    def set_overlay(
+        self,
+        name: str,
+        data: np.ndarray | None,
+        kind: str = "line",
+        color: tuple[int, int, int] = (255, 255, 0),
+        width: int = 2,
+    ) -> None:
+        """Draw ``data`` over the top-down render until replaced or removed (``data=None``).
+
+        ``kind``: ``"line"`` or ``"points"`` for ``(N, 2)`` world points (a planned trajectory),
+        ``"car"`` for a ``(3,)`` pose (a ghost car).
+        """
+        if data is None:
+            self.overlays.pop(name, None)
+        else:
+            self.overlays[name] = Overlay(kind, data, color, width)
+
+    def clear_overlays(self) -> None:
+        """Remove every overlay."""
+        self.overlays.clear()
+
+    def _can_render(self) -> bool:
+        return self.certificate is not None
+
+    def render(self):
+        import gymnasium as gym
+
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if not self._can_render():
+            return None
+        s = self.car_state()
+        cert = self.certificate
+        frame = top_down(
+            self._map_image, cert.origin, cert.resolution, (s[0], s[1], s[2]), self.overlays, focus=self.render_focus
+        )
+        if self.render_mode == "rgb_array":
+            return frame
+        import pygame
+
+        if self.screen is None or self.screen.get_size() != (frame.shape[1], frame.shape[0]):
+            pygame.init()
+            pygame.display.init()
+            self.screen = pygame.display.set_mode((frame.shape[1], frame.shape[0]))
+            self.clock = pygame.time.Clock()
+        pygame.event.pump()
+        self.screen.blit(pygame.surfarray.make_surface(frame.transpose(1, 0, 2)), (0, 0))
+        ego = self._observation()["image"]
+        inset = pygame.transform.scale(pygame.surfarray.make_surface(ego.transpose(1, 0, 2)), (192, 192))
+        self.screen.blit(inset, (8, 8))
+        pygame.display.flip()
+        self.clock.tick(self.metadata["render_fps"])
+        return None
