@@ -14,11 +14,12 @@ real actions ``A = unnormalize(x)``; the gradient is taken with respect to the
 because that is the space the posterior mean lives in. With the raw
 certificate (world units) that gradient is large and varies with speed: a
 steering change early in a 15-step plan moves the car by tens of units by the
-end of it. The default is the literal Eq. 12 on the raw certificate;
-``GuidanceConfig.normalize`` instead divides each plan's gradient by its RMS,
-so that ``λ0`` becomes the RMS size of the guidance step in normalised action
-units (``λ0 = 0.2`` moves a plan by 0.2 at ``k = K``, by ``0.2 k / K`` after),
-independent of speed and horizon.
+end of it. By default (``GuidanceConfig.normalize``) each plan's gradient is
+divided by its RMS, so that ``λ0`` is the RMS size of the guidance step in
+normalised action units (``λ0 = 0.2`` moves a plan by 0.2 at ``k = K``, by
+``0.2 k / K`` after), independent of speed and horizon; ``normalize=False`` is
+the literal Eq. 12 on the raw certificate, which the handover benchmark found
+harmful here (docs/results.md).
 
 ``cost="sum"`` is Eq. 5 (``Σ_i V``, which also pushes safe plans towards the
 road's centre); ``cost="hinge"`` sums ``min(V - margin, 0)``, which leaves a
@@ -53,7 +54,7 @@ class GuidanceConfig:
     scale: float = 0.2
     cost: str = "sum"
     margin: float = 0.0
-    normalize: bool = False
+    normalize: bool = True
 
     def __post_init__(self) -> None:
         if not (self.scale >= 0 and self.scale < float("inf")):

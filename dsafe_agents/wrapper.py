@@ -101,7 +101,7 @@ class SharedAutonomyConfig:
     rho_min: float = 0.3
     ramp_replans: int = 4
     t_exec: int = 2
-    guidance: GuidanceConfig = field(default_factory=lambda: GuidanceConfig(normalize=True))
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     sampler_steps: int | None = None
     trigger_replans: int = 1
     warmup_steps: int = 0

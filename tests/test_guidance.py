@@ -54,7 +54,7 @@ def test_guidance_raises_safety_of_a_plan_that_leaves_the_road(cost):
     res = {}
     for scale in (0.0, 0.2):
         plan, g = guided_plan(
-            cop, None, STATE, cert, dyn, rho=1.0, config=GuidanceConfig(scale=scale, cost=cost),
+            cop, None, STATE, cert, dyn, rho=1.0, config=GuidanceConfig(scale=scale, cost=cost, normalize=False),
             generator=torch.Generator().manual_seed(0), n=8,
         )
         res[scale] = (safety_cost(cert, dyn, STATE, plan), horizon_certificate(cert, dyn, STATE, plan))
