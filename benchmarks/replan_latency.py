@@ -26,10 +26,10 @@ from dsafe_agents.copilot import Copilot  # noqa: E402
 from dsafe_agents.diffusion.strided import sample_policy  # noqa: E402
 from dsafe_agents.dynamics import BicycleModel  # noqa: E402
 from dsafe_agents.evaluator import Evaluator  # noqa: E402
-from dsafe_agents.guidance import GuidanceConfig  # noqa: E402
 from dsafe_agents.handover import guided_plan  # noqa: E402
 from dsafe_agents.models.encoder import VisualAutoencoder  # noqa: E402
 from dsafe_agents.risk import RiskConfig, assess_risk  # noqa: E402
+from dsafe_agents.wrapper import SharedAutonomyConfig  # noqa: E402
 
 
 def timed(fn, repeats: int) -> np.ndarray:
@@ -74,7 +74,9 @@ def main() -> None:
     state = obs["state"].astype(np.float32)
     rng = np.random.default_rng(0)
     ew, cw = window(ev, state, rng), window(cp, state, rng)
-    risk_cfg, guide = RiskConfig(num_samples=args.samples), GuidanceConfig()
+    defaults = SharedAutonomyConfig()  # what the wrapper runs with
+    risk_cfg = RiskConfig(args.samples, defaults.risk_threshold, defaults.risk_horizon)
+    guide = defaults.guidance
     gen = torch.Generator().manual_seed(0)
     human = torch.zeros(ev.config.t_pred, 2)
     print(f"config: {vars(args)}, evaluator {ev.config.t_obs}/{ev.config.t_pred} unet {ev.config.unet.channels}, "
