@@ -12,8 +12,9 @@ al., 2021) jumps from step ``k`` to any ``k' < k`` with the same trained
 ``clip`` the Tweedie estimate is clamped to the normalised action range and ε
 recomputed from it: the cosine schedule's ``ᾱ_K`` is about 1e-6, so the first
 jump divides the network's residual error by ``√ᾱ_K ≈ 1e-3`` and an unclipped
-estimate is far outside the data (measured: first-action error 0.35 unclipped
-against 0.01 for the full DDPM chain on held-out expert windows). The
+estimate is far outside the data (``benchmarks/sampler_quality.py``: first-action
+steering error 0.38 unclipped, 0.020 clipped, 0.027 for the full DDPM chain on
+held-out expert windows). The
 guidance term (Eq. 12's ``λ(k) ∇J``) is added to every strided update, so the
 guided copilot and partial diffusion (start at ``k_ρ``) work unchanged. Its
 effect on plan quality and handover success is measured by the benchmarks,

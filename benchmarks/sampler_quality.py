@@ -1,0 +1,57 @@
+"""Plan quality of the strided DDIM path against the full DDPM chain, on the copilot's held-out episodes.
+
+For every 37th window of the episodes the copilot held out in training (``train_info["val_episodes"]``),
+8 plans are drawn with each sampler and their first action is compared with the expert's.
+Usage: ``python benchmarks/sampler_quality.py [--copilot ckpt] [--data data/copilot.zarr] [--steps 10]``
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from dsafe_agents.copilot import Copilot
+from dsafe_agents.data.windows import WindowDataset
+from dsafe_agents.diffusion.strided import sample_policy, strided_sample_loop
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--copilot", default=None, help="copilot checkpoint (default: shipped)")
+    parser.add_argument("--data", default="data/copilot.zarr", help="the expert store the copilot was trained on")
+    parser.add_argument("--steps", type=int, default=10, help="strided reverse steps")
+    parser.add_argument("--every", type=int, default=37, help="take every N-th window")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    cp = Copilot.load(args.copilot) if args.copilot else Copilot.load_default()
+    episodes = cp.train_info.get("val_episodes")
+    if not episodes:
+        raise SystemExit("the checkpoint records no held-out episodes (train_info['val_episodes'])")
+    print(f"config: {vars(args)}, held-out episodes {episodes}")
+    ds = WindowDataset(args.data, cp.config.t_obs, cp.config.t_pred, episodes=episodes, include_images=True)
+
+    def unclipped(w, gen):
+        with torch.no_grad():
+            cond = cp.encode_condition(w)
+            x = torch.randn((8, cp.config.t_pred, 2), generator=gen)
+            x0 = strided_sample_loop(cp.eps_fn(cond), x, cp.schedule.K, cp.schedule, args.steps, gen, clip=False)
+            return cp.unnormalize_actions(x0.clamp(-1, 1))
+
+    samplers = (("full DDPM chain", lambda w, g: sample_policy(cp, w, None, 8, g, None)),
+                (f"strided DDIM, {args.steps} steps", lambda w, g: sample_policy(cp, w, None, 8, g, args.steps)),
+                (f"strided DDIM, {args.steps} steps, no x0 clip", unclipped))
+    idx = list(range(0, len(ds), args.every))
+    for name, fn in samplers:
+        errs = []
+        for i in idx:
+            item = ds[i]
+            plans = fn({"state": item["state"], "image": item["image"]}, torch.Generator().manual_seed(i))
+            errs.append((plans[:, 0] - item["future_action"][0]).abs().mean(0).numpy())
+        e = np.mean(errs, axis=0)
+        print(f"{name:38s} {len(idx)} windows: first-action error steer {e[0]:.4f}, longitudinal {e[1]:.4f}")
+
+
+if __name__ == "__main__":
+    main()
