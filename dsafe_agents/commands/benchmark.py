@@ -68,7 +68,6 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     import numpy as np
-    import torch
 
     from dsafe_agents.evaluation import plots
     from dsafe_agents.evaluation.benchmark import (
@@ -106,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(records)
-    machine = f"{platform.machine()}, {torch.get_num_threads()} torch threads, {cfg.workers} workers"
+    machine = f"{platform.machine()}, {cfg.workers} worker process(es) with 1 torch thread each"
     header = (f"`dsafe benchmark --episodes {cfg.episodes} --humans {','.join(cfg.humans)} --methods {args.methods}`"
               f" — seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1}, {machine}, {wall / 60:.1f} min\n\n")
     t3, tt = table_iii(records, methods), trigger_table(records, methods)
