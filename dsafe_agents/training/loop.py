@@ -103,8 +103,16 @@ def train_policy(
     val: WindowTensors | None = None,
     config: TrainConfig | None = None,
     fit_normalization: bool = True,
+    params: list[torch.nn.Parameter] | None = None,
+    generator: torch.Generator | None = None,
+    desc: str | None = None,
 ) -> dict[str, Any]:
-    """Train ``policy`` in place by ε-prediction; on return it holds the EMA weights.
+    """Train ``policy`` in place on its own ``loss`` (ε-prediction for the diffusion policies); it ends
+    on the EMA weights.
+
+    ``params`` are the trained parameters (default: the observation encoder and the U-Net),
+    ``generator`` the batch sampler's generator (default: seeded with ``config.seed``), ``desc``
+    the progress bar's label; the baselines pass their own (:mod:`dsafe_agents.baselines.training`).
 
     Returns the history: ``train_loss`` [(step, loss)] averaged per logging interval,
     ``val_loss`` [(step, loss)] of the EMA weights, ``best_step`` / ``best_val_loss`` (the
@@ -113,10 +121,10 @@ def train_policy(
     """
     cfg = config or TrainConfig()
     torch.manual_seed(cfg.seed)
-    g = torch.Generator().manual_seed(cfg.seed)
+    g = generator if generator is not None else torch.Generator().manual_seed(cfg.seed)
     if fit_normalization:
         fit_stats(policy, train)
-    params = _model_params(policy)
+    params = _model_params(policy) if params is None else params
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = cosine_warmup_scheduler(opt, cfg.warmup_steps, cfg.steps)
     ema = EMA(policy, cfg.ema_decay)
@@ -130,7 +138,7 @@ def train_policy(
     log_every = max(1, min(100, cfg.steps // 20))
     best: tuple[float, int, list[torch.Tensor]] | None = None
     policy.train()
-    bar = tqdm(range(cfg.steps), desc=f"train {policy.KIND}", disable=not cfg.progress, mininterval=0.5)
+    bar = tqdm(range(cfg.steps), desc=desc or f"train {policy.KIND}", disable=not cfg.progress, mininterval=0.5)
     for step in bar:
         idx = torch.randint(0, n, (bs,), generator=g)
         loss = policy.loss(train.batch(idx), g)
@@ -151,6 +159,7 @@ def train_policy(
             run, cnt = 0.0, 0
         last = step == cfg.steps - 1
         if val is not None and len(val) and (last or (cfg.val_every and (step + 1) % cfg.val_every == 0)):
+            ema.model.eval()
             vl = policy_val_loss(ema.model, val, cfg.val_max)
             hist["val_loss"].append((step + 1, vl))
             bar.write(f"step {step + 1}: val loss (EMA) {vl:.4f}")
