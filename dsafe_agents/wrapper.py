@@ -55,6 +55,7 @@ from dsafe_agents.diffusion.strided import sample_policy
 from dsafe_agents.guidance import GuidanceConfig
 from dsafe_agents.handover import guided_plan
 from dsafe_agents.risk import RiskConfig, assess_risk
+from dsafe_env.validation import check_action
 
 METHODS = ("diffusion_safe", "no_guidance", "hard_switch", "simple_blend", "human_only", "copilot_only")
 PHASES = ("human", "handover", "copilot", "handback")
@@ -318,12 +319,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, human_action: Any):
         if self._obs is None:
             raise RuntimeError("SharedAutonomyWrapper.step() called before reset()")
-        a_h = np.asarray(human_action, dtype=np.float32)
-        if a_h.shape != (2,):
-            raise ValueError(f"human action must have shape (2,) = [steer, longitudinal], got shape {a_h.shape}")
-        if not np.all(np.isfinite(a_h)):
-            raise ValueError(f"human action must be finite, got {a_h.tolist()}")
-        a_h = np.clip(a_h, -1.0, 1.0)
+        a_h = check_action(human_action, "human action").astype(np.float32)
         if not self._actions:
             self._actions.append(a_h)  # pad the history before the first action with the first action
         triggered, fallback = False, None

@@ -103,6 +103,7 @@ from dsafe_env.certificate import SafetyCertificate
 from dsafe_env.obstacles import Obstacle, place_obstacles
 from dsafe_env.raster import fill_triangles, quads_to_triangles
 from dsafe_env.rendering import EgoCamera, Overlay, TopDownView, color_map
+from dsafe_env.validation import check_action, check_env_kwargs
 
 CONTROL_PERIOD = 0.1  # seconds per env step (10 Hz, Sec. II-B)
 SUBSTEPS = round(CONTROL_PERIOD * FPS)  # CarRacing's 50 Hz physics frames per step
@@ -156,14 +157,7 @@ class DSafeCarRacing(TopDownView, CarRacing):
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": round(1 / CONTROL_PERIOD)}
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        unknown = sorted(set(kwargs) - set(_DEFAULTS))
-        if unknown:
-            raise ValueError(
-                f"unknown argument(s) {unknown} for DSafeCarRacing; expected some of {sorted(_DEFAULTS)}"
-            )
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        cfg = {**_DEFAULTS, **kwargs}
+        cfg = check_env_kwargs("DSafeCarRacing", kwargs, _DEFAULTS, render_mode, self.metadata["render_modes"])
         self._validate(cfg)
         self.config = cfg
         super().__init__(render_mode=render_mode, lap_complete_percent=cfg["lap_complete_percent"])
@@ -330,12 +324,7 @@ class DSafeCarRacing(TopDownView, CarRacing):
     def step(self, action: np.ndarray):
         if self.car is None or self.certificate is None:
             raise RuntimeError("DSafeCarRacing.step() called before reset(): call env.reset() first")
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (2,):
-            raise ValueError(f"action must have shape (2,) = [steer, longitudinal], got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a.tolist()}")
-        a = np.clip(a, -1.0, 1.0)
+        a = check_action(action)
         steer, lon = float(a[0]), float(a[1])
         gas, brake = max(lon, 0.0), max(-lon, 0.0) * float(self.config["brake_scale"])
         margin = float(self.config["collision_margin"])

@@ -89,6 +89,7 @@ from dsafe_env.kinematics import BicycleParams, bicycle_step
 from dsafe_env.obstacles import Obstacle
 from dsafe_env.real.track_map import TrackMap
 from dsafe_env.rendering import EgoCamera, Overlay, TopDownView
+from dsafe_env.validation import check_action, check_env_kwargs
 
 CONTROL_PERIOD = 0.1  # seconds per step (10 Hz, as DSafeCarRacing-v0)
 STEP_PENALTY = 0.5  # CarRacing's 0.1 per 50 Hz frame
@@ -146,15 +147,8 @@ class DSafeMapTrack(TopDownView, gym.Env):
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": round(1 / CONTROL_PERIOD)}
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        unknown = sorted(set(kwargs) - set(_DEFAULTS))
-        if unknown:
-            raise ValueError(
-                f"unknown argument(s) {unknown} for DSafeMapTrack; expected some of {sorted(_DEFAULTS)}"
-            )
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        cfg = check_env_kwargs("DSafeMapTrack", kwargs, _DEFAULTS, render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
-        cfg = {**_DEFAULTS, **kwargs}
         self.params = self._validate(cfg)
         self.config = cfg
         self.track_map = self._load_map(cfg)
@@ -276,12 +270,7 @@ class DSafeMapTrack(TopDownView, gym.Env):
     def step(self, action: np.ndarray):
         if self._q is None:
             raise RuntimeError("DSafeMapTrack.step() called before reset(): call env.reset() first")
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (2,):
-            raise ValueError(f"action must have shape (2,) = [steer, longitudinal], got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a.tolist()}")
-        a = np.clip(a, -1.0, 1.0)
+        a = check_action(action)
         start = self._q[:2].copy()
         q = bicycle_step(self._q, a, self.params)
         cfg = self.config
