@@ -62,18 +62,13 @@ def _models(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     import csv
-    import dataclasses
     import json
     import platform
     import time
 
-    import numpy as np
-
-    from dsafe_agents.evaluation import plots
     from dsafe_agents.evaluation.benchmark import (
         HANDOVER_METHODS,
         BenchmarkConfig,
-        assisted_episode,
         run_benchmark,
         table_iii,
         trigger_table,
@@ -115,14 +110,19 @@ def run(args: argparse.Namespace) -> int:
     print("\nTable III (triggered handover episodes):\n" + t3)
     print("\nTrigger against the unassisted counterfactual:\n" + tt)
     if not args.no_figures:
-        _figures(args, cfg, models, records, res["contexts"], plots, assisted_episode, dataclasses, np)
+        _figures(args, cfg, models, records, res["contexts"])
     print(f"\nwrote {args.out} in {wall / 60:.1f} min of episodes")
     return 0
 
 
-def _figures(args, cfg, models, records, contexts, plots, assisted_episode, dataclasses, np) -> None:
+def _figures(args, cfg, models, records, contexts) -> None:
     """The sweeps, the ρ_min trade-off, the command traces and the GIF."""
-    from dsafe_agents.evaluation.benchmark import run_benchmark
+    import dataclasses
+
+    import numpy as np
+
+    from dsafe_agents.evaluation import plots
+    from dsafe_agents.evaluation.benchmark import assisted_episode, run_benchmark
 
     ctx = [c for c in contexts if c["method"] == "diffusion_safe"][: args.sweep_triggers]
     if ctx:
