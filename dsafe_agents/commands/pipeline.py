@@ -90,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
         rc = dsafe(argv)
         if rc != 0:
             raise SystemExit(f"[pipeline] stage {name} failed with exit code {rc}")
-        manifest["stages"][name] = {"argv": argv, "wall_s": round(time.perf_counter() - t, 1)}
+        manifest["stages"][name] = {"argv": argv, "wall_s": round(time.perf_counter() - t, 1),
+                                    "code_revision": manifest["code_revision"]}
         save_manifest()
 
     from dsafe_agents.copilot import Copilot
