@@ -54,7 +54,7 @@ from dsafe_agents.defaults import DEFAULTS_DIR
 from dsafe_agents.diffusion.strided import sample_policy
 from dsafe_agents.guidance import GuidanceConfig
 from dsafe_agents.handover import guided_plan
-from dsafe_agents.risk import RiskConfig, assess_risk
+from dsafe_agents.risk import RiskAssessment, RiskConfig, assess_risk
 from dsafe_env.validation import check_action
 
 METHODS = ("diffusion_safe", "no_guidance", "hard_switch", "simple_blend", "human_only", "copilot_only")
@@ -231,6 +231,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._prev_executed: np.ndarray | None = None
         self._ever_triggered = False
         self._risky_run = 0
+        self.last_assessment: RiskAssessment | None = None  # the latest replan's risk assessment (analyses)
 
     def _encoders(self) -> list[Any]:
         out = []
@@ -356,6 +357,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if not torch.isfinite(plans).all():
                 raise FloatingPointError("evaluator returned non-finite plans")
             assessment = assess_risk(plans, cert, self.dynamics, state, cfg.risk, prev)
+            self.last_assessment = assessment
             self._risk = assessment.score
             # the human plan to hand over from: the sample that agrees best with what the human does now
             first = torch.as_tensor(a_h)

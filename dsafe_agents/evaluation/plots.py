@@ -122,6 +122,33 @@ def plot_rho_min(rows: list[dict[str, float]], out_dir: Path) -> Path:
     return path
 
 
+def plot_trigger_calibration(rows: list[dict[str, Any]], config: Any, out_dir: Path) -> Path:
+    """Youden's J and the false-alarm rate of the trigger against η, one line per risk horizon.
+
+    Each point is the best (highest J) persistence and warm-up for that horizon and η.
+    """
+    plt = _plt()
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(9, 3.5), sharex=True)
+    for h in config.horizons:
+        best = []
+        for eta in config.thresholds:
+            cand = [r for r in rows if r["risk_horizon"] == h and r["risk_threshold"] == eta]
+            best.append(max(cand, key=lambda r: (r["J"], -r["alarm"])))
+        ax.plot(config.thresholds, [r["J"] for r in best], "o-", label=f"{h} steps")
+        ax2.plot(config.thresholds, [100 * r["alarm_rate"] for r in best], "o-")
+    ax.set_xlabel("η")
+    ax.set_ylabel("J = P(timely | failure) − P(alarm | safe)")
+    ax2.set_xlabel("η")
+    ax2.set_ylabel("false alarms (% of safe drives)")
+    ax.legend(title="risk horizon", fontsize=7)
+    ax.set_title("trigger calibration")
+    fig.tight_layout()
+    path = out_dir / "trigger_calibration.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_command_traces(traces: dict[str, dict[str, Any]], out_dir: Path, title: str) -> Path:
     """Fig. 10: steering and longitudinal commands over the handover window, one line per method."""
     plt = _plt()

@@ -1,0 +1,98 @@
+"""Calibration of the risk trigger: replaying settings on recorded validation drives."""
+
+import numpy as np
+import pytest
+
+from dsafe_agents.evaluation.trigger_calibration import (
+    CalibrationConfig,
+    classify,
+    first_trigger,
+    grid_search,
+    score_setting,
+)
+
+
+def test_first_trigger_respects_persistence_and_warmup():
+    steps = np.arange(0, 20, 2)
+    risk = np.array([0.9, 0.1, 0.9, 0.9, 0.2, 0.9, 0.9, 0.9, 0.0, 0.0])
+    assert first_trigger(steps, risk, 0.5, 1, 0) == 0
+    assert first_trigger(steps, risk, 0.5, 2, 0) == 6
+    assert first_trigger(steps, risk, 0.5, 3, 0) == 14
+    assert first_trigger(steps, risk, 0.5, 1, 9) == 10
+    assert first_trigger(steps, risk, 0.95, 1, 0) is None
+
+
+def test_classify_by_lead_time():
+    assert classify(None, None, 0.3, 3.0) == "quiet"
+    assert classify(10, None, 0.3, 3.0) == "alarm"
+    assert classify(None, 50, 0.3, 3.0) == "missed"
+    assert classify(60, 50, 0.3, 3.0) == "missed"  # after the failure
+    assert classify(49, 50, 0.3, 3.0) == "late"  # 0.1 s ahead
+    assert classify(40, 50, 0.3, 3.0) == "timely"  # 1 s ahead
+    assert classify(10, 50, 0.3, 3.0) == "early"  # 4 s ahead
+
+
+def _drives():
+    steps = np.arange(0, 100, 2)
+    # a safe drive with one risky spike at step 20 on the short horizon, and risk everywhere on the long one
+    safe = np.zeros((50, 2), dtype=np.float32)
+    safe[10, 0] = 0.8
+    safe[:, 1] = 0.9
+    # a drive that fails at step 80: the short horizon sees it from step 66 on
+    fail = np.zeros((50, 2), dtype=np.float32)
+    fail[33:, 0] = 0.8
+    fail[:, 1] = 0.9
+    return [{"driver": "a", "seed": 0, "failure": None, "steps": steps, "unsafe": safe},
+            {"driver": "b", "seed": 0, "failure": 80, "steps": steps, "unsafe": fail}]
+
+
+def test_scores_and_grid_prefer_the_setting_that_separates_failures_from_safe_drives():
+    cfg = CalibrationConfig(horizons=(10, 30), thresholds=(0.5,), consecutive=(1, 2), warmups=(0,))
+    one = score_setting(_drives(), 0, 0.5, 1, 0, cfg)
+    assert (one["timely"], one["alarm"], one["J"]) == (1, 1, 0.0)  # the spike is a false alarm
+    two = score_setting(_drives(), 0, 0.5, 2, 0, cfg)
+    assert (two["timely"], two["alarm"], two["J"]) == (1, 0, 1.0)
+    assert two["lead_mean_s"] == pytest.approx(1.2)  # trigger at 68, failure at 80
+    long = score_setting(_drives(), 1, 0.5, 1, 0, cfg)
+    assert (long["early"], long["alarm"], long["J"]) == (1, 1, -1.0)
+    best = grid_search(_drives(), cfg)[0]
+    assert (best["risk_horizon"], best["trigger_replans"], best["J"]) == (10, 2, 1.0)
+
+
+def test_config_validation_names_the_bad_value():
+    with pytest.raises(ValueError, match="thresholds"):
+        CalibrationConfig(thresholds=(0.5, 1.2))
+    with pytest.raises(ValueError, match="min_lead"):
+        CalibrationConfig(min_lead=3.0, max_lead=1.0)
+    with pytest.raises(ValueError, match="episodes"):
+        CalibrationConfig(episodes=0)
+
+
+def test_calibrate_trigger_command_writes_the_setting_and_reuses_its_drives(tmp_path, capsys):
+    import json
+
+    import torch
+
+    from dsafe_agents.cli import main
+    from dsafe_agents.diffusion.unet import UNetConfig
+    from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
+
+    torch.manual_seed(0)
+    ev = tmp_path / "ev.pt"
+    Evaluator(EvaluatorConfig(t_obs=4, t_pred=12, use_vision=False, num_diffusion_steps=3,
+                              unet=UNetConfig(channels=(8, 16), n_groups=4))).save(ev)
+    out = tmp_path / "cal"
+    argv = ["calibrate-trigger", "--out", str(out), "--evaluator", str(ev), "--drivers", "expert,human:aggressive",
+            "--episodes", "1", "--max-steps", "40", "--horizons", "4,12", "--thresholds", "0.5", "--workers", "1",
+            "--no-progress", "--sampler-steps", "2"]
+    assert main(argv) == 0
+    doc = json.loads((out / "trigger.json").read_text())
+    assert set(doc["setting"]) == {"risk_horizon", "risk_threshold", "trigger_replans", "warmup_steps"}
+    assert doc["setting"]["risk_horizon"] in (4, 12) and len(doc["drives"]) == 2
+    assert (out / "grid.csv").read_text().count("\n") == 1 + 2 * 1 * 3 * 3
+    assert (out / "trigger_calibration.png").stat().st_size > 0
+    capsys.readouterr()
+    assert main(argv + ["--thresholds", "0.5,0.7"]) == 0  # a new grid replays the same drives
+    assert "reusing the 2 drives" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="horizons"):
+        main(argv[:-2] + ["--horizons", "0"])
