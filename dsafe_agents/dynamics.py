@@ -32,8 +32,8 @@ DEFAULT_PATH = Path(__file__).parent / "defaults" / "bicycle.json"
 # Positive parameters are fitted in log space, the steering lag in logit space;
 # the wheelbase is CarRacing's geometry and stays fixed (only steer_max / wheelbase
 # is identifiable from trajectories).
-_LOG_PARAMS = ("steer_max", "accel", "brake", "drag", "understeer")
-_UNDERSTEER_FLOOR = 1e-6
+_LOG_PARAMS = ("steer_max", "accel", "brake", "drag", "understeer", "accel_falloff")
+_SMALL_PARAM_FLOOR = 1e-6
 
 
 class BicycleModel(torch.nn.Module):
@@ -45,7 +45,7 @@ class BicycleModel(torch.nn.Module):
         self.wheelbase = float(p.wheelbase)
         self.dt = float(p.dt)
         for name in _LOG_PARAMS:
-            v = max(getattr(p, name), _UNDERSTEER_FLOOR if name == "understeer" else 1e-9)
+            v = max(getattr(p, name), _SMALL_PARAM_FLOOR if name in ("understeer", "accel_falloff") else 1e-9)
             self.register_parameter(f"log_{name}", torch.nn.Parameter(torch.tensor(math.log(v), dtype=torch.float64)))
         lag = min(max(p.steer_lag, 1e-4), 1 - 1e-4)
         self.logit_steer_lag = torch.nn.Parameter(torch.tensor(math.log(lag / (1 - lag)), dtype=torch.float64))

@@ -11,7 +11,7 @@ axis, forward speed (>= 0) and front-wheel angle (positive = left). One step
 of ``dt`` under the action ``[a_s, a_v]`` (``a_s = +1`` steers right):
 
     delta' = delta + k_steer * (-steer_max * a_s - delta)          (first-order steering lag)
-    v'     = max(v + dt * (accel * max(a_v, 0) - brake * max(-a_v, 0) - drag * v), 0)
+    v'     = max(v + dt * (accel * max(a_v, 0) / (1 + accel_falloff * v) - brake * max(-a_v, 0) - drag * v), 0)
     theta' = theta + dt * v' * tan(delta') / (wheelbase * (1 + understeer * v'^2))
     x'     = x + dt * v' * cos(theta'),   y' = y + dt * v' * sin(theta')
 """
@@ -40,6 +40,9 @@ class BicycleParams:
     brake: float = 60.0  # deceleration at a_v = -1 (units / s^2)
     drag: float = 0.1  # linear drag (1 / s)
     understeer: float = 0.0  # yaw-rate reduction with speed, (s / unit)^2: tyres slip at speed
+    # throttle's acceleration falls with speed, (s / unit): CarRacing's engine is power-limited (its wheel
+    # torque goes as gas / (omega + 5)); 0 is a constant acceleration
+    accel_falloff: float = 0.0
     dt: float = 0.1  # step (s): the env's control period
 
     def __post_init__(self) -> None:
@@ -52,7 +55,7 @@ class BicycleParams:
                 raise ValueError(f"BicycleParams.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0 < self.steer_lag <= 1:
             raise ValueError(f"BicycleParams.steer_lag must be in (0, 1], got {self.steer_lag!r}")
-        for name in ("accel", "brake", "drag", "understeer"):
+        for name in ("accel", "brake", "drag", "understeer", "accel_falloff"):
             if getattr(self, name) < 0:
                 raise ValueError(f"BicycleParams.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -80,7 +83,7 @@ def bicycle_step(q: Any, action: Any, p: Any) -> Any:
     x, y, th, v, d = q[..., 0], q[..., 1], q[..., 2], q[..., 3], q[..., 4]
     a_s, a_v = action[..., 0], action[..., 1]
     d = d + p.steer_lag * (-p.steer_max * a_s - d)
-    v = relu(v + p.dt * (p.accel * relu(a_v) - p.brake * relu(-a_v) - p.drag * v))
+    v = relu(v + p.dt * (p.accel * relu(a_v) / (1 + p.accel_falloff * v) - p.brake * relu(-a_v) - p.drag * v))
     th = th + p.dt * v * tan(d) / (p.wheelbase * (1 + p.understeer * v * v))
     x = x + p.dt * v * cos(th)
     y = y + p.dt * v * sin(th)

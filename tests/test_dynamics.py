@@ -30,7 +30,7 @@ def test_rollout_broadcasts_one_state_over_many_plans():
 
 
 def test_autograd_gradient_equals_finite_differences():
-    m = BicycleModel(BicycleParams(understeer=1e-3))
+    m = BicycleModel(BicycleParams(understeer=1e-3, accel_falloff=0.03))
     state = torch.tensor([0.0, 0.0, 0.3, 20.0, 1.0], dtype=torch.float64)
     plan = torch.tensor(np.random.default_rng(0).uniform(-0.5, 0.5, (1, 12, 2)), dtype=torch.float64)
 
@@ -79,6 +79,26 @@ def test_fitted_surrogate_matches_the_simulator_on_held_out_episodes():
     # documented figure (docs/guidance.md): about 1.7 units mean after 1.5 s on smooth driving
     assert fitted[:, -1].mean() < 3.0
     assert fitted[:, -1].mean() < 0.5 * default[:, -1].mean()
+
+
+def test_power_limited_acceleration_is_identified_from_its_own_rollouts():
+    truth = BicycleParams(accel=90.0, accel_falloff=0.03, steer_max=0.9, steer_lag=0.6)
+    rng = np.random.default_rng(1)
+    actions = np.clip(rng.normal(0.1, 0.5, (2000, 2)), -1, 1)
+    actions[:, 0] *= 0.3
+    q, states = model_state(np.array([0.0, 0.0, 0.0, 5.0, 0.0])), []
+    for a in actions:  # env states [x, y, theta, vx, vy] of one long drive under the true model
+        states.append([q[0], q[1], q[2], q[3] * np.cos(q[2]), q[3] * np.sin(q[2])])
+        q = bicycle_rollout(q, a[None], truth)[0]
+    states = np.array(states)
+    model = fit_bicycle(states, actions, np.array([len(states)]), FitConfig(iterations=300, lr=0.05, seed=0))
+    p = model.to_params()
+    assert 0.015 < p.accel_falloff < 0.06  # a constant-acceleration fit cannot reach this
+    # faster means less acceleration: the fitted model reproduces the falloff
+    fast = model_state(np.array([0.0, 0.0, 0.0, 60.0, 0.0]))
+    slow = model_state(np.array([0.0, 0.0, 0.0, 5.0, 0.0]))
+    gas = np.array([[0.0, 1.0]])
+    assert bicycle_rollout(fast, gas, p)[0, 3] - 60.0 < 0.5 * (bicycle_rollout(slow, gas, p)[0, 3] - 5.0)
 
 
 def test_save_load_round_trip_and_bad_files(tmp_path):
