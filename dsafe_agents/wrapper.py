@@ -88,6 +88,10 @@ class SharedAutonomyConfig:
             paper: 1). 2 filters out one-off spikes of the N-sample estimate.
         warmup_steps: no trigger during the first steps of an episode, while the windows are still
             padded with the first frame (>= 0; the paper: 0).
+        anchor_human_plan: shift the human-intent plan handed over (the evaluator sample closest to the
+            human's command) so that it starts at the command the human gives now, the shift fading over
+            ``2 t_exec`` steps. The evaluator predicts this step's action too, but the wrapper observes it;
+            ``False`` hands over the sample as is (the paper).
         release_threshold: the risk score under which the copilot may hand control back, in [0, 1).
         release_time: seconds the risk must stay under ``release_threshold`` before handing back (> 0);
             ``None`` never hands back (the paper stops at full takeover).
@@ -106,6 +110,7 @@ class SharedAutonomyConfig:
     sampler_steps: int | None = None
     trigger_replans: int = 1
     warmup_steps: int = 0
+    anchor_human_plan: bool = True
     release_threshold: float = 0.1
     release_time: float | None = 2.0
     handback: str = "ramp"
@@ -147,6 +152,12 @@ class SharedAutonomyConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def anchor_plan(plan: np.ndarray, action: np.ndarray, fade: int) -> np.ndarray:
+    """``plan`` ``(T, 2)`` shifted to start at ``action``; the shift falls linearly to 0 over ``fade`` steps."""
+    w = np.clip(1.0 - np.arange(len(plan)) / max(fade, 1), 0.0, 1.0)[:, None]
+    return np.clip(plan + w * (np.asarray(action) - plan[0]), -1.0, 1.0).astype(plan.dtype)
 
 
 def load_default_models():
@@ -363,6 +374,8 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             first = torch.as_tensor(a_h)
             best = int(torch.argmin((plans[:, 0, :] - first).norm(dim=-1)))
             self._human_plan = plans[best].numpy()
+            if cfg.anchor_human_plan:
+                self._human_plan = anchor_plan(self._human_plan, a_h, 2 * cfg.t_exec)
             self._risky_run = self._risky_run + 1 if assessment.triggered else 0
             risky = self._risky_run >= cfg.trigger_replans and self._t >= cfg.warmup_steps
         except Exception as e:  # a model failure must never stop the car safely being driven

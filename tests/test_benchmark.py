@@ -35,3 +35,24 @@ def test_benchmark_command_writes_tables_records_and_figures(tmp_path, capsys):
         assert (out / name).stat().st_size > 0
     if any(r["triggered"] for r in records if r["method"] == "diffusion_safe"):
         assert (out / "rho_sweep.png").exists() and (out / "unsafe_vs_rho.png").exists()
+
+
+def test_trigger_file_and_flags_set_the_assist_config(tmp_path):
+    import argparse
+
+    import pytest
+
+    from dsafe_agents.commands.benchmark import add_arguments, assist_overrides
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    trig = tmp_path / "trigger.json"
+    trig.write_text(json.dumps({"setting": {"risk_horizon": 10, "risk_threshold": 0.7, "trigger_replans": 2,
+                                            "warmup_steps": 20}}))
+    over = assist_overrides(parser.parse_args(["--trigger", str(trig), "--risk-threshold", "0.6"]))
+    assert over == {"risk_horizon": 10, "risk_threshold": 0.6, "trigger_replans": 2, "warmup_steps": 20}
+    assert assist_overrides(parser.parse_args(["--risk-horizon", "0"])) == {"risk_horizon": None}
+    assert assist_overrides(parser.parse_args([])) == {}
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(SystemExit, match="bad.json"):
+        assist_overrides(parser.parse_args(["--trigger", str(tmp_path / "bad.json")]))

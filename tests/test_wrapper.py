@@ -235,3 +235,19 @@ def test_trigger_debounce_and_warmup():
     assert first(run(wrapped(copilot=brake, warmup_steps=5), 10)) == 6  # the first replan after the warm-up
     with pytest.raises(ValueError, match="warmup_steps"):
         SharedAutonomyConfig(warmup_steps=-1)
+
+
+def test_human_plan_is_anchored_on_the_human_command():
+    from dsafe_agents.wrapper import anchor_plan
+
+    plan = np.zeros((6, 2), np.float32)
+    out = anchor_plan(plan, np.array([0.4, -0.8], np.float32), fade=4)
+    np.testing.assert_allclose(out[:, 0], [0.4, 0.3, 0.2, 0.1, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(anchor_plan(plan + 0.9, np.array([1.0, 1.0]), 4)[0], [1.0, 1.0])  # clipped in range
+    # in the wrapper: the handed-over plan starts at the human's command (the scripted evaluator says steer 1)
+    human = (0.25, 0.3)
+    anchored = run(wrapped(), 1, human=human)[0]["assist"]["human_plan"]
+    raw = run(wrapped(anchor_human_plan=False), 1, human=human)[0]["assist"]["human_plan"]
+    np.testing.assert_allclose(anchored[0], human, atol=1e-6)
+    np.testing.assert_allclose(raw[0], [1.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(anchored[5:], raw[5:], atol=1e-6)

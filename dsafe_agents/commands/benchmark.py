@@ -24,14 +24,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=int, default=600, help="step limit per episode (10 Hz)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes")
     parser.add_argument("--sampler-steps", type=int, default=None,
-                        help="strided reverse steps per plan (default: the full K-step chain)")
-    parser.add_argument("--rho-min", type=float, default=0.3, help="rho_min of the ramp")
-    parser.add_argument("--risk-horizon", type=int, default=15,
+                        help="strided reverse steps per plan (default or 0: the full K-step chain)")
+    parser.add_argument("--rho-min", type=float, default=None, help="rho_min of the ramp (default 0.3)")
+    parser.add_argument("--ramp-replans", type=int, default=None, help="replans from rho_min to 1 (default 4)")
+    parser.add_argument("--trigger", type=Path, default=None,
+                        help="trigger.json of `dsafe calibrate-trigger`: its horizon, eta, persistence and warm-up")
+    parser.add_argument("--risk-horizon", type=int, default=None,
                         help="steps of each intent plan the risk score checks (0: the whole plan, the paper)")
-    parser.add_argument("--ramp-replans", type=int, default=4, help="replans from rho_min to 1")
-    parser.add_argument("--trigger-replans", type=int, default=1, help="consecutive risky replans before a trigger")
-    parser.add_argument("--warmup-steps", type=int, default=0, help="no trigger during the first steps")
-    parser.add_argument("--risk-threshold", type=float, default=0.5, help="eta")
+    parser.add_argument("--trigger-replans", type=int, default=None, help="consecutive risky replans before a trigger")
+    parser.add_argument("--warmup-steps", type=int, default=None, help="no trigger during the first steps")
+    parser.add_argument("--risk-threshold", type=float, default=None, help="eta")
+    parser.add_argument("--no-anchor", action="store_true",
+                        help="hand over from the evaluator's sample as is, not anchored on the human's command")
     parser.add_argument("--guidance-scale", type=float, default=0.2, help="lambda_0 of the guidance")
     parser.add_argument("--no-figures", action="store_true", help="skip the rho sweeps, traces and video")
     parser.add_argument("--sweep-triggers", type=int, default=12, help="trigger situations replanned in the sweeps")
@@ -42,6 +46,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--guidance-raw", action="store_true",
                         help="the literal Eq. 12 step instead of the per-plan normalised gradient (docs/guidance.md)")
     parser.add_argument("--guidance-cost", choices=["sum", "hinge"], default="sum", help="safety cost of the guidance")
+
+
+def assist_overrides(args: argparse.Namespace) -> dict:
+    """Trigger and ramp settings: explicit flags over ``--trigger``'s calibrated setting over the defaults."""
+    import json
+
+    out: dict = {}
+    if getattr(args, "trigger", None) is not None:
+        try:
+            out.update(json.loads(args.trigger.read_text())["setting"])
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SystemExit(f"--trigger {args.trigger}: not a trigger.json of `dsafe calibrate-trigger` ({e})") from e
+    for name in ("rho_min", "ramp_replans", "risk_horizon", "trigger_replans", "warmup_steps", "risk_threshold"):
+        v = getattr(args, name, None)
+        if v is not None:
+            out[name] = v
+    if out.get("risk_horizon") == 0:
+        out["risk_horizon"] = None  # 0 on the command line: the whole plan
+    return out
 
 
 def _models(args: argparse.Namespace):
@@ -78,10 +101,9 @@ def run(args: argparse.Namespace) -> int:
 
     methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)
     assist = SharedAutonomyConfig(
-        rho_min=args.rho_min, ramp_replans=args.ramp_replans, sampler_steps=args.sampler_steps,
-        risk_horizon=args.risk_horizon or None, trigger_replans=args.trigger_replans,
-        warmup_steps=args.warmup_steps, risk_threshold=args.risk_threshold,
+        sampler_steps=args.sampler_steps or None, anchor_human_plan=not args.no_anchor,
         guidance=GuidanceConfig(scale=args.guidance_scale, cost=args.guidance_cost, normalize=not args.guidance_raw),
+        **assist_overrides(args),
     )
     cfg = BenchmarkConfig(
         episodes=args.episodes, humans=tuple(h for h in args.humans.split(",") if h), methods=methods,

@@ -40,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmups", type=_ints, default=d.warmups, help="warm-up steps")
     parser.add_argument("--min-lead", type=float, default=d.min_lead, help="a trigger closer to failure is late (s)")
     parser.add_argument("--max-lead", type=float, default=d.max_lead, help="a trigger further ahead is early (s)")
-    parser.add_argument("--sampler-steps", type=int, default=d.sampler_steps, help="strided evaluator steps")
+    parser.add_argument("--sampler-steps", type=int, default=d.sampler_steps,
+                        help="strided evaluator steps (0: the full chain)")
     parser.add_argument("--workers", type=int, default=d.workers, help="worker processes")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -67,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
             drivers=tuple(s for s in args.drivers.split(",") if s), episodes=args.episodes, seed=args.seed,
             max_steps=args.max_steps, horizons=args.horizons, thresholds=args.thresholds,
             consecutive=args.consecutive, warmups=args.warmups, min_lead=args.min_lead, max_lead=args.max_lead,
-            sampler_steps=args.sampler_steps, workers=args.workers,
+            sampler_steps=args.sampler_steps or None, workers=args.workers,
         )
     except ValueError as e:
         raise SystemExit(f"dsafe calibrate-trigger: {e}") from e

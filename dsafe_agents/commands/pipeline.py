@@ -10,7 +10,9 @@ resumes where it stopped):
 4. ``bicycle.json``: the surrogate F_hat fitted on both datasets;
 5. ``copilot/copilot.pt`` and ``evaluator/evaluator.pt``;
 6. ``eval/``: component metrics (minADE/minAOE, rollout safety);
-7. ``handover/``: the handover benchmark on unseen track seeds.
+7. ``trigger/trigger.json``: the risk trigger calibrated on unassisted validation drives
+   (``dsafe calibrate-trigger``, track seeds 50000+);
+8. ``handover/``: the handover benchmark on unseen track seeds (100000+) with that trigger.
 
 ``--quick`` shrinks every stage (a smoke test, minutes); the default size is
 what the shipped models were built with. ``manifest.json`` records the
@@ -25,9 +27,9 @@ from pathlib import Path
 SIZES = {
     # episodes of D_copilot / D_eval, encoder / policy optimiser steps, benchmark episodes per human
     "quick": dict(copilot_eps=6, eval_eps=8, encoder_steps=150, policy_steps=200, bench_eps=2, bench_steps=250,
-                  max_images=3000, eval_windows=32),
+                  max_images=3000, eval_windows=32, calib_eps=1, calib_steps=120),
     "default": dict(copilot_eps=60, eval_eps=60, encoder_steps=2000, policy_steps=4000, bench_eps=20,
-                    bench_steps=600, max_images=20000, eval_windows=200),
+                    bench_steps=600, max_images=20000, eval_windows=200, calib_eps=8, calib_steps=400),
 }
 EVAL_HUMANS = ("human:careful", "human:average", "human:novice", "human:distracted")
 BENCH_HUMANS = "distracted,aggressive,novice"
@@ -38,8 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="the small smoke-test size")
     parser.add_argument("--seed", type=int, default=0, help="base seed of collection and training")
     parser.add_argument("--workers", type=int, default=2, help="benchmark worker processes")
-    parser.add_argument("--sampler-steps", type=int, default=None,
-                        help="strided reverse steps in the benchmark (default: full K-step chain)")
+    parser.add_argument("--sampler-steps", type=int, default=10,
+                        help="strided reverse steps in the calibration and the benchmark (0: the full K-step chain)")
     parser.add_argument("--skip-benchmark", action="store_true", help="stop after the component metrics")
 
 
@@ -136,15 +138,21 @@ def run(args: argparse.Namespace) -> int:
                str(dyn), "--windows", str(size["eval_windows"]), "--latent-cache", str(cache),
                "--out", str(metrics.parent), "--no-progress"])
         manifest.setdefault("metrics", {})[kind] = json.loads(metrics.read_text())
+    sampler = ["--sampler-steps", str(args.sampler_steps)]
+    trig = out / "trigger" / "trigger.json"
+    stage("calibrate trigger", trig.exists(),
+          ["calibrate-trigger", "--out", str(trig.parent), "--evaluator", str(out / "evaluator" / "evaluator.pt"),
+           "--dynamics", str(dyn), "--episodes", str(size["calib_eps"]), "--max-steps", str(size["calib_steps"]),
+           "--workers", str(args.workers), "--no-progress", *sampler])
+    calibrated = json.loads(trig.read_text())
+    manifest.setdefault("metrics", {})["trigger"] = {"setting": calibrated["setting"], **calibrated["scores"]}
     if not args.skip_benchmark:
         bench = out / "handover"
         argv = ["benchmark", "--episodes", str(size["bench_eps"]), "--humans", BENCH_HUMANS, "--methods", "all",
                 "--evaluator", str(out / "evaluator" / "evaluator.pt"),
                 "--copilot", str(out / "copilot" / "copilot.pt"),
                 "--dynamics", str(dyn), "--max-steps", str(size["bench_steps"]), "--workers", str(args.workers),
-                "--out", str(bench)]
-        if args.sampler_steps:
-            argv += ["--sampler-steps", str(args.sampler_steps)]
+                "--trigger", str(trig), "--out", str(bench), *sampler]
         stage("handover benchmark", (bench / "table_iii.md").exists(), argv)
         manifest.setdefault("metrics", {})["table_iii"] = (bench / "table_iii.md").read_text()
     for name, p in (("copilot", cop), ("eval", evd)):
