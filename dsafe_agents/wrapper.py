@@ -88,6 +88,9 @@ class SharedAutonomyConfig:
             paper: 1). 2 filters out one-off spikes of the N-sample estimate.
         warmup_steps: no trigger during the first steps of an episode, while the windows are still
             padded with the first frame (>= 0; the paper: 0).
+        auto_trigger: start assistance when the risk score says so (the paper). ``False`` leaves it to
+            :meth:`SharedAutonomyWrapper.request_takeover` alone (a driver's "help" button, or a benchmark
+            that hands over at chosen moments); risk is still scored and logged.
         anchor_human_plan: shift the human-intent plan handed over (the evaluator sample closest to the
             human's command) so that it starts at the command the human gives now, the shift fading over
             ``2 t_exec`` steps. The evaluator predicts this step's action too, but the wrapper observes it;
@@ -110,6 +113,7 @@ class SharedAutonomyConfig:
     sampler_steps: int | None = None
     trigger_replans: int = 1
     warmup_steps: int = 0
+    auto_trigger: bool = True
     anchor_human_plan: bool = True
     release_threshold: float = 0.1
     release_time: float | None = 2.0
@@ -242,6 +246,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._prev_executed: np.ndarray | None = None
         self._ever_triggered = False
         self._risky_run = 0
+        self._takeover_requested = False
         self.last_assessment: RiskAssessment | None = None  # the latest replan's risk assessment (analyses)
 
     def _encoders(self) -> list[Any]:
@@ -318,6 +323,10 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if name == "human plan":
                 u.set_overlay("shadow car", poses[-1], kind="car", color=color, width=1)
 
+    def request_takeover(self) -> None:
+        """Start assistance at the next replanning instant, whatever the risk (ignored while already assisting)."""
+        self._takeover_requested = True
+
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -377,10 +386,12 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if cfg.anchor_human_plan:
                 self._human_plan = anchor_plan(self._human_plan, a_h, 2 * cfg.t_exec)
             self._risky_run = self._risky_run + 1 if assessment.triggered else 0
-            risky = self._risky_run >= cfg.trigger_replans and self._t >= cfg.warmup_steps
+            risky = cfg.auto_trigger and self._risky_run >= cfg.trigger_replans and self._t >= cfg.warmup_steps
         except Exception as e:  # a model failure must never stop the car safely being driven
             fallback = f"evaluator: {type(e).__name__}: {e}"
             risky = self.phase != "human"  # keep the current phase; do not trigger on a failure
+        if self._takeover_requested:
+            risky, self._takeover_requested = True, False
         triggered = self._advance_phase(risky)
         if self.phase == "human" or cfg.method == "human_only":
             self._plan = None

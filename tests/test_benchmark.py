@@ -56,3 +56,27 @@ def test_trigger_file_and_flags_set_the_assist_config(tmp_path):
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(SystemExit, match="bad.json"):
         assist_overrides(parser.parse_args(["--trigger", str(tmp_path / "bad.json")]))
+
+
+def test_forced_handover_comes_the_lead_before_the_unassisted_failure(tmp_path):
+    from dsafe_agents.evaluation.benchmark import BenchmarkConfig, run_benchmark
+    from dsafe_agents.wrapper import SharedAutonomyConfig
+
+    torch.manual_seed(0)
+    unet = UNetConfig(channels=(8, 16), n_groups=4)
+    ev = Evaluator(EvaluatorConfig(t_obs=4, t_pred=12, use_vision=False, num_diffusion_steps=3, unet=unet))
+    cp = Copilot(CopilotConfig(t_obs=4, t_pred=8, use_vision=False, num_diffusion_steps=3, unet=unet))
+    from dsafe_agents.dynamics import BicycleModel
+
+    cfg = BenchmarkConfig(episodes=2, humans=("aggressive",), methods=("diffusion_safe", "hard_switch"),
+                          max_steps=150, workers=1, forced_lead=1.0,
+                          assist=SharedAutonomyConfig(risk_threshold=0.01, sampler_steps=2))
+    res = run_benchmark(cfg, (ev, cp, BicycleModel()), progress=False)
+    failing = {k: v for k, v in res["failures"].items() if v is not None and v >= 10}
+    assert failing, "the aggressive human should fail within 15 s on one of the two seeds"
+    for r in res["records"]:
+        f = r["unassisted_failure_step"]
+        assert f is not None and f >= 10  # episodes whose human stays safe are not handed over
+        # a near-zero eta would fire at once; with the trigger off the handover waits for the forced step
+        assert r["triggered"] and r["trigger_step"] == (f - 10) // 2 * 2
+    assert len(res["records"]) == 2 * len(failing)

@@ -52,3 +52,47 @@ def test_load_default_of_each_kind():
     assert Evaluator.load_default().config.t_pred == 30 and Copilot.load_default().config.t_pred == 15
     with pytest.raises(ValueError, match="concrete kind"):
         DiffusionPolicy.load_default()
+
+
+def test_ship_from_a_pipeline_run_folder(tmp_path):
+    from dsafe_agents.cli import main
+    from dsafe_agents.copilot import Copilot, CopilotConfig
+    from dsafe_agents.diffusion.unet import UNetConfig
+    from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
+
+    torch.manual_seed(0)
+    unet = UNetConfig(channels=(8, 16), n_groups=4)
+    run = tmp_path / "run"
+    for d in ("evaluator", "copilot", "trigger"):
+        (run / d).mkdir(parents=True)
+    Evaluator(EvaluatorConfig(t_obs=4, t_pred=30, use_vision=False, num_diffusion_steps=3, unet=unet)).save(
+        run / "evaluator" / "evaluator.pt")
+    Copilot(CopilotConfig(t_obs=4, t_pred=15, use_vision=False, num_diffusion_steps=3, unet=unet)).save(
+        run / "copilot" / "copilot.pt")
+    BicycleModel().save(run / "bicycle.json")
+    setting = {"risk_horizon": 10, "risk_threshold": 0.6, "trigger_replans": 2, "warmup_steps": 20}
+    (run / "trigger" / "trigger.json").write_text(json.dumps({"setting": setting}))
+    (run / "manifest.json").write_text(json.dumps({"command": "dsafe pipeline --out run", "seed": 0}))
+    out = tmp_path / "defaults"
+    assert main(["ship", "--run", str(run), "--out", str(out)]) == 0
+    shipped = json.loads((out / "manifest.json").read_text())
+    assert shipped["built_by"] == "dsafe pipeline --out run" and shipped["pipeline"]["seed"] == 0
+    assert shipped["trigger"] == setting and set(shipped["files"]) == {"evaluator.pt", "copilot.pt", "bicycle.json",
+                                                                        "trigger.json"}
+    for name, meta in shipped["files"].items():
+        assert sha256(out / name) == meta["sha256"]
+    with pytest.raises(SystemExit, match="manifest"):
+        main(["ship", "--run", str(tmp_path / "nothing"), "--out", str(out)])
+
+
+def test_config_defaults_are_the_shipped_calibrated_trigger():
+    from dsafe_agents import SharedAutonomyConfig
+
+    path = DEFAULTS_DIR / "trigger.json"
+    if not path.exists():
+        pytest.skip("no calibrated trigger is shipped")
+    setting = json.loads(path.read_text())["setting"]
+    cfg = SharedAutonomyConfig()
+    for key, value in setting.items():
+        assert getattr(cfg, key) == value, key

@@ -251,3 +251,12 @@ def test_human_plan_is_anchored_on_the_human_command():
     np.testing.assert_allclose(anchored[0], human, atol=1e-6)
     np.testing.assert_allclose(raw[0], [1.0, 1.0], atol=1e-6)
     np.testing.assert_allclose(anchored[5:], raw[5:], atol=1e-6)
+
+
+def test_request_takeover_with_the_risk_trigger_off():
+    env = wrapped(auto_trigger=False)  # the scripted evaluator's plans are all risky
+    trace = run(env, 4)
+    assert not any(i["assist"]["triggered"] for i in trace) and trace[-1]["assist"]["risk"] > 0.5
+    env.request_takeover()
+    obs, _, _, _, info = env.step(np.array([0.0, 0.3], np.float32))  # step 4: a replanning instant
+    assert info["assist"]["triggered"] and info["assist"]["phase"] == "handover"

@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trigger-replans", type=int, default=None, help="consecutive risky replans before a trigger")
     parser.add_argument("--warmup-steps", type=int, default=None, help="no trigger during the first steps")
     parser.add_argument("--risk-threshold", type=float, default=None, help="eta")
+    parser.add_argument("--forced-lead", type=float, default=None,
+                        help="hand over this many seconds before the unassisted failure, risk trigger off "
+                             "(episodes whose human never fails are skipped)")
     parser.add_argument("--no-anchor", action="store_true",
                         help="hand over from the evaluator's sample as is, not anchored on the human's command")
     parser.add_argument("--guidance-scale", type=float, default=0.2, help="lambda_0 of the guidance")
@@ -107,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     )
     cfg = BenchmarkConfig(
         episodes=args.episodes, humans=tuple(h for h in args.humans.split(",") if h), methods=methods,
-        seed=args.seed, max_steps=args.max_steps, workers=args.workers, assist=assist,
+        seed=args.seed, max_steps=args.max_steps, workers=args.workers, assist=assist, forced_lead=args.forced_lead,
     )
     models = _models(args)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -123,7 +126,9 @@ def run(args: argparse.Namespace) -> int:
         w.writeheader()
         w.writerows(records)
     machine = f"{platform.machine()}, {cfg.workers} worker process(es) with 1 torch thread each"
-    header = (f"`dsafe benchmark --episodes {cfg.episodes} --humans {','.join(cfg.humans)} --methods {args.methods}`"
+    forced = f" --forced-lead {cfg.forced_lead}" if cfg.forced_lead is not None else ""
+    header = (f"`dsafe benchmark --episodes {cfg.episodes} --humans {','.join(cfg.humans)} --methods {args.methods}"
+              f"{forced}`"
               f" — seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1}, {machine}, {wall / 60:.1f} min\n\n")
     t3, tt = table_iii(records, methods), trigger_table(records, methods)
     (args.out / "table_iii.md").write_text(header + t3 + "\n")

@@ -12,6 +12,12 @@ Beyond the paper, the trigger is checked against the counterfactual:
 
 Episodes stop ``after_window`` steps after the handover window (the metrics
 are about the handover), at ``max_steps``, or when the env ends them.
+
+With ``forced_lead`` (beyond the paper: handover under imminent danger) the
+risk trigger is off and every method is handed over exactly ``forced_lead``
+seconds before the step at which the unassisted human fails, on the
+episodes where it fails; this isolates the handover mechanism from the
+trigger's timing.
 """
 
 from __future__ import annotations
@@ -41,6 +47,8 @@ class BenchmarkConfig:
         max_steps: step limit of an episode (10 Hz).
         after_window: steps driven after the handover window before the episode stops.
         workers: worker processes (1 runs in this process).
+        forced_lead: ``None`` (the risk trigger decides), or seconds before the counterfactual failure at which
+            the handover is forced (``SharedAutonomyWrapper.request_takeover``), with the risk trigger off.
         assist: the shared-autonomy settings every method runs with.
         env_kwargs: kwargs of ``gym.make("DSafeCarRacing-v0", ...)``.
     """
@@ -52,6 +60,7 @@ class BenchmarkConfig:
     max_steps: int = 600
     after_window: int = 20
     workers: int = 2
+    forced_lead: float | None = None
     assist: SharedAutonomyConfig = field(default_factory=SharedAutonomyConfig)
     env_kwargs: dict[str, Any] = field(default_factory=dict)
 
@@ -64,6 +73,8 @@ class BenchmarkConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.forced_lead is not None and not self.forced_lead > 0:
+            raise ValueError(f"forced_lead must be None or > 0 seconds, got {self.forced_lead!r}")
         if self.after_window < 0:
             raise ValueError(f"after_window must be >= 0, got {self.after_window!r}")
         self.humans = tuple(self.humans)
@@ -113,8 +124,12 @@ def assisted_episode(
     models: tuple[Any, Any, Any],
     config: BenchmarkConfig,
     render: bool = False,
+    forced_step: int | None = None,
 ) -> dict[str, Any]:
-    """One episode under ``method``: per-step trace, handover outcome, the decision context at the trigger."""
+    """One episode under ``method``: per-step trace, handover outcome, the decision context at the trigger.
+
+    ``forced_step``: the step at which the handover is requested (the risk trigger is then off).
+    """
     import gymnasium as gym
 
     import dsafe_env  # noqa: F401
@@ -122,7 +137,8 @@ def assisted_episode(
     from dsafe_agents.wrapper import SharedAutonomyWrapper
 
     ev, cp, dyn = models
-    assist = SharedAutonomyConfig(**{**asdict(config.assist), "method": method})
+    assist = SharedAutonomyConfig(**{**asdict(config.assist), "method": method,
+                                     **({} if forced_step is None else {"auto_trigger": False})})
     base = gym.make(
         "DSafeCarRacing-v0", max_episode_steps=config.max_steps, render_mode="rgb_array" if render else None,
         **config.env_kwargs,
@@ -137,6 +153,8 @@ def assisted_episode(
     start = time.perf_counter()
     for t in range(config.max_steps):
         before = env.decision_context() if context is None else None
+        if t == forced_step:
+            env.request_takeover()
         obs, _, term, trunc, info = env.step(driver.act(obs, info))
         a = info["assist"]
         if a["triggered"] and context is None:
@@ -181,12 +199,20 @@ def _frame(env: Any, assist: dict[str, Any]) -> np.ndarray:
     return env.render()
 
 
+def forced_step(failure_step: int | None, config: BenchmarkConfig) -> int | None:
+    """The replanning instant ``forced_lead`` seconds before the counterfactual failure (None: no handover)."""
+    if failure_step is None or config.forced_lead is None:
+        return None
+    t = failure_step - int(round(config.forced_lead / CONTROL_PERIOD))
+    return None if t < 0 else t // config.assist.t_exec * config.assist.t_exec
+
+
 def _job(args: tuple) -> dict[str, Any]:
-    kind, human, seed, method, config = args
+    kind, human, seed, method, config, forced_step = args
     if kind == "counterfactual":
         return {"kind": kind, "human": human, "seed": seed,
                 "failure_step": unassisted_failure(human, seed, config.max_steps, config.env_kwargs)}
-    res = assisted_episode(method, human, seed, _WORKER_MODELS, config)
+    res = assisted_episode(method, human, seed, _WORKER_MODELS, config, forced_step=forced_step)
     return {"kind": kind, "record": res["record"], "context": res["context"]}
 
 
@@ -206,23 +232,43 @@ def run_benchmark(config: BenchmarkConfig, models: tuple[Any, Any, Any], progres
     from tqdm import tqdm
 
     seeds = [config.seed + i for i in range(config.episodes)]
-    jobs = [("counterfactual", h, s, None, config) for h in config.humans for s in seeds]
-    jobs += [("assisted", h, s, m, config) for h in config.humans for s in seeds for m in config.methods]
-    results = []
-    bar = tqdm(total=len(jobs), desc="benchmark episodes", unit="ep", disable=not progress)
+    counterfactuals = [("counterfactual", h, s, None, config, None) for h in config.humans for s in seeds]
+    n_assisted = len(config.humans) * len(seeds) * len(config.methods)
+    bar = tqdm(total=len(counterfactuals) + n_assisted, desc="benchmark episodes", unit="ep", disable=not progress)
+    pool = None
     if config.workers == 1:
         _init_worker(models, 1)
-        for j in jobs:
-            results.append(_job(j))
-            bar.update()
+        run_jobs = lambda jobs: map(_job, jobs)  # noqa: E731
     else:
         import multiprocessing as mp
 
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(config.workers, initializer=_init_worker, initargs=(models, 1)) as pool:
-            for r in pool.imap_unordered(_job, jobs):
-                results.append(r)
-                bar.update()
+        pool = mp.get_context("spawn").Pool(config.workers, initializer=_init_worker, initargs=(models, 1))
+        run_jobs = lambda jobs: pool.imap_unordered(_job, jobs)  # noqa: E731
+    results: list[dict[str, Any]] = []
+
+    def run_all(jobs: list[tuple]) -> None:
+        for r in run_jobs(jobs):
+            results.append(r)
+            bar.update()
+
+    try:
+        if config.forced_lead is None:  # one batch: the risk trigger does not need the counterfactual
+            run_all(counterfactuals + [("assisted", h, s, m, config, None) for h in config.humans for s in seeds
+                                       for m in config.methods])
+        else:  # two batches: the counterfactual failure step decides when, and whether, to hand over
+            run_all(counterfactuals)
+            assisted = []
+            for r in list(results):
+                forced = forced_step(r["failure_step"], config)
+                if forced is None:
+                    bar.update(len(config.methods))
+                else:
+                    assisted += [("assisted", r["human"], r["seed"], m, config, forced) for m in config.methods]
+            run_all(assisted)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
     bar.close()
     failures = {(r["human"], r["seed"]): r["failure_step"] for r in results if r["kind"] == "counterfactual"}
     records, contexts = [], []
