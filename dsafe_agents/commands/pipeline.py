@@ -28,8 +28,8 @@ SIZES = {
     # episodes of D_copilot / D_eval, encoder / policy optimiser steps, benchmark episodes per human
     "quick": dict(copilot_eps=6, eval_eps=8, encoder_steps=150, policy_steps=200, bench_eps=2, bench_steps=250,
                   max_images=3000, eval_windows=32, calib_eps=1, calib_steps=120),
-    "default": dict(copilot_eps=60, eval_eps=60, encoder_steps=2000, policy_steps=4000, bench_eps=20,
-                    bench_steps=600, max_images=20000, eval_windows=200, calib_eps=8, calib_steps=400),
+    "default": dict(copilot_eps=100, eval_eps=120, encoder_steps=2000, policy_steps=8000, bench_eps=20,
+                    bench_steps=600, max_images=20000, eval_windows=200, calib_eps=12, calib_steps=600),
 }
 EVAL_HUMANS = ("human:careful", "human:average", "human:novice", "human:distracted")
 BENCH_HUMANS = "distracted,aggressive,novice"
