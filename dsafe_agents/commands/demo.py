@@ -6,7 +6,9 @@
 2. With the shipped default models (``dsafe_agents/defaults``), runs
    ``dsafe benchmark`` on a fixed set of unseen track seeds and writes the
    Table III-style table, the rho sweeps, the command traces and a handover
-   GIF to ``OUT/handover`` (``--env-only`` skips it).
+   GIF to ``OUT/handover`` (``--env-only`` skips it);
+3. runs it again handing over ``--forced-lead`` seconds before each unassisted
+   failure (the handovers under imminent danger) into ``OUT/handover_forced``.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--humans", default="distracted,aggressive,novice", help="benchmark human presets")
     parser.add_argument("--workers", type=int, default=2, help="benchmark worker processes")
     parser.add_argument("--sampler-steps", type=int, default=10, help="strided reverse steps per plan")
+    parser.add_argument("--forced-lead", type=float, default=0.4,
+                        help="seconds before the unassisted failure of the forced-handover table (0: skip it)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,12 +42,14 @@ def run(args: argparse.Namespace) -> int:
     except FileNotFoundError as e:
         print(f"skipping the handover benchmark: {e}")
         return 0
-    return dsafe([
-        "benchmark", "--episodes", str(args.episodes), "--humans", args.humans, "--methods", "all",
-        "--workers", str(args.workers), "--sampler-steps", str(args.sampler_steps), "--max-steps", "500",
-        "--sweep-triggers", "8", "--rho-min-values", "0.1,0.3,0.6,1.0", "--rho-min-episodes", "1",
-        "--out", str(args.out / "handover"),
-    ])
+    common = ["benchmark", "--episodes", str(args.episodes), "--humans", args.humans, "--methods", "all",
+              "--workers", str(args.workers), "--sampler-steps", str(args.sampler_steps), "--max-steps", "500"]
+    rc = dsafe([*common, "--sweep-triggers", "8", "--rho-min-values", "0.1,0.3,0.6,1.0", "--rho-min-episodes", "1",
+                "--out", str(args.out / "handover")])
+    if rc != 0 or not args.forced_lead:
+        return rc
+    return dsafe([*common, "--forced-lead", str(args.forced_lead), "--no-figures",
+                  "--out", str(args.out / "handover_forced")])
 
 
 def track_picture(args: argparse.Namespace) -> None:

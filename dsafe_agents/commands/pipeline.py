@@ -12,7 +12,9 @@ resumes where it stopped):
 6. ``eval/``: component metrics (minADE/minAOE, rollout safety);
 7. ``trigger/trigger.json``: the risk trigger calibrated on unassisted validation drives
    (``dsafe calibrate-trigger``, track seeds 50000+);
-8. ``handover/``: the handover benchmark on unseen track seeds (100000+) with that trigger.
+8. ``handover/``: the handover benchmark on unseen track seeds (100000+) with that trigger;
+9. ``handover_forced/``: the same episodes handed over ``FORCED_LEAD`` seconds before the unassisted
+   human fails (``dsafe benchmark --forced-lead``): the handover mechanisms under imminent danger.
 
 ``--quick`` shrinks every stage (a smoke test, minutes); the default size is
 what the shipped models were built with. ``manifest.json`` records the
@@ -33,6 +35,7 @@ SIZES = {
 }
 EVAL_HUMANS = ("human:careful", "human:average", "human:novice", "human:distracted")
 BENCH_HUMANS = "distracted,aggressive,novice"
+FORCED_LEAD = 0.4  # s: the handover-under-imminent-danger table hands over this long before the unassisted failure
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -155,6 +158,11 @@ def run(args: argparse.Namespace) -> int:
                 "--trigger", str(trig), "--out", str(bench), *sampler]
         stage("handover benchmark", (bench / "table_iii.md").exists(), argv)
         manifest.setdefault("metrics", {})["table_iii"] = (bench / "table_iii.md").read_text()
+        forced = out / "handover_forced"
+        argv = [*argv[: argv.index("--trigger")], "--forced-lead", str(FORCED_LEAD), "--no-figures",
+                "--out", str(forced), *sampler]
+        stage("handover benchmark, forced lead", (forced / "table_iii.md").exists(), argv)
+        manifest["metrics"]["table_iii_forced_lead"] = (forced / "table_iii.md").read_text()
     for name, p in (("copilot", cop), ("eval", evd)):
         root = open_store(p)
         manifest.setdefault("data", {})[name] = {"episodes": root["meta/episode_ends"].shape[0],
