@@ -54,7 +54,6 @@ def partial_diffusion(
     generator: torch.Generator | None = None,
     n: int = 1,
     num_steps: int | None = None,
-    noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Algorithm 1: noise ``human_plan`` to ``k_ρ`` (Eq. 13) and run the (guided) reverse chain to 0.
 
@@ -62,8 +61,7 @@ def partial_diffusion(
     ``(T, 2)`` or ``(n, T, 2)``; it may be omitted only for ``ρ = 1``.
     ``condition`` is the copilot's encoded observation window (computed once).
     ``num_steps`` (the faster path) runs the chain from ``k_ρ`` in that many
-    strided DDIM updates instead of ``k_ρ`` DDPM steps. ``noise`` ``(n, t_pred, 2)``
-    is the forward-noise draw (default: a fresh one from ``generator``).
+    strided DDIM updates instead of ``k_ρ`` DDPM steps.
     """
     sched = copilot.schedule
     k_rho = diffusion_step_of_ratio(rho, sched.K)
@@ -82,10 +80,7 @@ def partial_diffusion(
     if k_rho == 0:
         return human_plan.clone()  # ρ = 0: the human plan itself, no noise, no model call
     shape = (n, t_pred, 2)
-    if noise is None:
-        noise = torch.randn(shape, generator=generator)
-    elif tuple(noise.shape) != shape:
-        raise ValueError(f"noise must have shape {shape}, got {tuple(noise.shape)}")
+    noise = torch.randn(shape, generator=generator)
     if k_rho == sched.K:
         x = noise  # Alg. 1 line 5: full copilot from pure noise
     else:
@@ -114,17 +109,16 @@ def guided_plan(
     generator: torch.Generator | None = None,
     n: int = 1,
     num_steps: int | None = None,
-    noise: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, SafetyGuidance]:
     """The safety-guided copilot plan ``p^guide(· | O_t; ρ)`` (Eq. 6, Alg. 1), and its guidance record.
 
     Encodes the observation window once, builds :class:`SafetyGuidance` for
     the current state, and runs :func:`partial_diffusion`. ``config.scale = 0``
-    is the unguided copilot; ``noise`` is passed to :func:`partial_diffusion`.
+    is the unguided copilot.
     """
     cond = copilot.encode_condition(obs_window)
     guidance = SafetyGuidance(
         certificate, dynamics, state, copilot.unnormalize_actions, copilot.schedule.K, config, prev_action
     )
-    plan = partial_diffusion(copilot, cond, rho, human_plan, guidance, generator, n, num_steps, noise)
+    plan = partial_diffusion(copilot, cond, rho, human_plan, guidance, generator, n, num_steps)
     return plan, guidance

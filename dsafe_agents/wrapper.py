@@ -88,10 +88,6 @@ class SharedAutonomyConfig:
             paper: 1). 2 filters out one-off spikes of the N-sample estimate.
         warmup_steps: no trigger during the first steps of an episode, while the windows are still
             padded with the first frame (>= 0; the paper: 0).
-        common_noise: draw the forward noise of Eq. 13 (and the ρ = 1 start) once per assisted stretch
-            and reuse it at every replan, so consecutive plans differ only by what the copilot sees and by
-            ρ, not by a new random draw (smoother commands; the paper draws anew). ``False``: a new draw
-            at every replan.
         auto_trigger: start assistance when the risk score says so (the paper). ``False`` leaves it to
             :meth:`SharedAutonomyWrapper.request_takeover` alone (a driver's "help" button, or a benchmark
             that hands over at chosen moments); risk is still scored and logged.
@@ -117,7 +113,6 @@ class SharedAutonomyConfig:
     sampler_steps: int | None = None
     trigger_replans: int = 1
     warmup_steps: int = 0
-    common_noise: bool = True
     auto_trigger: bool = True
     anchor_human_plan: bool = True
     release_threshold: float = 0.1
@@ -252,7 +247,6 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._ever_triggered = False
         self._risky_run = 0
         self._takeover_requested = False
-        self._noise: torch.Tensor | None = None
         self.last_assessment: RiskAssessment | None = None  # the latest replan's risk assessment (analyses)
 
     def _encoders(self) -> list[Any]:
@@ -400,7 +394,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             risky, self._takeover_requested = True, False
         triggered = self._advance_phase(risky)
         if self.phase == "human" or cfg.method == "human_only":
-            self._plan, self._noise = None, None
+            self._plan = None
             return triggered, fallback
         try:
             self._plan = self._copilot_plan(state, prev)
@@ -457,11 +451,9 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         w, _ = self._window(self.copilot, with_actions=False)
         rho = 1.0 if cfg.method in ("simple_blend", "hard_switch", "copilot_only") else self.rho
         human = None if rho >= 1.0 else torch.as_tensor(self._human_plan)
-        if cfg.common_noise and self._noise is None:
-            self._noise = torch.randn((1, int(self.copilot.config.t_pred), 2), generator=self._generator)
         plan, _ = guided_plan(
             self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance,
-            prev, self._generator, 1, cfg.sampler_steps, self._noise if cfg.common_noise else None,
+            prev, self._generator, 1, cfg.sampler_steps,
         )
         plan = plan[0].detach().numpy()
         if not np.all(np.isfinite(plan)):

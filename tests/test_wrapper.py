@@ -260,32 +260,3 @@ def test_request_takeover_with_the_risk_trigger_off():
     env.request_takeover()
     obs, _, _, _, info = env.step(np.array([0.0, 0.3], np.float32))  # step 4: a replanning instant
     assert info["assist"]["triggered"] and info["assist"]["phase"] == "handover"
-
-
-def test_one_forward_noise_draw_per_assisted_stretch():
-    env = wrapped()  # risky from the first replan
-    seen = []
-    run(env, 8, on_step=lambda t, e: seen.append(e._noise))
-    draws = [n for n in seen[1:] if n is not None]
-    assert draws and all(n is draws[0] for n in draws)  # the same draw at every replan of the stretch
-    env2 = wrapped(common_noise=False)
-    run(env2, 8)
-    assert env2._noise is None
-    env.reset(seed=1)
-    assert env._noise is None  # a new episode draws anew
-
-
-def test_partial_diffusion_with_a_given_noise_is_deterministic_on_the_strided_path():
-    from dsafe_agents.handover import partial_diffusion
-
-    torch.manual_seed(0)
-    cp = Copilot(CopilotConfig(t_obs=4, t_pred=8, use_vision=False, num_diffusion_steps=10,
-                               unet=UNetConfig(channels=(8, 16), n_groups=4)))
-    cond = cp.encode_condition({"state": np.zeros((4, 5), np.float32)})
-    noise = torch.randn(1, 8, 2)
-    human = torch.full((8, 2), 0.2)
-    a = partial_diffusion(cp, cond, 0.5, human, num_steps=3, noise=noise, generator=torch.Generator().manual_seed(1))
-    b = partial_diffusion(cp, cond, 0.5, human, num_steps=3, noise=noise, generator=torch.Generator().manual_seed(2))
-    torch.testing.assert_close(a, b)
-    with pytest.raises(ValueError, match="noise must have shape"):
-        partial_diffusion(cp, cond, 0.5, human, num_steps=3, noise=torch.randn(2, 8, 2))

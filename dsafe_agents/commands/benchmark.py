@@ -37,8 +37,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--forced-lead", type=float, default=None,
                         help="hand over this many seconds before the unassisted failure, risk trigger off "
                              "(episodes whose human never fails are skipped)")
-    parser.add_argument("--fresh-noise", action="store_true",
-                        help="a new forward-noise draw at every replan (the paper), not one per assisted stretch")
     parser.add_argument("--no-anchor", action="store_true",
                         help="hand over from the evaluator's sample as is, not anchored on the human's command")
     parser.add_argument("--guidance-scale", type=float, default=0.2, help="lambda_0 of the guidance")
@@ -107,7 +105,6 @@ def run(args: argparse.Namespace) -> int:
     methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)
     assist = SharedAutonomyConfig(
         sampler_steps=args.sampler_steps or None, anchor_human_plan=not args.no_anchor,
-        common_noise=not args.fresh_noise,
         guidance=GuidanceConfig(scale=args.guidance_scale, cost=args.guidance_cost, normalize=not args.guidance_raw),
         **assist_overrides(args),
     )
