@@ -18,6 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--horizon", type=int, default=15, help="rollout length of the fitting loss (steps)")
     parser.add_argument("--val-fraction", type=float, default=0.2, help="fraction of episodes held out")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def load_rollouts(paths: list[Path]):
@@ -74,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"config: {cfg}")
     print(f"data: {len(states)} steps in {len(ends)} episodes ({len(e_tr)} train, {len(e_va)} held out)")
     t0 = time.perf_counter()
-    model = fit_bicycle(s_tr, a_tr, e_tr, cfg, progress=True)
+    model = fit_bicycle(s_tr, a_tr, e_tr, cfg, progress=not args.no_progress)
     wall = time.perf_counter() - t0
     report = {"steps": int(len(states)), "episodes": int(len(ends)), "fit_seconds": round(wall, 2)}
     for name, m in (("default", BicycleModel()), ("fitted", model)):

@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
            str(size["encoder_steps"]), "--max-images", str(size["max_images"]), "--seed", str(s), "--no-progress"])
     dyn = out / "bicycle.json"
     stage("fit dynamics", _valid(dyn, BicycleModel.load),
-          ["fit-dynamics", "--data", str(cop), str(evd), "--out", str(dyn), "--seed", str(s)])
+          ["fit-dynamics", "--data", str(cop), str(evd), "--out", str(dyn), "--seed", str(s), "--no-progress"])
     cache = out / "latent_cache"
     for kind, data, loader in (("copilot", cop, Copilot.load), ("evaluator", evd, Evaluator.load)):
         ckpt = out / kind / f"{kind}.pt"
