@@ -1,0 +1,36 @@
+"""``dsafe pipeline --quick`` end to end: every stage, the manifest, and a resumed run that redoes nothing.
+
+The one slow test of the suite (minutes): it is the CI smoke test of the command that rebuilds the
+shipped models.
+"""
+
+import json
+
+from dsafe_agents.cli import main
+
+STAGES = ["collect D_copilot", "collect D_eval", "train encoder", "fit dynamics", "train copilot",
+          "train evaluator", "eval evaluator", "eval copilot", "calibrate trigger", "handover benchmark",
+          "handover benchmark, forced lead"]
+
+
+def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["pipeline", "--out", str(out), "--quick", "--workers", "2"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert list(manifest["stages"]) == STAGES
+    assert manifest["command"].startswith("dsafe pipeline --out") and "--quick" in manifest["command"]
+    assert manifest["data"]["copilot"]["episodes"] == 6 and manifest["data"]["eval"]["episodes"] == 8
+    assert set(manifest["metrics"]) == {"evaluator", "copilot", "trigger", "table_iii", "table_iii_forced_lead"}
+    assert set(manifest["metrics"]["trigger"]["setting"]) == {"risk_horizon", "risk_threshold", "trigger_replans",
+                                                              "warmup_steps"}
+    assert "| diffusion_safe |" in manifest["metrics"]["table_iii"]
+    for path in ("encoder/encoder.pt", "copilot/copilot.pt", "evaluator/evaluator.pt", "bicycle.json",
+                 "trigger/trigger.json", "handover/records.json", "handover_forced/records.json"):
+        assert (out / path).stat().st_size > 0, path
+    # the forced-lead table hands over only episodes whose unassisted human fails
+    for r in json.loads((out / "handover_forced" / "records.json").read_text()):
+        assert r["unassisted_failure_step"] is not None and r["triggered"]
+    capsys.readouterr()
+    assert main(["pipeline", "--out", str(out), "--quick", "--workers", "2"]) == 0
+    text = capsys.readouterr().out
+    assert text.count("output exists, skipped") == len(STAGES)
