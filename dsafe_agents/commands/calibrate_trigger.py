@@ -43,6 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sampler-steps", type=int, default=d.sampler_steps,
                         help="strided evaluator steps (0: the full chain)")
     parser.add_argument("--workers", type=int, default=d.workers, help="worker processes")
+    parser.add_argument("--objective", choices=["timely", "youden"], default=d.objective,
+                        help="what the chosen setting maximises (see the module docs)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -68,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
             drivers=tuple(s for s in args.drivers.split(",") if s), episodes=args.episodes, seed=args.seed,
             max_steps=args.max_steps, horizons=args.horizons, thresholds=args.thresholds,
             consecutive=args.consecutive, warmups=args.warmups, min_lead=args.min_lead, max_lead=args.max_lead,
-            sampler_steps=args.sampler_steps or None, workers=args.workers,
+            sampler_steps=args.sampler_steps or None, workers=args.workers, objective=args.objective,
         )
     except ValueError as e:
         raise SystemExit(f"dsafe calibrate-trigger: {e}") from e

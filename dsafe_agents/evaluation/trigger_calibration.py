@@ -18,8 +18,14 @@ warm-up are chosen here from data instead of being assumed:
    trigger comes between ``max_lead`` and ``min_lead`` seconds before the failure,
    *early* before that, *late* after it, and *missed* without a trigger
    before the failure; a trigger on a drive without failure is a *false alarm*.
-3. The chosen setting maximises Youden's J = P(timely | failure) - P(alarm |
-   no failure); ties go to the one with the fewer false alarms.
+3. The chosen setting maximises the objective: ``"timely"`` (default) the
+   fraction of failures announced 0.3-3 s ahead, ties going to fewer false
+   alarms, then fewer early triggers; ``"youden"`` J = P(timely | failure) -
+   P(alarm | no failure). On the shipped models J picks a trigger that is
+   quiet on safe drives but fires 0.15 s before the failure (9 % handover
+   success in the benchmark, ``docs/guidance.md``): a missed failure is a
+   crash, a false alarm a few seconds of copilot control that is handed back,
+   so the default ranks detection first.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ import numpy as np
 
 from dsafe_agents.wrapper import CONTROL_PERIOD
 
+OBJECTIVES = ("timely", "youden")
 CALIBRATION_DRIVERS = ("expert", "human:careful", "human:average", "human:novice", "human:distracted")
 
 
@@ -55,6 +62,7 @@ class CalibrationConfig:
         sampler_steps: strided reverse steps of the evaluator (``None``: the full chain).
         t_exec: steps between replans (the wrapper's default 2).
         workers: worker processes.
+        objective: ``"timely"`` or ``"youden"`` (module docstring).
     """
 
     drivers: tuple[str, ...] = CALIBRATION_DRIVERS
@@ -71,6 +79,7 @@ class CalibrationConfig:
     sampler_steps: int | None = 10
     t_exec: int = 2
     workers: int = 2
+    objective: str = "timely"
 
     def __post_init__(self) -> None:
         self.drivers, self.horizons, self.thresholds = tuple(self.drivers), tuple(self.horizons), tuple(self.thresholds)
@@ -89,6 +98,8 @@ class CalibrationConfig:
             raise ValueError(f"consecutive must be integers >= 1, got {self.consecutive!r}")
         if not self.warmups or any(int(w) != w or w < 0 for w in self.warmups):
             raise ValueError(f"warmups must be integers >= 0, got {self.warmups!r}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
         if not 0 <= self.min_lead < self.max_lead:
             raise ValueError(f"need 0 <= min_lead < max_lead, got {self.min_lead!r} and {self.max_lead!r}")
 
@@ -184,14 +195,17 @@ def score_setting(drives: list[dict[str, Any]], horizon_index: int, threshold: f
 
 
 def grid_search(drives: list[dict[str, Any]], config: CalibrationConfig) -> list[dict[str, Any]]:
-    """Every setting of the grid, best first (J, then fewer alarms, then fewer early triggers)."""
+    """Every setting of the grid, best first under ``config.objective`` (module docstring)."""
     rows = []
     for (j, h), eta, c, w in itertools.product(enumerate(config.horizons), config.thresholds, config.consecutive,
                                                config.warmups):
         res = score_setting(drives, j, eta, c, w, config)
         rows.append({"risk_horizon": int(h), "risk_threshold": float(eta), "trigger_replans": int(c),
                      "warmup_steps": int(w), **res})
-    rows.sort(key=lambda r: (-r["J"], r["alarm"], r["early"], -r["risk_horizon"]))
+    if config.objective == "youden":
+        rows.sort(key=lambda r: (-r["J"], r["alarm"], r["early"], -r["risk_horizon"]))
+    else:
+        rows.sort(key=lambda r: (-r["timely"], r["alarm"], r["early"], r["missed"], -r["risk_horizon"]))
     return rows
 
 
