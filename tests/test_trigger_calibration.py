@@ -96,3 +96,20 @@ def test_calibrate_trigger_command_writes_the_setting_and_reuses_its_drives(tmp_
     assert "reusing the 2 drives" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="horizons"):
         main(argv[:-2] + ["--horizons", "0"])
+
+
+def test_the_timely_objective_ranks_detection_before_quiet():
+    steps = np.arange(0, 100, 2)
+    noisy = np.zeros((50, 2), dtype=np.float32)
+    noisy[5:, 0] = 0.8  # the short horizon alarms on every safe drive, the long one never does
+    fail = np.zeros((50, 2), dtype=np.float32)
+    fail[33:, 0] = 0.8  # only the short horizon announces the failure at step 80, 1.4 s ahead
+    drives = [{"driver": "a", "seed": s, "failure": None, "steps": steps, "unsafe": noisy} for s in (0, 1)]
+    drives.append({"driver": "b", "seed": 0, "failure": 80, "steps": steps, "unsafe": fail})
+    kw = dict(horizons=(5, 30), thresholds=(0.5,), consecutive=(1,), warmups=(0,))
+    timely = grid_search(drives, CalibrationConfig(objective="timely", **kw))[0]
+    youden = grid_search(drives, CalibrationConfig(objective="youden", **kw))[0]
+    assert (timely["risk_horizon"], timely["timely"], timely["alarm"]) == (5, 1, 2)
+    assert (youden["risk_horizon"], youden["timely"], youden["alarm"]) == (30, 0, 0)
+    with pytest.raises(ValueError, match="objective"):
+        CalibrationConfig(objective="f1")
