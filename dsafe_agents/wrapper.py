@@ -70,11 +70,14 @@ class SharedAutonomyConfig:
     Attributes:
         method: one of ``METHODS`` (see the module docstring).
         risk_threshold: η in (0, 1): assistance triggers when the risk score exceeds it (paper 0.5).
+            The trigger defaults (η, ``risk_horizon``, ``trigger_replans``, ``warmup_steps``) are the ones
+            ``dsafe calibrate-trigger`` chose for the shipped models (``dsafe_agents/defaults/trigger.json``,
+            the validation drives of ``dsafe pipeline``; ``docs/guidance.md``): η = 0.4 over 10 steps
+            after a 2 s warm-up announced the most failures 0.3-3 s ahead (5 of 8), but it also fires on
+            safe drives; no setting measured does both.
         num_samples: N evaluator samples per risk assessment (paper 15).
         risk_horizon: steps of each human-intent plan the risk score checks (``None``: all t_pred = 30, the
-            paper). Default 15 (1.5 s): with the fitted surrogate's 3 s error (about 12 units, more than the
-            road's half width) a 30-step check finds risk in the expert's own driving (measured risk ≈ 0.8 on
-            clean expert laps); see ``docs/guidance.md``.
+            paper). Default 10 (calibrated, see ``risk_threshold``).
         rho_min: ρ at the first assisted replan, in [0, 1] (paper 0.3, Fig. 5b).
         ramp_replans: replans over which ρ rises from ρ_min to 1 (>= 1; 1 = straight to 1). With
             ``t_exec = 2`` the default 4 gives a 0.6-0.8 s handover, as in the paper's Fig. 6 (2.1 s → 2.9 s).
@@ -85,9 +88,9 @@ class SharedAutonomyConfig:
         sampler_steps: reverse steps per plan: ``None`` is the full K-step DDPM chain of the paper, an
             int the strided DDIM faster path (see ``benchmarks/replan_latency.py``).
         trigger_replans: consecutive replans whose risk exceeds η before assistance starts (>= 1; the
-            paper: 1). 2 filters out one-off spikes of the N-sample estimate.
+            paper and the calibrated default: 1); more filters out one-off spikes of the N-sample estimate.
         warmup_steps: no trigger during the first steps of an episode, while the windows are still
-            padded with the first frame (>= 0; the paper: 0).
+            padded with the first frame (>= 0; the paper: 0; calibrated default 20, the evaluator's t_obs).
         auto_trigger: start assistance when the risk score says so (the paper). ``False`` leaves it to
             :meth:`SharedAutonomyWrapper.request_takeover` alone (a driver's "help" button, or a benchmark
             that hands over at chosen moments); risk is still scored and logged.
@@ -103,16 +106,16 @@ class SharedAutonomyConfig:
     """
 
     method: str = "diffusion_safe"
-    risk_threshold: float = 0.5
+    risk_threshold: float = 0.4
     num_samples: int = 15
-    risk_horizon: int | None = 15
+    risk_horizon: int | None = 10
     rho_min: float = 0.3
     ramp_replans: int = 4
     t_exec: int = 2
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     sampler_steps: int | None = None
     trigger_replans: int = 1
-    warmup_steps: int = 0
+    warmup_steps: int = 20
     auto_trigger: bool = True
     anchor_human_plan: bool = True
     release_threshold: float = 0.1

@@ -89,10 +89,7 @@ def test_ship_from_a_pipeline_run_folder(tmp_path):
 def test_config_defaults_are_the_shipped_calibrated_trigger():
     from dsafe_agents import SharedAutonomyConfig
 
-    path = DEFAULTS_DIR / "trigger.json"
-    if not path.exists():
-        pytest.skip("no calibrated trigger is shipped")
-    setting = json.loads(path.read_text())["setting"]
+    setting = json.loads((DEFAULTS_DIR / "trigger.json").read_text())["setting"]
     cfg = SharedAutonomyConfig()
     for key, value in setting.items():
         assert getattr(cfg, key) == value, key

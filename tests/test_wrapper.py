@@ -22,6 +22,8 @@ STRAIGHT_PLAN = torch.tensor([[0.0, 0.2]] * 15)
 
 def wrapped(method="diffusion_safe", evaluator=None, copilot=None, **cfg):
     cfg.setdefault("release_time", 1.0)
+    cfg.setdefault("trigger_replans", 1)  # the scripted plans are risky at once: trigger on the first replan
+    cfg.setdefault("warmup_steps", 0)
     config = SharedAutonomyConfig(method=method, **cfg)
     return SharedAutonomyWrapper(
         gym.make("DSafeCarRacing-v0"),
