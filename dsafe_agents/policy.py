@@ -47,8 +47,36 @@ STATE_DIM = 5
 ACTION_DIM = 2
 
 
+class WindowFeatures:
+    """What a policy config's window switches imply, and a strict ``from_dict`` (shared with the baselines).
+
+    Needs the fields ``use_position``, ``use_vision``, ``use_action_history`` and ``latent_dim``.
+    """
+
+    @property
+    def state_feature_dim(self) -> int:
+        """Per-step state features: [x, y, cos θ, sin θ, vx, vy], without x, y if not use_position."""
+        return 6 if self.use_position else 4
+
+    @property
+    def feature_dim(self) -> int:
+        """Per-step input width of the observation encoder: state features + latent + past action."""
+        return (
+            self.state_feature_dim
+            + (self.latent_dim if self.use_vision else 0)
+            + (ACTION_DIM if self.use_action_history else 0)
+        )
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]):
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+        return cls(**dict(d))
+
+
 @dataclass(frozen=True)
-class PolicyConfig:
+class PolicyConfig(WindowFeatures):
     """Windows, ablation switches and architecture of a diffusion policy.
 
     Attributes:
@@ -86,32 +114,10 @@ class PolicyConfig:
         if isinstance(self.unet, Mapping):
             object.__setattr__(self, "unet", UNetConfig(**self.unet))
 
-    @property
-    def state_feature_dim(self) -> int:
-        """Per-step state features: [x, y, cos θ, sin θ, vx, vy], without x, y if not use_position."""
-        return 6 if self.use_position else 4
-
-    @property
-    def feature_dim(self) -> int:
-        """Per-step input width of the observation encoder."""
-        return (
-            self.state_feature_dim
-            + (self.latent_dim if self.use_vision else 0)
-            + (ACTION_DIM if self.use_action_history else 0)
-        )
-
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["unet"]["channels"] = list(d["unet"]["channels"])
         return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> PolicyConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
-        return cls(**dict(d))
 
 
 def state_features(state: torch.Tensor, use_position: bool = True) -> torch.Tensor:

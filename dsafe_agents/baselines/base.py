@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -24,7 +24,7 @@ from torch import nn
 
 from dsafe_agents.models.checkpoint import load_checkpoint, save_checkpoint
 from dsafe_agents.models.encoder import VisualAutoencoder
-from dsafe_agents.policy import ACTION_DIM, DiffusionPolicy, Normalizer
+from dsafe_agents.policy import ACTION_DIM, DiffusionPolicy, Normalizer, WindowFeatures
 
 BASELINE_FORMAT = "dsafe-baseline-policy"
 BASELINE_FORMAT_VERSION = 1
@@ -37,7 +37,7 @@ def _positive_int(name: str, v: Any) -> None:
 
 
 @dataclass(frozen=True)
-class BaselineConfig:
+class BaselineConfig(WindowFeatures):
     """Role, windows and ablation switches shared by the baselines (the fields of ``PolicyConfig`` they use).
 
     Attributes:
@@ -66,28 +66,8 @@ class BaselineConfig:
         if self.role == "copilot" and self.use_action_history:
             raise ValueError("a copilot conditions on observations only (Eq. 2): use_action_history must be False")
 
-    @property
-    def state_feature_dim(self) -> int:
-        return 6 if self.use_position else 4
-
-    @property
-    def feature_dim(self) -> int:
-        """Per-step input width: state features + latent + past action (as the diffusion policy's)."""
-        return (
-            self.state_feature_dim
-            + (self.latent_dim if self.use_vision else 0)
-            + (ACTION_DIM if self.use_action_history else 0)
-        )
-
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> BaselineConfig:
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
-        return cls(**dict(d))
 
 
 class BaselinePolicy(nn.Module):

@@ -53,14 +53,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def assist_overrides(args: argparse.Namespace) -> dict:
     """Trigger and ramp settings: explicit flags over ``--trigger``'s calibrated setting over the defaults."""
-    import json
+    from dsafe_agents.evaluation.trigger_calibration import load_trigger
 
     out: dict = {}
     if getattr(args, "trigger", None) is not None:
         try:
-            out.update(json.loads(args.trigger.read_text())["setting"])
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise SystemExit(f"--trigger {args.trigger}: not a trigger.json of `dsafe calibrate-trigger` ({e})") from e
+            out.update(load_trigger(args.trigger)["setting"])
+        except ValueError as e:
+            raise SystemExit(f"--trigger {e}") from e
     for name in ("rho_min", "ramp_replans", "risk_horizon", "trigger_replans", "warmup_steps", "risk_threshold"):
         v = getattr(args, name, None)
         if v is not None:

@@ -63,7 +63,12 @@ def run(args: argparse.Namespace) -> int:
 
     from dsafe_agents.commands.benchmark import _models
     from dsafe_agents.evaluation import plots
-    from dsafe_agents.evaluation.trigger_calibration import CalibrationConfig, grid_search, record_drives
+    from dsafe_agents.evaluation.trigger_calibration import (
+        TRIGGER_FIELDS,
+        CalibrationConfig,
+        grid_search,
+        record_drives,
+    )
 
     try:
         cfg = CalibrationConfig(
@@ -74,8 +79,8 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as e:
         raise SystemExit(f"dsafe calibrate-trigger: {e}") from e
-    args.copilot = None  # only the evaluator and the surrogate matter; the copilot is the shipped one
-    models = _models(args)
+    # the drives score only the evaluator's plans; the wrapper around them needs some copilot: the shipped one
+    models = _models(argparse.Namespace(evaluator=args.evaluator, copilot=None, dynamics=args.dynamics))
     args.out.mkdir(parents=True, exist_ok=True)
     print(f"config: {json.dumps(cfg.to_dict())}")
     cache = args.out / "drives.npz"
@@ -105,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         w.writerows(rows)
     paper = next((r for r in rows if r["risk_horizon"] == max(cfg.horizons) and r["risk_threshold"] == 0.5
                   and r["trigger_replans"] == 1 and r["warmup_steps"] == 0), None)
-    setting = {k: best[k] for k in ("risk_horizon", "risk_threshold", "trigger_replans", "warmup_steps")}
+    setting = {k: best[k] for k in TRIGGER_FIELDS}
     doc = {"setting": setting, "scores": best, "paper_setting_scores": paper, "config": cfg.to_dict(),
            "drives": [{k: d[k] for k in ("driver", "seed", "failure")} for d in drives],
            "drive_wall_s": round(wall, 1)}

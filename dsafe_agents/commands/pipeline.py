@@ -150,19 +150,19 @@ def run(args: argparse.Namespace) -> int:
     calibrated = json.loads(trig.read_text())
     manifest.setdefault("metrics", {})["trigger"] = {"setting": calibrated["setting"], **calibrated["scores"]}
     if not args.skip_benchmark:
-        bench = out / "handover"
-        argv = ["benchmark", "--episodes", str(size["bench_eps"]), "--humans", BENCH_HUMANS, "--methods", "all",
-                "--evaluator", str(out / "evaluator" / "evaluator.pt"),
-                "--copilot", str(out / "copilot" / "copilot.pt"),
-                "--dynamics", str(dyn), "--max-steps", str(size["bench_steps"]), "--workers", str(args.workers),
-                "--trigger", str(trig), "--out", str(bench), *sampler]
-        stage("handover benchmark", (bench / "table_iii.md").exists(), argv)
-        manifest.setdefault("metrics", {})["table_iii"] = (bench / "table_iii.md").read_text()
-        forced = out / "handover_forced"
-        argv = [*argv[: argv.index("--trigger")], "--forced-lead", str(FORCED_LEAD), "--no-figures",
-                "--out", str(forced), *sampler]
-        stage("handover benchmark, forced lead", (forced / "table_iii.md").exists(), argv)
-        manifest["metrics"]["table_iii_forced_lead"] = (forced / "table_iii.md").read_text()
+        common = ["benchmark", "--episodes", str(size["bench_eps"]), "--humans", BENCH_HUMANS, "--methods", "all",
+                  "--evaluator", str(out / "evaluator" / "evaluator.pt"),
+                  "--copilot", str(out / "copilot" / "copilot.pt"),
+                  "--dynamics", str(dyn), "--max-steps", str(size["bench_steps"]), "--workers", str(args.workers),
+                  *sampler]
+        for name, folder, key, extra in (
+            ("handover benchmark", "handover", "table_iii", ["--trigger", str(trig)]),
+            ("handover benchmark, forced lead", "handover_forced", "table_iii_forced_lead",
+             ["--forced-lead", str(FORCED_LEAD), "--no-figures"]),
+        ):
+            table = out / folder / "table_iii.md"
+            stage(name, table.exists(), [*common, *extra, "--out", str(table.parent)])
+            manifest.setdefault("metrics", {})[key] = table.read_text()
     for name, p in (("copilot", cop), ("eval", evd)):
         root = open_store(p)
         manifest.setdefault("data", {})[name] = {"episodes": root["meta/episode_ends"].shape[0],

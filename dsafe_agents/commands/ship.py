@@ -39,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from dsafe_agents.copilot import Copilot
     from dsafe_agents.defaults import half_precision, quick_check, sha256, write_manifest
     from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.evaluation.trigger_calibration import load_trigger
     from dsafe_agents.evaluator import Evaluator
     from dsafe_agents.models.checkpoint import save_checkpoint
 
@@ -61,10 +62,9 @@ def run(args: argparse.Namespace) -> int:
     trigger = None
     if args.trigger is not None:
         try:
-            trigger = json.loads(args.trigger.read_text())
-            trigger["setting"]
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise SystemExit(f"--trigger {args.trigger}: not a trigger.json of `dsafe calibrate-trigger` ({e})") from e
+            trigger = load_trigger(args.trigger)
+        except ValueError as e:
+            raise SystemExit(f"--trigger {e}") from e
     BicycleModel.load(args.dynamics)  # refuse a bad surrogate file before writing anything
     args.out.mkdir(parents=True, exist_ok=True)
     files = {}

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from dsafe_agents.evaluation.metrics import handover_outcome
+from dsafe_agents.evaluation.workers import model_pool, worker_models
 from dsafe_agents.wrapper import CONTROL_PERIOD, METHODS, SharedAutonomyConfig
 
 HANDOVER_METHODS = ("diffusion_safe", "no_guidance", "hard_switch", "simple_blend")
@@ -212,19 +213,8 @@ def _job(args: tuple) -> dict[str, Any]:
     if kind == "counterfactual":
         return {"kind": kind, "human": human, "seed": seed,
                 "failure_step": unassisted_failure(human, seed, config.max_steps, config.env_kwargs)}
-    res = assisted_episode(method, human, seed, _WORKER_MODELS, config, forced_step=forced_step)
+    res = assisted_episode(method, human, seed, worker_models(), config, forced_step=forced_step)
     return {"kind": kind, "record": res["record"], "context": res["context"]}
-
-
-_WORKER_MODELS: tuple[Any, Any, Any] | None = None
-
-
-def _init_worker(models: tuple[Any, Any, Any], threads: int) -> None:
-    import torch
-
-    global _WORKER_MODELS
-    torch.set_num_threads(threads)
-    _WORKER_MODELS = models
 
 
 def run_benchmark(config: BenchmarkConfig, models: tuple[Any, Any, Any], progress: bool = True) -> dict[str, Any]:
@@ -235,23 +225,14 @@ def run_benchmark(config: BenchmarkConfig, models: tuple[Any, Any, Any], progres
     counterfactuals = [("counterfactual", h, s, None, config, None) for h in config.humans for s in seeds]
     n_assisted = len(config.humans) * len(seeds) * len(config.methods)
     bar = tqdm(total=len(counterfactuals) + n_assisted, desc="benchmark episodes", unit="ep", disable=not progress)
-    pool = None
-    if config.workers == 1:
-        _init_worker(models, 1)
-        run_jobs = lambda jobs: map(_job, jobs)  # noqa: E731
-    else:
-        import multiprocessing as mp
-
-        pool = mp.get_context("spawn").Pool(config.workers, initializer=_init_worker, initargs=(models, 1))
-        run_jobs = lambda jobs: pool.imap_unordered(_job, jobs)  # noqa: E731
     results: list[dict[str, Any]] = []
+    with model_pool(models, config.workers) as run:
 
-    def run_all(jobs: list[tuple]) -> None:
-        for r in run_jobs(jobs):
-            results.append(r)
-            bar.update()
+        def run_all(jobs: list[tuple]) -> None:
+            for r in run(_job, jobs):
+                results.append(r)
+                bar.update()
 
-    try:
         if config.forced_lead is None:  # one batch: the risk trigger does not need the counterfactual
             run_all(counterfactuals + [("assisted", h, s, m, config, None) for h in config.humans for s in seeds
                                        for m in config.methods])
@@ -265,10 +246,6 @@ def run_benchmark(config: BenchmarkConfig, models: tuple[Any, Any, Any], progres
                 else:
                     assisted += [("assisted", r["human"], r["seed"], m, config, forced) for m in config.methods]
             run_all(assisted)
-    finally:
-        if pool is not None:
-            pool.close()
-            pool.join()
     bar.close()
     failures = {(r["human"], r["seed"]): r["failure_step"] for r in results if r["kind"] == "counterfactual"}
     records, contexts = [], []

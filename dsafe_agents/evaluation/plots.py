@@ -25,6 +25,13 @@ def _plt():
     return plt
 
 
+def _save(fig: Any, path: Path) -> Path:
+    """Write ``fig`` to ``path`` (PNG, 110 dpi) and close it."""
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return path
+
+
 def rho_sweep(
     contexts: list[dict[str, Any]],
     models: tuple[Any, Any, Any],
@@ -85,9 +92,7 @@ def plot_rho_sweep(rhos: np.ndarray, sweep: dict[str, np.ndarray], out_dir: Path
     ax.set_title(f"partial diffusion: deviation vs ρ ({len(sweep['ade_human'])} triggers)")
     ax.legend()
     fig.tight_layout()
-    paths.append(out_dir / "rho_sweep.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(fig, out_dir / "rho_sweep.png"))
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for key, label, color in (("unsafe_guided", "with guidance", "tab:blue"), ("unsafe_plain", "without guidance",
                                                                                "tab:red")):
@@ -97,9 +102,7 @@ def plot_rho_sweep(rhos: np.ndarray, sweep: dict[str, np.ndarray], out_dir: Path
     ax.set_title("safety violation rate vs ρ (surrogate rollout, R ≤ 0)")
     ax.legend()
     fig.tight_layout()
-    paths.append(out_dir / "unsafe_vs_rho.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(fig, out_dir / "unsafe_vs_rho.png"))
     return paths
 
 
@@ -116,10 +119,7 @@ def plot_rho_min(rows: list[dict[str, float]], out_dir: Path) -> Path:
     ax2.set_ylabel("unsafe handovers (%)", color="tab:red")
     ax.set_title("ρ_min trade-off")
     fig.tight_layout()
-    path = out_dir / "rho_min_tradeoff.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out_dir / "rho_min_tradeoff.png")
 
 
 def plot_trigger_calibration(rows: list[dict[str, Any]], config: Any, out_dir: Path) -> Path:
@@ -143,10 +143,7 @@ def plot_trigger_calibration(rows: list[dict[str, Any]], config: Any, out_dir: P
     ax.legend(title="risk horizon", fontsize=7)
     ax.set_title("trigger calibration")
     fig.tight_layout()
-    path = out_dir / "trigger_calibration.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out_dir / "trigger_calibration.png")
 
 
 def plot_command_traces(traces: dict[str, dict[str, Any]], out_dir: Path, title: str) -> Path:
@@ -175,10 +172,7 @@ def plot_command_traces(traces: dict[str, dict[str, Any]], out_dir: Path, title:
     axes[0].legend(fontsize=7, loc="best")
     axes[0].set_title(title)
     fig.tight_layout()
-    path = out_dir / "command_traces.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out_dir / "command_traces.png")
 
 
 def write_gif(frames: list[np.ndarray], path: Path, fps: int = 10, max_side: int = 480) -> Path:

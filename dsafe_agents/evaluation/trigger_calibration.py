@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from dsafe_agents.evaluation.workers import model_pool, worker_models
 from dsafe_agents.wrapper import CONTROL_PERIOD
 
 OBJECTIVES = ("timely", "youden")
@@ -105,6 +106,25 @@ class CalibrationConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+TRIGGER_FIELDS = ("risk_horizon", "risk_threshold", "trigger_replans", "warmup_steps")
+
+
+def load_trigger(path: Any) -> dict[str, Any]:
+    """A ``trigger.json`` of ``dsafe calibrate-trigger``; ``ValueError`` naming the file if it is not one."""
+    import json
+    from pathlib import Path
+
+    try:
+        doc = json.loads(Path(path).read_text())
+        setting = doc["setting"]
+        missing = [k for k in TRIGGER_FIELDS if k not in setting]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a trigger.json of `dsafe calibrate-trigger` ({e})") from e
+    if missing:
+        raise ValueError(f"{path}: its setting lacks {missing}")
+    return doc
 
 
 def record_drive(driver: str, seed: int, models: tuple[Any, Any, Any], config: CalibrationConfig) -> dict[str, Any]:
@@ -209,20 +229,9 @@ def grid_search(drives: list[dict[str, Any]], config: CalibrationConfig) -> list
     return rows
 
 
-_WORKER_MODELS: tuple[Any, Any, Any] | None = None
-
-
-def _init_worker(models: tuple[Any, Any, Any]) -> None:
-    import torch
-
-    global _WORKER_MODELS
-    torch.set_num_threads(1)
-    _WORKER_MODELS = models
-
-
 def _job(args: tuple[str, int, CalibrationConfig]) -> dict[str, Any]:
     driver, seed, config = args
-    return record_drive(driver, seed, _WORKER_MODELS, config)
+    return record_drive(driver, seed, worker_models(), config)
 
 
 def record_drives(config: CalibrationConfig, models: tuple[Any, Any, Any], progress: bool = True) -> list[dict]:
@@ -230,20 +239,8 @@ def record_drives(config: CalibrationConfig, models: tuple[Any, Any, Any], progr
     from tqdm import tqdm
 
     jobs = [(d, config.seed + i, config) for d in config.drivers for i in range(config.episodes)]
-    bar = tqdm(total=len(jobs), desc="validation drives", unit="drive", disable=not progress)
-    if config.workers == 1:
-        _init_worker(models)
-        out = []
-        for j in jobs:
-            out.append(_job(j))
-            bar.update()
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(config.workers, initializer=_init_worker, initargs=(models,)) as pool:
-            out = []
-            for r in pool.imap(_job, jobs):
-                out.append(r)
-                bar.update()
-    bar.close()
+    out = []
+    with model_pool(models, config.workers, ordered=True) as run:
+        for r in tqdm(run(_job, jobs), total=len(jobs), desc="validation drives", unit="drive", disable=not progress):
+            out.append(r)
     return out
