@@ -21,6 +21,7 @@ guidance)`` (the reverse chain of Eq. 7 / 12 from ``x^{k_start}`` to ``x^0``),
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -28,6 +29,7 @@ import torch
 from dsafe_agents.diffusion.sampling import q_sample
 from dsafe_agents.diffusion.strided import strided_sample_loop
 from dsafe_agents.guidance import GuidanceConfig, SafetyGuidance
+from dsafe_agents.risk import horizon_certificate
 
 
 def diffusion_step_of_ratio(rho: float, num_steps: int) -> int:
@@ -122,3 +124,86 @@ def guided_plan(
     )
     plan = partial_diffusion(copilot, cond, rho, human_plan, guidance, generator, n, num_steps)
     return plan, guidance
+
+
+@dataclass
+class CertifiedPlan:
+    """The plan :func:`certified_plan` keeps, with the ρ it was denoised from and its horizon certificate."""
+
+    plan: torch.Tensor  # (t_pred, 2) real actions
+    rho: float  # the ρ the kept plan was partially diffused from (>= the requested ρ)
+    certificate: float  # Eq. 3: the lowest V its surrogate rollout reaches
+    safe: bool  # certificate > margin
+    levels_tried: int  # ρ levels sampled before one had a safe candidate (or all of them)
+
+
+def escalation_levels(rho: float, escalate: bool) -> list[float]:
+    """The ρ levels :func:`certified_plan` tries in turn: ``ρ``, then halfway to 1, then 1 (with ``escalate``)."""
+    rho = float(rho)
+    if not escalate or rho >= 1.0:
+        return [rho]
+    return [rho, 0.5 * (rho + 1.0), 1.0]
+
+
+def certified_plan(
+    copilot: Any,
+    obs_window: Any,
+    state: Any,
+    certificate: Any,
+    dynamics: Any,
+    rho: float,
+    human_plan: torch.Tensor | None,
+    config: GuidanceConfig | None = None,
+    prev_action: Any = None,
+    generator: torch.Generator | None = None,
+    candidates: int = 8,
+    num_steps: int | None = None,
+    escalate: bool = True,
+    margin: float = 0.0,
+    reference: torch.Tensor | None = None,
+) -> CertifiedPlan:
+    """Guided partial diffusion whose plan is checked by the horizon certificate (beyond the paper).
+
+    At each ρ level of :func:`escalation_levels`, ``candidates`` guided plans are drawn by
+    :func:`partial_diffusion` (Alg. 1) and scored by Eq. 3 through ``F_hat``. The first level with a plan
+    whose certificate exceeds ``margin`` wins; among its safe plans the one closest (mean action distance)
+    to the human plan is kept when ρ < 1 (the least intervention that is safe), else the one closest to
+    ``reference`` (e.g. the rest of the plan being executed, for continuity), else the safest. When no
+    level has a safe plan, the safest plan of all is kept. ``candidates = 1`` with ``escalate = False`` is
+    :func:`guided_plan` with ``n = 1`` (same random draws).
+    """
+    if isinstance(candidates, bool) or int(candidates) != candidates or candidates < 1:
+        raise ValueError(f"candidates must be an integer >= 1, got {candidates!r}")
+    t_pred = int(copilot.config.t_pred)
+    cond = copilot.encode_condition(obs_window)
+    guidance = SafetyGuidance(
+        certificate, dynamics, state, copilot.unnormalize_actions, copilot.schedule.K, config, prev_action
+    )
+    levels = escalation_levels(rho, escalate)
+    best: CertifiedPlan | None = None
+    for i, level in enumerate(levels):
+        human = human_plan if level < 1.0 else None
+        plans = partial_diffusion(copilot, cond, level, human, guidance, generator, int(candidates), num_steps)
+        finite = torch.isfinite(plans).flatten(1).all(dim=1)
+        if not bool(finite.any()):
+            raise FloatingPointError("copilot returned a non-finite plan")
+        plans = plans.detach()
+        with torch.no_grad():  # a non-finite candidate is never kept
+            r = horizon_certificate(certificate, dynamics, state, torch.where(finite[:, None, None], plans, 0.0),
+                                    prev_action)
+        r = torch.where(finite, r, torch.full_like(r, -torch.inf))
+        safe = r > margin
+        if bool(safe.any()):
+            ref = fit_horizon(torch.as_tensor(human_plan, dtype=torch.float32), t_pred) if human is not None else (
+                None if reference is None else fit_horizon(torch.as_tensor(reference, dtype=torch.float32), t_pred))
+            if ref is None:
+                idx = int(torch.argmax(torch.where(safe, r, torch.full_like(r, -torch.inf))))
+            else:
+                dist = (plans - ref).norm(dim=-1).mean(dim=-1)
+                idx = int(torch.argmin(torch.where(safe, dist, torch.full_like(dist, torch.inf))))
+            return CertifiedPlan(plans[idx], level, float(r[idx]), True, i + 1)
+        idx = int(torch.argmax(r))
+        if best is None or float(r[idx]) > best.certificate:
+            best = CertifiedPlan(plans[idx], level, float(r[idx]), False, i + 1)
+    best.levels_tried = len(levels)
+    return best

@@ -53,7 +53,7 @@ import torch
 from dsafe_agents.defaults import DEFAULTS_DIR
 from dsafe_agents.diffusion.strided import sample_policy
 from dsafe_agents.guidance import GuidanceConfig
-from dsafe_agents.handover import guided_plan
+from dsafe_agents.handover import certified_plan
 from dsafe_agents.risk import RiskAssessment, RiskConfig, assess_risk
 from dsafe_env.validation import check_action
 
@@ -75,6 +75,10 @@ class SharedAutonomyConfig:
             the validation drives of ``dsafe pipeline``; ``docs/guidance.md``): η = 0.4 over 10 steps
             after a 2 s warm-up announced the most failures 0.3-3 s ahead (5 of 8), but it also fires on
             safe drives; no setting measured does both.
+        risk_margin: a human-intent plan counts as unsafe when its rollout comes within this many world
+            units of the safe set's boundary (>= 0; the paper 0; ``RiskConfig.margin``).
+        risk_inaction: also score the human's current command held over the risk horizon; if that leaves
+            the safe set, the risk is 1 (beyond the paper; ``RiskConfig.inaction``).
         num_samples: N evaluator samples per risk assessment (paper 15).
         risk_horizon: steps of each human-intent plan the risk score checks (``None``: all t_pred = 30, the
             paper). Default 10 (calibrated, see ``risk_threshold``).
@@ -98,6 +102,14 @@ class SharedAutonomyConfig:
             human's command) so that it starts at the command the human gives now, the shift fading over
             ``2 t_exec`` steps. The evaluator predicts this step's action too, but the wrapper observes it;
             ``False`` hands over the sample as is (the paper).
+        plan_candidates: guided copilot plans drawn per replan, of which the one that passes the horizon
+            certificate (Eq. 3, through ``F_hat``) is kept (beyond the paper, ``handover.certified_plan``;
+            >= 1; 1 is the paper's single sample). ``no_guidance`` always draws one: it uses the certificate
+            nowhere.
+        escalate_rho: while ρ < 1 (``diffusion_safe``), when no candidate partially diffused at the ramp's ρ
+            passes the certificate, try ρ halfway to 1, then ρ = 1; the ramp's ρ then rises to the level
+            used, never falls back (beyond the paper; ``False``: the ramp alone sets ρ).
+        certificate_margin: world units by which a candidate's rollout must stay inside the safe set to pass.
         release_threshold: the risk score under which the copilot may hand control back, in [0, 1).
         release_time: seconds the risk must stay under ``release_threshold`` before handing back (> 0);
             ``None`` never hands back (the paper stops at full takeover).
@@ -107,6 +119,8 @@ class SharedAutonomyConfig:
 
     method: str = "diffusion_safe"
     risk_threshold: float = 0.4
+    risk_margin: float = 0.0
+    risk_inaction: bool = False
     num_samples: int = 15
     risk_horizon: int | None = 10
     rho_min: float = 0.3
@@ -118,6 +132,9 @@ class SharedAutonomyConfig:
     warmup_steps: int = 20
     auto_trigger: bool = True
     anchor_human_plan: bool = True
+    plan_candidates: int = 8
+    escalate_rho: bool = True
+    certificate_margin: float = 0.0
     release_threshold: float = 0.1
     release_time: float | None = 2.0
     handback: str = "ramp"
@@ -128,12 +145,14 @@ class SharedAutonomyConfig:
             self.guidance = GuidanceConfig(**self.guidance)
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-        RiskConfig(self.num_samples, self.risk_threshold, self.risk_horizon)  # validates N, η and the horizon
+        _ = self.risk  # validates N, η, the horizon and the margin
         if not 0.0 <= self.rho_min <= 1.0:
             raise ValueError(f"rho_min must be in [0, 1], got {self.rho_min!r}")
         if isinstance(self.warmup_steps, bool) or int(self.warmup_steps) != self.warmup_steps or self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be an integer >= 0, got {self.warmup_steps!r}")
-        for name in ("ramp_replans", "t_exec", "trigger_replans"):
+        if not self.certificate_margin >= 0:
+            raise ValueError(f"certificate_margin must be >= 0 world units, got {self.certificate_margin!r}")
+        for name in ("ramp_replans", "t_exec", "trigger_replans", "plan_candidates"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
@@ -148,7 +167,8 @@ class SharedAutonomyConfig:
 
     @property
     def risk(self) -> RiskConfig:
-        return RiskConfig(self.num_samples, self.risk_threshold, self.risk_horizon)
+        return RiskConfig(self.num_samples, self.risk_threshold, self.risk_horizon, self.risk_margin,
+                          self.risk_inaction)
 
     @property
     def effective_guidance(self) -> GuidanceConfig:
@@ -156,6 +176,11 @@ class SharedAutonomyConfig:
         if self.method == "no_guidance":
             return GuidanceConfig(**{**asdict(self.guidance), "scale": 0.0})
         return self.guidance
+
+    @property
+    def effective_candidates(self) -> int:
+        """Copilot candidates actually drawn per replan: one for ``no_guidance`` (no certificate at all)."""
+        return 1 if self.method == "no_guidance" else self.plan_candidates
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -245,6 +270,8 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._last_safe_plan: np.ndarray | None = None
         self._last_safe_step = 0
         self._human_plan: np.ndarray | None = None
+        self._plan_certificate: float | None = None
+        self._plan_rho: float | None = None
         self._risk = 0.0
         self._prev_executed: np.ndarray | None = None
         self._ever_triggered = False
@@ -379,7 +406,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             plans = torch.as_tensor(plans, dtype=torch.float32)
             if not torch.isfinite(plans).all():
                 raise FloatingPointError("evaluator returned non-finite plans")
-            assessment = assess_risk(plans, cert, self.dynamics, state, cfg.risk, prev)
+            assessment = assess_risk(plans, cert, self.dynamics, state, cfg.risk, prev, a_h)
             self.last_assessment = assessment
             self._risk = assessment.score
             # the human plan to hand over from: the sample that agrees best with what the human does now
@@ -397,7 +424,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             risky, self._takeover_requested = True, False
         triggered = self._advance_phase(risky)
         if self.phase == "human" or cfg.method == "human_only":
-            self._plan = None
+            self._plan = self._plan_certificate = self._plan_rho = None
             return triggered, fallback
         try:
             self._plan = self._copilot_plan(state, prev)
@@ -454,13 +481,21 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         w, _ = self._window(self.copilot, with_actions=False)
         rho = 1.0 if cfg.method in ("simple_blend", "hard_switch", "copilot_only") else self.rho
         human = None if rho >= 1.0 else torch.as_tensor(self._human_plan)
-        plan, _ = guided_plan(
-            self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance,
-            prev, self._generator, 1, cfg.sampler_steps,
+        ongoing = None  # the rest of the plan being executed: continuity for the choice among safe plans
+        if self._plan is not None and self._plan_step < len(self._plan):
+            ongoing = torch.as_tensor(self._plan[self._plan_step:])
+        escalate = cfg.escalate_rho and cfg.method == "diffusion_safe"
+        out = certified_plan(
+            self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance, prev, self._generator,
+            cfg.effective_candidates, cfg.sampler_steps, escalate, cfg.certificate_margin, ongoing,
         )
-        plan = plan[0].detach().numpy()
+        plan = out.plan.numpy()
         if not np.all(np.isfinite(plan)):
             raise FloatingPointError("copilot returned a non-finite plan")
+        self._plan_certificate, self._plan_rho = out.certificate, out.rho
+        if escalate and out.rho > self.rho + 1e-9:  # the ramp rises to the level the certificate needed
+            self.rho = out.rho
+            self.phase = "copilot" if out.rho >= 1.0 - 1e-9 else "handover"
         return plan
 
     def _executed_action(self, a_h: np.ndarray) -> tuple[np.ndarray, str | None]:
@@ -490,5 +525,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "triggered": bool(triggered),
             "plan": None if self._plan is None else self._plan.copy(),
             "human_plan": None if self._human_plan is None else self._human_plan.copy(),
+            "plan_certificate": self._plan_certificate,
+            "plan_rho": self._plan_rho,
             "fallback": fallback,
         }

@@ -11,7 +11,13 @@ from fakes import GaussianCopilot
 
 from dsafe_agents.dynamics import BicycleModel
 from dsafe_agents.guidance import GuidanceConfig, SafetyGuidance, guidance_weight, safety_cost
-from dsafe_agents.handover import diffusion_step_of_ratio, guided_plan, partial_diffusion
+from dsafe_agents.handover import (
+    certified_plan,
+    diffusion_step_of_ratio,
+    escalation_levels,
+    guided_plan,
+    partial_diffusion,
+)
 from dsafe_agents.risk import RiskConfig, assess_risk, horizon_certificate, risk_score
 from dsafe_env.certificate import SafetyCertificate
 
@@ -180,3 +186,61 @@ def test_risk_horizon_scores_only_the_first_steps():
     assert assess_risk(late_turn, cert, dyn, STATE, RiskConfig(15, 0.5, horizon=8)).score == 0.0
     with pytest.raises(ValueError, match="horizon"):
         RiskConfig(horizon=0)
+
+
+def test_certified_plan_with_one_candidate_is_the_guided_plan():
+    cert, dyn, cop = straight_road(), BicycleModel(), GaussianCopilot(RIGHT, s=0.2)
+    ref, _ = guided_plan(cop, None, STATE, cert, dyn, 0.5, STRAIGHT, generator=torch.Generator().manual_seed(4))
+    out = certified_plan(cop, None, STATE, cert, dyn, 0.5, STRAIGHT, generator=torch.Generator().manual_seed(4),
+                         candidates=1, escalate=False)
+    torch.testing.assert_close(out.plan, ref[0])
+    assert out.rho == 0.5 and out.levels_tried == 1
+
+
+def test_certified_plan_keeps_a_safe_candidate_the_single_sample_misses():
+    cert, dyn = straight_road(), BicycleModel()
+    cop = GaussianCopilot(torch.tensor([[0.15, 0.0]] * 15), s=0.2)  # about half of its plans leave the road
+    none = GuidanceConfig(scale=0.0)
+    singles = torch.stack([
+        guided_plan(cop, None, STATE, cert, dyn, config=none, generator=torch.Generator().manual_seed(i))[0][0]
+        for i in range(20)])
+    single_unsafe = float((horizon_certificate(cert, dyn, STATE, singles) <= 0).float().mean())
+    kept = [certified_plan(cop, None, STATE, cert, dyn, 1.0, None, none, generator=torch.Generator().manual_seed(i),
+                           candidates=8) for i in range(20)]
+    assert single_unsafe > 0.4
+    assert all(k.safe and k.certificate > 0 for k in kept)
+    r = horizon_certificate(cert, dyn, STATE, torch.stack([k.plan for k in kept]))
+    torch.testing.assert_close(r, torch.tensor([k.certificate for k in kept]))
+
+
+def test_certified_plan_escalates_rho_only_when_the_human_plan_is_unsafe():
+    cert, dyn = straight_road(), BicycleModel()
+    cop = GaussianCopilot(STRAIGHT, s=0.3)  # the copilot drives straight down the road
+    gen = torch.Generator().manual_seed(0)
+    unsafe_human = certified_plan(cop, None, STATE, cert, dyn, 0.1, RIGHT, GuidanceConfig(scale=0.0), None, gen)
+    assert unsafe_human.safe and unsafe_human.rho > 0.1 and unsafe_human.levels_tried >= 2
+    stuck = certified_plan(cop, None, STATE, cert, dyn, 0.1, RIGHT, GuidanceConfig(scale=0.0), None, gen,
+                           escalate=False)
+    assert stuck.rho == 0.1 and not stuck.safe and stuck.certificate <= 0
+    gentle = torch.tensor([[0.05, 0.0]] * 15)  # safe: kept at the ramp's rho, the candidate closest to it
+    kept = certified_plan(cop, None, STATE, cert, dyn, 0.3, gentle, GuidanceConfig(scale=0.0), None, gen)
+    assert kept.rho == 0.3 and kept.safe and kept.levels_tried == 1
+    assert escalation_levels(0.3, True) == [0.3, 0.65, 1.0] and escalation_levels(1.0, True) == [1.0]
+    with pytest.raises(ValueError, match="candidates"):
+        certified_plan(cop, None, STATE, cert, dyn, 1.0, None, candidates=0)
+
+
+def test_risk_margin_and_the_inaction_hypothesis():
+    cert, dyn = straight_road(), BicycleModel()
+    plans = STRAIGHT.expand(15, 15, 2)  # every sample stays 5 units inside the road
+    assert assess_risk(plans, cert, dyn, STATE, RiskConfig(15, 0.5)).score == 0.0
+    assert assess_risk(plans, cert, dyn, STATE, RiskConfig(15, 0.5, margin=6.0)).score == 1.0
+    lapse = RiskConfig(15, 0.5, inaction=True)
+    held_right = assess_risk(plans, cert, dyn, STATE, lapse, held_action=[0.6, 0.0])
+    assert held_right.triggered and held_right.score == 1.0 and held_right.held_certificate <= 0
+    held_straight = assess_risk(plans, cert, dyn, STATE, lapse, held_action=[0.0, 0.0])
+    assert not held_straight.triggered and held_straight.held_certificate == pytest.approx(5.0, abs=0.5)
+    with pytest.raises(ValueError, match="held_action"):
+        assess_risk(plans, cert, dyn, STATE, lapse)
+    with pytest.raises(ValueError, match="margin"):
+        RiskConfig(margin=-0.5)

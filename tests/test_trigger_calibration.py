@@ -8,8 +8,17 @@ from dsafe_agents.evaluation.trigger_calibration import (
     classify,
     first_trigger,
     grid_search,
+    risk_trace,
     score_setting,
 )
+
+
+def drive(name, failure, steps, unsafe, n=10, held=None):
+    """A recorded drive whose unsafe fraction per (replan, horizon) is ``unsafe``: certificates -1 or +5."""
+    k = np.rint(np.asarray(unsafe) * n).astype(int)  # (R, H) unsafe samples
+    minv = np.where(np.arange(n)[None, :, None] < k[:, None, :], -1.0, 5.0).astype(np.float32)
+    held = np.full(k.shape, 5.0, np.float32) if held is None else np.asarray(held, np.float32)
+    return {"driver": name, "seed": 0, "failure": failure, "steps": steps, "minv": minv, "held": held}
 
 
 def test_first_trigger_respects_persistence_and_warmup():
@@ -42,12 +51,12 @@ def _drives():
     fail = np.zeros((50, 2), dtype=np.float32)
     fail[33:, 0] = 0.8
     fail[:, 1] = 0.9
-    return [{"driver": "a", "seed": 0, "failure": None, "steps": steps, "unsafe": safe},
-            {"driver": "b", "seed": 0, "failure": 80, "steps": steps, "unsafe": fail}]
+    return [drive("a", None, steps, safe), drive("b", 80, steps, fail)]
 
 
 def test_scores_and_grid_prefer_the_setting_that_separates_failures_from_safe_drives():
-    cfg = CalibrationConfig(horizons=(10, 30), thresholds=(0.5,), consecutive=(1, 2), warmups=(0,))
+    cfg = CalibrationConfig(horizons=(10, 30), thresholds=(0.5,), consecutive=(1, 2), warmups=(0,), margins=(0.0,),
+                            inaction=(False,))
     one = score_setting(_drives(), 0, 0.5, 1, 0, cfg)
     assert (one["timely"], one["alarm"], one["J"]) == (1, 1, 0.0)  # the spike is a false alarm
     two = score_setting(_drives(), 0, 0.5, 2, 0, cfg)
@@ -87,9 +96,10 @@ def test_calibrate_trigger_command_writes_the_setting_and_reuses_its_drives(tmp_
             "--no-progress", "--sampler-steps", "2"]
     assert main(argv) == 0
     doc = json.loads((out / "trigger.json").read_text())
-    assert set(doc["setting"]) == {"risk_horizon", "risk_threshold", "trigger_replans", "warmup_steps"}
+    assert set(doc["setting"]) == {"risk_horizon", "risk_threshold", "trigger_replans", "warmup_steps",
+                                   "risk_margin", "risk_inaction"}
     assert doc["setting"]["risk_horizon"] in (4, 12) and len(doc["drives"]) == 2
-    assert (out / "grid.csv").read_text().count("\n") == 1 + 2 * 1 * 3 * 3
+    assert (out / "grid.csv").read_text().count("\n") == 1 + 2 * 1 * 3 * 3 * 2 * 2  # x 2 margins x inaction
     assert (out / "trigger_calibration.png").stat().st_size > 0
     capsys.readouterr()
     assert main(argv + ["--thresholds", "0.5,0.7"]) == 0  # a new grid replays the same drives
@@ -104,12 +114,27 @@ def test_the_timely_objective_ranks_detection_before_quiet():
     noisy[5:, 0] = 0.8  # the short horizon alarms on every safe drive, the long one never does
     fail = np.zeros((50, 2), dtype=np.float32)
     fail[33:, 0] = 0.8  # only the short horizon announces the failure at step 80, 1.4 s ahead
-    drives = [{"driver": "a", "seed": s, "failure": None, "steps": steps, "unsafe": noisy} for s in (0, 1)]
-    drives.append({"driver": "b", "seed": 0, "failure": 80, "steps": steps, "unsafe": fail})
-    kw = dict(horizons=(5, 30), thresholds=(0.5,), consecutive=(1,), warmups=(0,))
+    drives = [{**drive("a", None, steps, noisy), "seed": s} for s in (0, 1)]
+    drives.append(drive("b", 80, steps, fail))
+    kw = dict(horizons=(5, 30), thresholds=(0.5,), consecutive=(1,), warmups=(0,), margins=(0.0,), inaction=(False,))
     timely = grid_search(drives, CalibrationConfig(objective="timely", **kw))[0]
     youden = grid_search(drives, CalibrationConfig(objective="youden", **kw))[0]
     assert (timely["risk_horizon"], timely["timely"], timely["alarm"]) == (5, 1, 2)
     assert (youden["risk_horizon"], youden["timely"], youden["alarm"]) == (30, 0, 0)
     with pytest.raises(ValueError, match="objective"):
         CalibrationConfig(objective="f1")
+
+
+def test_margin_and_inaction_raise_the_risk_before_the_boundary():
+    steps = np.arange(0, 20, 2)
+    d = drive("a", None, steps, np.zeros((10, 1)))
+    d["minv"][6:, :3, 0] = 1.0  # from step 12 three samples pass within 1 unit of the boundary
+    d["held"][4:, 0] = 0.5  # from step 8 the held command comes within 0.5 units
+    np.testing.assert_allclose(risk_trace(d, 0, 0.0, False), 0.0)
+    np.testing.assert_allclose(risk_trace(d, 0, 1.5, False), [0] * 6 + [0.3] * 4)
+    np.testing.assert_allclose(risk_trace(d, 0, 0.0, True), 0.0)  # the held command stays inside
+    np.testing.assert_allclose(risk_trace(d, 0, 1.0, True), [0] * 4 + [1.0] * 6)
+    with pytest.raises(ValueError, match="margins"):
+        CalibrationConfig(margins=(-1.0,))
+    with pytest.raises(ValueError, match="inaction"):
+        CalibrationConfig(inaction=())

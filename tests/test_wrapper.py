@@ -262,3 +262,20 @@ def test_request_takeover_with_the_risk_trigger_off():
     env.request_takeover()
     obs, _, _, _, info = env.step(np.array([0.0, 0.3], np.float32))  # step 4: a replanning instant
     assert info["assist"]["triggered"] and info["assist"]["phase"] == "handover"
+
+
+def test_escalation_raises_the_ramp_when_the_human_plan_fails_the_certificate():
+    steep = dict(rho_min=0.1, ramp_replans=4)  # ρ steps by 0.3 per replan
+    free = run(wrapped(escalate_rho=True, **steep), 8, human=(1.0, 1.0))
+    fixed = run(wrapped(escalate_rho=False, **steep), 8, human=(1.0, 1.0))
+    assert [round(i["assist"]["rho"], 3) for i in fixed] == [0.1, 0.1, 0.4, 0.4, 0.7, 0.7, 1.0, 1.0]
+    assert fixed[0]["assist"]["plan_certificate"] <= 0  # the human's hard right turn, barely noised, leaves the road
+    rhos = [i["assist"]["rho"] for i in free]
+    assert rhos[0] == pytest.approx(0.55) and all(b >= a for a, b in zip(rhos, rhos[1:], strict=False))
+    assert free[0]["assist"]["plan_rho"] == pytest.approx(0.55) and free[0]["assist"]["plan_certificate"] > 0
+    hard = run(wrapped("hard_switch", plan_candidates=1), 2)  # no ramp to escalate; one candidate
+    assert hard[0]["assist"]["plan_rho"] == 1.0
+    with pytest.raises(ValueError, match="plan_candidates"):
+        SharedAutonomyConfig(plan_candidates=0)
+    with pytest.raises(ValueError, match="certificate_margin"):
+        SharedAutonomyConfig(certificate_margin=-1.0)

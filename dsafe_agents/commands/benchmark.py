@@ -34,6 +34,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trigger-replans", type=int, default=None, help="consecutive risky replans before a trigger")
     parser.add_argument("--warmup-steps", type=int, default=None, help="no trigger during the first steps")
     parser.add_argument("--risk-threshold", type=float, default=None, help="eta")
+    parser.add_argument("--risk-margin", type=float, default=None,
+                        help="world units inside the boundary at which an intent plan already counts as unsafe")
+    parser.add_argument("--risk-inaction", choices=["on", "off"], default=None,
+                        help="also score the human's command held over the risk horizon")
+    parser.add_argument("--plan-candidates", type=int, default=None,
+                        help="guided copilot plans per replan, the kept one passes the horizon certificate (default 8)")
+    parser.add_argument("--no-escalate", action="store_true",
+                        help="diffusion_safe: never raise rho above the ramp when the certificate rejects the plan")
     parser.add_argument("--forced-lead", type=float, default=None,
                         help="hand over this many seconds before the unassisted failure, risk trigger off "
                              "(episodes whose human never fails are skipped)")
@@ -61,10 +69,15 @@ def assist_overrides(args: argparse.Namespace) -> dict:
             out.update(load_trigger(args.trigger)["setting"])
         except ValueError as e:
             raise SystemExit(f"--trigger {e}") from e
-    for name in ("rho_min", "ramp_replans", "risk_horizon", "trigger_replans", "warmup_steps", "risk_threshold"):
+    for name in ("rho_min", "ramp_replans", "risk_horizon", "trigger_replans", "warmup_steps", "risk_threshold",
+                 "risk_margin", "plan_candidates"):
         v = getattr(args, name, None)
         if v is not None:
             out[name] = v
+    if getattr(args, "risk_inaction", None) is not None:
+        out["risk_inaction"] = args.risk_inaction == "on"
+    if getattr(args, "no_escalate", False):
+        out["escalate_rho"] = False
     if out.get("risk_horizon") == 0:
         out["risk_horizon"] = None  # 0 on the command line: the whole plan
     return out

@@ -1,8 +1,9 @@
-"""Choose the risk trigger's horizon, threshold, persistence and warm-up from unassisted validation drives.
+"""Choose the risk trigger's horizon, threshold, persistence, warm-up, margin and inaction check from drives.
 
-Drives D_eval's presets and the expert on validation track seeds (disjoint
-from the datasets' and the benchmark's), records the evaluator's unsafe
-fraction at every replan for every horizon, and replays the grid of trigger
+Drives D_eval's presets and the expert unassisted on validation track seeds
+(disjoint from the datasets' and the benchmark's), records the certificate of
+every evaluator sample and of the held command at every replan for every
+horizon, and replays the grid of trigger
 settings on those traces (``dsafe_agents/evaluation/trigger_calibration.py``).
 Writes to ``--out``: ``drives.npz`` (the traces; reused by a later run with the
 same drive settings), ``trigger.json`` (the chosen setting, its scores, the
@@ -38,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--thresholds", type=_floats, default=d.thresholds, help="eta values to replay")
     parser.add_argument("--consecutive", type=_ints, default=d.consecutive, help="consecutive risky replans")
     parser.add_argument("--warmups", type=_ints, default=d.warmups, help="warm-up steps")
+    parser.add_argument("--margins", type=_floats, default=d.margins, help="risk margins to replay (world units)")
+    parser.add_argument("--inaction", default="both", choices=["both", "on", "off"],
+                        help="replay the held-command check on, off or both")
     parser.add_argument("--min-lead", type=float, default=d.min_lead, help="a trigger closer to failure is late (s)")
     parser.add_argument("--max-lead", type=float, default=d.max_lead, help="a trigger further ahead is early (s)")
     parser.add_argument("--sampler-steps", type=int, default=d.sampler_steps,
@@ -50,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _drive_key(cfg) -> dict:
     keys = ("drivers", "episodes", "seed", "max_steps", "num_samples", "sampler_steps", "t_exec")
-    return {k: getattr(cfg, k) for k in keys} | {"max_horizon": max(cfg.horizons)}
+    return {k: getattr(cfg, k) for k in keys} | {"max_horizon": max(cfg.horizons), "record": 2}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,7 +78,9 @@ def run(args: argparse.Namespace) -> int:
         cfg = CalibrationConfig(
             drivers=tuple(s for s in args.drivers.split(",") if s), episodes=args.episodes, seed=args.seed,
             max_steps=args.max_steps, horizons=args.horizons, thresholds=args.thresholds,
-            consecutive=args.consecutive, warmups=args.warmups, min_lead=args.min_lead, max_lead=args.max_lead,
+            consecutive=args.consecutive, warmups=args.warmups, margins=args.margins,
+            inaction={"both": (False, True), "on": (True,), "off": (False,)}[args.inaction],
+            min_lead=args.min_lead, max_lead=args.max_lead,
             sampler_steps=args.sampler_steps or None, workers=args.workers, objective=args.objective,
         )
     except ValueError as e:
@@ -90,13 +96,15 @@ def run(args: argparse.Namespace) -> int:
         z = np.load(cache, allow_pickle=False)
         if str(z["key"]) == key:
             meta = json.loads(str(z["meta"]))
-            drives = [{**m, "steps": z[f"steps_{i}"], "unsafe": z[f"unsafe_{i}"]} for i, m in enumerate(meta)]
+            drives = [{**m, "steps": z[f"steps_{i}"], "minv": z[f"minv_{i}"], "held": z[f"held_{i}"]}
+                      for i, m in enumerate(meta)]
             print(f"reusing the {len(drives)} drives of {cache}")
     t0 = time.perf_counter()
     if drives is None:
         drives = record_drives(cfg, models, progress=not args.no_progress)
         arrays = {f"steps_{i}": d["steps"] for i, d in enumerate(drives)}
-        arrays |= {f"unsafe_{i}": d["unsafe"] for i, d in enumerate(drives)}
+        arrays |= {f"minv_{i}": d["minv"] for i, d in enumerate(drives)}
+        arrays |= {f"held_{i}": d["held"] for i, d in enumerate(drives)}
         meta = [{k: d[k] for k in ("driver", "seed", "failure")} for d in drives]
         tmp = cache.with_name("drives.tmp.npz")
         np.savez_compressed(tmp, key=np.array(key), meta=np.array(json.dumps(meta)), **arrays)
@@ -109,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
         w.writeheader()
         w.writerows(rows)
     paper = next((r for r in rows if r["risk_horizon"] == max(cfg.horizons) and r["risk_threshold"] == 0.5
-                  and r["trigger_replans"] == 1 and r["warmup_steps"] == 0), None)
+                  and r["trigger_replans"] == 1 and r["warmup_steps"] == 0 and r["risk_margin"] == 0
+                  and not r["risk_inaction"]), None)
     setting = {k: best[k] for k in TRIGGER_FIELDS}
     doc = {"setting": setting, "scores": best, "paper_setting_scores": paper, "config": cfg.to_dict(),
            "drives": [{k: d[k] for k in ("driver", "seed", "failure")} for d in drives],
@@ -119,11 +128,13 @@ def run(args: argparse.Namespace) -> int:
     os.replace(tmp, args.out / "trigger.json")
     fails = sum(d["failure"] is not None for d in drives)
     print(f"{len(drives)} validation drives, {fails} with a failure ({wall:.0f} s of drives)")
-    print("| horizon | eta | consecutive | warm-up | timely | early | late | missed | false alarms | J | lead (s) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| horizon | eta | consecutive | warm-up | margin | inaction | timely | early | late | missed | false alarms "
+          "| J | lead (s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in ([paper] if paper else []) + rows[:8]:
         lead = "–" if r["lead_mean_s"] is None else f"{r['lead_mean_s']:.1f}"
         print(f"| {r['risk_horizon']} | {r['risk_threshold']} | {r['trigger_replans']} | {r['warmup_steps']} | "
+              f"{r['risk_margin']} | {'on' if r['risk_inaction'] else 'off'} | "
               f"{r['timely']}/{r['failing']} | {r['early']} | {r['late']} | {r['missed']} | "
               f"{r['alarm']}/{r['safe']} | {r['J']:.2f} | {lead} |")
     print(f"(first row: the paper's setting) chosen: {setting}")

@@ -10,11 +10,12 @@ warm-up are chosen here from data instead of being assumed:
    unassisted on validation track seeds, disjoint from the training seeds and
    from the benchmark's. At every replanning instant the wrapper
    (``method="human_only"``) samples the evaluator's N plans; their surrogate
-   rollouts give the unsafe fraction for every horizon at once (Eq. 3 with a
-   running minimum over the rollout). The first failure (V <= 0 or a
+   rollouts give each plan's certificate for every horizon at once (Eq. 3 with
+   a running minimum over the rollout), and so does the human's current
+   command held (the inaction hypothesis). The first failure (V <= 0 or a
    collision) ends the drive.
-2. Offline, every setting ``(horizon, η, consecutive replans, warm-up)`` of the
-   grid is replayed on those traces. A failing drive is *timely* when the first
+2. Offline, every setting ``(horizon, η, consecutive replans, warm-up, margin,
+   inaction)`` of the grid is replayed on those traces. A failing drive is *timely* when the first
    trigger comes between ``max_lead`` and ``min_lead`` seconds before the failure,
    *early* before that, *late* after it, and *missed* without a trigger
    before the failure; a trigger on a drive without failure is a *false alarm*.
@@ -57,6 +58,8 @@ class CalibrationConfig:
         thresholds: η values to replay, each in (0, 1).
         consecutive: numbers of consecutive risky replans before a trigger.
         warmups: warm-up steps (no trigger before them).
+        margins: risk margins to replay (world units, >= 0; ``RiskConfig.margin``).
+        inaction: whether to replay with and/or without the held-command check (``RiskConfig.inaction``).
         min_lead: a trigger closer than this to the failure (s) is late: the copilot has no room left.
         max_lead: a trigger further than this before the failure (s) is early: nothing was wrong yet.
         num_samples: N evaluator samples per replan (paper 15).
@@ -74,6 +77,8 @@ class CalibrationConfig:
     thresholds: tuple[float, ...] = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
     consecutive: tuple[int, ...] = (1, 2, 3)
     warmups: tuple[int, ...] = (0, 10, 20)
+    margins: tuple[float, ...] = (0.0, 1.5)
+    inaction: tuple[bool, ...] = (False, True)
     min_lead: float = 0.3
     max_lead: float = 3.0
     num_samples: int = 15
@@ -85,6 +90,7 @@ class CalibrationConfig:
     def __post_init__(self) -> None:
         self.drivers, self.horizons, self.thresholds = tuple(self.drivers), tuple(self.horizons), tuple(self.thresholds)
         self.consecutive, self.warmups = tuple(self.consecutive), tuple(self.warmups)
+        self.margins, self.inaction = tuple(self.margins), tuple(bool(x) for x in self.inaction)
         for name in ("episodes", "max_steps", "num_samples", "t_exec", "workers"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
@@ -99,6 +105,10 @@ class CalibrationConfig:
             raise ValueError(f"consecutive must be integers >= 1, got {self.consecutive!r}")
         if not self.warmups or any(int(w) != w or w < 0 for w in self.warmups):
             raise ValueError(f"warmups must be integers >= 0, got {self.warmups!r}")
+        if not self.margins or any(not m >= 0 for m in self.margins):
+            raise ValueError(f"margins must be >= 0 world units, got {self.margins!r}")
+        if not self.inaction:
+            raise ValueError("inaction must list at least one of False, True")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
         if not 0 <= self.min_lead < self.max_lead:
@@ -108,7 +118,8 @@ class CalibrationConfig:
         return asdict(self)
 
 
-TRIGGER_FIELDS = ("risk_horizon", "risk_threshold", "trigger_replans", "warmup_steps")
+TRIGGER_FIELDS = ("risk_horizon", "risk_threshold", "trigger_replans", "warmup_steps", "risk_margin", "risk_inaction")
+_REQUIRED_FIELDS = TRIGGER_FIELDS[:4]  # a trigger.json from before the margin and inaction options lacks the rest
 
 
 def load_trigger(path: Any) -> dict[str, Any]:
@@ -119,7 +130,7 @@ def load_trigger(path: Any) -> dict[str, Any]:
     try:
         doc = json.loads(Path(path).read_text())
         setting = doc["setting"]
-        missing = [k for k in TRIGGER_FIELDS if k not in setting]
+        missing = [k for k in _REQUIRED_FIELDS if k not in setting]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a trigger.json of `dsafe calibrate-trigger` ({e})") from e
     if missing:
@@ -128,16 +139,18 @@ def load_trigger(path: Any) -> dict[str, Any]:
 
 
 def record_drive(driver: str, seed: int, models: tuple[Any, Any, Any], config: CalibrationConfig) -> dict[str, Any]:
-    """One unassisted validation drive: the unsafe fraction per replan and horizon, and the first failure.
+    """One unassisted validation drive: the plans' certificates per replan and horizon, and the first failure.
 
-    Returns ``{"driver", "seed", "failure", "steps" (R,), "unsafe" (R, H)}`` where ``unsafe[r, j]`` is the
-    fraction of the N sampled plans whose first ``horizons[j]`` surrogate positions reach V <= 0 (Eq. 3-4).
+    Returns ``{"driver", "seed", "failure", "steps" (R,), "minv" (R, N, H), "held" (R, H)}`` where
+    ``minv[r, i, j]`` is the lowest V of sampled plan ``i``'s first ``horizons[j]`` surrogate positions
+    (Eq. 3) and ``held[r, j]`` the same for the human's current command held.
     """
     import gymnasium as gym
     import torch
 
     import dsafe_env  # noqa: F401
     from dsafe_agents.drivers import make_driver
+    from dsafe_agents.risk import rollout_positions
     from dsafe_agents.wrapper import SharedAutonomyConfig, SharedAutonomyWrapper
 
     ev, cp, dyn = models
@@ -153,34 +166,51 @@ def record_drive(driver: str, seed: int, models: tuple[Any, Any, Any], config: C
     drv.reset(env, seed=seed)
     cert = env.unwrapped.certificate
     cols = np.asarray(config.horizons) - 1
-    steps, unsafe, failure = [], [], None
+    steps, minv, held, failure = [], [], [], None
     for t in range(config.max_steps):
         replan = t % config.t_exec == 0
-        obs, _, term, trunc, info = env.step(drv.act(obs, info))
+        state, prev = obs["state"], env._prev_executed
+        action = drv.act(obs, info)
+        obs, _, term, trunc, info = env.step(action)
         if replan and env.last_assessment is not None:
             with torch.no_grad():
                 v = cert.value_torch(env.last_assessment.positions)  # (N, T)
-            running_min = torch.cummin(v, dim=-1).values.numpy()
+                hold = torch.as_tensor(action, dtype=torch.float32).reshape(1, 1, 2).expand(1, t_pred, 2)
+                vh = cert.value_torch(rollout_positions(dyn, state, hold, prev))  # (1, T)
             steps.append(t)
-            unsafe.append((running_min[:, cols] <= 0).mean(axis=0))
+            minv.append(torch.cummin(v, dim=-1).values.numpy()[:, cols])
+            held.append(torch.cummin(vh, dim=-1).values.numpy()[0, cols])
         if info["sdf"] <= 0 or info["collision"]:
             failure = t
             break
         if term or trunc:
             break
     env.close()
+    n = int(config.num_samples)
     return {"driver": driver, "seed": int(seed), "failure": failure, "steps": np.asarray(steps, dtype=np.int64),
-            "unsafe": np.asarray(unsafe, dtype=np.float32).reshape(-1, len(cols))}
+            "minv": np.asarray(minv, dtype=np.float32).reshape(-1, n, len(cols)),
+            "held": np.asarray(held, dtype=np.float32).reshape(-1, len(cols))}
+
+
+def risk_trace(drive: dict[str, Any], horizon_index: int, margin: float, inaction: bool) -> np.ndarray:
+    """The risk score (Eq. 4, with ``margin`` and the inaction check of ``RiskConfig``) at every replan."""
+    risk = (drive["minv"][:, :, horizon_index] <= margin).mean(axis=1)
+    if inaction:
+        risk = np.where(drive["held"][:, horizon_index] <= margin, 1.0, risk)
+    return risk
 
 
 def first_trigger(steps: np.ndarray, risk: np.ndarray, threshold: float, consecutive: int, warmup: int) -> int | None:
     """Step of the first trigger: ``consecutive`` replans in a row above ``threshold``, none before ``warmup``."""
-    run = 0
-    for t, r in zip(steps, risk, strict=True):
-        run = run + 1 if r > threshold else 0
-        if run >= consecutive and t >= warmup:
-            return int(t)
-    return None
+    above = np.asarray(risk) > threshold
+    if len(above) != len(steps):
+        raise ValueError(f"steps and risk differ in length: {len(steps)} and {len(above)}")
+    run_sum = np.concatenate([[0], np.cumsum(above)])
+    idx = np.arange(len(above))
+    lo = np.maximum(idx + 1 - consecutive, 0)
+    ok = (run_sum[idx + 1] - run_sum[lo] >= consecutive) & (np.asarray(steps) >= warmup)
+    hit = np.flatnonzero(ok)
+    return int(steps[hit[0]]) if len(hit) else None
 
 
 def classify(trigger: int | None, failure: int | None, min_lead: float, max_lead: float) -> str:
@@ -196,12 +226,18 @@ def classify(trigger: int | None, failure: int | None, min_lead: float, max_lead
 
 
 def score_setting(drives: list[dict[str, Any]], horizon_index: int, threshold: float, consecutive: int,
-                  warmup: int, config: CalibrationConfig) -> dict[str, Any]:
-    """Outcome counts, rates, Youden's J and the mean lead time of one trigger setting on the drives."""
+                  warmup: int, config: CalibrationConfig, margin: float = 0.0, inaction: bool = False,
+                  risks: list[np.ndarray] | None = None) -> dict[str, Any]:
+    """Outcome counts, rates, Youden's J and the mean lead time of one trigger setting on the drives.
+
+    ``risks``: the drives' :func:`risk_trace` for this horizon, margin and inaction, if already computed.
+    """
     counts = dict.fromkeys(("timely", "early", "late", "missed", "alarm", "quiet"), 0)
     leads = []
-    for d in drives:
-        trig = first_trigger(d["steps"], d["unsafe"][:, horizon_index], threshold, consecutive, warmup)
+    if risks is None:
+        risks = [risk_trace(d, horizon_index, margin, inaction) for d in drives]
+    for d, risk in zip(drives, risks, strict=True):
+        trig = first_trigger(d["steps"], risk, threshold, consecutive, warmup)
         kind = classify(trig, d["failure"], config.min_lead, config.max_lead)
         counts[kind] += 1
         if kind in ("timely", "early", "late"):
@@ -217,15 +253,18 @@ def score_setting(drives: list[dict[str, Any]], horizon_index: int, threshold: f
 def grid_search(drives: list[dict[str, Any]], config: CalibrationConfig) -> list[dict[str, Any]]:
     """Every setting of the grid, best first under ``config.objective`` (module docstring)."""
     rows = []
-    for (j, h), eta, c, w in itertools.product(enumerate(config.horizons), config.thresholds, config.consecutive,
-                                               config.warmups):
-        res = score_setting(drives, j, eta, c, w, config)
-        rows.append({"risk_horizon": int(h), "risk_threshold": float(eta), "trigger_replans": int(c),
-                     "warmup_steps": int(w), **res})
+    for (j, h), m, inact in itertools.product(enumerate(config.horizons), config.margins, config.inaction):
+        risks = [risk_trace(d, j, m, inact) for d in drives]
+        for eta, c, w in itertools.product(config.thresholds, config.consecutive, config.warmups):
+            res = score_setting(drives, j, eta, c, w, config, risks=risks)
+            rows.append({"risk_horizon": int(h), "risk_threshold": float(eta), "trigger_replans": int(c),
+                         "warmup_steps": int(w), "risk_margin": float(m), "risk_inaction": bool(inact), **res})
     if config.objective == "youden":
-        rows.sort(key=lambda r: (-r["J"], r["alarm"], r["early"], -r["risk_horizon"]))
+        rows.sort(key=lambda r: (-r["J"], r["alarm"], r["early"], -r["risk_horizon"], r["risk_margin"],
+                                 r["risk_inaction"]))
     else:
-        rows.sort(key=lambda r: (-r["timely"], r["alarm"], r["early"], r["missed"], -r["risk_horizon"]))
+        rows.sort(key=lambda r: (-r["timely"], r["alarm"], r["early"], r["missed"], -r["risk_horizon"],
+                                 r["risk_margin"], r["risk_inaction"]))
     return rows
 
 
