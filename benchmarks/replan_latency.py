@@ -1,7 +1,10 @@
-"""Wall time of one shared-autonomy decision: N evaluator samples, the risk score and one guided copilot plan.
+"""Wall time of one shared-autonomy decision: N evaluator samples, the risk score and the guided copilot plan.
 
 Prints median and p95 (ms) of each part with ``torch.set_num_threads(2)``, for
-the full K-step DDPM chain (the paper) and for the strided DDIM faster path.
+the full K-step DDPM chain (the paper) and for the strided DDIM faster path:
+one guided plan (the paper) and the wrapper's default certificate-checked
+plan (``plan_candidates`` candidates; worst case: every ρ level of the
+escalation tried).
 Latency does not depend on the weights: without checkpoints it times
 freshly initialised models of the default configuration.
 
@@ -26,7 +29,7 @@ from dsafe_agents.copilot import Copilot  # noqa: E402
 from dsafe_agents.diffusion.strided import sample_policy  # noqa: E402
 from dsafe_agents.dynamics import BicycleModel  # noqa: E402
 from dsafe_agents.evaluator import Evaluator  # noqa: E402
-from dsafe_agents.handover import guided_plan  # noqa: E402
+from dsafe_agents.handover import certified_plan, guided_plan  # noqa: E402
 from dsafe_agents.models.encoder import VisualAutoencoder  # noqa: E402
 from dsafe_agents.risk import RiskConfig, assess_risk  # noqa: E402
 from dsafe_agents.wrapper import SharedAutonomyConfig  # noqa: E402
@@ -75,7 +78,9 @@ def main() -> None:
     rng = np.random.default_rng(0)
     ew, cw = window(ev, state, rng), window(cp, state, rng)
     defaults = SharedAutonomyConfig()  # what the wrapper runs with
-    risk_cfg = RiskConfig(args.samples, defaults.risk_threshold, defaults.risk_horizon)
+    risk_cfg = RiskConfig(args.samples, defaults.risk_threshold, defaults.risk_horizon, defaults.risk_margin,
+                          defaults.risk_inaction)
+    m = defaults.plan_candidates
     guide = defaults.guidance
     gen = torch.Generator().manual_seed(0)
     human = torch.zeros(ev.config.t_pred, 2)
@@ -97,13 +102,21 @@ def main() -> None:
         t_ev = report(f"evaluator, N={args.samples} samples", timed(
             lambda s=steps: sample_policy(ev, ew, None, args.samples, gen, s), args.repeats))
         t_risk = report("risk score (Eq. 3-4)", timed(
-            lambda p=plans: assess_risk(p, cert, dyn, state, risk_cfg), args.repeats))
+            lambda p=plans: assess_risk(p, cert, dyn, state, risk_cfg, None, [0.0, 0.5]), args.repeats))
         t_cp = report("guided copilot, rho = 1", timed(
             lambda s=steps: guided_plan(cp, cw, state, cert, dyn, 1.0, None, guide, None, gen, 1, s), args.repeats))
         report("guided copilot, rho = 0.3", timed(
             lambda s=steps: guided_plan(cp, cw, state, cert, dyn, 0.3, human, guide, None, gen, 1, s), args.repeats))
+        t_cert = report(f"certified, {m} candidates, rho = 1", timed(
+            lambda s=steps: certified_plan(cp, cw, state, cert, dyn, 1.0, None, guide, None, gen, m, s), args.repeats))
+        far = torch.full((ev.config.t_pred, 2), 1.0)  # a plan off the road: every escalation level is tried
+        t_worst = report("certified, rho 0.3 -> 0.65 -> 1 (worst)", timed(
+            lambda s=steps, f=far: certified_plan(cp, cw, state, cert, dyn, 0.3, f, guide, None, gen, m, s, margin=1e9),
+            args.repeats))
         total = t_ev + t_risk + t_cp
         print(f"  {'sum (evaluator + risk + rho=1)':34s} median {total:7.1f} ms   (goal < 100 ms)")
+        print(f"  {'sum with the certified plan':34s} median {t_ev + t_risk + t_cert:7.1f} ms, worst case "
+              f"{t_ev + t_risk + t_worst:7.1f} ms")
 
 
 if __name__ == "__main__":

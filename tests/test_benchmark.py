@@ -31,6 +31,10 @@ def test_benchmark_command_writes_tables_records_and_figures(tmp_path, capsys):
         if r["triggered"]:
             assert r["window_steps"] >= 7 and r["failure"] in (None, "off_road", "collision")
             assert (r["failure"] is None) == r["success"]
+            # the certificate check's record over the window: simple_blend's copilot always plans at rho = 1
+            assert r["max_plan_rho"] is not None and 0.3 <= r["max_plan_rho"] <= 1.0
+            assert r["max_plan_rho"] == 1.0 or r["method"] == "diffusion_safe"
+            assert isinstance(r["min_plan_certificate"], float)
     for name in ("table_iii.md", "trigger.md", "records.csv", "config.json"):
         assert (out / name).stat().st_size > 0
     if any(r["triggered"] for r in records if r["method"] == "diffusion_safe"):
@@ -51,6 +55,10 @@ def test_trigger_file_and_flags_set_the_assist_config(tmp_path):
                                             "warmup_steps": 20}}))
     over = assist_overrides(parser.parse_args(["--trigger", str(trig), "--risk-threshold", "0.6"]))
     assert over == {"risk_horizon": 10, "risk_threshold": 0.6, "trigger_replans": 2, "warmup_steps": 20}
+    over = assist_overrides(parser.parse_args(["--plan-candidates", "4", "--no-escalate", "--risk-inaction", "on",
+                                               "--risk-margin", "1.5", "--certificate-margin", "0.5"]))
+    assert over == {"plan_candidates": 4, "escalate_rho": False, "risk_inaction": True, "risk_margin": 1.5,
+                    "certificate_margin": 0.5}
     assert assist_overrides(parser.parse_args(["--risk-horizon", "0"])) == {"risk_horizon": None}
     assert assist_overrides(parser.parse_args([])) == {}
     (tmp_path / "bad.json").write_text("{}")

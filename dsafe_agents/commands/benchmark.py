@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also score the human's command held over the risk horizon")
     parser.add_argument("--plan-candidates", type=int, default=None,
                         help="guided copilot plans per replan, the kept one passes the horizon certificate (default 8)")
+    parser.add_argument("--certificate-margin", type=float, default=None,
+                        help="world units a kept copilot plan's rollout must stay inside the safe set (default 0)")
+    parser.add_argument("--t-exec", type=int, default=None, help="steps between replanning instants (default 2)")
     parser.add_argument("--no-escalate", action="store_true",
                         help="diffusion_safe: never raise rho above the ramp when the certificate rejects the plan")
     parser.add_argument("--forced-lead", type=float, default=None,
@@ -70,7 +73,7 @@ def assist_overrides(args: argparse.Namespace) -> dict:
         except ValueError as e:
             raise SystemExit(f"--trigger {e}") from e
     for name in ("rho_min", "ramp_replans", "risk_horizon", "trigger_replans", "warmup_steps", "risk_threshold",
-                 "risk_margin", "plan_candidates"):
+                 "risk_margin", "plan_candidates", "certificate_margin", "t_exec"):
         v = getattr(args, name, None)
         if v is not None:
             out[name] = v

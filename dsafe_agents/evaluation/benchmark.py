@@ -149,7 +149,8 @@ def assisted_episode(
     obs, info = env.reset(seed=seed)
     driver.reset(env, seed=seed)
     keys = ("triggered", "rho", "sdf", "collision", "off_road")
-    trace: dict[str, list] = {k: [] for k in (*keys, "executed", "human", "phase", "risk", "xy", "plan")}
+    trace: dict[str, list] = {k: [] for k in (*keys, "executed", "human", "phase", "risk", "xy", "plan", "plan_rho",
+                                              "plan_certificate")}
     frames, context, stop_at = [], None, None
     start = time.perf_counter()
     for t in range(config.max_steps):
@@ -169,6 +170,8 @@ def assisted_episode(
         trace["risk"].append(a["risk"])
         trace["xy"].append(obs["state"][:2].copy())
         trace["plan"].append(a["plan"])
+        trace["plan_rho"].append(a["plan_rho"])
+        trace["plan_certificate"].append(a["plan_certificate"])
         if render:
             frames.append(_frame(env, a))
         if stop_at is None and context is not None and a["rho"] >= 1.0 - 1e-9:
@@ -189,6 +192,10 @@ def assisted_episode(
     if out is not None:
         record.update(trigger_step=out.start, window_end=out.end, window_steps=out.length, success=out.success,
                       failure=out.failure, jerk=out.jerk, fidelity=out.fidelity)
+        # what the certificate check saw over the window: the kept plans' lowest Eq. 3 value and highest ρ
+        certs = [c for c in trace["plan_certificate"][out.start: out.end + 1] if c is not None]
+        rhos = [r for r in trace["plan_rho"][out.start: out.end + 1] if r is not None]
+        record.update(min_plan_certificate=min(certs) if certs else None, max_plan_rho=max(rhos) if rhos else None)
     env.close()
     return {"record": record, "trace": trace, "context": context, "frames": frames}
 
