@@ -84,8 +84,10 @@ class SharedAutonomyConfig:
             paper). Default 10 (calibrated, see ``risk_threshold``).
         rho_min: ρ at the first assisted replan, in [0, 1] (paper 0.3, Fig. 5b).
         ramp_replans: replans over which ρ rises from ρ_min to 1 (>= 1; 1 = straight to 1). With
-            ``t_exec = 2`` the default 4 gives a 0.6-0.8 s handover, as in the paper's Fig. 6 (2.1 s → 2.9 s).
-        t_exec: steps executed between two replanning instants (>= 1, at most the copilot's t_pred).
+            ``t_exec = 1`` the default 7 gives a 0.7 s handover, as in the paper's Fig. 6 (2.1 s → 2.9 s).
+        t_exec: steps executed between two replanning instants (>= 1, at most the copilot's t_pred). Default
+            1, a replan at every 10 Hz step: the trigger and the copilot react 0.1 s sooner than with 2, which
+            mattered because most failures give about half a second of warning (``docs/results.md``).
         guidance: the copilot's safety guidance (λ0 = 0.2, Eq. 5 cost, gradient normalised per plan: the
             literal Eq. 12 step on this certificate's units drove plans off the road, see ``docs/guidance.md``);
             ``no_guidance`` forces λ0 = 0.
@@ -109,7 +111,10 @@ class SharedAutonomyConfig:
         escalate_rho: while ρ < 1 (``diffusion_safe``), when no candidate partially diffused at the ramp's ρ
             passes the certificate, try ρ halfway to 1, then ρ = 1; the ramp's ρ then rises to the level
             used, never falls back (beyond the paper; ``False``: the ramp alone sets ρ).
-        certificate_margin: world units by which a candidate's rollout must stay inside the safe set to pass.
+        certificate_margin: world units by which a candidate's rollout must stay inside the safe set to pass
+            (>= 0). Default 1: F̂ is off by 2.7 units on average after 1.5 s (``docs/guidance.md``), and
+            with more candidates the choice closest to the human plan would otherwise favour plans that
+            pass only by F̂'s error (16 candidates at margin 0 did worse than 8, ``docs/results.md``).
         release_threshold: the risk score under which the copilot may hand control back, in [0, 1).
         release_time: seconds the risk must stay under ``release_threshold`` before handing back (> 0);
             ``None`` never hands back (the paper stops at full takeover).
@@ -124,8 +129,8 @@ class SharedAutonomyConfig:
     num_samples: int = 15
     risk_horizon: int | None = 10
     rho_min: float = 0.3
-    ramp_replans: int = 4
-    t_exec: int = 2
+    ramp_replans: int = 7
+    t_exec: int = 1
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     sampler_steps: int | None = None
     trigger_replans: int = 1
@@ -134,7 +139,7 @@ class SharedAutonomyConfig:
     anchor_human_plan: bool = True
     plan_candidates: int = 8
     escalate_rho: bool = True
-    certificate_margin: float = 0.0
+    certificate_margin: float = 1.0
     release_threshold: float = 0.1
     release_time: float | None = 2.0
     handback: str = "ramp"

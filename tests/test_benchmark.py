@@ -86,5 +86,6 @@ def test_forced_handover_comes_the_lead_before_the_unassisted_failure(tmp_path):
         f = r["unassisted_failure_step"]
         assert f is not None and f >= 10  # episodes whose human stays safe are not handed over
         # a near-zero eta would fire at once; with the trigger off the handover waits for the forced step
-        assert r["triggered"] and r["trigger_step"] == (f - 10) // 2 * 2
+        t_exec = cfg.assist.t_exec
+        assert r["triggered"] and r["trigger_step"] == (f - 10) // t_exec * t_exec
     assert len(res["records"]) == 2 * len(failing)

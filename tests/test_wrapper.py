@@ -24,6 +24,8 @@ def wrapped(method="diffusion_safe", evaluator=None, copilot=None, **cfg):
     cfg.setdefault("release_time", 1.0)
     cfg.setdefault("trigger_replans", 1)  # the scripted plans are risky at once: trigger on the first replan
     cfg.setdefault("warmup_steps", 0)
+    cfg.setdefault("t_exec", 2)  # the step indices below assume a replan every 2 steps over a 4-replan ramp
+    cfg.setdefault("ramp_replans", 4)
     config = SharedAutonomyConfig(method=method, **cfg)
     return SharedAutonomyWrapper(
         gym.make("DSafeCarRacing-v0"),
@@ -265,7 +267,7 @@ def test_request_takeover_with_the_risk_trigger_off():
 
 
 def test_escalation_raises_the_ramp_when_the_human_plan_fails_the_certificate():
-    steep = dict(rho_min=0.1, ramp_replans=4)  # ρ steps by 0.3 per replan
+    steep = dict(rho_min=0.1, ramp_replans=4, t_exec=2)  # ρ steps by 0.3 per replan, every 2 steps
     free = run(wrapped(escalate_rho=True, **steep), 8, human=(1.0, 1.0))
     fixed = run(wrapped(escalate_rho=False, **steep), 8, human=(1.0, 1.0))
     assert [round(i["assist"]["rho"], 3) for i in fixed] == [0.1, 0.1, 0.4, 0.4, 0.7, 0.7, 1.0, 1.0]

@@ -64,7 +64,7 @@ class CalibrationConfig:
         max_lead: a trigger further than this before the failure (s) is early: nothing was wrong yet.
         num_samples: N evaluator samples per replan (paper 15).
         sampler_steps: strided reverse steps of the evaluator (``None``: the full chain).
-        t_exec: steps between replans (the wrapper's default 2).
+        t_exec: steps between replans (the wrapper's default, 1).
         workers: worker processes.
         objective: ``"timely"`` or ``"youden"`` (module docstring).
     """
@@ -83,7 +83,7 @@ class CalibrationConfig:
     max_lead: float = 3.0
     num_samples: int = 15
     sampler_steps: int | None = 10
-    t_exec: int = 2
+    t_exec: int = 1
     workers: int = 2
     objective: str = "timely"
 
