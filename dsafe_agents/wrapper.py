@@ -72,9 +72,9 @@ class SharedAutonomyConfig:
         risk_threshold: η in (0, 1): assistance triggers when the risk score exceeds it (paper 0.5).
             The trigger defaults (η, ``risk_horizon``, ``trigger_replans``, ``warmup_steps``) are the ones
             ``dsafe calibrate-trigger`` chose for the shipped models (``dsafe_agents/defaults/trigger.json``,
-            the validation drives of ``dsafe pipeline``; ``docs/guidance.md``): η = 0.4 over 10 steps
-            after a 2 s warm-up announced the most failures 0.3-3 s ahead (5 of 8), but it also fires on
-            safe drives; no setting measured does both.
+            the validation drives of ``dsafe pipeline``; ``docs/guidance.md``): η = 0.3 over 10 steps, on
+            2 replans in a row (0.2 s), after a 2 s warm-up announced the most failures 0.3-3 s ahead (6 of
+            8), but it also fires on safe drives; no setting measured does both.
         risk_margin: a human-intent plan counts as unsafe when its rollout comes within this many world
             units of the safe set's boundary (>= 0; the paper 0; ``RiskConfig.margin``).
         risk_inaction: also score the human's current command held over the risk horizon; if that leaves
@@ -94,7 +94,8 @@ class SharedAutonomyConfig:
         sampler_steps: reverse steps per plan: ``None`` is the full K-step DDPM chain of the paper, an
             int the strided DDIM faster path (see ``benchmarks/replan_latency.py``).
         trigger_replans: consecutive replans whose risk exceeds η before assistance starts (>= 1; the
-            paper and the calibrated default: 1); more filters out one-off spikes of the N-sample estimate.
+            paper: 1; calibrated default: 2, i.e. 0.2 s at ``t_exec = 1``); more filters out one-off spikes of
+            the N-sample estimate.
         warmup_steps: no trigger during the first steps of an episode, while the windows are still
             padded with the first frame (>= 0; the paper: 0; calibrated default 20, the evaluator's t_obs).
         auto_trigger: start assistance when the risk score says so (the paper). ``False`` leaves it to
@@ -123,7 +124,7 @@ class SharedAutonomyConfig:
     """
 
     method: str = "diffusion_safe"
-    risk_threshold: float = 0.4
+    risk_threshold: float = 0.3
     risk_margin: float = 0.0
     risk_inaction: bool = False
     num_samples: int = 15
@@ -133,7 +134,7 @@ class SharedAutonomyConfig:
     t_exec: int = 1
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     sampler_steps: int | None = None
-    trigger_replans: int = 1
+    trigger_replans: int = 2
     warmup_steps: int = 20
     auto_trigger: bool = True
     anchor_human_plan: bool = True
