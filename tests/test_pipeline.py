@@ -21,8 +21,10 @@ def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     assert manifest["command"].startswith("dsafe pipeline --out") and "--quick" in manifest["command"]
     assert manifest["data"]["copilot"]["episodes"] == 6 and manifest["data"]["eval"]["episodes"] == 8
     assert set(manifest["metrics"]) == {"evaluator", "copilot", "trigger", "table_iii", "table_iii_forced_lead"}
-    assert set(manifest["metrics"]["trigger"]["setting"]) == {"risk_horizon", "risk_threshold", "trigger_replans",
-                                                              "warmup_steps"}
+    from dsafe_agents.evaluation.trigger_calibration import TRIGGER_FIELDS
+
+    assert set(manifest["metrics"]["trigger"]["setting"]) == set(TRIGGER_FIELDS) == {
+        "risk_horizon", "risk_threshold", "trigger_replans", "warmup_steps", "risk_margin", "risk_inaction"}
     assert "| diffusion_safe |" in manifest["metrics"]["table_iii"]
     for path in ("encoder/encoder.pt", "copilot/copilot.pt", "evaluator/evaluator.pt", "bicycle.json",
                  "trigger/trigger.json", "handover/records.json", "handover_forced/records.json"):
