@@ -118,12 +118,21 @@ def guided_plan(
     the current state, and runs :func:`partial_diffusion`. ``config.scale = 0``
     is the unguided copilot.
     """
+    cond, guidance = _condition_and_guidance(copilot, obs_window, state, certificate, dynamics, config, prev_action)
+    plan = partial_diffusion(copilot, cond, rho, human_plan, guidance, generator, n, num_steps)
+    return plan, guidance
+
+
+def _condition_and_guidance(
+    copilot: Any, obs_window: Any, state: Any, certificate: Any, dynamics: Any, config: GuidanceConfig | None,
+    prev_action: Any,
+) -> tuple[Any, SafetyGuidance]:
+    """The copilot's encoded observation window (once per replan) and the guidance for the current state."""
     cond = copilot.encode_condition(obs_window)
     guidance = SafetyGuidance(
         certificate, dynamics, state, copilot.unnormalize_actions, copilot.schedule.K, config, prev_action
     )
-    plan = partial_diffusion(copilot, cond, rho, human_plan, guidance, generator, n, num_steps)
-    return plan, guidance
+    return cond, guidance
 
 
 @dataclass
@@ -175,35 +184,31 @@ def certified_plan(
     if isinstance(candidates, bool) or int(candidates) != candidates or candidates < 1:
         raise ValueError(f"candidates must be an integer >= 1, got {candidates!r}")
     t_pred = int(copilot.config.t_pred)
-    cond = copilot.encode_condition(obs_window)
-    guidance = SafetyGuidance(
-        certificate, dynamics, state, copilot.unnormalize_actions, copilot.schedule.K, config, prev_action
-    )
+    cond, guidance = _condition_and_guidance(copilot, obs_window, state, certificate, dynamics, config, prev_action)
     levels = escalation_levels(rho, escalate)
-    best: CertifiedPlan | None = None
-    for i, level in enumerate(levels):
+    best: tuple[float, torch.Tensor, float] | None = None  # (certificate, plan, ρ) of the safest plan so far
+    for i, level in enumerate(levels, start=1):
         human = human_plan if level < 1.0 else None
         plans = partial_diffusion(copilot, cond, level, human, guidance, generator, int(candidates), num_steps)
+        plans = plans.detach()
         finite = torch.isfinite(plans).flatten(1).all(dim=1)
         if not bool(finite.any()):
             raise FloatingPointError("copilot returned a non-finite plan")
-        plans = plans.detach()
         with torch.no_grad():  # a non-finite candidate is never kept
             r = horizon_certificate(certificate, dynamics, state, torch.where(finite[:, None, None], plans, 0.0),
                                     prev_action)
         r = torch.where(finite, r, torch.full_like(r, -torch.inf))
         safe = r > margin
         if bool(safe.any()):
-            ref = fit_horizon(torch.as_tensor(human_plan, dtype=torch.float32), t_pred) if human is not None else (
-                None if reference is None else fit_horizon(torch.as_tensor(reference, dtype=torch.float32), t_pred))
+            ref = human if human is not None else reference
             if ref is None:
                 idx = int(torch.argmax(torch.where(safe, r, torch.full_like(r, -torch.inf))))
             else:
+                ref = fit_horizon(torch.as_tensor(ref, dtype=torch.float32), t_pred)
                 dist = (plans - ref).norm(dim=-1).mean(dim=-1)
                 idx = int(torch.argmin(torch.where(safe, dist, torch.full_like(dist, torch.inf))))
-            return CertifiedPlan(plans[idx], level, float(r[idx]), True, i + 1)
+            return CertifiedPlan(plans[idx], level, float(r[idx]), True, i)
         idx = int(torch.argmax(r))
-        if best is None or float(r[idx]) > best.certificate:
-            best = CertifiedPlan(plans[idx], level, float(r[idx]), False, i + 1)
-    best.levels_tried = len(levels)
-    return best
+        if best is None or float(r[idx]) > best[0]:
+            best = (float(r[idx]), plans[idx], level)
+    return CertifiedPlan(best[1], best[2], best[0], False, len(levels))

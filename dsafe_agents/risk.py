@@ -70,6 +70,11 @@ def horizon_certificate(
     return certificate.value_torch(rollout_positions(dynamics, state, plans, prev_action)).min(dim=-1).values
 
 
+def held_plan(action: Any, steps: int) -> torch.Tensor:
+    """The inaction hypothesis: the human's current command ``action`` held for ``steps`` steps, ``(1, steps, 2)``."""
+    return torch.as_tensor(action, dtype=torch.float32).reshape(1, 1, 2).expand(1, int(steps), 2)
+
+
 def risk_score(min_certificate: torch.Tensor, margin: float = 0.0) -> float:
     """Eq. 4: the fraction of sampled plans with ``R <= margin`` (Monte-Carlo estimate; the paper's margin 0)."""
     r = torch.as_tensor(min_certificate)
@@ -115,8 +120,8 @@ def assess_risk(
         if config.inaction:
             if held_action is None:
                 raise ValueError("RiskConfig.inaction needs the human's current command (held_action)")
-            a = torch.as_tensor(held_action, dtype=torch.float32).reshape(1, 1, 2).expand(1, plans.shape[1], 2)
-            held = float(horizon_certificate(certificate, dynamics, state, a, prev_action)[0])
+            held_plans = held_plan(held_action, plans.shape[1])
+            held = float(horizon_certificate(certificate, dynamics, state, held_plans, prev_action)[0])
     score = risk_score(r, config.margin)
     if held is not None and held <= config.margin:
         score = 1.0

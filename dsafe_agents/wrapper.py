@@ -53,7 +53,7 @@ import torch
 from dsafe_agents.defaults import DEFAULTS_DIR
 from dsafe_agents.diffusion.strided import sample_policy
 from dsafe_agents.guidance import GuidanceConfig
-from dsafe_agents.handover import certified_plan
+from dsafe_agents.handover import CertifiedPlan, certified_plan
 from dsafe_agents.risk import RiskAssessment, RiskConfig, assess_risk
 from dsafe_env.validation import check_action
 
@@ -188,6 +188,11 @@ class SharedAutonomyConfig:
         """Copilot candidates actually drawn per replan: one for ``no_guidance`` (no certificate at all)."""
         return 1 if self.method == "no_guidance" else self.plan_candidates
 
+    @property
+    def escalates(self) -> bool:
+        """Whether the certificate may raise ρ above the ramp: ``escalate_rho``, for ``diffusion_safe`` only."""
+        return self.escalate_rho and self.method == "diffusion_safe"
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
@@ -276,8 +281,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._last_safe_plan: np.ndarray | None = None
         self._last_safe_step = 0
         self._human_plan: np.ndarray | None = None
-        self._plan_certificate: float | None = None
-        self._plan_rho: float | None = None
+        self._kept: CertifiedPlan | None = None  # the last certified copilot plan (its ρ and certificate)
         self._risk = 0.0
         self._prev_executed: np.ndarray | None = None
         self._ever_triggered = False
@@ -430,7 +434,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             risky, self._takeover_requested = True, False
         triggered = self._advance_phase(risky)
         if self.phase == "human" or cfg.method == "human_only":
-            self._plan = self._plan_certificate = self._plan_rho = None
+            self._plan = self._kept = None
             return triggered, fallback
         try:
             self._plan = self._copilot_plan(state, prev)
@@ -490,19 +494,19 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         ongoing = None  # the rest of the plan being executed: continuity for the choice among safe plans
         if self._plan is not None and self._plan_step < len(self._plan):
             ongoing = torch.as_tensor(self._plan[self._plan_step:])
-        escalate = cfg.escalate_rho and cfg.method == "diffusion_safe"
-        out = certified_plan(
+        self._kept = certified_plan(  # never keeps a non-finite plan (raises when every candidate is one)
             self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance, prev, self._generator,
-            cfg.effective_candidates, cfg.sampler_steps, escalate, cfg.certificate_margin, ongoing,
+            cfg.effective_candidates, cfg.sampler_steps, cfg.escalates, cfg.certificate_margin, ongoing,
         )
-        plan = out.plan.numpy()
-        if not np.all(np.isfinite(plan)):
-            raise FloatingPointError("copilot returned a non-finite plan")
-        self._plan_certificate, self._plan_rho = out.certificate, out.rho
-        if escalate and out.rho > self.rho + 1e-9:  # the ramp rises to the level the certificate needed
-            self.rho = out.rho
-            self.phase = "copilot" if out.rho >= 1.0 - 1e-9 else "handover"
-        return plan
+        if cfg.escalates:
+            self._raise_ramp(self._kept.rho)
+        return self._kept.plan.numpy()
+
+    def _raise_ramp(self, rho: float) -> None:
+        """The ramp rises to the ρ the certificate needed (escalation); it never falls back within a handover."""
+        if rho > self.rho + 1e-9:
+            self.rho = rho
+            self.phase = "copilot" if rho >= 1.0 - 1e-9 else "handover"
 
     def _executed_action(self, a_h: np.ndarray) -> tuple[np.ndarray, str | None]:
         cfg = self.config
@@ -531,7 +535,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "triggered": bool(triggered),
             "plan": None if self._plan is None else self._plan.copy(),
             "human_plan": None if self._human_plan is None else self._human_plan.copy(),
-            "plan_certificate": self._plan_certificate,
-            "plan_rho": self._plan_rho,
+            "plan_certificate": None if self._kept is None else self._kept.certificate,
+            "plan_rho": None if self._kept is None else self._kept.rho,
             "fallback": fallback,
         }

@@ -13,6 +13,9 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from dsafe_agents.wrapper import SharedAutonomyConfig
+
+    d = SharedAutonomyConfig()
     parser.add_argument("--episodes", type=int, default=100, help="track seeds per human preset")
     parser.add_argument("--humans", default="distracted,aggressive,novice", help="comma-separated human presets")
     parser.add_argument("--methods", default="all", help="comma-separated methods, or 'all' (the four handovers)")
@@ -25,8 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="worker processes")
     parser.add_argument("--sampler-steps", type=int, default=None,
                         help="strided reverse steps per plan (default or 0: the full K-step chain)")
-    parser.add_argument("--rho-min", type=float, default=None, help="rho_min of the ramp (default 0.3)")
-    parser.add_argument("--ramp-replans", type=int, default=None, help="replans from rho_min to 1 (default 4)")
+    parser.add_argument("--rho-min", type=float, default=None, help=f"rho_min of the ramp (default {d.rho_min})")
+    parser.add_argument("--ramp-replans", type=int, default=None,
+                        help=f"replans from rho_min to 1 (default {d.ramp_replans})")
     parser.add_argument("--trigger", type=Path, default=None,
                         help="trigger.json of `dsafe calibrate-trigger`: its horizon, eta, persistence and warm-up")
     parser.add_argument("--risk-horizon", type=int, default=None,
@@ -39,10 +43,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--risk-inaction", choices=["on", "off"], default=None,
                         help="also score the human's command held over the risk horizon")
     parser.add_argument("--plan-candidates", type=int, default=None,
-                        help="guided copilot plans per replan, the kept one passes the horizon certificate (default 8)")
+                        help="guided copilot plans per replan, the kept one passes the horizon certificate "
+                             f"(default {d.plan_candidates})")
     parser.add_argument("--certificate-margin", type=float, default=None,
-                        help="world units a kept copilot plan's rollout must stay inside the safe set (default 0)")
-    parser.add_argument("--t-exec", type=int, default=None, help="steps between replanning instants (default 2)")
+                        help="world units a kept copilot plan's rollout must stay inside the safe set "
+                             f"(default {d.certificate_margin})")
+    parser.add_argument("--t-exec", type=int, default=None,
+                        help=f"steps between replanning instants (default {d.t_exec})")
     parser.add_argument("--no-escalate", action="store_true",
                         help="diffusion_safe: never raise rho above the ramp when the certificate rejects the plan")
     parser.add_argument("--forced-lead", type=float, default=None,

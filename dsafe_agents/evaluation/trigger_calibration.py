@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from dsafe_agents.evaluation.workers import model_pool, worker_models
-from dsafe_agents.wrapper import CONTROL_PERIOD
+from dsafe_agents.wrapper import CONTROL_PERIOD, SharedAutonomyConfig
 
 OBJECTIVES = ("timely", "youden")
 CALIBRATION_DRIVERS = ("expert", "human:careful", "human:average", "human:novice", "human:distracted")
@@ -83,7 +83,7 @@ class CalibrationConfig:
     max_lead: float = 3.0
     num_samples: int = 15
     sampler_steps: int | None = 10
-    t_exec: int = 1
+    t_exec: int = SharedAutonomyConfig.t_exec
     workers: int = 2
     objective: str = "timely"
 
@@ -150,8 +150,8 @@ def record_drive(driver: str, seed: int, models: tuple[Any, Any, Any], config: C
 
     import dsafe_env  # noqa: F401
     from dsafe_agents.drivers import make_driver
-    from dsafe_agents.risk import rollout_positions
-    from dsafe_agents.wrapper import SharedAutonomyConfig, SharedAutonomyWrapper
+    from dsafe_agents.risk import held_plan, rollout_positions
+    from dsafe_agents.wrapper import SharedAutonomyWrapper
 
     ev, cp, dyn = models
     t_pred = int(ev.config.t_pred)
@@ -169,14 +169,13 @@ def record_drive(driver: str, seed: int, models: tuple[Any, Any, Any], config: C
     steps, minv, held, failure = [], [], [], None
     for t in range(config.max_steps):
         replan = t % config.t_exec == 0
-        state, prev = obs["state"], env._prev_executed
+        state, prev = obs["state"], info.get("executed_action")  # what this replan's rollouts start from
         action = drv.act(obs, info)
         obs, _, term, trunc, info = env.step(action)
         if replan and env.last_assessment is not None:
             with torch.no_grad():
                 v = cert.value_torch(env.last_assessment.positions)  # (N, T)
-                hold = torch.as_tensor(action, dtype=torch.float32).reshape(1, 1, 2).expand(1, t_pred, 2)
-                vh = cert.value_torch(rollout_positions(dyn, state, hold, prev))  # (1, T)
+                vh = cert.value_torch(rollout_positions(dyn, state, held_plan(action, t_pred), prev))  # (1, T)
             steps.append(t)
             minv.append(torch.cummin(v, dim=-1).values.numpy()[:, cols])
             held.append(torch.cummin(vh, dim=-1).values.numpy()[0, cols])
