@@ -126,15 +126,20 @@ def run(args: argparse.Namespace) -> int:
     from dsafe_agents.wrapper import SharedAutonomyConfig
 
     methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)
-    assist = SharedAutonomyConfig(
-        sampler_steps=args.sampler_steps or None, anchor_human_plan=not args.no_anchor,
-        guidance=GuidanceConfig(scale=args.guidance_scale, cost=args.guidance_cost, normalize=not args.guidance_raw),
-        **assist_overrides(args),
-    )
-    cfg = BenchmarkConfig(
-        episodes=args.episodes, humans=tuple(h for h in args.humans.split(",") if h), methods=methods,
-        seed=args.seed, max_steps=args.max_steps, workers=args.workers, assist=assist, forced_lead=args.forced_lead,
-    )
+    try:  # a bad flag is reported by name before anything runs or is written
+        assist = SharedAutonomyConfig(
+            sampler_steps=args.sampler_steps or None, anchor_human_plan=not args.no_anchor,
+            guidance=GuidanceConfig(scale=args.guidance_scale, cost=args.guidance_cost,
+                                    normalize=not args.guidance_raw),
+            **assist_overrides(args),
+        )
+        cfg = BenchmarkConfig(
+            episodes=args.episodes, humans=tuple(h for h in args.humans.split(",") if h), methods=methods,
+            seed=args.seed, max_steps=args.max_steps, workers=args.workers, assist=assist,
+            forced_lead=args.forced_lead,
+        )
+    except ValueError as e:
+        raise SystemExit(f"dsafe benchmark: {e}") from e
     models = _models(args)
     args.out.mkdir(parents=True, exist_ok=True)
     print(f"config: {json.dumps(cfg.to_dict(), default=str)}")
