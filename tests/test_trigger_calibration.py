@@ -106,6 +106,8 @@ def test_calibrate_trigger_command_writes_the_setting_and_reuses_its_drives(tmp_
     assert "reusing the 2 drives" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="horizons"):
         main(argv[:-2] + ["--horizons", "0"])
+    with pytest.raises(SystemExit, match="t_exec"):
+        main(argv + ["--t-exec", "0"])
 
 
 def test_the_timely_objective_ranks_detection_before_quiet():

@@ -46,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-lead", type=float, default=d.max_lead, help="a trigger further ahead is early (s)")
     parser.add_argument("--sampler-steps", type=int, default=d.sampler_steps,
                         help="strided evaluator steps (0: the full chain)")
+    parser.add_argument("--t-exec", type=int, default=d.t_exec,
+                        help="steps between replans of the drives (the wrapper's t_exec the trigger is for)")
     parser.add_argument("--workers", type=int, default=d.workers, help="worker processes")
     parser.add_argument("--objective", choices=["timely", "youden"], default=d.objective,
                         help="what the chosen setting maximises (see the module docs)")
@@ -81,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
             consecutive=args.consecutive, warmups=args.warmups, margins=args.margins,
             inaction={"both": (False, True), "on": (True,), "off": (False,)}[args.inaction],
             min_lead=args.min_lead, max_lead=args.max_lead,
-            sampler_steps=args.sampler_steps or None, workers=args.workers, objective=args.objective,
+            sampler_steps=args.sampler_steps or None, t_exec=args.t_exec, workers=args.workers,
+            objective=args.objective,
         )
     except ValueError as e:
         raise SystemExit(f"dsafe calibrate-trigger: {e}") from e
