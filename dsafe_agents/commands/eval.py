@@ -130,6 +130,12 @@ def _sample_all(policy, wins, args):
     return torch.cat(out), times
 
 
+def _sampler_label(policy) -> str:
+    """How one sample is drawn: the diffusion chain's K steps, or a baseline's single forward pass."""
+    schedule = getattr(policy, "schedule", None)
+    return f"K={schedule.K} steps" if schedule is not None else "one forward pass"
+
+
 def _dynamics(args):
     from dsafe_agents.dynamics import BicycleModel
 
@@ -228,7 +234,8 @@ def _eval_evaluator(policy, args, root) -> int:
           f"AOE {m['hold_last_action_AOE']:.3f} rad")
     print(f"against the recorded actions' own surrogate rollout (the evaluator's error alone): minADE-{args.samples} "
           f"{m['minADE_K_vs_recorded_rollout']:.3f}, minAOE-{args.samples} {m['minAOE_K_vs_recorded_rollout']:.3f} rad")
-    print(f"sampling time for one window x {args.samples} samples (K=50 steps, {m['threads']} thread(s)): "
+    print(f"sampling time for one window x {args.samples} samples ({_sampler_label(policy)}, "
+          f"{m['threads']} thread(s)): "
           f"{m['sample_time_s'] * 1e3:.1f} ms")
     _report(args, m)
     return 0
@@ -289,7 +296,7 @@ def _eval_copilot(policy, args, root) -> int:
                       f"car frame (world units)")
     print(f"reference, the recorded expert actions through the same surrogate: collision "
           f"{m['recorded_collision_rate']:.3f}, off-road {m['recorded_off_road_rate']:.3f}")
-    print(f"sampling time for one window x {args.samples} plans (K=50 steps, {m['threads']} thread(s)): "
+    print(f"sampling time for one window x {args.samples} plans ({_sampler_label(policy)}, {m['threads']} thread(s)): "
           f"{m['sample_time_s'] * 1e3:.1f} ms")
     if args.f1_tracks > 0:
         from dsafe_agents.baselines.metrics import copilot_trials
