@@ -170,6 +170,7 @@ def certified_plan(
     escalate: bool = True,
     margin: float = 0.0,
     reference: torch.Tensor | None = None,
+    continuity: float = 0.0,
 ) -> CertifiedPlan:
     """Guided partial diffusion whose plan is checked by the horizon certificate (beyond the paper).
 
@@ -177,12 +178,17 @@ def certified_plan(
     :func:`partial_diffusion` (Alg. 1) and scored by Eq. 3 through ``F_hat``. The first level with a plan
     whose certificate exceeds ``margin`` wins; among its safe plans the one closest (mean action distance)
     to the human plan is kept when ρ < 1 (the least intervention that is safe), else the one closest to
-    ``reference`` (e.g. the rest of the plan being executed, for continuity), else the safest. When no
-    level has a safe plan, the safest plan of all is kept. ``candidates = 1`` with ``escalate = False`` is
-    :func:`guided_plan` with ``n = 1`` (same random draws).
+    ``reference`` (e.g. the rest of the plan being executed, for continuity), else the safest. With
+    ``continuity > 0`` and a ``prev_action``, the choice among safe plans adds ``continuity`` times the
+    distance from a plan's first action to ``prev_action`` (the step Eq. 15 scores), so that a replan at
+    every step does not jump between equally good samples. When no level has a safe plan, the safest plan
+    of all is kept. ``candidates = 1`` with ``escalate = False`` is :func:`guided_plan` with ``n = 1``
+    (same random draws).
     """
     if isinstance(candidates, bool) or int(candidates) != candidates or candidates < 1:
         raise ValueError(f"candidates must be an integer >= 1, got {candidates!r}")
+    if not continuity >= 0:
+        raise ValueError(f"continuity must be >= 0, got {continuity!r}")
     t_pred = int(copilot.config.t_pred)
     cond, guidance = _condition_and_guidance(copilot, obs_window, state, certificate, dynamics, config, prev_action)
     levels = escalation_levels(rho, escalate)
@@ -200,15 +206,27 @@ def certified_plan(
         r = torch.where(finite, r, torch.full_like(r, -torch.inf))
         safe = r > margin
         if bool(safe.any()):
-            ref = human if human is not None else reference
-            if ref is None:
+            cost = _choice_cost(plans, human if human is not None else reference, prev_action, continuity, t_pred)
+            if cost is None:
                 idx = int(torch.argmax(torch.where(safe, r, torch.full_like(r, -torch.inf))))
             else:
-                ref = fit_horizon(torch.as_tensor(ref, dtype=torch.float32), t_pred)
-                dist = (plans - ref).norm(dim=-1).mean(dim=-1)
-                idx = int(torch.argmin(torch.where(safe, dist, torch.full_like(dist, torch.inf))))
+                idx = int(torch.argmin(torch.where(safe, cost, torch.full_like(cost, torch.inf))))
             return CertifiedPlan(plans[idx], level, float(r[idx]), True, i)
         idx = int(torch.argmax(r))
         if best is None or float(r[idx]) > best[0]:
             best = (float(r[idx]), plans[idx], level)
     return CertifiedPlan(best[1], best[2], best[0], False, len(levels))
+
+
+def _choice_cost(
+    plans: torch.Tensor, reference: torch.Tensor | None, prev_action: Any, continuity: float, t_pred: int
+) -> torch.Tensor | None:
+    """Cost of each candidate ``(n,)`` for :func:`certified_plan`'s choice; ``None``: nothing to compare with."""
+    cost = None
+    if reference is not None:
+        ref = fit_horizon(torch.as_tensor(reference, dtype=torch.float32), t_pred)
+        cost = (plans - ref).norm(dim=-1).mean(dim=-1)
+    if continuity > 0 and prev_action is not None:
+        jump = (plans[:, 0] - torch.as_tensor(prev_action, dtype=torch.float32).reshape(1, 2)).norm(dim=-1)
+        cost = continuity * jump if cost is None else cost + continuity * jump
+    return cost

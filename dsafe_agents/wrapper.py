@@ -116,6 +116,11 @@ class SharedAutonomyConfig:
             (>= 0). Default 1: F̂ is off by 2.7 units on average after 1.5 s (``docs/guidance.md``), and
             with more candidates the choice closest to the human plan would otherwise favour plans that
             pass only by F̂'s error (16 candidates at margin 0 did worse than 8, ``docs/results.md``).
+        plan_continuity: weight, in the choice among safe candidates, of the distance from a candidate's first
+            action to the action executed last (>= 0; 0: closeness to the human plan alone). Replanning at every
+            step otherwise jumps between equally safe samples, which is the jerk of Eq. 15. Default 1: on 12
+            validation handovers it lowered the jerk of diffusion_safe 0.138 → 0.130 and of hard_switch
+            0.132 → 0.126, with the same outcomes and fidelity (``docs/results.md``).
         release_threshold: the risk score under which the copilot may hand control back, in [0, 1).
         release_time: seconds the risk must stay under ``release_threshold`` before handing back (> 0);
             ``None`` never hands back (the paper stops at full takeover).
@@ -141,6 +146,7 @@ class SharedAutonomyConfig:
     plan_candidates: int = 8
     escalate_rho: bool = True
     certificate_margin: float = 1.0
+    plan_continuity: float = 1.0
     release_threshold: float = 0.1
     release_time: float | None = 2.0
     handback: str = "ramp"
@@ -158,6 +164,8 @@ class SharedAutonomyConfig:
             raise ValueError(f"warmup_steps must be an integer >= 0, got {self.warmup_steps!r}")
         if not self.certificate_margin >= 0:
             raise ValueError(f"certificate_margin must be >= 0 world units, got {self.certificate_margin!r}")
+        if not self.plan_continuity >= 0:
+            raise ValueError(f"plan_continuity must be >= 0, got {self.plan_continuity!r}")
         for name in ("ramp_replans", "t_exec", "trigger_replans", "plan_candidates"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
@@ -497,6 +505,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._kept = certified_plan(  # never keeps a non-finite plan (raises when every candidate is one)
             self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance, prev, self._generator,
             cfg.effective_candidates, cfg.sampler_steps, cfg.escalates, cfg.certificate_margin, ongoing,
+            cfg.plan_continuity,
         )
         if cfg.escalates:
             self._raise_ramp(self._kept.rho)

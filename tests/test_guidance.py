@@ -230,6 +230,20 @@ def test_certified_plan_escalates_rho_only_when_the_human_plan_is_unsafe():
         certified_plan(cop, None, STATE, cert, dyn, 1.0, None, candidates=0)
 
 
+def test_certified_plan_continuity_prefers_the_candidate_that_continues_the_last_action():
+    cert, dyn, cop = straight_road(), BicycleModel(), GaussianCopilot(STRAIGHT, s=0.3)
+    last = torch.tensor([0.2, 0.0])
+    jumps = []
+    for w in (0.0, 5.0):
+        kept = [certified_plan(cop, None, STATE, cert, dyn, 1.0, None, GuidanceConfig(scale=0.0), last,
+                               torch.Generator().manual_seed(i), continuity=w) for i in range(12)]
+        assert all(k.safe for k in kept)
+        jumps.append(float(torch.stack([(k.plan[0] - last).norm() for k in kept]).mean()))
+    assert jumps[1] < 0.6 * jumps[0]
+    with pytest.raises(ValueError, match="continuity"):
+        certified_plan(cop, None, STATE, cert, dyn, 1.0, None, continuity=-1.0)
+
+
 def test_risk_margin_and_the_inaction_hypothesis():
     cert, dyn = straight_road(), BicycleModel()
     plans = STRAIGHT.expand(15, 15, 2)  # every sample stays 5 units inside the road

@@ -127,6 +127,22 @@ def test_the_timely_objective_ranks_detection_before_quiet():
         CalibrationConfig(objective="f1")
 
 
+def test_the_in_time_objective_counts_an_early_trigger_as_a_detection():
+    steps = np.arange(0, 100, 2)
+    early = np.zeros((50, 2), dtype=np.float32)
+    early[5:, 1] = 0.8  # the long horizon fires at step 10, 7 s before the failure at step 80
+    early[38:, 0] = 0.8  # the short one at step 76, 0.4 s before it
+    late = np.zeros((50, 2), dtype=np.float32)
+    late[20:, 1] = 0.8  # the long horizon 5 s before the failure at step 90
+    late[45:, 0] = 0.8  # the short one too late: 0 s before it
+    drives = [drive("a", 80, steps, early), drive("b", 90, steps, late)]
+    kw = dict(horizons=(5, 30), thresholds=(0.5,), consecutive=(1,), warmups=(0,), margins=(0.0,), inaction=(False,))
+    in_time = grid_search(drives, CalibrationConfig(**kw))[0]  # the default objective
+    timely = grid_search(drives, CalibrationConfig(objective="timely", **kw))[0]
+    assert (in_time["risk_horizon"], in_time["early"], in_time["late"]) == (30, 2, 0)
+    assert (timely["risk_horizon"], timely["timely"], timely["late"]) == (5, 1, 1)
+
+
 def test_margin_and_inaction_raise_the_risk_before_the_boundary():
     steps = np.arange(0, 20, 2)
     d = drive("a", None, steps, np.zeros((10, 1)))

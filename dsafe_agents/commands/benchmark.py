@@ -48,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--certificate-margin", type=float, default=None,
                         help="world units a kept copilot plan's rollout must stay inside the safe set "
                              f"(default {d.certificate_margin})")
+    parser.add_argument("--plan-continuity", type=float, default=None,
+                        help="weight of the jump from the last executed action in the choice among safe copilot "
+                             f"plans (default {d.plan_continuity})")
     parser.add_argument("--t-exec", type=int, default=None,
                         help=f"steps between replanning instants (default {d.t_exec})")
     parser.add_argument("--no-escalate", action="store_true",
@@ -80,7 +83,7 @@ def assist_overrides(args: argparse.Namespace) -> dict:
         except ValueError as e:
             raise SystemExit(f"--trigger {e}") from e
     for name in ("rho_min", "ramp_replans", "risk_horizon", "trigger_replans", "warmup_steps", "risk_threshold",
-                 "risk_margin", "plan_candidates", "certificate_margin", "t_exec"):
+                 "risk_margin", "plan_candidates", "certificate_margin", "plan_continuity", "t_exec"):
         v = getattr(args, name, None)
         if v is not None:
             out[name] = v

@@ -25,7 +25,7 @@ def _floats(s: str) -> tuple[float, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dsafe_agents.evaluation.trigger_calibration import CalibrationConfig
+    from dsafe_agents.evaluation.trigger_calibration import OBJECTIVES, CalibrationConfig
 
     d = CalibrationConfig()
     parser.add_argument("--out", type=Path, required=True, help="output folder")
@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--t-exec", type=int, default=d.t_exec,
                         help="steps between replans of the drives (the wrapper's t_exec the trigger is for)")
     parser.add_argument("--workers", type=int, default=d.workers, help="worker processes")
-    parser.add_argument("--objective", choices=["timely", "youden"], default=d.objective,
+    parser.add_argument("--objective", choices=list(OBJECTIVES), default=d.objective,
                         help="what the chosen setting maximises (see the module docs)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 

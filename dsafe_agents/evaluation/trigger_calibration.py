@@ -19,14 +19,17 @@ warm-up are chosen here from data instead of being assumed:
    trigger comes between ``max_lead`` and ``min_lead`` seconds before the failure,
    *early* before that, *late* after it, and *missed* without a trigger
    before the failure; a trigger on a drive without failure is a *false alarm*.
-3. The chosen setting maximises the objective: ``"timely"`` (default) the
-   fraction of failures announced 0.3-3 s ahead, ties going to fewer false
-   alarms, then fewer early triggers; ``"youden"`` J = P(timely | failure) -
-   P(alarm | no failure). On the shipped models J picks a trigger that is
-   quiet on safe drives but fires 0.15 s before the failure (9 % handover
-   success in the benchmark, ``docs/guidance.md``): a missed failure is a
-   crash, a false alarm a few seconds of copilot control that is handed back,
-   so the default ranks detection first.
+3. The chosen setting maximises the objective: ``"in_time"`` (default) the
+   fraction of failures announced at least ``min_lead`` ahead (timely or
+   early), ties going to fewer false alarms, then fewer early triggers;
+   ``"timely"`` the fraction announced ``min_lead``-``max_lead`` ahead, ties
+   the same way; ``"youden"`` J = P(timely | failure) - P(alarm | no failure).
+   On the shipped models J picks a trigger that is quiet on safe drives but
+   fires 0.15 s before the failure (9 % handover success in the benchmark,
+   ``docs/guidance.md``). A late or missed trigger is a crash, an early one or
+   a false alarm a few seconds of copilot control that is handed back, so the
+   default ranks detection in time first and counts an early trigger as a
+   detection (``"timely"`` counted it as a miss).
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ import numpy as np
 from dsafe_agents.evaluation.workers import model_pool, worker_models
 from dsafe_agents.wrapper import CONTROL_PERIOD, SharedAutonomyConfig
 
-OBJECTIVES = ("timely", "youden")
+OBJECTIVES = ("in_time", "timely", "youden")
 CALIBRATION_DRIVERS = ("expert", "human:careful", "human:average", "human:novice", "human:distracted")
 
 
@@ -66,7 +69,7 @@ class CalibrationConfig:
         sampler_steps: strided reverse steps of the evaluator (``None``: the full chain).
         t_exec: steps between replans (the wrapper's default, 1).
         workers: worker processes.
-        objective: ``"timely"`` or ``"youden"`` (module docstring).
+        objective: ``"in_time"``, ``"timely"`` or ``"youden"`` (module docstring).
     """
 
     drivers: tuple[str, ...] = CALIBRATION_DRIVERS
@@ -85,7 +88,7 @@ class CalibrationConfig:
     sampler_steps: int | None = 10
     t_exec: int = SharedAutonomyConfig.t_exec
     workers: int = 2
-    objective: str = "timely"
+    objective: str = "in_time"
 
     def __post_init__(self) -> None:
         self.drivers, self.horizons, self.thresholds = tuple(self.drivers), tuple(self.horizons), tuple(self.thresholds)
@@ -261,8 +264,9 @@ def grid_search(drives: list[dict[str, Any]], config: CalibrationConfig) -> list
     if config.objective == "youden":
         rows.sort(key=lambda r: (-r["J"], r["alarm"], r["early"], -r["risk_horizon"], r["risk_margin"],
                                  r["risk_inaction"]))
-    else:
-        rows.sort(key=lambda r: (-r["timely"], r["alarm"], r["early"], r["missed"], -r["risk_horizon"],
+    else:  # ties keep the grid's order (shorter warm-up first)
+        detected = (lambda r: r["timely"] + r["early"]) if config.objective == "in_time" else (lambda r: r["timely"])
+        rows.sort(key=lambda r: (-detected(r), r["alarm"], r["early"], r["missed"], -r["risk_horizon"],
                                  r["risk_margin"], r["risk_inaction"]))
     return rows
 
