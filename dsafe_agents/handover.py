@@ -171,6 +171,7 @@ def certified_plan(
     margin: float = 0.0,
     reference: torch.Tensor | None = None,
     continuity: float = 0.0,
+    decay: float = 1.0,
 ) -> CertifiedPlan:
     """Guided partial diffusion whose plan is checked by the horizon certificate (beyond the paper).
 
@@ -181,7 +182,9 @@ def certified_plan(
     ``reference`` (e.g. the rest of the plan being executed, for continuity), else the safest. With
     ``continuity > 0`` and a ``prev_action``, the choice among safe plans adds ``continuity`` times the
     distance from a plan's first action to ``prev_action`` (the step Eq. 15 scores), so that a replan at
-    every step does not jump between equally good samples. When no level has a safe plan, the safest plan
+    every step does not jump between equally good samples. ``decay`` in (0, 1] weights step ``k`` of the
+    distance to the reference by ``decay ** k`` (1: the mean over the plan), so the actions executed before
+    the next replan count most. When no level has a safe plan, the safest plan
     of all is kept. ``candidates = 1`` with ``escalate = False`` is :func:`guided_plan` with ``n = 1``
     (same random draws).
     """
@@ -189,6 +192,8 @@ def certified_plan(
         raise ValueError(f"candidates must be an integer >= 1, got {candidates!r}")
     if not continuity >= 0:
         raise ValueError(f"continuity must be >= 0, got {continuity!r}")
+    if not 0 < decay <= 1:
+        raise ValueError(f"decay must be in (0, 1], got {decay!r}")
     t_pred = int(copilot.config.t_pred)
     cond, guidance = _condition_and_guidance(copilot, obs_window, state, certificate, dynamics, config, prev_action)
     levels = escalation_levels(rho, escalate)
@@ -206,7 +211,8 @@ def certified_plan(
         r = torch.where(finite, r, torch.full_like(r, -torch.inf))
         safe = r > margin
         if bool(safe.any()):
-            cost = _choice_cost(plans, human if human is not None else reference, prev_action, continuity, t_pred)
+            cost = _choice_cost(plans, human if human is not None else reference, prev_action, continuity, t_pred,
+                                decay)
             if cost is None:
                 idx = int(torch.argmax(torch.where(safe, r, torch.full_like(r, -torch.inf))))
             else:
@@ -219,13 +225,15 @@ def certified_plan(
 
 
 def _choice_cost(
-    plans: torch.Tensor, reference: torch.Tensor | None, prev_action: Any, continuity: float, t_pred: int
+    plans: torch.Tensor, reference: torch.Tensor | None, prev_action: Any, continuity: float, t_pred: int,
+    decay: float = 1.0,
 ) -> torch.Tensor | None:
     """Cost of each candidate ``(n,)`` for :func:`certified_plan`'s choice; ``None``: nothing to compare with."""
     cost = None
     if reference is not None:
         ref = fit_horizon(torch.as_tensor(reference, dtype=torch.float32), t_pred)
-        cost = (plans - ref).norm(dim=-1).mean(dim=-1)
+        w = decay ** torch.arange(t_pred, dtype=plans.dtype)
+        cost = ((plans - ref).norm(dim=-1) * (w / w.sum())).sum(dim=-1)
     if continuity > 0 and prev_action is not None:
         jump = (plans[:, 0] - torch.as_tensor(prev_action, dtype=torch.float32).reshape(1, 2)).norm(dim=-1)
         cost = continuity * jump if cost is None else cost + continuity * jump

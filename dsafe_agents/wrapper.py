@@ -72,16 +72,16 @@ class SharedAutonomyConfig:
         risk_threshold: η in (0, 1): assistance triggers when the risk score exceeds it (paper 0.5).
             The trigger defaults (η, ``risk_horizon``, ``trigger_replans``, ``warmup_steps``) are the ones
             ``dsafe calibrate-trigger`` chose for the shipped models (``dsafe_agents/defaults/trigger.json``,
-            the validation drives of ``dsafe pipeline``; ``docs/guidance.md``): η = 0.3 over 10 steps, on
-            2 replans in a row (0.2 s), after a 2 s warm-up announced the most failures 0.3-3 s ahead (6 of
-            8), but it also fires on safe drives; no setting measured does both.
+            the validation drives of ``dsafe pipeline``; ``docs/guidance.md``): η = 0.6 over 15 steps, on
+            2 replans in a row (0.2 s), no warm-up, announced all 8 validation failures at least 0.3 s
+            ahead, but it also fires on safe drives; no setting measured does both.
         risk_margin: a human-intent plan counts as unsafe when its rollout comes within this many world
             units of the safe set's boundary (>= 0; the paper 0; ``RiskConfig.margin``).
         risk_inaction: also score the human's current command held over the risk horizon; if that leaves
             the safe set, the risk is 1 (beyond the paper; ``RiskConfig.inaction``).
         num_samples: N evaluator samples per risk assessment (paper 15).
         risk_horizon: steps of each human-intent plan the risk score checks (``None``: all t_pred = 30, the
-            paper). Default 10 (calibrated, see ``risk_threshold``).
+            paper). Default 15 (calibrated, see ``risk_threshold``).
         rho_min: ρ at the first assisted replan, in [0, 1] (paper 0.3, Fig. 5b).
         ramp_replans: replans over which ρ rises from ρ_min to 1 (>= 1; 1 = straight to 1). With
             ``t_exec = 1`` the default 7 gives a 0.7 s handover, as in the paper's Fig. 6 (2.1 s → 2.9 s).
@@ -97,7 +97,7 @@ class SharedAutonomyConfig:
             paper: 1; calibrated default: 2, i.e. 0.2 s at ``t_exec = 1``); more filters out one-off spikes of
             the N-sample estimate.
         warmup_steps: no trigger during the first steps of an episode, while the windows are still
-            padded with the first frame (>= 0; the paper: 0; calibrated default 20, the evaluator's t_obs).
+            padded with the first frame (>= 0; the paper and the calibrated default: 0).
         auto_trigger: start assistance when the risk score says so (the paper). ``False`` leaves it to
             :meth:`SharedAutonomyWrapper.request_takeover` alone (a driver's "help" button, or a benchmark
             that hands over at chosen moments); risk is still scored and logged.
@@ -118,9 +118,14 @@ class SharedAutonomyConfig:
             pass only by F̂'s error (16 candidates at margin 0 did worse than 8, ``docs/results.md``).
         plan_continuity: weight, in the choice among safe candidates, of the distance from a candidate's first
             action to the action executed last (>= 0; 0: closeness to the human plan alone). Replanning at every
-            step otherwise jumps between equally safe samples, which is the jerk of Eq. 15. Default 1: on 12
-            validation handovers it lowered the jerk of diffusion_safe 0.138 → 0.130 and of hard_switch
-            0.132 → 0.126, with the same outcomes and fidelity (``docs/results.md``).
+            step otherwise jumps between equally safe samples, which is the jerk of Eq. 15. Default 3, chosen
+            with ``anchor_fade`` on development seeds 60000+ (``docs/results.md``).
+        plan_choice_decay: in (0, 1]: step ``k`` of a candidate's distance to the human plan (or the ongoing
+            plan) counts with weight ``plan_choice_decay ** k`` in the choice (1: the mean over the plan).
+        anchor_fade: steps over which ``anchor_human_plan``'s shift fades (>= 1; ``None``: ``2 t_exec``).
+            Default 5: the human's next commands stay close to the current one for about half a second; on the
+            development seeds 5 steps with ``plan_continuity = 3`` took diffusion_safe's jerk 0.090 → 0.085 and
+            fidelity −0.279 → −0.266 at the same success (``docs/results.md``).
         release_threshold: the risk score under which the copilot may hand control back, in [0, 1).
         release_time: seconds the risk must stay under ``release_threshold`` before handing back (> 0);
             ``None`` never hands back (the paper stops at full takeover).
@@ -129,24 +134,26 @@ class SharedAutonomyConfig:
     """
 
     method: str = "diffusion_safe"
-    risk_threshold: float = 0.3
+    risk_threshold: float = 0.6
     risk_margin: float = 0.0
     risk_inaction: bool = False
     num_samples: int = 15
-    risk_horizon: int | None = 10
+    risk_horizon: int | None = 15
     rho_min: float = 0.3
     ramp_replans: int = 7
     t_exec: int = 1
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     sampler_steps: int | None = None
     trigger_replans: int = 2
-    warmup_steps: int = 20
+    warmup_steps: int = 0
     auto_trigger: bool = True
     anchor_human_plan: bool = True
     plan_candidates: int = 8
     escalate_rho: bool = True
     certificate_margin: float = 1.0
-    plan_continuity: float = 1.0
+    plan_continuity: float = 3.0
+    plan_choice_decay: float = 1.0
+    anchor_fade: int | None = 5
     release_threshold: float = 0.1
     release_time: float | None = 2.0
     handback: str = "ramp"
@@ -166,6 +173,11 @@ class SharedAutonomyConfig:
             raise ValueError(f"certificate_margin must be >= 0 world units, got {self.certificate_margin!r}")
         if not self.plan_continuity >= 0:
             raise ValueError(f"plan_continuity must be >= 0, got {self.plan_continuity!r}")
+        if not 0 < self.plan_choice_decay <= 1:
+            raise ValueError(f"plan_choice_decay must be in (0, 1], got {self.plan_choice_decay!r}")
+        fade = self.anchor_fade
+        if fade is not None and (isinstance(fade, bool) or int(fade) != fade or fade < 1):
+            raise ValueError(f"anchor_fade must be None or an integer >= 1, got {self.anchor_fade!r}")
         for name in ("ramp_replans", "t_exec", "trigger_replans", "plan_candidates"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
@@ -432,7 +444,8 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             best = int(torch.argmin((plans[:, 0, :] - first).norm(dim=-1)))
             self._human_plan = plans[best].numpy()
             if cfg.anchor_human_plan:
-                self._human_plan = anchor_plan(self._human_plan, a_h, 2 * cfg.t_exec)
+                fade = 2 * cfg.t_exec if cfg.anchor_fade is None else cfg.anchor_fade
+                self._human_plan = anchor_plan(self._human_plan, a_h, fade)
             self._risky_run = self._risky_run + 1 if assessment.triggered else 0
             risky = cfg.auto_trigger and self._risky_run >= cfg.trigger_replans and self._t >= cfg.warmup_steps
         except Exception as e:  # a model failure must never stop the car safely being driven
@@ -505,7 +518,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._kept = certified_plan(  # never keeps a non-finite plan (raises when every candidate is one)
             self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance, prev, self._generator,
             cfg.effective_candidates, cfg.sampler_steps, cfg.escalates, cfg.certificate_margin, ongoing,
-            cfg.plan_continuity,
+            cfg.plan_continuity, cfg.plan_choice_decay,
         )
         if cfg.escalates:
             self._raise_ramp(self._kept.rho)

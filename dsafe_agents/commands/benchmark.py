@@ -51,6 +51,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plan-continuity", type=float, default=None,
                         help="weight of the jump from the last executed action in the choice among safe copilot "
                              f"plans (default {d.plan_continuity})")
+    parser.add_argument("--plan-choice-decay", type=float, default=None,
+                        help="weight decay per step of a candidate's distance to the human plan in the choice "
+                             f"(default {d.plan_choice_decay}: the mean)")
+    parser.add_argument("--anchor-fade", type=int, default=None,
+                        help="steps over which the human plan's anchoring on the command fades (default 2 t_exec)")
     parser.add_argument("--t-exec", type=int, default=None,
                         help=f"steps between replanning instants (default {d.t_exec})")
     parser.add_argument("--no-escalate", action="store_true",
@@ -83,7 +88,8 @@ def assist_overrides(args: argparse.Namespace) -> dict:
         except ValueError as e:
             raise SystemExit(f"--trigger {e}") from e
     for name in ("rho_min", "ramp_replans", "risk_horizon", "trigger_replans", "warmup_steps", "risk_threshold",
-                 "risk_margin", "plan_candidates", "certificate_margin", "plan_continuity", "t_exec"):
+                 "risk_margin", "plan_candidates", "certificate_margin", "plan_continuity",
+                 "plan_choice_decay", "anchor_fade", "t_exec"):
         v = getattr(args, name, None)
         if v is not None:
             out[name] = v
