@@ -244,6 +244,25 @@ def test_certified_plan_continuity_prefers_the_candidate_that_continues_the_last
         certified_plan(cop, None, STATE, cert, dyn, 1.0, None, continuity=-1.0)
 
 
+def test_choice_decay_weights_the_steps_executed_first():
+    from dsafe_agents.handover import _choice_cost
+
+    ref = torch.zeros(15, 2)
+    off_first = torch.zeros(15, 2)
+    off_first[:3, 0] = 0.5  # off the reference in the first 3 steps only
+    off_later = torch.zeros(15, 2)
+    off_later[3:, 0] = 0.2  # on it in the first 3 steps, a little off after them
+    plans = torch.stack([off_first, off_later])
+    mean = _choice_cost(plans, ref, None, 0.0, 15)
+    near = _choice_cost(plans, ref, None, 0.0, 15, decay=0.5)
+    assert int(torch.argmin(mean)) == 0 and int(torch.argmin(near)) == 1
+    with_jump = _choice_cost(plans, None, torch.tensor([0.5, 0.0]), 1.0, 15)  # continuity alone: the first action
+    assert int(torch.argmin(with_jump)) == 0
+    assert _choice_cost(plans, None, None, 1.0, 15) is None
+    with pytest.raises(ValueError, match="decay"):
+        certified_plan(GaussianCopilot(STRAIGHT), None, STATE, straight_road(), BicycleModel(), 1.0, None, decay=0.0)
+
+
 def test_risk_margin_and_the_inaction_hypothesis():
     cert, dyn = straight_road(), BicycleModel()
     plans = STRAIGHT.expand(15, 15, 2)  # every sample stays 5 units inside the road

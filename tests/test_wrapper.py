@@ -167,7 +167,9 @@ def test_bad_human_action_is_refused_before_anything_is_applied():
 def test_config_validation():
     for kw, name in [({"method": "blend"}, "method"), ({"rho_min": 1.5}, "rho_min"), ({"t_exec": 0}, "t_exec"),
                      ({"risk_threshold": 1.0}, "eta"), ({"num_samples": 0}, "num_samples"),
-                     ({"handback": "slow"}, "handback"), ({"release_time": 0}, "release_time")]:
+                     ({"handback": "slow"}, "handback"), ({"release_time": 0}, "release_time"),
+                     ({"plan_continuity": -1.0}, "plan_continuity"), ({"plan_choice_decay": 0.0}, "plan_choice_decay"),
+                     ({"anchor_fade": 0}, "anchor_fade"), ({"anchor_fade": 2.5}, "anchor_fade")]:
         with pytest.raises(ValueError, match=name):
             SharedAutonomyConfig(**kw)
 
