@@ -172,6 +172,7 @@ def certified_plan(
     reference: torch.Tensor | None = None,
     continuity: float = 0.0,
     decay: float = 1.0,
+    fallback: torch.Tensor | None = None,
 ) -> CertifiedPlan:
     """Guided partial diffusion whose plan is checked by the horizon certificate (beyond the paper).
 
@@ -184,9 +185,11 @@ def certified_plan(
     distance from a plan's first action to ``prev_action`` (the step Eq. 15 scores), so that a replan at
     every step does not jump between equally good samples. ``decay`` in (0, 1] weights step ``k`` of the
     distance to the reference by ``decay ** k`` (1: the mean over the plan), so the actions executed before
-    the next replan count most. When no level has a safe plan, the safest plan
-    of all is kept. ``candidates = 1`` with ``escalate = False`` is :func:`guided_plan` with ``n = 1``
-    (same random draws).
+    the next replan count most. When no level has a safe plan, the safest plan of all is kept; a
+    ``fallback`` plan (the human-intent plan itself, ρ = 0) is scored too and kept, with ``rho = 0``, when
+    it is safer than every candidate: a copilot that cannot find a safe plan does not override a human
+    whose own plan the certificate rates safer (e.g. one braking for an obstacle). ``candidates = 1`` with
+    ``escalate = False`` is :func:`guided_plan` with ``n = 1`` (same random draws).
     """
     if isinstance(candidates, bool) or int(candidates) != candidates or candidates < 1:
         raise ValueError(f"candidates must be an integer >= 1, got {candidates!r}")
@@ -221,6 +224,13 @@ def certified_plan(
         idx = int(torch.argmax(r))
         if best is None or float(r[idx]) > best[0]:
             best = (float(r[idx]), plans[idx], level)
+    if fallback is not None:
+        fb = fit_horizon(torch.as_tensor(fallback, dtype=torch.float32), t_pred)
+        if bool(torch.isfinite(fb).all()):
+            with torch.no_grad():
+                r_fb = float(horizon_certificate(certificate, dynamics, state, fb[None], prev_action)[0])
+            if r_fb > best[0]:
+                return CertifiedPlan(fb, 0.0, r_fb, r_fb > margin, len(levels))
     return CertifiedPlan(best[1], best[2], best[0], False, len(levels))
 
 

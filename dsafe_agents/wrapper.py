@@ -126,6 +126,12 @@ class SharedAutonomyConfig:
             Default 5: the human's next commands stay close to the current one for about half a second; on the
             development seeds 5 steps with ``plan_continuity = 3`` took diffusion_safe's jerk 0.090 → 0.085 and
             fidelity −0.279 → −0.266 at the same success (``docs/results.md``).
+        human_fallback: ``diffusion_safe``: when no copilot candidate passes the certificate at any ρ, the
+            human-intent plan itself (ρ = 0) is scored as well and kept if it is safer than every candidate
+            (beyond the paper; ``handover.certified_plan``'s ``fallback``): the copilot does not override a
+            human whose plan the certificate rates safer than anything the copilot found. Off by default: on the
+            development seeds it raised fidelity (−0.266 → −0.248) but also jerk (0.085 → 0.099), switching
+            between copilot and human plans, with the same outcomes (``docs/results.md``).
         release_threshold: the risk score under which the copilot may hand control back, in [0, 1).
         release_time: seconds the risk must stay under ``release_threshold`` before handing back (> 0);
             ``None`` never hands back (the paper stops at full takeover).
@@ -154,6 +160,7 @@ class SharedAutonomyConfig:
     plan_continuity: float = 3.0
     plan_choice_decay: float = 1.0
     anchor_fade: int | None = 5
+    human_fallback: bool = False
     release_threshold: float = 0.1
     release_time: float | None = 2.0
     handback: str = "ramp"
@@ -518,11 +525,18 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._kept = certified_plan(  # never keeps a non-finite plan (raises when every candidate is one)
             self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance, prev, self._generator,
             cfg.effective_candidates, cfg.sampler_steps, cfg.escalates, cfg.certificate_margin, ongoing,
-            cfg.plan_continuity, cfg.plan_choice_decay,
+            cfg.plan_continuity, cfg.plan_choice_decay, self._fallback_plan(),
         )
         if cfg.escalates:
             self._raise_ramp(self._kept.rho)
         return self._kept.plan.numpy()
+
+    def _fallback_plan(self) -> torch.Tensor | None:
+        """The human-intent plan as ``certified_plan``'s fallback (``human_fallback``, diffusion_safe only)."""
+        cfg = self.config
+        if cfg.human_fallback and cfg.method == "diffusion_safe" and self._human_plan is not None:
+            return torch.as_tensor(self._human_plan)
+        return None
 
     def _raise_ramp(self, rho: float) -> None:
         """The ramp rises to the ρ the certificate needed (escalation); it never falls back within a handover."""

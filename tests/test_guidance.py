@@ -244,6 +244,22 @@ def test_certified_plan_continuity_prefers_the_candidate_that_continues_the_last
         certified_plan(cop, None, STATE, cert, dyn, 1.0, None, continuity=-1.0)
 
 
+def test_certified_plan_falls_back_on_the_human_plan_only_when_it_is_safer():
+    cert, dyn = straight_road(), BicycleModel()
+    reckless = GaussianCopilot(RIGHT, s=0.02)  # every copilot plan leaves the road
+    none = GuidanceConfig(scale=0.0)
+    kept = certified_plan(reckless, None, STATE, cert, dyn, 1.0, None, none, None, torch.Generator().manual_seed(0),
+                          fallback=STRAIGHT)
+    assert kept.rho == 0.0 and kept.safe and kept.certificate > 0
+    torch.testing.assert_close(kept.plan, STRAIGHT)
+    worse = certified_plan(reckless, None, STATE, cert, dyn, 1.0, None, none, None, torch.Generator().manual_seed(0),
+                           fallback=RIGHT + torch.tensor([0.0, 1.0]))  # worse: the same turn at full throttle
+    assert worse.rho == 1.0 and not worse.safe
+    good = certified_plan(GaussianCopilot(STRAIGHT, s=0.1), None, STATE, cert, dyn, 1.0, None, none, None,
+                          torch.Generator().manual_seed(0), fallback=STRAIGHT)
+    assert good.rho == 1.0 and good.safe  # a safe copilot plan is never replaced
+
+
 def test_choice_decay_weights_the_steps_executed_first():
     from dsafe_agents.handover import _choice_cost
 

@@ -60,6 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"steps between replanning instants (default {d.t_exec})")
     parser.add_argument("--no-escalate", action="store_true",
                         help="diffusion_safe: never raise rho above the ramp when the certificate rejects the plan")
+    parser.add_argument("--human-fallback", action="store_true",
+                        help="diffusion_safe: keep the human-intent plan when no copilot plan passes the certificate "
+                             "and it is safer than all of them")
     parser.add_argument("--forced-lead", type=float, default=None,
                         help="hand over this many seconds before the unassisted failure, risk trigger off "
                              "(episodes whose human never fails are skipped)")
@@ -97,6 +100,8 @@ def assist_overrides(args: argparse.Namespace) -> dict:
         out["risk_inaction"] = args.risk_inaction == "on"
     if getattr(args, "no_escalate", False):
         out["escalate_rho"] = False
+    if getattr(args, "human_fallback", False):
+        out["human_fallback"] = True
     if out.get("risk_horizon") == 0:
         out["risk_horizon"] = None  # 0 on the command line: the whole plan
     return out
