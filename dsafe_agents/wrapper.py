@@ -92,7 +92,9 @@ class SharedAutonomyConfig:
             literal Eq. 12 step on this certificate's units drove plans off the road, see ``docs/guidance.md``);
             ``no_guidance`` forces λ0 = 0.
         sampler_steps: reverse steps per plan: ``None`` is the full K-step DDPM chain of the paper, an
-            int the strided DDIM faster path (see ``benchmarks/replan_latency.py``).
+            int the strided DDIM faster path (``benchmarks/replan_latency.py``). Default 10: every shipped
+            figure (calibration, benchmark, demo) was measured with it, and the full chain costs about 5x
+            more per replan (613 ms against 117 ms per assisted step on the project's 2-core machine).
         trigger_replans: consecutive replans whose risk exceeds η before assistance starts (>= 1; the
             paper: 1; calibrated default: 2, i.e. 0.2 s at ``t_exec = 1``); more filters out one-off spikes of
             the N-sample estimate.
@@ -149,7 +151,7 @@ class SharedAutonomyConfig:
     ramp_replans: int = 7
     t_exec: int = 1
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
-    sampler_steps: int | None = None
+    sampler_steps: int | None = 10
     trigger_replans: int = 2
     warmup_steps: int = 0
     auto_trigger: bool = True

@@ -26,6 +26,7 @@ def wrapped(method="diffusion_safe", evaluator=None, copilot=None, **cfg):
     cfg.setdefault("warmup_steps", 0)
     cfg.setdefault("t_exec", 2)  # the step indices below assume a replan every 2 steps over a 4-replan ramp
     cfg.setdefault("ramp_replans", 4)
+    cfg.setdefault("sampler_steps", None)  # the fakes sample their own way: the full-chain call
     config = SharedAutonomyConfig(method=method, **cfg)
     return SharedAutonomyWrapper(
         gym.make("DSafeCarRacing-v0"),

@@ -26,8 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=100_000, help="first track seed (unseen in training)")
     parser.add_argument("--max-steps", type=int, default=600, help="step limit per episode (10 Hz)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes")
-    parser.add_argument("--sampler-steps", type=int, default=None,
-                        help="strided reverse steps per plan (default or 0: the full K-step chain)")
+    parser.add_argument("--sampler-steps", type=int, default=d.sampler_steps,
+                        help=f"strided reverse steps per plan (default {d.sampler_steps}; 0: the full K-step chain)")
     parser.add_argument("--rho-min", type=float, default=None, help=f"rho_min of the ramp (default {d.rho_min})")
     parser.add_argument("--ramp-replans", type=int, default=None,
                         help=f"replans from rho_min to 1 (default {d.ramp_replans})")
