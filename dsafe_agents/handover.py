@@ -140,7 +140,7 @@ class CertifiedPlan:
     """The plan :func:`certified_plan` keeps, with the ρ it was denoised from and its horizon certificate."""
 
     plan: torch.Tensor  # (t_pred, 2) real actions
-    rho: float  # the ρ the kept plan was partially diffused from (>= the requested ρ)
+    rho: float  # the ρ the kept plan was partially diffused from (>= the requested ρ; 0 for the human fallback)
     certificate: float  # Eq. 3: the lowest V its surrogate rollout reaches
     safe: bool  # certificate > margin
     levels_tried: int  # ρ levels sampled before one had a safe candidate (or all of them)

@@ -222,6 +222,16 @@ class SharedAutonomyConfig:
         """Whether the certificate may raise ρ above the ramp: ``escalate_rho``, for ``diffusion_safe`` only."""
         return self.escalate_rho and self.method == "diffusion_safe"
 
+    @property
+    def falls_back(self) -> bool:
+        """Whether a copilot with no safe plan may keep the human's: ``human_fallback``, for ``diffusion_safe`` only."""
+        return self.human_fallback and self.method == "diffusion_safe"
+
+    @property
+    def effective_anchor_fade(self) -> int:
+        """Steps over which the anchoring of the human plan fades: ``anchor_fade``, or ``2 t_exec`` when None."""
+        return 2 * self.t_exec if self.anchor_fade is None else int(self.anchor_fade)
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
@@ -453,8 +463,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             best = int(torch.argmin((plans[:, 0, :] - first).norm(dim=-1)))
             self._human_plan = plans[best].numpy()
             if cfg.anchor_human_plan:
-                fade = 2 * cfg.t_exec if cfg.anchor_fade is None else cfg.anchor_fade
-                self._human_plan = anchor_plan(self._human_plan, a_h, fade)
+                self._human_plan = anchor_plan(self._human_plan, a_h, cfg.effective_anchor_fade)
             self._risky_run = self._risky_run + 1 if assessment.triggered else 0
             risky = cfg.auto_trigger and self._risky_run >= cfg.trigger_replans and self._t >= cfg.warmup_steps
         except Exception as e:  # a model failure must never stop the car safely being driven
@@ -527,18 +536,12 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._kept = certified_plan(  # never keeps a non-finite plan (raises when every candidate is one)
             self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance, prev, self._generator,
             cfg.effective_candidates, cfg.sampler_steps, cfg.escalates, cfg.certificate_margin, ongoing,
-            cfg.plan_continuity, cfg.plan_choice_decay, self._fallback_plan(),
+            cfg.plan_continuity, cfg.plan_choice_decay,
+            torch.as_tensor(self._human_plan) if cfg.falls_back and self._human_plan is not None else None,
         )
         if cfg.escalates:
             self._raise_ramp(self._kept.rho)
         return self._kept.plan.numpy()
-
-    def _fallback_plan(self) -> torch.Tensor | None:
-        """The human-intent plan as ``certified_plan``'s fallback (``human_fallback``, diffusion_safe only)."""
-        cfg = self.config
-        if cfg.human_fallback and cfg.method == "diffusion_safe" and self._human_plan is not None:
-            return torch.as_tensor(self._human_plan)
-        return None
 
     def _raise_ramp(self, rho: float) -> None:
         """The ramp rises to the ρ the certificate needed (escalation); it never falls back within a handover."""

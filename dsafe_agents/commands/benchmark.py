@@ -11,6 +11,27 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+# SharedAutonomyConfig fields with a flag of their own: (field, type, help; ``{default}`` is the config's default)
+ASSIST_FLAGS: tuple[tuple[str, type, str], ...] = (
+    ("rho_min", float, "rho_min of the ramp (default {default})"),
+    ("ramp_replans", int, "replans from rho_min to 1 (default {default})"),
+    ("risk_horizon", int, "steps of each intent plan the risk score checks (0: the whole plan, the paper)"),
+    ("trigger_replans", int, "consecutive risky replans before a trigger"),
+    ("warmup_steps", int, "no trigger during the first steps"),
+    ("risk_threshold", float, "eta"),
+    ("risk_margin", float, "world units inside the boundary at which an intent plan already counts as unsafe"),
+    ("plan_candidates", int, "guided copilot plans per replan, the kept one passes the horizon certificate "
+                             "(default {default})"),
+    ("certificate_margin", float, "world units a kept copilot plan's rollout must stay inside the safe set "
+                                  "(default {default})"),
+    ("plan_continuity", float, "weight of the jump from the last executed action in the choice among safe copilot "
+                               "plans (default {default})"),
+    ("plan_choice_decay", float, "weight decay per step of a candidate's distance to the human plan in the choice "
+                                 "(default {default}: the mean)"),
+    ("anchor_fade", int, "steps over which the human plan's anchoring on the command fades (default {default})"),
+    ("t_exec", int, "steps between replanning instants (default {default})"),
+)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from dsafe_agents.wrapper import SharedAutonomyConfig
@@ -28,36 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="worker processes")
     parser.add_argument("--sampler-steps", type=int, default=d.sampler_steps,
                         help=f"strided reverse steps per plan (default {d.sampler_steps}; 0: the full K-step chain)")
-    parser.add_argument("--rho-min", type=float, default=None, help=f"rho_min of the ramp (default {d.rho_min})")
-    parser.add_argument("--ramp-replans", type=int, default=None,
-                        help=f"replans from rho_min to 1 (default {d.ramp_replans})")
     parser.add_argument("--trigger", type=Path, default=None,
                         help="trigger.json of `dsafe calibrate-trigger`: its horizon, eta, persistence and warm-up")
-    parser.add_argument("--risk-horizon", type=int, default=None,
-                        help="steps of each intent plan the risk score checks (0: the whole plan, the paper)")
-    parser.add_argument("--trigger-replans", type=int, default=None, help="consecutive risky replans before a trigger")
-    parser.add_argument("--warmup-steps", type=int, default=None, help="no trigger during the first steps")
-    parser.add_argument("--risk-threshold", type=float, default=None, help="eta")
-    parser.add_argument("--risk-margin", type=float, default=None,
-                        help="world units inside the boundary at which an intent plan already counts as unsafe")
     parser.add_argument("--risk-inaction", choices=["on", "off"], default=None,
                         help="also score the human's command held over the risk horizon")
-    parser.add_argument("--plan-candidates", type=int, default=None,
-                        help="guided copilot plans per replan, the kept one passes the horizon certificate "
-                             f"(default {d.plan_candidates})")
-    parser.add_argument("--certificate-margin", type=float, default=None,
-                        help="world units a kept copilot plan's rollout must stay inside the safe set "
-                             f"(default {d.certificate_margin})")
-    parser.add_argument("--plan-continuity", type=float, default=None,
-                        help="weight of the jump from the last executed action in the choice among safe copilot "
-                             f"plans (default {d.plan_continuity})")
-    parser.add_argument("--plan-choice-decay", type=float, default=None,
-                        help="weight decay per step of a candidate's distance to the human plan in the choice "
-                             f"(default {d.plan_choice_decay}: the mean)")
-    parser.add_argument("--anchor-fade", type=int, default=None,
-                        help="steps over which the human plan's anchoring on the command fades (default 2 t_exec)")
-    parser.add_argument("--t-exec", type=int, default=None,
-                        help=f"steps between replanning instants (default {d.t_exec})")
+    for name, kind, text in ASSIST_FLAGS:  # unset: the --trigger setting, else SharedAutonomyConfig's default
+        parser.add_argument("--" + name.replace("_", "-"), type=kind, default=None,
+                            help=text.format(default=getattr(d, name)))
     parser.add_argument("--no-escalate", action="store_true",
                         help="diffusion_safe: never raise rho above the ramp when the certificate rejects the plan")
     parser.add_argument("--human-fallback", action="store_true",
@@ -90,9 +88,7 @@ def assist_overrides(args: argparse.Namespace) -> dict:
             out.update(load_trigger(args.trigger)["setting"])
         except ValueError as e:
             raise SystemExit(f"--trigger {e}") from e
-    for name in ("rho_min", "ramp_replans", "risk_horizon", "trigger_replans", "warmup_steps", "risk_threshold",
-                 "risk_margin", "plan_candidates", "certificate_margin", "plan_continuity",
-                 "plan_choice_decay", "anchor_fade", "t_exec"):
+    for name, _, _ in ASSIST_FLAGS:
         v = getattr(args, name, None)
         if v is not None:
             out[name] = v
