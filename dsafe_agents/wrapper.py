@@ -28,7 +28,9 @@ executes the current plan's next action. Phases:
   authority back through plans that move towards the human's intent.
 
 Methods (``method=``): ``diffusion_safe`` (the paper), ``no_guidance``
-(λ0 = 0), ``hard_switch`` (ρ jumps 0 → 1), ``simple_blend``
+(λ0 = 0), ``hard_switch`` (ρ jumps 0 → 1, and the first copilot plan is chosen
+without regard to the human's last action: ``plan_continuity`` applies only
+between the copilot's own plans), ``simple_blend``
 (``a = k a^H + (1 - k) a^C`` with ``k = 1 - ρ`` falling over the same window,
 the action-level mixing of Sec. IV-C), ``human_only`` (risk is still scored
 and logged, nothing is changed) and ``copilot_only`` (the guided copilot
@@ -120,7 +122,8 @@ class SharedAutonomyConfig:
             pass only by F̂'s error (16 candidates at margin 0 did worse than 8, ``docs/results.md``).
         plan_continuity: weight, in the choice among safe candidates, of the distance from a candidate's first
             action to the action executed last (>= 0; 0: closeness to the human plan alone). Replanning at every
-            step otherwise jumps between equally safe samples, which is the jerk of Eq. 15. Default 3, chosen
+            step otherwise jumps between equally safe samples, which is the jerk of Eq. 15. ``hard_switch`` skips it
+            at the switch itself (the human's last action is what a hard switch ignores). Default 3, chosen
             with ``anchor_fade`` on development seeds 60000+ (``docs/results.md``).
         plan_choice_decay: in (0, 1]: step ``k`` of a candidate's distance to the human plan (or the ongoing
             plan) counts with weight ``plan_choice_decay ** k`` in the choice (1: the mean over the plan).
@@ -476,7 +479,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._plan = self._kept = None
             return triggered, fallback
         try:
-            self._plan = self._copilot_plan(state, prev)
+            self._plan = self._copilot_plan(state, prev, from_human=triggered or self._plan is None)
             self._plan_step = 0
             self._last_safe_plan, self._last_safe_step = self._plan, 0
         except Exception as e:
@@ -524,8 +527,11 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 self.phase, self.rho = "human", 0.0
         return False
 
-    def _copilot_plan(self, state: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
+    def _copilot_plan(self, state: np.ndarray, prev: np.ndarray | None, from_human: bool = False) -> np.ndarray:
+        """The kept copilot plan; ``from_human``: the last executed action was the human's (a switch)."""
         cfg = self.config
+        # a hard switch hands over without looking at the human: no continuity with the human's last action
+        continuity = 0.0 if cfg.method == "hard_switch" and from_human else cfg.plan_continuity
         cert = self.env.unwrapped.certificate
         w, _ = self._window(self.copilot, with_actions=False)
         rho = 1.0 if cfg.method in ("simple_blend", "hard_switch", "copilot_only") else self.rho
@@ -536,7 +542,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._kept = certified_plan(  # never keeps a non-finite plan (raises when every candidate is one)
             self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance, prev, self._generator,
             cfg.effective_candidates, cfg.sampler_steps, cfg.escalates, cfg.certificate_margin, ongoing,
-            cfg.plan_continuity, cfg.plan_choice_decay,
+            continuity, cfg.plan_choice_decay,
             torch.as_tensor(self._human_plan) if cfg.falls_back and self._human_plan is not None else None,
         )
         if cfg.escalates:

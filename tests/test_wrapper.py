@@ -284,3 +284,21 @@ def test_escalation_raises_the_ramp_when_the_human_plan_fails_the_certificate():
         SharedAutonomyConfig(plan_candidates=0)
     with pytest.raises(ValueError, match="certificate_margin"):
         SharedAutonomyConfig(certificate_margin=-1.0)
+
+
+def test_a_hard_switch_chooses_its_first_plan_without_the_humans_last_action(monkeypatch):
+    import dsafe_agents.wrapper as wrapper_module
+
+    seen = []
+    real = wrapper_module.certified_plan
+
+    def spy(*args, **kwargs):
+        seen.append(args[15])  # the continuity weight of the choice among safe candidates
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(wrapper_module, "certified_plan", spy)
+    run(wrapped("hard_switch", plan_continuity=2.5, t_exec=1), 3)
+    assert seen == [0.0, 2.5, 2.5]  # the switch ignores the human; the copilot's own plans stay continuous
+    seen.clear()
+    run(wrapped("diffusion_safe", plan_continuity=2.5, t_exec=1), 3)
+    assert seen == [2.5, 2.5, 2.5]
