@@ -4,7 +4,10 @@ Prints median and p95 (ms) of each part with ``torch.set_num_threads(2)``, for
 the full K-step DDPM chain (the paper) and for the strided DDIM faster path:
 one guided plan (the paper) and the wrapper's default certificate-checked
 plan (``plan_candidates`` candidates; worst case: every ρ level of the
-escalation tried).
+escalation tried). Side by side, the ``F_hat`` rollout with its gradient (what
+guidance computes at every reverse step): the per-step loop of
+``bicycle_step`` with the parameters tracked by autograd (the project's first
+implementation) against the unrolled ``bicycle_rollout`` of a frozen model.
 Latency does not depend on the weights: without checkpoints it times
 freshly initialised models of the default configuration.
 
@@ -33,6 +36,7 @@ from dsafe_agents.handover import certified_plan, guided_plan  # noqa: E402
 from dsafe_agents.models.encoder import VisualAutoencoder  # noqa: E402
 from dsafe_agents.risk import RiskConfig, assess_risk  # noqa: E402
 from dsafe_agents.wrapper import SharedAutonomyConfig  # noqa: E402
+from dsafe_env.kinematics import bicycle_rollout, bicycle_step, model_state  # noqa: E402
 
 
 def timed(fn, repeats: int) -> np.ndarray:
@@ -43,6 +47,21 @@ def timed(fn, repeats: int) -> np.ndarray:
         fn()
         out.append(time.perf_counter() - t)
     return np.array(out) * 1e3
+
+
+def looped_rollout(q0: torch.Tensor, actions: torch.Tensor, p) -> torch.Tensor:
+    """The peer of ``bicycle_rollout``: ``bicycle_step`` applied once per step."""
+    q, out = q0, []
+    for k in range(actions.shape[-2]):
+        q = bicycle_step(q, actions[..., k, :], p)
+        out.append(q)
+    return torch.stack(out, dim=-2)
+
+
+def rollout_gradient(rollout, q0: torch.Tensor, plans: torch.Tensor, p) -> torch.Tensor:
+    x = plans.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(rollout(q0, x, p)[..., :2].sum(), x)
+    return g
 
 
 def window(policy, state: np.ndarray, rng: np.random.Generator) -> dict:
@@ -93,6 +112,16 @@ def main() -> None:
         return float(np.median(ms))
 
     img = obs["image"][None]
+    print(f"F_hat rollout + gradient, {m} plans x {cp.config.t_pred} steps (one guidance step):")
+    q0 = model_state(torch.as_tensor(state)).expand(m, 5)
+    plans = torch.rand(m, cp.config.t_pred, 2, generator=gen) * 2 - 1
+    tracked = BicycleModel.default().requires_grad_(True)._params(torch.float32)
+    frozen = dyn._params(torch.float32)
+    t_loop = report("per-step loop, tracked parameters", timed(
+        lambda: rollout_gradient(looped_rollout, q0, plans, tracked), args.repeats))
+    t_unrolled = report("unrolled, frozen model (default)", timed(
+        lambda: rollout_gradient(bicycle_rollout, q0, plans, frozen), args.repeats))
+    print(f"  speed-up {t_loop / t_unrolled:.1f}x")
     print("per step (wrapper):")
     report("encoder, one 96x96 image", timed(lambda: enc.encode(img), args.repeats))
     paths = (("full DDPM chain (paper)", None), (f"strided DDIM, {args.fast_steps} steps", args.fast_steps))

@@ -52,10 +52,18 @@ class BicycleModel(torch.nn.Module):
 
     # --------------------------------------------------------------- params
     def _params(self, dtype: torch.dtype) -> SimpleNamespace:
+        """The parameters in model units: tensors while they are being fitted, plain floats when frozen.
+
+        Floats keep a differentiated rollout (guidance, at every reverse step) from recording the
+        parameters' share of the graph when nothing asks for their gradient.
+        """
         ns = SimpleNamespace(wheelbase=self.wheelbase, dt=self.dt)
+        fitting = torch.is_grad_enabled() and self.logit_steer_lag.requires_grad
         for name in _LOG_PARAMS:
-            setattr(ns, name, getattr(self, f"log_{name}").exp().to(dtype))
-        ns.steer_lag = torch.sigmoid(self.logit_steer_lag).to(dtype)
+            value = getattr(self, f"log_{name}").exp()
+            setattr(ns, name, value.to(dtype) if fitting else float(value))
+        lag = torch.sigmoid(self.logit_steer_lag)
+        ns.steer_lag = lag.to(dtype) if fitting else float(lag)
         return ns
 
     def to_params(self) -> BicycleParams:
@@ -114,7 +122,7 @@ class BicycleModel(torch.nn.Module):
 
     @classmethod
     def load(cls, path: str | Path) -> BicycleModel:
-        """Read a model written by :meth:`save`; clear errors for other files."""
+        """Read a model written by :meth:`save`, frozen (no parameter gradients); clear errors for other files."""
         path = Path(path)
         try:
             doc = json.loads(path.read_text())
@@ -129,7 +137,7 @@ class BicycleModel(torch.nn.Module):
             params = BicycleParams(**doc["params"])
         except TypeError as e:
             raise ValueError(f"{path}: bad parameters ({e})") from e
-        return cls(params)
+        return cls(params).requires_grad_(False)  # a loaded model is used, not fitted (``requires_grad_(True)``)
 
     @classmethod
     def default(cls) -> BicycleModel:

@@ -91,17 +91,42 @@ def bicycle_step(q: Any, action: Any, p: Any) -> Any:
 
 
 def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
-    """Roll ``actions`` ``(..., T, 2)`` from ``q0`` ``(..., 5)``: model states ``(..., T, 5)`` of steps 1..T."""
-    out = []
-    q = q0
-    for k in range(actions.shape[-2]):
-        q = bicycle_step(q, actions[..., k, :], p)
-        out.append(q)
-    if isinstance(q0, np.ndarray):
-        return np.stack(out, axis=-2)
-    import torch
+    """Roll ``actions`` ``(..., T, 2)`` from ``q0`` ``(..., 5)``: model states ``(..., T, 5)`` of steps 1..T.
 
-    return torch.stack(out, dim=-2)
+    The same model as :func:`bicycle_step` applied ``T`` times, with only the speed recurrence (the one
+    nonlinear in the state) stepped in a loop: the steering lag is a linear recurrence, unrolled as a
+    lower-triangular weighting of the commands, and heading and position are cumulative sums once the
+    speeds and wheel angles are known. Guidance differentiates this rollout at every reverse step, where
+    the per-step loop's many small tensor operations dominated the replan time
+    (``benchmarks/replan_latency.py``).
+    """
+    torch_mode = not isinstance(q0, np.ndarray)
+    cos, sin, tan, relu, stack = _ops(q0)
+    if torch_mode:
+        import torch
+
+        cumsum, stack_t = (lambda a: torch.cumsum(a, dim=-1)), (lambda xs: torch.stack(xs, dim=-1))
+        ar = torch.arange(actions.shape[-2], dtype=actions.dtype)
+    else:
+        cumsum, stack_t = (lambda a: np.cumsum(a, axis=-1)), (lambda xs: np.stack(xs, axis=-1))
+        ar = np.arange(actions.shape[-2], dtype=np.float64)
+    x0, y0, th0, v0, d0 = (q0[..., i] for i in range(5))
+    a_s, a_v = actions[..., 0], actions[..., 1]
+    # steering lag: delta_k = c^k delta_0 + lag * sum_{j<=k} c^(k-j) target_j, with c = 1 - lag
+    c = 1 - p.steer_lag
+    lags = ar[:, None] - ar[None, :]  # k - j
+    weights = p.steer_lag * (c ** (lags * (lags >= 0))) * (lags >= 0)
+    d = (-p.steer_max * a_s) @ weights.T + (c ** (ar + 1)) * d0[..., None]
+    gas, brake = p.accel * relu(a_v), p.brake * relu(-a_v)
+    speeds, v = [], v0
+    for k in range(actions.shape[-2]):
+        v = relu(v + p.dt * (gas[..., k] / (1 + p.accel_falloff * v) - brake[..., k] - p.drag * v))
+        speeds.append(v)
+    v = stack_t(speeds)
+    th = th0[..., None] + cumsum(p.dt * v * tan(d) / (p.wheelbase * (1 + p.understeer * v * v)))
+    x = x0[..., None] + cumsum(p.dt * v * cos(th))
+    y = y0[..., None] + cumsum(p.dt * v * sin(th))
+    return stack([x, y, th, v, d])
 
 
 def model_state(obs_state: Any, delta: Any = 0.0) -> Any:

@@ -8,7 +8,7 @@ import torch
 import dsafe_env  # noqa: F401
 from dsafe_agents.drivers import CenterlineDriver
 from dsafe_agents.dynamics import BicycleModel, FitConfig, fit_bicycle, pose_errors, window_starts
-from dsafe_env.kinematics import BicycleParams, bicycle_rollout, model_state
+from dsafe_env.kinematics import BicycleParams, bicycle_rollout, bicycle_step, model_state
 
 
 def test_numpy_and_torch_rollouts_agree_and_steering_sign():
@@ -19,6 +19,32 @@ def test_numpy_and_torch_rollouts_agree_and_steering_sign():
     out_t = bicycle_rollout(torch.tensor(q0), torch.tensor(right), p)
     np.testing.assert_allclose(out_np, out_t.numpy(), atol=1e-12)
     assert out_np[-1, 2] < 0 and out_np[-1, 1] < 0  # a_s = +1 turns right (clockwise)
+
+
+def test_the_unrolled_rollout_is_the_step_applied_t_times():
+    p = BicycleParams(steer_lag=0.3, understeer=2e-3, accel_falloff=0.04)
+    rng = np.random.default_rng(1)
+    q0 = np.stack([model_state(np.array([1.0, -2.0, 0.4, v, 0.0]), 0.1) for v in (0.0, 8.0, 30.0)])
+    actions = rng.uniform(-1, 1, (3, 25, 2))
+    q, steps = q0, []
+    for k in range(25):
+        q = bicycle_step(q, actions[:, k], p)
+        steps.append(q)
+    np.testing.assert_allclose(bicycle_rollout(q0, actions, p), np.stack(steps, axis=1), rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(bicycle_rollout(torch.tensor(q0), torch.tensor(actions), p).numpy(),
+                               np.stack(steps, axis=1), rtol=1e-10, atol=1e-9)
+
+
+def test_a_loaded_model_is_frozen_and_can_be_refitted(tmp_path):
+    BicycleModel(BicycleParams(accel=30.0)).save(tmp_path / "m.json")
+    m = BicycleModel.load(tmp_path / "m.json")
+    plan = torch.zeros(1, 10, 2, requires_grad=True)
+    state = torch.tensor([0.0, 0.0, 0.0, 10.0, 0.0])
+    m.rollout(state, plan)[..., 0].sum().backward()
+    assert plan.grad is not None and all(q.grad is None for q in m.parameters())  # grads reach the plan only
+    m.requires_grad_(True)
+    m.rollout(state, torch.ones(1, 10, 2))[..., 0].sum().backward()
+    assert m.log_accel.grad is not None and float(m.log_accel.grad) != 0.0
 
 
 def test_rollout_broadcasts_one_state_over_many_plans():
