@@ -25,12 +25,12 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from replan_latency import looped_rollout  # noqa: E402  (the peer: benchmarks/ is on the path of a script)
 
 import dsafe_agents.dynamics as dynamics_module  # noqa: E402
 import dsafe_env  # noqa: E402,F401
 from dsafe_agents.drivers import make_driver  # noqa: E402
 from dsafe_agents.wrapper import SharedAutonomyConfig, SharedAutonomyWrapper  # noqa: E402
-from dsafe_env.kinematics import bicycle_step  # noqa: E402
 
 CONTROL_PERIOD_MS = 100.0
 
@@ -47,15 +47,6 @@ class TimedEnv(gym.Wrapper):
         out = self.env.step(action)
         self.last_ms = (time.perf_counter() - t) * 1e3
         return out
-
-
-def looped_rollout(q0, actions, p):
-    """The peer of ``bicycle_rollout``: ``bicycle_step`` applied once per step."""
-    q, out = q0, []
-    for k in range(actions.shape[-2]):
-        q = bicycle_step(q, actions[..., k, :], p)
-        out.append(q)
-    return torch.stack(out, dim=-2)
 
 
 @contextmanager
