@@ -9,7 +9,8 @@ Side by side, on the same seeds and interleaved episode by episode: the F_hat ro
 (unrolled, frozen model) and its peer, the per-step loop of ``bicycle_step`` with the parameters
 tracked by autograd (the project's first implementation).
 
-Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--steps 80] [--takeover-at 20] [--threads 1]``
+Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--steps 80] [--takeover-at 20] [--threads 1]
+[--plan-candidates 8] [--sampler-steps 10]``
 """
 
 from __future__ import annotations
@@ -90,13 +91,20 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=80, help="steps per episode")
     parser.add_argument("--takeover-at", type=int, default=20, help="step at which a takeover is requested")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on 2 cores)")
+    defaults = SharedAutonomyConfig()
+    parser.add_argument("--plan-candidates", type=int, default=defaults.plan_candidates,
+                        help="copilot candidates per replan (SharedAutonomyConfig.plan_candidates)")
+    parser.add_argument("--sampler-steps", type=int, default=defaults.sampler_steps,
+                        help="strided reverse steps per plan (SharedAutonomyConfig.sampler_steps)")
     args = parser.parse_args()
     for name in ("episodes", "steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
-    env = SharedAutonomyWrapper(TimedEnv(gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + 1)))
-    print(f"config: {vars(args)}, assist {asdict(SharedAutonomyConfig())}")
+    assist = SharedAutonomyConfig(plan_candidates=args.plan_candidates, sampler_steps=args.sampler_steps)
+    env = SharedAutonomyWrapper(TimedEnv(gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + 1)),
+                                config=assist)
+    print(f"config: {vars(args)}, assist {asdict(assist)}")
     variants = ("shipped", "looped")
     times: dict[str, dict[bool, list[float]]] = {v: {False: [], True: []} for v in variants}
     for v in variants:  # warm-up, not recorded: the first calls of torch and the env are slow
