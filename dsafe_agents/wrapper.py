@@ -230,6 +230,13 @@ class SharedAutonomyConfig:
         """Whether a copilot with no safe plan may keep the human's: ``human_fallback``, for ``diffusion_safe`` only."""
         return self.human_fallback and self.method == "diffusion_safe"
 
+    def choice_continuity(self, switching: bool) -> float:
+        """``plan_continuity`` in the plan choice; 0 at a ``hard_switch``'s switch, which ignores the human.
+
+        ``switching``: no copilot plan is being executed, so the last executed action was the human's.
+        """
+        return 0.0 if switching and self.method == "hard_switch" else self.plan_continuity
+
     @property
     def effective_anchor_fade(self) -> int:
         """Steps over which the anchoring of the human plan fades: ``anchor_fade``, or ``2 t_exec`` when None."""
@@ -479,7 +486,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._plan = self._kept = None
             return triggered, fallback
         try:
-            self._plan = self._copilot_plan(state, prev, from_human=triggered or self._plan is None)
+            self._plan = self._copilot_plan(state, prev)
             self._plan_step = 0
             self._last_safe_plan, self._last_safe_step = self._plan, 0
         except Exception as e:
@@ -527,11 +534,8 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 self.phase, self.rho = "human", 0.0
         return False
 
-    def _copilot_plan(self, state: np.ndarray, prev: np.ndarray | None, from_human: bool = False) -> np.ndarray:
-        """The kept copilot plan; ``from_human``: the last executed action was the human's (a switch)."""
+    def _copilot_plan(self, state: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
         cfg = self.config
-        # a hard switch hands over without looking at the human: no continuity with the human's last action
-        continuity = 0.0 if cfg.method == "hard_switch" and from_human else cfg.plan_continuity
         cert = self.env.unwrapped.certificate
         w, _ = self._window(self.copilot, with_actions=False)
         rho = 1.0 if cfg.method in ("simple_blend", "hard_switch", "copilot_only") else self.rho
@@ -542,7 +546,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._kept = certified_plan(  # never keeps a non-finite plan (raises when every candidate is one)
             self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance, prev, self._generator,
             cfg.effective_candidates, cfg.sampler_steps, cfg.escalates, cfg.certificate_margin, ongoing,
-            continuity, cfg.plan_choice_decay,
+            cfg.choice_continuity(switching=self._plan is None), cfg.plan_choice_decay,
             torch.as_tensor(self._human_plan) if cfg.falls_back and self._human_plan is not None else None,
         )
         if cfg.escalates:

@@ -100,16 +100,13 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     the per-step loop's many small tensor operations dominated the replan time
     (``benchmarks/replan_latency.py``).
     """
-    torch_mode = not isinstance(q0, np.ndarray)
     cos, sin, tan, relu, stack = _ops(q0)
-    if torch_mode:
+    if isinstance(q0, np.ndarray):
+        cumsum, ar = (lambda a: np.cumsum(a, axis=-1)), np.arange(actions.shape[-2], dtype=np.float64)
+    else:
         import torch
 
-        cumsum, stack_t = (lambda a: torch.cumsum(a, dim=-1)), (lambda xs: torch.stack(xs, dim=-1))
-        ar = torch.arange(actions.shape[-2], dtype=actions.dtype)
-    else:
-        cumsum, stack_t = (lambda a: np.cumsum(a, axis=-1)), (lambda xs: np.stack(xs, axis=-1))
-        ar = np.arange(actions.shape[-2], dtype=np.float64)
+        cumsum, ar = (lambda a: torch.cumsum(a, dim=-1)), torch.arange(actions.shape[-2], dtype=actions.dtype)
     x0, y0, th0, v0, d0 = (q0[..., i] for i in range(5))
     a_s, a_v = actions[..., 0], actions[..., 1]
     # steering lag: delta_k = c^k delta_0 + lag * sum_{j<=k} c^(k-j) target_j, with c = 1 - lag
@@ -122,7 +119,7 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     for k in range(actions.shape[-2]):
         v = relu(v + p.dt * (gas[..., k] / (1 + p.accel_falloff * v) - brake[..., k] - p.drag * v))
         speeds.append(v)
-    v = stack_t(speeds)
+    v = stack(speeds)
     th = th0[..., None] + cumsum(p.dt * v * tan(d) / (p.wheelbase * (1 + p.understeer * v * v)))
     x = x0[..., None] + cumsum(p.dt * v * cos(th))
     y = y0[..., None] + cumsum(p.dt * v * sin(th))
