@@ -97,9 +97,11 @@ def main() -> None:
     parser.add_argument("--sampler-steps", type=int, default=defaults.sampler_steps,
                         help="strided reverse steps per plan (SharedAutonomyConfig.sampler_steps)")
     args = parser.parse_args()
-    for name in ("episodes", "steps"):
+    for name in ("episodes", "steps", "threads"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if not 0 <= args.takeover_at < args.steps:
+        parser.error(f"--takeover-at must be in [0, --steps), got {args.takeover_at} with --steps {args.steps}")
     torch.set_num_threads(args.threads)
     assist = SharedAutonomyConfig(plan_candidates=args.plan_candidates, sampler_steps=args.sampler_steps)
     env = SharedAutonomyWrapper(TimedEnv(gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + 1)),
