@@ -80,6 +80,27 @@ def test_human_driver_is_reproducible_from_the_seed(env):
     assert not np.array_equal(a.data["action"][:100], c.data["action"][:100])
 
 
+def test_styled_expert_is_safe_reproducible_and_broader_than_the_expert(env):
+    """D_copilot's demonstrator: safe, the same for a seed, and braking and speed that the expert never shows."""
+    expert = run_episode(env, ExpertDriver(), 1, record=True)
+    a = run_episode(env, make_driver("expert:styled"), 1, record=True)
+    b = run_episode(env, make_driver("expert:styled"), 1, record=True)
+    c = run_episode(env, make_driver("expert:styled"), 2, record=True, max_steps=150)
+    assert a.safe and a.lap_complete
+    np.testing.assert_array_equal(a.data["action"], b.data["action"])
+    assert not np.array_equal(a.data["action"][:150], c.data["action"])
+    assert a.data["action"][:, 1].min() < expert.data["action"][:, 1].min() - 0.2  # it brakes harder
+
+
+@pytest.mark.parametrize("kwargs", [{"speed_scale": (1.2, 0.8)}, {"brake_gain": (0.0, 0.1)},
+                                    {"steer_noise": (-0.1, 0.0)}, {"speed_hold": (float("nan"), 1.0)}])
+def test_style_config_validation(kwargs):
+    from dsafe_agents.drivers.styled import StyleConfig
+
+    with pytest.raises(ValueError, match=f"StyleConfig.{next(iter(kwargs))}"):
+        StyleConfig(**kwargs)
+
+
 def test_presets_cover_the_required_names():
     assert {"novice", "average", "distracted", "aggressive"} <= set(PRESETS)
     for name in PRESETS:

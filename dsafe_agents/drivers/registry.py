@@ -10,7 +10,7 @@ def driver_specs() -> list[str]:
     """The names :func:`make_driver` understands (``sb3:<path.zip>`` aside)."""
     from dsafe_agents.drivers.human import PRESETS
 
-    return ["expert", "centerline", "keyboard", "joystick"] + [f"human:{k}" for k in PRESETS]
+    return ["expert", "expert:styled", "centerline", "keyboard", "joystick"] + [f"human:{k}" for k in PRESETS]
 
 
 def make_driver(spec: str) -> Any:
@@ -26,6 +26,10 @@ def make_driver(spec: str) -> Any:
         from dsafe_agents.drivers.expert import ExpertDriver
 
         return ExpertDriver()
+    if kind == "expert" and arg == "styled":
+        from dsafe_agents.drivers.styled import StyledExpertDriver
+
+        return StyledExpertDriver()
     if kind == "centerline" and not arg:
         from dsafe_agents.drivers.centerline import CenterlineDriver
 
