@@ -3,7 +3,8 @@
 Stages (each skipped when its output exists and loads, so an interrupted run
 resumes where it stopped):
 
-1. ``data/copilot.zarr``: D_copilot, expert demonstrations, curated (``--only-safe``);
+1. ``data/copilot.zarr``: D_copilot, styled-expert demonstrations (``expert:styled``: a driving style
+   drawn per episode, ``dsafe_agents/drivers/styled.py``), curated (``--only-safe``);
 2. ``data/eval.zarr``: D_eval, a mix of human presets (``aggressive`` is held
    out of it, so the benchmark measures a human the evaluator never saw);
 3. ``encoder/encoder.pt``: the visual autoencoder on both datasets;
@@ -30,9 +31,10 @@ SIZES = {
     # episodes of D_copilot / D_eval, encoder / policy optimiser steps, benchmark episodes per human
     "quick": dict(copilot_eps=6, eval_eps=8, encoder_steps=150, policy_steps=200, bench_eps=2, bench_steps=250,
                   max_images=3000, eval_windows=32, calib_eps=1, calib_steps=120),
-    "default": dict(copilot_eps=100, eval_eps=120, encoder_steps=2000, policy_steps=8000, bench_eps=20,
+    "default": dict(copilot_eps=150, eval_eps=120, encoder_steps=2000, policy_steps=8000, bench_eps=20,
                     bench_steps=600, max_images=20000, eval_windows=200, calib_eps=12, calib_steps=600),
 }
+COPILOT_DRIVER = "expert:styled"  # the expert with a driving style drawn per episode (a broad D_copilot)
 EVAL_HUMANS = ("human:careful", "human:average", "human:novice", "human:distracted")
 BENCH_HUMANS = "distracted,aggressive,novice"
 FORCED_LEAD = 0.4  # s: the handover-under-imminent-danger table hands over this long before the unassisted failure
@@ -116,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
         return check
 
     stage("collect D_copilot", _valid(cop, has_episodes(size["copilot_eps"])),
-          ["collect", "--driver", "expert", "--episodes", str(size["copilot_eps"]), "--only-safe",
+          ["collect", "--driver", COPILOT_DRIVER, "--episodes", str(size["copilot_eps"]), "--only-safe",
            "--seed", str(1000 + s), "--out", str(cop)])
     stage("collect D_eval", _valid(evd, has_episodes(size["eval_eps"])),
           ["collect", "--driver", *EVAL_HUMANS, "--episodes", str(size["eval_eps"]), "--seed", str(2000 + s),
