@@ -35,6 +35,26 @@ def half_precision(obj: Any) -> Any:
     return obj
 
 
+def code_revision(root: Path | None = None) -> str:
+    """The package's git commit, with ``+dirty`` when its code has changes that are not committed.
+
+    Untracked files under the two packages count too (a new module the run imported), so a manifest never
+    names a commit that lacks code the run used. ``unknown`` outside a git checkout. ``root``: the checkout
+    (default: the one this package is in).
+    """
+    import subprocess
+
+    root = Path(root) if root is not None else Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=root).stdout.strip()
+        changes = subprocess.run(["git", "status", "--porcelain", "--", "dsafe_agents", "dsafe_env"],
+                                 capture_output=True, text=True, check=True, cwd=root).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if changes else "")
+
+
 def sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 

@@ -93,3 +93,26 @@ def test_config_defaults_are_the_shipped_calibrated_trigger():
     cfg = SharedAutonomyConfig()
     for key, value in setting.items():
         assert getattr(cfg, key) == value, key
+
+
+def test_code_revision_names_the_commit_and_flags_uncommitted_package_code(tmp_path):
+    import shutil
+    import subprocess
+
+    from dsafe_agents.defaults import code_revision
+
+    assert code_revision(tmp_path) == "unknown"  # not a checkout
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@example.com"]
+    (tmp_path / "dsafe_agents").mkdir()
+    (tmp_path / "dsafe_agents" / "a.py").write_text("x = 1\n")
+    subprocess.run(git + ["init", "-q"], cwd=tmp_path, check=True)
+    subprocess.run(git + ["add", "."], cwd=tmp_path, check=True)
+    subprocess.run(git + ["commit", "-qm", "one"], cwd=tmp_path, check=True)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True, text=True).stdout.strip()
+    assert code_revision(tmp_path) == head
+    (tmp_path / "notes.txt").write_text("outside the packages: still clean\n")
+    assert code_revision(tmp_path) == head
+    (tmp_path / "dsafe_agents" / "styled.py").write_text("y = 2\n")  # a new, uncommitted module
+    assert code_revision(tmp_path) == head + "+dirty"

@@ -62,10 +62,10 @@ def _valid(path: Path, loader) -> bool:
 
 def run(args: argparse.Namespace) -> int:
     import json
-    import subprocess
     import time
 
     from dsafe_agents.cli import main as dsafe
+    from dsafe_agents.defaults import code_revision
 
     size = SIZES["quick" if args.quick else "default"]
     out: Path = args.out
@@ -76,12 +76,7 @@ def run(args: argparse.Namespace) -> int:
         command=f"dsafe pipeline --out {out}" + (" --quick" if args.quick else "") + f" --seed {args.seed}",
         size=size, seed=args.seed,
     )
-    try:
-        manifest["code_revision"] = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        manifest["code_revision"] = "unknown"
+    manifest["code_revision"] = code_revision()
 
     def save_manifest() -> None:
         tmp = manifest_path.with_suffix(".tmp")

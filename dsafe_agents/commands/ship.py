@@ -32,12 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
     import shutil
-    import subprocess
 
     import torch
 
     from dsafe_agents.copilot import Copilot
-    from dsafe_agents.defaults import half_precision, quick_check, sha256, write_manifest
+    from dsafe_agents.defaults import code_revision, half_precision, quick_check, sha256, write_manifest
     from dsafe_agents.dynamics import BicycleModel
     from dsafe_agents.evaluation.trigger_calibration import load_trigger
     from dsafe_agents.evaluator import Evaluator
@@ -85,10 +84,7 @@ def run(args: argparse.Namespace) -> int:
     # the check runs on the exported (half-precision) files, as a user loads them
     shipped = (Evaluator.load(args.out / "evaluator.pt"), Copilot.load(args.out / "copilot.pt"),
                BicycleModel.load(args.out / "bicycle.json"))
-    try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        rev = "unknown"
+    rev = code_revision()
     metrics = {}
     for p in args.metrics:
         metrics[p.name] = json.loads(p.read_text()) if p.suffix == ".json" else p.read_text()
