@@ -39,7 +39,7 @@ def code_revision(root: Path | None = None) -> str:
     """The package's git commit, with ``+dirty`` when its code has changes that are not committed.
 
     Untracked files under the two packages count too (a new module the run imported), so a manifest never
-    names a commit that lacks code the run used. ``unknown`` outside a git checkout. ``root``: the checkout
+    names a commit that lacks code the run used; the shipped files (``dsafe_agents/defaults``) do not. ``unknown`` outside a git checkout. ``root``: the checkout
     (default: the one this package is in).
     """
     import subprocess
@@ -48,7 +48,8 @@ def code_revision(root: Path | None = None) -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
                               cwd=root).stdout.strip()
-        changes = subprocess.run(["git", "status", "--porcelain", "--", "dsafe_agents", "dsafe_env"],
+        changes = subprocess.run(["git", "status", "--porcelain", "--", "dsafe_agents", "dsafe_env",
+                                  ":(exclude)dsafe_agents/defaults"],  # the shipped files are outputs, not code
                                  capture_output=True, text=True, check=True, cwd=root).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

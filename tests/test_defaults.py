@@ -114,5 +114,8 @@ def test_code_revision_names_the_commit_and_flags_uncommitted_package_code(tmp_p
     assert code_revision(tmp_path) == head
     (tmp_path / "notes.txt").write_text("outside the packages: still clean\n")
     assert code_revision(tmp_path) == head
+    (tmp_path / "dsafe_agents" / "defaults").mkdir()
+    (tmp_path / "dsafe_agents" / "defaults" / "copilot.pt").write_text("weights")  # shipped output, not code
+    assert code_revision(tmp_path) == head
     (tmp_path / "dsafe_agents" / "styled.py").write_text("y = 2\n")  # a new, uncommitted module
     assert code_revision(tmp_path) == head + "+dirty"
