@@ -39,8 +39,8 @@ def code_revision(root: Path | None = None) -> str:
     """The package's git commit, with ``+dirty`` when its code has changes that are not committed.
 
     Untracked files under the two packages count too (a new module the run imported), so a manifest never
-    names a commit that lacks code the run used; the shipped files (``dsafe_agents/defaults``) do not. ``unknown`` outside a git checkout. ``root``: the checkout
-    (default: the one this package is in).
+    names a commit that lacks code the run used; the shipped files (``dsafe_agents/defaults``) do not.
+    ``unknown`` outside a git checkout. ``root``: the checkout (default: the one this package is in).
     """
     import subprocess
 
