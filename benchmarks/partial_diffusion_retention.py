@@ -6,7 +6,8 @@ Partial diffusion (Alg. 1, unguided: the copilot's prior alone) is run from each
 mean of the first ``--head`` actions of the denoised plans is regressed on the offset. The slope is
 the **retention** of that dimension at that ρ: 1 keeps the human's change fully, 0 ignores it (the
 output is the copilot's own plan whatever the human commanded, as at ρ = 1). Every copilot sees the
-same states, offsets and noise.
+same states, offsets and noise. Each copilot's action range (its normaliser's bounds, which
+``clip_sample`` holds its plans to) is printed after the table.
 
 Usage: ``python benchmarks/partial_diffusion_retention.py --copilot A.pt [B.pt ...] [--episodes 3]``
 (default: the shipped copilot).
@@ -60,6 +61,9 @@ class RetentionConfig:
             raise ValueError(f"--max-steps must be >= 21, got {self.max_steps}")
         if not 0 < self.delta <= 1:
             raise ValueError(f"--delta must be in (0, 1], got {self.delta!r}")
+        if self.sampler_steps is not None and (isinstance(self.sampler_steps, bool) or self.sampler_steps < 1):
+            raise ValueError(f"--sampler-steps must be >= 1 (0 on the command line: the full chain), "
+                             f"got {self.sampler_steps!r}")
         if any(not 0 < r <= 1 for r in self.rhos):
             raise ValueError(f"--rhos must lie in (0, 1], got {self.rhos!r}")
 
@@ -129,18 +133,28 @@ def main() -> None:
         if not path.exists():
             p.error(f"--copilot {path}: no such checkpoint")
     torch.set_num_threads(a.threads)
-    cfg = RetentionConfig(a.episodes, a.seed, a.human, a.states_per_episode, a.max_steps, tuple(a.rhos), a.delta,
-                          a.offsets, a.samples, a.head, a.sampler_steps or None)
+    try:
+        cfg = RetentionConfig(a.episodes, a.seed, a.human, a.states_per_episode, a.max_steps, tuple(a.rhos),
+                              a.delta, a.offsets, a.samples, a.head, None if a.sampler_steps == 0 else a.sampler_steps)
+    except ValueError as e:
+        p.error(str(e))
     print("config:", asdict(cfg), f"threads={a.threads}")
     print(f"states: {cfg.states_per_episode} from each of {cfg.episodes} drives of human:{cfg.human}\n")
     print("| copilot | " + " | ".join(f"ρ = {r:g}" for r in cfg.rhos) + " |")
     print("|---|" + "---|" * len(cfg.rhos))
+    ranges = []
     for path in a.copilot:
         cp = Copilot.load(path)
+        bounds = cp.unnormalize_actions(torch.tensor([[-1.0, -1.0], [1.0, 1.0]])).numpy()
+        ranges.append(f"{path}: steer {bounds[0, 0]:.2f} … {bounds[1, 0]:.2f}, "
+                      f"longitudinal {bounds[0, 1]:.2f} … {bounds[1, 1]:.2f}")
         s = retention(cp, recorded_windows(cfg, cp), cfg)
         print(f"| {path} | " + " | ".join(f"{s[i, 0]:.2f} / {s[i, 1]:.2f}" for i in range(len(cfg.rhos))) + " |")
     print("\nretention = slope of the output's first actions on the human plan's offset (steer / longitudinal);"
           " 1 keeps the human's change, 0 ignores it")
+    print("\nthe copilots' action ranges (normaliser bounds; with clip_sample no plan leaves them):")
+    for line in ranges:
+        print("  " + line)
 
 
 if __name__ == "__main__":
