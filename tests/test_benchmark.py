@@ -94,3 +94,23 @@ def test_forced_handover_comes_the_lead_before_the_unassisted_failure(tmp_path):
         t_exec = cfg.assist.t_exec
         assert r["triggered"] and r["trigger_step"] == (f - 10) // t_exec * t_exec
     assert len(res["records"]) == 2 * len(failing)
+
+
+def test_paired_difference_pairs_handovers_by_human_and_seed():
+    import pytest
+
+    from dsafe_agents.evaluation.benchmark import paired_difference, table_iii
+
+    def rec(method, seed, jerk, triggered=True):
+        return {"method": method, "human": "novice", "seed": seed, "triggered": triggered, "jerk": jerk,
+                "fidelity": -jerk, "success": True, "failure": None}
+
+    records = [rec("a", 1, 0.1), rec("a", 2, 0.3), rec("a", 3, 0.5), rec("b", 2, 0.2), rec("b", 1, 0.1),
+               rec("b", 3, 9.0, triggered=False)]  # seed 3 has no pair: b never took over there
+    d = paired_difference(records, "a", "b", "jerk")
+    assert d["n"] == 2 and d["lower"] == 0 and d["higher"] == 1  # seed 1 ties, seed 2: 0.3 - 0.2
+    assert d["mean"] == pytest.approx(0.05) and d["sem"] == pytest.approx(0.05 / 2 ** 0.5)
+    with pytest.raises(ValueError, match="share no triggered handover"):
+        paired_difference(records, "a", "c", "jerk")
+    assert "0.300 ± 0.16" in table_iii(records, ("a",), decimals=3)
+    assert "0.30 ± 0.16" in table_iii(records, ("a",))

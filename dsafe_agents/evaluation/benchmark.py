@@ -274,14 +274,17 @@ def run_benchmark(config: BenchmarkConfig, models: tuple[Any, Any, Any], progres
     return {"records": records, "contexts": contexts, "failures": {f"{h}:{s}": v for (h, s), v in failures.items()}}
 
 
-def _mean_std(xs: list[float]) -> str:
+def _mean_std(xs: list[float], decimals: int = 2) -> str:
     if not xs:
         return "–"
-    return f"{np.mean(xs):.2f} ± {np.std(xs):.2f}"
+    return f"{np.mean(xs):.{decimals}f} ± {np.std(xs):.2f}"
 
 
-def table_iii(records: list[dict[str, Any]], methods: tuple[str, ...]) -> str:
-    """Markdown table in the shape of Table III over the triggered episodes of each method."""
+def table_iii(records: list[dict[str, Any]], methods: tuple[str, ...], decimals: int = 2) -> str:
+    """Markdown table in the shape of Table III over the triggered episodes of each method.
+
+    ``decimals``: digits of the jerk and fidelity means.
+    """
     lines = [
         "| Method | Triggered | Success (%) ↑ | Off-Rd. (%) ↓ | Collision (%) ↓ | Jerk ↓ | Fidelity ↑ |",
         "|---|---|---|---|---|---|---|",
@@ -296,10 +299,29 @@ def table_iii(records: list[dict[str, Any]], methods: tuple[str, ...]) -> str:
         off = 100.0 * sum(r["failure"] == "off_road" for r in trig) / n
         col = 100.0 * sum(r["failure"] == "collision" for r in trig) / n
         lines.append(
-            f"| {m} | {n} | {succ:.1f} | {off:.1f} | {col:.1f} | {_mean_std([r['jerk'] for r in trig])} | "
-            f"{_mean_std([r['fidelity'] for r in trig])} |"
+            f"| {m} | {n} | {succ:.1f} | {off:.1f} | {col:.1f} | {_mean_std([r['jerk'] for r in trig], decimals)} | "
+            f"{_mean_std([r['fidelity'] for r in trig], decimals)} |"
         )
     return "\n".join(lines)
+
+
+def paired_difference(records: list[dict[str, Any]], method: str, against: str, key: str) -> dict[str, float]:
+    """``method`` minus ``against`` in ``key`` over the handovers (human, seed) both triggered.
+
+    Returns ``mean``, ``sem`` (standard error of the mean), ``lower`` and ``higher`` (handovers where
+    ``method`` is lower / higher; ties count in neither) and ``n``.
+
+    Raises:
+        ValueError: the two methods share no triggered handover.
+    """
+    by = {m: {(r["human"], r["seed"]): r[key] for r in records if r["method"] == m and r["triggered"]}
+          for m in (method, against)}
+    pairs = sorted(set(by[method]) & set(by[against]))
+    if not pairs:
+        raise ValueError(f"{method!r} and {against!r} share no triggered handover in these records")
+    d = np.array([by[method][p] - by[against][p] for p in pairs], dtype=np.float64)
+    return {"mean": float(d.mean()), "sem": float(d.std() / np.sqrt(len(d))), "lower": int((d < 0).sum()),
+            "higher": int((d > 0).sum()), "n": len(d)}
 
 
 def trigger_table(records: list[dict[str, Any]], methods: tuple[str, ...]) -> str:

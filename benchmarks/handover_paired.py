@@ -1,0 +1,54 @@
+"""Table III of a finished ``dsafe benchmark`` run with three decimals, paired differences and failures.
+
+Reads the run's ``records.json``. Prints the table with jerk and fidelity to three decimals, then
+one method (default ``diffusion_safe``) minus each other method, paired by (human, seed) over the
+handovers both triggered: mean ± standard error, and in how many handovers it is lower (jerk) or
+higher (fidelity). Last, every failed handover: method, human, seed, failure, trigger step and the
+step at which the human alone fails. The paired figures of ``docs/results.md`` come from this.
+
+Usage: ``python benchmarks/handover_paired.py runs/v3/handover [--method diffusion_safe]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from dsafe_agents.evaluation.benchmark import HANDOVER_METHODS, paired_difference, table_iii
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", type=Path, help="a `dsafe benchmark --out` folder (or its records.json)")
+    p.add_argument("--method", default="diffusion_safe", help="the method the others are compared with")
+    a = p.parse_args()
+    path = a.run / "records.json" if a.run.is_dir() else a.run
+    try:
+        records = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        p.error(f"{path}: no readable records.json ({e})")
+    methods = [m for m in HANDOVER_METHODS if any(r["method"] == m for r in records)]
+    if a.method not in methods:
+        p.error(f"--method {a.method!r} is not in {path} (it has {methods})")
+    print(f"records: {path}, compared method: {a.method}\n")
+    print(table_iii(records, tuple(methods), decimals=3))
+    print()
+    for other in (m for m in methods if m != a.method):
+        try:
+            j = paired_difference(records, a.method, other, "jerk")
+            f = paired_difference(records, a.method, other, "fidelity")
+        except ValueError as e:
+            print(f"{a.method} - {other}: {e}")
+            continue
+        print(f"{a.method} - {other}: jerk {j['mean']:+.3f} ± {j['sem']:.3f} (lower in {j['lower']} of {j['n']}), "
+              f"fidelity {f['mean']:+.3f} ± {f['sem']:.3f} (higher in {f['higher']} of {f['n']})")
+    print("\nfailed handovers (method, human, seed, failure, trigger step, unassisted failure step):")
+    for r in records:
+        if r["triggered"] and not r["success"]:
+            print(f"  {r['method']} {r['human']} {r['seed']} {r['failure']} {r['trigger_step']} "
+                  f"{r['unassisted_failure_step']}")
+
+
+if __name__ == "__main__":
+    main()
