@@ -32,8 +32,9 @@ import dsafe_agents.dynamics as dynamics_module  # noqa: E402
 import dsafe_env  # noqa: E402,F401
 from dsafe_agents.drivers import make_driver  # noqa: E402
 from dsafe_agents.wrapper import SharedAutonomyConfig, SharedAutonomyWrapper  # noqa: E402
+from dsafe_env.kinematics import CONTROL_PERIOD  # noqa: E402
 
-CONTROL_PERIOD_MS = 100.0
+CONTROL_PERIOD_MS = 1000.0 * CONTROL_PERIOD
 
 
 class TimedEnv(gym.Wrapper):

@@ -57,12 +57,12 @@ from dsafe_agents.diffusion.strided import sample_policy
 from dsafe_agents.guidance import GuidanceConfig
 from dsafe_agents.handover import CertifiedPlan, certified_plan
 from dsafe_agents.risk import RiskAssessment, RiskConfig, assess_risk
+from dsafe_env.kinematics import CONTROL_PERIOD
 from dsafe_env.validation import check_action
 
 METHODS = ("diffusion_safe", "no_guidance", "hard_switch", "simple_blend", "human_only", "copilot_only")
 PHASES = ("human", "handover", "copilot", "handback")
 BRAKE_STRAIGHT = np.array([0.0, -1.0], dtype=np.float32)
-CONTROL_PERIOD = 0.1  # seconds per env step (the DSafeCarRacing contract)
 
 
 @dataclass

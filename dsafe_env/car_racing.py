@@ -100,12 +100,12 @@ from gymnasium.envs.box2d.car_racing import (
 )
 
 from dsafe_env.certificate import SafetyCertificate
+from dsafe_env.kinematics import CONTROL_PERIOD
 from dsafe_env.obstacles import Obstacle, place_obstacles
 from dsafe_env.raster import fill_triangles, quads_to_triangles
 from dsafe_env.rendering import EgoCamera, Overlay, TopDownView, color_map
 from dsafe_env.validation import check_action, check_env_kwargs
 
-CONTROL_PERIOD = 0.1  # seconds per env step (10 Hz, Sec. II-B)
 SUBSTEPS = round(CONTROL_PERIOD * FPS)  # CarRacing's 50 Hz physics frames per step
 MAX_TRACK_TRIES = 100
 # Finite, never-reached bounds of [x, y, theta, vx, vy] (an infinite Box makes

@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+CONTROL_PERIOD = 0.1  # seconds per env step: every environment here runs at 10 Hz (Sec. II-B)
+
 
 @dataclass(frozen=True)
 class BicycleParams:
@@ -43,7 +45,7 @@ class BicycleParams:
     # throttle's acceleration falls with speed, (s / unit): CarRacing's engine is power-limited (its wheel
     # torque goes as gas / (omega + 5)); 0 is a constant acceleration
     accel_falloff: float = 0.0
-    dt: float = 0.1  # step (s): the env's control period
+    dt: float = CONTROL_PERIOD  # step (s): the env's control period
 
     def __post_init__(self) -> None:
         for f in fields(self):

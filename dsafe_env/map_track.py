@@ -85,13 +85,12 @@ import numpy as np
 from gymnasium import spaces
 
 from dsafe_env.certificate import SafetyCertificate
-from dsafe_env.kinematics import BicycleParams, bicycle_step
+from dsafe_env.kinematics import CONTROL_PERIOD, BicycleParams, bicycle_step
 from dsafe_env.obstacles import Obstacle
 from dsafe_env.real.track_map import TrackMap
 from dsafe_env.rendering import EgoCamera, Overlay, TopDownView
 from dsafe_env.validation import check_action, check_env_kwargs
 
-CONTROL_PERIOD = 0.1  # seconds per step (10 Hz, as DSafeCarRacing-v0)
 STEP_PENALTY = 0.5  # CarRacing's 0.1 per 50 Hz frame
 LAP_START_FRACTION = 0.05  # the "start line" stretch that closes a lap
 
