@@ -74,16 +74,17 @@ class SharedAutonomyConfig:
         risk_threshold: η in (0, 1): assistance triggers when the risk score exceeds it (paper 0.5).
             The trigger defaults (η, ``risk_horizon``, ``trigger_replans``, ``warmup_steps``) are the ones
             ``dsafe calibrate-trigger`` chose for the shipped models (``dsafe_agents/defaults/trigger.json``,
-            the validation drives of ``dsafe pipeline``; ``docs/guidance.md``): η = 0.6 over 15 steps, on
-            2 replans in a row (0.2 s), no warm-up, announced all 8 validation failures at least 0.3 s
-            ahead, but it also fires on safe drives; no setting measured does both.
+            the validation drives of ``dsafe pipeline --out runs/v4``; ``docs/guidance.md``): η = 0.7 over 5
+            steps (0.5 s) with a 1.5-unit margin and the inaction check, on the first risky replan, no
+            warm-up. It announced all 8 validation failures at least 0.3 s ahead, but it also fires on 45
+            of 52 safe drives; no setting measured does both.
         risk_margin: a human-intent plan counts as unsafe when its rollout comes within this many world
-            units of the safe set's boundary (>= 0; the paper 0; ``RiskConfig.margin``).
+            units of the safe set's boundary (>= 0; the paper 0; calibrated default 1.5; ``RiskConfig.margin``).
         risk_inaction: also score the human's current command held over the risk horizon; if that leaves
-            the safe set, the risk is 1 (beyond the paper; ``RiskConfig.inaction``).
+            the safe set, the risk is 1 (beyond the paper; calibrated default on; ``RiskConfig.inaction``).
         num_samples: N evaluator samples per risk assessment (paper 15).
         risk_horizon: steps of each human-intent plan the risk score checks (``None``: all t_pred = 30, the
-            paper). Default 15 (calibrated, see ``risk_threshold``).
+            paper). Default 5 (calibrated, see ``risk_threshold``).
         rho_min: ρ at the first assisted replan, in [0, 1] (paper 0.3, Fig. 5b).
         ramp_replans: replans over which ρ rises from ρ_min to 1 (>= 1; 1 = straight to 1). With
             ``t_exec = 1`` the default 7 gives a 0.7 s handover, as in the paper's Fig. 6 (2.1 s → 2.9 s).
@@ -98,8 +99,7 @@ class SharedAutonomyConfig:
             figure (calibration, benchmark, demo) was measured with it, and the full chain costs about 5x
             more per replan (613 ms against 117 ms per assisted step on the project's 2-core machine).
         trigger_replans: consecutive replans whose risk exceeds η before assistance starts (>= 1; the
-            paper: 1; calibrated default: 2, i.e. 0.2 s at ``t_exec = 1``); more filters out one-off spikes of
-            the N-sample estimate.
+            paper and the calibrated default: 1); more filters out one-off spikes of the N-sample estimate.
         warmup_steps: no trigger during the first steps of an episode, while the windows are still
             padded with the first frame (>= 0; the paper and the calibrated default: 0).
         auto_trigger: start assistance when the risk score says so (the paper). ``False`` leaves it to
@@ -145,17 +145,17 @@ class SharedAutonomyConfig:
     """
 
     method: str = "diffusion_safe"
-    risk_threshold: float = 0.6
-    risk_margin: float = 0.0
-    risk_inaction: bool = False
+    risk_threshold: float = 0.7
+    risk_margin: float = 1.5
+    risk_inaction: bool = True
     num_samples: int = 15
-    risk_horizon: int | None = 15
+    risk_horizon: int | None = 5
     rho_min: float = 0.3
     ramp_replans: int = 7
     t_exec: int = 1
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     sampler_steps: int | None = 10
-    trigger_replans: int = 2
+    trigger_replans: int = 1
     warmup_steps: int = 0
     auto_trigger: bool = True
     anchor_human_plan: bool = True
