@@ -24,6 +24,11 @@ def wrapped(method="diffusion_safe", evaluator=None, copilot=None, **cfg):
     cfg.setdefault("release_time", 1.0)
     cfg.setdefault("trigger_replans", 1)  # the scripted plans are risky at once: trigger on the first replan
     cfg.setdefault("warmup_steps", 0)
+    # the scripted plans leave the road within 15 steps, not within the calibrated default's 5, and the
+    # held-command check would see the scripted human's own command: these tests pin the trigger they were built on
+    cfg.setdefault("risk_horizon", 15)
+    cfg.setdefault("risk_margin", 0.0)
+    cfg.setdefault("risk_inaction", False)
     cfg.setdefault("t_exec", 2)  # the step indices below assume a replan every 2 steps over a 4-replan ramp
     cfg.setdefault("ramp_replans", 4)
     cfg.setdefault("sampler_steps", None)  # the fakes sample their own way: the full-chain call
