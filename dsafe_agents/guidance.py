@@ -46,7 +46,10 @@ class GuidanceConfig:
 
     Attributes:
         scale: λ0 of ``λ(k) = λ0 k / K`` (paper: 0.2); 0 disables guidance (the "w/o guide" ablation).
-        cost: ``"sum"`` (Eq. 5) or ``"hinge"`` (only the unsafe part of the rollout counts).
+        cost: ``"sum"`` (Eq. 5, the default) or ``"hinge"`` (only the unsafe part of the rollout counts). Single
+            guided plans with the sum cost get *less* safe as ρ rises (29 % unsafe at ρ = 1 against 15 %
+            unguided), with the hinge they stay under 3 % (``benchmarks/guidance_sweep.py``,
+            ``docs/results.md``); the wrapper's certificate check over several candidates hides the difference.
         margin: safety margin of the hinge cost, world units (>= 0).
         normalize: divide each plan's gradient by its RMS (see the module docstring); off is Eq. 12 as written.
     """
