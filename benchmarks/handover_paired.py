@@ -4,7 +4,10 @@ Reads the run's ``records.json``. Prints the table with jerk and fidelity to thr
 one method (default ``diffusion_safe``) minus each other method, paired by (human, seed) over the
 handovers both triggered: mean ± standard error, and in how many handovers it is lower (jerk) or
 higher (fidelity). Last, every failed handover: method, human, seed, failure, trigger step and the
-step at which the human alone fails. The paired figures of ``docs/results.md`` come from this.
+step at which the human alone fails. Then, for the compared method, when the trigger handed over:
+first triggers in the first 1.5 s of an episode, leads under 0.5 s / 1 s before the unassisted failure,
+and the mean over handovers of the lowest certificate of the plans kept in the window. The paired and
+trigger-timing figures of ``docs/results.md`` come from this.
 
 Usage: ``python benchmarks/handover_paired.py runs/v3/handover [--method diffusion_safe]``
 """
@@ -16,6 +19,7 @@ import json
 from pathlib import Path
 
 from dsafe_agents.evaluation.benchmark import HANDOVER_METHODS, paired_difference, table_iii
+from dsafe_env.kinematics import CONTROL_PERIOD
 
 
 def main() -> None:
@@ -48,6 +52,15 @@ def main() -> None:
         if r["triggered"] and not r["success"]:
             print(f"  {r['method']} {r['human']} {r['seed']} {r['failure']} {r['trigger_step']} "
                   f"{r['unassisted_failure_step']}")
+    trig = [r for r in records if r["method"] == a.method and r["triggered"]]
+    leads = [r["lead_time_s"] for r in trig if r.get("lead_time_s") is not None]
+    certs = [r["min_plan_certificate"] for r in trig if r.get("min_plan_certificate") is not None]
+    early = [r for r in trig if r["trigger_step"] * CONTROL_PERIOD <= 1.5 + 1e-9]
+    print(f"\ntrigger timing ({a.method}, {len(trig)} handovers): first trigger in the first 1.5 s in {len(early)} "
+          f"({sum(r['human'] == 'aggressive' for r in early)} aggressive); lead under 0.5 s in "
+          f"{sum(x < 0.5 for x in leads)} and under 1 s in {sum(x < 1.0 for x in leads)} of {len(leads)} "
+          f"announced failures; lowest kept-plan certificate over the window, mean "
+          + (f"{sum(certs) / len(certs):.2f}" if certs else "–"))
 
 
 if __name__ == "__main__":

@@ -38,9 +38,7 @@ import numpy as np
 from dsafe_agents.drivers.base import StaticMap
 from dsafe_agents.drivers.expert import ExpertConfig, ExpertDriver
 from dsafe_agents.drivers.planning import Plan
-from dsafe_env.kinematics import CONTROL_PERIOD
-
-DT = CONTROL_PERIOD  # the env's control period (s), the drivers' step
+from dsafe_env.kinematics import CONTROL_PERIOD as DT  # the env's control period (s), the drivers' step
 
 
 @dataclass

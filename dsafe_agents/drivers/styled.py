@@ -24,8 +24,8 @@ import numpy as np
 
 from dsafe_agents.drivers.base import StaticMap
 from dsafe_agents.drivers.expert import ExpertConfig, ExpertDriver
-from dsafe_agents.drivers.human import DT
 from dsafe_agents.drivers.planning import Plan
+from dsafe_env.kinematics import CONTROL_PERIOD as DT
 
 
 def _check_range(name: str, lo_hi: tuple[float, float], lower: float = 0.0, strict: bool = False) -> None:
