@@ -65,12 +65,14 @@ def quick_check(evaluator: Any, copilot: Any, dynamics: Any) -> dict[str, float]
 
     For each seed, the expert drives ``CHECK_WARMUP`` steps through the wrapper in ``human_only``
     mode; from the recorded windows the evaluator's risk score and the guided copilot plan's
-    horizon certificate (Eq. 3) and first action are measured.
+    horizon certificate (Eq. 3) and first action are measured, with the paper's guidance (``GuidanceConfig()``:
+    a check of the models, not of the wrapper's settings).
     """
     import gymnasium as gym
 
     import dsafe_env  # noqa: F401
     from dsafe_agents.drivers import make_driver
+    from dsafe_agents.guidance import GuidanceConfig
     from dsafe_agents.handover import guided_plan
     from dsafe_agents.risk import horizon_certificate
     from dsafe_agents.wrapper import SharedAutonomyConfig, SharedAutonomyWrapper
@@ -88,7 +90,7 @@ def quick_check(evaluator: Any, copilot: Any, dynamics: Any) -> dict[str, float]
         ctx = env.decision_context()
         cert = env.unwrapped.certificate
         plan, _ = guided_plan(copilot, ctx["copilot_window"], ctx["state"], cert, dynamics, 1.0, None,
-                              SharedAutonomyConfig().guidance, ctx["prev_action"],
+                              GuidanceConfig(), ctx["prev_action"],
                               torch.Generator().manual_seed(seed), 4, 10)
         cert_min.append(float(horizon_certificate(cert, dynamics, ctx["state"], plan, ctx["prev_action"]).mean()))
         steer.append(float(plan[:, 0, 0].mean()))

@@ -21,6 +21,10 @@ normalised action units (``λ0 = 0.2`` moves a plan by 0.2 at ``k = K``, by
 the literal Eq. 12 on the raw certificate, which the handover benchmark found
 harmful here (docs/results.md).
 
+``smoothness`` adds, beyond the paper, a step down the plan's squared action steps at every reverse
+step (see :class:`GuidanceConfig`); ``certified_plan`` keeps an unsmoothed emergency level so that it
+never stops the copilot from braking.
+
 ``cost="sum"`` is Eq. 5 (``Σ_i V``, which also pushes safe plans towards the
 road's centre); ``cost="hinge"`` sums ``min(V - margin, 0)``, which leaves a
 plan alone while all its rollout stays ``margin`` inside the safe set.
@@ -52,12 +56,19 @@ class GuidanceConfig:
             ``docs/results.md``); the wrapper's certificate check over several candidates hides the difference.
         margin: safety margin of the hinge cost, world units (>= 0).
         normalize: divide each plan's gradient by its RMS (see the module docstring); off is Eq. 12 as written.
+        smoothness: μ in [0, 0.2), beyond the paper: every reverse step also moves the plan by ``-μ ∇S``, with
+            ``S = Σ_i ||a_{i+1} - a_i||²`` (+ ``||a_0 - a_prev||²`` when the plan continues an executed one) in
+            real action units, the squared steps whose norms Eq. 15 averages. Not scaled by ``k / K``: the last
+            reverse steps are the ones that would otherwise restore the demonstrations' jerk. Below 0.2 the step
+            is a stable smoothing (μ times the largest curvature of ``S``, 10, stays under 2). 0 (the default
+            here) is Eq. 12 alone; the wrapper's default is 0.15 (``SharedAutonomyConfig.guidance``).
     """
 
     scale: float = 0.2
     cost: str = "sum"
     margin: float = 0.0
     normalize: bool = True
+    smoothness: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.scale >= 0 and self.scale < float("inf")):
@@ -66,6 +77,8 @@ class GuidanceConfig:
             raise ValueError(f"guidance cost must be 'sum' or 'hinge', got {self.cost!r}")
         if not self.margin >= 0:
             raise ValueError(f"guidance margin must be >= 0, got {self.margin!r}")
+        if not 0.0 <= self.smoothness < 0.2:  # μ times S's largest curvature (10) must stay under 2
+            raise ValueError(f"guidance smoothness must be in [0, 0.2), got {self.smoothness!r}")
 
 
 def guidance_weight(k: int, num_steps: int, scale: float) -> float:
@@ -98,6 +111,8 @@ class SafetyGuidance:
         num_steps: K of the schedule.
         config: :class:`GuidanceConfig`.
         prev_action: the action applied before the plan starts (initial wheel angle).
+        continue_from: the executed action the plan continues, for ``smoothness``'s first step (None: the plan's
+            first action is free, e.g. at a hard switch or with no executed action yet).
     """
 
     def __init__(
@@ -109,6 +124,7 @@ class SafetyGuidance:
         num_steps: int,
         config: GuidanceConfig | None = None,
         prev_action: Any = None,
+        continue_from: Any = None,
     ) -> None:
         self.certificate = certificate
         self.dynamics = dynamics
@@ -116,6 +132,7 @@ class SafetyGuidance:
         if self.state.shape != (5,) or not torch.isfinite(self.state).all():
             raise ValueError(f"state must be a finite (5,) vector [x, y, theta, vx, vy], got {self.state.tolist()}")
         self.prev_action = None if prev_action is None else torch.as_tensor(prev_action, dtype=torch.float32)
+        self.continue_from = None if continue_from is None else torch.as_tensor(continue_from, dtype=torch.float32)
         self.unnormalize = unnormalize
         self.num_steps = int(num_steps)
         self.config = config or GuidanceConfig()
@@ -133,14 +150,29 @@ class SafetyGuidance:
             (g,) = torch.autograd.grad(j.sum(), x)
         return g
 
+    def smoothness_gradient(self, x0_hat: torch.Tensor) -> torch.Tensor:
+        """``∇_x S``, ``S = Σ_i ||a_{i+1} - a_i||² + ||a_0 - a_prev||²`` in real action units (Eq. 15's steps)."""
+        with torch.enable_grad():
+            x = x0_hat.detach().clone().requires_grad_(True)
+            a = self.unnormalize(x)
+            s = (a[..., 1:, :] - a[..., :-1, :]).pow(2).sum(dim=(-1, -2))
+            if self.continue_from is not None:
+                s = s + (a[..., 0, :] - self.continue_from).pow(2).sum(dim=-1)
+            (g,) = torch.autograd.grad(s.sum(), x)
+        return g
+
     def __call__(self, x_k: torch.Tensor, x0_hat: torch.Tensor, k: int) -> torch.Tensor:
         self.calls += 1
         lam = guidance_weight(k, self.num_steps, self.config.scale)
-        if lam == 0.0:
+        mu = self.config.smoothness
+        if lam == 0.0 and mu == 0.0:
             return torch.zeros_like(x_k)
         if not torch.isfinite(x0_hat).all():
             self.skipped_steps += 1
             return torch.zeros_like(x_k)
+        smooth = -mu * self.smoothness_gradient(x0_hat) if mu > 0 else torch.zeros_like(x_k)
+        if lam == 0.0:
+            return smooth
         g = self.gradient(x0_hat)
         if not torch.isfinite(g).all():
             self.skipped_steps += 1
@@ -150,4 +182,4 @@ class SafetyGuidance:
             g = g / rms.reshape(-1, *([1] * (g.ndim - 1)))
             # a plan whose cost is flat (e.g. hinge cost, already safe) gets no push
             g = torch.where(rms.reshape(-1, *([1] * (g.ndim - 1))) > 1e-7, g, torch.zeros_like(g))
-        return lam * g
+        return lam * g + smooth

@@ -21,7 +21,7 @@ guidance)`` (the reverse chain of Eq. 7 / 12 from ``x^{k_start}`` to ``x^0``),
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -125,12 +125,13 @@ def guided_plan(
 
 def _condition_and_guidance(
     copilot: Any, obs_window: Any, state: Any, certificate: Any, dynamics: Any, config: GuidanceConfig | None,
-    prev_action: Any,
+    prev_action: Any, continue_from: Any = None,
 ) -> tuple[Any, SafetyGuidance]:
     """The copilot's encoded observation window (once per replan) and the guidance for the current state."""
     cond = copilot.encode_condition(obs_window)
     guidance = SafetyGuidance(
-        certificate, dynamics, state, copilot.unnormalize_actions, copilot.schedule.K, config, prev_action
+        certificate, dynamics, state, copilot.unnormalize_actions, copilot.schedule.K, config, prev_action,
+        continue_from,
     )
     return cond, guidance
 
@@ -188,7 +189,10 @@ def certified_plan(
     the next replan count most. When no level has a safe plan, the safest plan of all is kept; a
     ``fallback`` plan (the human-intent plan itself, ρ = 0) is scored too and kept, with ``rho = 0``, when
     it is safer than every candidate: a copilot that cannot find a safe plan does not override a human
-    whose own plan the certificate rates safer (e.g. one braking for an obstacle). ``candidates = 1`` with
+    whose own plan the certificate rates safer (e.g. one braking for an obstacle). With
+    ``config.smoothness > 0`` the smoothness term continues from ``prev_action`` when ``continuity > 0``, and
+    an emergency level (the last ρ level again, smoothness off) is tried after the others before the safest plan is kept: a
+    smooth plan must never be the reason the car cannot brake. ``candidates = 1`` with
     ``escalate = False`` is :func:`guided_plan` with ``n = 1`` (same random draws).
     """
     if isinstance(candidates, bool) or int(candidates) != candidates or candidates < 1:
@@ -198,12 +202,17 @@ def certified_plan(
     if not 0 < decay <= 1:
         raise ValueError(f"decay must be in (0, 1], got {decay!r}")
     t_pred = int(copilot.config.t_pred)
-    cond, guidance = _condition_and_guidance(copilot, obs_window, state, certificate, dynamics, config, prev_action)
-    levels = escalation_levels(rho, escalate)
+    cond, guidance = _condition_and_guidance(copilot, obs_window, state, certificate, dynamics, config, prev_action,
+                                             prev_action if continuity > 0 else None)
+    levels = [(level, guidance) for level in escalation_levels(rho, escalate)]
+    if guidance.config.smoothness > 0:  # an emergency level: smoothness must never keep the car from braking
+        rough = replace(guidance.config, smoothness=0.0)
+        levels.append((levels[-1][0], SafetyGuidance(certificate, dynamics, state, copilot.unnormalize_actions,
+                                           copilot.schedule.K, rough, prev_action)))
     best: tuple[float, torch.Tensor, float] | None = None  # (certificate, plan, ρ) of the safest plan so far
-    for i, level in enumerate(levels, start=1):
+    for i, (level, guide) in enumerate(levels, start=1):
         human = human_plan if level < 1.0 else None
-        plans = partial_diffusion(copilot, cond, level, human, guidance, generator, int(candidates), num_steps)
+        plans = partial_diffusion(copilot, cond, level, human, guide, generator, int(candidates), num_steps)
         plans = plans.detach()
         finite = torch.isfinite(plans).flatten(1).all(dim=1)
         if not bool(finite.any()):

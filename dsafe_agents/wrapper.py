@@ -63,6 +63,7 @@ from dsafe_env.validation import check_action
 METHODS = ("diffusion_safe", "no_guidance", "hard_switch", "simple_blend", "human_only", "copilot_only")
 PHASES = ("human", "handover", "copilot", "handback")
 BRAKE_STRAIGHT = np.array([0.0, -1.0], dtype=np.float32)
+HANDOVER_SMOOTHNESS = 0.15  # the wrapper's default GuidanceConfig.smoothness (docs/results.md, eighth session)
 
 
 @dataclass
@@ -92,8 +93,13 @@ class SharedAutonomyConfig:
             1, a replan at every 10 Hz step: the trigger and the copilot react 0.1 s sooner than with 2, which
             mattered because most failures give about half a second of warning (``docs/results.md``).
         guidance: the copilot's safety guidance (λ0 = 0.2, Eq. 5 cost, gradient normalised per plan: the
-            literal Eq. 12 step on this certificate's units drove plans off the road, see ``docs/guidance.md``);
-            ``no_guidance`` forces λ0 = 0.
+            literal Eq. 12 step on this certificate's units drove plans off the road, see ``docs/guidance.md``),
+            plus a smoothness term (``GuidanceConfig.smoothness`` = 0.15, beyond the paper): each reverse step also
+            descends the plan's squared action steps, the first one from the action executed last (not at a
+            ``hard_switch``'s switch). Without it the copilot replans at every step into plans as jerky as its
+            demonstrations; on development seeds 60000+ it took diffusion_safe's handover jerk 0.193 → 0.136
+            and hard_switch's 0.217 → 0.165 at the same success (``docs/results.md``). ``no_guidance`` forces
+            λ0 = 0 and smoothness 0: the copilot's prior alone.
         sampler_steps: reverse steps per plan: ``None`` is the full K-step DDPM chain of the paper, an
             int the strided DDIM faster path (``benchmarks/replan_latency.py``). Default 10: every shipped
             figure (calibration, benchmark, demo) was measured with it, and the full chain costs about 5x
@@ -153,7 +159,7 @@ class SharedAutonomyConfig:
     rho_min: float = 0.3
     ramp_replans: int = 7
     t_exec: int = 1
-    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    guidance: GuidanceConfig = field(default_factory=lambda: GuidanceConfig(smoothness=HANDOVER_SMOOTHNESS))
     sampler_steps: int | None = 10
     trigger_replans: int = 1
     warmup_steps: int = 0
@@ -212,7 +218,7 @@ class SharedAutonomyConfig:
     def effective_guidance(self) -> GuidanceConfig:
         """The guidance actually used: λ0 = 0 for ``no_guidance``."""
         if self.method == "no_guidance":
-            return GuidanceConfig(**{**asdict(self.guidance), "scale": 0.0})
+            return GuidanceConfig(**{**asdict(self.guidance), "scale": 0.0, "smoothness": 0.0})
         return self.guidance
 
     @property

@@ -76,6 +76,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--guidance-raw", action="store_true",
                         help="the literal Eq. 12 step instead of the per-plan normalised gradient (docs/guidance.md)")
     parser.add_argument("--guidance-cost", choices=["sum", "hinge"], default="sum", help="safety cost of the guidance")
+    parser.add_argument("--guidance-smoothness", type=float, default=None,
+                        help="weight of the plan-smoothness term of the guidance, in [0, 0.2) (default: the "
+                             "wrapper's, 0.15; 0: the paper's Eq. 12 alone)")
 
 
 def assist_overrides(args: argparse.Namespace) -> dict:
@@ -133,14 +136,16 @@ def run(args: argparse.Namespace) -> int:
         trigger_table,
     )
     from dsafe_agents.guidance import GuidanceConfig
-    from dsafe_agents.wrapper import SharedAutonomyConfig
+    from dsafe_agents.wrapper import HANDOVER_SMOOTHNESS, SharedAutonomyConfig
 
     methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)
     try:  # a bad flag is reported by name before anything runs or is written
         assist = SharedAutonomyConfig(
             sampler_steps=args.sampler_steps or None, anchor_human_plan=not args.no_anchor,
             guidance=GuidanceConfig(scale=args.guidance_scale, cost=args.guidance_cost,
-                                    normalize=not args.guidance_raw),
+                                    normalize=not args.guidance_raw,
+                                    smoothness=HANDOVER_SMOOTHNESS if args.guidance_smoothness is None
+                                    else args.guidance_smoothness),
             **assist_overrides(args),
         )
         cfg = BenchmarkConfig(
