@@ -190,9 +190,9 @@ def certified_plan(
     ``fallback`` plan (the human-intent plan itself, ρ = 0) is scored too and kept, with ``rho = 0``, when
     it is safer than every candidate: a copilot that cannot find a safe plan does not override a human
     whose own plan the certificate rates safer (e.g. one braking for an obstacle). With
-    ``config.smoothness > 0`` the smoothness term continues from ``prev_action`` when ``continuity > 0``, and
-    an emergency level (the last ρ level again, smoothness off) is tried after the others before the safest plan is kept: a
-    smooth plan must never be the reason the car cannot brake. ``candidates = 1`` with
+    ``config.smoothness > 0`` the smoothness term continues from ``prev_action`` when ``continuity > 0``,
+    and an emergency level (the last ρ level again, smoothness off) is tried after the others before the
+    safest plan is kept: a smooth plan must never be the reason the car cannot brake. ``candidates = 1`` with
     ``escalate = False`` is :func:`guided_plan` with ``n = 1`` (same random draws).
     """
     if isinstance(candidates, bool) or int(candidates) != candidates or candidates < 1:

@@ -293,3 +293,61 @@ def test_risk_margin_and_the_inaction_hypothesis():
         assess_risk(plans, cert, dyn, STATE, lapse)
     with pytest.raises(ValueError, match="margin"):
         RiskConfig(margin=-0.5)
+
+
+def _steps(plans: torch.Tensor, prev: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 15's mean step norm per plan, from ``prev`` when given."""
+    a = plans if prev is None else torch.cat([prev.expand(plans.shape[0], 1, 2), plans], dim=1)
+    return (a[:, 1:] - a[:, :-1]).norm(dim=-1).mean(dim=-1)
+
+
+def test_smoothness_guidance_smooths_plans_and_continues_the_executed_action():
+    cert, dyn = straight_road(), BicycleModel()
+    cop = GaussianCopilot(STRAIGHT, s=0.3)  # white plans: every step a jump of about 0.3 per axis
+    last = torch.tensor([0.3, 0.5])
+    rough, smooth = [], []
+    for mu, out in ((0.0, rough), (0.15, smooth)):
+        cfg = GuidanceConfig(scale=0.0, smoothness=mu)
+        for i in range(6):
+            plan = certified_plan(cop, None, STATE, cert, dyn, 1.0, None, cfg, last, torch.Generator().manual_seed(i),
+                                  candidates=4, continuity=1.0).plan
+            out.append(plan)
+    rough, smooth = torch.stack(rough), torch.stack(smooth)
+    assert float(_steps(smooth).mean()) < 0.5 * float(_steps(rough).mean())
+    first_jump = lambda p: float((p[:, 0] - last).norm(dim=-1).mean())  # noqa: E731
+    assert first_jump(smooth) < first_jump(rough)
+    g = SafetyGuidance(cert, dyn, STATE, cop.unnormalize_actions, 50, GuidanceConfig(scale=0.0, smoothness=0.1),
+                       continue_from=last)
+    x = torch.randn(3, 15, 2, generator=torch.Generator().manual_seed(0))
+    stepped = x + g(x, x, 10)  # one guidance step lowers the squared steps, the first one from `last` included
+    assert bool(torch.all(_steps(stepped, last) < _steps(x, last)))
+    assert not torch.any(SafetyGuidance(cert, dyn, STATE, cop.unnormalize_actions, 50, GuidanceConfig(scale=0.0))(
+        x, x, 10))  # smoothness 0 and λ0 = 0: no push at all (Eq. 12 alone)
+    for bad in (-0.1, 0.2, float("nan")):
+        with pytest.raises(ValueError, match="smoothness"):
+            GuidanceConfig(smoothness=bad)
+
+
+def test_certified_plan_brakes_unsmoothed_when_no_smooth_plan_is_safe(monkeypatch):
+    import dsafe_agents.handover as handover
+
+    cert, dyn, cop = straight_road(), BicycleModel(), GaussianCopilot(STRAIGHT, s=0.3)
+    seen = []
+    real = handover.partial_diffusion
+
+    def spy(copilot, cond, level, human, guide, *args):
+        seen.append((level, guide.config.smoothness))
+        return real(copilot, cond, level, human, guide, *args)
+
+    monkeypatch.setattr(handover, "partial_diffusion", spy)
+    cfg = GuidanceConfig(scale=0.0, smoothness=0.1)
+    kept = certified_plan(cop, None, STATE, cert, dyn, 0.3, STRAIGHT, cfg, None, torch.Generator().manual_seed(0))
+    assert kept.safe and seen == [(0.3, 0.1)]  # a safe smooth plan: no other level is sampled
+    seen.clear()
+    never = certified_plan(cop, None, STATE, cert, dyn, 0.3, RIGHT, cfg, None, torch.Generator().manual_seed(0),
+                           margin=100.0)  # nothing can pass: every level, then the unsmoothed emergency level
+    assert seen == [(0.3, 0.1), (0.65, 0.1), (1.0, 0.1), (1.0, 0.0)] and never.levels_tried == 4 and not never.safe
+    seen.clear()
+    certified_plan(cop, None, STATE, cert, dyn, 0.3, RIGHT, cfg, None, torch.Generator().manual_seed(0),
+                   margin=100.0, escalate=False)  # without escalation the emergency level keeps the ramp's ρ
+    assert seen == [(0.3, 0.1), (0.3, 0.0)]

@@ -307,3 +307,12 @@ def test_a_hard_switch_chooses_its_first_plan_without_the_humans_last_action(mon
     seen.clear()
     run(wrapped("diffusion_safe", plan_continuity=2.5, t_exec=1), 3)
     assert seen == [2.5, 2.5, 2.5]
+
+
+def test_the_wrappers_guidance_smooths_but_no_guidance_is_the_prior_alone():
+    from dsafe_agents.wrapper import HANDOVER_SMOOTHNESS
+
+    assert SharedAutonomyConfig().guidance.smoothness == HANDOVER_SMOOTHNESS > 0
+    assert SharedAutonomyConfig().effective_guidance.smoothness == HANDOVER_SMOOTHNESS
+    prior = SharedAutonomyConfig(method="no_guidance").effective_guidance
+    assert prior.scale == 0.0 and prior.smoothness == 0.0
