@@ -42,7 +42,10 @@ def rho_sweep(
     seed: int = 0,
     env_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Deviation from the human / copilot plan and unsafe rate against ρ, with and without guidance."""
+    """Deviation from the human / copilot plan and unsafe rate against ρ, with and without guidance.
+
+    "Without guidance" is the copilot's prior alone (λ0 = 0 and no smoothness term), as ``no_guidance``.
+    """
     import dataclasses
 
     import gymnasium as gym
@@ -53,7 +56,7 @@ def rho_sweep(
     from dsafe_agents.risk import horizon_certificate
 
     _, cp, dyn = models
-    off = dataclasses.replace(guidance, scale=0.0)
+    off = dataclasses.replace(guidance, scale=0.0, smoothness=0.0)  # the copilot's prior alone, as no_guidance
     env = gym.make("DSafeCarRacing-v0", **(env_kwargs or {}))
     gen = torch.Generator().manual_seed(seed)
     keys = ("ade_human", "ade_copilot", "unsafe_guided", "unsafe_plain")
