@@ -5,12 +5,13 @@ A scripted human (``human:distracted``) drives the default wrapper (shipped mode
 assisted steps. The time of one wrapper step minus the time of the env's own step (physics and
 rendering, which a real car does not spend) is the decision time the 100 ms control period must hold.
 
-Side by side, on the same seeds and interleaved episode by episode: the F_hat rollout as shipped
-(unrolled, frozen model) and its peer, the per-step loop of ``bicycle_step`` with the parameters
-tracked by autograd (the project's first implementation).
+Side by side, on the same seeds and interleaved episode by episode: the wrapper as shipped and a peer
+(``--peer``): ``looped``, the per-step loop of ``bicycle_step`` for the F_hat rollout with the parameters
+tracked by autograd (the project's first implementation), or ``unsmoothed``, the guidance without its
+smoothness term (``GuidanceConfig.smoothness = 0``, the paper's Eq. 12 alone).
 
 Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--steps 80] [--takeover-at 20] [--threads 1]
-[--plan-candidates 8] [--sampler-steps 10]``
+[--plan-candidates 8] [--sampler-steps 10] [--peer looped|unsmoothed]``
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import argparse
 import os
 import time
 from contextlib import contextmanager
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -53,9 +54,18 @@ class TimedEnv(gym.Wrapper):
 
 @contextmanager
 def rollout_variant(env: SharedAutonomyWrapper, name: str):
-    """``shipped``: as the package runs; ``looped``: the per-step loop with tracked parameters."""
+    """``shipped``: as the package runs; ``looped``: the per-step rollout loop with tracked parameters;
+    ``unsmoothed``: the guidance without its smoothness term."""
     if name == "shipped":
         yield
+        return
+    if name == "unsmoothed":
+        shipped_config = env.config
+        env.config = replace(shipped_config, guidance=replace(shipped_config.guidance, smoothness=0.0))
+        try:
+            yield
+        finally:
+            env.config = shipped_config
         return
     shipped = dynamics_module.bicycle_rollout
     dynamics_module.bicycle_rollout = looped_rollout
@@ -97,6 +107,8 @@ def main() -> None:
                         help="copilot candidates per replan (SharedAutonomyConfig.plan_candidates)")
     parser.add_argument("--sampler-steps", type=int, default=defaults.sampler_steps,
                         help="strided reverse steps per plan (SharedAutonomyConfig.sampler_steps)")
+    parser.add_argument("--peer", choices=["looped", "unsmoothed"], default="looped",
+                        help="the variant timed beside the shipped wrapper")
     args = parser.parse_args()
     for name in ("episodes", "steps", "threads"):
         if getattr(args, name) < 1:
@@ -108,7 +120,7 @@ def main() -> None:
     env = SharedAutonomyWrapper(TimedEnv(gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + 1)),
                                 config=assist)
     print(f"config: {vars(args)}, assist {asdict(assist)}")
-    variants = ("shipped", "looped")
+    variants = ("shipped", args.peer)
     times: dict[str, dict[bool, list[float]]] = {v: {False: [], True: []} for v in variants}
     for v in variants:  # warm-up, not recorded: the first calls of torch and the env are slow
         with rollout_variant(env, v):
@@ -120,7 +132,7 @@ def main() -> None:
                     times[v][active].append(ms)
     medians = {}
     for v in variants:
-        print(f"F_hat rollout: {v}")
+        print(f"variant: {v}")
         for active, label in ((False, "human drives"), (True, "assisting")):
             ms = np.array(times[v][active])
             if len(ms) == 0:
@@ -131,9 +143,9 @@ def main() -> None:
             print(f"  {label:14s} {len(ms):4d} steps  median {np.median(ms):6.1f} ms  "
                   f"p95 {np.percentile(ms, 95):6.1f} ms  max {ms.max():6.1f} ms  "
                   f"over {CONTROL_PERIOD_MS:.0f} ms: {over:5.1f} %")
-    if ("looped", True) in medians and ("shipped", True) in medians:
-        ratio = medians["looped", True] / medians["shipped", True]
-        print(f"assisting, median decision time: looped / shipped = {ratio:.2f}x")
+    if (args.peer, True) in medians and ("shipped", True) in medians:
+        ratio = medians[args.peer, True] / medians["shipped", True]
+        print(f"assisting, median decision time: {args.peer} / shipped = {ratio:.2f}x")
     env.close()
 
 

@@ -351,3 +351,12 @@ def test_certified_plan_brakes_unsmoothed_when_no_smooth_plan_is_safe(monkeypatc
     certified_plan(cop, None, STATE, cert, dyn, 0.3, RIGHT, cfg, None, torch.Generator().manual_seed(0),
                    margin=100.0, escalate=False)  # without escalation the emergency level keeps the ramp's ρ
     assert seen == [(0.3, 0.1), (0.3, 0.0)]
+    starts = []
+    monkeypatch.setattr(handover, "partial_diffusion",
+                        lambda c, cond, level, human, guide, *a: starts.append(guide.continue_from) or real(
+                            c, cond, level, human, guide, *a))
+    last = torch.tensor([0.1, 0.2])
+    for w in (0.0, 2.0):  # continuity 0 (a hard switch's switch): the smoothness leaves the first action free
+        certified_plan(cop, None, STATE, cert, dyn, 1.0, None, cfg, last, torch.Generator().manual_seed(0),
+                       continuity=w)
+    assert starts[0] is None and torch.equal(starts[1], last)
