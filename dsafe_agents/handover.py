@@ -144,7 +144,7 @@ class CertifiedPlan:
     rho: float  # the ρ the kept plan was partially diffused from (>= the requested ρ; 0 for the human fallback)
     certificate: float  # Eq. 3: the lowest V its surrogate rollout reaches
     safe: bool  # certificate > margin
-    levels_tried: int  # ρ levels sampled before one had a safe candidate (or all of them)
+    levels_tried: int  # levels sampled before one had a safe candidate (or all; the emergency level counts)
 
 
 def escalation_levels(rho: float, escalate: bool) -> list[float]:
@@ -206,9 +206,9 @@ def certified_plan(
                                              prev_action if continuity > 0 else None)
     levels = [(level, guidance) for level in escalation_levels(rho, escalate)]
     if guidance.config.smoothness > 0:  # an emergency level: smoothness must never keep the car from braking
-        rough = replace(guidance.config, smoothness=0.0)
-        levels.append((levels[-1][0], SafetyGuidance(certificate, dynamics, state, copilot.unnormalize_actions,
-                                           copilot.schedule.K, rough, prev_action)))
+        rough = SafetyGuidance(certificate, dynamics, state, copilot.unnormalize_actions, copilot.schedule.K,
+                               replace(guidance.config, smoothness=0.0), prev_action)
+        levels.append((levels[-1][0], rough))
     best: tuple[float, torch.Tensor, float] | None = None  # (certificate, plan, ρ) of the safest plan so far
     for i, (level, guide) in enumerate(levels, start=1):
         human = human_plan if level < 1.0 else None
