@@ -56,6 +56,7 @@ def partial_diffusion(
     generator: torch.Generator | None = None,
     n: int = 1,
     num_steps: int | None = None,
+    noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Algorithm 1: noise ``human_plan`` to ``k_ρ`` (Eq. 13) and run the (guided) reverse chain to 0.
 
@@ -63,7 +64,8 @@ def partial_diffusion(
     ``(T, 2)`` or ``(n, T, 2)``; it may be omitted only for ``ρ = 1``.
     ``condition`` is the copilot's encoded observation window (computed once).
     ``num_steps`` (the faster path) runs the chain from ``k_ρ`` in that many
-    strided DDIM updates instead of ``k_ρ`` DDPM steps.
+    strided DDIM updates instead of ``k_ρ`` DDPM steps. ``noise`` ``(n, t_pred, 2)``: the Gaussian draw of
+    Eq. 13 (or the starting noise at ρ = 1), default drawn from ``generator``.
     """
     sched = copilot.schedule
     k_rho = diffusion_step_of_ratio(rho, sched.K)
@@ -82,7 +84,10 @@ def partial_diffusion(
     if k_rho == 0:
         return human_plan.clone()  # ρ = 0: the human plan itself, no noise, no model call
     shape = (n, t_pred, 2)
-    noise = torch.randn(shape, generator=generator)
+    if noise is None:
+        noise = torch.randn(shape, generator=generator)
+    elif tuple(noise.shape) != shape:
+        raise ValueError(f"noise must have shape {shape}, got {tuple(noise.shape)}")
     if k_rho == sched.K:
         x = noise  # Alg. 1 line 5: full copilot from pure noise
     else:
@@ -174,6 +179,7 @@ def certified_plan(
     continuity: float = 0.0,
     decay: float = 1.0,
     fallback: torch.Tensor | None = None,
+    noise: torch.Tensor | None = None,
 ) -> CertifiedPlan:
     """Guided partial diffusion whose plan is checked by the horizon certificate (beyond the paper).
 
@@ -193,7 +199,8 @@ def certified_plan(
     ``config.smoothness > 0`` the smoothness term continues from ``prev_action`` when ``continuity > 0``,
     and an emergency level (the last ρ level again, smoothness off) is tried after the others before the
     safest plan is kept: a smooth plan must never be the reason the car cannot brake. ``candidates = 1`` with
-    ``escalate = False`` is :func:`guided_plan` with ``n = 1`` (same random draws).
+    ``escalate = False`` is :func:`guided_plan` with ``n = 1`` (same random draws). ``noise``
+    ``(levels, candidates, t_pred, 2)``: the starting noise of each level (default: drawn from ``generator``).
     """
     if isinstance(candidates, bool) or int(candidates) != candidates or candidates < 1:
         raise ValueError(f"candidates must be an integer >= 1, got {candidates!r}")
@@ -212,7 +219,8 @@ def certified_plan(
     best: tuple[float, torch.Tensor, float] | None = None  # (certificate, plan, ρ) of the safest plan so far
     for i, (level, guide) in enumerate(levels, start=1):
         human = human_plan if level < 1.0 else None
-        plans = partial_diffusion(copilot, cond, level, human, guide, generator, int(candidates), num_steps)
+        eps = None if noise is None else noise[i - 1]
+        plans = partial_diffusion(copilot, cond, level, human, guide, generator, int(candidates), num_steps, eps)
         plans = plans.detach()
         finite = torch.isfinite(plans).flatten(1).all(dim=1)
         if not bool(finite.any()):

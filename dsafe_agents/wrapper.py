@@ -143,6 +143,12 @@ class SharedAutonomyConfig:
             human whose plan the certificate rates safer than anything the copilot found. Off by default: on the
             development seeds it raised fidelity (−0.266 → −0.248) but also jerk (0.085 → 0.099), switching
             between copilot and human plans, with the same outcomes (``docs/results.md``).
+        coherent_noise: draw the copilot's starting noise once per assistance and shift it by ``t_exec`` steps
+            at each replan (fresh noise for the steps that enter the horizon), so that candidate ``i`` of one
+            replan and of the next start from the same noise for the same future steps (beyond the paper).
+            Off by default: on development seeds 60000+ it took diffusion_safe's jerk 0.136 → 0.129 and
+            fidelity −0.429 → −0.446, the hard switch's jerk unchanged (``docs/guidance.md``), not enough
+            to rerun the benchmark for.
         release_threshold: the risk score under which the copilot may hand control back, in [0, 1).
         release_time: seconds the risk must stay under ``release_threshold`` before handing back (> 0);
             ``None`` never hands back (the paper stops at full takeover).
@@ -172,6 +178,7 @@ class SharedAutonomyConfig:
     plan_choice_decay: float = 1.0
     anchor_fade: int | None = 5
     human_fallback: bool = False
+    coherent_noise: bool = False
     release_threshold: float = 0.1
     release_time: float | None = 2.0
     handback: str = "ramp"
@@ -336,6 +343,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._last_safe_plan: np.ndarray | None = None
         self._last_safe_step = 0
         self._human_plan: np.ndarray | None = None
+        self._noise_bank: torch.Tensor | None = None
         self._kept: CertifiedPlan | None = None  # the last certified copilot plan (its ρ and certificate)
         self._risk = 0.0
         self._prev_executed: np.ndarray | None = None
@@ -549,15 +557,28 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         ongoing = None  # the rest of the plan being executed: continuity for the choice among safe plans
         if self._plan is not None and self._plan_step < len(self._plan):
             ongoing = torch.as_tensor(self._plan[self._plan_step:])
+        noise = self._shifted_noise() if cfg.coherent_noise else None
         self._kept = certified_plan(  # never keeps a non-finite plan (raises when every candidate is one)
             self.copilot, w, state, cert, self.dynamics, rho, human, cfg.effective_guidance, prev, self._generator,
             cfg.effective_candidates, cfg.sampler_steps, cfg.escalates, cfg.certificate_margin, ongoing,
             cfg.choice_continuity(switching=self._plan is None), cfg.plan_choice_decay,
             torch.as_tensor(self._human_plan) if cfg.falls_back and self._human_plan is not None else None,
+            noise,
         )
         if cfg.escalates:
             self._raise_ramp(self._kept.rho)
         return self._kept.plan.numpy()
+
+    def _shifted_noise(self) -> torch.Tensor:
+        """``coherent_noise``'s noise bank ``(levels, candidates, t_pred, 2)``: fresh when no copilot plan runs."""
+        cfg = self.config
+        shape = (4, cfg.effective_candidates, int(self.copilot.config.t_pred), 2)
+        if self._plan is None or self._noise_bank is None:
+            self._noise_bank = torch.randn(shape, generator=self._generator)
+        else:
+            fresh = torch.randn((*shape[:2], cfg.t_exec, 2), generator=self._generator)
+            self._noise_bank = torch.cat([self._noise_bank[:, :, cfg.t_exec:], fresh], dim=2)
+        return self._noise_bank
 
     def _raise_ramp(self, rho: float) -> None:
         """The ramp rises to the ρ the certificate needed (escalation); it never falls back within a handover."""

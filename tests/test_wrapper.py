@@ -316,3 +316,24 @@ def test_the_wrappers_guidance_smooths_but_no_guidance_is_the_prior_alone():
     assert SharedAutonomyConfig().effective_guidance.smoothness == HANDOVER_SMOOTHNESS
     prior = SharedAutonomyConfig(method="no_guidance").effective_guidance
     assert prior.scale == 0.0 and prior.smoothness == 0.0
+
+
+def test_coherent_noise_shifts_the_copilots_noise_from_one_replan_to_the_next(monkeypatch):
+    import dsafe_agents.wrapper as wrapper_module
+
+    banks = []
+    real = wrapper_module.certified_plan
+
+    def spy(*args, **kwargs):
+        banks.append(None if args[-1] is None else args[-1].clone())  # the noise handed to the copilot's levels
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(wrapper_module, "certified_plan", spy)
+    run(wrapped("copilot_only", coherent_noise=True, t_exec=1, plan_candidates=2), 4)
+    assert len(banks) == 4 and banks[0].shape[:2] == (4, 2)
+    for a, b in zip(banks, banks[1:], strict=False):
+        torch.testing.assert_close(b[:, :, :-1], a[:, :, 1:])  # the same noise for the same future steps
+        assert not torch.equal(b[:, :, -1], a[:, :, -1])
+    banks.clear()
+    run(wrapped("copilot_only", t_exec=1, plan_candidates=2), 2)
+    assert banks == [None, None]  # off by default: every replan draws fresh noise
