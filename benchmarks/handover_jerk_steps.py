@@ -22,8 +22,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import numpy as np  # noqa: E402
 
-from dsafe_agents.evaluation.benchmark import BenchmarkConfig, assisted_episode, nominal_window  # noqa: E402
-from dsafe_agents.evaluation.metrics import handover_window  # noqa: E402
+from dsafe_agents.evaluation.benchmark import BenchmarkConfig, assisted_episode  # noqa: E402
 from dsafe_agents.evaluation.workers import model_pool, worker_models  # noqa: E402
 from dsafe_agents.wrapper import SharedAutonomyConfig, load_default_models  # noqa: E402
 
@@ -32,10 +31,9 @@ def _episode(job: tuple) -> dict | None:
     method, human, seed, cfg = job
     res = assisted_episode(method, human, seed, worker_models(), cfg)
     tr, rec = res["trace"], res["record"]
-    win = handover_window(np.array(tr["triggered"]), np.array(tr["rho"]), nominal_window(cfg.assist))
-    if win is None:
+    if not rec["triggered"]:
         return None
-    s, e = win
+    s, e = rec["trigger_step"], rec["window_end"]  # the handover window the record's metrics were taken over
     lo = max(0, s - 1)  # the lead-in step, as the jerk metric counts it
     return {"method": method, "executed": np.array(tr["executed"][lo: e + 1]),
             "human": np.array(tr["human"][lo: e + 1]), "success": rec["success"], "jerk": rec["jerk"],

@@ -53,7 +53,7 @@ class TimedEnv(gym.Wrapper):
 
 
 @contextmanager
-def rollout_variant(env: SharedAutonomyWrapper, name: str):
+def peer_variant(env: SharedAutonomyWrapper, name: str):
     """``shipped``: as the package runs; ``looped``: the per-step rollout loop with tracked parameters;
     ``unsmoothed``: the guidance without its smoothness term."""
     if name == "shipped":
@@ -123,11 +123,11 @@ def main() -> None:
     variants = ("shipped", args.peer)
     times: dict[str, dict[bool, list[float]]] = {v: {False: [], True: []} for v in variants}
     for v in variants:  # warm-up, not recorded: the first calls of torch and the env are slow
-        with rollout_variant(env, v):
+        with peer_variant(env, v):
             episode(env, 10_000, 10, 2)
     for seed in range(args.episodes):
         for v in variants:
-            with rollout_variant(env, v):
+            with peer_variant(env, v):
                 for active, ms in episode(env, seed, args.steps, args.takeover_at):
                     times[v][active].append(ms)
     medians = {}

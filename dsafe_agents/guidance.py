@@ -36,7 +36,7 @@ without guidance and counted in :attr:`SafetyGuidance.skipped_steps`.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -149,6 +149,11 @@ class SafetyGuidance:
             )
             (g,) = torch.autograd.grad(j.sum(), x)
         return g
+
+    def unsmoothed(self) -> SafetyGuidance:
+        """The same guidance without its smoothness term (``certified_plan``'s emergency level)."""
+        return SafetyGuidance(self.certificate, self.dynamics, self.state, self.unnormalize, self.num_steps,
+                              replace(self.config, smoothness=0.0), self.prev_action)
 
     def smoothness_gradient(self, x0_hat: torch.Tensor) -> torch.Tensor:
         """``∇_x S``, ``S = Σ_i ||a_{i+1} - a_i||² + ||a_0 - a_prev||²`` in real action units (Eq. 15's steps)."""

@@ -21,7 +21,7 @@ guidance)`` (the reverse chain of Eq. 7 / 12 from ``x^{k_start}`` to ``x^0``),
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -152,6 +152,9 @@ class CertifiedPlan:
     levels_tried: int  # levels sampled before one had a safe candidate (or all; the emergency level counts)
 
 
+MAX_LEVELS = 4  # what certified_plan may sample: the three ρ levels of escalation and the emergency level
+
+
 def escalation_levels(rho: float, escalate: bool) -> list[float]:
     """The ρ levels :func:`certified_plan` tries in turn: ``ρ``, then halfway to 1, then 1 (with ``escalate``)."""
     rho = float(rho)
@@ -211,13 +214,14 @@ def certified_plan(
     t_pred = int(copilot.config.t_pred)
     cond, guidance = _condition_and_guidance(copilot, obs_window, state, certificate, dynamics, config, prev_action,
                                              prev_action if continuity > 0 else None)
-    levels = [(level, guidance) for level in escalation_levels(rho, escalate)]
+    levels = [(level, False) for level in escalation_levels(rho, escalate)]
     if guidance.config.smoothness > 0:  # an emergency level: smoothness must never keep the car from braking
-        rough = SafetyGuidance(certificate, dynamics, state, copilot.unnormalize_actions, copilot.schedule.K,
-                               replace(guidance.config, smoothness=0.0), prev_action)
-        levels.append((levels[-1][0], rough))
+        levels.append((levels[-1][0], True))
+    if noise is not None and noise.shape[0] < len(levels):
+        raise ValueError(f"noise holds {noise.shape[0]} levels, {len(levels)} may be sampled (MAX_LEVELS)")
     best: tuple[float, torch.Tensor, float] | None = None  # (certificate, plan, ρ) of the safest plan so far
-    for i, (level, guide) in enumerate(levels, start=1):
+    for i, (level, emergency) in enumerate(levels, start=1):
+        guide = guidance.unsmoothed() if emergency else guidance
         human = human_plan if level < 1.0 else None
         eps = None if noise is None else noise[i - 1]
         plans = partial_diffusion(copilot, cond, level, human, guide, generator, int(candidates), num_steps, eps)

@@ -55,7 +55,7 @@ import torch
 from dsafe_agents.defaults import DEFAULTS_DIR
 from dsafe_agents.diffusion.strided import sample_policy
 from dsafe_agents.guidance import GuidanceConfig
-from dsafe_agents.handover import CertifiedPlan, certified_plan
+from dsafe_agents.handover import MAX_LEVELS, CertifiedPlan, certified_plan
 from dsafe_agents.risk import RiskAssessment, RiskConfig, assess_risk
 from dsafe_env.kinematics import CONTROL_PERIOD
 from dsafe_env.validation import check_action
@@ -572,7 +572,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _shifted_noise(self) -> torch.Tensor:
         """``coherent_noise``'s noise bank ``(levels, candidates, t_pred, 2)``: fresh when no copilot plan runs."""
         cfg = self.config
-        shape = (4, cfg.effective_candidates, int(self.copilot.config.t_pred), 2)
+        shape = (MAX_LEVELS, cfg.effective_candidates, int(self.copilot.config.t_pred), 2)
         if self._plan is None or self._noise_bank is None:
             self._noise_bank = torch.randn(shape, generator=self._generator)
         else:
