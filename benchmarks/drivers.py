@@ -2,12 +2,15 @@
 
     .venv/bin/python benchmarks/drivers.py              # 50 seeds (0..49), every driver
     .venv/bin/python benchmarks/drivers.py --seeds 10 --drivers expert human:distracted
+    .venv/bin/python benchmarks/drivers.py --seeds 3 --max-steps 300 --action-steps --drivers expert expert:styled
 
 A *clean lap* is a completed lap with no collision step and no off-road step;
 *collision ep* / *off-road ep* the share of episodes with at least one such
 step; *lap time* the mean over completed laps; *min V* the median over
 episodes of the episode's lowest certificate value at the car (its closest call,
-world units). *steps/s* includes the driver and depends on the machine's load.
+world units). *steps/s* includes the driver and depends on the machine's load. With ``--action-steps``
+two more columns: the mean absolute change of the steering and of the longitudinal command from one step
+to the next (what Eq. 15's jerk sums; the episodes are then recorded, which costs memory).
 The figures go into docs/drivers.md.
 """
 
@@ -35,17 +38,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=50, help="number of seeds")
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--drivers", nargs="+", default=["expert"] + [f"human:{k}" for k in PRESETS])
+    p.add_argument("--max-steps", type=int, default=None, help="end each episode after this many steps")
+    p.add_argument("--action-steps", action="store_true", help="also the mean |step| of steering and longitudinal")
     args = p.parse_args(argv)
+    if args.max_steps is not None and args.max_steps < 2:
+        p.error(f"--max-steps must be >= 2, got {args.max_steps}")
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     env = gym.make("DSafeCarRacing-v0")
     print(f"DSafeCarRacing-v0 default kwargs, seeds {seeds.start}..{seeds.stop - 1} ({args.seeds} episodes per driver)")
     header = (f"{'driver':<28} {'clean lap':>9} {'lap done':>8} {'collision ep':>12} {'off-road ep':>11} "
-              f"{'lap time s':>10} {'mean speed':>10} {'min V':>6} {'steps/s':>8}")
+              f"{'lap time s':>10} {'mean speed':>10} {'min V':>6} {'steps/s':>8}"
+              + (f" {'|d steer|':>9} {'|d long|':>8}" if args.action_steps else ""))
     rows = []
     for spec in args.drivers:
         driver = make_driver(spec)
         t0 = time.perf_counter()
-        eps = [run_episode(env, driver, s) for s in tqdm(seeds, desc=spec, leave=False)]
+        eps = [run_episode(env, driver, s, record=args.action_steps, max_steps=args.max_steps)
+               for s in tqdm(seeds, desc=spec, leave=False)]
         wall = time.perf_counter() - t0
         steps = sum(e.steps for e in eps)
         laps = [e.lap_time for e in eps if e.lap_complete]
@@ -57,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{np.median([e.min_sdf for e in eps]):>6.2f} "
             f"{steps / wall:>8.0f}"
         )
+        if args.action_steps:
+            d = np.mean([np.abs(np.diff(e.data["action"], axis=0)).mean(axis=0) for e in eps], axis=0)
+            rows[-1] += f" {d[0]:>9.3f} {d[1]:>8.3f}"
         print(rows[-1] if len(rows) > 1 else header + "\n" + rows[-1], flush=True)
     return 0
 
