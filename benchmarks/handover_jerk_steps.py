@@ -2,10 +2,12 @@
 
 Runs triggered handovers (the wrapper's defaults, shipped models) for each method on track seeds
 ``--seed ..`` of each human and prints, per method: handovers, success, mean jerk and fidelity (Eq. 15,
-16), and the mean ``||a_{t+1} - a_t||`` at each step of the window (the lead-in step from the last human
-action first) for the executed actions and for the human's own commands at the same steps. Then the mean
+16; also over the paper's window as written, ``paper_window_table``), and the mean
+``||a_{t+1} - a_t||`` at each step of the window (the lead-in step from the last human action first)
+for the executed actions and for the human's own commands at the same steps. Then the mean
 absolute step of steering and of the longitudinal command separately. ``--set name=value`` overrides a
-``SharedAutonomyConfig`` field (JSON values), ``--smoothness`` the guidance's smoothness weight.
+``SharedAutonomyConfig`` field (JSON values), ``--smoothness`` the guidance's smoothness weight,
+``--continuation`` its weight on the first step.
 Defaults: the development seeds 60000+, not the benchmark's.
 
 Usage: ``python benchmarks/handover_jerk_steps.py --methods diffusion_safe,hard_switch --episodes 20``
@@ -37,7 +39,8 @@ def _episode(job: tuple) -> dict | None:
     lo = max(0, s - 1)  # the lead-in step, as the jerk metric counts it
     return {"method": method, "executed": np.array(tr["executed"][lo: e + 1]),
             "human": np.array(tr["human"][lo: e + 1]), "success": rec["success"], "jerk": rec["jerk"],
-            "fidelity": rec["fidelity"]}
+            "fidelity": rec["fidelity"], "paper_jerk": rec["paper_window_jerk"],
+            "paper_fidelity": rec["paper_window_fidelity"], "paper_steps": rec["paper_window_steps"]}
 
 
 def _per_step(results: list[dict], key: str) -> np.ndarray:
@@ -54,6 +57,8 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=60000, help="first track seed (default: development seeds)")
     p.add_argument("--workers", type=int, default=2, help="worker processes")
     p.add_argument("--smoothness", type=float, default=None, help="GuidanceConfig.smoothness (default: the wrapper's)")
+    p.add_argument("--continuation", type=float, default=None,
+                   help="GuidanceConfig.continuation, the smoothness term's first-step weight (default: the wrapper's)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a SharedAutonomyConfig field, e.g. --set plan_continuity=6 (repeatable)")
     a = p.parse_args()
@@ -67,6 +72,8 @@ def main() -> None:
         assist = SharedAutonomyConfig(**overrides)
         if a.smoothness is not None:
             assist = replace(assist, guidance=replace(assist.guidance, smoothness=a.smoothness))
+        if a.continuation is not None:
+            assist = replace(assist, guidance=replace(assist.guidance, continuation=a.continuation))
         cfg = BenchmarkConfig(episodes=a.episodes, humans=tuple(a.humans.split(",")),
                               methods=tuple(a.methods.split(",")), seed=a.seed, workers=a.workers, assist=assist)
     except ValueError as e:
@@ -85,6 +92,9 @@ def main() -> None:
                 for k in ("executed", "human")}
         print(f"\n{m}: {len(rs)} handovers, success {np.mean([r['success'] for r in rs]):.3f}, "
               f"jerk {np.mean([r['jerk'] for r in rs]):.3f}, fidelity {np.mean([r['fidelity'] for r in rs]):.3f}")
+        print(f"  paper's window as written: {np.mean([r['paper_steps'] for r in rs]):.1f} steps, "
+              f"jerk {np.mean([r['paper_jerk'] for r in rs]):.3f}, "
+              f"fidelity {np.mean([r['paper_fidelity'] for r in rs]):.3f}")
         print("  per step, executed:", " ".join(f"{v:.3f}" for v in step["executed"]))
         print("  per step, human:   ", " ".join(f"{v:.3f}" for v in step["human"]))
         print("  |step| steer, longitudinal: executed {:.3f} {:.3f}, human {:.3f} {:.3f}".format(

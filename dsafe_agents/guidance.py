@@ -62,6 +62,10 @@ class GuidanceConfig:
             reverse steps are the ones that would otherwise restore the demonstrations' jerk. Below 0.2 the step
             is a stable smoothing (μ times the largest curvature of ``S``, 10, stays under 2). 0 (the default
             here) is Eq. 12 alone; the wrapper's default is 0.15 (``SharedAutonomyConfig.guidance``).
+        continuation: weight ``w >= 0`` of the first step, ``w ||a_0 - a_prev||²``, in ``S`` (1: the same as the
+            plan's own steps). The executed action changes by exactly that step at every replan, so a larger ``w``
+            smooths what Eq. 15 scores without flattening the rest of the plan. It raises ``S``'s largest
+            curvature to ``max(10, 5 + 2.5 w)``, and ``μ`` times it must stay under 2.
     """
 
     scale: float = 0.2
@@ -69,6 +73,7 @@ class GuidanceConfig:
     margin: float = 0.0
     normalize: bool = True
     smoothness: float = 0.0
+    continuation: float = 1.0
 
     def __post_init__(self) -> None:
         if not (self.scale >= 0 and self.scale < float("inf")):
@@ -79,6 +84,18 @@ class GuidanceConfig:
             raise ValueError(f"guidance margin must be >= 0, got {self.margin!r}")
         if not 0.0 <= self.smoothness < 0.2:  # μ times S's largest curvature (10) must stay under 2
             raise ValueError(f"guidance smoothness must be in [0, 0.2), got {self.smoothness!r}")
+        if not 0.0 <= self.continuation < float("inf"):
+            raise ValueError(f"guidance continuation must be a finite number >= 0, got {self.continuation!r}")
+        if self.smoothness * smoothness_curvature(self.continuation) >= 2.0:
+            raise ValueError(
+                f"guidance smoothness {self.smoothness!r} with continuation {self.continuation!r} is unstable: "
+                f"smoothness must stay under {2.0 / smoothness_curvature(self.continuation):.4f}"
+            )
+
+
+def smoothness_curvature(continuation: float) -> float:
+    """A bound on ``S``'s largest curvature: Gershgorin on its Hessian, with a 1.25 margin for the action scale."""
+    return 1.25 * max(8.0, 4.0 + 2.0 * float(continuation))
 
 
 def guidance_weight(k: int, num_steps: int, scale: float) -> float:
@@ -156,13 +173,13 @@ class SafetyGuidance:
                               replace(self.config, smoothness=0.0), self.prev_action)
 
     def smoothness_gradient(self, x0_hat: torch.Tensor) -> torch.Tensor:
-        """``∇_x S``, ``S = Σ_i ||a_{i+1} - a_i||² + ||a_0 - a_prev||²`` in real action units (Eq. 15's steps)."""
+        """``∇_x S``, ``S = Σ_i ||a_{i+1} - a_i||² + w ||a_0 - a_prev||²`` in real action units (Eq. 15's steps)."""
         with torch.enable_grad():
             x = x0_hat.detach().clone().requires_grad_(True)
             a = self.unnormalize(x)
             s = (a[..., 1:, :] - a[..., :-1, :]).pow(2).sum(dim=(-1, -2))
             if self.continue_from is not None:
-                s = s + (a[..., 0, :] - self.continue_from).pow(2).sum(dim=-1)
+                s = s + self.config.continuation * (a[..., 0, :] - self.continue_from).pow(2).sum(dim=-1)
             (g,) = torch.autograd.grad(s.sum(), x)
         return g
 

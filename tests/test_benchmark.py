@@ -35,7 +35,10 @@ def test_benchmark_command_writes_tables_records_and_figures(tmp_path, capsys):
             assert r["max_plan_rho"] is not None and 0.3 <= r["max_plan_rho"] <= 1.0
             assert r["max_plan_rho"] == 1.0 or r["method"] == "diffusion_safe"
             assert isinstance(r["min_plan_certificate"], float)
-    for name in ("table_iii.md", "trigger.md", "records.csv", "config.json"):
+            # the paper's window as written ends at the first rho = 1: never longer than the benchmark's
+            assert 1 <= r["paper_window_steps"] <= r["window_steps"]
+            assert r["paper_window_jerk"] >= 0 and r["paper_window_fidelity"] <= 0
+    for name in ("table_iii.md", "trigger.md", "paper_window.md", "records.csv", "config.json"):
         assert (out / name).stat().st_size > 0
     if any(r["triggered"] for r in records if r["method"] == "diffusion_safe"):
         assert (out / "rho_sweep.png").exists() and (out / "unsafe_vs_rho.png").exists()

@@ -328,6 +328,29 @@ def test_smoothness_guidance_smooths_plans_and_continues_the_executed_action():
             GuidanceConfig(smoothness=bad)
 
 
+def test_continuation_weights_the_first_step_alone():
+    cert, dyn = straight_road(), BicycleModel()
+    cop = GaussianCopilot(STRAIGHT, s=0.3)
+    last = torch.tensor([0.3, 0.5])
+    x = torch.randn(2, 15, 2, generator=torch.Generator().manual_seed(1))
+    grads = {}
+    for w in (0.0, 1.0, 3.0):
+        g = SafetyGuidance(cert, dyn, STATE, cop.unnormalize_actions, 50,
+                           GuidanceConfig(scale=0.0, smoothness=0.1, continuation=w), continue_from=last)
+        grads[w] = g(x, x, 10)
+    # the plan's own steps are weighted the same; only the first action feels the weight of its step from `last`
+    assert torch.allclose(grads[0.0][:, 1:], grads[3.0][:, 1:])
+    pull = {w: grads[w][:, 0] - grads[0.0][:, 0] for w in grads}
+    assert torch.allclose(pull[3.0], 3.0 * pull[1.0], atol=1e-6) and float(pull[1.0].abs().max()) > 0
+    assert GuidanceConfig().continuation == 1.0
+    GuidanceConfig(smoothness=0.15, continuation=3.0)  # curvature 12.5: 0.15 x 12.5 < 2
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="continuation"):
+            GuidanceConfig(continuation=bad)
+    with pytest.raises(ValueError, match="unstable"):
+        GuidanceConfig(smoothness=0.15, continuation=6.0)
+
+
 def test_certified_plan_brakes_unsmoothed_when_no_smooth_plan_is_safe(monkeypatch):
     import dsafe_agents.handover as handover
 

@@ -61,3 +61,8 @@ def test_a_hard_switch_is_scored_over_the_nominal_window_with_its_jump():
     out = handover_outcome(triggered, rho, sdf, [0] * 6, ex, np.zeros((6, 2)), min_length=3)
     assert (out.start, out.end) == (2, 4) and out.failure == "off_road"  # V <= 0 at step 4, inside the window
     assert out.jerk == pytest.approx(np.linalg.norm([0.8, -0.9]) / 3)
+    # the paper's window as written (min_length 1): the switch step alone, so the jump is all of its jerk
+    lit = handover_outcome(triggered, rho, sdf, [0] * 6, ex, np.zeros((6, 2)), min_length=1)
+    assert (lit.start, lit.end) == (2, 2) and lit.success
+    assert lit.jerk == pytest.approx(np.linalg.norm([0.8, -0.9]))
+    assert lit.fidelity == pytest.approx(-np.linalg.norm([0.8, -0.4]))

@@ -1,7 +1,8 @@
 """Run the headless handover benchmark (Table III), the trigger analysis, the rho sweeps, command traces and a video.
 
 Writes to ``--out``: ``records.json`` / ``records.csv`` (one row per episode),
-``table_iii.md``, ``trigger.md``, ``config.json``, and unless disabled the
+``table_iii.md``, ``trigger.md``, ``paper_window.md`` (jerk and fidelity over the paper's
+window as written), ``config.json``, and unless disabled the
 figures ``rho_sweep.png``, ``unsafe_vs_rho.png``, ``rho_min_tradeoff.png``,
 ``command_traces.png`` and the GIF ``handover.gif``.
 """
@@ -131,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
     from dsafe_agents.evaluation.benchmark import (
         HANDOVER_METHODS,
         BenchmarkConfig,
+        paper_window_table,
         run_benchmark,
         table_iii,
         trigger_table,
@@ -173,12 +175,14 @@ def run(args: argparse.Namespace) -> int:
     header = (f"`dsafe benchmark --episodes {cfg.episodes} --humans {','.join(cfg.humans)} --methods {args.methods}"
               f"{forced}`"
               f" — seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1}, {machine}, {wall / 60:.1f} min\n\n")
-    t3, tt = table_iii(records, methods), trigger_table(records, methods)
+    t3, tt, pw = table_iii(records, methods), trigger_table(records, methods), paper_window_table(records, methods)
     (args.out / "table_iii.md").write_text(header + t3 + "\n")
     (args.out / "trigger.md").write_text(header + tt + "\n")
+    (args.out / "paper_window.md").write_text(header + pw + "\n")
     (args.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, default=str))
     print("\nTable III (triggered handover episodes):\n" + t3)
     print("\nTrigger against the unassisted counterfactual:\n" + tt)
+    print("\nJerk and fidelity over the paper's window as written (a hard switch's is its switch step):\n" + pw)
     if not args.no_figures:
         _figures(args, cfg, models, records, res["contexts"])
     print(f"\nwrote {args.out} in {wall / 60:.1f} min of episodes")

@@ -192,6 +192,13 @@ def assisted_episode(
     if out is not None:
         record.update(trigger_step=out.start, window_end=out.end, window_steps=out.length, success=out.success,
                       failure=out.failure, jerk=out.jerk, fidelity=out.fidelity)
+        # Eq. 15-16 over the paper's window as written: trigger to the first ρ = 1, not stretched (a hard
+        # switch's window is its switch step alone)
+        lit = handover_outcome(
+            np.array(trace["triggered"]), np.array(trace["rho"]), np.array(trace["sdf"]),
+            np.array(trace["collision"]), np.array(trace["executed"]), np.array(trace["human"]), min_length=1,
+        )
+        record.update(paper_window_steps=lit.length, paper_window_jerk=lit.jerk, paper_window_fidelity=lit.fidelity)
         # what the certificate check saw over the window: the kept plans' lowest Eq. 3 value and highest ρ
         certs = [c for c in trace["plan_certificate"][out.start: out.end + 1] if c is not None]
         rhos = [r for r in trace["plan_rho"][out.start: out.end + 1] if r is not None]
@@ -301,6 +308,32 @@ def table_iii(records: list[dict[str, Any]], methods: tuple[str, ...], decimals:
         lines.append(
             f"| {m} | {n} | {succ:.1f} | {off:.1f} | {col:.1f} | {_mean_std([r['jerk'] for r in trig], decimals)} | "
             f"{_mean_std([r['fidelity'] for r in trig], decimals)} |"
+        )
+    return "\n".join(lines)
+
+
+def paper_window_table(records: list[dict[str, Any]], methods: tuple[str, ...], decimals: int = 3) -> str:
+    """Jerk and fidelity (Eq. 15, 16) over the paper's window as written, beside the benchmark's.
+
+    The benchmark stretches every window to the ramp's nominal length (``metrics.handover_window``); the
+    paper's window ends at the first ρ = 1, which for a hard switch is the switch step alone, so its jerk is
+    the one jump from the human's command to the copilot's and its fidelity the distance at that step.
+    """
+    lines = [
+        "| Method | Triggered | Steps, paper's window | Jerk, paper's window ↓ | Fidelity, paper's window ↑ "
+        "| Jerk, benchmark's window ↓ |",
+        "|---|---|---|---|---|---|",
+    ]
+    for m in methods:
+        trig = [r for r in records if r["method"] == m and r["triggered"] and "paper_window_jerk" in r]
+        if not trig:
+            lines.append(f"| {m} | 0 | – | – | – | – |")
+            continue
+        steps = np.mean([r["paper_window_steps"] for r in trig])
+        lines.append(
+            f"| {m} | {len(trig)} | {steps:.1f} | {_mean_std([r['paper_window_jerk'] for r in trig], decimals)} | "
+            f"{_mean_std([r['paper_window_fidelity'] for r in trig], decimals)} | "
+            f"{_mean_std([r['jerk'] for r in trig], decimals)} |"
         )
     return "\n".join(lines)
 
