@@ -1,13 +1,13 @@
 """Table III of a finished ``dsafe benchmark`` run with three decimals, paired differences and failures.
 
-Reads the run's ``records.json``. Prints the table with jerk and fidelity to three decimals, then
-one method (default ``diffusion_safe``) minus each other method, paired by (human, seed) over the
-handovers both triggered: mean ± standard error, and in how many handovers it is lower (jerk) or
-higher (fidelity). Last, every failed handover: method, human, seed, failure, trigger step and the
-step at which the human alone fails. Then, for the compared method, when the trigger handed over:
-first triggers in the first 1.5 s of an episode, leads under 0.5 s / 1 s before the unassisted failure,
-and the mean over handovers of the lowest certificate of the plans kept in the window. The paired and
-trigger-timing figures of ``docs/results.md`` come from this.
+Reads the run's ``records.json``. Prints the table with jerk and fidelity to three decimals, then one method
+(default ``diffusion_safe``) minus each other method, paired by (human, seed) over the handovers both
+triggered: mean ± standard error, and in how many handovers it is lower (jerk) or higher (fidelity), also over
+the paper's window as written where the records have it. Last, every failed handover: method, human, seed,
+failure, trigger step and the step at which the human alone fails. Then, for the compared method, when the
+trigger handed over: first triggers in the first 1.5 s of an episode, leads under 0.5 s / 1 s before the
+unassisted failure, and the mean over handovers of the lowest certificate of the plans kept in the window. The
+paired and trigger-timing figures of ``docs/results.md`` come from this.
 
 Usage: ``python benchmarks/handover_paired.py runs/v3/handover [--method diffusion_safe]``
 """
@@ -18,7 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-from dsafe_agents.evaluation.benchmark import HANDOVER_METHODS, paired_difference, table_iii
+from dsafe_agents.evaluation.benchmark import HANDOVER_METHODS, paired_difference, paper_window_table, table_iii
 from dsafe_env.kinematics import CONTROL_PERIOD
 
 
@@ -37,6 +37,8 @@ def main() -> None:
         p.error(f"--method {a.method!r} is not in {path} (it has {methods})")
     print(f"records: {path}, compared method: {a.method}\n")
     print(table_iii(records, tuple(methods), decimals=3))
+    if all("paper_window_jerk" in r for r in records if r["triggered"]):
+        print("\n" + paper_window_table(records, tuple(methods)))
     print()
     for other in (m for m in methods if m != a.method):
         try:
@@ -47,6 +49,11 @@ def main() -> None:
             continue
         print(f"{a.method} - {other}: jerk {j['mean']:+.3f} ± {j['sem']:.3f} (lower in {j['lower']} of {j['n']}), "
               f"fidelity {f['mean']:+.3f} ± {f['sem']:.3f} (higher in {f['higher']} of {f['n']})")
+        if all("paper_window_jerk" in r for r in records if r["triggered"]):  # runs from before it lack the key
+            j = paired_difference(records, a.method, other, "paper_window_jerk")
+            f = paired_difference(records, a.method, other, "paper_window_fidelity")
+            print(f"  over the paper's window as written: jerk {j['mean']:+.3f} ± {j['sem']:.3f} (lower in "
+                  f"{j['lower']} of {j['n']}), fidelity {f['mean']:+.3f} ± {f['sem']:.3f} (higher in {f['higher']})")
     print("\nfailed handovers (method, human, seed, failure, trigger step, unassisted failure step):")
     for r in records:
         if r["triggered"] and not r["success"]:

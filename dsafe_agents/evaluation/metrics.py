@@ -12,7 +12,10 @@ Two choices make the methods comparable. (i) The window lasts at least
 ρ = 1 at the trigger itself, and a one-step window would hide both its jerk
 and what happens right after it. (ii) Jerk also counts the step from the last
 human-driven action into the window (``lead_in``), which is where a hard
-switch jumps.
+switch jumps. The benchmark also records both metrics over the window as the
+paper writes it (``min_length=1``: a hard switch's window is its switch step,
+so its jerk is the one jump); ``evaluation.benchmark.paper_window_table``
+shows the two side by side.
 
 Smoothness is the mean absolute jerk of the executed actions over the window
 (Eq. 15); fidelity is minus the mean distance between the executed action and
