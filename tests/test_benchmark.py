@@ -68,7 +68,8 @@ def test_trigger_file_and_flags_set_the_assist_config(tmp_path):
     with pytest.raises(SystemExit, match="bad.json"):
         assist_overrides(parser.parse_args(["--trigger", str(tmp_path / "bad.json")]))
     for flag, value, name in (("--plan-candidates", "0", "plan_candidates"),
-                              ("--certificate-margin", "-1", "certificate_margin"), ("--t-exec", "0", "t_exec")):
+                              ("--certificate-margin", "-1", "certificate_margin"), ("--t-exec", "0", "t_exec"),
+                              ("--guidance-continuation", "-1", "continuation")):
         with pytest.raises(SystemExit, match=name):  # named, before any model is loaded or file written
             main(["benchmark", flag, value, "--out", str(tmp_path / "never")])
     assert not (tmp_path / "never").exists()
