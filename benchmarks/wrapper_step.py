@@ -7,11 +7,12 @@ rendering, which a real car does not spend) is the decision time the 100 ms cont
 
 Side by side, on the same seeds and interleaved episode by episode: the wrapper as shipped and a peer
 (``--peer``): ``looped``, the per-step loop of ``bicycle_step`` for the F_hat rollout with the parameters
-tracked by autograd (the project's first implementation), or ``unsmoothed``, the guidance without its
-smoothness term (``GuidanceConfig.smoothness = 0``, the paper's Eq. 12 alone).
+tracked by autograd (the project's first implementation), ``unsmoothed``, the guidance without its
+smoothness term (``GuidanceConfig.smoothness = 0``, the paper's Eq. 12 alone), or ``eager``, the U-Nets
+run eagerly instead of through their jit traces (``SharedAutonomyConfig.jit = False``).
 
 Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--steps 80] [--takeover-at 20] [--threads 1]
-[--plan-candidates 8] [--sampler-steps 10] [--peer looped|unsmoothed]``
+[--plan-candidates 8] [--sampler-steps 10] [--peer looped|unsmoothed|eager]``
 """
 
 from __future__ import annotations
@@ -55,9 +56,20 @@ class TimedEnv(gym.Wrapper):
 @contextmanager
 def peer_variant(env: SharedAutonomyWrapper, name: str):
     """``shipped``: as the package runs; ``looped``: the per-step rollout loop with tracked parameters;
-    ``unsmoothed``: the guidance without its smoothness term."""
+    ``unsmoothed``: the guidance without its smoothness term; ``eager``: the U-Nets without their jit traces."""
     if name == "shipped":
         yield
+        return
+    if name == "eager":
+        for model in (env.evaluator, env.copilot):
+            model.enable_jit(False)
+        try:
+            yield
+        finally:  # re-enabled, the traces start empty: trace them again here, outside the timed steps
+            cfg = env.config
+            for model, batch in ((env.evaluator, cfg.num_samples), (env.copilot, cfg.effective_candidates)):
+                model.enable_jit(cfg.jit)
+                model.warm_up_jit(batch)
         return
     if name == "unsmoothed":
         shipped_config = env.config
@@ -107,7 +119,7 @@ def main() -> None:
                         help="copilot candidates per replan (SharedAutonomyConfig.plan_candidates)")
     parser.add_argument("--sampler-steps", type=int, default=defaults.sampler_steps,
                         help="strided reverse steps per plan (SharedAutonomyConfig.sampler_steps)")
-    parser.add_argument("--peer", choices=["looped", "unsmoothed"], default="looped",
+    parser.add_argument("--peer", choices=["looped", "unsmoothed", "eager"], default="looped",
                         help="the variant timed beside the shipped wrapper")
     args = parser.parse_args()
     for name in ("episodes", "steps", "threads"):

@@ -330,25 +330,40 @@ class DiffusionPolicy(nn.Module):
         return self.unet(x_k, k, cond)
 
     def enable_jit(self, enabled: bool = True) -> None:
-        """Run inference-time ε_θ calls (under ``no_grad``) through a U-Net traced and frozen with
-        :mod:`torch.jit`, one trace per input shape: about 2-4× faster small-batch forwards on CPU
-        (``benchmarks/model_latency.py --trace``). The trace bakes in the current weights: call
-        this after loading, and again after changing the weights. Training is unaffected."""
-        self._jit = {} if enabled else None
+        """Run inference-time ε_θ calls (under ``no_grad``) through the U-Net traced with :mod:`torch.jit`, one
+        trace per input shape, kept while enabled: about 1.4× faster small-batch forwards on CPU (the Python
+        overhead of the module calls goes; ``benchmarks/model_latency.py --trace``). The trace shares the
+        U-Net's parameters (not frozen), so it follows weight updates and loaded state dicts, and it runs the
+        same kernels as eager mode: the same numbers. Training and anything that needs gradients stay eager.
+        ``SharedAutonomyWrapper`` turns it on for its models (``SharedAutonomyConfig.jit``)."""
+        if not enabled:
+            self._jit = None
+        elif self._jit is None:
+            self._jit = {}
+
+    def warm_up_jit(self, batch: int) -> None:
+        """Trace the ε_θ call for ``batch`` plans now, so that the first real replan does not pay for it (the
+        first call of a shape traces, about 150 ms here, and the second is still about 20 ms). No-op when jit
+        is off."""
+        if self._jit is None:
+            return
+        p = next(self.unet.parameters())
+        cond = torch.zeros(1, int(self.config.cond_dim), dtype=p.dtype, device=p.device)
+        x = torch.zeros(int(batch), int(self.config.t_pred), ACTION_DIM, dtype=p.dtype, device=p.device)
+        with torch.no_grad():
+            for _ in range(2):
+                self.predict_noise(cond, x, 1)
 
     def _traced(self, cond: torch.Tensor, x_k: torch.Tensor, k: int | torch.Tensor) -> torch.Tensor:
         m = x_k.shape[0]
         cond = cond.expand(m, -1)
         kt = k.to(torch.long) if isinstance(k, torch.Tensor) and k.ndim == 1 else torch.full((m,), int(k))
-        key = (tuple(x_k.shape), x_k.dtype, x_k.device)
+        key = (tuple(x_k.shape), tuple(cond.shape), x_k.dtype, x_k.device)
         fn = self._jit.get(key)
         if fn is None:
-            was = self.unet.training
-            self.unet.eval()
-            with warnings.catch_warnings():  # torch.jit is deprecated in favour of torch.compile, still works
+            with warnings.catch_warnings():  # torch.jit is deprecated in favour of torch.compile, and still works
                 warnings.simplefilter("ignore")
-                fn = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(self.unet, (x_k, kt, cond))))
-            self.unet.train(was)
+                fn = torch.jit.trace(self.unet, (x_k, kt, cond), check_trace=False)
             self._jit[key] = fn
         return fn(x_k, kt, cond)
 

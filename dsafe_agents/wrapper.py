@@ -153,6 +153,9 @@ class SharedAutonomyConfig:
         release_time: seconds the risk must stay under ``release_threshold`` before handing back (> 0);
             ``None`` never hands back (the paper stops at full takeover).
         handback: ``"ramp"`` (ρ falls back to 0 over ``ramp_replans`` replans) or ``"instant"``.
+        jit: run the evaluator's and the copilot's U-Nets through :mod:`torch.jit` traces at inference
+            (``DiffusionPolicy.enable_jit``; the wrapper sets it on the models it is given). The same numbers
+            as eager mode, less Python overhead per network call (``benchmarks/wrapper_step.py --peer eager``).
         seed: seed of the wrapper's sampling generator when ``reset`` gets no seed.
     """
 
@@ -182,6 +185,7 @@ class SharedAutonomyConfig:
     release_threshold: float = 0.1
     release_time: float | None = 2.0
     handback: str = "ramp"
+    jit: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -320,6 +324,11 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
             dynamics = BicycleModel.default()
         self.evaluator, self.copilot, self.dynamics = evaluator, copilot, dynamics
+        for model, batch in ((evaluator, cfg.num_samples), (copilot, cfg.effective_candidates)):
+            if hasattr(model, "enable_jit"):
+                model.enable_jit(cfg.jit)
+            if hasattr(model, "warm_up_jit"):
+                model.warm_up_jit(batch)  # the first handover is when a traced call's start-up cost would hurt
         if cfg.t_exec > int(copilot.config.t_pred):
             raise ValueError(f"t_exec={cfg.t_exec} exceeds the copilot's plan horizon t_pred={copilot.config.t_pred}")
         self._history = max(int(evaluator.config.t_obs), int(copilot.config.t_obs))

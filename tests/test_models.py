@@ -242,12 +242,22 @@ def test_jit_inference_matches_eager(copilot):
     eager = copilot.sample(w, n=3, generator=torch.Generator().manual_seed(7))
     copilot.enable_jit()
     traced = copilot.sample(w, n=3, generator=torch.Generator().manual_seed(7))
-    assert torch.allclose(eager, traced, atol=1e-4)
+    assert torch.equal(eager, traced)  # the same kernels: the same numbers, not merely close ones
     assert len(copilot._jit) == 1  # one trace for the one shape, reused at every step
+    copilot.enable_jit()  # enabling again keeps the traces
+    assert len(copilot._jit) == 1
     cond = copilot.encode_condition(window(4, batch=2, actions=False))
     x = torch.randn(6, 5, 2)
     with torch.no_grad():
         assert torch.allclose(copilot.predict_noise(cond, x, torch.arange(1, 7)),
-                              copilot.unet(x, torch.arange(1, 7), cond.repeat_interleave(3, 0)), atol=1e-5)
+                              copilot.unet(x, torch.arange(1, 7), cond.repeat_interleave(3, 0)), atol=1e-6)
+        # the trace shares the U-Net's parameters: changed weights are used, never a stale copy
+        for p in copilot.unet.parameters():
+            p.mul_(0.5)
+        assert torch.equal(copilot.predict_noise(cond, x, 3), copilot.unet(x, 3, cond.repeat_interleave(3, 0)))
+    with torch.enable_grad():  # anything that needs gradients stays eager
+        x.requires_grad_(True)
+        copilot.predict_noise(cond, x, 3).sum().backward()
+        assert x.grad is not None and torch.isfinite(x.grad).all()
     copilot.enable_jit(False)
     assert copilot._jit is None

@@ -187,6 +187,22 @@ def tiny_models():
     return ev.eval(), cp.eval()
 
 
+def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to():
+    ev, cp = tiny_models()
+    env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
+                                config=SharedAutonomyConfig(risk_threshold=0.01, risk_horizon=None))
+    # traced at construction for the shapes the replans use: N evaluator samples, the copilot's candidates
+    assert [key[0][0] for key in ev._jit] == [15] and [key[0][0] for key in cp._jit] == [8]
+    takeover = lambda t, e: t == 1 and e.request_takeover()  # noqa: E731
+    traced = run(env, 6, seed=3, on_step=takeover)
+    assert len(ev._jit) == 1 and len(cp._jit) == 1  # the replans used those traces, no other shape
+    off = SharedAutonomyConfig(risk_threshold=0.01, risk_horizon=None, jit=False)
+    env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(), config=off)
+    assert ev._jit is None and cp._jit is None
+    eager = run(env, 6, seed=3, on_step=takeover)
+    assert [i["executed_action"].tolist() for i in traced] == [i["executed_action"].tolist() for i in eager]
+
+
 def test_wrapped_env_passes_the_checkers_with_real_models():
     ev, cp = tiny_models()
     make = lambda: SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel())  # noqa: E731
