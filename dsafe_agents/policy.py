@@ -341,6 +341,13 @@ class DiffusionPolicy(nn.Module):
         elif self._jit is None:
             self._jit = {}
 
+    def __getstate__(self) -> dict[str, Any]:
+        # traces cannot be pickled (a spawned worker gets the model without them and traces again)
+        state = dict(super().__getstate__())
+        if state.get("_jit") is not None:
+            state["_jit"] = {}
+        return state
+
     def warm_up_jit(self, batch: int) -> None:
         """Trace the ε_θ call for ``batch`` plans now, so that the first real replan does not pay for it (the
         first call of a shape traces, about 150 ms here, and the second is still about 20 ms). No-op when jit

@@ -259,5 +259,11 @@ def test_jit_inference_matches_eager(copilot):
         x.requires_grad_(True)
         copilot.predict_noise(cond, x, 3).sum().backward()
         assert x.grad is not None and torch.isfinite(x.grad).all()
+    import pickle
+
+    clone = pickle.loads(pickle.dumps(copilot))  # e.g. to a spawned worker: the traces stay behind, jit stays on
+    assert clone._jit == {}
+    with torch.no_grad():
+        assert torch.equal(clone.predict_noise(cond, x, 3), copilot.predict_noise(cond, x, 3))
     copilot.enable_jit(False)
     assert copilot._jit is None
