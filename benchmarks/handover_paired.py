@@ -37,7 +37,8 @@ def main() -> None:
         p.error(f"--method {a.method!r} is not in {path} (it has {methods})")
     print(f"records: {path}, compared method: {a.method}\n")
     print(table_iii(records, tuple(methods), decimals=3))
-    if all("paper_window_jerk" in r for r in records if r["triggered"]):
+    paper_window = all("paper_window_jerk" in r for r in records if r["triggered"])  # older runs lack it
+    if paper_window:
         print("\n" + paper_window_table(records, tuple(methods)))
     print()
     for other in (m for m in methods if m != a.method):
@@ -49,7 +50,7 @@ def main() -> None:
             continue
         print(f"{a.method} - {other}: jerk {j['mean']:+.3f} ± {j['sem']:.3f} (lower in {j['lower']} of {j['n']}), "
               f"fidelity {f['mean']:+.3f} ± {f['sem']:.3f} (higher in {f['higher']} of {f['n']})")
-        if all("paper_window_jerk" in r for r in records if r["triggered"]):  # runs from before it lack the key
+        if paper_window:
             j = paired_difference(records, a.method, other, "paper_window_jerk")
             f = paired_difference(records, a.method, other, "paper_window_fidelity")
             print(f"  over the paper's window as written: jerk {j['mean']:+.3f} ± {j['sem']:.3f} (lower in "

@@ -3,10 +3,13 @@
 Prints median and p90 (ms) of: one ε_θ forward pass (the evaluator on a batch of N
 plans of t_pred = 30, the copilot on 1 and on N plans of t_pred = 15), the condition
 encoding (once per plan), one full K-step plan (``sample``), and one encoder call on
-a single 96×96 image (once per control step). Latency does not depend on the
+a single 96×96 image (once per control step). ``--trace`` adds the same forwards and plans through the
+U-Net's jit trace (``DiffusionPolicy.enable_jit``), each beside its eager row, and the time of the first
+two calls of each traced shape. Latency does not depend on the
 weights: without checkpoints it times freshly initialised default models.
 
-Usage: ``python benchmarks/model_latency.py [--threads 2] [--repeats 50] [--evaluator ckpt] [--copilot ckpt]``
+Usage: ``python benchmarks/model_latency.py [--threads 2] [--repeats 50] [--evaluator ckpt] [--copilot ckpt]
+[--trace]``
 """
 
 from __future__ import annotations
@@ -52,10 +55,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=50, help="repeats of each forward-pass timing")
     ap.add_argument("--plan-repeats", type=int, default=10, help="repeats of each full-plan timing")
     ap.add_argument("--samples", type=int, default=15, help="N evaluator samples per decision")
+    ap.add_argument("--candidates", type=int, default=8, help="copilot candidates per replan (the wrapper's 8)")
     ap.add_argument("--evaluator", type=Path, default=None)
     ap.add_argument("--copilot", type=Path, default=None)
     ap.add_argument("--channels", type=int, nargs="+", default=None, help="U-Net channels of fresh models")
-    ap.add_argument("--trace", action="store_true", help="also time the U-Net traced and frozen with torch.jit")
+    ap.add_argument("--trace", action="store_true",
+                    help="also time the U-Net through its torch.jit trace (DiffusionPolicy.enable_jit)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -75,18 +80,25 @@ def main() -> None:
     rows = []
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
-        for name, m, b in (("evaluator", ev, n), ("copilot", co, 1), ("copilot", co, n)):
+        cases = (("evaluator", ev, n), ("copilot", co, 1), ("copilot", co, args.candidates), ("copilot", co, n))
+        for name, m, b in cases:
             w = window(m, rng)
             cond = m.encode_condition(w)
             x = torch.randn(b, m.config.t_pred, 2)
             rows.append((f"{name} eps forward, batch {b}", timed(lambda m=m, c=cond, x=x: m.predict_noise(c, x, 25),
                                                                   args.repeats)))
-            if args.trace:
-                kk = torch.full((b,), 25)
-                cc = cond.expand(b, -1).contiguous()
-                traced = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(m.unet, (x, kk, cc))))
-                rows.append((f"{name} eps forward, batch {b}, jit", timed(lambda t=traced, x=x, k=kk, c=cc: t(x, k, c),
-                                                                          args.repeats)))
+            if args.trace:  # the library's path: DiffusionPolicy.enable_jit, as the wrapper runs it
+                m.enable_jit(False)
+                m.enable_jit()
+                first = []
+                for _ in range(2):  # the first call of a shape traces it, the second still settles
+                    t = time.perf_counter()
+                    m.predict_noise(cond, x, 25)
+                    first.append((time.perf_counter() - t) * 1e3)
+                print(f"{name} batch {b}, jit: first call {first[0]:.1f} ms, second {first[1]:.1f} ms")
+                rows.append((f"{name} eps forward, batch {b}, jit",
+                             timed(lambda m=m, c=cond, x=x: m.predict_noise(c, x, 25), args.repeats)))
+                m.enable_jit(False)
             if b != 1 or name == "copilot":
                 rows.append((f"{name} encode_condition", timed(lambda m=m, w=w: m.encode_condition(w), args.repeats)))
                 rows.append((f"{name} sample n={b} (K steps)",

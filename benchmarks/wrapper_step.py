@@ -61,15 +61,11 @@ def peer_variant(env: SharedAutonomyWrapper, name: str):
         yield
         return
     if name == "eager":
-        for model in (env.evaluator, env.copilot):
-            model.enable_jit(False)
+        env.set_jit(False)
         try:
             yield
-        finally:  # re-enabled, the traces start empty: trace them again here, outside the timed steps
-            cfg = env.config
-            for model, batch in ((env.evaluator, cfg.num_samples), (env.copilot, cfg.effective_candidates)):
-                model.enable_jit(cfg.jit)
-                model.warm_up_jit(batch)
+        finally:  # re-enabled, the traces start empty: set_jit traces them again here, outside the timed steps
+            env.set_jit(env.config.jit)
         return
     if name == "unsmoothed":
         shipped_config = env.config

@@ -82,15 +82,12 @@ class GuidanceConfig:
             raise ValueError(f"guidance cost must be 'sum' or 'hinge', got {self.cost!r}")
         if not self.margin >= 0:
             raise ValueError(f"guidance margin must be >= 0, got {self.margin!r}")
-        if not 0.0 <= self.smoothness < 0.2:  # μ times S's largest curvature (10) must stay under 2
-            raise ValueError(f"guidance smoothness must be in [0, 0.2), got {self.smoothness!r}")
         if not 0.0 <= self.continuation < float("inf"):
             raise ValueError(f"guidance continuation must be a finite number >= 0, got {self.continuation!r}")
-        if self.smoothness * smoothness_curvature(self.continuation) >= 2.0:
-            raise ValueError(
-                f"guidance smoothness {self.smoothness!r} with continuation {self.continuation!r} is unstable: "
-                f"smoothness must stay under {2.0 / smoothness_curvature(self.continuation):.4f}"
-            )
+        bound = 2.0 / smoothness_curvature(self.continuation)  # μ times S's largest curvature must stay under 2
+        if not 0.0 <= self.smoothness < bound:
+            raise ValueError(f"guidance smoothness must be in [0, {bound:.4g}) with continuation "
+                             f"{self.continuation!r} (larger is unstable), got {self.smoothness!r}")
 
 
 def smoothness_curvature(continuation: float) -> float:

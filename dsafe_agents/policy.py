@@ -350,7 +350,7 @@ class DiffusionPolicy(nn.Module):
 
     def warm_up_jit(self, batch: int) -> None:
         """Trace the ε_θ call for ``batch`` plans now, so that the first real replan does not pay for it (the
-        first call of a shape traces, about 150 ms here, and the second is still about 20 ms). No-op when jit
+        first call of a shape traces, 75-125 ms here, and the second still takes 12-14 ms). No-op when jit
         is off."""
         if self._jit is None:
             return
@@ -365,7 +365,7 @@ class DiffusionPolicy(nn.Module):
         m = x_k.shape[0]
         cond = cond.expand(m, -1)
         kt = k.to(torch.long) if isinstance(k, torch.Tensor) and k.ndim == 1 else torch.full((m,), int(k))
-        key = (tuple(x_k.shape), tuple(cond.shape), x_k.dtype, x_k.device)
+        key = (tuple(x_k.shape), x_k.dtype, x_k.device)  # cond is (m, cond_dim): x_k's shape decides
         fn = self._jit.get(key)
         if fn is None:
             with warnings.catch_warnings():  # torch.jit is deprecated in favour of torch.compile, and still works

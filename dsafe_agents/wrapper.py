@@ -324,17 +324,24 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
             dynamics = BicycleModel.default()
         self.evaluator, self.copilot, self.dynamics = evaluator, copilot, dynamics
-        for model, batch in ((evaluator, cfg.num_samples), (copilot, cfg.effective_candidates)):
-            if hasattr(model, "enable_jit"):
-                model.enable_jit(cfg.jit)
-            if hasattr(model, "warm_up_jit"):
-                model.warm_up_jit(batch)  # the first handover is when a traced call's start-up cost would hurt
+        self.set_jit(cfg.jit)
         if cfg.t_exec > int(copilot.config.t_pred):
             raise ValueError(f"t_exec={cfg.t_exec} exceeds the copilot's plan horizon t_pred={copilot.config.t_pred}")
         self._history = max(int(evaluator.config.t_obs), int(copilot.config.t_obs))
         self._generator = torch.Generator()
         self.fallbacks = 0
         self._reset_state()
+
+    def set_jit(self, enabled: bool) -> None:
+        """Run the models' U-Nets through jit traces (``DiffusionPolicy.enable_jit``) or eagerly; when enabled,
+        trace now the shapes the replans use (N evaluator samples, the copilot's candidates), since the first
+        handover is when a traced call's start-up cost would hurt. Models without jit support are left alone."""
+        cfg = self.config
+        for model, batch in ((self.evaluator, cfg.num_samples), (self.copilot, cfg.effective_candidates)):
+            if hasattr(model, "enable_jit"):
+                model.enable_jit(enabled)
+            if hasattr(model, "warm_up_jit"):
+                model.warm_up_jit(batch)
 
     # ------------------------------------------------------------------ state
     def _reset_state(self) -> None:

@@ -80,9 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--guidance-smoothness", type=float, default=None,
                         help="weight of the plan-smoothness term of the guidance, in [0, 0.2) (default: the "
                              "wrapper's, 0.15; 0: the paper's Eq. 12 alone)")
-    parser.add_argument("--guidance-continuation", type=float, default=1.0,
+    parser.add_argument("--guidance-continuation", type=float, default=None,
                         help="weight of the smoothness term's first step, from the action executed last (>= 0; "
-                             "1: the same as the plan's own steps; docs/guidance.md)")
+                             "default 1: the same as the plan's own steps; docs/guidance.md)")
 
 
 def assist_overrides(args: argparse.Namespace) -> dict:
@@ -150,7 +150,9 @@ def run(args: argparse.Namespace) -> int:
             guidance=GuidanceConfig(scale=args.guidance_scale, cost=args.guidance_cost,
                                     normalize=not args.guidance_raw,
                                     smoothness=HANDOVER_SMOOTHNESS if args.guidance_smoothness is None
-                                    else args.guidance_smoothness, continuation=args.guidance_continuation),
+                                    else args.guidance_smoothness,
+                                    **({} if args.guidance_continuation is None
+                                       else {"continuation": args.guidance_continuation})),
             **assist_overrides(args),
         )
         cfg = BenchmarkConfig(

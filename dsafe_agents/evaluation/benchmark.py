@@ -179,10 +179,8 @@ def assisted_episode(
         if (stop_at is not None and t >= stop_at) or term or trunc:
             break
     wall = time.perf_counter() - start
-    out = handover_outcome(
-        np.array(trace["triggered"]), np.array(trace["rho"]), np.array(trace["sdf"]), np.array(trace["collision"]),
-        np.array(trace["executed"]), np.array(trace["human"]), min_length=nominal_window(assist),
-    )
+    arrays = [np.array(trace[k]) for k in ("triggered", "rho", "sdf", "collision", "executed", "human")]
+    out = handover_outcome(*arrays, min_length=nominal_window(assist))
     record: dict[str, Any] = {
         "method": method, "human": human, "seed": int(seed), "steps": len(trace["rho"]), "wall_s": round(wall, 2),
         "triggered": out is not None, "fallbacks": int(env.fallbacks),
@@ -194,10 +192,7 @@ def assisted_episode(
                       failure=out.failure, jerk=out.jerk, fidelity=out.fidelity)
         # Eq. 15-16 over the paper's window as written: trigger to the first ρ = 1, not stretched (a hard
         # switch's window is its switch step alone)
-        lit = handover_outcome(
-            np.array(trace["triggered"]), np.array(trace["rho"]), np.array(trace["sdf"]),
-            np.array(trace["collision"]), np.array(trace["executed"]), np.array(trace["human"]), min_length=1,
-        )
+        lit = handover_outcome(*arrays, min_length=1)
         record.update(paper_window_steps=lit.length, paper_window_jerk=lit.jerk, paper_window_fidelity=lit.fidelity)
         # what the certificate check saw over the window: the kept plans' lowest Eq. 3 value and highest ρ
         certs = [c for c in trace["plan_certificate"][out.start: out.end + 1] if c is not None]
