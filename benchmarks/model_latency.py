@@ -62,6 +62,9 @@ def main() -> None:
     ap.add_argument("--trace", action="store_true",
                     help="also time the U-Net through its torch.jit trace (DiffusionPolicy.enable_jit)")
     args = ap.parse_args()
+    for name in ("threads", "repeats", "plan_repeats", "samples", "candidates"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
