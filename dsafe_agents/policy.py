@@ -34,7 +34,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from dsafe_agents.diffusion.sampling import Guidance, epsilon_loss, sample_loop
+from dsafe_agents.diffusion.sampler import DDPMSampler, Sampler
+from dsafe_agents.diffusion.sampling import Guidance, epsilon_loss
 from dsafe_agents.diffusion.schedule import CosineSchedule
 from dsafe_agents.diffusion.unet import ConditionalUnet1D, UNetConfig
 from dsafe_agents.models.checkpoint import load_checkpoint, save_checkpoint
@@ -226,6 +227,7 @@ class DiffusionPolicy(nn.Module):
         self.set_stats(stats if stats is not None else Normalizer.identity(cfg.latent_dim))
         self.train_info: dict[str, Any] = {}
         self._jit: dict[tuple, Any] | None = None
+        self.sampler: Sampler = DDPMSampler()  # the paper's K-step chain; pass another to sample / denoise
 
     # ------------------------------------------------------------ normalisation
     def set_stats(self, stats: Normalizer) -> None:
@@ -375,7 +377,7 @@ class DiffusionPolicy(nn.Module):
         return fn(x_k, kt, cond)
 
     def eps_fn(self, cond: torch.Tensor):
-        """``(x_k, k) -> ε`` closure over a fixed condition, for :func:`~dsafe_agents.diffusion.sample_loop`."""
+        """``(x_k, k) -> ε`` closure over a fixed condition, for a :class:`~dsafe_agents.diffusion.Sampler`."""
         return lambda x, k: self.predict_noise(cond, x, k)
 
     def denoise(
@@ -385,11 +387,17 @@ class DiffusionPolicy(nn.Module):
         k_start: int | None = None,
         generator: torch.Generator | None = None,
         guidance: Guidance | None = None,
+        *,
+        sampler: Sampler | None = None,
     ) -> torch.Tensor:
-        """Reverse chain from ``x_start = x^{k_start}`` (normalised; default k_start = K) → normalised ``x^0``."""
+        """Reverse chain from ``x_start = x^{k_start}`` (normalised; default k_start = K) → normalised ``x^0``.
+
+        ``sampler``: the chain (default the policy's own, :attr:`sampler`: the paper's K-step DDPM chain);
+        the final plan is clamped to the training action range when ``config.clip_sample``.
+        """
         k_start = self.schedule.K if k_start is None else k_start
-        x0 = sample_loop(self.eps_fn(cond), x_start, k_start, self.schedule, generator, guidance)
-        return x0.clamp(-1, 1) if self.config.clip_sample else x0
+        return (sampler or self.sampler).run(self.eps_fn(cond), x_start, k_start, self.schedule, generator=generator,
+                                             guidance=guidance, clip=self.config.clip_sample)
 
     @torch.no_grad()
     def sample(
@@ -398,6 +406,8 @@ class DiffusionPolicy(nn.Module):
         action_window: Any = None,
         n: int = 15,
         generator: torch.Generator | None = None,
+        *,
+        sampler: Sampler | None = None,
     ) -> torch.Tensor:
         """Draw ``n`` plans in real action units: ``(n, t_pred, 2)``, or ``(B, n, t_pred, 2)`` for batched windows.
 
@@ -410,7 +420,8 @@ class DiffusionPolicy(nn.Module):
         b, t = cond.shape[0], self.config.t_pred
         dev = cond.device
         x = torch.randn((b * n, t, ACTION_DIM), generator=generator, device=dev)
-        a = self.unnormalize_actions(self.denoise(cond, x, None, generator)).reshape(b, n, t, ACTION_DIM)
+        x0 = self.denoise(cond, x, None, generator, sampler=sampler)
+        a = self.unnormalize_actions(x0).reshape(b, n, t, ACTION_DIM)
         return a if batched else a[0]
 
     def loss(self, batch: Mapping[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
@@ -469,11 +480,3 @@ class DiffusionPolicy(nn.Module):
         if cls.KIND == DiffusionPolicy.KIND:
             raise ValueError("load_default needs a concrete kind: Evaluator.load_default() or Copilot.load_default()")
         return cls.load(DEFAULTS_DIR / f"{cls.KIND}.pt")
-
-
-def load_policy(path: str | os.PathLike) -> DiffusionPolicy:
-    """Load an evaluator or a copilot checkpoint, whichever the file holds."""
-    import dsafe_agents.copilot  # noqa: F401  (registers the kinds)
-    import dsafe_agents.evaluator  # noqa: F401
-
-    return DiffusionPolicy.load(path)

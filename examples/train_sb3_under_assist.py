@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     cp = Copilot.load(args.copilot) if args.copilot else None
     assisted = SharedAutonomyWrapper(
         gym.make("DSafeCarRacing-v0", max_episode_steps=args.episode_steps), ev, cp,
-        config=SharedAutonomyConfig(sampler_steps=args.sampler_steps),
+        config=SharedAutonomyConfig().override({"sampler.steps": args.sampler_steps}),
     )
     env = StateObservation(assisted)
     env.reset(seed=args.seed)

@@ -5,7 +5,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from dsafe_agents.diffusion.sampling import sample_loop
+from dsafe_agents.diffusion.sampler import DDPMSampler
 from dsafe_agents.diffusion.schedule import CosineSchedule
 
 
@@ -35,8 +35,9 @@ class GaussianCopilot:
     def eps_fn(self, cond):
         return lambda x, k: self.predict_noise(cond, x, k)
 
-    def denoise(self, cond, x_start, k_start, generator=None, guidance=None):
-        return sample_loop(self.eps_fn(cond), x_start, k_start, self.schedule, generator, guidance)
+    def denoise(self, cond, x_start, k_start, generator=None, guidance=None, *, sampler=None):
+        return (sampler or DDPMSampler()).run(self.eps_fn(cond), x_start, k_start, self.schedule,
+                                              generator=generator, guidance=guidance)
 
     def normalize_actions(self, a):
         return torch.as_tensor(a, dtype=torch.float32)
@@ -55,7 +56,7 @@ class ScriptedEvaluator:
         self.windows = []
         self.fail = None
 
-    def sample(self, obs_window, action_window=None, n=15, generator=None):
+    def sample(self, obs_window, action_window=None, n=15, generator=None, *, sampler=None):
         if self.fail is not None:
             raise self.fail
         self.windows.append((obs_window, action_window))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from dsafe_agents.baselines.metrics import _unsafe_ahead, f1_scores, mean_std, trial_instants
+from dsafe_agents.evaluation.component_metrics import _unsafe_ahead, f1_scores, mean_std, trial_instants
 from dsafe_agents.evaluator import min_ade_k, min_aoe_k
 
 

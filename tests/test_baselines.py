@@ -15,9 +15,9 @@ from dsafe_agents.baselines import (
     LSTMGMMConfig,
     focal_loss,
     kmeans,
-    load_baseline,
     train_baseline,
 )
+from dsafe_agents.policies import load_baseline
 from dsafe_agents.training import TrainConfig, WindowTensors
 
 T_OBS, T_PRED = 3, 4

@@ -44,40 +44,36 @@ def test_benchmark_command_writes_tables_records_and_figures(tmp_path, capsys):
         assert (out / "rho_sweep.png").exists() and (out / "unsafe_vs_rho.png").exists()
 
 
-def test_trigger_file_and_flags_set_the_assist_config(tmp_path):
+def test_config_file_and_set_flags_set_the_assist_config(tmp_path):
     import argparse
 
     import pytest
 
-    from dsafe_agents.commands.benchmark import add_arguments, assist_overrides
+    from dsafe_agents.commands._common import resolve_config
+    from dsafe_agents.commands.benchmark import add_arguments
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    trig = tmp_path / "trigger.json"
-    trig.write_text(json.dumps({"setting": {"risk_horizon": 10, "risk_threshold": 0.7, "trigger_replans": 2,
-                                            "warmup_steps": 20}}))
-    over = assist_overrides(parser.parse_args(["--trigger", str(trig), "--risk-threshold", "0.6"]))
-    assert over == {"risk_horizon": 10, "risk_threshold": 0.6, "trigger_replans": 2, "warmup_steps": 20}
-    over = assist_overrides(parser.parse_args(["--plan-candidates", "4", "--no-escalate", "--risk-inaction", "on",
-                                               "--risk-margin", "1.5", "--certificate-margin", "0.5"]))
-    assert over == {"plan_candidates": 4, "escalate_rho": False, "risk_inaction": True, "risk_margin": 1.5,
-                    "certificate_margin": 0.5}
-    assert assist_overrides(parser.parse_args(["--risk-horizon", "0"])) == {"risk_horizon": None}
-    assert assist_overrides(parser.parse_args([])) == {}
-    (tmp_path / "bad.json").write_text("{}")
-    with pytest.raises(SystemExit, match="bad.json"):
-        assist_overrides(parser.parse_args(["--trigger", str(tmp_path / "bad.json")]))
-    for flag, value, name in (("--plan-candidates", "0", "plan_candidates"),
-                              ("--certificate-margin", "-1", "certificate_margin"), ("--t-exec", "0", "t_exec"),
-                              ("--guidance-continuation", "-1", "continuation")):
-        with pytest.raises(SystemExit, match=name):  # named, before any model is loaded or file written
-            main(["benchmark", flag, value, "--out", str(tmp_path / "never")])
+    calibrated = tmp_path / "config.json"  # what `dsafe calibrate-trigger` writes
+    calibrated.write_text(json.dumps({"trigger": {"horizon": 10, "threshold": 0.7, "consecutive": 2, "warmup": 20}}))
+    argv = ["--config", str(calibrated), "--set", "trigger.threshold=0.6"]
+    cfg = resolve_config(parser.parse_args(argv), "benchmark")
+    assert (cfg.trigger.horizon, cfg.trigger.threshold, cfg.trigger.consecutive, cfg.trigger.warmup) == (10, 0.6, 2, 20)
+    cfg = resolve_config(parser.parse_args(["--set", "selection.candidates=4", "--set", "selection.escalate=false",
+                                            "--set", "trigger.horizon=null"]), "benchmark")
+    assert (cfg.selection.candidates, cfg.selection.escalate, cfg.trigger.horizon) == (4, False, None)
+    (tmp_path / "bad.json").write_text('{"trigger": {"eta": 1}}')
+    for argv in (["--config", str(tmp_path / "bad.json")], ["--set", "selection.candidates=0"],
+                 ["--set", "selection.certificate_margin=-1"], ["--set", "t_exec=0"], ["--set", "nothing"]):
+        with pytest.raises(SystemExit) as e:  # named, before any model is loaded or file written
+            main(["benchmark", *argv, "--out", str(tmp_path / "never")])
+        assert e.value.code == 2
     assert not (tmp_path / "never").exists()
 
 
 def test_forced_handover_comes_the_lead_before_the_unassisted_failure(tmp_path):
+    from dsafe_agents.controller import SharedAutonomyConfig
     from dsafe_agents.evaluation.benchmark import BenchmarkConfig, run_benchmark
-    from dsafe_agents.wrapper import SharedAutonomyConfig
 
     torch.manual_seed(0)
     unet = UNetConfig(channels=(8, 16), n_groups=4)
@@ -87,7 +83,7 @@ def test_forced_handover_comes_the_lead_before_the_unassisted_failure(tmp_path):
 
     cfg = BenchmarkConfig(episodes=2, humans=("aggressive",), methods=("diffusion_safe", "hard_switch"),
                           max_steps=150, workers=1, forced_lead=1.0,
-                          assist=SharedAutonomyConfig(risk_threshold=0.01, sampler_steps=2))
+                          assist=SharedAutonomyConfig().override({"trigger.threshold": 0.01, "sampler.steps": 2}))
     res = run_benchmark(cfg, (ev, cp, BicycleModel()), progress=False)
     failing = {k: v for k, v in res["failures"].items() if v is not None and v >= 10}
     assert failing, "the aggressive human should fail within 15 s on one of the two seeds"

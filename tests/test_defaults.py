@@ -8,9 +8,10 @@ import pytest
 import torch
 
 import dsafe_env  # noqa: F401
-from dsafe_agents import SharedAutonomyWrapper
-from dsafe_agents.defaults import DEFAULTS_DIR, quick_check, sha256
-from dsafe_agents.wrapper import load_default_models
+from dsafe_agents import SharedAutonomyConfig, SharedAutonomyWrapper
+from dsafe_agents.defaults import CONFIG_FILE, DEFAULTS_DIR, sha256
+from dsafe_agents.evaluation.shipping import quick_check
+from dsafe_agents.policies import load_default_models
 
 
 @pytest.fixture(scope="module")
@@ -71,35 +72,34 @@ def test_ship_from_a_pipeline_run_folder(tmp_path):
     Copilot(CopilotConfig(t_obs=4, t_pred=15, use_vision=False, num_diffusion_steps=3, unet=unet)).save(
         run / "copilot" / "copilot.pt")
     BicycleModel().save(run / "bicycle.json")
-    setting = {"risk_horizon": 10, "risk_threshold": 0.6, "trigger_replans": 2, "warmup_steps": 20}
-    (run / "trigger" / "trigger.json").write_text(json.dumps({"setting": setting}))
+    setting = {"horizon": 10, "threshold": 0.6, "consecutive": 2, "warmup": 20}
+    (run / "trigger" / "config.json").write_text(json.dumps({"trigger": setting}))  # what calibrate-trigger writes
     (run / "manifest.json").write_text(json.dumps({"command": "dsafe pipeline --out run", "seed": 0}))
     out = tmp_path / "defaults"
-    assert main(["ship", "--run", str(run), "--out", str(out)]) == 0
+    assert main(["ship", "--run", str(run), "--out", str(out), "--set", "authority.rho_min=0.2"]) == 0
     shipped = json.loads((out / "manifest.json").read_text())
     assert shipped["built_by"] == "dsafe pipeline --out run" and shipped["pipeline"]["seed"] == 0
-    assert shipped["trigger"] == setting and set(shipped["files"]) == {"evaluator.pt", "copilot.pt", "bicycle.json",
-                                                                        "trigger.json"}
+    assert set(shipped["files"]) == {"evaluator.pt", "copilot.pt", "bicycle.json", "config.json"}
+    config = json.loads((out / "config.json").read_text())
+    assert {k: config["trigger"][k] for k in setting} == setting and config["authority"]["rho_min"] == 0.2
+    assert SharedAutonomyConfig.from_dict(config).selection == SharedAutonomyConfig().selection  # the rest as shipped
     for name, meta in shipped["files"].items():
         assert sha256(out / name) == meta["sha256"]
-    with pytest.raises(SystemExit, match="manifest"):
+    with pytest.raises(SystemExit):
         main(["ship", "--run", str(tmp_path / "nothing"), "--out", str(out)])
 
 
-def test_config_defaults_are_the_shipped_calibrated_trigger():
-    from dsafe_agents import SharedAutonomyConfig
-
-    setting = json.loads((DEFAULTS_DIR / "trigger.json").read_text())["setting"]
-    cfg = SharedAutonomyConfig()
-    for key, value in setting.items():
-        assert getattr(cfg, key) == value, key
+def test_every_config_default_is_read_from_the_shipped_file():
+    shipped = json.loads(CONFIG_FILE.read_text())
+    assert SharedAutonomyConfig().to_dict() == shipped  # every field, and nothing the file does not hold
+    assert SharedAutonomyConfig.from_dict(shipped) == SharedAutonomyConfig()
 
 
 def test_code_revision_names_the_commit_and_flags_uncommitted_package_code(tmp_path):
     import shutil
     import subprocess
 
-    from dsafe_agents.defaults import code_revision
+    from dsafe_agents.evaluation.shipping import code_revision
 
     assert code_revision(tmp_path) == "unknown"  # not a checkout
     if shutil.which("git") is None:

@@ -11,13 +11,15 @@ import torch
 from dsafe_agents.diffusion import (
     ConditionalUnet1D,
     CosineSchedule,
+    DDIMSampler,
+    DDPMSampler,
+    SamplerConfig,
     UNetConfig,
     epsilon_loss,
     posterior_mean,
     q_sample,
     q_step,
     reverse_step,
-    sample_loop,
     tweedie_x0,
 )
 
@@ -106,9 +108,9 @@ def test_reverse_step_is_the_ddpm_posterior(sched):
         assert torch.allclose(reverse_step(xk, noise, k, z, sched), mu + sched.sigmas[k] * z, atol=1e-4)
 
 
-def test_sample_loop_guidance_and_partial_start(sched):
+def test_ddpm_sampler_runs_eq_7_with_guidance_and_a_partial_start(sched):
     x = torch.randn(3, 5, 2)
-    assert torch.equal(sample_loop(lambda x, k: torch.zeros_like(x), x, 0, sched), x)
+    assert torch.equal(DDPMSampler().run(lambda x, k: torch.zeros_like(x), x, 0, sched), x)
     seen = []
 
     def guide(x_k, x0_hat, k):
@@ -117,7 +119,7 @@ def test_sample_loop_guidance_and_partial_start(sched):
 
     g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
     eps = lambda x, k: 0.5 * x  # noqa: E731
-    out = sample_loop(eps, x, 10, sched, g1, guidance=guide)
+    out = DDPMSampler().run(eps, x, 10, sched, generator=g1, guidance=guide)
     assert seen == list(range(10, 0, -1))
     ref = x
     for k in range(10, 0, -1):  # the same chain by hand: guidance enters before the noise (Eq. 12)
@@ -125,7 +127,19 @@ def test_sample_loop_guidance_and_partial_start(sched):
         ref = mean + sched.sigmas[k] * torch.randn(ref.shape, generator=g2)
     assert torch.allclose(out, ref, atol=1e-5)
     with pytest.raises(ValueError, match="k_start"):
-        sample_loop(eps, x, 51, sched)
+        DDPMSampler().run(eps, x, 51, sched)
+
+
+def test_samplers_clamp_the_final_plan_once_and_are_built_from_their_config(sched):
+    big = lambda x, k: -10 * torch.ones_like(x)  # noqa: E731  (drives the plan far outside [-1, 1])
+    x = torch.zeros(2, 4, 2)
+    for sampler in (DDPMSampler(), DDIMSampler(5)):
+        assert float(sampler.run(big, x, 20, sched).abs().max()) > 1
+        assert float(sampler.run(big, x, 20, sched, clip=True).abs().max()) <= 1
+    assert isinstance(SamplerConfig(kind="ddpm", steps=3).build(), DDPMSampler)
+    assert SamplerConfig(kind="ddim", steps=3).build() == DDIMSampler(3)
+    with pytest.raises(ValueError, match="sampler.kind"):
+        SamplerConfig(kind="euler")
 
 
 def test_epsilon_loss_zero_for_an_oracle(sched):

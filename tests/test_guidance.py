@@ -9,17 +9,17 @@ import pytest
 import torch
 from fakes import GaussianCopilot
 
+from dsafe_agents.controller.selection import PlanRequest, certified_plan, choice_cost, escalation_levels
+from dsafe_agents.diffusion.sampler import DDIMSampler, DDPMSampler, strided_steps
 from dsafe_agents.dynamics import BicycleModel
-from dsafe_agents.guidance import GuidanceConfig, SafetyGuidance, guidance_weight, safety_cost
-from dsafe_agents.handover import (
-    certified_plan,
-    diffusion_step_of_ratio,
-    escalation_levels,
-    guided_plan,
-    partial_diffusion,
-)
-from dsafe_agents.risk import RiskConfig, assess_risk, horizon_certificate, risk_score
+from dsafe_agents.guidance import GuidanceConfig, SmoothnessTerm, guidance_weight, make_guidance, safety_cost
+from dsafe_agents.partial_diffusion import diffusion_step_of_ratio, guided_plan, partial_diffusion
+from dsafe_agents.risk import assess_risk, horizon_certificate, risk_score
+from dsafe_agents.trigger import RiskTrigger, Situation, TriggerConfig, persistent_fire
 from dsafe_env.certificate import SafetyCertificate
+
+PAPER = GuidanceConfig.paper()
+NONE = GuidanceConfig.off()
 
 
 def straight_road(half_width=5.0, res=0.5):
@@ -35,6 +35,13 @@ RIGHT = torch.tensor([[0.6, 0.0]] * 15)
 STRAIGHT = torch.tensor([[0.0, 0.0]] * 15)
 
 
+def certify(copilot, rho, human=None, guidance=PAPER, prev=None, seed=0, **kw):
+    """:func:`certified_plan` on the straight road, the full DDPM chain, 8 candidates unless told otherwise."""
+    return certified_plan(PlanRequest(copilot, None, STATE, straight_road(), BicycleModel(), rho, human, guidance,
+                                      kw.pop("sampler", DDPMSampler()), prev_action=prev,
+                                      generator=torch.Generator().manual_seed(seed), **kw))
+
+
 def test_horizon_certificate_and_risk_score_on_hand_made_samples():
     cert, dyn = straight_road(), BicycleModel()
     plans = torch.cat([STRAIGHT.expand(10, 15, 2), RIGHT.expand(5, 15, 2)])
@@ -42,9 +49,13 @@ def test_horizon_certificate_and_risk_score_on_hand_made_samples():
     assert torch.all(r[:10] > 0) and torch.all(r[10:] <= 0)
     assert float(r[0]) == pytest.approx(5.0, abs=0.5)  # straight down the middle: min V = half width
     assert risk_score(r) == pytest.approx(5 / 15)
-    assert not assess_risk(plans, cert, dyn, STATE, RiskConfig(15, 0.5)).triggered
-    a = assess_risk(plans, cert, dyn, STATE, RiskConfig(15, 0.3))
-    assert a.triggered and a.score == pytest.approx(1 / 3) and a.positions.shape == (15, 15, 2)
+    np.testing.assert_allclose(risk_score(torch.stack([r, -r])), [5 / 15, 10 / 15])  # several replans at once
+    a = assess_risk(plans, cert, dyn, STATE)
+    assert a.score == pytest.approx(1 / 3) and a.positions.shape == (15, 15, 2)
+    situation = Situation(0, STATE.numpy(), np.zeros(2), None, plans, cert, dyn)
+    for eta, fires in ((0.5, False), (0.3, True)):
+        res = RiskTrigger(TriggerConfig.paper(threshold=eta)).assess(situation)
+        assert res.fire == fires and res.score == pytest.approx(1 / 3)
 
 
 def test_guidance_weight_schedule():
@@ -53,14 +64,13 @@ def test_guidance_weight_schedule():
     assert guidance_weight(0, 50, 0.2) == 0.0
 
 
-@pytest.mark.parametrize("cost", ["sum", "hinge"])
-def test_guidance_raises_safety_of_a_plan_that_leaves_the_road(cost):
+def test_guidance_raises_safety_of_a_plan_that_leaves_the_road():
     cert, dyn = straight_road(), BicycleModel()
     cop = GaussianCopilot(RIGHT, s=0.2)
     res = {}
     for scale in (0.0, 0.2):
         plan, g = guided_plan(
-            cop, None, STATE, cert, dyn, rho=1.0, config=GuidanceConfig(scale=scale, cost=cost, normalize=False),
+            cop, None, STATE, cert, dyn, rho=1.0, config=GuidanceConfig(scale=scale, normalize=False, smoothness=0.0),
             generator=torch.Generator().manual_seed(0), n=8,
         )
         res[scale] = (safety_cost(cert, dyn, STATE, plan), horizon_certificate(cert, dyn, STATE, plan))
@@ -74,7 +84,7 @@ def test_guidance_raises_safety_of_a_plan_that_leaves_the_road(cost):
 def test_rho_zero_returns_the_human_plan_without_a_model_call():
     cop = GaussianCopilot(RIGHT)
     human = torch.tensor(np.random.default_rng(0).uniform(-1, 1, (30, 2)), dtype=torch.float32)
-    out = partial_diffusion(cop, None, 0.0, human)
+    out = partial_diffusion(cop, None, 0.0, human_plan=human)
     assert cop.calls == 0
     torch.testing.assert_close(out[0], human[:15])  # the first copilot-horizon actions
 
@@ -83,14 +93,17 @@ def test_rho_zero_returns_the_human_plan_without_a_model_call():
 def test_noise_to_k_rho_then_denoise_from_k_rho(rho, steps):
     cop = GaussianCopilot(RIGHT)
     assert diffusion_step_of_ratio(rho, 50) == steps
-    partial_diffusion(cop, None, rho, STRAIGHT, generator=torch.Generator().manual_seed(0))
+    partial_diffusion(cop, None, rho, human_plan=STRAIGHT, generator=torch.Generator().manual_seed(0))
     assert cop.calls == steps
+    cop.calls = 0
+    partial_diffusion(cop, None, rho, human_plan=STRAIGHT, sampler=DDIMSampler(10))
+    assert cop.calls == min(10, steps)  # the strided chain from k_rho
 
 
 def test_rho_one_ignores_the_human_plan():
     gen = torch.Generator
-    a = partial_diffusion(GaussianCopilot(RIGHT), None, 1.0, STRAIGHT, generator=gen().manual_seed(3))
-    b = partial_diffusion(GaussianCopilot(RIGHT), None, 1.0, -STRAIGHT + 0.5, generator=gen().manual_seed(3))
+    a = partial_diffusion(GaussianCopilot(RIGHT), None, 1.0, human_plan=STRAIGHT, generator=gen().manual_seed(3))
+    b = partial_diffusion(GaussianCopilot(RIGHT), None, 1.0, human_plan=-STRAIGHT + 0.5, generator=gen().manual_seed(3))
     torch.testing.assert_close(a, b)
 
 
@@ -99,7 +112,7 @@ def test_deviation_from_the_human_plan_grows_with_rho():
     devs = []
     for rho in (0.0, 0.2, 0.4, 0.6, 0.8, 1.0):
         cop = GaussianCopilot(RIGHT, s=0.3)
-        out = partial_diffusion(cop, None, rho, human, generator=torch.Generator().manual_seed(1), n=64)
+        out = partial_diffusion(cop, None, rho, human_plan=human, generator=torch.Generator().manual_seed(1), n=64)
         devs.append(float((out - human).norm(dim=-1).mean()))
     assert devs[0] == 0.0
     assert all(b > a for a, b in zip(devs, devs[1:], strict=False))
@@ -112,7 +125,7 @@ def test_non_finite_gradient_is_skipped_and_counted():
             return p[..., 0] * float("nan")
 
     cop = GaussianCopilot(RIGHT)
-    g = SafetyGuidance(NaNCertificate(), BicycleModel(), STATE, cop.unnormalize_actions, 50, GuidanceConfig())
+    g = make_guidance(PAPER, NaNCertificate(), BicycleModel(), STATE, cop.unnormalize_actions, 50)
     out = partial_diffusion(cop, None, 1.0, guidance=g, generator=torch.Generator().manual_seed(0))
     assert torch.isfinite(out).all()
     assert g.skipped_steps == 50
@@ -121,37 +134,35 @@ def test_non_finite_gradient_is_skipped_and_counted():
 def test_bad_input():
     cop = GaussianCopilot(RIGHT)
     with pytest.raises(ValueError, match="rho"):
-        partial_diffusion(cop, None, 1.5, STRAIGHT)
+        partial_diffusion(cop, None, 1.5, human_plan=STRAIGHT)
     with pytest.raises(ValueError, match="rho"):
-        partial_diffusion(cop, None, -0.1, STRAIGHT)
+        partial_diffusion(cop, None, -0.1, human_plan=STRAIGHT)
     with pytest.raises(ValueError, match="human plan"):
-        partial_diffusion(cop, None, 0.5, None)
+        partial_diffusion(cop, None, 0.5)
     with pytest.raises(ValueError, match="NaN"):
-        partial_diffusion(cop, None, 0.5, STRAIGHT * float("nan"))
+        partial_diffusion(cop, None, 0.5, human_plan=STRAIGHT * float("nan"))
     with pytest.raises(ValueError, match="num_samples"):
-        RiskConfig(num_samples=0)
+        TriggerConfig(num_samples=0)
     for eta in (0.0, 1.0, 1.5):
         with pytest.raises(ValueError, match="eta"):
-            RiskConfig(threshold=eta)
+            TriggerConfig(threshold=eta)
     with pytest.raises(ValueError, match="state"):
-        SafetyGuidance(straight_road(), BicycleModel(), [0, float("nan"), 0, 0, 0], cop.unnormalize_actions, 50)
+        make_guidance(PAPER, straight_road(), BicycleModel(), [0, float("nan"), 0, 0, 0], cop.unnormalize_actions, 50)
     with pytest.raises(ValueError, match="NaN"):
         horizon_certificate(straight_road(), BicycleModel(), STATE, STRAIGHT * float("nan"))
     with pytest.raises(ValueError, match="NaN"):
         horizon_certificate(straight_road(), BicycleModel(), STATE * float("nan"), STRAIGHT)
-    with pytest.raises(ValueError, match="cost"):
-        GuidanceConfig(cost="max")
+    with pytest.raises(ValueError, match="scale"):
+        GuidanceConfig(scale=float("inf"))
 
 
 def test_strided_steps_and_sampler_match_the_target_distribution():
-    from dsafe_agents.diffusion.strided import strided_sample_loop, strided_steps
-
     assert strided_steps(50, 10) == [50, 45, 40, 35, 30, 25, 20, 15, 10, 5, 0]
     assert strided_steps(3, 10) == [3, 2, 1, 0]
     assert strided_steps(0, 10) == [0]
     cop = GaussianCopilot(RIGHT, s=0.3)
     x = torch.randn(4000, 15, 2, generator=torch.Generator().manual_seed(0))
-    out = strided_sample_loop(cop.eps_fn(None), x, 50, cop.schedule, num_steps=10)
+    out = DDIMSampler(10).run(cop.eps_fn(None), x, 50, cop.schedule)
     assert cop.calls == 10
     torch.testing.assert_close(out.mean(0), RIGHT, atol=0.03, rtol=0)
     assert 0.2 < float(out.std(0).mean()) < 0.33  # deterministic DDIM in 10 steps: a little narrower than 0.3
@@ -161,20 +172,18 @@ def test_strided_guided_plan_stays_on_the_road():
     cert, dyn = straight_road(), BicycleModel()
     for steps, expect_safe in ((10, True),):
         plan, _ = guided_plan(
-            GaussianCopilot(RIGHT, s=0.2), None, STATE, cert, dyn, rho=1.0, config=GuidanceConfig(),
-            generator=torch.Generator().manual_seed(0), n=8, num_steps=steps,
+            GaussianCopilot(RIGHT, s=0.2), None, STATE, cert, dyn, rho=1.0, config=PAPER,
+            generator=torch.Generator().manual_seed(0), n=8, sampler=DDIMSampler(steps),
         )
         assert bool(torch.all(horizon_certificate(cert, dyn, STATE, plan) > 0)) == expect_safe
 
 
 def test_strided_chain_clips_the_first_jump_from_pure_noise():
-    from dsafe_agents.diffusion.strided import strided_sample_loop
-
     cop = GaussianCopilot(RIGHT * 0.5, s=0.3)
     noisy = lambda x, k: cop.predict_noise(None, x, k) * 1.05  # noqa: E731  (a slightly wrong network)
     x = torch.randn(256, 15, 2, generator=torch.Generator().manual_seed(0))
-    raw = strided_sample_loop(noisy, x, 50, cop.schedule, num_steps=10)
-    clipped = strided_sample_loop(noisy, x, 50, cop.schedule, num_steps=10, clip=True)
+    raw = DDIMSampler(10).run(noisy, x, 50, cop.schedule)
+    clipped = DDIMSampler(10).run(noisy, x, 50, cop.schedule, clip=True)
     err = lambda out: float((out.mean(0) - RIGHT * 0.5).abs().max())  # noqa: E731
     assert err(clipped) < 0.1 < err(raw)
 
@@ -182,17 +191,17 @@ def test_strided_chain_clips_the_first_jump_from_pure_noise():
 def test_risk_horizon_scores_only_the_first_steps():
     cert, dyn = straight_road(), BicycleModel()
     late_turn = torch.cat([STRAIGHT[:10], RIGHT[:10] * 1.6]).expand(15, 20, 2)  # leaves the road after step 10
-    assert assess_risk(late_turn, cert, dyn, STATE, RiskConfig(15, 0.5)).score == 1.0
-    assert assess_risk(late_turn, cert, dyn, STATE, RiskConfig(15, 0.5, horizon=8)).score == 0.0
+    assert assess_risk(late_turn, cert, dyn, STATE).score == 1.0
+    assert assess_risk(late_turn, cert, dyn, STATE, horizon=8).score == 0.0
     with pytest.raises(ValueError, match="horizon"):
-        RiskConfig(horizon=0)
+        TriggerConfig(horizon=0)
 
 
 def test_certified_plan_with_one_candidate_is_the_guided_plan():
     cert, dyn, cop = straight_road(), BicycleModel(), GaussianCopilot(RIGHT, s=0.2)
-    ref, _ = guided_plan(cop, None, STATE, cert, dyn, 0.5, STRAIGHT, generator=torch.Generator().manual_seed(4))
-    out = certified_plan(cop, None, STATE, cert, dyn, 0.5, STRAIGHT, generator=torch.Generator().manual_seed(4),
-                         candidates=1, escalate=False)
+    ref, _ = guided_plan(cop, None, STATE, cert, dyn, rho=0.5, human_plan=STRAIGHT, config=PAPER,
+                         generator=torch.Generator().manual_seed(4))
+    out = certify(cop, 0.5, STRAIGHT, seed=4, candidates=1, escalate=False)
     torch.testing.assert_close(out.plan, ref[0])
     assert out.rho == 0.5 and out.levels_tried == 1
 
@@ -200,13 +209,11 @@ def test_certified_plan_with_one_candidate_is_the_guided_plan():
 def test_certified_plan_keeps_a_safe_candidate_the_single_sample_misses():
     cert, dyn = straight_road(), BicycleModel()
     cop = GaussianCopilot(torch.tensor([[0.15, 0.0]] * 15), s=0.2)  # about half of its plans leave the road
-    none = GuidanceConfig(scale=0.0)
     singles = torch.stack([
-        guided_plan(cop, None, STATE, cert, dyn, config=none, generator=torch.Generator().manual_seed(i))[0][0]
+        guided_plan(cop, None, STATE, cert, dyn, config=NONE, generator=torch.Generator().manual_seed(i))[0][0]
         for i in range(20)])
     single_unsafe = float((horizon_certificate(cert, dyn, STATE, singles) <= 0).float().mean())
-    kept = [certified_plan(cop, None, STATE, cert, dyn, 1.0, None, none, generator=torch.Generator().manual_seed(i),
-                           candidates=8) for i in range(20)]
+    kept = [certify(cop, 1.0, guidance=NONE, seed=i) for i in range(20)]
     assert single_unsafe > 0.4
     assert all(k.safe and k.certificate > 0 for k in kept)
     r = horizon_certificate(cert, dyn, STATE, torch.stack([k.plan for k in kept]))
@@ -214,85 +221,66 @@ def test_certified_plan_keeps_a_safe_candidate_the_single_sample_misses():
 
 
 def test_certified_plan_escalates_rho_only_when_the_human_plan_is_unsafe():
-    cert, dyn = straight_road(), BicycleModel()
     cop = GaussianCopilot(STRAIGHT, s=0.3)  # the copilot drives straight down the road
-    gen = torch.Generator().manual_seed(0)
-    unsafe_human = certified_plan(cop, None, STATE, cert, dyn, 0.1, RIGHT, GuidanceConfig(scale=0.0), None, gen)
+    unsafe_human = certify(cop, 0.1, RIGHT, guidance=NONE)
     assert unsafe_human.safe and unsafe_human.rho > 0.1 and unsafe_human.levels_tried >= 2
-    stuck = certified_plan(cop, None, STATE, cert, dyn, 0.1, RIGHT, GuidanceConfig(scale=0.0), None, gen,
-                           escalate=False)
+    stuck = certify(cop, 0.1, RIGHT, guidance=NONE, escalate=False)
     assert stuck.rho == 0.1 and not stuck.safe and stuck.certificate <= 0
     gentle = torch.tensor([[0.05, 0.0]] * 15)  # safe: kept at the ramp's rho, the candidate closest to it
-    kept = certified_plan(cop, None, STATE, cert, dyn, 0.3, gentle, GuidanceConfig(scale=0.0), None, gen)
+    kept = certify(cop, 0.3, gentle, guidance=NONE)
     assert kept.rho == 0.3 and kept.safe and kept.levels_tried == 1
     assert escalation_levels(0.3, True) == [0.3, 0.65, 1.0] and escalation_levels(1.0, True) == [1.0]
-    with pytest.raises(ValueError, match="candidates"):
-        certified_plan(cop, None, STATE, cert, dyn, 1.0, None, candidates=0)
 
 
 def test_certified_plan_continuity_prefers_the_candidate_that_continues_the_last_action():
-    cert, dyn, cop = straight_road(), BicycleModel(), GaussianCopilot(STRAIGHT, s=0.3)
+    cop = GaussianCopilot(STRAIGHT, s=0.3)
     last = torch.tensor([0.2, 0.0])
     jumps = []
     for w in (0.0, 5.0):
-        kept = [certified_plan(cop, None, STATE, cert, dyn, 1.0, None, GuidanceConfig(scale=0.0), last,
-                               torch.Generator().manual_seed(i), continuity=w) for i in range(12)]
+        kept = [certify(cop, 1.0, guidance=NONE, prev=last, seed=i, continuity=w) for i in range(12)]
         assert all(k.safe for k in kept)
         jumps.append(float(torch.stack([(k.plan[0] - last).norm() for k in kept]).mean()))
     assert jumps[1] < 0.6 * jumps[0]
-    with pytest.raises(ValueError, match="continuity"):
-        certified_plan(cop, None, STATE, cert, dyn, 1.0, None, continuity=-1.0)
 
 
-def test_certified_plan_falls_back_on_the_human_plan_only_when_it_is_safer():
-    cert, dyn = straight_road(), BicycleModel()
-    reckless = GaussianCopilot(RIGHT, s=0.02)  # every copilot plan leaves the road
-    none = GuidanceConfig(scale=0.0)
-    kept = certified_plan(reckless, None, STATE, cert, dyn, 1.0, None, none, None, torch.Generator().manual_seed(0),
-                          fallback=STRAIGHT)
-    assert kept.rho == 0.0 and kept.safe and kept.certificate > 0
-    torch.testing.assert_close(kept.plan, STRAIGHT)
-    worse = certified_plan(reckless, None, STATE, cert, dyn, 1.0, None, none, None, torch.Generator().manual_seed(0),
-                           fallback=RIGHT + torch.tensor([0.0, 1.0]))  # worse: the same turn at full throttle
-    assert worse.rho == 1.0 and not worse.safe
-    good = certified_plan(GaussianCopilot(STRAIGHT, s=0.1), None, STATE, cert, dyn, 1.0, None, none, None,
-                          torch.Generator().manual_seed(0), fallback=STRAIGHT)
-    assert good.rho == 1.0 and good.safe  # a safe copilot plan is never replaced
-
-
-def test_choice_decay_weights_the_steps_executed_first():
-    from dsafe_agents.handover import _choice_cost
-
+def test_choice_cost_is_the_mean_distance_plus_the_weighted_first_jump():
     ref = torch.zeros(15, 2)
     off_first = torch.zeros(15, 2)
-    off_first[:3, 0] = 0.5  # off the reference in the first 3 steps only
+    off_first[:3, 0] = 0.5  # off the reference in the first 3 steps only: mean distance 0.1
     off_later = torch.zeros(15, 2)
-    off_later[3:, 0] = 0.2  # on it in the first 3 steps, a little off after them
+    off_later[3:, 0] = 0.2  # on it in the first 3 steps, a little off after them: mean distance 0.16
     plans = torch.stack([off_first, off_later])
-    mean = _choice_cost(plans, ref, None, 0.0, 15)
-    near = _choice_cost(plans, ref, None, 0.0, 15, decay=0.5)
-    assert int(torch.argmin(mean)) == 0 and int(torch.argmin(near)) == 1
-    with_jump = _choice_cost(plans, None, torch.tensor([0.5, 0.0]), 1.0, 15)  # continuity alone: the first action
-    assert int(torch.argmin(with_jump)) == 0
-    assert _choice_cost(plans, None, None, 1.0, 15) is None
-    with pytest.raises(ValueError, match="decay"):
-        certified_plan(GaussianCopilot(STRAIGHT), None, STATE, straight_road(), BicycleModel(), 1.0, None, decay=0.0)
+    torch.testing.assert_close(choice_cost(plans, ref, None, 0.0, 15), torch.tensor([0.1, 0.16]))
+    with_jump = choice_cost(plans, None, torch.tensor([0.5, 0.0]), 1.0, 15)  # continuity alone: the first action
+    torch.testing.assert_close(with_jump, torch.tensor([0.0, 0.5]))
+    assert choice_cost(plans, None, None, 1.0, 15) is None
+
+
+def test_the_trigger_rule_is_one_function_online_and_in_replay():
+    steps = np.arange(0, 20, 2)
+    risk = np.array([0.9, 0.1, 0.9, 0.9, 0.2, 0.9, 0.9, 0.9, 0.0, 0.0])
+    for consecutive, warmup, expect in ((1, 0, 0), (2, 0, 6), (3, 0, 14), (1, 9, 10)):
+        trig = RiskTrigger(TriggerConfig.paper(consecutive=consecutive, warmup=warmup))
+        assert trig.replay(steps, risk) == expect
+        online = [bool(persistent_fire(risk[: i + 1] > 0.5, steps[: i + 1], consecutive, warmup)[-1])
+                  for i in range(len(risk))]
+        assert steps[online.index(True)] == expect
+    assert RiskTrigger(TriggerConfig.paper(threshold=0.95)).replay(steps, risk) is None
 
 
 def test_risk_margin_and_the_inaction_hypothesis():
     cert, dyn = straight_road(), BicycleModel()
     plans = STRAIGHT.expand(15, 15, 2)  # every sample stays 5 units inside the road
-    assert assess_risk(plans, cert, dyn, STATE, RiskConfig(15, 0.5)).score == 0.0
-    assert assess_risk(plans, cert, dyn, STATE, RiskConfig(15, 0.5, margin=6.0)).score == 1.0
-    lapse = RiskConfig(15, 0.5, inaction=True)
-    held_right = assess_risk(plans, cert, dyn, STATE, lapse, held_action=[0.6, 0.0])
-    assert held_right.triggered and held_right.score == 1.0 and held_right.held_certificate <= 0
-    held_straight = assess_risk(plans, cert, dyn, STATE, lapse, held_action=[0.0, 0.0])
-    assert not held_straight.triggered and held_straight.held_certificate == pytest.approx(5.0, abs=0.5)
+    assert assess_risk(plans, cert, dyn, STATE).score == 0.0
+    assert assess_risk(plans, cert, dyn, STATE, margin=6.0).score == 1.0
+    held_right = assess_risk(plans, cert, dyn, STATE, inaction=True, held_action=[0.6, 0.0])
+    assert held_right.score == 1.0 and held_right.held_certificate <= 0
+    held_straight = assess_risk(plans, cert, dyn, STATE, inaction=True, held_action=[0.0, 0.0])
+    assert held_straight.score == 0.0 and held_straight.held_certificate == pytest.approx(5.0, abs=0.5)
     with pytest.raises(ValueError, match="held_action"):
-        assess_risk(plans, cert, dyn, STATE, lapse)
+        assess_risk(plans, cert, dyn, STATE, inaction=True)
     with pytest.raises(ValueError, match="margin"):
-        RiskConfig(margin=-0.5)
+        TriggerConfig(margin=-0.5)
 
 
 def _steps(plans: torch.Tensor, prev: torch.Tensor | None = None) -> torch.Tensor:
@@ -309,77 +297,60 @@ def test_smoothness_guidance_smooths_plans_and_continues_the_executed_action():
     for mu, out in ((0.0, rough), (0.15, smooth)):
         cfg = GuidanceConfig(scale=0.0, smoothness=mu)
         for i in range(6):
-            plan = certified_plan(cop, None, STATE, cert, dyn, 1.0, None, cfg, last, torch.Generator().manual_seed(i),
-                                  candidates=4, continuity=1.0).plan
-            out.append(plan)
+            out.append(certify(cop, 1.0, guidance=cfg, prev=last, seed=i, candidates=4, continuity=1.0).plan)
     rough, smooth = torch.stack(rough), torch.stack(smooth)
     assert float(_steps(smooth).mean()) < 0.5 * float(_steps(rough).mean())
     first_jump = lambda p: float((p[:, 0] - last).norm(dim=-1).mean())  # noqa: E731
     assert first_jump(smooth) < first_jump(rough)
-    g = SafetyGuidance(cert, dyn, STATE, cop.unnormalize_actions, 50, GuidanceConfig(scale=0.0, smoothness=0.1),
-                       continue_from=last)
+    g = make_guidance(GuidanceConfig(scale=0.0, smoothness=0.1), cert, dyn, STATE, cop.unnormalize_actions, 50,
+                      continue_from=last)
     x = torch.randn(3, 15, 2, generator=torch.Generator().manual_seed(0))
     stepped = x + g(x, x, 10)  # one guidance step lowers the squared steps, the first one from `last` included
     assert bool(torch.all(_steps(stepped, last) < _steps(x, last)))
-    assert not torch.any(SafetyGuidance(cert, dyn, STATE, cop.unnormalize_actions, 50, GuidanceConfig(scale=0.0))(
-        x, x, 10))  # smoothness 0 and λ0 = 0: no push at all (Eq. 12 alone)
+    assert not torch.any(make_guidance(NONE, cert, dyn, STATE, cop.unnormalize_actions, 50)(x, x, 10))
     for bad in (-0.1, 0.2, float("nan")):
         with pytest.raises(ValueError, match="smoothness"):
             GuidanceConfig(smoothness=bad)
 
 
-def test_continuation_weights_the_first_step_alone():
+def test_guidance_is_the_sum_of_its_terms():
     cert, dyn = straight_road(), BicycleModel()
-    cop = GaussianCopilot(STRAIGHT, s=0.3)
-    last = torch.tensor([0.3, 0.5])
+    unnorm = GaussianCopilot(STRAIGHT).unnormalize_actions
     x = torch.randn(2, 15, 2, generator=torch.Generator().manual_seed(1))
-    grads = {}
-    for w in (0.0, 1.0, 3.0):
-        g = SafetyGuidance(cert, dyn, STATE, cop.unnormalize_actions, 50,
-                           GuidanceConfig(scale=0.0, smoothness=0.1, continuation=w), continue_from=last)
-        grads[w] = g(x, x, 10)
-    # the plan's own steps are weighted the same; only the first action feels the weight of its step from `last`
-    assert torch.allclose(grads[0.0][:, 1:], grads[3.0][:, 1:])
-    pull = {w: grads[w][:, 0] - grads[0.0][:, 0] for w in grads}
-    assert torch.allclose(pull[3.0], 3.0 * pull[1.0], atol=1e-6) and float(pull[1.0].abs().max()) > 0
-    assert GuidanceConfig().continuation == 1.0
-    GuidanceConfig(smoothness=0.15, continuation=3.0)  # curvature 12.5: 0.15 x 12.5 < 2
-    for bad in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="continuation"):
-            GuidanceConfig(continuation=bad)
-    with pytest.raises(ValueError, match="unstable"):
-        GuidanceConfig(smoothness=0.15, continuation=6.0)
+    both = make_guidance(GuidanceConfig(scale=0.2, smoothness=0.1), cert, dyn, STATE, unnorm, 50)
+    safety = make_guidance(GuidanceConfig(scale=0.2, smoothness=0.0), cert, dyn, STATE, unnorm, 50)
+    smooth = make_guidance(GuidanceConfig(scale=0.0, smoothness=0.1), cert, dyn, STATE, unnorm, 50)
+    torch.testing.assert_close(both(x, x, 25), safety(x, x, 25) + smooth(x, x, 25))
+    torch.testing.assert_close(both.without(SmoothnessTerm)(x, x, 25), safety(x, x, 25))
 
 
 def test_certified_plan_brakes_unsmoothed_when_no_smooth_plan_is_safe(monkeypatch):
-    import dsafe_agents.handover as handover
+    import dsafe_agents.controller.selection as selection
 
-    cert, dyn, cop = straight_road(), BicycleModel(), GaussianCopilot(STRAIGHT, s=0.3)
+    cop = GaussianCopilot(STRAIGHT, s=0.3)
     seen = []
-    real = handover.partial_diffusion
+    real = selection.partial_diffusion
 
-    def spy(copilot, cond, level, human, guide, *args):
-        seen.append((level, guide.config.smoothness))
-        return real(copilot, cond, level, human, guide, *args)
+    def spy(copilot, cond, level, **kw):
+        seen.append((level, any(isinstance(t, SmoothnessTerm) for t in kw["guidance"].terms)))
+        return real(copilot, cond, level, **kw)
 
-    monkeypatch.setattr(handover, "partial_diffusion", spy)
+    monkeypatch.setattr(selection, "partial_diffusion", spy)
     cfg = GuidanceConfig(scale=0.0, smoothness=0.1)
-    kept = certified_plan(cop, None, STATE, cert, dyn, 0.3, STRAIGHT, cfg, None, torch.Generator().manual_seed(0))
-    assert kept.safe and seen == [(0.3, 0.1)]  # a safe smooth plan: no other level is sampled
+    kept = certify(cop, 0.3, STRAIGHT, guidance=cfg)
+    assert kept.safe and seen == [(0.3, True)]  # a safe smooth plan: no other level is sampled
     seen.clear()
-    never = certified_plan(cop, None, STATE, cert, dyn, 0.3, RIGHT, cfg, None, torch.Generator().manual_seed(0),
-                           margin=100.0)  # nothing can pass: every level, then the unsmoothed emergency level
-    assert seen == [(0.3, 0.1), (0.65, 0.1), (1.0, 0.1), (1.0, 0.0)] and never.levels_tried == 4 and not never.safe
+    never = certify(cop, 0.3, RIGHT, guidance=cfg, margin=100.0)  # nothing passes: every level, then unsmoothed
+    assert seen == [(0.3, True), (0.65, True), (1.0, True), (1.0, False)] and never.levels_tried == 4
+    assert not never.safe
     seen.clear()
-    certified_plan(cop, None, STATE, cert, dyn, 0.3, RIGHT, cfg, None, torch.Generator().manual_seed(0),
-                   margin=100.0, escalate=False)  # without escalation the emergency level keeps the ramp's ρ
-    assert seen == [(0.3, 0.1), (0.3, 0.0)]
+    certify(cop, 0.3, RIGHT, guidance=cfg, margin=100.0, escalate=False)  # the emergency level keeps the ramp's ρ
+    assert seen == [(0.3, True), (0.3, False)]
     starts = []
-    monkeypatch.setattr(handover, "partial_diffusion",
-                        lambda c, cond, level, human, guide, *a: starts.append(guide.continue_from) or real(
-                            c, cond, level, human, guide, *a))
+    monkeypatch.setattr(selection, "partial_diffusion", lambda c, cond, level, **kw: starts.append(
+        [t.continue_from for t in kw["guidance"].terms if isinstance(t, SmoothnessTerm)][0]) or real(c, cond, level,
+                                                                                                      **kw))
     last = torch.tensor([0.1, 0.2])
     for w in (0.0, 2.0):  # continuity 0 (a hard switch's switch): the smoothness leaves the first action free
-        certified_plan(cop, None, STATE, cert, dyn, 1.0, None, cfg, last, torch.Generator().manual_seed(0),
-                       continuity=w)
+        certify(cop, 1.0, guidance=cfg, prev=last, continuity=w)
     assert starts[0] is None and torch.equal(starts[1], last)

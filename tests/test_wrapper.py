@@ -1,5 +1,6 @@
 """SharedAutonomyWrapper: phases and the rho ramp, methods, fallback, reproducibility, checkers, bad input."""
 
+import re
 import warnings
 
 import gymnasium as gym
@@ -20,19 +21,25 @@ from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
 STRAIGHT_PLAN = torch.tensor([[0.0, 0.2]] * 15)
 
 
-def wrapped(method="diffusion_safe", evaluator=None, copilot=None, **cfg):
-    cfg.setdefault("release_time", 1.0)
-    cfg.setdefault("trigger_replans", 1)  # the scripted plans are risky at once: trigger on the first replan
-    cfg.setdefault("warmup_steps", 0)
-    # the scripted plans leave the road within 15 steps, not within the calibrated default's 5, and the
-    # held-command check would see the scripted human's own command: these tests pin the trigger they were built on
-    cfg.setdefault("risk_horizon", 15)
-    cfg.setdefault("risk_margin", 0.0)
-    cfg.setdefault("risk_inaction", False)
-    cfg.setdefault("t_exec", 2)  # the step indices below assume a replan every 2 steps over a 4-replan ramp
-    cfg.setdefault("ramp_replans", 4)
-    cfg.setdefault("sampler_steps", None)  # the fakes sample their own way: the full-chain call
-    config = SharedAutonomyConfig(method=method, **cfg)
+PINNED = {
+    "authority.release_time": 1.0,
+    "trigger.consecutive": 1,  # the scripted plans are risky at once: trigger on the first replan
+    "trigger.warmup": 0,
+    # the scripted plans leave the road within 15 steps, and the held-command check would see the scripted
+    # human's own command: these tests pin the trigger they are built on
+    "trigger.horizon": 15,
+    "trigger.margin": 0.0,
+    "trigger.inaction": False,
+    "t_exec": 2,  # the step indices below assume a replan every 2 steps over a 4-replan ramp
+    "authority.ramp_replans": 4,
+    "sampler.kind": "ddpm",  # the fakes' exact noise prediction: the full chain
+}
+
+
+def wrapped(method="diffusion_safe", evaluator=None, copilot=None, **overrides):
+    """A wrapper around the fakes; ``overrides`` by dotted name with ``__`` for the dot (``trigger__warmup=5``)."""
+    dotted = {k.replace("__", "."): v for k, v in overrides.items()}
+    config = SharedAutonomyConfig().override({**PINNED, "method": method, **dotted})
     return SharedAutonomyWrapper(
         gym.make("DSafeCarRacing-v0"),
         evaluator or ScriptedEvaluator(steer=1.0, throttle=1.0, t_pred=30),
@@ -64,7 +71,7 @@ def test_rho_ramp_and_phases_follow_the_config():
             ev.config.t_pred = 2  # (a two-step plan cannot leave the road from on it)
 
     brake = GaussianCopilot(torch.tensor([[0.0, -1.0]] * 15), s=0.05, K=10)  # the car stays at the start
-    trace = run(wrapped(evaluator=ev, copilot=brake, t_exec=2, ramp_replans=4, rho_min=0.3), 30, on_step=calm_down)
+    trace = run(wrapped(evaluator=ev, copilot=brake, authority__rho_min=0.3), 30, on_step=calm_down)
     phases = [i["assist"]["phase"] for i in trace]
     rhos = [round(i["assist"]["rho"], 3) for i in trace]
     assert trace[0]["assist"]["triggered"] and trace[0]["assist"]["risk"] == 1.0
@@ -126,7 +133,7 @@ def test_non_finite_plan_and_evaluator_failure_are_survived():
     trace = run(wrapped(copilot=nan_cp), 4)
     assert "non-finite" in trace[0]["assist"]["fallback"]
     np.testing.assert_array_equal(trace[0]["executed_action"], [0.0, -1.0])
-    ev = ScriptedEvaluator()
+    ev = ScriptedEvaluator(t_pred=30)
     ev.fail = ValueError("evaluator down")
     trace = run(wrapped(evaluator=ev), 4, human=(0.1, 0.2))
     assert "evaluator down" in trace[0]["assist"]["fallback"]
@@ -142,7 +149,7 @@ def test_reproducible_with_a_seed():
 
 
 def test_windows_hold_the_observation_history_and_past_human_actions():
-    ev = ScriptedEvaluator(steer=0.0, throttle=0.0, t_obs=4)
+    ev = ScriptedEvaluator(steer=0.0, throttle=0.0, t_obs=4, t_pred=30)
     env = wrapped(evaluator=ev, t_exec=1)
     obs, _ = env.reset(seed=0)
     states = [obs["state"]]
@@ -170,14 +177,25 @@ def test_bad_human_action_is_refused_before_anything_is_applied():
         wrapped().step(np.zeros(2))
 
 
-def test_config_validation():
-    for kw, name in [({"method": "blend"}, "method"), ({"rho_min": 1.5}, "rho_min"), ({"t_exec": 0}, "t_exec"),
-                     ({"risk_threshold": 1.0}, "eta"), ({"num_samples": 0}, "num_samples"),
-                     ({"handback": "slow"}, "handback"), ({"release_time": 0}, "release_time"),
-                     ({"plan_continuity": -1.0}, "plan_continuity"), ({"plan_choice_decay": 0.0}, "plan_choice_decay"),
-                     ({"anchor_fade": 0}, "anchor_fade"), ({"anchor_fade": 2.5}, "anchor_fade")]:
-        with pytest.raises(ValueError, match=name):
-            SharedAutonomyConfig(**kw)
+def test_config_validation_names_the_field_its_value_and_the_range():
+    for name, value in [("method", "blend"), ("authority.rho_min", 1.5), ("t_exec", 0), ("trigger.threshold", 1.0),
+                        ("trigger.num_samples", 0), ("trigger.num_samples", 10**7), ("authority.handback", "slow"),
+                        ("authority.release_time", 0), ("selection.continuity", -1.0), ("selection.anchor_fade", 0),
+                        ("selection.anchor_fade", 2.5), ("sampler.steps", 10**6), ("trigger.horizon", 10**6),
+                        ("selection.certificate_margin", float("inf")), ("seed", -1), ("runtime.jit", "no"),
+                        ("selection.candidates", 0), ("trigger.warmup", -1)]:
+        with pytest.raises(ValueError, match=re.escape(name) + ".*got"):
+            SharedAutonomyConfig().override({name: value})
+
+
+def test_one_nested_field_has_the_same_name_in_python_and_on_the_command_line():
+    from dsafe_agents.cli import build_parser
+    from dsafe_agents.commands._common import resolve_config
+
+    py = SharedAutonomyConfig().override({"trigger.threshold": 0.55})
+    args = build_parser().parse_args(["config", "--set", "trigger.threshold=0.55"])
+    assert resolve_config(args, "config") == py and py.trigger.threshold == 0.55
+    assert py.authority == SharedAutonomyConfig().authority  # the rest is the shipped tree
 
 
 def tiny_models():
@@ -190,13 +208,14 @@ def tiny_models():
 def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to():
     ev, cp = tiny_models()
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
-                                config=SharedAutonomyConfig(risk_threshold=0.01, risk_horizon=None))
+                                config=SharedAutonomyConfig().override({"trigger.threshold": 0.01,
+                                                                        "trigger.horizon": None}))
     # traced at construction for the shapes the replans use: N evaluator samples, the copilot's candidates
     assert [key[0][0] for key in ev._jit] == [15] and [key[0][0] for key in cp._jit] == [8]
     takeover = lambda t, e: t == 1 and e.request_takeover()  # noqa: E731
     traced = run(env, 6, seed=3, on_step=takeover)
     assert len(ev._jit) == 1 and len(cp._jit) == 1  # the replans used those traces, no other shape
-    off = SharedAutonomyConfig(risk_threshold=0.01, risk_horizon=None, jit=False)
+    off = SharedAutonomyConfig().override({"trigger.threshold": 0.01, "trigger.horizon": None, "runtime.jit": False})
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(), config=off)
     assert ev._jit is None and cp._jit is None
     eager = run(env, 6, seed=3, on_step=takeover)
@@ -215,9 +234,9 @@ def test_wrapped_env_passes_the_checkers_with_real_models():
 
 
 def test_missing_default_models_explain_how_to_pass_them(monkeypatch, tmp_path):
-    import dsafe_agents.wrapper as w
+    import dsafe_agents.policies as p
 
-    monkeypatch.setattr(w, "DEFAULTS_DIR", tmp_path)
+    monkeypatch.setattr(p, "DEFAULTS_DIR", tmp_path)
     with pytest.raises(FileNotFoundError, match="evaluator=Evaluator.load"):
         SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"))
 
@@ -259,14 +278,12 @@ def test_trigger_debounce_and_warmup():
     brake = GaussianCopilot(torch.tensor([[0.0, -1.0]] * 15), s=0.05, K=10)
     first = lambda trace: next(t for t, i in enumerate(trace) if i["assist"]["triggered"])  # noqa: E731
     assert first(run(wrapped(copilot=brake), 8)) == 0
-    assert first(run(wrapped(copilot=brake, trigger_replans=2), 8)) == 2  # the second risky replan in a row
-    assert first(run(wrapped(copilot=brake, warmup_steps=5), 10)) == 6  # the first replan after the warm-up
-    with pytest.raises(ValueError, match="warmup_steps"):
-        SharedAutonomyConfig(warmup_steps=-1)
+    assert first(run(wrapped(copilot=brake, trigger__consecutive=2), 8)) == 2  # the second risky replan in a row
+    assert first(run(wrapped(copilot=brake, trigger__warmup=5), 10)) == 6  # the first replan after the warm-up
 
 
 def test_human_plan_is_anchored_on_the_human_command():
-    from dsafe_agents.wrapper import anchor_plan
+    from dsafe_agents.controller.selection import anchor_plan
 
     plan = np.zeros((6, 2), np.float32)
     out = anchor_plan(plan, np.array([0.4, -0.8], np.float32), fade=4)
@@ -275,14 +292,14 @@ def test_human_plan_is_anchored_on_the_human_command():
     # in the wrapper: the handed-over plan starts at the human's command (the scripted evaluator says steer 1)
     human = (0.25, 0.3)
     anchored = run(wrapped(), 1, human=human)[0]["assist"]["human_plan"]
-    raw = run(wrapped(anchor_human_plan=False), 1, human=human)[0]["assist"]["human_plan"]
+    raw = run(wrapped(selection__anchor=False), 1, human=human)[0]["assist"]["human_plan"]
     np.testing.assert_allclose(anchored[0], human, atol=1e-6)
     np.testing.assert_allclose(raw[0], [1.0, 1.0], atol=1e-6)
     np.testing.assert_allclose(anchored[5:], raw[5:], atol=1e-6)
 
 
 def test_request_takeover_with_the_risk_trigger_off():
-    env = wrapped(auto_trigger=False)  # the scripted evaluator's plans are all risky
+    env = wrapped(trigger__auto=False)  # the scripted evaluator's plans are all risky
     trace = run(env, 4)
     assert not any(i["assist"]["triggered"] for i in trace) and trace[-1]["assist"]["risk"] > 0.5
     env.request_takeover()
@@ -291,65 +308,78 @@ def test_request_takeover_with_the_risk_trigger_off():
 
 
 def test_escalation_raises_the_ramp_when_the_human_plan_fails_the_certificate():
-    steep = dict(rho_min=0.1, ramp_replans=4, t_exec=2)  # ρ steps by 0.3 per replan, every 2 steps
-    free = run(wrapped(escalate_rho=True, **steep), 8, human=(1.0, 1.0))
-    fixed = run(wrapped(escalate_rho=False, **steep), 8, human=(1.0, 1.0))
+    steep = dict(authority__rho_min=0.1)  # ρ steps by 0.3 per replan, every 2 steps
+    free = run(wrapped(selection__escalate=True, **steep), 8, human=(1.0, 1.0))
+    fixed = run(wrapped(selection__escalate=False, **steep), 8, human=(1.0, 1.0))
     assert [round(i["assist"]["rho"], 3) for i in fixed] == [0.1, 0.1, 0.4, 0.4, 0.7, 0.7, 1.0, 1.0]
     assert fixed[0]["assist"]["plan_certificate"] <= 0  # the human's hard right turn, barely noised, leaves the road
     rhos = [i["assist"]["rho"] for i in free]
     assert rhos[0] == pytest.approx(0.55) and all(b >= a for a, b in zip(rhos, rhos[1:], strict=False))
     assert free[0]["assist"]["plan_rho"] == pytest.approx(0.55) and free[0]["assist"]["plan_certificate"] > 0
-    hard = run(wrapped("hard_switch", plan_candidates=1), 2)  # no ramp to escalate; one candidate
+    hard = run(wrapped("hard_switch", selection__candidates=1), 2)  # no ramp to escalate; one candidate
     assert hard[0]["assist"]["plan_rho"] == 1.0
-    with pytest.raises(ValueError, match="plan_candidates"):
-        SharedAutonomyConfig(plan_candidates=0)
-    with pytest.raises(ValueError, match="certificate_margin"):
-        SharedAutonomyConfig(certificate_margin=-1.0)
 
 
 def test_a_hard_switch_chooses_its_first_plan_without_the_humans_last_action(monkeypatch):
-    import dsafe_agents.wrapper as wrapper_module
+    import dsafe_agents.controller.controller as controller_module
 
     seen = []
-    real = wrapper_module.certified_plan
+    real = controller_module.certified_plan
 
-    def spy(*args, **kwargs):
-        seen.append(args[15])  # the continuity weight of the choice among safe candidates
-        return real(*args, **kwargs)
+    def spy(request):
+        seen.append(request.continuity)  # the weight of the jump from the last action in the choice
+        return real(request)
 
-    monkeypatch.setattr(wrapper_module, "certified_plan", spy)
-    run(wrapped("hard_switch", plan_continuity=2.5, t_exec=1), 3)
+    monkeypatch.setattr(controller_module, "certified_plan", spy)
+    run(wrapped("hard_switch", selection__continuity=2.5, t_exec=1), 3)
     assert seen == [0.0, 2.5, 2.5]  # the switch ignores the human; the copilot's own plans stay continuous
     seen.clear()
-    run(wrapped("diffusion_safe", plan_continuity=2.5, t_exec=1), 3)
+    run(wrapped("diffusion_safe", selection__continuity=2.5, t_exec=1), 3)
     assert seen == [2.5, 2.5, 2.5]
 
 
-def test_the_wrappers_guidance_smooths_but_no_guidance_is_the_prior_alone():
-    from dsafe_agents.wrapper import HANDOVER_SMOOTHNESS
+def test_each_method_plans_with_its_own_guidance_and_selection():
+    from dsafe_agents.controller.methods import make_method
+    from dsafe_agents.guidance import GuidanceConfig
 
-    assert SharedAutonomyConfig().guidance.smoothness == HANDOVER_SMOOTHNESS > 0
-    assert SharedAutonomyConfig().effective_guidance.smoothness == HANDOVER_SMOOTHNESS
-    prior = SharedAutonomyConfig(method="no_guidance").effective_guidance
-    assert prior.scale == 0.0 and prior.smoothness == 0.0
+    cfg = SharedAutonomyConfig()
+    assert cfg.guidance.smoothness > 0  # the shipped guidance smooths
+    assert make_method("diffusion_safe").guidance(cfg.guidance) == cfg.guidance
+    assert make_method("no_guidance").guidance(cfg.guidance) == GuidanceConfig.off()  # the prior alone
+    sel = make_method("no_guidance").selection(cfg.selection)
+    assert sel.candidates == 1 and not sel.escalate
+    assert not make_method("hard_switch").selection(cfg.selection).escalate
+    assert make_method("diffusion_safe").selection(cfg.selection).escalate == cfg.selection.escalate
+    np.testing.assert_allclose(make_method("simple_blend").execute(np.array([1.0, 0.0]), np.zeros(2), 0.25),
+                               [0.75, 0.0])
 
 
-def test_coherent_noise_shifts_the_copilots_noise_from_one_replan_to_the_next(monkeypatch):
-    import dsafe_agents.wrapper as wrapper_module
+def test_the_controller_runs_without_gym():
+    from dsafe_agents import SharedAutonomyController
 
-    banks = []
-    real = wrapper_module.certified_plan
+    env = gym.make("DSafeCarRacing-v0")
+    obs, _ = env.reset(seed=2)
+    ctrl = SharedAutonomyController(ScriptedEvaluator(steer=1.0, throttle=1.0, t_pred=30),
+                                    GaussianCopilot(STRAIGHT_PLAN, s=0.2, K=10), BicycleModel(),
+                                    config=SharedAutonomyConfig().override({**PINNED, "method": "diffusion_safe"}))
+    with pytest.raises(RuntimeError, match="reset"):
+        ctrl.decide([0.0, 0.3])
+    ctrl.reset(certificate=env.unwrapped.certificate, seed=2)
+    decisions = []
+    for _ in range(4):
+        d = ctrl.step(obs, [0.0, 0.3])
+        decisions.append(d)
+        obs, *_ = env.step(d.action)
+    assert decisions[0].assist["triggered"] and decisions[0].assist["phase"] == "handover"
+    wrapped_trace = run(wrapped(), 4, seed=2)
+    for d, info in zip(decisions, wrapped_trace, strict=True):  # the wrapper is the same loop
+        np.testing.assert_array_equal(d.action, info["executed_action"])
 
-    def spy(*args, **kwargs):
-        banks.append(None if args[-1] is None else args[-1].clone())  # the noise handed to the copilot's levels
-        return real(*args, **kwargs)
 
-    monkeypatch.setattr(wrapper_module, "certified_plan", spy)
-    run(wrapped("copilot_only", coherent_noise=True, t_exec=1, plan_candidates=2), 4)
-    assert len(banks) == 4 and banks[0].shape[:2] == (4, 2)
-    for a, b in zip(banks, banks[1:], strict=False):
-        torch.testing.assert_close(b[:, :, :-1], a[:, :, 1:])  # the same noise for the same future steps
-        assert not torch.equal(b[:, :, -1], a[:, :, -1])
-    banks.clear()
-    run(wrapped("copilot_only", t_exec=1, plan_candidates=2), 2)
-    assert banks == [None, None]  # off by default: every replan draws fresh noise
+def test_the_wrapper_refuses_an_env_without_the_dsafe_contract():
+    with pytest.raises(TypeError, match="Dict observation space"):
+        SharedAutonomyWrapper(gym.make("CartPole-v1"), ScriptedEvaluator(), GaussianCopilot(STRAIGHT_PLAN),
+                              BicycleModel())
+    with pytest.raises(TypeError, match="certificate"):
+        SharedAutonomyWrapper(gym.make("CarRacing-v3"), ScriptedEvaluator(), GaussianCopilot(STRAIGHT_PLAN),
+                              BicycleModel())

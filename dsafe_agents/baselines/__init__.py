@@ -4,7 +4,6 @@ from dsafe_agents.baselines.base import (
     BaselineConfig,
     BaselinePolicy,
     is_baseline_checkpoint,
-    load_baseline,
 )
 from dsafe_agents.baselines.bet import BehaviorTransformer, BETConfig, focal_loss, kmeans
 from dsafe_agents.baselines.lstm_gmm import LSTMGMM, LSTMGMMConfig
@@ -23,6 +22,5 @@ __all__ = [
     "focal_loss",
     "is_baseline_checkpoint",
     "kmeans",
-    "load_baseline",
     "train_baseline",
 ]

@@ -208,14 +208,3 @@ def is_baseline_checkpoint(path: str | os.PathLike) -> bool:
     except Exception:
         return False
     return isinstance(payload, dict) and payload.get("format") == BASELINE_FORMAT
-
-
-def load_baseline(path: str | os.PathLike, role: str | None = None) -> BaselinePolicy:
-    """Load an LSTM-GMM or BET checkpoint; with ``role``, check it was trained as that component."""
-    import dsafe_agents.baselines.bet  # noqa: F401  (registers the kinds)
-    import dsafe_agents.baselines.lstm_gmm  # noqa: F401
-
-    model = BaselinePolicy.load(path)
-    if role is not None and model.role != role:
-        raise ValueError(f"{path}: is a {model.KIND} {model.role!r}, expected a {role!r}")
-    return model

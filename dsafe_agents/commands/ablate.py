@@ -6,7 +6,7 @@ w/o action, w/o vision, observation 15/25, prediction 25/35) on ``--eval-data``;
 variants of Table II (default 10/15, w/o position, w/o vision, observation 5/15, prediction
 10/20) on ``--copilot-data``; and LSTM-GMM and BET in both roles (Tables IV, V), all through
 ``dsafe train`` (so the same data, horizons, split, optimiser and seed). Then it measures each
-with :mod:`dsafe_agents.baselines.metrics` (evaluators: minADE-K / minAOE-K on the held-out
+with :mod:`dsafe_agents.evaluation.component_metrics` (evaluators: minADE-K / minAOE-K on the held-out
 episodes of ``--eval-data``; copilots: F1 / collision / off-road by simulator execution on
 ``--tracks`` tracks of ``--eval-data`` × ``--trials``), and writes one JSON record per variant
 under ``OUT/records/``, ``OUT/tables.md`` (the four Markdown tables) and ``OUT/ablate.json``
@@ -207,17 +207,14 @@ class _Runner:
         """Component metrics of one checkpoint (cached as ``records/<role>_<key>.json``)."""
         import torch
 
-        from dsafe_agents.baselines.base import is_baseline_checkpoint, load_baseline
-        from dsafe_agents.baselines.metrics import copilot_trials, evaluator_metrics
-        from dsafe_agents.copilot import Copilot
         from dsafe_agents.data.store import open_store
-        from dsafe_agents.evaluator import Evaluator
+        from dsafe_agents.evaluation.component_metrics import copilot_trials, evaluator_metrics
+        from dsafe_agents.policies import load_policy
 
         rec_path = self.out / "records" / f"{role}_{key}.json"
         if rec_path.is_file():
             return json.loads(rec_path.read_text())
-        model = load_baseline(ckpt, role) if is_baseline_checkpoint(ckpt) else \
-            (Evaluator if role == "evaluator" else Copilot).load(ckpt)
+        model = load_policy(ckpt, role)
         root = open_store(self.args.eval_data)
         progress = not self.args.no_progress
         t0 = time.perf_counter()

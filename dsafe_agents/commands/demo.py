@@ -3,8 +3,8 @@
 1. Drives one episode with a centreline-following controller and writes
    ``OUT/demo_track.png``: the safety certificate V (signed distance, world
    units) with the driven path, and the top-down render.
-2. With the shipped default models (``dsafe_agents/defaults``), runs
-   ``dsafe benchmark`` on a fixed set of unseen track seeds and writes the
+2. With the shipped default models and configuration (``dsafe_agents/defaults``), runs
+   the handover benchmark on a fixed set of unseen track seeds and writes the
    Table III-style table, the rho sweeps, the command traces and a handover
    GIF to ``OUT/handover`` (``--env-only`` skips it);
 3. runs it again handing over ``--forced-lead`` seconds before each unassisted
@@ -16,40 +16,69 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dsafe_agents.commands._common import add_config_arguments, resolve_config, usage_error
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs"), help="output folder")
-    parser.add_argument("--seed", type=int, default=0, help="track / episode seed")
-    parser.add_argument("--max-steps", type=int, default=1000, help="episode step limit (10 Hz)")
+    parser.add_argument("--seed", type=int, default=0, help="track / episode seed of the track picture")
+    parser.add_argument("--max-steps", type=int, default=1000, help="step limit of the track picture's episode")
     parser.add_argument("--env-only", action="store_true", help="only the track picture, no benchmark")
     parser.add_argument("--episodes", type=int, default=3, help="benchmark track seeds per human preset")
     parser.add_argument("--humans", default="distracted,aggressive,novice", help="benchmark human presets")
     parser.add_argument("--workers", type=int, default=2, help="benchmark worker processes")
-    parser.add_argument("--sampler-steps", type=int, default=10, help="strided reverse steps per plan")
+    parser.add_argument("--bench-steps", type=int, default=500, help="step limit of a benchmark episode")
     parser.add_argument("--forced-lead", type=float, default=0.4,
                         help="seconds before the unassisted failure of the forced-handover table (0: skip it)")
+    add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     track_picture(args)
     if args.env_only:
         return 0
-    from dsafe_agents.cli import main as dsafe
-    from dsafe_agents.wrapper import load_default_models
+    from dsafe_agents.policies import load_default_models
 
+    assist = resolve_config(args, "demo")
     try:
-        load_default_models()
+        models = load_default_models()
     except FileNotFoundError as e:
         print(f"skipping the handover benchmark: {e}")
         return 0
-    common = ["benchmark", "--episodes", str(args.episodes), "--humans", args.humans, "--methods", "all",
-              "--workers", str(args.workers), "--sampler-steps", str(args.sampler_steps), "--max-steps", "500"]
-    rc = dsafe([*common, "--sweep-triggers", "8", "--rho-min-values", "0.1,0.3,0.6,1.0", "--rho-min-episodes", "1",
-                "--out", str(args.out / "handover")])
-    if rc != 0 or not args.forced_lead:
-        return rc
-    return dsafe([*common, "--forced-lead", str(args.forced_lead), "--no-figures",
-                  "--out", str(args.out / "handover_forced")])
+    humans = tuple(h for h in args.humans.split(",") if h)
+    handover(args.out / "handover", models, assist, humans, args, forced_lead=None)
+    if args.forced_lead:
+        handover(args.out / "handover_forced", models, assist, humans, args, forced_lead=args.forced_lead)
+    return 0
+
+
+def handover(out: Path, models, assist, humans, args: argparse.Namespace, *, forced_lead: float | None) -> None:
+    """The handover benchmark on the demo's seeds; figures only for the triggered run."""
+    import time
+
+    from dsafe_agents.controller import HANDOVER_METHODS
+    from dsafe_agents.evaluation.benchmark import BenchmarkConfig, run_benchmark
+    from dsafe_agents.evaluation.report import FigureOptions, write_figures, write_report
+
+    try:
+        cfg = BenchmarkConfig(episodes=args.episodes, humans=humans, methods=HANDOVER_METHODS,
+                              max_steps=args.bench_steps, workers=args.workers, assist=assist,
+                              forced_lead=forced_lead)
+    except ValueError as e:
+        raise usage_error("demo", e) from e
+    t0 = time.perf_counter()
+    result = run_benchmark(cfg, models)
+    wall = time.perf_counter() - t0
+    tables = write_report(out, result, cfg, wall)
+    title = "handed over {forced_lead} s before the unassisted failure" if forced_lead else "with the shipped trigger"
+    print(f"\nTable III, {title.format(forced_lead=forced_lead)}:\n{tables['table_iii']}")
+    print(f"\nTrigger against the unassisted counterfactual:\n{tables['trigger']}")
+    print(f"\nJerk and fidelity over the paper's window as written:\n{tables['paper_window']}")
+    if forced_lead is None:
+        opts = FigureOptions(sweep_triggers=8, rho_min_values=(0.1, 0.3, 0.6, 1.0), rho_min_episodes=1)
+        for path in write_figures(out, cfg, models, result, opts):
+            print(f"wrote {path}")
+    print(f"wrote {out} in {wall / 60:.1f} min of episodes")
 
 
 def track_picture(args: argparse.Namespace) -> None:

@@ -45,8 +45,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="the small smoke-test size")
     parser.add_argument("--seed", type=int, default=0, help="base seed of collection and training")
     parser.add_argument("--workers", type=int, default=2, help="benchmark worker processes")
-    parser.add_argument("--sampler-steps", type=int, default=10,
-                        help="strided reverse steps in the calibration and the benchmark (0: the full K-step chain)")
     parser.add_argument("--skip-benchmark", action="store_true", help="stop after the component metrics")
 
 
@@ -65,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from dsafe_agents.cli import main as dsafe
-    from dsafe_agents.defaults import code_revision
+    from dsafe_agents.evaluation.shipping import code_revision
 
     size = SIZES["quick" if args.quick else "default"]
     out: Path = args.out
@@ -138,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
                str(dyn), "--windows", str(size["eval_windows"]), "--latent-cache", str(cache),
                "--out", str(metrics.parent), "--no-progress"])
         manifest.setdefault("metrics", {})[kind] = json.loads(metrics.read_text())
-    sampler = ["--sampler-steps", str(args.sampler_steps)]
+    sampler: list[str] = []
     trig = out / "trigger" / "trigger.json"
     stage("calibrate trigger", trig.exists(),
           ["calibrate-trigger", "--out", str(trig.parent), "--evaluator", str(out / "evaluator" / "evaluator.pt"),
@@ -153,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
                   "--dynamics", str(dyn), "--max-steps", str(size["bench_steps"]), "--workers", str(args.workers),
                   *sampler]
         for name, folder, key, extra in (
-            ("handover benchmark", "handover", "table_iii", ["--trigger", str(trig)]),
+            ("handover benchmark", "handover", "table_iii", ["--config", str(trig.parent / "config.json")]),
             ("handover benchmark, forced lead", "handover_forced", "table_iii_forced_lead",
              ["--forced-lead", str(FORCED_LEAD), "--no-figures"]),
         ):

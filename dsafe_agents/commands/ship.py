@@ -1,10 +1,11 @@
-"""Export trained models as the package's shipped defaults (half precision) with a manifest.
+"""Export trained models as the package's shipped defaults (half precision) with their configuration and manifest.
 
-Writes ``evaluator.pt``, ``copilot.pt`` (float16 payloads, loaded back into
-float32 weights), ``bicycle.json``, ``trigger.json`` (the calibrated risk
-trigger) and ``manifest.json`` into ``--out`` (default: the package's
-``dsafe_agents/defaults``), replacing each file atomically. ``--run`` takes
-everything from one ``dsafe pipeline`` run folder and copies its manifest
+Writes ``evaluator.pt``, ``copilot.pt`` (float16 payloads, loaded back into float32 weights),
+``bicycle.json``, ``config.json`` (the shared-autonomy configuration the models ship with: the current
+shipped one, with ``--config`` and ``--set`` on top, e.g. the ``config.json`` of ``dsafe
+calibrate-trigger``) and ``manifest.json`` into ``--out`` (default: the package's
+``dsafe_agents/defaults``), replacing each file atomically. ``--run`` takes everything from one
+``dsafe pipeline`` run folder (its models, surrogate, calibrated trigger) and copies its manifest
 (command, seeds, data sizes, code revisions, wall times, metrics) in.
 """
 
@@ -12,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+from dsafe_agents.commands._common import add_config_arguments, resolve_config, usage_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--evaluator", type=Path, default=None, help="evaluator checkpoint")
     parser.add_argument("--copilot", type=Path, default=None, help="copilot checkpoint")
     parser.add_argument("--dynamics", type=Path, default=None, help="fitted bicycle-model JSON")
-    parser.add_argument("--trigger", type=Path, default=None, help="trigger.json of `dsafe calibrate-trigger`")
+    add_config_arguments(parser)
     parser.add_argument("--out", type=Path, default=DEFAULTS_DIR, help="defaults folder")
     parser.add_argument("--built-by", default="", help="the command that trained the models (for the manifest)")
     parser.add_argument("--metrics", type=Path, nargs="*", default=[],
@@ -31,16 +34,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import json
-    import shutil
 
     import torch
 
-    from dsafe_agents.copilot import Copilot
-    from dsafe_agents.defaults import code_revision, half_precision, quick_check, sha256, write_manifest
-    from dsafe_agents.dynamics import BicycleModel
-    from dsafe_agents.evaluation.trigger_calibration import load_trigger
-    from dsafe_agents.evaluator import Evaluator
-    from dsafe_agents.models.checkpoint import save_checkpoint
+    from dsafe_agents.evaluation.shipping import ship
 
     torch.set_num_threads(1)
     pipeline = None
@@ -48,57 +45,24 @@ def run(args: argparse.Namespace) -> int:
         try:
             pipeline = json.loads((args.run / "manifest.json").read_text())
         except (OSError, ValueError) as e:
-            raise SystemExit(f"--run {args.run}: no readable pipeline manifest.json ({e})") from e
+            raise usage_error("ship", f"--run {args.run}: no readable pipeline manifest.json ({e})") from e
         args.evaluator = args.evaluator or args.run / "evaluator" / "evaluator.pt"
         args.copilot = args.copilot or args.run / "copilot" / "copilot.pt"
         args.dynamics = args.dynamics or args.run / "bicycle.json"
-        args.trigger = args.trigger or args.run / "trigger" / "trigger.json"
+        calibrated = args.run / "trigger" / "config.json"
+        if args.config is None and calibrated.exists():
+            args.config = calibrated
         args.built_by = args.built_by or pipeline.get("command", "")
     for name in ("evaluator", "copilot", "dynamics"):
         if getattr(args, name) is None:
-            raise SystemExit(f"dsafe ship: pass --run or --{name}")
-    ev, cp = Evaluator.load(args.evaluator), Copilot.load(args.copilot)
-    trigger = None
-    if args.trigger is not None:
-        try:
-            trigger = load_trigger(args.trigger)
-        except ValueError as e:
-            raise SystemExit(f"--trigger {e}") from e
-    BicycleModel.load(args.dynamics)  # refuse a bad surrogate file before writing anything
-    args.out.mkdir(parents=True, exist_ok=True)
-    files = {}
-    for name, model, src in (("evaluator.pt", ev, args.evaluator), ("copilot.pt", cp, args.copilot)):
-        dst = save_checkpoint(half_precision(model.to_payload()), args.out / name)
-        files[name] = {"source": str(src), "bytes": dst.stat().st_size, "sha256": sha256(dst)}
-    tmp = args.out / ".bicycle.json.tmp"
-    shutil.copyfile(args.dynamics, tmp)
-    tmp.replace(args.out / "bicycle.json")
-    files["bicycle.json"] = {"source": str(args.dynamics), "bytes": (args.out / "bicycle.json").stat().st_size,
-                             "sha256": sha256(args.out / "bicycle.json")}
-    if trigger is not None:
-        tmp = args.out / ".trigger.json.tmp"
-        tmp.write_text(json.dumps(trigger, indent=1))
-        tmp.replace(args.out / "trigger.json")
-        files["trigger.json"] = {"source": str(args.trigger), "bytes": (args.out / "trigger.json").stat().st_size,
-                                 "sha256": sha256(args.out / "trigger.json")}
-    # the check runs on the exported (half-precision) files, as a user loads them
-    shipped = (Evaluator.load(args.out / "evaluator.pt"), Copilot.load(args.out / "copilot.pt"),
-               BicycleModel.load(args.out / "bicycle.json"))
-    rev = code_revision()
-    metrics = {}
-    for p in args.metrics:
-        metrics[p.name] = json.loads(p.read_text()) if p.suffix == ".json" else p.read_text()
-    manifest = {
-        "built_by": args.built_by, "code_revision": rev, "files": files,
-        "total_bytes": sum(f["bytes"] for f in files.values()),
-        "evaluator_train_info": ev.train_info, "copilot_train_info": cp.train_info,
-        "metrics": metrics, "quick_check": quick_check(*shipped),
-    }
-    if trigger is not None:
-        manifest["trigger"] = trigger["setting"]
-    if pipeline is not None:
-        manifest["pipeline"] = pipeline
-    write_manifest(args.out / "manifest.json", manifest)
+            raise usage_error("ship", f"pass --run or --{name}")
+    config = resolve_config(args, "ship")
+    metrics = {p.name: json.loads(p.read_text()) if p.suffix == ".json" else p.read_text() for p in args.metrics}
+    try:
+        manifest = ship(args.out, evaluator=args.evaluator, copilot=args.copilot, dynamics=args.dynamics,
+                        config=config, built_by=args.built_by, metrics=metrics, pipeline=pipeline)
+    except (ValueError, FileNotFoundError) as e:
+        raise usage_error("ship", e) from e
     print(json.dumps({k: manifest[k] for k in ("files", "total_bytes", "quick_check")}, indent=1))
     print(f"wrote {args.out}")
     return 0

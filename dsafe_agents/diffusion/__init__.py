@@ -1,12 +1,12 @@
-"""Diffusion machinery: the cosine schedule, DDPM forward/reverse processes and the 1-D U-Net ε_θ."""
+"""Diffusion machinery: the cosine schedule, the DDPM forward/reverse steps, the samplers and the 1-D U-Net ε_θ."""
 
+from dsafe_agents.diffusion.sampler import DDIMSampler, DDPMSampler, Sampler, SamplerConfig
 from dsafe_agents.diffusion.sampling import (
     epsilon_loss,
     posterior_mean,
     q_sample,
     q_step,
     reverse_step,
-    sample_loop,
     tweedie_x0,
 )
 from dsafe_agents.diffusion.schedule import CosineSchedule, ScheduleConfig
@@ -15,6 +15,10 @@ from dsafe_agents.diffusion.unet import ConditionalUnet1D, UNetConfig
 __all__ = [
     "CosineSchedule",
     "ConditionalUnet1D",
+    "DDIMSampler",
+    "DDPMSampler",
+    "Sampler",
+    "SamplerConfig",
     "ScheduleConfig",
     "UNetConfig",
     "epsilon_loss",
@@ -22,6 +26,5 @@ __all__ = [
     "q_sample",
     "q_step",
     "reverse_step",
-    "sample_loop",
     "tweedie_x0",
 ]

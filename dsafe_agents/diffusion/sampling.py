@@ -1,4 +1,6 @@
-"""DDPM forward process, ε-prediction loss, reverse step and sampling loop (Sec. II-D, II-E).
+"""DDPM forward process, Tweedie estimate, posterior mean, reverse step and ε-prediction loss (Sec. II-D, II-E).
+
+The reverse chains that run these steps are the samplers of :mod:`dsafe_agents.diffusion.sampler`.
 
 All functions work on plans ``x`` of any shape ``(B, ...)`` (here ``(B, t_pred, 2)``
 in normalised action space) and a step ``k`` that is either a Python int (the same
@@ -56,13 +58,23 @@ def posterior_mean(
 
 
 def reverse_step(
-    x_k: torch.Tensor, eps: torch.Tensor, k: int | torch.Tensor, noise: torch.Tensor, schedule: CosineSchedule
+    x_k: torch.Tensor,
+    eps: torch.Tensor,
+    k: int | torch.Tensor,
+    noise: torch.Tensor,
+    schedule: CosineSchedule,
+    guidance_step: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """One reverse (denoising) step (Eq. 7): ``x^{k-1} = α_k (x^k − γ_k ε) + σ_k z``.
 
-    ``σ_1 = 0``, so the last step (k = 1) returns the posterior mean whatever ``noise`` is.
+    With ``guidance_step`` (``λ(k) ∇J_safe``, and any other guidance term) it is the safety-guided step of
+    Eq. 12: ``x^{k-1} = μ_C + λ(k) ∇J_safe + σ_k z``. ``σ_1 = 0``, so the last step (k = 1) returns the
+    (guided) posterior mean whatever ``noise`` is.
     """
-    return posterior_mean(x_k, eps, k, schedule) + _at(schedule.sigmas, k, x_k) * noise
+    mean = posterior_mean(x_k, eps, k, schedule)
+    if guidance_step is not None:
+        mean = mean + guidance_step
+    return mean + _at(schedule.sigmas, k, x_k) * noise
 
 
 def epsilon_loss(
@@ -88,38 +100,3 @@ def epsilon_loss(
     if reduction != "mean":
         raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
     return per.mean()
-
-
-def sample_loop(
-    eps_fn: EpsFn,
-    x_start: torch.Tensor,
-    k_start: int,
-    schedule: CosineSchedule,
-    generator: torch.Generator | None = None,
-    guidance: Guidance | None = None,
-) -> torch.Tensor:
-    """Run the reverse chain k = k_start, ..., 1 from ``x_start = x^{k_start}`` and return ``x^0``.
-
-    ``x_start`` is pure noise for ``k_start = K`` (Eq. 7-9) or a forward-noised plan from
-    :func:`q_sample` for partial diffusion (Eq. 13, Sec. II-E); ``k_start = 0`` returns
-    ``x_start``. ``eps_fn(x_k, k)`` is called under ``torch.no_grad()`` with an int step.
-
-    ``guidance``, if given, is called as ``guidance(x_k, x0_hat, k)`` with the Tweedie
-    estimate ``x0_hat`` (Eq. 10, detached), outside ``no_grad`` so it may differentiate
-    through a rollout; its return value is added to the posterior mean before the noise,
-    which is Eq. 12 when it returns ``λ(k) ∇J_safe(x0_hat)``.
-    """
-    if int(k_start) != k_start or not 0 <= k_start <= schedule.K:
-        raise ValueError(f"k_start must be an integer in 0..{schedule.K}, got {k_start!r}")
-    x = x_start
-    for k in range(int(k_start), 0, -1):
-        with torch.no_grad():
-            eps = eps_fn(x, k)
-            mean = posterior_mean(x, eps, k, schedule)
-        if guidance is not None:
-            with torch.no_grad():
-                x0_hat = tweedie_x0(x, eps, k, schedule)
-            mean = mean + guidance(x, x0_hat, k).detach()
-        noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-        x = mean + _at(schedule.sigmas, k, x) * noise
-    return x

@@ -23,16 +23,16 @@ trigger's timing.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from dsafe_agents import configuration
+from dsafe_agents.controller import HANDOVER_METHODS, METHODS, SharedAutonomyConfig
 from dsafe_agents.evaluation.metrics import handover_outcome
 from dsafe_agents.evaluation.workers import model_pool, worker_models
-from dsafe_agents.wrapper import CONTROL_PERIOD, METHODS, SharedAutonomyConfig
-
-HANDOVER_METHODS = ("diffusion_safe", "no_guidance", "hard_switch", "simple_blend")
+from dsafe_env.kinematics import CONTROL_PERIOD
 
 
 @dataclass
@@ -69,7 +69,7 @@ class BenchmarkConfig:
         from dsafe_agents.drivers import PRESETS
 
         if isinstance(self.assist, dict):
-            self.assist = SharedAutonomyConfig(**self.assist)
+            self.assist = SharedAutonomyConfig.from_dict(self.assist)
         for name in ("episodes", "max_steps", "workers"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
@@ -90,12 +90,12 @@ class BenchmarkConfig:
             raise ValueError("at least one human preset and one method are needed")
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return configuration.to_dict(self)
 
 
 def nominal_window(assist: SharedAutonomyConfig) -> int:
     """Steps of a full ρ ramp, trigger to ρ = 1 included: every method is scored over at least this window."""
-    return (assist.ramp_replans - 1) * assist.t_exec + 1
+    return (assist.authority.ramp_replans - 1) * assist.t_exec + 1
 
 
 def unassisted_failure(human: str, seed: int, max_steps: int, env_kwargs: dict[str, Any]) -> int | None:
@@ -138,8 +138,7 @@ def assisted_episode(
     from dsafe_agents.wrapper import SharedAutonomyWrapper
 
     ev, cp, dyn = models
-    assist = SharedAutonomyConfig(**{**asdict(config.assist), "method": method,
-                                     **({} if forced_step is None else {"auto_trigger": False})})
+    assist = config.assist.override({"method": method, **({} if forced_step is None else {"trigger.auto": False})})
     base = gym.make(
         "DSafeCarRacing-v0", max_episode_steps=config.max_steps, render_mode="rgb_array" if render else None,
         **config.env_kwargs,

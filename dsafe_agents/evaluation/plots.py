@@ -38,7 +38,7 @@ def rho_sweep(
     rhos: np.ndarray,
     guidance: Any,
     samples: int = 8,
-    sampler_steps: int | None = None,
+    sampler: Any = None,
     seed: int = 0,
     env_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, np.ndarray]:
@@ -46,17 +46,16 @@ def rho_sweep(
 
     "Without guidance" is the copilot's prior alone (λ0 = 0 and no smoothness term), as ``no_guidance``.
     """
-    import dataclasses
-
     import gymnasium as gym
     import torch
 
     import dsafe_env  # noqa: F401
-    from dsafe_agents.handover import fit_horizon, guided_plan
+    from dsafe_agents.guidance import GuidanceConfig
+    from dsafe_agents.partial_diffusion import fit_horizon, guided_plan
     from dsafe_agents.risk import horizon_certificate
 
     _, cp, dyn = models
-    off = dataclasses.replace(guidance, scale=0.0, smoothness=0.0)  # the copilot's prior alone, as no_guidance
+    off = GuidanceConfig.off()  # the copilot's prior alone, as no_guidance
     env = gym.make("DSafeCarRacing-v0", **(env_kwargs or {}))
     gen = torch.Generator().manual_seed(seed)
     keys = ("ade_human", "ade_copilot", "unsafe_guided", "unsafe_plain")
@@ -66,11 +65,12 @@ def rho_sweep(
         cert = env.unwrapped.certificate
         human = fit_horizon(torch.as_tensor(c["human_plan"], dtype=torch.float32), cp.config.t_pred)
         args = (cp, c["copilot_window"], c["state"], cert, dyn)
-        ref, _ = guided_plan(*args, 1.0, None, guidance, c["prev_action"], gen, samples, sampler_steps)
+        kw = {"prev_action": c["prev_action"], "generator": gen, "n": samples, "sampler": sampler}
+        ref, _ = guided_plan(*args, config=guidance, **kw)
         ref = ref.mean(0)
         for j, rho in enumerate(rhos):
             for key, cfg in (("unsafe_guided", guidance), ("unsafe_plain", off)):
-                plans, _ = guided_plan(*args, float(rho), human, cfg, c["prev_action"], gen, samples, sampler_steps)
+                plans, _ = guided_plan(*args, rho=float(rho), human_plan=human, config=cfg, **kw)
                 r = horizon_certificate(cert, dyn, c["state"], plans, c["prev_action"]).detach()
                 out[key][i, j] = float((r <= 0).float().mean())
                 if key == "unsafe_guided":
@@ -135,7 +135,7 @@ def plot_trigger_calibration(rows: list[dict[str, Any]], config: Any, out_dir: P
     for h in config.horizons:
         best = []
         for eta in config.thresholds:
-            cand = [r for r in rows if r["risk_horizon"] == h and r["risk_threshold"] == eta]
+            cand = [r for r in rows if r["horizon"] == h and r["threshold"] == eta]
             best.append(max(cand, key=lambda r: (r["J"], -r["alarm"])))
         ax.plot(config.thresholds, [r["J"] for r in best], "o-", label=f"{h} steps")
         ax2.plot(config.thresholds, [100 * r["alarm_rate"] for r in best], "o-")
@@ -186,4 +186,34 @@ def write_gif(frames: list[np.ndarray], path: Path, fps: int = 10, max_side: int
         raise ValueError("no frames to write")
     stride = max(1, int(np.ceil(max(frames[0].shape[:2]) / max_side)))
     imageio.mimsave(path, [f[::stride, ::stride] for f in frames], duration=1.0 / fps, loop=0)
+    return path
+
+
+def plot_sampled_plans(xy: np.ndarray, true_xy: np.ndarray, state: np.ndarray, path: Path, title: str, n: int = 4,
+                       ) -> Path:
+    """Rolled-out sampled plans (thin) and the recorded future (black) of ``n`` windows, in the car's frame."""
+    plt = _plt()
+    idx = np.linspace(0, len(xy) - 1, n).round().astype(int)
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.4))
+    for ax, i in zip(np.atleast_1d(axes), idx, strict=True):
+        x0, y0, th = (float(v) for v in state[i, :3])
+        c, s = np.cos(th), np.sin(th)
+
+        def ego(p, x0=x0, y0=y0, c=c, s=s):  # forward = up, right = right
+            d = p - np.array([x0, y0])
+            return np.stack([d[..., 0] * s - d[..., 1] * c, d[..., 0] * c + d[..., 1] * s], -1)
+
+        for k in range(xy.shape[1]):
+            e = ego(xy[i, k])
+            ax.plot(e[:, 0], e[:, 1], lw=0.8, alpha=0.6)
+        e = ego(true_xy[i])
+        ax.plot(e[:, 0], e[:, 1], "k-", lw=2, label="recorded")
+        ax.plot([0], [0], "bs")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"window {i}", fontsize=8)
+    np.atleast_1d(axes)[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
     return path

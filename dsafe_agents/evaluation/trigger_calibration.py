@@ -35,13 +35,20 @@ warm-up are chosen here from data instead of being assumed:
 from __future__ import annotations
 
 import itertools
-from dataclasses import asdict, dataclass
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from dsafe_agents import configuration
+from dsafe_agents.controller import SharedAutonomyConfig
 from dsafe_agents.evaluation.workers import model_pool, worker_models
-from dsafe_agents.wrapper import CONTROL_PERIOD, SharedAutonomyConfig
+from dsafe_agents.trigger import RiskTrigger, TriggerConfig
+from dsafe_env.kinematics import CONTROL_PERIOD
 
 OBJECTIVES = ("in_time", "timely", "youden")
 CALIBRATION_DRIVERS = ("expert", "human:careful", "human:average", "human:novice", "human:distracted")
@@ -65,9 +72,8 @@ class CalibrationConfig:
         inaction: whether to replay with and/or without the held-command check (``RiskConfig.inaction``).
         min_lead: a trigger closer than this to the failure (s) is late: the copilot has no room left.
         max_lead: a trigger further than this before the failure (s) is early: nothing was wrong yet.
-        num_samples: N evaluator samples per replan (paper 15).
-        sampler_steps: strided reverse steps of the evaluator (``None``: the full chain).
-        t_exec: steps between replans (the wrapper's default, 1).
+        assist: the shared-autonomy settings of the drives (``method`` is ``human_only`` and the trigger scores
+            whole plans; its ``trigger.num_samples``, ``sampler`` and ``t_exec`` are the ones calibrated for).
         workers: worker processes.
         objective: ``"in_time"``, ``"timely"`` or ``"youden"`` (module docstring).
     """
@@ -84,9 +90,7 @@ class CalibrationConfig:
     inaction: tuple[bool, ...] = (False, True)
     min_lead: float = 0.3
     max_lead: float = 3.0
-    num_samples: int = 15
-    sampler_steps: int | None = 10
-    t_exec: int = SharedAutonomyConfig.t_exec
+    assist: SharedAutonomyConfig = field(default_factory=SharedAutonomyConfig)
     workers: int = 2
     objective: str = "in_time"
 
@@ -94,7 +98,9 @@ class CalibrationConfig:
         self.drivers, self.horizons, self.thresholds = tuple(self.drivers), tuple(self.horizons), tuple(self.thresholds)
         self.consecutive, self.warmups = tuple(self.consecutive), tuple(self.warmups)
         self.margins, self.inaction = tuple(self.margins), tuple(bool(x) for x in self.inaction)
-        for name in ("episodes", "max_steps", "num_samples", "t_exec", "workers"):
+        if isinstance(self.assist, dict):
+            self.assist = SharedAutonomyConfig.from_dict(self.assist)
+        for name in ("episodes", "max_steps", "workers"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
@@ -118,27 +124,19 @@ class CalibrationConfig:
             raise ValueError(f"need 0 <= min_lead < max_lead, got {self.min_lead!r} and {self.max_lead!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return configuration.to_dict(self)
+
+    @property
+    def drive_assist(self) -> SharedAutonomyConfig:
+        """The drives' settings: the human drives alone while the trigger scores whole plans."""
+        return self.assist.override({"method": "human_only", "trigger.horizon": None})
+
+    def trigger(self, **setting: Any) -> TriggerConfig:
+        """The trigger of one grid setting (``horizon``, ``threshold``, ``consecutive``, ``warmup``, ...)."""
+        return configuration.with_overrides(self.assist.trigger, setting)
 
 
-TRIGGER_FIELDS = ("risk_horizon", "risk_threshold", "trigger_replans", "warmup_steps", "risk_margin", "risk_inaction")
-_REQUIRED_FIELDS = TRIGGER_FIELDS[:4]  # a trigger.json from before the margin and inaction options lacks the rest
-
-
-def load_trigger(path: Any) -> dict[str, Any]:
-    """A ``trigger.json`` of ``dsafe calibrate-trigger``; ``ValueError`` naming the file if it is not one."""
-    import json
-    from pathlib import Path
-
-    try:
-        doc = json.loads(Path(path).read_text())
-        setting = doc["setting"]
-        missing = [k for k in _REQUIRED_FIELDS if k not in setting]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"{path}: not a trigger.json of `dsafe calibrate-trigger` ({e})") from e
-    if missing:
-        raise ValueError(f"{path}: its setting lacks {missing}")
-    return doc
+TRIGGER_FIELDS = ("horizon", "threshold", "consecutive", "warmup", "margin", "inaction")
 
 
 def record_drive(driver: str, seed: int, models: tuple[Any, Any, Any], config: CalibrationConfig) -> dict[str, Any]:
@@ -160,8 +158,7 @@ def record_drive(driver: str, seed: int, models: tuple[Any, Any, Any], config: C
     t_pred = int(ev.config.t_pred)
     if max(config.horizons) > t_pred:
         raise ValueError(f"horizon {max(config.horizons)} exceeds the evaluator's t_pred={t_pred}")
-    assist = SharedAutonomyConfig(method="human_only", num_samples=config.num_samples, risk_horizon=None,
-                                  sampler_steps=config.sampler_steps, t_exec=config.t_exec)
+    assist = config.drive_assist
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0", max_episode_steps=config.max_steps), ev, cp, dyn,
                                 config=assist)
     drv = make_driver(driver)
@@ -171,13 +168,14 @@ def record_drive(driver: str, seed: int, models: tuple[Any, Any, Any], config: C
     cols = np.asarray(config.horizons) - 1
     steps, minv, held, failure = [], [], [], None
     for t in range(config.max_steps):
-        replan = t % config.t_exec == 0
+        replan = t % assist.t_exec == 0
         state, prev = obs["state"], info.get("executed_action")  # what this replan's rollouts start from
         action = drv.act(obs, info)
         obs, _, term, trunc, info = env.step(action)
-        if replan and env.last_assessment is not None:
+        assessment = env.controller.last_assessment
+        if replan and assessment is not None:
             with torch.no_grad():
-                v = cert.value_torch(env.last_assessment.positions)  # (N, T)
+                v = cert.value_torch(assessment.positions)  # (N, T)
                 vh = cert.value_torch(rollout_positions(dyn, state, held_plan(action, t_pred), prev))  # (1, T)
             steps.append(t)
             minv.append(torch.cummin(v, dim=-1).values.numpy()[:, cols])
@@ -188,31 +186,15 @@ def record_drive(driver: str, seed: int, models: tuple[Any, Any, Any], config: C
         if term or trunc:
             break
     env.close()
-    n = int(config.num_samples)
+    n = int(assist.trigger.num_samples)
     return {"driver": driver, "seed": int(seed), "failure": failure, "steps": np.asarray(steps, dtype=np.int64),
             "minv": np.asarray(minv, dtype=np.float32).reshape(-1, n, len(cols)),
             "held": np.asarray(held, dtype=np.float32).reshape(-1, len(cols))}
 
 
-def risk_trace(drive: dict[str, Any], horizon_index: int, margin: float, inaction: bool) -> np.ndarray:
-    """The risk score (Eq. 4, with ``margin`` and the inaction check of ``RiskConfig``) at every replan."""
-    risk = (drive["minv"][:, :, horizon_index] <= margin).mean(axis=1)
-    if inaction:
-        risk = np.where(drive["held"][:, horizon_index] <= margin, 1.0, risk)
-    return risk
-
-
-def first_trigger(steps: np.ndarray, risk: np.ndarray, threshold: float, consecutive: int, warmup: int) -> int | None:
-    """Step of the first trigger: ``consecutive`` replans in a row above ``threshold``, none before ``warmup``."""
-    above = np.asarray(risk) > threshold
-    if len(above) != len(steps):
-        raise ValueError(f"steps and risk differ in length: {len(steps)} and {len(above)}")
-    run_sum = np.concatenate([[0], np.cumsum(above)])
-    idx = np.arange(len(above))
-    lo = np.maximum(idx + 1 - consecutive, 0)
-    ok = (run_sum[idx + 1] - run_sum[lo] >= consecutive) & (np.asarray(steps) >= warmup)
-    hit = np.flatnonzero(ok)
-    return int(steps[hit[0]]) if len(hit) else None
+def risk_trace(drive: dict[str, Any], horizon_index: int, trigger: RiskTrigger) -> np.ndarray:
+    """The trigger's risk score (Eq. 4, its margin and inaction check) at every replan of a recorded drive."""
+    return trigger.scores(drive["minv"][:, :, horizon_index], drive["held"][:, horizon_index])
 
 
 def classify(trigger: int | None, failure: int | None, min_lead: float, max_lead: float) -> str:
@@ -227,19 +209,20 @@ def classify(trigger: int | None, failure: int | None, min_lead: float, max_lead
     return "early" if lead > max_lead else "timely"
 
 
-def score_setting(drives: list[dict[str, Any]], horizon_index: int, threshold: float, consecutive: int,
-                  warmup: int, config: CalibrationConfig, margin: float = 0.0, inaction: bool = False,
+def score_setting(drives: list[dict[str, Any]], horizon_index: int, trigger: TriggerConfig, config: CalibrationConfig,
                   risks: list[np.ndarray] | None = None) -> dict[str, Any]:
     """Outcome counts, rates, Youden's J and the mean lead time of one trigger setting on the drives.
 
-    ``risks``: the drives' :func:`risk_trace` for this horizon, margin and inaction, if already computed.
+    ``horizon_index``: the column of the drives' certificates for ``trigger.horizon``. ``risks``: the drives'
+    :func:`risk_trace` for this horizon, margin and inaction check, if already computed.
     """
     counts = dict.fromkeys(("timely", "early", "late", "missed", "alarm", "quiet"), 0)
     leads = []
+    rule = RiskTrigger(trigger)
     if risks is None:
-        risks = [risk_trace(d, horizon_index, margin, inaction) for d in drives]
+        risks = [risk_trace(d, horizon_index, rule) for d in drives]
     for d, risk in zip(drives, risks, strict=True):
-        trig = first_trigger(d["steps"], risk, threshold, consecutive, warmup)
+        trig = rule.replay(d["steps"], risk)
         kind = classify(trig, d["failure"], config.min_lead, config.max_lead)
         counts[kind] += 1
         if kind in ("timely", "early", "late"):
@@ -256,18 +239,19 @@ def grid_search(drives: list[dict[str, Any]], config: CalibrationConfig) -> list
     """Every setting of the grid, best first under ``config.objective`` (module docstring)."""
     rows = []
     for (j, h), m, inact in itertools.product(enumerate(config.horizons), config.margins, config.inaction):
-        risks = [risk_trace(d, j, m, inact) for d in drives]
+        scorer = RiskTrigger(config.trigger(horizon=int(h), margin=float(m), inaction=bool(inact)))
+        risks = [risk_trace(d, j, scorer) for d in drives]
         for eta, c, w in itertools.product(config.thresholds, config.consecutive, config.warmups):
-            res = score_setting(drives, j, eta, c, w, config, risks=risks)
-            rows.append({"risk_horizon": int(h), "risk_threshold": float(eta), "trigger_replans": int(c),
-                         "warmup_steps": int(w), "risk_margin": float(m), "risk_inaction": bool(inact), **res})
+            setting = {"horizon": int(h), "threshold": float(eta), "consecutive": int(c), "warmup": int(w),
+                       "margin": float(m), "inaction": bool(inact)}
+            res = score_setting(drives, j, config.trigger(**setting), config, risks=risks)
+            rows.append({**setting, **res})
     if config.objective == "youden":
-        rows.sort(key=lambda r: (-r["J"], r["alarm"], r["early"], -r["risk_horizon"], r["risk_margin"],
-                                 r["risk_inaction"]))
+        rows.sort(key=lambda r: (-r["J"], r["alarm"], r["early"], -r["horizon"], r["margin"], r["inaction"]))
     else:  # ties keep the grid's order (shorter warm-up first)
         detected = (lambda r: r["timely"] + r["early"]) if config.objective == "in_time" else (lambda r: r["timely"])
-        rows.sort(key=lambda r: (-detected(r), r["alarm"], r["early"], r["missed"], -r["risk_horizon"],
-                                 r["risk_margin"], r["risk_inaction"]))
+        rows.sort(key=lambda r: (-detected(r), r["alarm"], r["early"], r["missed"], -r["horizon"], r["margin"],
+                                 r["inaction"]))
     return rows
 
 
@@ -286,3 +270,75 @@ def record_drives(config: CalibrationConfig, models: tuple[Any, Any, Any], progr
         for r in tqdm(run(_job, jobs), total=len(jobs), desc="validation drives", unit="drive", disable=not progress):
             out.append(r)
     return out
+
+
+def _drive_key(config: CalibrationConfig) -> str:
+    """What the recorded drives depend on: a cache of drives is reused only when this matches."""
+    a = config.drive_assist
+    keys = {"drivers": list(config.drivers), "episodes": config.episodes, "seed": config.seed,
+            "max_steps": config.max_steps, "num_samples": a.trigger.num_samples, "sampler": configuration.to_dict(
+                a.sampler), "t_exec": a.t_exec, "horizons": list(config.horizons), "record": 3}
+    return json.dumps(keys, sort_keys=True)
+
+
+def load_or_record_drives(config: CalibrationConfig, models: tuple[Any, Any, Any], cache: Path,
+                          progress: bool = True) -> tuple[list[dict[str, Any]], float | None]:
+    """The validation drives, from ``cache`` (``drives.npz``) when it holds the same drives, else recorded.
+
+    Returns the drives and the seconds spent recording them (None when reused). The cache is written atomically.
+    """
+    key = _drive_key(config)
+    if cache.exists():
+        z = np.load(cache, allow_pickle=False)
+        if "key" in z and str(z["key"]) == key:
+            meta = json.loads(str(z["meta"]))
+            return [{**m, "steps": z[f"steps_{i}"], "minv": z[f"minv_{i}"], "held": z[f"held_{i}"]}
+                    for i, m in enumerate(meta)], None
+    t0 = time.perf_counter()
+    drives = record_drives(config, models, progress=progress)
+    wall = time.perf_counter() - t0
+    arrays = {f"{k}_{i}": d[k] for i, d in enumerate(drives) for k in ("steps", "minv", "held")}
+    meta = [{k: d[k] for k in ("driver", "seed", "failure")} for d in drives]
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_name(f".{cache.stem}.tmp.npz")
+    np.savez_compressed(tmp, key=np.array(key), meta=np.array(json.dumps(meta)), **arrays)
+    os.replace(tmp, cache)
+    return drives, wall
+
+
+def paper_row(rows: list[dict[str, Any]], config: CalibrationConfig) -> dict[str, Any] | None:
+    """The grid row of the paper's setting (the longest horizon, η = 0.5, no persistence, margin or inaction)."""
+    paper = TriggerConfig.paper()
+    return next((r for r in rows if r["horizon"] == max(config.horizons) and r["threshold"] == paper.threshold
+                 and r["consecutive"] == paper.consecutive and r["warmup"] == paper.warmup
+                 and r["margin"] == paper.margin and r["inaction"] == paper.inaction), None)
+
+
+def calibrate(config: CalibrationConfig, models: tuple[Any, Any, Any], out: Path, progress: bool = True,
+              ) -> dict[str, Any]:
+    """Record (or reuse) the drives, replay the grid and write the outcome into ``out``.
+
+    Writes ``drives.npz``, ``grid.csv``, ``trigger.json`` (the chosen setting, its scores, the paper's, the
+    config and the drives) and ``config.json`` (the chosen trigger as a partial configuration tree, for
+    ``--config`` and ``dsafe ship``). Returns the ``trigger.json`` document.
+    """
+    import csv
+
+    drives, wall = load_or_record_drives(config, models, out / "drives.npz", progress)
+    rows = grid_search(drives, config)
+    best = rows[0]
+    with open(out / ".grid.csv.tmp", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(best))
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(out / ".grid.csv.tmp", out / "grid.csv")
+    setting = {k: best[k] for k in TRIGGER_FIELDS}
+    doc = {"setting": setting, "scores": best, "paper_setting_scores": paper_row(rows, config),
+           "config": config.to_dict(), "drives": [{k: d[k] for k in ("driver", "seed", "failure")} for d in drives],
+           "drive_wall_s": None if wall is None else round(wall, 1), "drives_reused": wall is None, "rows": rows}
+    for name, content in (("trigger.json", {k: v for k, v in doc.items() if k != "rows"}),
+                          ("config.json", {"trigger": setting})):
+        tmp = out / f".{name}.tmp"
+        tmp.write_text(json.dumps(content, indent=1) + "\n")
+        os.replace(tmp, out / name)
+    return doc

@@ -1,0 +1,89 @@
+"""What the commands share: the configuration flags, the models' flags and usage errors.
+
+Every command that runs the shared-autonomy loop takes its configuration the same way:
+
+* ``--config FILE``: a (partial) configuration tree in JSON, e.g. the ``config.json`` a run wrote (its
+  ``assist`` tree) or the one ``dsafe calibrate-trigger`` writes; fields it omits keep the shipped defaults;
+* ``--set NAME=VALUE`` (repeatable), applied after ``--config``: one field by its dotted name, the same
+  name as in Python (``SharedAutonomyConfig().override({"trigger.threshold": 0.5})``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def usage_error(command: str, message: Any) -> SystemExit:
+    """The exit of a usage error: status 2 and the message with the command's prefix (as argparse does)."""
+    import sys
+
+    print(f"dsafe {command}: error: {message}", file=sys.stderr)
+    return SystemExit(2)
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--config FILE`` and ``--set NAME=VALUE`` (module docstring)."""
+    parser.add_argument("--config", type=Path, default=None, metavar="FILE",
+                        help="a (partial) shared-autonomy configuration tree in JSON; omitted fields are shipped")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
+                        help="override one configuration field by its dotted name, e.g. --set trigger.threshold=0.5 "
+                             "(repeatable; `dsafe config` lists the fields)")
+
+
+def resolve_config(args: argparse.Namespace, command: str) -> Any:
+    """The shared-autonomy configuration of ``--config`` and ``--set``, or a usage error naming the bad value."""
+    from dsafe_agents import configuration
+    from dsafe_agents.controller import SharedAutonomyConfig
+
+    try:
+        cfg = SharedAutonomyConfig()
+        if args.config is not None:
+            try:
+                data = json.loads(Path(args.config).read_text())
+            except (OSError, ValueError) as e:
+                raise ValueError(f"--config {args.config}: not a readable JSON file ({e})") from e
+            if isinstance(data, dict) and isinstance(data.get("assist"), dict):
+                data = data["assist"]  # the config.json of a benchmark or calibration run
+            cfg = SharedAutonomyConfig.from_dict(data)
+        return cfg.override(configuration.parse_assignments(args.overrides))
+    except ValueError as e:
+        raise usage_error(command, e) from e
+
+
+def add_model_arguments(parser: argparse.ArgumentParser, *, copilot: bool = True) -> None:
+    """``--evaluator``, ``--copilot`` and ``--dynamics`` (each defaults to the shipped file)."""
+    parser.add_argument("--evaluator", type=Path, default=None, help="evaluator checkpoint (default: the shipped one)")
+    if copilot:
+        parser.add_argument("--copilot", type=Path, default=None, help="copilot checkpoint (default: the shipped one)")
+    parser.add_argument("--dynamics", type=Path, default=None,
+                        help="fitted surrogate JSON of `dsafe fit-dynamics` (default: the shipped one)")
+
+
+def load_models(args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    """The evaluator, copilot and surrogate of the model flags, the shipped ones where a flag is unset."""
+    from dsafe_agents.copilot import Copilot
+    from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.evaluator import Evaluator
+    from dsafe_agents.policies import load_default_models
+
+    ev_path, cp_path = args.evaluator, getattr(args, "copilot", None)
+    ev, cp, dyn = load_default_models() if ev_path is None or cp_path is None else (None, None, None)
+    ev = Evaluator.load(ev_path) if ev_path else ev
+    cp = Copilot.load(cp_path) if cp_path else cp
+    dyn = BicycleModel.load(args.dynamics) if args.dynamics else (dyn or BicycleModel.default())
+    return ev, cp, dyn
+
+
+def write_config(out: Path, config: Any, name: str = "config.json") -> Path:
+    """Write the resolved configuration a run used (atomically)."""
+    from dsafe_agents import configuration
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / name
+    tmp = path.with_name(f".{name}.tmp")
+    tmp.write_text(json.dumps(configuration.to_dict(config), indent=1) + "\n")
+    tmp.replace(path)
+    return path

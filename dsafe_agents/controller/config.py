@@ -1,0 +1,102 @@
+"""The shared-autonomy configuration tree: one nested dataclass, its defaults read from the shipped file.
+
+```python
+from dsafe_agents import SharedAutonomyConfig
+cfg = SharedAutonomyConfig()                                   # the shipped behaviour
+cfg = cfg.override({"trigger.threshold": 0.5, "authority.rho_min": 0.2})
+cfg.to_dict()                                                  # what a run writes as config.json
+```
+
+The same dotted names work on the command line (``--set trigger.threshold=0.5``). Every default is read
+from ``dsafe_agents/defaults/config.json``, which ``dsafe ship`` writes with the models it ships;
+``dsafe config`` prints the resolved tree.
+
+Sections: ``trigger`` (when assistance starts, :mod:`dsafe_agents.trigger`), ``authority`` (the ρ ramp
+and hand-back, :mod:`~dsafe_agents.controller.authority`), ``guidance`` (the copilot's guidance terms,
+:mod:`dsafe_agents.guidance`), ``selection`` (the human plan and the certified copilot plan,
+:mod:`~dsafe_agents.controller.selection`), ``sampler`` (the reverse chain,
+:mod:`dsafe_agents.diffusion.sampler`) and ``runtime`` (how the decision is computed, not what it is).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from dsafe_agents import configuration
+from dsafe_agents.controller.authority import AuthorityConfig
+from dsafe_agents.controller.methods import METHODS
+from dsafe_agents.controller.selection import SelectionConfig
+from dsafe_agents.defaults import shipped_field
+from dsafe_agents.diffusion.sampler import SamplerConfig
+from dsafe_agents.guidance import GuidanceConfig
+from dsafe_agents.trigger import TriggerConfig
+
+MAX_T_EXEC = 100  # steps; the copilot's own plan horizon bounds it further
+MAX_SEED = 2**63 - 1
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """The ``runtime`` section: how a decision is computed (the same decision either way).
+
+    Attributes:
+        jit: run the evaluator's and the copilot's U-Nets through :mod:`torch.jit` traces at inference
+            (``DiffusionPolicy.enable_jit``): the same numbers as eager mode, less Python overhead per call.
+    """
+
+    jit: bool = shipped_field("runtime.jit")
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.jit, bool):
+            raise ValueError(f"runtime.jit must be true or false, got {self.jit!r}")
+
+
+@dataclass(frozen=True)
+class SharedAutonomyConfig:
+    """Settings of the shared-autonomy loop (module docstring).
+
+    Attributes:
+        method: a name of :data:`~dsafe_agents.controller.methods.METHODS` (``diffusion_safe`` is the paper's).
+        t_exec: steps executed between two replanning instants, 1..100 and at most the copilot's t_pred.
+        seed: seed of the decision's random draws when ``reset`` gets no seed (0 .. 2**63 - 1).
+        trigger, authority, guidance, selection, sampler, runtime: the sections.
+    """
+
+    method: str = shipped_field("method")
+    t_exec: int = shipped_field("t_exec")
+    seed: int = shipped_field("seed")
+    trigger: TriggerConfig = field(default_factory=TriggerConfig)
+    authority: AuthorityConfig = field(default_factory=AuthorityConfig)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {tuple(METHODS)}, got {self.method!r}")
+        t = self.t_exec
+        if isinstance(t, bool) or not isinstance(t, int) or not 1 <= t <= MAX_T_EXEC:
+            raise ValueError(f"t_exec must be an integer in 1..{MAX_T_EXEC}, got {t!r}")
+        s = self.seed
+        if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= MAX_SEED:
+            raise ValueError(f"seed must be an integer in 0..2**63-1, got {s!r}")
+        for name, cls in (("trigger", TriggerConfig), ("authority", AuthorityConfig), ("guidance", GuidanceConfig),
+                          ("selection", SelectionConfig), ("sampler", SamplerConfig), ("runtime", RuntimeConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise ValueError(f"{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
+
+    def override(self, overrides: Mapping[str, Any]) -> SharedAutonomyConfig:
+        """A copy with the dotted fields of ``overrides`` replaced, e.g. ``{"trigger.threshold": 0.5}``."""
+        return configuration.with_overrides(self, overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The resolved tree as plain values (what a run writes as ``config.json``)."""
+        return configuration.to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> SharedAutonomyConfig:
+        """A config from a (partial) nested mapping, e.g. a run's ``config.json``; omitted fields are shipped."""
+        return configuration.from_dict(cls, data)

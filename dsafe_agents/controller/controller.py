@@ -1,0 +1,289 @@
+"""SharedAutonomyController: the Diffusion-SAFE decision loop without Gymnasium (paper Sec. II-A, II-E).
+
+```python
+ctrl = SharedAutonomyController(evaluator, copilot, dynamics)     # or SharedAutonomyController.default()
+ctrl.reset(certificate=V, seed=0)                                 # at the start of a drive
+while driving:
+    decision = ctrl.step(observation, human_action)               # {"image", "state"}, [steer, longitudinal]
+    robot.apply(decision.action)                                  # decision.assist: phase, ρ, risk, plans
+```
+
+Every ``t_exec`` steps (a replanning instant) the controller
+
+1. samples ``N`` human-intent plans from the evaluator on its windows (Eq. 1, 8), when the trigger or
+   the handover needs them;
+2. asks the trigger for a verdict (Eq. 3-4 for the paper's, :mod:`dsafe_agents.trigger`);
+3. advances the authority schedule (the ρ ramp and hand-back, :mod:`~dsafe_agents.controller.authority`);
+4. while assistance is active, plans with the safety-guided copilot from the partially noised human plan
+   (Eq. 12-13, Alg. 1), keeping a plan that passes the horizon certificate
+   (:mod:`~dsafe_agents.controller.selection`).
+
+Between replans it executes the current plan's next action. The method (:mod:`~dsafe_agents.controller.methods`)
+decides the schedule, the ρ of the copilot's plans and how the executed action is made.
+
+A model failure (an exception or a non-finite plan) never reaches the actuators: the controller
+continues the last finite copilot plan, or brakes straight when there is none, and says so in
+``decision.assist["fallback"]``. Every action is clipped into ``[-1, 1]²``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from dsafe_agents.controller.config import SharedAutonomyConfig
+from dsafe_agents.controller.history import ObservationHistory
+from dsafe_agents.controller.methods import make_method
+from dsafe_agents.controller.selection import CertifiedPlan, PlanRequest, certified_plan, human_reference
+from dsafe_agents.risk import RiskAssessment
+from dsafe_agents.trigger import Situation
+from dsafe_env.validation import check_action
+
+BRAKE_STRAIGHT = np.array([0.0, -1.0], dtype=np.float32)
+SEED_STRIDE = 7919  # a prime: episode seed s and config seed c give the generator seed s + 7919 (c + 1)
+
+
+@dataclass
+class Decision:
+    """One step's decision: the action to execute and what the shared-autonomy loop did.
+
+    ``assist`` holds ``active``, ``phase``, ``rho``, ``risk``, ``triggered``, ``plan`` (the copilot plan
+    being executed), ``human_plan``, ``plan_certificate``, ``plan_rho`` and ``fallback``.
+    """
+
+    action: np.ndarray
+    human_action: np.ndarray
+    assist: dict[str, Any]
+
+
+class SharedAutonomyController:
+    """The shared-autonomy loop around a human (module docstring).
+
+    Args:
+        evaluator: human-intent model with ``sample(obs_window, action_window, n, generator, sampler=...)``.
+        copilot: the diffusion copilot (``encode_condition``, ``denoise``, ...).
+        dynamics: the surrogate ``F_hat`` (``rollout``).
+        config: :class:`SharedAutonomyConfig` (default: the shipped one).
+    """
+
+    def __init__(self, evaluator: Any, copilot: Any, dynamics: Any, config: SharedAutonomyConfig | None = None,
+                 ) -> None:
+        cfg = self.config = config or SharedAutonomyConfig()
+        self.evaluator, self.copilot, self.dynamics = evaluator, copilot, dynamics
+        if cfg.t_exec > int(copilot.config.t_pred):
+            raise ValueError(f"t_exec={cfg.t_exec} exceeds the copilot's plan horizon t_pred={copilot.config.t_pred}")
+        h = cfg.trigger.horizon
+        if h is not None and h > int(evaluator.config.t_pred):
+            raise ValueError(f"trigger.horizon={h} exceeds the evaluator's plan horizon t_pred="
+                             f"{evaluator.config.t_pred}")
+        self.method = make_method(cfg.method)
+        self.trigger = cfg.trigger.build()
+        self.authority = self.method.schedule(cfg.authority, cfg.t_exec)
+        self.guidance = self.method.guidance(cfg.guidance)
+        self.selection = self.method.selection(cfg.selection)
+        self.sampler = cfg.sampler.build()
+        self.history = ObservationHistory([evaluator, copilot])
+        self._generator = torch.Generator()
+        self.fallbacks = 0
+        self.set_jit(cfg.runtime.jit)
+        self.certificate: Any = None
+        self._reset_state()
+
+    @classmethod
+    def default(cls, config: SharedAutonomyConfig | None = None) -> SharedAutonomyController:
+        """A controller with the shipped evaluator, copilot and surrogate."""
+        from dsafe_agents.policies import load_default_models
+
+        return cls(*load_default_models(), config=config)
+
+    def set_jit(self, enabled: bool) -> None:
+        """Run the models' U-Nets through jit traces (``DiffusionPolicy.enable_jit``) or eagerly.
+
+        When enabled, the shapes the replans use (N evaluator samples, the copilot's candidates) are traced
+        now: the first handover is when a traced call's start-up cost would hurt. Models without jit support
+        are left alone.
+        """
+        for model, batch in ((self.evaluator, self.config.trigger.num_samples),
+                             (self.copilot, self.selection.candidates)):
+            if hasattr(model, "enable_jit"):
+                model.enable_jit(enabled)
+            if hasattr(model, "warm_up_jit"):
+                model.warm_up_jit(batch)
+
+    # ------------------------------------------------------------------ state
+    def _reset_state(self) -> None:
+        self.history.reset()
+        self.trigger.reset()
+        self.authority.reset()
+        self._t = 0
+        self._plan: np.ndarray | None = None
+        self._plan_step = 0
+        self._last_safe_plan: np.ndarray | None = None
+        self._human_plan: np.ndarray | None = None
+        self._kept: CertifiedPlan | None = None
+        self._risk = 0.0
+        self._prev_executed: np.ndarray | None = None
+        self._takeover_requested = False
+        self.last_assessment: RiskAssessment | None = None
+
+    def reset(self, *, certificate: Any, seed: int | None = None) -> None:
+        """Start a drive on the map whose safety certificate is ``certificate`` (``value_torch``).
+
+        ``seed`` seeds the decision's random draws (default: ``config.seed``).
+        """
+        if not hasattr(certificate, "value_torch"):
+            raise TypeError(f"certificate must be a safety certificate with value_torch(), got "
+                            f"{type(certificate).__name__}")
+        cfg = self.config
+        self._generator.manual_seed(cfg.seed if seed is None else int(seed) + SEED_STRIDE * (cfg.seed + 1))
+        self.certificate = certificate
+        self._reset_state()
+
+    @property
+    def phase(self) -> str:
+        return self.authority.phase
+
+    @property
+    def rho(self) -> float:
+        return self.authority.rho
+
+    @property
+    def risk(self) -> float:
+        return self._risk
+
+    def observe(self, observation: dict[str, np.ndarray]) -> None:
+        """Record the observation ``{"image", "state"}`` the next decision is made on."""
+        self.history.record_observation(observation)
+
+    def step(self, observation: dict[str, np.ndarray], human_action: Any) -> Decision:
+        """Record ``observation`` and decide on ``human_action``: :meth:`observe` then :meth:`decide`."""
+        self.observe(observation)
+        return self.decide(human_action)
+
+    def request_takeover(self) -> None:
+        """Start assistance at the next replanning instant, whatever the trigger says (ignored while assisting)."""
+        self._takeover_requested = True
+
+    def decide(self, human_action: Any) -> Decision:
+        """The action to execute now, given the human's command and the observations recorded so far."""
+        if self.certificate is None or not self.history.states:
+            raise RuntimeError("SharedAutonomyController: call reset() and observe() before deciding")
+        a_h = check_action(human_action, "human action").astype(np.float32)
+        if not self.history.actions:
+            self.history.record_action(a_h)  # pad the history before the first action with the first action
+        triggered, fallback = False, None
+        if self._t % self.config.t_exec == 0:
+            triggered, fallback = self._replan(a_h)
+        executed, fb = self._executed_action(a_h)
+        fallback = "; ".join(m for m in (fallback, fb) if m) or None
+        executed = np.clip(executed, -1.0, 1.0).astype(np.float32)
+        self._t += 1
+        self._plan_step += 1
+        self.history.record_action(a_h)
+        self._prev_executed = executed
+        return Decision(executed, a_h, self.assist_info(triggered, fallback))
+
+    # -------------------------------------------------------------- the loop
+    def _replan(self, a_h: np.ndarray) -> tuple[bool, str | None]:
+        """Trigger verdict, authority update and, while active, a new copilot plan."""
+        fallback = None
+        try:
+            fire = self._assess(a_h)
+        except Exception as e:  # a model failure must never stop the car safely being driven
+            fallback = f"evaluator: {type(e).__name__}: {e}"
+            fire = self.phase != "human"  # keep the current phase; do not trigger on a failure
+        if self._takeover_requested:
+            fire, self._takeover_requested = True, False
+        triggered = self.authority.update(fire, self._risk)
+        if self.phase == "human":
+            self._plan = self._kept = None
+            return triggered, fallback
+        try:
+            self._plan = self._copilot_plan()
+            self._plan_step = 0
+            self._last_safe_plan = self._plan
+        except Exception as e:
+            fallback = fallback or f"copilot: {type(e).__name__}: {e}"
+            self._plan = None
+        return triggered, fallback
+
+    def _assess(self, a_h: np.ndarray) -> bool:
+        """Sample the human-intent plans, ask the trigger, choose the human plan; returns the trigger's fire."""
+        w, acts = self.history.window(self.evaluator, with_actions=True)
+        plans = self.evaluator.sample(w, acts, n=self.config.trigger.num_samples, generator=self._generator,
+                                      sampler=self.sampler)
+        plans = torch.as_tensor(plans, dtype=torch.float32)
+        if not torch.isfinite(plans).all():
+            raise FloatingPointError("evaluator returned non-finite plans")
+        result = self.trigger.assess(Situation(self._t, self.history.state, a_h, self._prev_executed, plans,
+                                               self.certificate, self.dynamics))
+        self.last_assessment = result.assessment
+        self._risk = result.score
+        self._human_plan = human_reference(plans, a_h, self.config.selection)
+        return result.fire
+
+    def _copilot_plan(self) -> np.ndarray:
+        rho = self.method.plan_rho(self.rho)
+        w, _ = self.history.window(self.copilot, with_actions=False)
+        ongoing = None  # the rest of the plan being executed: continuity for the choice among safe plans
+        if self._plan is not None and self._plan_step < len(self._plan):
+            ongoing = torch.as_tensor(self._plan[self._plan_step:])
+        sel = self.selection
+        request = PlanRequest(
+            self.copilot, w, self.history.state, self.certificate, self.dynamics, rho,
+            None if rho >= 1.0 else torch.as_tensor(self._human_plan), self.guidance, self.sampler,
+            candidates=sel.candidates, margin=sel.certificate_margin, escalate=sel.escalate,
+            continuity=self.method.continuity(sel, switching=self._plan is None), prev_action=self._prev_executed,
+            reference=ongoing, generator=self._generator,
+        )
+        self._kept = certified_plan(request)  # never keeps a non-finite plan (raises when every candidate is one)
+        if sel.escalate:
+            self.authority.raise_to(self._kept.rho)
+        return self._kept.plan.numpy()
+
+    def _executed_action(self, a_h: np.ndarray) -> tuple[np.ndarray, str | None]:
+        if self.phase == "human":
+            return a_h, None
+        plan, step, fallback = self._plan, self._plan_step, None
+        if plan is None or step >= len(plan):
+            fallback = "continuing the last finite copilot plan"
+            plan, step = self._last_safe_plan, self._plan_step
+            if plan is None or step >= len(plan):
+                self.fallbacks += 1
+                return BRAKE_STRAIGHT.copy(), "braking straight: no finite copilot plan"
+            self.fallbacks += 1
+        return self.method.execute(a_h, plan[step], self.rho), fallback
+
+    def assist_info(self, triggered: bool = False, fallback: str | None = None) -> dict[str, Any]:
+        """What the loop is doing now (``Decision.assist``)."""
+        return {
+            "active": self.phase != "human",
+            "phase": self.phase,
+            "rho": float(self.rho),
+            "risk": float(self._risk),
+            "triggered": bool(triggered),
+            "plan": None if self._plan is None else self._plan.copy(),
+            "human_plan": None if self._human_plan is None else self._human_plan.copy(),
+            "plan_certificate": None if self._kept is None else self._kept.certificate,
+            "plan_rho": None if self._kept is None else self._kept.rho,
+            "fallback": fallback,
+        }
+
+    def context(self) -> dict[str, Any]:
+        """What the next replan would see: state, the models' windows, the last human plan, the last action.
+
+        For analyses that re-plan from a recorded situation (e.g. the ρ sweeps of the benchmark).
+        """
+        ev_w, ev_a = self.history.window(self.evaluator, with_actions=True)
+        cp_w, _ = self.history.window(self.copilot, with_actions=False)
+        return {
+            "state": self.history.state.copy(),
+            "evaluator_window": ev_w,
+            "action_window": ev_a,
+            "copilot_window": cp_w,
+            "human_plan": None if self._human_plan is None else self._human_plan.copy(),
+            "prev_action": None if self._prev_executed is None else self._prev_executed.copy(),
+        }

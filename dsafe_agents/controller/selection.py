@@ -1,0 +1,215 @@
+"""Plan selection: the human plan that is handed over, and the certified copilot plan that is kept.
+
+**The human plan.** Of the evaluator's ``N`` human-intent samples, the one whose first action is closest
+to the human's command at this step is the plan handed over (:func:`human_reference`). With ``anchor``
+it is shifted to start at that command, the shift fading over ``anchor_fade`` steps
+(:func:`anchor_plan`): the evaluator predicts this step's action too, but the controller observes it.
+
+**The certified copilot plan** (beyond the paper; :func:`certified_plan`). Each replan draws
+``candidates`` guided plans by partial diffusion (Alg. 1) and checks each with the horizon certificate
+(Eq. 3) through ``F_hat``. Among the plans whose certificate exceeds ``certificate_margin`` it keeps the
+one closest to the human plan (the least intervention that is safe) or, at ρ = 1, to the rest of the
+plan being executed, plus ``continuity`` times the jump from the action executed last (the step
+Eq. 15 scores). When no candidate at the ramp's ρ is safe, ``escalate`` tries ρ halfway to 1, then
+ρ = 1; with smoothness guidance, an emergency level (the last ρ again, no smoothness term) comes
+last, so that a smooth plan is never the reason the car cannot brake. When no level has a safe plan,
+the safest plan of all is kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from dsafe_agents.defaults import shipped_field
+from dsafe_agents.diffusion.sampler import Sampler
+from dsafe_agents.guidance import GuidanceConfig, SmoothnessTerm, make_guidance
+from dsafe_agents.partial_diffusion import fit_horizon, partial_diffusion
+from dsafe_agents.risk import horizon_certificate
+
+MAX_CANDIDATES = 256
+MAX_MARGIN = 100.0  # world units
+MAX_FADE = 1000  # steps
+MAX_LEVELS = 4  # ρ levels a certified plan may sample: the three of escalation and the emergency level
+
+
+@dataclass(frozen=True)
+class SelectionConfig:
+    """The ``selection`` section of the shared-autonomy config.
+
+    Attributes:
+        candidates: guided copilot plans drawn per replan, 1..256 (1 is the paper's single sample).
+        escalate: while ρ < 1, raise ρ when no candidate at the ramp's ρ passes the certificate (beyond the
+            paper; False: the ramp alone sets ρ).
+        certificate_margin: world units by which a candidate's rollout must stay inside the safe set to pass,
+            0..100: ``F_hat`` drifts by a few units over a 1.5 s plan (``docs/guidance.md``).
+        continuity: weight, in the choice among safe candidates, of the jump from the action executed last
+            to a candidate's first action (>= 0 and finite; 0: closeness to the reference plan alone).
+        anchor: shift the human plan handed over to start at the human's current command (False: the
+            evaluator's sample as is, the paper).
+        anchor_fade: steps over which the anchoring shift fades, 1..1000.
+    """
+
+    candidates: int = shipped_field("selection.candidates")
+    escalate: bool = shipped_field("selection.escalate")
+    certificate_margin: float = shipped_field("selection.certificate_margin")
+    continuity: float = shipped_field("selection.continuity")
+    anchor: bool = shipped_field("selection.anchor")
+    anchor_fade: int = shipped_field("selection.anchor_fade")
+
+    def __post_init__(self) -> None:
+        c = self.candidates
+        if isinstance(c, bool) or not isinstance(c, int) or not 1 <= c <= MAX_CANDIDATES:
+            raise ValueError(f"selection.candidates must be an integer in 1..{MAX_CANDIDATES}, got {c!r}")
+        if not 0 <= self.certificate_margin <= MAX_MARGIN:
+            raise ValueError(f"selection.certificate_margin must be in [0, {MAX_MARGIN:g}] world units, got "
+                             f"{self.certificate_margin!r}")
+        if not 0 <= self.continuity < float("inf"):
+            raise ValueError(f"selection.continuity must be a finite number >= 0, got {self.continuity!r}")
+        f = self.anchor_fade
+        if isinstance(f, bool) or not isinstance(f, int) or not 1 <= f <= MAX_FADE:
+            raise ValueError(f"selection.anchor_fade must be an integer in 1..{MAX_FADE}, got {f!r}")
+        for name in ("escalate", "anchor"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"selection.{name} must be true or false, got {getattr(self, name)!r}")
+
+
+def anchor_plan(plan: np.ndarray, action: np.ndarray, fade: int) -> np.ndarray:
+    """``plan`` ``(T, 2)`` shifted to start at ``action``; the shift falls linearly to 0 over ``fade`` steps."""
+    w = np.clip(1.0 - np.arange(len(plan)) / max(fade, 1), 0.0, 1.0)[:, None]
+    return np.clip(plan + w * (np.asarray(action) - plan[0]), -1.0, 1.0).astype(plan.dtype)
+
+
+def human_reference(samples: torch.Tensor, human_action: np.ndarray, config: SelectionConfig) -> np.ndarray:
+    """The human plan to hand over: the sample whose first action is closest to the command, anchored on it."""
+    best = int(torch.argmin((samples[:, 0, :] - torch.as_tensor(human_action)).norm(dim=-1)))
+    plan = samples[best].numpy()
+    return anchor_plan(plan, human_action, config.anchor_fade) if config.anchor else plan
+
+
+@dataclass
+class PlanRequest:
+    """Everything one certified copilot plan depends on (:func:`certified_plan`).
+
+    Attributes:
+        copilot: the diffusion copilot (``encode_condition``, ``denoise``, ``schedule``, ...).
+        obs_window: the copilot's observation window.
+        state: the car's state ``[x, y, theta, vx, vy]``.
+        certificate: the map's safety certificate.
+        dynamics: the surrogate ``F_hat``.
+        rho: the forward-diffusion ratio of the ramp, in [0, 1].
+        human_plan: the human plan ``(T, 2)`` to partially diffuse (needed when ρ < 1).
+        guidance: the guidance section.
+        sampler: the reverse chain.
+        candidates: plans drawn per level.
+        margin: world units a kept plan's rollout must stay inside the safe set.
+        escalate: try higher ρ when no candidate passes.
+        continuity: weight of the jump from ``prev_action`` in the choice.
+        prev_action: the action executed last (None at the start).
+        reference: the rest of the plan being executed (the choice's reference at ρ = 1).
+        generator: the random generator of the draws.
+    """
+
+    copilot: Any
+    obs_window: Any
+    state: Any
+    certificate: Any
+    dynamics: Any
+    rho: float
+    human_plan: torch.Tensor | None
+    guidance: GuidanceConfig
+    sampler: Sampler
+    candidates: int = 8
+    margin: float = 0.0
+    escalate: bool = True
+    continuity: float = 0.0
+    prev_action: Any = None
+    reference: torch.Tensor | None = None
+    generator: torch.Generator | None = field(default=None, repr=False)
+
+
+@dataclass
+class CertifiedPlan:
+    """The plan :func:`certified_plan` keeps, with the ρ it was denoised from and its horizon certificate."""
+
+    plan: torch.Tensor  # (t_pred, 2) real actions
+    rho: float  # the ρ the kept plan was partially diffused from (>= the requested ρ)
+    certificate: float  # Eq. 3: the lowest V its surrogate rollout reaches
+    safe: bool  # certificate > margin
+    levels_tried: int  # levels sampled before one had a safe candidate (or all; the emergency level counts)
+
+
+def escalation_levels(rho: float, escalate: bool) -> list[float]:
+    """The ρ levels :func:`certified_plan` tries in turn: ``ρ``, then halfway to 1, then 1 (with ``escalate``)."""
+    rho = float(rho)
+    if not escalate or rho >= 1.0:
+        return [rho]
+    return [rho, 0.5 * (rho + 1.0), 1.0]
+
+
+def certified_plan(request: PlanRequest) -> CertifiedPlan:
+    """Guided partial diffusion whose plan is checked by the horizon certificate (module docstring).
+
+    ``candidates = 1`` with ``escalate = False`` is :func:`~dsafe_agents.partial_diffusion.guided_plan`
+    with ``n = 1`` (the same random draws).
+
+    Raises:
+        FloatingPointError: every candidate of a level is non-finite.
+    """
+    q = request
+    t_pred = int(q.copilot.config.t_pred)
+    cond = q.copilot.encode_condition(q.obs_window)
+    guidance = make_guidance(q.guidance, q.certificate, q.dynamics, q.state, q.copilot.unnormalize_actions,
+                             q.copilot.schedule.K, prev_action=q.prev_action,
+                             continue_from=q.prev_action if q.continuity > 0 else None)
+    levels = [(level, False) for level in escalation_levels(q.rho, q.escalate)]
+    if q.guidance.smoothness > 0:  # an emergency level: smoothness must never keep the car from braking
+        levels.append((levels[-1][0], True))
+    best: tuple[float, torch.Tensor, float] | None = None  # (certificate, plan, ρ) of the safest plan so far
+    for i, (level, emergency) in enumerate(levels, start=1):
+        guide = guidance.without(SmoothnessTerm) if emergency else guidance
+        human = q.human_plan if level < 1.0 else None
+        plans = partial_diffusion(q.copilot, cond, level, human_plan=human, guidance=guide,
+                                  generator=q.generator, n=q.candidates, sampler=q.sampler).detach()
+        finite = torch.isfinite(plans).flatten(1).all(dim=1)
+        if not bool(finite.any()):
+            raise FloatingPointError("copilot returned a non-finite plan")
+        with torch.no_grad():  # a non-finite candidate is never kept
+            r = horizon_certificate(q.certificate, q.dynamics, q.state,
+                                    torch.where(finite[:, None, None], plans, 0.0), q.prev_action)
+        r = torch.where(finite, r, torch.full_like(r, -torch.inf))
+        safe = r > q.margin
+        if bool(safe.any()):
+            cost = choice_cost(plans, human if human is not None else q.reference, q.prev_action, q.continuity,
+                               t_pred)
+            if cost is None:
+                idx = int(torch.argmax(torch.where(safe, r, torch.full_like(r, -torch.inf))))
+            else:
+                idx = int(torch.argmin(torch.where(safe, cost, torch.full_like(cost, torch.inf))))
+            return CertifiedPlan(plans[idx], level, float(r[idx]), True, i)
+        idx = int(torch.argmax(r))
+        if best is None or float(r[idx]) > best[0]:
+            best = (float(r[idx]), plans[idx], level)
+    return CertifiedPlan(best[1], best[2], best[0], False, len(levels))
+
+
+def choice_cost(
+    plans: torch.Tensor, reference: torch.Tensor | None, prev_action: Any, continuity: float, t_pred: int,
+) -> torch.Tensor | None:
+    """Cost of each candidate ``(n,)`` in :func:`certified_plan`'s choice; ``None``: nothing to compare with.
+
+    The mean action distance to ``reference`` over the plan, plus ``continuity`` times the jump from
+    ``prev_action`` to the plan's first action.
+    """
+    cost = None
+    if reference is not None:
+        ref = fit_horizon(torch.as_tensor(reference, dtype=torch.float32), t_pred)
+        w = torch.ones(t_pred, dtype=plans.dtype)
+        cost = ((plans - ref).norm(dim=-1) * (w / w.sum())).sum(dim=-1)
+    if continuity > 0 and prev_action is not None:
+        jump = (plans[:, 0] - torch.as_tensor(prev_action, dtype=torch.float32).reshape(1, 2)).norm(dim=-1)
+        cost = continuity * jump if cost is None else cost + continuity * jump
+    return cost
