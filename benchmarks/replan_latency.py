@@ -30,7 +30,7 @@ import torch  # noqa: E402
 import dsafe_env  # noqa: E402,F401
 from dsafe_agents.copilot import Copilot  # noqa: E402
 from dsafe_agents.diffusion.strided import sample_policy  # noqa: E402
-from dsafe_agents.dynamics import BicycleModel  # noqa: E402
+from dsafe_agents.surrogate import BicycleModel  # noqa: E402
 from dsafe_agents.evaluator import Evaluator  # noqa: E402
 from dsafe_agents.handover import certified_plan, guided_plan  # noqa: E402
 from dsafe_agents.models.encoder import VisualAutoencoder  # noqa: E402

@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from replan_latency import looped_rollout  # noqa: E402  (the peer: benchmarks/ is on the path of a script)
 
-import dsafe_agents.dynamics as dynamics_module  # noqa: E402
+import dsafe_agents.surrogate as dynamics_module  # noqa: E402
 import dsafe_env  # noqa: E402,F401
 from dsafe_agents.drivers import make_driver  # noqa: E402
 from dsafe_agents.wrapper import SharedAutonomyConfig, SharedAutonomyWrapper  # noqa: E402

@@ -10,7 +10,7 @@ from dsafe_agents.baselines.bet import BehaviorTransformer
 from dsafe_agents.baselines.lstm_gmm import LSTMGMM
 from dsafe_agents.copilot import Copilot
 from dsafe_agents.defaults import DEFAULTS_DIR
-from dsafe_agents.dynamics import BicycleModel
+from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.evaluator import Evaluator
 from dsafe_agents.policy import DiffusionPolicy
 

@@ -2,7 +2,7 @@
 
 This is the equation of the kinematic surrogate ``F_hat`` of the paper
 (Sec. II-D, II-F): the agents fit its parameters to the simulator and roll
-plans through it differentiably (``dsafe_agents.dynamics``), and the map-track
+plans through it differentiably (``dsafe_agents.surrogate``), and the map-track
 environment (``DSafeMapTrack-v0``) drives its car with it. The same function
 serves both: it takes numpy arrays or torch tensors and uses the matching ops.
 

@@ -79,7 +79,7 @@ def test_forced_handover_comes_the_lead_before_the_unassisted_failure(tmp_path):
     unet = UNetConfig(channels=(8, 16), n_groups=4)
     ev = Evaluator(EvaluatorConfig(t_obs=4, t_pred=12, use_vision=False, num_diffusion_steps=3, unet=unet))
     cp = Copilot(CopilotConfig(t_obs=4, t_pred=8, use_vision=False, num_diffusion_steps=3, unet=unet))
-    from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.surrogate import BicycleModel
 
     cfg = BenchmarkConfig(episodes=2, humans=("aggressive",), methods=("diffusion_safe", "hard_switch"),
                           max_steps=150, workers=1, forced_lead=1.0,

@@ -7,7 +7,7 @@ import torch
 
 import dsafe_env  # noqa: F401
 from dsafe_agents.drivers import CenterlineDriver
-from dsafe_agents.dynamics import BicycleModel, FitConfig, fit_bicycle, pose_errors, window_starts
+from dsafe_agents.surrogate import BicycleModel, FitConfig, fit_bicycle, pose_errors, window_starts
 from dsafe_env.kinematics import BicycleParams, bicycle_rollout, bicycle_step, model_state
 
 

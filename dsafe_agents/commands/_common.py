@@ -65,7 +65,7 @@ def add_model_arguments(parser: argparse.ArgumentParser, *, copilot: bool = True
 def load_models(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     """The evaluator, copilot and surrogate of the model flags, the shipped ones where a flag is unset."""
     from dsafe_agents.copilot import Copilot
-    from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.evaluator import Evaluator
     from dsafe_agents.policies import load_default_models
 

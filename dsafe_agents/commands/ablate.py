@@ -149,7 +149,7 @@ class _Runner:
         self.out = args.out
         self.cache = self.out / "latent_cache"
         self.walls: dict[str, float] = {}
-        from dsafe_agents.dynamics import BicycleModel
+        from dsafe_agents.surrogate import BicycleModel
 
         if args.fit_dynamics:
             args.dynamics = self.out / "bicycle_fitted.json"

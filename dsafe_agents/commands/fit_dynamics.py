@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from dsafe_agents.dynamics import BicycleModel, FitConfig, fit_bicycle, pose_errors, window_starts
+    from dsafe_agents.surrogate import BicycleModel, FitConfig, fit_bicycle, pose_errors, window_starts
 
     if not 0 < args.val_fraction < 1:
         raise SystemExit(f"--val-fraction must be in (0, 1), got {args.val_fraction}")

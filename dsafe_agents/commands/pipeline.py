@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
 
     from dsafe_agents.copilot import Copilot
     from dsafe_agents.data.store import open_store
-    from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.evaluator import Evaluator
     from dsafe_agents.models.encoder import VisualAutoencoder
 

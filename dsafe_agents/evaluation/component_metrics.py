@@ -167,7 +167,7 @@ def evaluator_metrics(
     surrogate (the surrogate's own error, which no model can beat), holding the last human action, and the
     plans against the recorded actions' own rollout (the evaluator's error alone).
     """
-    from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.evaluator import min_ade_k, min_aoe_k
 
     wins, eps = test_windows(policy, data, root, episodes=episodes, windows=windows, latent_cache=latent_cache,
@@ -228,7 +228,7 @@ def copilot_metrics(
 
     import dsafe_env  # noqa: F401  (registers the envs)
     from dsafe_agents.copilot import plan_safety
-    from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.surrogate import BicycleModel
 
     wins, eps = test_windows(policy, data, root, episodes=episodes, windows=windows, latent_cache=latent_cache,
                              progress=progress)
@@ -333,7 +333,7 @@ def copilot_trials(
     import dsafe_env  # noqa: F401  (registers the envs)
     from dsafe_agents.data.store import episode_ranges
     from dsafe_agents.data.windows import WindowDataset
-    from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.risk import horizon_certificate
     from dsafe_agents.training.data import store_latents
 

@@ -128,7 +128,7 @@ def ship(
     Every input is loaded and checked before anything is written; each file is replaced atomically.
     """
     from dsafe_agents.copilot import Copilot
-    from dsafe_agents.dynamics import BicycleModel
+    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.evaluator import Evaluator
     from dsafe_agents.models.checkpoint import save_checkpoint
 
