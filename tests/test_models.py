@@ -12,6 +12,7 @@ from dsafe_agents.copilot import Copilot, CopilotConfig
 from dsafe_agents.diffusion import UNetConfig
 from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
 from dsafe_agents.models import EncoderConfig, VisualAutoencoder
+from dsafe_agents.models.checkpoint import save_checkpoint
 from dsafe_agents.policy import Normalizer, load_policy, state_features
 
 SMALL = {"cond_dim": 16, "obs_hidden": 32, "latent_dim": 8, "unet": UNetConfig(channels=(16, 32), n_groups=4)}
@@ -134,7 +135,7 @@ def test_bad_checkpoints_name_the_file(tmp_path, evaluator, copilot):
         Evaluator.load(trunc)
     payload = torch.load(p, weights_only=True)
     payload["format_version"] = 99
-    torch.save(payload, tmp_path / "v99.pt")
+    save_checkpoint(payload, tmp_path / "v99.pt")  # a well-formed file of another version (fresh digest)
     with pytest.raises(ValueError, match=r"v99\.pt.*format version 99"):
         Evaluator.load(tmp_path / "v99.pt")
     enc = VisualAutoencoder(EncoderConfig(latent_dim=8)).save(tmp_path / "enc.pt")
