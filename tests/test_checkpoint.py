@@ -129,3 +129,59 @@ def test_digest_covers_dtype_shape_and_odd_tensors(tmp_path):
     enc = VisualAutoencoder(EncoderConfig(latent_dim=4, channels=(4, 4, 4, 4)))
     back = VisualAutoencoder.load(enc.save(tmp_path / "enc.pt"))
     assert all(torch.equal(x, y) for x, y in zip(back.state_dict().values(), enc.state_dict().values(), strict=True))
+
+
+# ----------------------------------------------------------------- shipped files against the manifest
+@pytest.fixture
+def defaults_copy(tmp_path):
+    import shutil
+
+    dst = tmp_path / "defaults"
+    shutil.copytree(DEFAULTS_DIR, dst)
+    return dst
+
+
+def test_shipped_files_verify_against_the_manifest(defaults_copy):
+    import json
+
+    from dsafe_agents.models.shipped import verify_shipped
+
+    names = list(json.loads((defaults_copy / "manifest.json").read_text())["files"])
+    assert {"evaluator.pt", "copilot.pt", "bicycle.json"} <= set(names)
+    for name in names:
+        assert verify_shipped(defaults_copy / name) == defaults_copy / name
+    assert verify_shipped(DEFAULTS_DIR / "copilot.pt") == DEFAULTS_DIR / "copilot.pt"  # the installed ones too
+
+
+def test_a_corrupt_shipped_file_is_refused_with_both_digests(defaults_copy):
+    import json
+
+    from dsafe_agents.defaults import sha256
+    from dsafe_agents.models.shipped import verify_shipped
+
+    expected = json.loads((defaults_copy / "manifest.json").read_text())["files"]["evaluator.pt"]["sha256"]
+    p = defaults_copy / "evaluator.pt"
+    verify_shipped(p)  # passes, and is remembered by path, size and modification time
+    raw = bytearray(p.read_bytes())
+    raw[len(raw) // 2] ^= 0x01  # one bit, same size
+    p.write_bytes(bytes(raw))
+    os.utime(p, ns=(p.stat().st_atime_ns, p.stat().st_mtime_ns + 1_000_000))
+    with pytest.raises(ValueError, match=rf"evaluator\.pt: the shipped file does not match .*manifest\.json: "
+                                         rf"sha256 expected {expected}, got {sha256(p)}"):
+        verify_shipped(p)
+    (defaults_copy / "bicycle.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"bicycle\.json: .*sha256 expected .* got .*bytes, the manifest says 943"):
+        verify_shipped(defaults_copy / "bicycle.json")
+
+
+def test_shipped_check_needs_a_manifest_that_lists_the_file(defaults_copy):
+    from dsafe_agents.models.shipped import verify_shipped
+
+    (defaults_copy / "extra.pt").write_bytes(b"x")
+    with pytest.raises(ValueError, match=r"extra\.pt: not listed with a sha256 in .*manifest\.json"):
+        verify_shipped(defaults_copy / "extra.pt")
+    with pytest.raises(FileNotFoundError, match="shipped file not found"):
+        verify_shipped(defaults_copy / "absent.pt")
+    (defaults_copy / "manifest.json").unlink()
+    with pytest.raises(ValueError, match=r"copilot\.pt: cannot check the shipped file, no readable manifest"):
+        verify_shipped(defaults_copy / "copilot.pt")
