@@ -17,6 +17,7 @@ import torch
 from dsafe_agents.baselines.base import BaselinePolicy
 from dsafe_agents.training import TrainConfig, WindowTensors, fit_stats
 from dsafe_agents.training.loop import train_policy
+from dsafe_agents.training.resume import TrainCheckpoint
 
 
 def train_baseline(
@@ -24,12 +25,14 @@ def train_baseline(
     train: WindowTensors,
     val: WindowTensors | None = None,
     config: TrainConfig | None = None,
+    checkpoint: TrainCheckpoint | None = None,
 ) -> dict[str, Any]:
     """Train ``model`` in place (NLL for LSTM-GMM, focal + offset loss for BET); it ends on the EMA weights.
 
     Fits the normalisation, then the data-dependent parts (BET's k-means bins) on the training
-    windows. Returns the history (``train_loss``, ``val_loss`` [(step, value)], ``wall_s``, sizes),
-    also stored in ``model.train_info``.
+    windows. ``checkpoint`` saves and resumes the training state (:mod:`dsafe_agents.training.resume`;
+    the data-dependent parts are fitted again, the same from the same windows). Returns the history
+    (``train_loss``, ``val_loss`` [(step, value)], ``wall_s``, sizes), also stored in ``model.train_info``.
     """
     cfg = config or TrainConfig()
     torch.manual_seed(cfg.seed)
@@ -38,4 +41,4 @@ def train_baseline(
     model.fit_data(train.tensors["future_action"], g)
     params = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
     return train_policy(model, train, val, cfg, fit_normalization=False, params=params, generator=g,
-                        desc=f"train {model.KIND} {model.role}")
+                        desc=f"train {model.KIND} {model.role}", checkpoint=checkpoint)

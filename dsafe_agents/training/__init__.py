@@ -1,4 +1,4 @@
-"""Training of the visual encoder and the two diffusion policies."""
+"""Training of the visual encoder and the two diffusion policies (resumable, :mod:`.resume`)."""
 
 from dsafe_agents.training.data import WindowTensors, cached_latents, encode_images
 from dsafe_agents.training.loop import (
@@ -9,11 +9,14 @@ from dsafe_agents.training.loop import (
     train_encoder,
     train_policy,
 )
+from dsafe_agents.training.resume import TrainCheckpoint, TrainingInterrupted
 from dsafe_agents.training.schedule import EMA, cosine_warmup_factor, cosine_warmup_scheduler
 
 __all__ = [
     "EMA",
+    "TrainCheckpoint",
     "TrainConfig",
+    "TrainingInterrupted",
     "WindowTensors",
     "cached_latents",
     "cosine_warmup_factor",

@@ -82,6 +82,12 @@ class WindowTensors:
         tt = torch.arange(n) if t is None else torch.as_tensor(np.asarray(t)).long()
         return cls(tensors, ep, tt)
 
+    def digest(self) -> str:
+        """A digest of every tensor, the episodes and the steps: the identity of the data for a resume."""
+        from dsafe_agents.training.resume import data_digest
+
+        return data_digest(*(self.tensors[k] for k in sorted(self.tensors)), self.episode, self.t)
+
     def flat_states_actions(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """States, actions and latents flattened over windows, for normalisation statistics."""
         s = self.tensors["state"].reshape(-1, 5)

@@ -2,7 +2,9 @@
 
 AdamW, cosine learning rate with linear warm-up, EMA weights (used for validation and saved),
 a tqdm bar with the loss, validation on held-out episodes, and a seeded run (the batch order,
-the diffusion steps and noise all come from one ``torch.Generator``).
+the diffusion steps and noise all come from one ``torch.Generator``). Under a
+:class:`~dsafe_agents.training.resume.TrainCheckpoint` a loop saves its full state periodically
+and continues from it (:mod:`dsafe_agents.training.resume`).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import torch.nn.functional as F
 from dsafe_agents.models.encoder import VisualAutoencoder, images_to_tensor
 from dsafe_agents.policy import DiffusionPolicy, Normalizer
 from dsafe_agents.training.data import WindowTensors
+from dsafe_agents.training.resume import TrainCheckpoint, TrainingSession, config_dict, data_digest
 from dsafe_agents.training.schedule import EMA, cosine_warmup_scheduler
 
 
@@ -97,6 +100,30 @@ def _model_params(policy: DiffusionPolicy) -> list[torch.nn.Parameter]:
     return list(policy.obs_encoder.parameters()) + list(policy.unet.parameters())
 
 
+@dataclass
+class _LoopVars:
+    """What a training loop accumulates across steps (saved with its state for a resume)."""
+
+    hist: dict[str, Any]
+    run: float = 0.0  # sum of the losses since the last logged interval
+    cnt: int = 0
+    best: list[Any] | None = None  # keep_best: [val loss, step, EMA parameters]
+    wall_s: float = 0.0  # loop time of the earlier runs of a resumed training
+
+    def state(self, t0: float) -> dict[str, Any]:
+        return {**asdict(self), "wall_s": self.wall_s + time.perf_counter() - t0}
+
+
+def _train_identity(cfg: TrainConfig, model: torch.nn.Module, checkpoint: TrainCheckpoint | None,
+                    **data: str) -> dict[str, Any]:
+    """What a resumed training state must match: the loop's settings (not the bar), the model, the data."""
+    if checkpoint is None:
+        return {}
+    settings = {k: v for k, v in asdict(cfg).items() if k != "progress"}
+    return {"config": settings, "model": config_dict(model), "kind": getattr(model, "KIND", type(model).__name__),
+            **data, "run": checkpoint.run}
+
+
 def train_policy(
     policy: DiffusionPolicy,
     train: WindowTensors,
@@ -106,6 +133,7 @@ def train_policy(
     params: list[torch.nn.Parameter] | None = None,
     generator: torch.Generator | None = None,
     desc: str | None = None,
+    checkpoint: TrainCheckpoint | None = None,
 ) -> dict[str, Any]:
     """Train ``policy`` in place on its own ``loss`` (ε-prediction for the diffusion policies); it ends
     on the EMA weights.
@@ -113,11 +141,17 @@ def train_policy(
     ``params`` are the trained parameters (default: the observation encoder and the U-Net),
     ``generator`` the batch sampler's generator (default: seeded with ``config.seed``), ``desc``
     the progress bar's label; the baselines pass their own (:mod:`dsafe_agents.baselines.training`).
+    ``checkpoint`` saves the full training state periodically and continues from a saved one
+    (:mod:`dsafe_agents.training.resume`): a resumed run ends on the same weights.
 
     Returns the history: ``train_loss`` [(step, loss)] averaged per logging interval,
     ``val_loss`` [(step, loss)] of the EMA weights, ``best_step`` / ``best_val_loss`` (the
-    weights kept with ``keep_best``), ``wall_s`` and sizes; also stored in
-    ``policy.train_info``.
+    weights kept with ``keep_best``), ``wall_s``, ``resumed_at`` (the steps a resumed run
+    continued after) and sizes; also stored in ``policy.train_info``.
+
+    Raises:
+        TrainingInterrupted: a SIGINT / SIGTERM under a ``checkpoint``, after the state was saved.
+        ValueError: a saved state of another run (naming the field that differs).
     """
     cfg = config or TrainConfig()
     torch.manual_seed(cfg.seed)
@@ -128,53 +162,72 @@ def train_policy(
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = cosine_warmup_scheduler(opt, cfg.warmup_steps, cfg.steps)
     ema = EMA(policy, cfg.ema_decay)
-    hist: dict[str, Any] = {"train_loss": [], "val_loss": []}
+    identity = _train_identity(cfg, policy, checkpoint, train_data=train.digest() if checkpoint else "",
+                               val_data=val.digest() if checkpoint and val is not None else "")
+    session = TrainingSession(checkpoint, cfg.steps, policy, ema, opt, sched, g, identity)
+    start, saved = session.restore()
+    lv = _LoopVars(hist={"train_loss": [], "val_loss": []}) if saved is None else _LoopVars(**saved)
+    if start:
+        lv.hist.setdefault("resumed_at", []).append(start)
     from tqdm import tqdm
 
     n = len(train)
     bs = min(cfg.batch_size, n)
     t0 = time.perf_counter()
-    run, cnt = 0.0, 0
     log_every = max(1, min(100, cfg.steps // 20))
-    best: tuple[float, int, list[torch.Tensor]] | None = None
     policy.train()
-    bar = tqdm(range(cfg.steps), desc=desc or f"train {policy.KIND}", disable=not cfg.progress, mininterval=0.5)
-    for step in bar:
-        idx = torch.randint(0, n, (bs,), generator=g)
-        loss = policy.loss(train.batch(idx), g)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"non-finite training loss at step {step}: {float(loss)}")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        opt.step()
-        sched.step()
-        ema.update(policy)
-        run += loss.item()
-        cnt += 1
-        if cnt == log_every or step == cfg.steps - 1:
-            hist["train_loss"].append((step + 1, run / cnt))
-            bar.set_postfix(loss=f"{run / cnt:.4f}", lr=f"{sched.get_last_lr()[0]:.1e}")
-            run, cnt = 0.0, 0
-        last = step == cfg.steps - 1
-        if val is not None and len(val) and (last or (cfg.val_every and (step + 1) % cfg.val_every == 0)):
-            ema.model.eval()
-            vl = policy_val_loss(ema.model, val, cfg.val_max)
-            hist["val_loss"].append((step + 1, vl))
-            bar.write(f"step {step + 1}: val loss (EMA) {vl:.4f}")
-            if cfg.keep_best and (best is None or vl < best[0]):
-                best = (vl, step + 1, [p.detach().clone() for p in ema.model.parameters()])
-    if best is not None:
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=desc or f"train {policy.KIND}",
+               disable=not cfg.progress, mininterval=0.5)
+    with session.steps(lambda: lv.state(t0)) as done:
+        for step in bar:
+            idx = torch.randint(0, n, (bs,), generator=g)
+            loss = policy.loss(train.batch(idx), g)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite training loss at step {step}: {float(loss)}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            sched.step()
+            ema.update(policy)
+            lv.run += loss.item()
+            lv.cnt += 1
+            if lv.cnt == log_every or step == cfg.steps - 1:
+                lv.hist["train_loss"].append((step + 1, lv.run / lv.cnt))
+                bar.set_postfix(loss=f"{lv.run / lv.cnt:.4f}", lr=f"{sched.get_last_lr()[0]:.1e}")
+                lv.run, lv.cnt = 0.0, 0
+            _validate_policy(cfg, step, ema, val, lv, bar)
+            done(step)
+    return _finish_policy(policy, ema, train, val, cfg, lv, t0)
+
+
+def _validate_policy(cfg: TrainConfig, step: int, ema: EMA, val: WindowTensors | None, lv: _LoopVars, bar) -> None:
+    """The EMA weights' validation loss after ``step`` when due; keeps the best weights with ``keep_best``."""
+    last = step == cfg.steps - 1
+    if val is not None and len(val) and (last or (cfg.val_every and (step + 1) % cfg.val_every == 0)):
+        ema.model.eval()
+        vl = policy_val_loss(ema.model, val, cfg.val_max)
+        lv.hist["val_loss"].append((step + 1, vl))
+        bar.write(f"step {step + 1}: val loss (EMA) {vl:.4f}")
+        if cfg.keep_best and (lv.best is None or vl < lv.best[0]):
+            lv.best = [vl, step + 1, [p.detach().clone() for p in ema.model.parameters()]]
+
+
+def _finish_policy(policy: DiffusionPolicy, ema: EMA, train: WindowTensors, val: WindowTensors | None,
+                   cfg: TrainConfig, lv: _LoopVars, t0: float) -> dict[str, Any]:
+    """End on the EMA (or best EMA) weights and complete the history."""
+    hist = lv.hist
+    if lv.best is not None:
         with torch.no_grad():
-            for pe, pb in zip(ema.model.parameters(), best[2], strict=True):
+            for pe, pb in zip(ema.model.parameters(), lv.best[2], strict=True):
                 pe.copy_(pb)
-        hist.update(best_val_loss=best[0], best_step=best[1])
+        hist.update(best_val_loss=lv.best[0], best_step=lv.best[1])
     ema.copy_to(policy)
     policy.eval()
     hist.update(
-        wall_s=time.perf_counter() - t0,
-        train_windows=n,
+        wall_s=lv.wall_s + time.perf_counter() - t0,
+        train_windows=len(train),
         val_windows=0 if val is None else len(val),
         train_episodes=int(train.episode.unique().numel()),
         val_episodes=0 if val is None else int(val.episode.unique().numel()),
@@ -235,10 +288,12 @@ def train_encoder(
     val_images: np.ndarray | None = None,
     config: TrainConfig | None = None,
     obstacle_weight: float = 1.0,
+    checkpoint: TrainCheckpoint | None = None,
 ) -> dict[str, Any]:
     """Train the autoencoder in place on uint8 images ``(N, 96, 96, 3)`` with MSE; ends on the EMA weights.
 
-    ``obstacle_weight`` > 1 weights obstacle pixels in the MSE (:func:`weighted_mse`).
+    ``obstacle_weight`` > 1 weights obstacle pixels in the MSE (:func:`weighted_mse`);
+    ``checkpoint`` as in :func:`train_policy`.
     """
     if not obstacle_weight >= 1.0:
         raise ValueError(f"obstacle_weight must be >= 1, got {obstacle_weight!r}")
@@ -248,40 +303,51 @@ def train_encoder(
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = cosine_warmup_scheduler(opt, cfg.warmup_steps, cfg.steps)
     ema = EMA(model, cfg.ema_decay)
+    identity = _train_identity(cfg, model, checkpoint, obstacle_weight=obstacle_weight,
+                               train_data=data_digest(images) if checkpoint else "",
+                               val_data=data_digest(val_images) if checkpoint else "")
+    session = TrainingSession(checkpoint, cfg.steps, model, ema, opt, sched, g, identity)
+    start, saved = session.restore()
+    lv = _LoopVars(hist={"train_loss": [], "val_mse": []}) if saved is None else _LoopVars(**saved)
+    if start:
+        lv.hist.setdefault("resumed_at", []).append(start)
     from tqdm import tqdm
 
     n = images.shape[0]
     bs = min(cfg.batch_size, n)
-    hist: dict[str, Any] = {"train_loss": [], "val_mse": []}
     t0 = time.perf_counter()
-    run, cnt = 0.0, 0
     log_every = max(1, min(100, cfg.steps // 20))
     model.train()
-    bar = tqdm(range(cfg.steps), desc="train encoder", disable=not cfg.progress, mininterval=0.5)
-    for step in bar:
-        idx = torch.randint(0, n, (bs,), generator=g).numpy()
-        x = images_to_tensor(images[np.sort(idx)])
-        loss = weighted_mse(model(x), x, obstacle_weight)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        ema.update(model)
-        run += loss.item()
-        cnt += 1
-        if cnt == log_every or step == cfg.steps - 1:
-            hist["train_loss"].append((step + 1, run / cnt))
-            bar.set_postfix(mse=f"{run / cnt:.5f}")
-            run, cnt = 0.0, 0
-        last = step == cfg.steps - 1
-        if val_images is not None and len(val_images) and (last or (cfg.val_every and (step + 1) % cfg.val_every == 0)):
-            vm = reconstruction_mse(ema.model, val_images, max_images=cfg.val_max)
-            hist["val_mse"].append((step + 1, vm))
-            bar.write(f"step {step + 1}: held-out reconstruction MSE (EMA) {vm:.5f}")
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc="train encoder",
+               disable=not cfg.progress, mininterval=0.5)
+    with session.steps(lambda: lv.state(t0)) as done:
+        for step in bar:
+            idx = torch.randint(0, n, (bs,), generator=g).numpy()
+            x = images_to_tensor(images[np.sort(idx)])
+            loss = weighted_mse(model(x), x, obstacle_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            ema.update(model)
+            lv.run += loss.item()
+            lv.cnt += 1
+            if lv.cnt == log_every or step == cfg.steps - 1:
+                lv.hist["train_loss"].append((step + 1, lv.run / lv.cnt))
+                bar.set_postfix(mse=f"{lv.run / lv.cnt:.5f}")
+                lv.run, lv.cnt = 0.0, 0
+            last = step == cfg.steps - 1
+            if val_images is not None and len(val_images) and (last or (cfg.val_every and
+                                                                        (step + 1) % cfg.val_every == 0)):
+                vm = reconstruction_mse(ema.model, val_images, max_images=cfg.val_max)
+                lv.hist["val_mse"].append((step + 1, vm))
+                bar.write(f"step {step + 1}: held-out reconstruction MSE (EMA) {vm:.5f}")
+            done(step)
     ema.copy_to(model)
     model.eval()
+    hist = lv.hist
     hist.update(
-        wall_s=time.perf_counter() - t0,
+        wall_s=lv.wall_s + time.perf_counter() - t0,
         train_images=n,
         obstacle_weight=obstacle_weight,
         val_images=0 if val_images is None else len(val_images),
