@@ -243,3 +243,97 @@ def test_train_and_eval_commands_on_a_tiny_store(tiny_store, tmp_path, capsys):
         main(["eval", "copilot", "--checkpoint", str(out / "ev" / "evaluator.pt"), *ev])
     with pytest.raises(SystemExit, match="--encoder is required"):
         main(["train", "copilot", "--data", str(tiny_store), "--out", str(out / "x"), *common])
+
+
+# the run dies by a real SIGKILL right after the n-th EMA update (inside step n), then exits with the signal
+KILL_AFTER_UPDATE = """
+import os, signal, sys
+from dsafe_agents.training.schedule import EMA
+orig, calls = EMA.update, [0]
+def update(self, model):
+    orig(self, model)
+    calls[0] += 1
+    if calls[0] == int(sys.argv[1]):
+        os.kill(os.getpid(), getattr(signal, sys.argv[2]))
+EMA.update = update
+from dsafe_agents.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def _resume_args(store):
+    return ["train", "copilot", "--data", str(store), "--no-vision", "--channels", "16", "32", "--t-obs", "4",
+            "--t-pred", "6", "--steps", "20", "--batch-size", "16", "--val-every", "5", "--val-fraction", "0.34",
+            "--checkpoint-every", "5", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def resume_ref(tiny_store, tmp_path_factory):
+    """The uninterrupted run the resumed ones must match."""
+    from dsafe_agents.cli import main
+
+    ref = tmp_path_factory.mktemp("ref")
+    assert main([*_resume_args(tiny_store), "--out", str(ref)]) == 0
+    assert not (ref / "train_state.pt").exists()  # removed once the final files are written
+    return ref
+
+
+def _same_checkpoint_weights(a, b):
+    sa, sb = Copilot.load(a).state_dict(), Copilot.load(b).state_dict()
+    return list(sa) == list(sb) and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_train_killed_by_sigkill_and_rerun_ends_on_the_same_weights(tiny_store, resume_ref, tmp_path):
+    import subprocess
+    import sys
+
+    from dsafe_agents.cli import main
+
+    args, ref, out = _resume_args(tiny_store), resume_ref, tmp_path / "run"
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
+    r = subprocess.run([sys.executable, "-c", KILL_AFTER_UPDATE, "13", "SIGKILL", *args, "--out", str(out)],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == -9, r.stderr
+    assert [p.name for p in out.iterdir()] == ["train_state.pt"]  # the output folder exists, with the state
+    assert torch.load(out / "train_state.pt", weights_only=True)["step"] == 10
+    with pytest.raises(SystemExit, match=r"train_state\.pt: .* config\.lr is 0\.003 there and 0\.01 here.*--restart"):
+        main([*args, "--lr", "0.01", "--out", str(out)])
+    assert main([*args, "--out", str(out)]) == 0  # the same command again continues after step 10
+    assert _same_checkpoint_weights(out / "copilot.pt", ref / "copilot.pt")  # bit-identical
+    m, m_ref = (json.loads((d / "metrics.json").read_text()) for d in (out, ref))
+    assert m["resumed_at"] == [10] and m["train_loss"] == m_ref["train_loss"] and m["val_loss"] == m_ref["val_loss"]
+    assert not (out / "train_state.pt").exists()
+
+
+def test_train_interrupted_saves_its_step_and_resume_flags(tiny_store, resume_ref, tmp_path, monkeypatch, capsys):
+    import signal
+
+    from dsafe_agents.cli import main
+    from dsafe_agents.training import EMA
+
+    args, ref, out = _resume_args(tiny_store), resume_ref, tmp_path / "run"
+    with pytest.raises(SystemExit, match=r"--resume: no saved training state .*train_state\.pt"):
+        main([*args, "--resume", "--out", str(out)])
+    orig, calls = EMA.update, [0]
+
+    def update(self, model):
+        orig(self, model)
+        calls[0] += 1
+        if calls[0] == 12:
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C inside step 12
+
+    monkeypatch.setattr(EMA, "update", update)
+    assert main([*args, "--out", str(out)]) == 130
+    assert "SIGINT after step 12 of 20" in capsys.readouterr().err
+    monkeypatch.setattr(EMA, "update", orig)
+    assert torch.load(out / "train_state.pt", weights_only=True)["step"] == 12
+    assert main([*args, "--resume", "--out", str(out)]) == 0
+    assert _same_checkpoint_weights(out / "copilot.pt", ref / "copilot.pt")
+    assert json.loads((out / "metrics.json").read_text())["resumed_at"] == [12]
+    monkeypatch.setattr(EMA, "update", update)
+    calls[0] = 0
+    assert main([*args, "--out", str(out)]) == 130
+    monkeypatch.setattr(EMA, "update", orig)
+    assert main([*args, "--restart", "--out", str(out)]) == 0  # starts over: no resume
+    assert "resumed_at" not in json.loads((out / "metrics.json").read_text())
+    assert _same_checkpoint_weights(out / "copilot.pt", ref / "copilot.pt")

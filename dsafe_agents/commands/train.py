@@ -9,16 +9,25 @@ data/eval.zarr --encoder runs/encoder/encoder.pt --out runs/evaluator`` (and
 ε-prediction with AdamW, cosine LR with warm-up and EMA, validates on held-out
 episodes and saves ``evaluator.pt`` / ``copilot.pt`` (EMA weights, config,
 normalisation, the embedded encoder) with ``metrics.json`` and ``loss.png``.
+
+Training resumes: every ``--checkpoint-every`` steps, and when interrupted (Ctrl-C, SIGTERM),
+the full training state goes to ``--out/train_state.pt`` (atomic). The same command run again
+into the same ``--out`` continues from it and ends on the same weights as a run never stopped;
+a different data, model or optimisation setting is refused, naming the field (``--restart``
+starts over). The state file is removed once the final checkpoint is written.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 
 def _common(p: argparse.ArgumentParser, steps: int, batch: int, lr: float) -> None:
+    from dsafe_agents.training.resume import DEFAULT_EVERY
+
     p.add_argument("--out", type=Path, required=True, help="run folder (created)")
     p.add_argument("--steps", type=int, default=steps, help="optimiser steps")
     p.add_argument("--batch-size", type=int, default=batch, help="batch size")
@@ -31,6 +40,15 @@ def _common(p: argparse.ArgumentParser, steps: int, batch: int, lr: float) -> No
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the initialisation and the noise")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small models)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--checkpoint-every", type=int, default=DEFAULT_EVERY,
+                   help="steps between saves of the training state into --out/train_state.pt (0: only at an "
+                        "interrupt and after the last step)")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--resume", action="store_true",
+                       help="continue from --out/train_state.pt, and fail if there is none (without --resume or "
+                            "--restart a saved state is continued if there is one)")
+    group.add_argument("--restart", action="store_true",
+                       help="start over, replacing a saved training state in --out")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -106,6 +124,28 @@ def _train_config(args: argparse.Namespace):
         raise SystemExit(f"bad training option: {e}") from e
 
 
+def _checkpoint(args: argparse.Namespace, run: dict):
+    """The training state's place in ``--out``, with the command's own part of the run's identity."""
+    from dsafe_agents.training import TrainCheckpoint
+    from dsafe_agents.training.resume import TRAIN_STATE_FILE
+
+    try:
+        return TrainCheckpoint(args.out / TRAIN_STATE_FILE, every=args.checkpoint_every, run=run,
+                               resume=not args.restart)
+    except ValueError as e:
+        raise SystemExit(f"bad training option --checkpoint-every: {e}") from e
+
+
+def _fit(train, checkpoint, *fit_args, **fit_kw):
+    """``train(*fit_args, checkpoint=checkpoint, **fit_kw)``, with a saved state of another run as a usage error."""
+    from dsafe_agents.training.resume import ResumeError
+
+    try:
+        return train(*fit_args, checkpoint=checkpoint, **fit_kw)
+    except ResumeError as e:
+        raise SystemExit(f"dsafe train: {e}; --restart starts over, replacing it") from e
+
+
 def _run_encoder(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
@@ -146,10 +186,11 @@ def _run_encoder(args: argparse.Namespace) -> int:
           f"({sum(len(r) for r in va_rows)} rows of held-out episodes)")
     torch.manual_seed(args.seed)
     model = VisualAutoencoder(EncoderConfig(latent_dim=args.latent_dim))
-    try:
-        hist = train_encoder(model, train_imgs, val_imgs if len(val_imgs) else None, cfg, args.obstacle_weight)
-    except ValueError as e:
-        raise SystemExit(f"bad option: {e}") from e
+    if not args.obstacle_weight >= 1.0:
+        raise SystemExit(f"bad option: --obstacle-weight must be >= 1, got {args.obstacle_weight!r}")
+    ck = _checkpoint(args, {"data": [str(Path(p).resolve()) for p in args.data], "max_images": args.max_images,
+                            "val_fraction": args.val_fraction})
+    hist = _fit(train_encoder, ck, model, train_imgs, val_imgs if len(val_imgs) else None, cfg, args.obstacle_weight)
     errs = reconstruction_errors(model, val_imgs) if len(val_imgs) else {"mse": float("nan"),
                                                                          "obstacle_mse": float("nan")}
     val_mse = errs["mse"]
@@ -161,6 +202,7 @@ def _run_encoder(args: argparse.Namespace) -> int:
     _loss_plot({"train_loss": hist["train_loss"], "val_loss": hist["val_mse"]}, args.out / "loss.png",
                "visual autoencoder (MSE)")
     _write_json(info, args.out / "metrics.json")
+    ck.discard()
     print(f"held-out reconstruction MSE {val_mse:.5f} (pixels in [0, 1]), on obstacle pixels "
           f"{errs['obstacle_mse']:.5f}; train wall {hist['wall_s']:.0f} s")
     print(f"wrote {args.out / 'encoder.pt'}, {args.out / 'reconstructions.png'}")
@@ -217,7 +259,7 @@ def _run_policy(args: argparse.Namespace) -> int:
     from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
     from dsafe_agents.models import VisualAutoencoder
     from dsafe_agents.training import WindowTensors, train_policy
-    from dsafe_agents.training.data import store_latents
+    from dsafe_agents.training.data import encoder_fingerprint, store_latents
 
     cfg = _train_config(args)
     use_vision = not args.no_vision
@@ -246,10 +288,13 @@ def _run_policy(args: argparse.Namespace) -> int:
         if val_eps else None
     print(f"{args.model}: {len(train)} training windows from {len(train_eps)} episodes, "
           f"{0 if val is None else len(val)} validation windows from {len(val_eps)} episodes")
+    ck = _checkpoint(args, {"data": str(Path(args.data).resolve()), "backbone": args.backbone,
+                            "encoder": None if encoder is None else encoder_fingerprint(encoder),
+                            "val_fraction": args.val_fraction, "train_episodes": train_eps, "val_episodes": val_eps})
     torch.manual_seed(args.seed)
     if args.backbone == "diffusion":
         policy = cls(pcfg, encoder=encoder)
-        hist = train_policy(policy, train, val, cfg)
+        hist = _fit(train_policy, ck, policy, train, val, cfg)
     else:  # a Sec. IV-B baseline with the same role, windows and switches
         from dsafe_agents.baselines import train_baseline
         from dsafe_agents.baselines.cli import baseline_from_policy_config
@@ -258,7 +303,7 @@ def _run_policy(args: argparse.Namespace) -> int:
             policy = baseline_from_policy_config(args.backbone, args.model, pcfg, encoder, args)
         except ValueError as e:
             raise SystemExit(f"bad model option: {e}") from e
-        hist = train_baseline(policy, train, val, cfg)
+        hist = _fit(train_baseline, ck, policy, train, val, cfg)
     policy.train_info.update(data=str(args.data), train_episodes=train_eps, val_episodes=val_eps,
                              encoder=None if args.encoder is None else str(args.encoder), seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -266,6 +311,7 @@ def _run_policy(args: argparse.Namespace) -> int:
     loss_name = "ε-prediction loss" if args.backbone == "diffusion" else f"{policy.KIND} loss"
     _loss_plot(hist, args.out / "loss.png", f"{args.model} {loss_name}")
     _write_json({"config": policy.config.to_dict(), **policy.train_info}, args.out / "metrics.json")
+    ck.discard()
     vl = hist["val_loss"][-1][1] if hist["val_loss"] else float("nan")
     print(f"final train loss {hist['train_loss'][-1][1]:.4f}, validation loss (EMA) {vl:.4f}, "
           f"wall {hist['wall_s']:.0f} s")
@@ -279,6 +325,13 @@ def run(args: argparse.Namespace) -> int:
     if args.threads < 1:
         raise SystemExit(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
-    if args.model == "encoder":
-        return _run_encoder(args)
-    return _run_policy(args)
+    from dsafe_agents.training import TrainingInterrupted
+    from dsafe_agents.training.resume import TRAIN_STATE_FILE
+
+    if args.resume and not (args.out / TRAIN_STATE_FILE).is_file():
+        raise SystemExit(f"--resume: no saved training state {args.out / TRAIN_STATE_FILE}")
+    try:
+        return _run_encoder(args) if args.model == "encoder" else _run_policy(args)
+    except TrainingInterrupted as e:
+        print(f"dsafe train {args.model}: {e}", file=sys.stderr)
+        return 128 + e.signum
