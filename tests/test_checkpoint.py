@@ -159,7 +159,8 @@ def test_a_corrupt_shipped_file_is_refused_with_both_digests(defaults_copy):
     from dsafe_agents.defaults import sha256
     from dsafe_agents.models.shipped import verify_shipped
 
-    expected = json.loads((defaults_copy / "manifest.json").read_text())["files"]["evaluator.pt"]["sha256"]
+    files = json.loads((defaults_copy / "manifest.json").read_text())["files"]
+    expected = files["evaluator.pt"]["sha256"]
     p = defaults_copy / "evaluator.pt"
     verify_shipped(p)  # passes, and is remembered by path, size and modification time
     raw = bytearray(p.read_bytes())
@@ -170,7 +171,8 @@ def test_a_corrupt_shipped_file_is_refused_with_both_digests(defaults_copy):
                                          rf"sha256 expected {expected}, got {sha256(p)}"):
         verify_shipped(p)
     (defaults_copy / "bicycle.json").write_text("{}")
-    with pytest.raises(ValueError, match=r"bicycle\.json: .*sha256 expected .* got .*bytes, the manifest says 943"):
+    with pytest.raises(ValueError, match=rf"bicycle\.json: .*sha256 expected .* got .*2 bytes, the manifest says "
+                                         rf"{files['bicycle.json']['bytes']}"):
         verify_shipped(defaults_copy / "bicycle.json")
 
 
