@@ -25,12 +25,12 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from dsafe_agents.handover import partial_diffusion  # noqa: E402
 
 import dsafe_env  # noqa: E402,F401
 from dsafe_agents.copilot import Copilot  # noqa: E402
 from dsafe_agents.defaults import DEFAULTS_DIR  # noqa: E402
 from dsafe_agents.drivers import make_driver  # noqa: E402
-from dsafe_agents.handover import partial_diffusion  # noqa: E402
 from dsafe_agents.wrapper import SharedAutonomyConfig, SharedAutonomyWrapper  # noqa: E402
 
 

@@ -26,15 +26,15 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from dsafe_agents.diffusion.strided import sample_policy  # noqa: E402
+from dsafe_agents.handover import certified_plan, guided_plan  # noqa: E402
 
 import dsafe_env  # noqa: E402,F401
 from dsafe_agents.copilot import Copilot  # noqa: E402
-from dsafe_agents.diffusion.strided import sample_policy  # noqa: E402
-from dsafe_agents.surrogate import BicycleModel  # noqa: E402
 from dsafe_agents.evaluator import Evaluator  # noqa: E402
-from dsafe_agents.handover import certified_plan, guided_plan  # noqa: E402
 from dsafe_agents.models.encoder import VisualAutoencoder  # noqa: E402
 from dsafe_agents.risk import RiskConfig, assess_risk  # noqa: E402
+from dsafe_agents.surrogate import BicycleModel  # noqa: E402
 from dsafe_agents.wrapper import SharedAutonomyConfig  # noqa: E402
 from dsafe_env.kinematics import bicycle_rollout, bicycle_step, model_state  # noqa: E402
 

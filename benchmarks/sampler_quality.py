@@ -11,10 +11,10 @@ import argparse
 
 import numpy as np
 import torch
+from dsafe_agents.diffusion.strided import sample_policy, strided_sample_loop
 
 from dsafe_agents.copilot import Copilot
 from dsafe_agents.data.windows import WindowDataset
-from dsafe_agents.diffusion.strided import sample_policy, strided_sample_loop
 
 
 def main() -> None:

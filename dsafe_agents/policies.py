@@ -9,10 +9,10 @@ from dsafe_agents.baselines.base import BaselinePolicy, is_baseline_checkpoint
 from dsafe_agents.baselines.bet import BehaviorTransformer
 from dsafe_agents.baselines.lstm_gmm import LSTMGMM
 from dsafe_agents.copilot import Copilot
-from dsafe_agents.defaults import DEFAULTS_DIR
-from dsafe_agents.surrogate import BicycleModel
+from dsafe_agents.defaults import DEFAULTS_DIR, verify_shipped
 from dsafe_agents.evaluator import Evaluator
 from dsafe_agents.policy import DiffusionPolicy
+from dsafe_agents.surrogate import BicycleModel
 
 BASELINE_KINDS = (LSTMGMM, BehaviorTransformer)  # importing the classes registers their checkpoint kinds
 ROLES = {"evaluator": Evaluator, "copilot": Copilot}
@@ -36,7 +36,8 @@ def load_policy(path: str | os.PathLike, role: str | None = None) -> Any:
 
 
 def load_default_models() -> tuple[Evaluator, Copilot, BicycleModel]:
-    """The shipped evaluator, copilot and surrogate ``F_hat`` (package data ``dsafe_agents/defaults``)."""
+    """The shipped evaluator, copilot and surrogate ``F_hat`` (package data ``dsafe_agents/defaults``), each
+    checked against the manifest's sha256."""
     ev, cp = DEFAULTS_DIR / "evaluator.pt", DEFAULTS_DIR / "copilot.pt"
     if not (ev.exists() and cp.exists()):
         raise FileNotFoundError(
@@ -44,4 +45,4 @@ def load_default_models() -> tuple[Evaluator, Copilot, BicycleModel]:
             "SharedAutonomyWrapper(env, evaluator=Evaluator.load(path), copilot=Copilot.load(path)), "
             "after `dsafe train evaluator|copilot --data ... --out ...`"
         )
-    return Evaluator.load(ev), Copilot.load(cp), BicycleModel.default()
+    return Evaluator.load(verify_shipped(ev)), Copilot.load(verify_shipped(cp)), BicycleModel.default()

@@ -337,7 +337,7 @@ class DiffusionPolicy(nn.Module):
         overhead of the module calls goes; ``benchmarks/model_latency.py --trace``). The trace shares the
         U-Net's parameters (not frozen), so it follows weight updates and loaded state dicts, and it runs the
         same kernels as eager mode: the same numbers. Training and anything that needs gradients stay eager.
-        ``SharedAutonomyWrapper`` turns it on for its models (``SharedAutonomyConfig.jit``)."""
+        ``SharedAutonomyWrapper`` turns it on for its models (``runtime.jit`` of ``SharedAutonomyConfig``)."""
         if not enabled:
             self._jit = None
         elif self._jit is None:
@@ -475,8 +475,8 @@ class DiffusionPolicy(nn.Module):
     @classmethod
     def load_default(cls) -> DiffusionPolicy:
         """The checkpoint shipped with the package (``dsafe_agents/defaults/<kind>.pt``, see ``dsafe ship``)."""
-        from dsafe_agents.defaults import DEFAULTS_DIR
+        from dsafe_agents.defaults import DEFAULTS_DIR, verify_shipped
 
         if cls.KIND == DiffusionPolicy.KIND:
             raise ValueError("load_default needs a concrete kind: Evaluator.load_default() or Copilot.load_default()")
-        return cls.load(DEFAULTS_DIR / f"{cls.KIND}.pt")
+        return cls.load(verify_shipped(DEFAULTS_DIR / f"{cls.KIND}.pt"))

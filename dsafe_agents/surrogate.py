@@ -25,6 +25,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
+from dsafe_agents.defaults import verify_shipped
 from dsafe_env.kinematics import BicycleParams, bicycle_rollout, model_state
 
 FORMAT_VERSION = 1
@@ -141,8 +142,11 @@ class BicycleModel(torch.nn.Module):
 
     @classmethod
     def default(cls) -> BicycleModel:
-        """The shipped fitted model, or CarRacing-like defaults if none is shipped."""
-        return cls.load(DEFAULT_PATH) if DEFAULT_PATH.exists() else cls()
+        """The shipped fitted model (checked against the manifest's sha256), or CarRacing-like defaults if none is
+        shipped."""
+        if not DEFAULT_PATH.exists():
+            return cls()
+        return cls.load(verify_shipped(DEFAULT_PATH))
 
 
 # -------------------------------------------------------------------- fitting

@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from dsafe_agents.controller import SharedAutonomyConfig, SharedAutonomyController
-from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.policies import load_default_models
+from dsafe_agents.surrogate import BicycleModel
 
 PLAN_COLOURS = {"copilot plan": (40, 120, 255), "human plan": (255, 140, 0)}
 

@@ -144,7 +144,7 @@ def defaults_copy(tmp_path):
 def test_shipped_files_verify_against_the_manifest(defaults_copy):
     import json
 
-    from dsafe_agents.models.shipped import verify_shipped
+    from dsafe_agents.defaults import verify_shipped
 
     names = list(json.loads((defaults_copy / "manifest.json").read_text())["files"])
     assert {"evaluator.pt", "copilot.pt", "bicycle.json"} <= set(names)
@@ -156,8 +156,7 @@ def test_shipped_files_verify_against_the_manifest(defaults_copy):
 def test_a_corrupt_shipped_file_is_refused_with_both_digests(defaults_copy):
     import json
 
-    from dsafe_agents.defaults import sha256
-    from dsafe_agents.models.shipped import verify_shipped
+    from dsafe_agents.defaults import sha256, verify_shipped
 
     files = json.loads((defaults_copy / "manifest.json").read_text())["files"]
     expected = files["evaluator.pt"]["sha256"]
@@ -177,7 +176,7 @@ def test_a_corrupt_shipped_file_is_refused_with_both_digests(defaults_copy):
 
 
 def test_shipped_check_needs_a_manifest_that_lists_the_file(defaults_copy):
-    from dsafe_agents.models.shipped import verify_shipped
+    from dsafe_agents.defaults import verify_shipped
 
     (defaults_copy / "extra.pt").write_bytes(b"x")
     with pytest.raises(ValueError, match=r"extra\.pt: not listed with a sha256 in .*manifest\.json"):

@@ -59,8 +59,8 @@ def test_ship_from_a_pipeline_run_folder(tmp_path):
     from dsafe_agents.cli import main
     from dsafe_agents.copilot import Copilot, CopilotConfig
     from dsafe_agents.diffusion.unet import UNetConfig
-    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
+    from dsafe_agents.surrogate import BicycleModel
 
     torch.manual_seed(0)
     unet = UNetConfig(channels=(8, 16), n_groups=4)

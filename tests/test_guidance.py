@@ -11,10 +11,10 @@ from fakes import GaussianCopilot
 
 from dsafe_agents.controller.selection import PlanRequest, certified_plan, choice_cost, escalation_levels
 from dsafe_agents.diffusion.sampler import DDIMSampler, DDPMSampler, strided_steps
-from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.guidance import GuidanceConfig, SmoothnessTerm, guidance_weight, make_guidance, safety_cost
 from dsafe_agents.partial_diffusion import diffusion_step_of_ratio, guided_plan, partial_diffusion
 from dsafe_agents.risk import assess_risk, horizon_certificate, risk_score
+from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.trigger import RiskTrigger, Situation, TriggerConfig, persistent_fire
 from dsafe_env.certificate import SafetyCertificate
 

@@ -15,8 +15,8 @@ import dsafe_env  # noqa: F401
 from dsafe_agents import SharedAutonomyConfig, SharedAutonomyWrapper
 from dsafe_agents.copilot import Copilot, CopilotConfig
 from dsafe_agents.diffusion.unet import UNetConfig
-from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
+from dsafe_agents.surrogate import BicycleModel
 
 STRAIGHT_PLAN = torch.tensor([[0.0, 0.2]] * 15)
 

@@ -65,9 +65,9 @@ def add_model_arguments(parser: argparse.ArgumentParser, *, copilot: bool = True
 def load_models(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     """The evaluator, copilot and surrogate of the model flags, the shipped ones where a flag is unset."""
     from dsafe_agents.copilot import Copilot
-    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.evaluator import Evaluator
     from dsafe_agents.policies import load_default_models
+    from dsafe_agents.surrogate import BicycleModel
 
     ev_path, cp_path = args.evaluator, getattr(args, "copilot", None)
     ev, cp, dyn = load_default_models() if ev_path is None or cp_path is None else (None, None, None)

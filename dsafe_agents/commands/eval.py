@@ -80,10 +80,10 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from dsafe_agents.data.store import open_store
-    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.evaluation import component_metrics as cm
     from dsafe_agents.evaluation.plots import plot_sampled_plans
     from dsafe_agents.policies import load_policy
+    from dsafe_agents.surrogate import BicycleModel
 
     for name in ("threads", "samples", "windows", "batch"):
         if getattr(args, name) < 1:

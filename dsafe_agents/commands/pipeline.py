@@ -96,9 +96,9 @@ def run(args: argparse.Namespace) -> int:
 
     from dsafe_agents.copilot import Copilot
     from dsafe_agents.data.store import open_store
-    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.evaluator import Evaluator
     from dsafe_agents.models.encoder import VisualAutoencoder
+    from dsafe_agents.surrogate import BicycleModel
 
     s = args.seed
     cop, evd = out / "data" / "copilot.zarr", out / "data" / "eval.zarr"

@@ -167,8 +167,8 @@ def evaluator_metrics(
     surrogate (the surrogate's own error, which no model can beat), holding the last human action, and the
     plans against the recorded actions' own rollout (the evaluator's error alone).
     """
-    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.evaluator import min_ade_k, min_aoe_k
+    from dsafe_agents.surrogate import BicycleModel
 
     wins, eps = test_windows(policy, data, root, episodes=episodes, windows=windows, latent_cache=latent_cache,
                              progress=progress)
@@ -333,8 +333,8 @@ def copilot_trials(
     import dsafe_env  # noqa: F401  (registers the envs)
     from dsafe_agents.data.store import episode_ranges
     from dsafe_agents.data.windows import WindowDataset
-    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.risk import horizon_certificate
+    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.training.data import store_latents
 
     if guided and not hasattr(policy, "denoise"):

@@ -128,9 +128,9 @@ def ship(
     Every input is loaded and checked before anything is written; each file is replaced atomically.
     """
     from dsafe_agents.copilot import Copilot
-    from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.evaluator import Evaluator
     from dsafe_agents.models.checkpoint import save_checkpoint
+    from dsafe_agents.surrogate import BicycleModel
 
     ev, cp = Evaluator.load(evaluator), Copilot.load(copilot)
     BicycleModel.load(dynamics)  # refuse a bad surrogate file before writing anything
