@@ -6,11 +6,12 @@ Runs triggered handovers (the wrapper's defaults, shipped models) for each metho
 ``||a_{t+1} - a_t||`` at each step of the window (the lead-in step from the last human action first)
 for the executed actions and for the human's own commands at the same steps. Then the mean
 absolute step of steering and of the longitudinal command separately. ``--set name=value`` overrides a
-``SharedAutonomyConfig`` field (JSON values), ``--smoothness`` the guidance's smoothness weight,
-``--continuation`` its weight on the first step.
+``SharedAutonomyConfig`` field by its dotted name (``dsafe config --fields`` lists them; JSON values), e.g.
+``--set guidance.smoothness=0`` for the guidance without its smoothness term.
 Defaults: the development seeds 60000+, not the benchmark's.
 
-Usage: ``python benchmarks/handover_jerk_steps.py --methods diffusion_safe,hard_switch --episodes 20``
+Usage: ``python benchmarks/handover_jerk_steps.py --methods diffusion_safe,hard_switch --episodes 20
+[--set guidance.smoothness=0.1]``
 """
 
 from __future__ import annotations
@@ -18,15 +19,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from dataclasses import asdict, replace
+from dataclasses import asdict
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import numpy as np  # noqa: E402
 
+from dsafe_agents.configuration import parse_assignments  # noqa: E402
+from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.evaluation.benchmark import BenchmarkConfig, assisted_episode  # noqa: E402
 from dsafe_agents.evaluation.workers import model_pool, worker_models  # noqa: E402
-from dsafe_agents.wrapper import SharedAutonomyConfig, load_default_models  # noqa: E402
+from dsafe_agents.policies import load_default_models  # noqa: E402
 
 
 def _episode(job: tuple) -> dict | None:
@@ -56,24 +59,12 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=20, help="track seeds per human")
     p.add_argument("--seed", type=int, default=60000, help="first track seed (default: development seeds)")
     p.add_argument("--workers", type=int, default=2, help="worker processes")
-    p.add_argument("--smoothness", type=float, default=None, help="GuidanceConfig.smoothness (default: the wrapper's)")
-    p.add_argument("--continuation", type=float, default=None,
-                   help="GuidanceConfig.continuation, the smoothness term's first-step weight (default: the wrapper's)")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a SharedAutonomyConfig field, e.g. --set plan_continuity=6 (repeatable)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
+                   help="override a SharedAutonomyConfig field by its dotted name, e.g. --set "
+                        "selection.continuity=6 or --set guidance.smoothness=0 (repeatable)")
     a = p.parse_args()
-    overrides = {}
-    for item in a.set:
-        name, sep, value = item.partition("=")
-        if not sep or name not in SharedAutonomyConfig.__dataclass_fields__:
-            p.error(f"--set {item!r}: expected NAME=VALUE with NAME a SharedAutonomyConfig field")
-        overrides[name] = json.loads(value)
     try:
-        assist = SharedAutonomyConfig(**overrides)
-        if a.smoothness is not None:
-            assist = replace(assist, guidance=replace(assist.guidance, smoothness=a.smoothness))
-        if a.continuation is not None:
-            assist = replace(assist, guidance=replace(assist.guidance, continuation=a.continuation))
+        assist = SharedAutonomyConfig().override(parse_assignments(a.overrides))
         cfg = BenchmarkConfig(episodes=a.episodes, humans=tuple(a.humans.split(",")),
                               methods=tuple(a.methods.split(",")), seed=a.seed, workers=a.workers, assist=assist)
     except ValueError as e:
