@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -27,11 +27,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import dsafe_env  # noqa: E402,F401
+from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.copilot import Copilot  # noqa: E402
 from dsafe_agents.defaults import DEFAULTS_DIR  # noqa: E402
+from dsafe_agents.diffusion.sampler import SamplerConfig  # noqa: E402
 from dsafe_agents.drivers import make_driver  # noqa: E402
-from dsafe_agents.handover import partial_diffusion  # noqa: E402
-from dsafe_agents.wrapper import SharedAutonomyConfig, SharedAutonomyWrapper  # noqa: E402
+from dsafe_agents.partial_diffusion import partial_diffusion  # noqa: E402
+from dsafe_agents.wrapper import SharedAutonomyWrapper  # noqa: E402
 
 
 @dataclass
@@ -48,7 +50,7 @@ class RetentionConfig:
     offsets: int = 5  # offsets in [-δ, δ]
     samples: int = 8  # partial-diffusion samples per offset plan
     head: int = 5  # first actions of a plan that are compared (0.5 s at 10 Hz)
-    sampler_steps: int | None = 10  # the wrapper's default strided sampler
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)  # the reverse chain (default: the shipped one)
 
     def __post_init__(self) -> None:
         for name in ("episodes", "states_per_episode", "offsets", "samples", "head"):
@@ -61,9 +63,6 @@ class RetentionConfig:
             raise ValueError(f"--max-steps must be >= 21, got {self.max_steps}")
         if not 0 < self.delta <= 1:
             raise ValueError(f"--delta must be in (0, 1], got {self.delta!r}")
-        if self.sampler_steps is not None and (isinstance(self.sampler_steps, bool) or self.sampler_steps < 1):
-            raise ValueError(f"--sampler-steps must be >= 1 (0 on the command line: the full chain), "
-                             f"got {self.sampler_steps!r}")
         if any(not 0 < r <= 1 for r in self.rhos):
             raise ValueError(f"--rhos must lie in (0, 1], got {self.rhos!r}")
 
@@ -75,7 +74,7 @@ def recorded_windows(cfg: RetentionConfig, copilot: Copilot) -> list[tuple[dict,
     """
     base = gym.make("DSafeCarRacing-v0", max_episode_steps=cfg.max_steps)
     env = SharedAutonomyWrapper(base, copilot=copilot,
-                                config=SharedAutonomyConfig(method="human_only", auto_trigger=False))
+                                config=SharedAutonomyConfig().override({"method": "human_only", "trigger.auto": False}))
     picks = set(np.linspace(20, cfg.max_steps - 1, cfg.states_per_episode).astype(int).tolist())
     out = []
     for e in range(cfg.episodes):
@@ -98,6 +97,7 @@ def retention(cp: Copilot, windows: list, cfg: RetentionConfig) -> np.ndarray:
     offs = np.linspace(-cfg.delta, cfg.delta, cfg.offsets)
     slopes = np.zeros((len(cfg.rhos), 2))
     t_pred = int(cp.config.t_pred)
+    sampler = cfg.sampler.build()
     for n, (window, command) in enumerate(windows):
         with torch.no_grad():
             cond = cp.encode_condition(window)
@@ -108,8 +108,8 @@ def retention(cp: Copilot, windows: list, cfg: RetentionConfig) -> np.ndarray:
                         plan = np.tile(command, (t_pred, 1))
                         plan[:, dim] = np.clip(plan[:, dim] + o, -1.0, 1.0)
                         g = torch.Generator().manual_seed(1000 * n + 10 * j + dim)
-                        x = partial_diffusion(cp, cond, rho, torch.as_tensor(plan), None, g, cfg.samples,
-                                              cfg.sampler_steps)
+                        x = partial_diffusion(cp, cond, rho, human_plan=torch.as_tensor(plan), generator=g,
+                                              n=cfg.samples, sampler=sampler)
                         means.append(float(x[:, : cfg.head, dim].mean()))
                     slopes[i, dim] += np.polyfit(offs, means, 1)[0]
     return slopes / len(windows)
@@ -124,7 +124,8 @@ def main() -> None:
     p.add_argument("--human", default=d.human)
     p.add_argument("--delta", type=float, default=d.delta)
     p.add_argument("--rhos", type=float, nargs="+", default=list(d.rhos))
-    p.add_argument("--sampler-steps", type=int, default=d.sampler_steps, help="0: the full K-step chain")
+    p.add_argument("--sampler-kind", default=d.sampler.kind, help="ddpm: the full K-step chain; ddim: strided")
+    p.add_argument("--sampler-steps", type=int, default=d.sampler.steps, help="network calls per plan of ddim")
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args()
     if a.threads < 1:
@@ -135,7 +136,7 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     try:
         cfg = RetentionConfig(a.episodes, a.seed, a.human, a.states_per_episode, a.max_steps, tuple(a.rhos),
-                              a.delta, a.offsets, a.samples, a.head, None if a.sampler_steps == 0 else a.sampler_steps)
+                              a.delta, a.offsets, a.samples, a.head, SamplerConfig(a.sampler_kind, a.sampler_steps))
     except ValueError as e:
         p.error(str(e))
     print("config:", asdict(cfg), f"threads={a.threads}")
