@@ -1,7 +1,8 @@
 """Risk score the shipped evaluator gives a safe driver, for the paper's 30-step risk horizon and a shorter one.
 
 The expert drives ``--steps`` steps under ``SharedAutonomyWrapper(method="human_only")`` (nothing is
-changed, risk is only scored); a good trigger keeps its risk below η = 0.5.
+changed, risk is only scored) with the shipped models and trigger settings, and the strided DDIM sampler
+of 10 steps; a good trigger keeps its risk below the paper's η = 0.5.
 Usage: ``python benchmarks/risk_on_expert.py [--seeds 100000 100001] [--steps 200] [--horizons 0 15]``
 """
 
@@ -17,8 +18,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import dsafe_env  # noqa: E402,F401
-from dsafe_agents import SharedAutonomyConfig, SharedAutonomyWrapper  # noqa: E402
+from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.drivers import make_driver  # noqa: E402
+from dsafe_agents.policies import load_default_models  # noqa: E402
+from dsafe_agents.wrapper import SharedAutonomyWrapper  # noqa: E402
+
+PAPER_THRESHOLD = 0.5  # η of the paper (Sec. II-G)
+SAMPLER_STEPS = 10  # strided DDIM reverse steps per plan
 
 
 def main() -> None:
@@ -30,11 +36,13 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(f"config: {vars(args)}")
+    models = load_default_models()
     for h in args.horizons:
         risks, unsafe = [], 0
+        cfg = SharedAutonomyConfig().override({"method": "human_only", "sampler.kind": "ddim",
+                                               "sampler.steps": SAMPLER_STEPS, "trigger.horizon": h or None})
         for seed in args.seeds:
-            cfg = SharedAutonomyConfig(method="human_only", sampler_steps=10, risk_horizon=h or None)
-            env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), config=cfg)
+            env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), *models, config=cfg)
             driver = make_driver(args.driver)
             obs, info = env.reset(seed=seed)
             driver.reset(env, seed=seed)
@@ -45,9 +53,11 @@ def main() -> None:
                     risks.append(info["assist"]["risk"])
                 if term or trunc:
                     break
+            env.close()
         r = np.array(risks)
         print(f"risk horizon {h or 'whole plan'}: {args.driver} risk median {np.median(r):.2f}, mean {r.mean():.2f}, "
-              f"above eta=0.5 at {100 * (r > 0.5).mean():.0f}% of replans ({len(r)} replans, {unsafe} unsafe steps)")
+              f"above eta={PAPER_THRESHOLD:g} at {100 * (r > PAPER_THRESHOLD).mean():.0f}% of replans "
+              f"({len(r)} replans, {unsafe} unsafe steps)")
 
 
 if __name__ == "__main__":
