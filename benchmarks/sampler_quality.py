@@ -1,8 +1,11 @@
 """Plan quality of the strided DDIM path against the full DDPM chain, on the copilot's held-out episodes.
 
-For every 37th window of the episodes the copilot held out in training (``train_info["val_episodes"]``),
-8 plans are drawn with each sampler and their first action is compared with the expert's.
-Usage: ``python benchmarks/sampler_quality.py [--copilot ckpt] [--data data/copilot.zarr] [--steps 10]``
+For every 37th window of the episodes the copilot held out in training (``train_info["val_episodes"]``,
+or the store's episodes given by ``--episodes``), 8 plans are drawn with each sampler (``DDPMSampler``,
+``DDIMSampler``, and the DDIM chain without its clip of ``x^0``) and their first action is compared
+with the expert's.
+Usage: ``python benchmarks/sampler_quality.py [--copilot ckpt] [--data data/copilot.zarr] [--steps 10]
+[--episodes 5 42]``
 """
 
 from __future__ import annotations
@@ -14,7 +17,9 @@ import torch
 
 from dsafe_agents.copilot import Copilot
 from dsafe_agents.data.windows import WindowDataset
-from dsafe_agents.diffusion.strided import sample_policy, strided_sample_loop
+from dsafe_agents.diffusion.sampler import DDIMSampler, DDPMSampler
+
+PLANS = 8  # plans drawn per window and sampler
 
 
 def main() -> None:
@@ -23,24 +28,31 @@ def main() -> None:
     parser.add_argument("--data", default="data/copilot.zarr", help="the expert store the copilot was trained on")
     parser.add_argument("--steps", type=int, default=10, help="strided reverse steps")
     parser.add_argument("--every", type=int, default=37, help="take every N-th window")
+    parser.add_argument("--episodes", type=int, nargs="+", default=None,
+                        help="episode indices of --data (default: the copilot's held-out episodes)")
     args = parser.parse_args()
+    for name in ("steps", "every"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(1)
     cp = Copilot.load(args.copilot) if args.copilot else Copilot.load_default()
-    episodes = cp.train_info.get("val_episodes")
+    episodes = args.episodes or cp.train_info.get("val_episodes")
     if not episodes:
-        raise SystemExit("the checkpoint records no held-out episodes (train_info['val_episodes'])")
-    print(f"config: {vars(args)}, held-out episodes {episodes}")
+        raise SystemExit("the checkpoint records no held-out episodes (train_info['val_episodes']): pass --episodes")
+    ddpm, ddim = DDPMSampler(), DDIMSampler(args.steps)
+    print(f"config: {vars(args)}, episodes {episodes}")
     ds = WindowDataset(args.data, cp.config.t_obs, cp.config.t_pred, episodes=episodes, include_images=True)
 
     def unclipped(w, gen):
         with torch.no_grad():
             cond = cp.encode_condition(w)
-            x = torch.randn((8, cp.config.t_pred, 2), generator=gen)
-            x0 = strided_sample_loop(cp.eps_fn(cond), x, cp.schedule.K, cp.schedule, args.steps, gen, clip=False)
+            x = torch.randn((PLANS, cp.config.t_pred, 2), generator=gen)
+            x0 = ddim.run(cp.eps_fn(cond), x, cp.schedule.K, cp.schedule, generator=gen, clip=False)
             return cp.unnormalize_actions(x0.clamp(-1, 1))
 
-    samplers = (("full DDPM chain", lambda w, g: sample_policy(cp, w, None, 8, g, None)),
-                (f"strided DDIM, {args.steps} steps", lambda w, g: sample_policy(cp, w, None, 8, g, args.steps)),
+    samplers = (("full DDPM chain", lambda w, g: cp.sample(w, None, n=PLANS, generator=g, sampler=ddpm)),
+                (f"strided DDIM, {args.steps} steps",
+                 lambda w, g: cp.sample(w, None, n=PLANS, generator=g, sampler=ddim)),
                 (f"strided DDIM, {args.steps} steps, no x0 clip", unclipped))
     idx = list(range(0, len(ds), args.every))
     for name, fn in samplers:
