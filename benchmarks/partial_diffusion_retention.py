@@ -7,10 +7,11 @@ mean of the first ``--head`` actions of the denoised plans is regressed on the o
 the **retention** of that dimension at that ρ: 1 keeps the human's change fully, 0 ignores it (the
 output is the copilot's own plan whatever the human commanded, as at ρ = 1). Every copilot sees the
 same states, offsets and noise. Each copilot's action range (its normaliser's bounds, which
-``clip_sample`` holds its plans to) is printed after the table.
+``clip_sample`` holds its plans to) is printed after the table. The reverse chain is the shipped
+``sampler`` section's (``--sampler-kind ddpm`` for the paper's full K-step chain).
 
-Usage: ``python benchmarks/partial_diffusion_retention.py --copilot A.pt [B.pt ...] [--episodes 3]``
-(default: the shipped copilot).
+Usage: ``python benchmarks/partial_diffusion_retention.py --copilot A.pt [B.pt ...] [--episodes 3]
+[--sampler-kind ddim --sampler-steps 10]`` (default: the shipped copilot).
 """
 
 from __future__ import annotations
