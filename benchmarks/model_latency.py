@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dsafe_agents.controller import SharedAutonomyConfig
 from dsafe_agents.copilot import Copilot, CopilotConfig
 from dsafe_agents.diffusion import UNetConfig
 from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
@@ -50,12 +51,15 @@ def window(policy, rng: np.random.Generator) -> dict:
 
 
 def main() -> None:
+    defaults = SharedAutonomyConfig()  # the controller's shipped settings
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=50, help="repeats of each forward-pass timing")
     ap.add_argument("--plan-repeats", type=int, default=10, help="repeats of each full-plan timing")
-    ap.add_argument("--samples", type=int, default=15, help="N evaluator samples per decision")
-    ap.add_argument("--candidates", type=int, default=8, help="copilot candidates per replan (the wrapper's 8)")
+    ap.add_argument("--samples", type=int, default=defaults.trigger.num_samples,
+                    help="N evaluator samples per decision (trigger.num_samples)")
+    ap.add_argument("--candidates", type=int, default=defaults.selection.candidates,
+                    help="copilot candidates per replan (selection.candidates)")
     ap.add_argument("--evaluator", type=Path, default=None)
     ap.add_argument("--copilot", type=Path, default=None)
     ap.add_argument("--channels", type=int, nargs="+", default=None, help="U-Net channels of fresh models")
