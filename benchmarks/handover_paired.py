@@ -18,7 +18,8 @@ import argparse
 import json
 from pathlib import Path
 
-from dsafe_agents.evaluation.benchmark import HANDOVER_METHODS, paired_difference, paper_window_table, table_iii
+from dsafe_agents.controller import HANDOVER_METHODS
+from dsafe_agents.evaluation.benchmark import paired_difference, paper_window_table, table_iii
 from dsafe_env.kinematics import CONTROL_PERIOD
 
 
@@ -37,7 +38,7 @@ def main() -> None:
         p.error(f"--method {a.method!r} is not in {path} (it has {methods})")
     print(f"records: {path}, compared method: {a.method}\n")
     print(table_iii(records, tuple(methods), decimals=3))
-    paper_window = all("paper_window_jerk" in r for r in records if r["triggered"])  # older runs lack it
+    paper_window = all("paper_window_jerk" in r for r in records if r["triggered"])  # not every records file has it
     if paper_window:
         print("\n" + paper_window_table(records, tuple(methods)))
     print()
