@@ -6,14 +6,16 @@
 
 Keyboard: arrows steer / gas / brake; gamepad: left stick steers, right trigger
 gas, left trigger brake (see dsafe_agents/drivers/manual.py). Escape or closing
-the window ends the session; the episode in progress is kept only if
+the window stops driving; the episode in progress is kept only if
 --keep-partial is given. Each finished episode is appended to --out (the same
 store format as ``dsafe collect``) before the next starts.
 
 With --assist the env is wrapped in SharedAutonomyWrapper (shipped models, or
---evaluator/--copilot checkpoints): the window draws the predicted human plan
-and its shadow car (orange) and the copilot plan (blue) while assistance is
-active, and its title shows the phase, the risk score and rho.
+--evaluator/--copilot checkpoints; the shipped SharedAutonomyConfig with any
+--set NAME=VALUE overrides, e.g. --set trigger.threshold=0.5): the window draws
+the predicted human plan and its shadow car (orange) and the copilot plan
+(blue) while assistance is active, and its title shows the phase, the risk
+score and rho.
 """
 
 from __future__ import annotations
@@ -22,6 +24,10 @@ import argparse
 import json
 import os
 import sys
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from dsafe_agents import SharedAutonomyConfig
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
@@ -46,11 +52,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--method", default="diffusion_safe", help="handover method with --assist")
     p.add_argument("--evaluator", default=None, help="evaluator checkpoint for --assist (default: shipped)")
     p.add_argument("--copilot", default=None, help="copilot checkpoint for --assist (default: shipped)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
+                   help="with --assist: override a SharedAutonomyConfig field by its dotted name (repeatable)")
     args = p.parse_args(argv)
+    if args.overrides and not args.assist:
+        p.error("--set configures the shared autonomy of --assist")
     if args.assist:
         if args.out:
             p.error("--assist drives with the copilot's help; record unassisted runs without --assist")
-        return play_assisted(args, json.loads(args.env_kwargs))
+        from dsafe_agents import SharedAutonomyConfig
+        from dsafe_agents.configuration import parse_assignments
+
+        try:
+            config = SharedAutonomyConfig().override(parse_assignments(args.overrides))
+        except ValueError as e:
+            p.error(str(e))
+        return play_assisted(args, json.loads(args.env_kwargs), config)
     env_kwargs = json.loads(args.env_kwargs)
     driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
     env = gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs)
@@ -75,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def play_assisted(args: argparse.Namespace, env_kwargs: dict) -> int:
+def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAutonomyConfig) -> int:
     """Drive by hand under the shared-autonomy wrapper, with its plans drawn and its state in the title."""
     import gymnasium as gym
     import pygame
@@ -90,7 +107,7 @@ def play_assisted(args: argparse.Namespace, env_kwargs: dict) -> int:
     ev = Evaluator.load(args.evaluator) if args.evaluator else None
     cp = Copilot.load(args.copilot) if args.copilot else None
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs), ev, cp,
-                                method=args.method)
+                                method=args.method, config=config)
     for k in range(args.episodes):
         obs, info = env.reset(seed=args.seed + k)
         driver.reset(env, seed=args.seed + k)
