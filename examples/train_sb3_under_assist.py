@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import dsafe_env  # noqa: F401
     from dsafe_agents import SharedAutonomyConfig, SharedAutonomyWrapper
+    from dsafe_agents.configuration import parse_assignments
     from dsafe_agents.copilot import Copilot
     from dsafe_agents.drivers.sb3 import StateObservation
     from dsafe_agents.evaluator import Evaluator
@@ -40,16 +41,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--evaluator", default=None, help="evaluator checkpoint (default: shipped)")
     p.add_argument("--copilot", default=None, help="copilot checkpoint (default: shipped)")
     p.add_argument("--sampler-steps", type=int, default=10, help="strided reverse steps per plan (speed)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
+                   help="override a SharedAutonomyConfig field by its dotted name (repeatable)")
     p.add_argument("--out", default="outputs/ppo_assisted.zip")
     args = p.parse_args(argv)
     if args.timesteps < 64:
         raise SystemExit(f"--timesteps must be >= 64, got {args.timesteps}")
+    try:
+        config = SharedAutonomyConfig().override({"sampler.kind": "ddim", "sampler.steps": args.sampler_steps,
+                                                  **parse_assignments(args.overrides)})
+    except ValueError as e:
+        p.error(str(e))
     torch.set_num_threads(1)
     ev = Evaluator.load(args.evaluator) if args.evaluator else None
     cp = Copilot.load(args.copilot) if args.copilot else None
     assisted = SharedAutonomyWrapper(
         gym.make("DSafeCarRacing-v0", max_episode_steps=args.episode_steps), ev, cp,
-        config=SharedAutonomyConfig().override({"sampler.steps": args.sampler_steps}),
+        config=config,
     )
     env = StateObservation(assisted)
     env.reset(seed=args.seed)
