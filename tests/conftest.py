@@ -1,6 +1,40 @@
-"""Shared test set-up: headless pygame (set by the tests, never by the library)."""
+"""Shared test set-up: headless pygame (set by the tests, never by the library), one torch thread, tiny models."""
 
 import os
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+TINY_UNET = {"channels": (8, 16), "n_groups": 4}
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_thread():
+    """Small tensors on a shared 2-core machine: one torch thread is the fastest and the kindest."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
+@pytest.fixture
+def tiny_models():
+    """``make(ev_t_pred=12, cp_t_pred=8, t_obs=4, steps=3)``: an untrained evaluator and copilot without vision,
+    seeded, small enough for end-to-end runs of the commands."""
+    from dsafe_agents.copilot import Copilot, CopilotConfig
+    from dsafe_agents.diffusion.unet import UNetConfig
+    from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
+
+    def make(ev_t_pred: int = 12, cp_t_pred: int = 8, t_obs: int = 4, steps: int = 3):
+        torch.manual_seed(0)
+        unet = UNetConfig(**TINY_UNET)
+        ev = Evaluator(EvaluatorConfig(t_obs=t_obs, t_pred=ev_t_pred, use_vision=False, num_diffusion_steps=steps,
+                                       unet=unet))
+        cp = Copilot(CopilotConfig(t_obs=t_obs, t_pred=cp_t_pred, use_vision=False, num_diffusion_steps=steps,
+                                   unet=unet))
+        return ev.eval(), cp.eval()
+
+    return make

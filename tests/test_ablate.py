@@ -14,14 +14,6 @@ from dsafe_agents.evaluation.component_metrics import _unsafe_ahead, f1_scores, 
 from dsafe_agents.evaluator import min_ade_k, min_aoe_k
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 def test_f1_hand_computed():
     pred = [True, True, False, False, True, False]
     truth = [True, False, True, False, True, False]
@@ -118,11 +110,14 @@ def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys):
     assert main(["eval", "evaluator", "--checkpoint", str(ck), "--data", str(tiny_store), "--windows", "4",
                  "--latent-cache", str(out / "latent_cache"), "--no-progress"]) == 0
     assert "minADE-15" in capsys.readouterr().out
-    with pytest.raises(SystemExit, match="expected a 'copilot'"):
-        main(["eval", "copilot", "--checkpoint", str(ck), "--data", str(tiny_store), "--no-progress"])
-    with pytest.raises(SystemExit, match="safety guidance needs a diffusion copilot"):
-        main(["eval", "copilot", "--checkpoint", str(out / "copilot" / "bet_default" / "copilot.pt"),
-              "--data", str(tiny_store), "--windows", "2", "--samples", "1", "--f1-tracks", "1", "--guided",
-              "--latent-cache", str(out / "latent_cache"), "--no-progress"])
+    for argv_eval, message in (
+        (["eval", "copilot", "--checkpoint", str(ck), "--data", str(tiny_store), "--no-progress"],
+         "expected a 'copilot'"),
+        (["eval", "copilot", "--checkpoint", str(out / "copilot" / "bet_default" / "copilot.pt"), "--data",
+          str(tiny_store), "--windows", "2", "--samples", "1", "--f1-tracks", "1", "--guided", "--latent-cache",
+          str(out / "latent_cache"), "--no-progress"], "safety guidance needs a diffusion copilot")):
+        with pytest.raises(SystemExit) as e:  # a usage error: status 2, the command's prefix and the reason
+            main(argv_eval)
+        assert e.value.code == 2 and "dsafe eval: error: " in (err := capsys.readouterr().err) and message in err
     with pytest.raises(SystemExit, match="budget steps must be an integer >= 1, got 0"):
         main([*argv[:argv.index("--steps")], "--steps", "0", "--no-progress"])

@@ -23,14 +23,6 @@ from dsafe_agents.training import TrainConfig, WindowTensors
 T_OBS, T_PRED = 3, 4
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 def _two_modes(n=256, seed=0):
     """Windows whose plan is steer +0.7 or -0.7 (throttle 0.3) with equal chance, whatever the state."""
     g = torch.Generator().manual_seed(seed)

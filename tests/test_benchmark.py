@@ -2,21 +2,13 @@
 
 import json
 
-import torch
-
 from dsafe_agents.cli import main
-from dsafe_agents.copilot import Copilot, CopilotConfig
-from dsafe_agents.diffusion.unet import UNetConfig
-from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
 
 
-def test_benchmark_command_writes_tables_records_and_figures(tmp_path, capsys):
-    torch.manual_seed(0)
-    unet = UNetConfig(channels=(8, 16), n_groups=4)
-    ev = tmp_path / "ev.pt"
-    cp = tmp_path / "cp.pt"
-    Evaluator(EvaluatorConfig(t_obs=4, t_pred=12, use_vision=False, num_diffusion_steps=3, unet=unet)).save(ev)
-    Copilot(CopilotConfig(t_obs=4, t_pred=8, use_vision=False, num_diffusion_steps=3, unet=unet)).save(cp)
+def test_benchmark_command_writes_tables_records_and_figures(tmp_path, capsys, tiny_models):
+    ev, cp = tmp_path / "ev.pt", tmp_path / "cp.pt"
+    for model, path in zip(tiny_models(), (ev, cp), strict=True):
+        model.save(path)
     out = tmp_path / "bench"
     rc = main(["benchmark", "--episodes", "1", "--humans", "aggressive", "--methods", "diffusion_safe,simple_blend",
                "--evaluator", str(ev), "--copilot", str(cp), "--workers", "1", "--max-steps", "120",
@@ -71,16 +63,12 @@ def test_config_file_and_set_flags_set_the_assist_config(tmp_path):
     assert not (tmp_path / "never").exists()
 
 
-def test_forced_handover_comes_the_lead_before_the_unassisted_failure(tmp_path):
+def test_forced_handover_comes_the_lead_before_the_unassisted_failure(tmp_path, tiny_models):
     from dsafe_agents.controller import SharedAutonomyConfig
     from dsafe_agents.evaluation.benchmark import BenchmarkConfig, run_benchmark
-
-    torch.manual_seed(0)
-    unet = UNetConfig(channels=(8, 16), n_groups=4)
-    ev = Evaluator(EvaluatorConfig(t_obs=4, t_pred=12, use_vision=False, num_diffusion_steps=3, unet=unet))
-    cp = Copilot(CopilotConfig(t_obs=4, t_pred=8, use_vision=False, num_diffusion_steps=3, unet=unet))
     from dsafe_agents.surrogate import BicycleModel
 
+    ev, cp = tiny_models()
     cfg = BenchmarkConfig(episodes=2, humans=("aggressive",), methods=("diffusion_safe", "hard_switch"),
                           max_steps=150, workers=1, forced_lead=1.0,
                           assist=SharedAutonomyConfig().override({"trigger.threshold": 0.01, "sampler.steps": 2}))

@@ -19,14 +19,6 @@ from dsafe_agents.policy import Normalizer, state_features
 SMALL = {"cond_dim": 16, "obs_hidden": 32, "latent_dim": 8, "unet": UNetConfig(channels=(16, 32), n_groups=4)}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 def window(t_obs, d=8, batch=None, rng=0, actions=True):
     r = np.random.default_rng(rng)
     lead = () if batch is None else (batch,)

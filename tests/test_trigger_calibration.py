@@ -68,19 +68,13 @@ def test_config_validation_names_the_bad_value():
         CalibrationConfig(episodes=0)
 
 
-def test_calibrate_trigger_command_writes_the_setting_and_reuses_its_drives(tmp_path, capsys):
+def test_calibrate_trigger_command_writes_the_setting_and_reuses_its_drives(tmp_path, capsys, tiny_models):
     import json
 
-    import torch
-
     from dsafe_agents.cli import main
-    from dsafe_agents.diffusion.unet import UNetConfig
-    from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
 
-    torch.manual_seed(0)
     ev = tmp_path / "ev.pt"
-    Evaluator(EvaluatorConfig(t_obs=4, t_pred=12, use_vision=False, num_diffusion_steps=3,
-                              unet=UNetConfig(channels=(8, 16), n_groups=4))).save(ev)
+    tiny_models()[0].save(ev)
     out = tmp_path / "cal"
     argv = ["calibrate-trigger", "--out", str(out), "--evaluator", str(ev), "--drivers", "expert,human:aggressive",
             "--episodes", "1", "--max-steps", "40", "--horizons", "4,12", "--thresholds", "0.5", "--workers", "1",

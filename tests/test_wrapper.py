@@ -13,9 +13,6 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import dsafe_env  # noqa: F401
 from dsafe_agents import SharedAutonomyConfig, SharedAutonomyWrapper
-from dsafe_agents.copilot import Copilot, CopilotConfig
-from dsafe_agents.diffusion.unet import UNetConfig
-from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
 from dsafe_agents.surrogate import BicycleModel
 
 STRAIGHT_PLAN = torch.tensor([[0.0, 0.2]] * 15)
@@ -198,15 +195,8 @@ def test_one_nested_field_has_the_same_name_in_python_and_on_the_command_line():
     assert py.authority == SharedAutonomyConfig().authority  # the rest is the shipped tree
 
 
-def tiny_models():
-    unet = UNetConfig(channels=(8, 16), n_groups=4)
-    ev = Evaluator(EvaluatorConfig(t_obs=4, t_pred=8, use_vision=False, num_diffusion_steps=4, unet=unet))
-    cp = Copilot(CopilotConfig(t_obs=4, t_pred=6, use_vision=False, num_diffusion_steps=4, unet=unet))
-    return ev.eval(), cp.eval()
-
-
-def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to():
-    ev, cp = tiny_models()
+def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to(tiny_models):
+    ev, cp = tiny_models(8, 6, steps=4)
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
                                 config=SharedAutonomyConfig().override({"trigger.threshold": 0.01,
                                                                         "trigger.horizon": None}))
@@ -222,8 +212,8 @@ def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to():
     assert [i["executed_action"].tolist() for i in traced] == [i["executed_action"].tolist() for i in eager]
 
 
-def test_wrapped_env_passes_the_checkers_with_real_models():
-    ev, cp = tiny_models()
+def test_wrapped_env_passes_the_checkers_with_real_models(tiny_models):
+    ev, cp = tiny_models(8, 6, steps=4)
     make = lambda: SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel())  # noqa: E731
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -241,11 +231,11 @@ def test_missing_default_models_explain_how_to_pass_them(monkeypatch, tmp_path):
         SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"))
 
 
-def test_play_example_with_assist_runs_headless(tmp_path, capsys):
+def test_play_example_with_assist_runs_headless(tmp_path, capsys, tiny_models):
     import importlib.util
     from pathlib import Path
 
-    ev, cp = tiny_models()
+    ev, cp = tiny_models(8, 6, steps=4)
     ev.save(tmp_path / "ev.pt")
     cp.save(tmp_path / "cp.pt")
     path = Path(__file__).parent.parent / "examples" / "play.py"
@@ -257,11 +247,11 @@ def test_play_example_with_assist_runs_headless(tmp_path, capsys):
     assert "6 steps" in capsys.readouterr().out
 
 
-def test_sb3_agent_learns_under_assist(tmp_path, capsys):
+def test_sb3_agent_learns_under_assist(tmp_path, capsys, tiny_models):
     import importlib.util
     from pathlib import Path
 
-    ev, cp = tiny_models()
+    ev, cp = tiny_models(8, 6, steps=4)
     ev.save(tmp_path / "ev.pt")
     cp.save(tmp_path / "cp.pt")
     path = Path(__file__).parent.parent / "examples" / "train_sb3_under_assist.py"

@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
             m["f1_trials"] = {k: v for k, v in t.items() if k != "per_trial"}
     except (ValueError, FileNotFoundError) as e:
         raise usage_error("eval", e) from e
-    rollouts = m.pop("rollouts", None)
+    positions = m.pop("positions", None)
     m.update(checkpoint=str(args.checkpoint), data=str(args.data))
     (_print_evaluator if args.model == "evaluator" else _print_copilot)(m, args)
     if args.out is not None:
@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         tmp = path.with_name(f".{path.name}.tmp")
         tmp.write_text(json.dumps(m, indent=2))
         tmp.replace(path)
-        fig = plot_sampled_plans(rollouts["plans_xy"], rollouts["future_xy"], rollouts["state"],
+        fig = plot_sampled_plans(positions["plans_xy"], positions["future_xy"], positions["state"],
                                  args.out / f"{args.model}_samples.png",
                                  f"{args.model}: {args.samples} sampled plans (through the surrogate) vs the recorded "
                                  "future, car frame (world units)")

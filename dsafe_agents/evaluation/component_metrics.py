@@ -160,7 +160,7 @@ def evaluator_metrics(
     """minADE-K / minAOE-K of Sec. IV-A on the test windows, with references and the sampling time.
 
     ``rollouts``: also return the sampled plans' and the recorded future's positions and the windows' states
-    (``"rollouts"``, numpy arrays, for a figure).
+    (``"positions"``, numpy arrays, for a figure).
 
     ``minADE_K`` / ``minAOE_K`` are means over the test windows; ``*_std`` is the spread over tracks (each
     episode is one track) of the per-track means. References: the recorded future actions through the same
@@ -208,7 +208,7 @@ def evaluator_metrics(
         "threads": torch.get_num_threads(),
     }
     if rollouts:
-        out["rollouts"] = {"plans_xy": poses[..., :2].numpy(), "future_xy": fut[..., :2].numpy(), "state": st.numpy()}
+        out["positions"] = {"plans_xy": poses[..., :2].numpy(), "future_xy": fut[..., :2].numpy(), "state": st.numpy()}
     return out
 
 
@@ -264,7 +264,7 @@ def copilot_metrics(
         "sample_time_s": float(np.median(times)), "threads": torch.get_num_threads(),
     }
     if rollouts:
-        m["rollouts"] = {"plans_xy": xy, "future_xy": wins.tensors["future_state"][..., :2].double().numpy(),
+        m["positions"] = {"plans_xy": xy, "future_xy": wins.tensors["future_state"][..., :2].double().numpy(),
                          "state": st.numpy()}
     return m
 
