@@ -75,12 +75,15 @@ def test_seeded_noise_is_deterministic():
         obs, _ = env.reset(seed=seed)
         states = [obs["state"]]
         for a in actions:
-            obs, *_ = env.step(a)
+            obs, _, term, trunc, _ = env.step(a)
             states.append(obs["state"])
+            if term or trunc:
+                break
         return np.array(states)
 
     np.testing.assert_array_equal(run(4), run(4))
-    assert not np.array_equal(run(4), run(5))
+    a, b = run(4), run(5)
+    assert len(a) > 5 and (a.shape != b.shape or not np.array_equal(a, b))
 
 
 def test_a_lap_with_the_centerline_driver():
