@@ -17,13 +17,15 @@ physics for five 50 Hz substeps and renders the observation once.
   ``a_v < 0`` is braking (``brake = brake_scale * |a_v|``, default 0.8 so that
   a full brake does not lock the wheels, as in CarRacing's own keyboard play).
 
-Actions outside ``[-1, 1]`` are clipped; NaN, infinite or mis-shaped actions
-raise ``ValueError``.
+Actions outside ``[-1, 1]`` are clipped; NaN, infinite, mis-shaped and non-real
+actions (complex, bool, strings, dicts, objects) raise ``ValueError`` naming the action.
 
 ## Observation space
+:func:`dsafe_env.spaces.observation_space`, shared with ``DSafeMapTrack-v0`` so that a
+policy trained on one loads on the other:
 ``Dict(image=Box(0, 255, (96, 96, 3), uint8), state=Box(-STATE_BOUND, STATE_BOUND, (5,), float32))``
 
-(``STATE_BOUND = [353.3, 353.3, pi, 1000, 1000]``: finite bounds the state never
+(``STATE_BOUND = [1e4, 1e4, pi, 1e4, 1e4]``: finite bounds the state never
 reaches, rather than infinite ones, so that Gymnasium's env checker has
 nothing to warn about.)
 
@@ -64,11 +66,15 @@ car touched an obstacle during this step, checked at every physics substep),
 Terminates when the lap is complete, when the car leaves the playfield, on a
 collision if ``terminate_on_collision``, and after ``terminate_off_road``
 consecutive off-road steps if that is set. Truncated after 1000 steps (100 s)
-by ``gym.make``.
+by ``gym.make``. A ``step`` after the episode ended raises
+:class:`~dsafe_env.episode.EpisodeEndedError` (a ``RuntimeError``) until ``reset``: the env
+itself refuses it after ``terminated``, and ``gym.make``'s
+:class:`~dsafe_env.episode.EpisodeGuard` after either ``terminated`` or ``truncated``.
 
 ## Arguments
-See :class:`DSafeCarRacing`. All pass through ``gym.make``; unknown or invalid
-ones raise ``ValueError`` naming the argument.
+See :class:`DSafeCarRacing`. All pass through ``gym.make``; unknown ones, and values outside
+their range, raise ``ValueError`` naming the argument, its value and the range. ``reset`` takes
+no options: a non-empty ``options`` raises ``ValueError`` naming the unknown keys.
 
 ## Rendering
 ``"rgb_array"`` returns the whole track from above (north up) with the car,
@@ -88,7 +94,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 from gymnasium.envs.box2d.car_dynamics import Car
 from gymnasium.envs.box2d.car_racing import (
     FPS,
@@ -100,18 +105,31 @@ from gymnasium.envs.box2d.car_racing import (
 )
 
 from dsafe_env.certificate import SafetyCertificate
+from dsafe_env.episode import EpisodeEndedError, episode_ended_message
 from dsafe_env.kinematics import CONTROL_PERIOD
 from dsafe_env.obstacles import Obstacle, place_obstacles
 from dsafe_env.raster import fill_triangles, quads_to_triangles
 from dsafe_env.rendering import EgoCamera, Overlay, TopDownView, color_map
-from dsafe_env.validation import check_action, check_env_kwargs
+from dsafe_env.spaces import action_space, observation_space
+from dsafe_env.validation import Allowed, Flag, Interval, check_action, check_env_kwargs, check_reset_options
 
 SUBSTEPS = round(CONTROL_PERIOD * FPS)  # CarRacing's 50 Hz physics frames per step
 MAX_TRACK_TRIES = 100
-# Finite, never-reached bounds of [x, y, theta, vx, vy] (an infinite Box makes
-# Gymnasium's env checker warn): the episode ends within one substep of the
-# car leaving the playfield, and the car's top speed is about 100 units/s.
-STATE_BOUND = np.array([PLAYFIELD + 20, PLAYFIELD + 20, np.pi, 1000.0, 1000.0], dtype=np.float32)
+
+# Upper ends of the argument ranges. CarRacing's laps are about 800-1300 world units long, with one
+# centreline point every 3.5 units; the road is 2 * TRACK_WIDTH = 13.3 units wide.
+MAX_OBSTACLES = 100  # one block every ~10 units of the lap, closer than the road is wide
+MAX_OBSTACLE_LENGTH = 40.0  # three road widths
+MAX_OBSTACLE_SPACING = 500.0  # beyond it, no two blocks fit on a lap
+MAX_START_CLEARANCE = 300.0  # keeps 1.5x this off a lap's obstacles, and some lap left to place them on
+MAX_SDF_RESOLUTION = 2.0  # at least ~7 cells across the road
+MAX_SDF_MARGIN = 100.0
+# Memory budget of the certificate's grid: the reset's peak is ~50 bytes per cell (two EDTs with
+# their index arrays, the masks and the colour map), so 2**24 cells is ~0.8 GB and ~3 s per reset.
+MAX_SDF_CELLS = 2**24
+# The grid covers the track's bounding box plus sdf_margin; CarRacing's tracks lie inside its
+# playfield, so no grid is wider than this plus twice the margin (world units).
+SDF_SPAN = 2 * (PLAYFIELD + TRACK_WIDTH)
 
 _DEFAULTS: dict[str, Any] = dict(
     num_obstacles=6,
@@ -128,6 +146,35 @@ _DEFAULTS: dict[str, Any] = dict(
     brake_scale=0.8,
 )
 
+KWARG_RANGES: dict[str, Allowed] = dict(
+    num_obstacles=Interval(0, MAX_OBSTACLES, integer=True),
+    obstacle_length=Interval(0.0, MAX_OBSTACLE_LENGTH, low_open=True),
+    obstacle_width=Interval(0.0, TRACK_WIDTH, low_open=True),  # a drivable gap remains beside a block
+    obstacle_spacing=Interval(0.0, MAX_OBSTACLE_SPACING, low_open=True),
+    start_clearance=Interval(0.0, MAX_START_CLEARANCE),
+    collision_margin=Interval(0.0, TRACK_WIDTH),  # the car is no wider than the road
+    sdf_resolution=Interval(0.0, MAX_SDF_RESOLUTION, low_open=True),
+    sdf_margin=Interval(0.0, MAX_SDF_MARGIN, low_open=True),
+    terminate_on_collision=Flag(),
+    terminate_off_road=Interval(1, integer=True, none_ok=True),
+    lap_complete_percent=Interval(0.0, 1.0, low_open=True),
+    brake_scale=Interval(0.0, 1.0, low_open=True),
+)
+
+
+def min_sdf_resolution(sdf_margin: float) -> float:
+    """The finest ``sdf_resolution`` whose grid fits :data:`MAX_SDF_CELLS` at this ``sdf_margin``."""
+    return (SDF_SPAN + 2 * sdf_margin) / (math.isqrt(MAX_SDF_CELLS) - 4)
+
+
+RESET_OPTIONS: dict[str, str] = {}  # reset() takes no options: the seed decides the track and the obstacles
+
+
+def sdf_cell_bound(sdf_resolution: float, sdf_margin: float) -> int:
+    """The most cells the certificate's grid can have on any CarRacing track (see :data:`SDF_SPAN`)."""
+    side = math.ceil((SDF_SPAN + 2 * sdf_margin) / sdf_resolution) + 3  # + the rounding of both ends
+    return side * side
+
 
 def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
     """Wrap angles to ``[-pi, pi)``."""
@@ -137,19 +184,25 @@ def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
 class DSafeCarRacing(TopDownView, CarRacing):
     """CarRacing with obstacles and a safety certificate (see the module docstring).
 
+    Every argument has a range (:data:`KWARG_RANGES`); a value outside it raises ``ValueError``
+    naming the argument, the value and the range, before anything is built.
+
     Args:
         render_mode: ``None``, ``"human"`` or ``"rgb_array"``.
-        num_obstacles: obstacles per episode (>= 0), placed from the seed.
-        obstacle_length: block size along the track (world units, > 0).
-        obstacle_width: block size across the track (> 0, at most the road's half width).
-        obstacle_spacing: minimum arc length between two obstacles (> 0).
-        start_clearance: no obstacle within this arc length of the start (>= 0).
+        num_obstacles: obstacles per episode, an integer in [0, 100], placed from the seed. Exact:
+            ``reset`` raises ``ValueError`` if the spacing and the clearance leave room for fewer on the track.
+        obstacle_length: block size along the track (world units, in (0, 40]).
+        obstacle_width: block size across the track (in (0, 6.667], at most the road's half width).
+        obstacle_spacing: minimum arc length between two obstacles (in (0, 500]).
+        start_clearance: no obstacle within this arc length of the start (in [0, 300]).
         collision_margin: the car's half width; a collision is the car's centre
-            closer than this to a block (>= 0).
-        sdf_resolution: certificate grid cell size (world units, > 0).
-        sdf_margin: grid margin around the track's bounding box (>= 2 cells).
+            closer than this to a block (in [0, 6.667]).
+        sdf_resolution: certificate grid cell size (world units, in (0, 2]); the grid's worst-case
+            cell count must stay within :data:`MAX_SDF_CELLS` (at ``sdf_margin = 20``:
+            ``sdf_resolution >= 0.176``).
+        sdf_margin: grid margin around the track's bounding box (in (0, 100], and >= 2 cells).
         terminate_on_collision: end the episode on the first collision.
-        terminate_off_road: end after this many consecutive off-road steps (``None``: never).
+        terminate_off_road: end after this many consecutive off-road steps (``None``: never; else an integer >= 1).
         lap_complete_percent: fraction of tiles a finished lap must have visited, in (0, 1].
         brake_scale: braking strength of ``a_v = -1``, in (0, 1].
     """
@@ -157,16 +210,15 @@ class DSafeCarRacing(TopDownView, CarRacing):
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": round(1 / CONTROL_PERIOD)}
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        cfg = check_env_kwargs("DSafeCarRacing", kwargs, _DEFAULTS, render_mode, self.metadata["render_modes"])
+        cfg = check_env_kwargs(
+            "DSafeCarRacing", kwargs, _DEFAULTS, render_mode, self.metadata["render_modes"], ranges=KWARG_RANGES
+        )
         self._validate(cfg)
         self.config = cfg
         super().__init__(render_mode=render_mode, lap_complete_percent=cfg["lap_complete_percent"])
         gym.utils.EzPickle.__init__(self, render_mode, **kwargs)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self.observation_space = spaces.Dict(
-            image=spaces.Box(0, 255, shape=(96, 96, 3), dtype=np.uint8),
-            state=spaces.Box(-STATE_BOUND, STATE_BOUND, dtype=np.float32),
-        )
+        self.action_space = action_space()
+        self.observation_space = observation_space()
         self.camera = EgoCamera()
         self.certificate: SafetyCertificate | None = None
         self.track_centerline = np.zeros((0, 2))
@@ -180,50 +232,29 @@ class DSafeCarRacing(TopDownView, CarRacing):
         self._obstacle_arr = np.zeros((0, 5))
         self._off_road_steps = 0
         self._lap_complete = False
+        self._terminated = False
 
     @staticmethod
     def _validate(cfg: dict[str, Any]) -> None:
-        def positive(name: str) -> None:
-            v = cfg[name]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
-
-        def non_negative(name: str) -> None:
-            v = cfg[name]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a non-negative number, got {v!r}")
-
-        n = cfg["num_obstacles"]
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
-            raise ValueError(f"num_obstacles must be a non-negative integer, got {n!r}")
-        for name in ("obstacle_length", "obstacle_width", "obstacle_spacing", "sdf_resolution", "sdf_margin"):
-            positive(name)
-        for name in ("start_clearance", "collision_margin"):
-            non_negative(name)
-        if cfg["obstacle_width"] > TRACK_WIDTH:
+        """The checks that involve more than one argument (each is in its range already)."""
+        res, margin = float(cfg["sdf_resolution"]), float(cfg["sdf_margin"])
+        if margin < 2 * res:
+            raise ValueError(f"DSafeCarRacing: sdf_margin={cfg['sdf_margin']!r} is out of range; expected at least "
+                             f"two cells, 2 * sdf_resolution = {2 * res:g}")
+        cells = sdf_cell_bound(res, margin)
+        if cells > MAX_SDF_CELLS:
+            finest = math.ceil(min_sdf_resolution(margin) * 1e3) / 1e3
             raise ValueError(
-                f"obstacle_width must be at most the road's half width {TRACK_WIDTH:.2f} "
-                f"so that a drivable gap remains, got {cfg['obstacle_width']!r}"
+                f"DSafeCarRacing: sdf_resolution={cfg['sdf_resolution']!r} with sdf_margin={cfg['sdf_margin']!r} "
+                f"gives a certificate grid of up to {cells:,} cells, over the limit MAX_SDF_CELLS = {MAX_SDF_CELLS:,} "
+                f"(~50 bytes per cell at reset); use sdf_resolution >= {finest:g}"
             )
-        if cfg["sdf_margin"] < 2 * cfg["sdf_resolution"]:
-            raise ValueError(
-                f"sdf_margin must be at least two cells ({2 * cfg['sdf_resolution']}), got {cfg['sdf_margin']!r}"
-            )
-        t = cfg["terminate_off_road"]
-        if t is not None and (isinstance(t, bool) or not isinstance(t, (int, np.integer)) or t < 1):
-            raise ValueError(f"terminate_off_road must be None or an integer >= 1, got {t!r}")
-        if not isinstance(cfg["terminate_on_collision"], (bool, np.bool_)):
-            raise ValueError(f"terminate_on_collision must be a bool, got {cfg['terminate_on_collision']!r}")
-        lcp = cfg["lap_complete_percent"]
-        if isinstance(lcp, bool) or not isinstance(lcp, (int, float)) or not 0 < lcp <= 1:
-            raise ValueError(f"lap_complete_percent must be in (0, 1], got {lcp!r}")
-        bs = cfg["brake_scale"]
-        if isinstance(bs, bool) or not isinstance(bs, (int, float)) or not 0 < bs <= 1:
-            raise ValueError(f"brake_scale must be in (0, 1], got {bs!r}")
 
     # ------------------------------------------------------------------ reset
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        check_reset_options("DSafeCarRacing", options, RESET_OPTIONS)
         gym.Env.reset(self, seed=seed)
+        self.certificate = None  # until this reset succeeds: step() and render() refuse a half-built episode
         self._destroy()
         self.world.contactListener_bug_workaround = FrictionDetector(self, self.lap_complete_percent)
         self.world.contactListener = self.world.contactListener_bug_workaround
@@ -235,6 +266,7 @@ class DSafeCarRacing(TopDownView, CarRacing):
         self.road_poly = []
         self._off_road_steps = 0
         self._lap_complete = False
+        self._terminated = False
         # CarRacing's generator fails now and then; each retry draws from the
         # same seeded generator, so the track is still a function of the seed.
         for _ in range(MAX_TRACK_TRIES):
@@ -248,6 +280,22 @@ class DSafeCarRacing(TopDownView, CarRacing):
         track = np.asarray(self.track, dtype=np.float64)
         self.track_centerline = track[:, 2:4].copy()
         self.track_headings = np.asarray(wrap_angle(track[:, 1] + np.pi / 2))
+        try:
+            self._place_obstacles(seed)
+            self._build_maps(track)
+        except ValueError:
+            self._drop_track()
+            raise
+        self.car = Car(self.world, *self.track[0][1:4])
+        self.overlays = {}
+        obs = self._observation()
+        info = self._info(collision=self._obstacle_clearance(self._car_xy()) < self.config["collision_margin"])
+        if self.render_mode == "human":
+            self.render()
+        return obs, info
+
+    def _place_obstacles(self, seed: int | None) -> None:
+        """Exactly ``num_obstacles`` blocks from the episode's generator; ValueError if fewer fit."""
         cfg = self.config
         self.obstacles = place_obstacles(
             self.np_random,
@@ -261,14 +309,23 @@ class DSafeCarRacing(TopDownView, CarRacing):
             float(cfg["obstacle_spacing"]),
         )
         self._obstacle_arr = np.array([o.as_array() for o in self.obstacles]).reshape(-1, 5)
-        self._build_maps(track)
-        self.car = Car(self.world, *self.track[0][1:4])
-        self.overlays = {}
-        obs = self._observation()
-        info = self._info(collision=self._obstacle_clearance(self._car_xy()) < cfg["collision_margin"])
-        if self.render_mode == "human":
-            self.render()
-        return obs, info
+        if len(self.obstacles) == cfg["num_obstacles"]:
+            return
+        seg = np.linalg.norm(np.diff(self.track_centerline, axis=0, append=self.track_centerline[:1]), axis=1)
+        raise ValueError(
+            f"DSafeCarRacing: num_obstacles={cfg['num_obstacles']!r} is more than fit on this track (seed {seed}): "
+            f"only {len(self.obstacles)} fit on its {seg.sum():.0f}-unit lap, obstacle_spacing="
+            f"{cfg['obstacle_spacing']!r} apart, with start_clearance={cfg['start_clearance']!r} kept free; "
+            f"lower num_obstacles, obstacle_spacing or start_clearance"
+        )
+
+    def _drop_track(self) -> None:
+        """Undo a reset that failed after building the track: the env is as before its first reset."""
+        for body in self.road:
+            self.world.DestroyBody(body)
+        self.road = []
+        self.car = None  # _destroy already destroyed the previous episode's car
+        self.certificate = None
 
     def _road_quads(self, track: np.ndarray) -> np.ndarray:
         """CarRacing's road tiles as ``(N, 4, 2)`` quads (same corners as its ``_create_track``)."""
@@ -289,6 +346,11 @@ class DSafeCarRacing(TopDownView, CarRacing):
         lo = np.floor((quads.reshape(-1, 2).min(0) - margin) / res) * res
         hi = np.ceil((quads.reshape(-1, 2).max(0) + margin) / res) * res
         shape = (int(round((hi[1] - lo[1]) / res)) + 1, int(round((hi[0] - lo[0]) / res)) + 1)
+        if shape[0] * shape[1] > MAX_SDF_CELLS:  # a track outside the playfield: sdf_cell_bound did not hold
+            raise ValueError(
+                f"DSafeCarRacing: sdf_resolution={self.config['sdf_resolution']!r} gives this track a certificate "
+                f"grid of {shape[0] * shape[1]:,} cells, over the limit MAX_SDF_CELLS = {MAX_SDF_CELLS:,}"
+            )
         origin = (float(lo[0]), float(lo[1]))
         road = np.zeros(shape, dtype=bool)
         fill_triangles(road, quads_to_triangles(quads), origin, res)
@@ -324,6 +386,8 @@ class DSafeCarRacing(TopDownView, CarRacing):
     def step(self, action: np.ndarray):
         if self.car is None or self.certificate is None:
             raise RuntimeError("DSafeCarRacing.step() called before reset(): call env.reset() first")
+        if self._terminated:
+            raise EpisodeEndedError(episode_ended_message("DSafeCarRacing", "terminated"))
         a = check_action(action)
         steer, lon = float(a[0]), float(a[1])
         gas, brake = max(lon, 0.0), max(-lon, 0.0) * float(self.config["brake_scale"])
@@ -361,6 +425,7 @@ class DSafeCarRacing(TopDownView, CarRacing):
         limit = self.config["terminate_off_road"]
         if limit is not None and self._off_road_steps >= limit:
             terminated = True
+        self._terminated = terminated
         obs = self._observation()
         if self.render_mode == "human":
             self.render()

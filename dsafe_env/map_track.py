@@ -19,9 +19,12 @@ CarRacing-sized: road half width 40/6 units).
 ``Box(-1, 1, (2,), float32)``: ``[a_s, a_v]``; **``a_s = +1`` steers right**
 (the heading decreases), ``a_v > 0`` accelerates, ``a_v < 0`` brakes (the
 bicycle's ``accel`` and ``brake``). Actions outside ``[-1, 1]`` are clipped;
-NaN, infinite or mis-shaped actions raise ``ValueError``.
+NaN, infinite, mis-shaped and non-real actions (complex, bool, strings, dicts,
+objects) raise ``ValueError`` naming the action.
 
 ## Observation space
+:func:`dsafe_env.spaces.observation_space`, the very space of ``DSafeCarRacing-v0``
+(a policy trained on one loads on the other):
 ``Dict(image=Box(0, 255, (96, 96, 3), uint8), state=Box(-B, B, (5,), float32))``
 
 * ``image``: the ego-centric patch of :class:`~dsafe_env.rendering.EgoCamera`
@@ -29,8 +32,10 @@ NaN, infinite or mis-shaped actions raise ``ValueError``.
   from the map in DSafeCarRacing's colours: road grey, off-road green,
   obstacles red, the car blue.
 * ``state = [x, y, theta, vx, vy]``: world position, heading in ``[-pi, pi)``,
-  world-frame velocity. ``B`` is finite and never reached (the map's extent
-  plus 1000 units; speeds 10^4).
+  world-frame velocity. ``B = [1e4, 1e4, pi, 1e4, 1e4]`` is finite and never
+  reached: a map must lie within ``+-9000`` units of the origin
+  (:data:`~dsafe_env.spaces.MAP_EXTENT_LIMIT`), and the episode ends in the step
+  the car leaves it.
 
 ## Safety certificate
 ``env.unwrapped.certificate`` is the :class:`~dsafe_env.certificate.SafetyCertificate`
@@ -56,13 +61,16 @@ Terminates when the lap is complete (``lap_complete_percent`` of the points
 reached and the car back within the first 5% of the lap), when the car leaves
 the map, on a collision if ``terminate_on_collision``, and after
 ``terminate_off_road`` consecutive off-road steps if that is set. Truncated
-after 1000 steps (100 s) by ``gym.make``.
+after 1000 steps (100 s) by ``gym.make``. A ``step`` after the episode ended
+raises :class:`~dsafe_env.episode.EpisodeEndedError` (a ``RuntimeError``) until
+``reset``, as in ``DSafeCarRacing-v0``.
 
 ## Arguments
-See :class:`DSafeMapTrack`. Unknown or invalid ones raise ``ValueError``
-naming the argument. ``reset(options={"start_pose": (x, y, theta)})`` starts
-elsewhere (a pose off the map raises ``ValueError``);
-``options={"start_index": k}`` at centreline point ``k``.
+See :class:`DSafeMapTrack`. Unknown ones, and values outside their range,
+raise ``ValueError`` naming the argument, its value and the range.
+``reset(options={"start_pose": (x, y, theta)})`` starts elsewhere (a pose off
+the map raises ``ValueError``); ``options={"start_index": k}`` at centreline
+point ``k``; any other key raises ``ValueError`` naming it.
 
 ## Rendering
 ``"rgb_array"`` returns the whole map from above with the car, obstacles and
@@ -82,14 +90,23 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 
 from dsafe_env.certificate import SafetyCertificate
+from dsafe_env.episode import EpisodeEndedError, episode_ended_message
 from dsafe_env.kinematics import CONTROL_PERIOD, BicycleParams, bicycle_step
 from dsafe_env.obstacles import Obstacle
 from dsafe_env.real.track_map import TrackMap
 from dsafe_env.rendering import EgoCamera, Overlay, TopDownView
-from dsafe_env.validation import check_action, check_env_kwargs
+from dsafe_env.spaces import MAP_EXTENT_LIMIT, STEP_REACH, action_space, observation_space
+from dsafe_env.validation import (
+    Allowed,
+    Flag,
+    InstanceOf,
+    Interval,
+    check_action,
+    check_env_kwargs,
+    check_reset_options,
+)
 
 STEP_PENALTY = 0.5  # CarRacing's 0.1 per 50 Hz frame
 LAP_START_FRACTION = 0.05  # the "start line" stretch that closes a lap
@@ -107,6 +124,32 @@ _DEFAULTS: dict[str, Any] = dict(
     terminate_off_road=None,
     lap_complete_percent=0.95,
 )
+
+# Upper ends of the argument ranges (CarRacing-sized maps: road half width 6.7 units, top speed
+# near 100 units/s).
+MAX_SPEED_NOISE = 10.0  # world units / s, a tenth of the top speed per step
+MAX_HEADING_RATE_NOISE = math.pi  # rad / s
+MAX_START_SPEED = 100.0  # world units / s
+
+KWARG_RANGES: dict[str, Allowed] = dict(
+    track_map=InstanceOf((type(None), TrackMap, str, Path), "None, a TrackMap or the path of a saved one"),
+    map_seed=Interval(0, integer=True),
+    collision_margin=Interval(0.0),  # and at most the map's road half width (checked with the map)
+    speed_noise=Interval(0.0, MAX_SPEED_NOISE),
+    heading_rate_noise=Interval(0.0, MAX_HEADING_RATE_NOISE),
+    bicycle=InstanceOf((type(None), BicycleParams, dict), "None, a BicycleParams or a dict of its fields, dt = 0.1"),
+    random_start=Flag(),
+    start_speed=Interval(0.0, MAX_START_SPEED),
+    terminate_on_collision=Flag(),
+    terminate_off_road=Interval(1, integer=True, none_ok=True),
+    lap_complete_percent=Interval(0.0, 1.0, low_open=True),
+)
+
+# reset(options=...) keys and what they do
+RESET_OPTIONS = {
+    "start_pose": "(x, y, theta) on the map",
+    "start_index": "start at centreline point k",
+}
 
 
 def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
@@ -126,31 +169,38 @@ def default_track_map(seed: int = 0) -> TrackMap:
 class DSafeMapTrack(TopDownView, gym.Env):
     """A kinematic car on a photo-derived track map (see the module docstring).
 
+    Every argument has a range (:data:`KWARG_RANGES`); a value outside it raises ``ValueError``
+    naming the argument, the value and the range.
+
     Args:
         render_mode: ``None``, ``"human"`` or ``"rgb_array"``.
         track_map: a :class:`TrackMap`, the path of one saved with :meth:`TrackMap.save`,
-            or ``None`` for the synthetic photograph's map.
-        map_seed: seed of the synthetic photograph when ``track_map`` is ``None`` (int >= 0).
-        collision_margin: the car's half width; obstacles are grown by it (>= 0).
-        speed_noise: std of the speed noise added after each step (world units / s, >= 0).
-        heading_rate_noise: std of the heading-rate noise (rad / s, >= 0); the heading
+            or ``None`` for the synthetic photograph's map; it must lie within +-9000 world units
+            of the origin.
+        map_seed: seed of the synthetic photograph when ``track_map`` is ``None`` (an integer >= 0).
+        collision_margin: the car's half width; obstacles are grown by it (in [0, the map's road half width]).
+        speed_noise: std of the speed noise added after each step (world units / s, in [0, 10]).
+        heading_rate_noise: std of the heading-rate noise (rad / s, in [0, pi]); the heading
             moves by ``dt`` times a draw.
         bicycle: :class:`BicycleParams` (or a dict of its fields) of the car; its ``dt`` must be 0.1.
         random_start: start at a centreline point drawn from the seed instead of point 0.
-        start_speed: initial forward speed (>= 0).
+        start_speed: initial forward speed (world units / s, in [0, 100]).
         terminate_on_collision: end the episode on the first collision.
-        terminate_off_road: end after this many consecutive off-road steps (``None``: never).
+        terminate_off_road: end after this many consecutive off-road steps (``None``: never; else an integer >= 1).
         lap_complete_percent: fraction of centreline points a finished lap must have reached, in (0, 1].
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": round(1 / CONTROL_PERIOD)}
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        cfg = check_env_kwargs("DSafeMapTrack", kwargs, _DEFAULTS, render_mode, self.metadata["render_modes"])
+        cfg = check_env_kwargs(
+            "DSafeMapTrack", kwargs, _DEFAULTS, render_mode, self.metadata["render_modes"], ranges=KWARG_RANGES
+        )
         self.render_mode = render_mode
         self.params = self._validate(cfg)
         self.config = cfg
         self.track_map = self._load_map(cfg)
+        self._check_map(self.track_map, cfg)
         self.certificate: SafetyCertificate = self.track_map.build_certificate(float(cfg["collision_margin"]))
         self.track_centerline = self.track_map.centerline.copy()
         self.track_headings = self.track_map.headings()
@@ -160,61 +210,50 @@ class DSafeMapTrack(TopDownView, gym.Env):
         self._has_obstacles = bool(self.track_map.obstacle_mask.any())
         self._map_image = self.track_map.color_image()
         self.camera = EgoCamera()
-        x0, x1, y0, y1 = self.track_map.extent
-        reach = max(abs(x0), abs(x1), abs(y0), abs(y1)) + 1000.0
-        bound = np.array([reach, reach, np.pi, 1e4, 1e4], dtype=np.float32)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self.observation_space = spaces.Dict(
-            image=spaces.Box(0, 255, shape=(96, 96, 3), dtype=np.uint8),
-            state=spaces.Box(-bound, bound, dtype=np.float32),
-        )
+        self.action_space = action_space()
+        self.observation_space = observation_space()
         self.overlays: dict[str, Overlay] = {}
         self.render_focus: float | None = None  # half size (world units) of a view around the car; None: whole map
         self._q: np.ndarray | None = None  # bicycle state [x, y, theta, v, delta]
         self._visited = np.zeros(len(self.track_centerline), dtype=bool)
         self._off_road_steps = 0
         self._lap_complete = False
+        self._terminated = False
         self.screen = None
         self.clock = None
 
     @staticmethod
     def _validate(cfg: dict[str, Any]) -> BicycleParams:
-        def number(name: str, positive: bool = False) -> None:
-            v = cfg[name]
-            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-            if not ok or v < 0 or (positive and v == 0):
-                kind = "positive" if positive else "non-negative"
-                raise ValueError(f"{name} must be a {kind} number, got {v!r}")
-
-        for name in ("collision_margin", "speed_noise", "heading_rate_noise", "start_speed"):
-            number(name)
-        seed = cfg["map_seed"]
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"map_seed must be a non-negative integer, got {seed!r}")
-        for name in ("random_start", "terminate_on_collision"):
-            if not isinstance(cfg[name], (bool, np.bool_)):
-                raise ValueError(f"{name} must be a bool, got {cfg[name]!r}")
-        t = cfg["terminate_off_road"]
-        if t is not None and (isinstance(t, bool) or not isinstance(t, (int, np.integer)) or t < 1):
-            raise ValueError(f"terminate_off_road must be None or an integer >= 1, got {t!r}")
-        lcp = cfg["lap_complete_percent"]
-        if isinstance(lcp, bool) or not isinstance(lcp, (int, float)) or not 0 < lcp <= 1:
-            raise ValueError(f"lap_complete_percent must be in (0, 1], got {lcp!r}")
+        """The car's :class:`BicycleParams` (each argument is in its range already)."""
         b = cfg["bicycle"]
         if b is None:
             params = BicycleParams()
         elif isinstance(b, BicycleParams):
             params = b
-        elif isinstance(b, dict):
+        else:
             try:
                 params = BicycleParams(**b)
             except TypeError as e:
                 raise ValueError(f"bicycle: {e}") from None
-        else:
-            raise ValueError(f"bicycle must be None, a BicycleParams or a dict, got {type(b).__name__}")
         if abs(params.dt - CONTROL_PERIOD) > 1e-9:
             raise ValueError(f"bicycle.dt must be the control period {CONTROL_PERIOD} s, got {params.dt!r}")
         return params
+
+    @staticmethod
+    def _check_map(track_map: TrackMap, cfg: dict[str, Any]) -> None:
+        """The arguments that depend on the map: the margin within the road, the map within the space's bounds."""
+        margin, half = cfg["collision_margin"], float(track_map.half_width)
+        if margin > half:
+            raise ValueError(f"DSafeMapTrack: collision_margin={margin!r} is out of range; expected a number in "
+                             f"[0, {half:g}], the map's road half width")
+        x0, x1, y0, y1 = track_map.extent
+        reach = max(abs(x0), abs(x1), abs(y0), abs(y1))
+        if reach > MAP_EXTENT_LIMIT:
+            raise ValueError(
+                f"DSafeMapTrack: track_map reaches {reach:g} world units from the origin (extent {track_map.extent}); "
+                f"the shared observation space bounds positions at +-{MAP_EXTENT_LIMIT + STEP_REACH:g}, so a map must "
+                f"lie within +-{MAP_EXTENT_LIMIT:g}"
+            )
 
     @staticmethod
     def _load_map(cfg: dict[str, Any]) -> TrackMap:
@@ -231,11 +270,8 @@ class DSafeMapTrack(TopDownView, gym.Env):
 
     # ------------------------------------------------------------------ reset
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        options = check_reset_options("DSafeMapTrack", options, RESET_OPTIONS)
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = sorted(set(options) - {"start_pose", "start_index"})
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; expected 'start_pose' or 'start_index'")
         n = len(self.track_centerline)
         if "start_pose" in options:
             pose = np.asarray(options["start_pose"], dtype=np.float64).reshape(-1)
@@ -258,6 +294,7 @@ class DSafeMapTrack(TopDownView, gym.Env):
         self._visited[self._nearest_index(self._q[:2])] = True
         self._off_road_steps = 0
         self._lap_complete = False
+        self._terminated = False
         self.overlays = {}
         clearance = float(self.track_map.obstacle_clearance(self._q[:2]))
         info = self._info(collision=clearance < float(self.config["collision_margin"]))
@@ -269,6 +306,8 @@ class DSafeMapTrack(TopDownView, gym.Env):
     def step(self, action: np.ndarray):
         if self._q is None:
             raise RuntimeError("DSafeMapTrack.step() called before reset(): call env.reset() first")
+        if self._terminated:
+            raise EpisodeEndedError(episode_ended_message("DSafeMapTrack", "terminated"))
         a = check_action(action)
         start = self._q[:2].copy()
         q = bicycle_step(self._q, a, self.params)
@@ -300,6 +339,7 @@ class DSafeMapTrack(TopDownView, gym.Env):
         limit = cfg["terminate_off_road"]
         if limit is not None and self._off_road_steps >= limit:
             terminated = True
+        self._terminated = terminated
         obs = self._observation()
         if self.render_mode == "human":
             self.render()
