@@ -6,6 +6,9 @@ colour map of the whole track is rasterised once per episode, on the
 certificate's grid, and the 96x96 observation is a rotated nearest-neighbour
 crop of it (the paper's "virtual top-down camera", Sec. III-B): a few numpy
 gathers per step.
+
+The ``human`` mode initialises pygame's display module only (no audio, no fonts); ``rgb_array``
+initialises nothing.
 """
 
 from __future__ import annotations
@@ -230,7 +233,8 @@ class TopDownView:
         import pygame
 
         if self.screen is None or self.screen.get_size() != (frame.shape[1], frame.shape[0]):
-            pygame.init()
+            # the display alone: pygame.init() would also open audio (ALSA errors on a machine without
+            # sound), and nothing here draws text
             pygame.display.init()
             self.screen = pygame.display.set_mode((frame.shape[1], frame.shape[0]))
             self.clock = pygame.time.Clock()
