@@ -98,9 +98,8 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     The same model as :func:`bicycle_step` applied ``T`` times, with only the speed recurrence (the one
     nonlinear in the state) stepped in a loop: the steering lag is a linear recurrence, unrolled as a
     lower-triangular weighting of the commands, and heading and position are cumulative sums once the
-    speeds and wheel angles are known. Guidance differentiates this rollout at every reverse step, where
-    the per-step loop's many small tensor operations dominated the replan time
-    (``benchmarks/replan_latency.py``).
+    speeds and wheel angles are known. Guidance differentiates this rollout at every reverse step, so it is
+    written as a few vectorised operations over the plan rather than a loop of small ones.
     """
     cos, sin, tan, relu, stack = _ops(q0)
     if isinstance(q0, np.ndarray):
