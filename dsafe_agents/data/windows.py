@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dsafe_agents.data.store import episode_ranges, open_store
+from dsafe_agents.data.integrity import check_rows, read_rows, verify_data
+from dsafe_agents.data.store import check_store, episode_ranges, open_store
 
 
 def split_episodes(n_episodes: int, val_fraction: float = 0.1, seed: int = 0) -> tuple[list[int], list[int]]:
@@ -51,7 +52,9 @@ class WindowDataset(torch.utils.data.Dataset):
     """Observation-history / future-action windows over a demonstration store (see the module docstring).
 
     Args:
-        store: a store path or an opened zarr group (validated by :func:`open_store` if a path).
+        store: a store path or an opened zarr group. Its layout is checked, and the rows of the selected
+            episodes of every array the dataset uses are checked against their checksums once, here (see
+            :mod:`~dsafe_agents.data.integrity`): a damaged store raises ``StoreCorruptError``.
         t_obs: observation history length (>= 1).
         t_pred: predicted future actions (>= 1).
         episodes: indices of the episodes to use (default all), e.g. from :func:`split_episodes`.
@@ -75,7 +78,11 @@ class WindowDataset(torch.utils.data.Dataset):
         for name, v in (("t_obs", t_obs), ("t_pred", t_pred)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        self.root = open_store(store) if isinstance(store, (str, Path)) else store
+        if isinstance(store, (str, Path)):
+            store = open_store(store, verify=False)  # the rows used are checked below, as they are read
+        else:
+            check_store(store)
+        self.root = store
         self.t_obs, self.t_pred = int(t_obs), int(t_pred)
         ranges = episode_ranges(self.root)
         n = len(ranges)
@@ -89,16 +96,20 @@ class WindowDataset(torch.utils.data.Dataset):
             raise ValueError("no episodes selected")
         self.episodes = episodes
         total = int(ranges[-1, 1]) if n else 0
-        self._state = np.asarray(self.root["data/state"][:total], dtype=np.float32)
-        self._action = np.asarray(self.root["data/action"][:total], dtype=np.float32)
+        self._state = self._read_checked("state", total)
+        self._action = self._read_checked("action", total)
         if latents is not None:
             latents = np.asarray(latents, dtype=np.float32)
             if latents.ndim != 2 or latents.shape[0] != total:
                 raise ValueError(f"latents must have shape (T_total={total}, D), got {latents.shape}")
         self._latents = latents
-        self._images = self.root["data/image"] if include_images else None
-        if self._images is not None and images_in_memory:
-            self._images = np.asarray(self._images[:total])
+        self._images = None
+        self._images_in_memory = include_images and images_in_memory
+        if self._images_in_memory:
+            self._images = self._read_checked("image", total)
+        elif include_images:
+            verify_data(self.root, ["image"], episodes)  # one pass now; windows then read the checked rows
+            self._images = self.root["data/image"]
         sel = ranges[episodes]
         lengths = sel[:, 1] - sel[:, 0]
         self._ep = np.repeat(np.asarray(episodes), lengths)
@@ -106,6 +117,12 @@ class WindowDataset(torch.utils.data.Dataset):
         self._len = np.repeat(lengths, lengths)
         self._t = np.concatenate([np.arange(L) for L in lengths])
         self._rows = np.concatenate([np.arange(a, b) for a, b in sel])
+
+    def _read_checked(self, name: str, total: int) -> np.ndarray:
+        """Rows ``0..total-1`` of ``data/<name>``, the selected episodes' checked against their checksums."""
+        values = read_rows(self.root, f"data/{name}", 0, total)
+        check_rows(self.root, name, values, self.episodes)
+        return values
 
     def __len__(self) -> int:
         return len(self._t)
@@ -134,7 +151,7 @@ class WindowDataset(torch.utils.data.Dataset):
             out["latent"] = torch.from_numpy(self._latents[obs_rows])
         if self._images is not None:
             lo, hi = int(obs_rows.min()), int(obs_rows.max()) + 1
-            block = np.asarray(self._images[lo:hi])
+            block = self._images[lo:hi] if self._images_in_memory else read_rows(self.root, "data/image", lo, hi)
             out["image"] = torch.from_numpy(np.ascontiguousarray(block[obs_rows - lo]))
         return out
 
