@@ -5,6 +5,7 @@ import os
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -252,4 +253,59 @@ def test_dsafe_collect_command(tmp_path, capsys):
     assert "kept 2 new episodes" in capsys.readouterr().out
     assert open_store(out)["meta/episode_ends"].shape == (2,)
     rc = main(["collect", "--driver", "expert", "--episodes", "1", "--out", str(out), "--no-progress"])
-    assert rc == 2 and "refusing to append" in capsys.readouterr().out
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("dsafe collect: ") and "refusing to append" in err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--env-kwargs", "{num_obstacles: 3}"], "--env-kwargs must be a JSON object"),
+    (["--env-kwargs", "[3]"], "--env-kwargs must be a JSON object"),
+    (["--env-kwargs", '{"num_obstacle": 3}'], r"cannot make env 'DSafeCarRacing-v0' with kwargs \{'num_obstacle': 3\}"),
+    (["--env-kwargs", '{"num_obstacles": -1}'], "num_obstacles must be a non-negative integer"),
+    (["--env-id", "NoSuchEnv-v0"], "cannot make env 'NoSuchEnv-v0'"),
+    (["--driver", "expert", "expret"], "unknown driver 'expret'"),
+    (["--episodes", "0"], "episodes must be an integer >= 1, got 0"),
+    (["--seed", "-1"], "seed must be an integer >= 0, got -1"),
+    (["--max-attempts", "0"], "max_attempts must be an integer >= 1, got 0"),
+])
+def test_bad_collect_arguments_exit_2_and_create_nothing(tmp_path, capsys, argv, message):
+    from dsafe_agents.cli import main
+
+    out = tmp_path / "new" / "demo.zarr"
+    rc = main(["collect", "--episodes", "1", "--out", str(out), "--no-progress",
+               "--env-kwargs", json.dumps(SHORT), *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("dsafe collect: ")
+    assert re.search(message, err), err
+    assert list(tmp_path.iterdir()) == []  # not even the parent folder
+
+
+def test_a_mistyped_env_kwarg_does_not_block_the_corrected_command(tmp_path, hand_store, capsys):
+    from dsafe_agents.cli import main
+
+    out = tmp_path / "demo.zarr"
+    typo = {**SHORT, "num_obstcles": 2}
+    assert main(["collect", "--episodes", "1", "--out", str(out), "--no-progress", "--env-kwargs",
+                 json.dumps(typo)]) == 2
+    assert not out.exists()
+    assert main(["collect", "--episodes", "1", "--out", str(out), "--no-progress", "--env-kwargs",
+                 json.dumps({**SHORT, "num_obstacles": 2})]) == 0
+    assert open_store(out).attrs["env_kwargs"] == {**SHORT, "num_obstacles": 2}
+    # into an existing store, a bad argument changes nothing either
+    before = {f: f.read_bytes() for f in sorted(hand_store.rglob("*")) if f.is_file()}
+    assert main(["collect", "--episodes", "3", "--out", str(hand_store), "--no-progress", "--env-kwargs",
+                 json.dumps(typo)]) == 2
+    assert {f: f.read_bytes() for f in sorted(hand_store.rglob("*")) if f.is_file()} == before
+    capsys.readouterr()
+
+
+def test_collect_refuses_an_out_path_that_cannot_be_a_store(tmp_path):
+    afile = tmp_path / "notes.txt"
+    afile.write_text("keep me")
+    with pytest.raises(ValueError, match="is a file"):
+        collect(afile, ["expert"], 1, env_kwargs=SHORT, progress=False)
+    with pytest.raises(ValueError, match="which is a file"):
+        collect(afile / "demo.zarr", ["expert"], 1, env_kwargs=SHORT, progress=False)
+    with pytest.raises(ValueError, match="zarr_format must be one of"):
+        collect(tmp_path / "x.zarr", ["expert"], 1, env_kwargs=SHORT, progress=False, zarr_format=4)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"] and afile.read_text() == "keep me"

@@ -9,7 +9,10 @@ Examples::
 Attempt k drives seed SEED+k with the k-th driver (round robin). Episodes are
 written one by one: an interrupted run keeps every finished episode, and the
 same command run again resumes. --only-safe drops episodes with a collision
-or an off-road step (the curated D_copilot of the paper).
+or an off-road step (the curated D_copilot of the paper). Every argument,
+the drivers and the env are checked before anything is written; a bad one
+exits with code 2 and leaves the disk as it was. --zarr-format 2 writes a
+store that zarr 2 and diffusion_policy's ReplayBuffer open (docs/datasets.md).
 """
 
 from __future__ import annotations
@@ -18,11 +21,13 @@ import argparse
 import json
 from pathlib import Path
 
+PREFIX = "dsafe collect"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--driver", nargs="+", default=["expert"], metavar="SPEC",
-                        help="driver(s): expert, human:<preset>, centerline, sb3:PATH.zip; several make a mixed "
-                        "dataset (round robin)")
+                        help="driver(s): expert, expert:styled, centerline, human:<preset>, keyboard, joystick, "
+                        "sb3:PATH.zip; several make a mixed dataset (round robin)")
     parser.add_argument("--episodes", type=int, default=200, help="episodes this collection keeps in the store")
     parser.add_argument("--out", type=Path, required=True, help="the .zarr store (created or appended to)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first attempt (attempt k uses SEED+k)")
@@ -31,28 +36,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--env-kwargs", default="{}", help="JSON dict of env arguments, e.g. '{\"num_obstacles\": 8}'")
     parser.add_argument("--max-attempts", type=int, default=None, help="stop after this many attempts "
                         "(default 20 x episodes)")
+    parser.add_argument("--zarr-format", type=int, choices=(2, 3), default=None,
+                        help="Zarr format of a new store (default 3; 2 for zarr 2 / diffusion_policy); an existing "
+                        "store keeps its own")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def parse_env_kwargs(text: str) -> dict:
+    """The ``--env-kwargs`` JSON object; ValueError naming the text otherwise."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--env-kwargs must be a JSON object, got {text!r}: {e}") from e
+    if not isinstance(value, dict):
+        raise ValueError(f"--env-kwargs must be a JSON object, got {text!r}")
+    return value
+
+
 def run(args: argparse.Namespace) -> int:
+    import sys
     import time
 
     from dsafe_agents.data.collect import collect
 
-    try:
-        env_kwargs = json.loads(args.env_kwargs)
-    except json.JSONDecodeError as e:
-        raise SystemExit(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}: {e}") from e
-    if not isinstance(env_kwargs, dict):
-        raise SystemExit(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
     t0 = time.perf_counter()
     try:
+        env_kwargs = parse_env_kwargs(args.env_kwargs)
         s = collect(args.out, args.driver, args.episodes, seed=args.seed, only_safe=args.only_safe,
                     env_id=args.env_id, env_kwargs=env_kwargs, max_attempts=args.max_attempts,
-                    progress=not args.no_progress)
-    except (ValueError, RuntimeError) as e:
-        print(f"dsafe collect: {e}")
+                    progress=not args.no_progress, zarr_format=args.zarr_format)
+    except (ValueError, RuntimeError) as e:  # bad arguments, a store that cannot be appended to, no progress
+        print(f"{PREFIX}: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # the disk refused a write
+        print(f"{PREFIX}: {e}", file=sys.stderr)
+        return 1
     wall = time.perf_counter() - t0
     print(f"{args.out}: kept {s['kept']} new episodes ({s['steps']} steps), dropped {s['dropped']}, "
           f"{s['episodes']}/{args.episodes} in this collection after {s['attempts']} attempts; "

@@ -2,11 +2,52 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from dsafe_agents.data.rollout import Episode, run_episode
-from dsafe_agents.data.store import DemoWriter
+from dsafe_agents.data.store import DemoWriter, check_zarr_format
+
+
+def _check_int(name: str, value: Any, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
+def check_out_path(out: str | Path) -> Path:
+    """``out`` as a Path, if a store can be created or opened there (the folder may not exist yet).
+
+    Raises:
+        ValueError: ``out`` is a file, or lies under a file or a folder that cannot be written.
+    """
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"--out {p} is a file, not a .zarr store folder")
+    parent = p.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"--out {p} lies under {parent}, which is a file")
+    if not p.exists() and not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {p}: cannot create it, {parent} is not writable")
+    return p
+
+
+def make_env(env_id: str, env_kwargs: dict | None) -> Any:
+    """``gym.make(env_id, **env_kwargs)``, with the env's refusal of an id or argument as a ValueError naming both."""
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401  (registers the env)
+
+    if not isinstance(env_kwargs, (dict, type(None))):
+        raise ValueError(f"env_kwargs must be a dict, got {env_kwargs!r}")
+    try:
+        return gym.make(env_id, **(env_kwargs or {}))
+    except (gym.error.Error, TypeError, ValueError) as e:
+        raise ValueError(f"cannot make env {env_id!r} with kwargs {env_kwargs or {}!r}: {e}") from e
 
 
 def collect(
@@ -20,6 +61,8 @@ def collect(
     max_attempts: int | None = None,
     progress: bool = True,
     on_episode: Any = None,
+    *,
+    zarr_format: int | None = None,
 ) -> dict:
     """Drive episodes and append them to the store at ``out`` until it holds ``episodes`` of this collection.
 
@@ -28,28 +71,39 @@ def collect(
     :func:`~dsafe_agents.drivers.make_driver` or a driver object. With ``only_safe`` an episode
     with a collision or an off-road step is dropped (D_copilot, Sec. II-G).
     Run again with the same arguments, it resumes where it stopped: every
-    finished episode is already in the store.
+    finished episode is already in the store. ``zarr_format`` (2 or 3) is that
+    of a new store (default 3; see :class:`~dsafe_agents.data.store.DemoWriter`).
+
+    Every argument, the drivers and the env (``gym.make(env_id, **env_kwargs)``)
+    are checked before anything is written: a bad one leaves the disk as it was.
 
     Returns a summary: ``kept``, ``dropped``, ``attempts``, ``episodes`` (in this collection), ``steps``.
 
     Raises:
         ValueError: bad arguments; StoreError (a ValueError) for a store that cannot be appended to.
     """
-    import gymnasium as gym
     from tqdm import tqdm
 
-    import dsafe_env  # noqa: F401  (registers the env)
     from dsafe_agents.drivers import as_driver, driver_name, make_driver
 
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    _check_int("episodes", episodes, 1)
+    _check_int("seed", seed, 0)
+    if max_attempts is not None:
+        _check_int("max_attempts", max_attempts, 1)
+    check_zarr_format(zarr_format)
+    out = check_out_path(out)
     if not drivers:
         raise ValueError("at least one driver is needed")
     built = [make_driver(d) if isinstance(d, str) else as_driver(d) for d in drivers]  # before touching the store
     specs = [d if isinstance(d, str) else driver_name(b) for d, b in zip(drivers, built, strict=True)]
     if max_attempts is None:
         max_attempts = 20 * episodes
-    writer = DemoWriter.open(out, env_id, env_kwargs)
+    env = make_env(env_id, env_kwargs)
+    try:
+        writer = DemoWriter.open(out, env_id, env_kwargs, zarr_format=zarr_format)
+    except BaseException:
+        env.close()
+        raise
     names = [driver_name(d) for d in built]
     params = [d.params() if hasattr(d, "params") else {} for d in built]
     driver_ids = [writer.driver_index(n, p) for n, p in zip(names, params, strict=True)]
@@ -61,7 +115,6 @@ def collect(
     if len(mine):  # the attempts counter is written after the episode: trust the store if it is ahead
         attempts = max(attempts, int(mine.max()) - seed + 1)
     have = writer.segment_episodes(segment)
-    env = gym.make(env_id, **(env_kwargs or {}))
     kept = dropped = steps = 0
     bar = tqdm(total=episodes, initial=min(have, episodes), disable=not progress, unit="ep", desc=str(out))
     try:

@@ -97,7 +97,8 @@ def _blosc_v2():
 DATA_COMPRESSORS = {3: _blosc_v3, 2: _blosc_v2}
 
 
-def _open_group(p: Path):
+def open_group(p: Path):
+    """The Zarr group (v2 or v3) at ``p``, read only; FileNotFoundError or StoreError if there is none."""
     import zarr
 
     if not p.exists():
@@ -192,7 +193,7 @@ def open_store(path: str | Path, mode: str = "r", *, verify: bool | Collection[s
         raise ValueError(f"mode must be 'r' or 'a', got {mode!r}")
     names = _verified_names(verify)
     p = Path(path)
-    root = _open_group(p)
+    root = open_group(p)
     check_store(root)
     verify_data(root, names)
     return root if mode == "r" else zarr.open_group(str(p), mode="r+")
@@ -229,7 +230,8 @@ def build_atomically(p: Path, build) -> None:
             shutil.rmtree(tmp)
 
 
-def _check_zarr_format(zarr_format: int | None) -> None:
+def check_zarr_format(zarr_format: int | None) -> None:
+    """ValueError unless ``zarr_format`` is one of :data:`ZARR_FORMATS` or None."""
     if zarr_format is not None and (isinstance(zarr_format, bool) or zarr_format not in ZARR_FORMATS):
         raise ValueError(f"zarr_format must be one of {ZARR_FORMATS} (or None), got {zarr_format!r}")
 
@@ -252,7 +254,8 @@ def _trim_array(arr, n: int) -> None:
     arr.resize((n, *rest))
 
 
-def _is_occupied(p: Path) -> bool:
+def is_occupied(p: Path) -> bool:
+    """``p`` exists and is a file or a non-empty folder (where a new store may not be built)."""
     return p.exists() and (not p.is_dir() or any(p.iterdir()))
 
 
@@ -277,10 +280,10 @@ class DemoWriter:
         """
         import zarr
 
-        _check_zarr_format(zarr_format)
+        check_zarr_format(zarr_format)
         p = Path(path)
         env_kwargs = _jsonable(env_kwargs or {})
-        if _is_occupied(p):
+        if is_occupied(p):
             root = open_store(p, mode="r")  # validates; raises on anything else
             have = (root.attrs.get("env_id"), root.attrs.get("env_kwargs"))
             if have != (env_id, env_kwargs):
