@@ -18,7 +18,7 @@ and the episodes.
 from __future__ import annotations
 
 import zlib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,8 @@ def meta_crc32(meta: Mapping[str, np.ndarray]) -> np.ndarray:
     """``(E,)`` uint32: crc32 of each episode's entries of the meta arrays (``name -> (E,)`` values)."""
     cols = [np.ascontiguousarray(np.asarray(meta[name], dtype=dtype)) for name, dtype in META_ARRAYS.items()]
     n = len(cols[0])
+    if n == 0:
+        return np.zeros(0, dtype=np.uint32)
     rows = np.concatenate([c.view(np.uint8).reshape(n, -1) for c in cols], axis=1)
     return np.array([zlib.crc32(r) for r in rows], dtype=np.uint32)
 
@@ -118,8 +120,11 @@ def _blocks(root, path: str, start: int, stop: int):
         a = b
 
 
-def stream_crc32(root, path: str, ranges: np.ndarray) -> np.ndarray:
-    """crc32 of rows ``[start, end)`` of ``path`` for each row of ``ranges`` (sorted, disjoint), read in blocks."""
+def stream_crc32(root, path: str, ranges: np.ndarray, sink: Callable[[np.ndarray], Any] | None = None) -> np.ndarray:
+    """crc32 of rows ``[start, end)`` of ``path`` for each row of ``ranges`` (sorted, disjoint), read in blocks.
+
+    ``sink``, if given, is called with every block read, in row order (a copy writes them on).
+    """
     out = np.zeros(len(ranges), dtype=np.uint32)
     i = 0
     while i < len(ranges):
@@ -128,6 +133,8 @@ def stream_crc32(root, path: str, ranges: np.ndarray) -> np.ndarray:
             j += 1
         k, crc = i, 0
         for a, b, rows in _blocks(root, path, int(ranges[i, 0]), int(ranges[j, 1])):
+            if sink is not None:
+                sink(rows)
             while k <= j:
                 s, e = int(ranges[k, 0]), int(ranges[k, 1])
                 crc = rows_crc32(rows[max(s, a) - a: min(e, b) - a], crc)
@@ -160,7 +167,7 @@ def _listed(items: Sequence) -> str:
     return head + (f" and {len(items) - MAX_LISTED} more" if len(items) > MAX_LISTED else "")
 
 
-def _mismatch(root, column: str, bad: np.ndarray, ranges: np.ndarray) -> str:
+def mismatch(root, column: str, bad: np.ndarray, ranges: np.ndarray) -> str:
     """One array's part of a :class:`StoreCorruptError` message: the failing episodes and any absent chunk files."""
     path = f"data/{column}" if column != META_COLUMN else "meta/*"
     first = int(bad[0])
@@ -179,7 +186,7 @@ def _mismatch(root, column: str, bad: np.ndarray, ranges: np.ndarray) -> str:
     return msg
 
 
-def _raise_if_bad(root, problems: list[str]) -> None:
+def raise_if_bad(root, problems: list[str]) -> None:
     if problems:
         raise StoreCorruptError(f"{store_path(root)}: " + "; ".join(problems)
                                 + ". The store is damaged: restore it from a copy or collect those episodes again")
@@ -203,7 +210,7 @@ def verify_meta(root) -> None:
     got = meta_crc32({name: read_rows(root, f"meta/{name}", 0, n) for name in META_ARRAYS})
     recorded = recorded_checksums(root)[:, CHECKSUM_COLUMNS.index(META_COLUMN)]
     bad = np.flatnonzero(got != recorded)
-    _raise_if_bad(root, [_mismatch(root, META_COLUMN, bad, episode_ranges(root))] if len(bad) else [])
+    raise_if_bad(root, [mismatch(root, META_COLUMN, bad, episode_ranges(root))] if len(bad) else [])
 
 
 def verify_data(root, names: Iterable[str], episodes: Iterable[int] | None = None) -> None:
@@ -222,8 +229,8 @@ def verify_data(root, names: Iterable[str], episodes: Iterable[int] | None = Non
         got = stream_crc32(root, f"data/{name}", ranges[sel])
         bad = sel[got != recorded[sel, CHECKSUM_COLUMNS.index(name)]]
         if len(bad):
-            problems.append(_mismatch(root, name, bad, ranges))
-    _raise_if_bad(root, problems)
+            problems.append(mismatch(root, name, bad, ranges))
+    raise_if_bad(root, problems)
 
 
 def check_rows(root, name: str, values: np.ndarray, episodes: Iterable[int] | None = None) -> None:
@@ -236,4 +243,4 @@ def check_rows(root, name: str, values: np.ndarray, episodes: Iterable[int] | No
     recorded = recorded_checksums(root)[:, CHECKSUM_COLUMNS.index(name)]
     got = np.array([rows_crc32(values[s:e]) for s, e in ranges[sel]], dtype=np.uint32)
     bad = sel[got != recorded[sel]]
-    _raise_if_bad(root, [_mismatch(root, name, bad, ranges)] if len(bad) else [])
+    raise_if_bad(root, [mismatch(root, name, bad, ranges)] if len(bad) else [])
