@@ -108,6 +108,13 @@ def test_a_chunk_that_does_not_decode_is_named(store, damage):
         ds[3]
 
 
+def test_a_meta_chunk_that_does_not_decode_is_named(store):
+    (store / "meta/episode_ends/c/0").write_bytes(b"\x01\x02garbage")
+    with pytest.raises(StoreCorruptError, match=r"chunk file .*meta/episode_ends/c/0 of meta/episode_ends cannot be "
+                                                r"decoded.* \(episodes 0\.\.2\)"):
+        open_store(store, verify=False)
+
+
 def test_altered_rows_and_meta_fail_their_checksums(store):
     root = zarr.open_group(str(store), mode="r+")
     root["data/sdf"][72] = 1e6  # a valid chunk with another value: decodes, but episode 1 changed

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from dsafe_agents.data.integrity import episode_record, verify_data, verify_meta
+from dsafe_agents.data.integrity import episode_record, read_rows, verify_data, verify_meta
 from dsafe_agents.data.layout import (
     CHECKSUM_ALGORITHM,
     CHECKSUM_COLUMNS,
@@ -132,7 +132,7 @@ def check_layout(root, p: Path, versions: Collection[int] = (FORMAT_VERSION,)) -
     for path in paths:
         if path not in root:
             raise StoreError(f"{p} lacks {path}")
-    ends = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
+    ends = read_rows(root, "meta/episode_ends", 0, root["meta/episode_ends"].shape[0]).astype(np.int64)
     if np.any(np.diff(ends) <= 0) or (len(ends) and ends[0] <= 0):
         raise StoreError(f"{p}: meta/episode_ends must be strictly increasing and positive")
     total = int(ends[-1]) if len(ends) else 0
