@@ -85,13 +85,15 @@ def _episodes_of_rows(root, path: str, start: int, stop: int) -> str:
     return f"episode {lo}" if lo == hi else f"episodes {lo}..{hi}"
 
 
-def read_rows(root, path: str, start: int, stop: int) -> np.ndarray:
+def read_rows(root, path: str, start: int, stop: int, *, array=None) -> np.ndarray:
     """Rows ``[start, stop)`` of the array at ``path``; a chunk that does not decode is named in the error.
+
+    ``array``: ``root[path]`` if already opened (saves reading its metadata again).
 
     Raises:
         StoreCorruptError: a chunk file of those rows is truncated or not what its codec wrote.
     """
-    arr = root[path]
+    arr = root[path] if array is None else array
     try:
         return np.asarray(arr[start:stop])
     except Exception as err:  # codecs raise RuntimeError, ValueError, ...: find the chunk that fails
@@ -116,7 +118,7 @@ def _blocks(root, path: str, start: int, stop: int):
     a = start
     while a < stop:
         b = min(stop, (a // block + 1) * block)
-        yield a, b, read_rows(root, path, a, b)
+        yield a, b, read_rows(root, path, a, b, array=arr)
         a = b
 
 

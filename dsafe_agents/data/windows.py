@@ -151,7 +151,10 @@ class WindowDataset(torch.utils.data.Dataset):
             out["latent"] = torch.from_numpy(self._latents[obs_rows])
         if self._images is not None:
             lo, hi = int(obs_rows.min()), int(obs_rows.max()) + 1
-            block = self._images[lo:hi] if self._images_in_memory else read_rows(self.root, "data/image", lo, hi)
+            if self._images_in_memory:
+                block = self._images[lo:hi]
+            else:  # from the store: a chunk that no longer decodes is named
+                block = read_rows(self.root, "data/image", lo, hi, array=self._images)
             out["image"] = torch.from_numpy(np.ascontiguousarray(block[obs_rows - lo]))
         return out
 
