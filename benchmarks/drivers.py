@@ -11,7 +11,7 @@ episodes of the episode's lowest certificate value at the car (its closest call,
 world units). *steps/s* includes the driver and depends on the machine's load. With ``--action-steps``
 two more columns: the mean absolute change of the steering and of the longitudinal command from one step
 to the next (what Eq. 15's jerk sums; the episodes are then recorded, which costs memory).
-The figures go into docs/drivers.md.
+The figures go into docs/results.md ("Drivers").
 """
 
 from __future__ import annotations

@@ -102,7 +102,7 @@ def test_fitted_surrogate_matches_the_simulator_on_held_out_episodes():
     model = fit_bicycle(s, a, e, FitConfig(iterations=250, seed=0))
     fitted, _ = pose_errors(model, sv, av, window_starts(ev, 15), 15)
     default, _ = pose_errors(BicycleModel(), sv, av, window_starts(ev, 15), 15)
-    # documented figure (docs/guidance.md): about 1.7 units mean after 1.5 s on smooth driving
+    # smooth driving: the fitted surrogate is well within 3 units after 1.5 s, and twice as good as the default
     assert fitted[:, -1].mean() < 3.0
     assert fitted[:, -1].mean() < 0.5 * default[:, -1].mean()
 

@@ -45,7 +45,7 @@ class SelectionConfig:
         escalate: while ρ < 1, raise ρ when no candidate at the ramp's ρ passes the certificate (beyond the
             paper; False: the ramp alone sets ρ).
         certificate_margin: world units by which a candidate's rollout must stay inside the safe set to pass,
-            0..100: ``F_hat`` drifts by a few units over a 1.5 s plan (``docs/guidance.md``).
+            0..100: ``F_hat`` drifts by a few units over a 1.5 s plan (``docs/results.md``).
         continuity: weight, in the choice among safe candidates, of the jump from the action executed last
             to a candidate's first action (>= 0 and finite; 0: closeness to the reference plan alone).
         anchor: shift the human plan handed over to start at the human's current command (False: the

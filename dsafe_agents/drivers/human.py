@@ -23,7 +23,7 @@ Each factor is one field of :class:`HumanConfig`:
 
 Every random draw comes from a generator seeded by the episode seed, so a
 (preset, seed) pair always drives the same way. :data:`PRESETS` holds the
-named drivers; their measured profiles are in ``docs/drivers.md``
+named drivers; their measured profiles are in ``docs/results.md``
 (``benchmarks/drivers.py``).
 """
 

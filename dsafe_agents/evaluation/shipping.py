@@ -5,8 +5,8 @@ the evaluator and copilot checkpoints in half precision (loaded back into float3
 surrogate, ``config.json`` (the shared-autonomy configuration the shipped models are used with, read
 by every ``SharedAutonomyConfig()``) and ``manifest.json`` with the sources, sizes, checksums, the
 command, the code revision, measured metrics and a :func:`quick_check` of the exported files. The test
-suite re-runs :func:`quick_check` and compares it with the manifest, so a shipped file that no longer
-behaves as it did when it was measured is noticed.
+suite re-runs :func:`quick_check` and compares it with the manifest, so a shipped file that does not
+behave as it did when it was measured is noticed.
 """
 
 from __future__ import annotations

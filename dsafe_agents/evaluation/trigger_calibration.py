@@ -24,12 +24,10 @@ warm-up are chosen here from data instead of being assumed:
    early), ties going to fewer false alarms, then fewer early triggers;
    ``"timely"`` the fraction announced ``min_lead``-``max_lead`` ahead, ties
    the same way; ``"youden"`` J = P(timely | failure) - P(alarm | no failure).
-   On the shipped models J picks a trigger that is quiet on safe drives but
-   fires 0.15 s before the failure (9 % handover success in the benchmark,
-   ``docs/guidance.md``). A late or missed trigger is a crash, an early one or
-   a false alarm a few seconds of copilot control that is handed back, so the
-   default ranks detection in time first and counts an early trigger as a
-   detection (``"timely"`` counted it as a miss).
+   A late or missed trigger is a crash, an early one or a false alarm a few
+   seconds of copilot control that is handed back, so the default ranks
+   detection in time first and counts an early trigger as a detection
+   (``"timely"`` counts it as a miss).
 """
 
 from __future__ import annotations
