@@ -126,6 +126,7 @@ class Executor(ABC):
     """A backend and its resources; :meth:`open` starts its workers."""
 
     name: ClassVar[str]
+    max_workers: ClassVar[int | None] = None  # the most workers the backend can have (None: no bound)
 
     @abstractmethod
     def start(self, shared: Any) -> WorkerPool:
@@ -206,9 +207,10 @@ class LocalExecutor(Executor):
     """Jobs one after another in this process (torch on one thread while the pool is open)."""
 
     name = "local"
+    max_workers = 1
 
     def __init__(self, workers: int | None = None) -> None:
-        if _check_workers(workers, self.name) not in (None, 1):
+        if (_check_workers(workers, self.name) or 1) > self.max_workers:
             raise ValueError(f"local backend runs one job at a time: workers must be 1, got {workers}")
         self.workers = 1
 
