@@ -140,6 +140,7 @@ def test_ray_local_instance_gives_the_same_results_as_local(tmp_path):
         remote = dict(run_jobs(jobs_mod.episode, episode_jobs(), executor=RayExecutor(workers=2),
                                shared=shared_objects(), store=store, progress=False))
         assert set(remote) == set(local) and all(same(remote[k], local[k]) for k in local)
+        assert remote[("ep", 10)]["states"].flags.writeable  # the driver's own copy, not Ray's object store
         assert len(store) == len(local)
     import ray
 

@@ -23,6 +23,7 @@ from collections import deque
 from collections.abc import Callable, Hashable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from importlib.util import find_spec
 from typing import Any, ClassVar
 
 JobFn = Callable[[Any, Any], Any]
@@ -280,6 +281,7 @@ class ProcessExecutor(Executor):
         return _ProcessPool(self.workers, shared)
 
 
+RAY_CLIENT = "ray://"
 RAY_ADDRESS = re.compile(r"^(auto|ray://[^\s/:]+:\d+|[^\s/:]+:\d+)$")
 
 
@@ -299,8 +301,14 @@ class _RayWorker:
         _torch_one_thread()
         self._shared = shared
 
-    def run(self, fn: JobFn, job: Any) -> Outcome:
-        return call_job(fn, job, self._shared)
+    def run(self, fn: JobFn, job: Any) -> bytes:
+        # Pickled here, so that the driver gets its own writable arrays (as from a worker process), not
+        # read-only views into Ray's object store.
+        outcome = call_job(fn, job, self._shared)
+        try:
+            return pickle.dumps(outcome)
+        except Exception:
+            return pickle.dumps((ERROR, JobError(f"the job's result cannot be pickled:\n{traceback.format_exc()}")))
 
 
 class _RayPool(WorkerPool):
@@ -327,7 +335,7 @@ class _RayPool(WorkerPool):
         tag, actor = self._running.pop(ref)
         self._idle.append(actor)
         try:
-            return tag, self._ray.get(ref)
+            return tag, pickle.loads(self._ray.get(ref))
         except self._ray.exceptions.RayError as e:
             return tag, (ERROR, JobError(f"{type(e).__name__}: {e}"))
 
@@ -360,6 +368,9 @@ class RayExecutor(Executor):
 
     def start(self, shared: Any) -> WorkerPool:
         ray = import_ray()
+        if self.address is not None and self.address.startswith(RAY_CLIENT) and find_spec("grpc") is None:
+            raise ImportError(f'ray address {self.address!r} needs Ray Client: pip install "diffusion-safe[ray]" '
+                              f'(or "ray[client]")')
         owns_ray = not ray.is_initialized()
         if owns_ray:
             if self.address is None:  # workers on this machine import what this process imports, as spawned ones do
