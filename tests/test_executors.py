@@ -136,12 +136,16 @@ def test_ray_local_instance_gives_the_same_results_as_local(tmp_path):
                                       "the ray backend's equivalence test did not run")
     local = dict(run_jobs(jobs_mod.episode, episode_jobs(), executor="local", shared=shared_objects(),
                           progress=False))
-    with JobStore(tmp_path / "store", config={"sweep": "ray"}) as store:
-        remote = dict(run_jobs(jobs_mod.episode, episode_jobs(), executor=RayExecutor(workers=2),
-                               shared=shared_objects(), store=store, progress=False))
+    with JobStore(tmp_path / "store", config={"sweep": "ray"}) as store, \
+            RayExecutor(workers=2).open(shared_objects()) as pool:
+        remote = dict(run_jobs(jobs_mod.episode, episode_jobs(), executor=pool, store=store, progress=False))
         assert set(remote) == set(local) and all(same(remote[k], local[k]) for k in local)
         assert remote[("ep", 10)]["states"].flags.writeable  # the driver's own copy, not Ray's object store
         assert len(store) == len(local)
+        arm(tmp_path, "die", 1)  # an actor whose process dies is replaced, and its job runs again
+        out = dict(run_jobs(jobs_mod.counting, counting_jobs(tmp_path, 3), executor=pool, progress=False))
+        assert sorted(out) == [0, 1, 2] and out[1]["shared"] == "models"
+        assert jobs_mod.calls(tmp_path) == {0: 1, 1: 2, 2: 1}
     import ray
 
     assert not ray.is_initialized()  # the instance it started is shut down

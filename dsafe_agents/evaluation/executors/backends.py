@@ -282,6 +282,7 @@ class ProcessExecutor(Executor):
 
 
 RAY_CLIENT = "ray://"
+RAY_NEW_LOCAL = "local"  # ray.init's address for a new instance, even where a cluster runs on this machine
 RAY_ADDRESS = re.compile(r"^(auto|ray://[^\s/:]+:\d+|[^\s/:]+:\d+)$")
 
 
@@ -317,9 +318,8 @@ class _RayPool(WorkerPool):
         self._owns_ray = owns_ray
         self.capacity = workers
         self._shared = ray.put(shared)  # once in the object store; each actor deserializes it once
-        # Ray restarts an actor that died (its task fails, our retry decides); tasks are never retried by Ray.
-        actor = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)(_RayWorker)
-        self._idle = [actor.remote(self._shared) for _ in range(workers)]
+        self._actor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(_RayWorker)  # retries are ours
+        self._idle = [self._actor.remote(self._shared) for _ in range(workers)]
         self._running: dict[Any, tuple[Hashable, Any]] = {}
 
     @property
@@ -333,11 +333,16 @@ class _RayPool(WorkerPool):
     def next_done(self) -> tuple[Hashable, Outcome]:
         (ref,), _ = self._ray.wait(list(self._running), num_returns=1)
         tag, actor = self._running.pop(ref)
-        self._idle.append(actor)
         try:
-            return tag, pickle.loads(self._ray.get(ref))
+            outcome = pickle.loads(self._ray.get(ref))
+        except self._ray.exceptions.RayActorError as e:  # the actor died: a new one takes its place
+            self._ray.kill(actor)
+            actor = self._actor.remote(self._shared)
+            outcome = ERROR, JobError(f"{type(e).__name__}: {e}")
         except self._ray.exceptions.RayError as e:
-            return tag, (ERROR, JobError(f"{type(e).__name__}: {e}"))
+            outcome = ERROR, JobError(f"{type(e).__name__}: {e}")
+        self._idle.append(actor)
+        return tag, outcome
 
     def close(self) -> None:
         for actor in self._idle + [a for _, a in self._running.values()]:
@@ -375,7 +380,7 @@ class RayExecutor(Executor):
         if owns_ray:
             if self.address is None:  # workers on this machine import what this process imports, as spawned ones do
                 path = os.pathsep.join(p or os.getcwd() for p in sys.path)
-                ray.init(num_cpus=self.workers or os.cpu_count() or 1, include_dashboard=False,
+                ray.init(address=RAY_NEW_LOCAL, num_cpus=self.workers or os.cpu_count() or 1, include_dashboard=False,
                          runtime_env={"env_vars": {"PYTHONPATH": path}})
             else:
                 ray.init(address=self.address)
