@@ -7,7 +7,8 @@
 An episode is ``--steps`` steps of DSafeCarRacing-v0 driven by the ``expert`` driver from its own seed,
 in a new env, as the benchmark's episodes are. *wall s* runs from the call to the last result and so
 includes starting the workers (spawning processes, starting Ray and its actors); *first s* is the time
-to the first result, most of it that start-up; *ep/min* is episodes over *wall s*. The local backend
+to the first result, most of it that start-up; *ep/min* is episodes over *wall s*, *ep/min warm* the
+episodes after the first over the time after the first (the rate once the workers run). The local backend
 runs one job at a time, so it is measured with 1 worker only. The last column says whether the
 backend's results equal the first backend's, bit for bit.
 """
@@ -74,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--workers must all be >= 1, got {args.workers}")
     jobs = {i: {"seed": args.first_seed + i, "steps": args.steps} for i in range(args.episodes)}
     print(f"{args.episodes} episodes of {args.steps} steps (expert, DSafeCarRacing-v0), {os.cpu_count()} CPUs")
-    print(f"{'backend':<10} {'workers':>7} {'wall s':>7} {'first s':>7} {'ep/min':>7} {'same':>5}", flush=True)
+    print(f"{'backend':<10} {'workers':>7} {'wall s':>7} {'first s':>7} {'ep/min':>7} {'ep/min warm':>11} "
+          f"{'same':>5}", flush=True)
     reference = None
     for backend in args.backends:
         most = EXECUTORS[backend].max_workers
@@ -83,8 +85,10 @@ def main(argv: list[str] | None = None) -> int:
             reference = m["results"] if reference is None else reference
             same = sorted(m["results"].items()) == sorted(reference.items())
             rate = args.episodes / m["wall"] * SECONDS_PER_MINUTE
-            print(f"{backend:<10} {workers:>7} {m['wall']:>7.1f} {m['first']:>7.1f} {rate:>7.1f} {str(same):>5}",
-                  flush=True)
+            warm = (args.episodes - 1) / (m["wall"] - m["first"]) * SECONDS_PER_MINUTE if args.episodes > 1 else None
+            warm_text = "–" if warm is None else f"{warm:.1f}"
+            print(f"{backend:<10} {workers:>7} {m['wall']:>7.1f} {m['first']:>7.1f} {rate:>7.1f} {warm_text:>11} "
+                  f"{str(same):>5}", flush=True)
     return 0
 
 
