@@ -29,6 +29,12 @@ from typing import Any, ClassVar
 JobFn = Callable[[Any, Any], Any]
 """A job function: ``fn(job, shared) -> result``, defined at module level (it is pickled by reference)."""
 
+PARENT_POLL_S = 1.0  # how often a worker process checks that the process that started it is alive
+TORCH_THREADS = 1
+WORKER_JOIN_S = 10.0  # how long to wait for a terminated worker process to exit
+
+_SHARED: Any = None  # in a worker process: the objects its pool was opened with
+
 OK, ERROR, INTERRUPT = "ok", "error", "interrupt"
 Outcome = tuple[str, Any]
 """``(OK, result)``, ``(ERROR, JobError)`` or ``(INTERRUPT, traceback text)``."""
@@ -54,12 +60,6 @@ def _sendable(e: BaseException) -> BaseException | None:
     except Exception:
         return None
     return e
-
-PARENT_POLL_S = 1.0  # how often a worker process checks that the process that started it is alive
-TORCH_THREADS = 1
-WORKER_JOIN_S = 10.0  # how long to wait for a terminated worker process to exit
-
-_SHARED: Any = None  # in a worker process: the objects its pool was opened with
 
 
 def call_job(fn: JobFn, job: Any, shared: Any) -> Outcome:
@@ -223,7 +223,7 @@ class _ProcessPool(WorkerPool):
     def __init__(self, workers: int, shared: Any) -> None:
         self.capacity = workers
         self._shared = shared
-        self._futures: dict[cf.Future, Hashable] = {}
+        self._futures: dict[cf.Future, tuple[Hashable, cf.ProcessPoolExecutor]] = {}
         self._start()
 
     def _start(self) -> None:
@@ -241,16 +241,16 @@ class _ProcessPool(WorkerPool):
         if self._broken:  # a worker died: every job of that pool has failed; start fresh workers
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._start()
-        self._futures[self._executor.submit(_process_call, fn, job)] = tag
+        self._futures[self._executor.submit(_process_call, fn, job)] = tag, self._executor
 
     def next_done(self) -> tuple[Hashable, Outcome]:
         done = next(iter(cf.wait(self._futures, return_when=cf.FIRST_COMPLETED).done))
-        tag = self._futures.pop(done)
+        tag, executor = self._futures.pop(done)
         error = done.exception()
         if error is None:
             return tag, done.result()
         if isinstance(error, cf.process.BrokenProcessPool):
-            self._broken = True
+            self._broken = self._broken or executor is self._executor  # not when it was an earlier, replaced pool
             return tag, (ERROR, JobError(f"a worker process died while this job was running or queued: {error!r}"))
         return tag, (ERROR, JobError("".join(traceback.format_exception(error)), error))
 
