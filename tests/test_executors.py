@@ -174,13 +174,17 @@ def test_store_is_held_by_one_process_at_a_time(tmp_path):
     JobStore(tmp_path / "s", config={}).close()  # released
 
 
-def test_keys_are_checked():
+def test_arguments_are_checked_when_called():
     with pytest.raises(TypeError, match="job key must be"):
-        list(run_jobs(jobs_mod.counting, [(1.5, {})], progress=False))
+        run_jobs(jobs_mod.counting, [(1.5, {})], progress=False)
+    with pytest.raises(TypeError, match="job key must be"):
+        run_jobs(jobs_mod.counting, [(True, {})], progress=False)  # True == 1: refused, not confused
     with pytest.raises(ValueError, match="job key 'a' is given twice"):
-        list(run_jobs(jobs_mod.counting, [("a", {}), ("a", {})], progress=False))
+        run_jobs(jobs_mod.counting, [("a", {}), ("a", {})], progress=False)
     with pytest.raises(ValueError, match="retries must be an int >= 0, got -1"):
-        list(run_jobs(jobs_mod.counting, [], retries=-1, progress=False))
+        run_jobs(jobs_mod.counting, [], retries=-1, progress=False)
+    with pytest.raises(ValueError, match="unknown backend 'gpu'"):
+        run_jobs(jobs_mod.counting, [], executor="gpu")
 
 
 @pytest.mark.parametrize("backend", ["local", "processes"])

@@ -105,15 +105,22 @@ def run_jobs(
         KeyboardInterrupt: this process or a job was interrupted; what finished before is in ``store``.
         TypeError: ``fn`` returned what ``store`` cannot keep (see :mod:`.codec`).
     """
-    from tqdm import tqdm
-
-    pairs = _job_list(jobs)
+    pairs = _job_list(jobs)  # checked here, when called, not at the first result
     if type(retries) is not int or retries < 0:
         raise ValueError(f"retries must be an int >= 0, got {retries!r}")
     if isinstance(executor, WorkerPool) and shared is not None:
         raise ValueError("shared objects go to Executor.open() when the pool is opened, not to run_jobs with a pool")
     if isinstance(executor, str):
         executor = make_executor(executor)
+    return _run(fn, pairs, executor=executor, shared=shared, store=store, retries=retries, progress=progress,
+                ordered=ordered, fail_fast=fail_fast, desc=desc, unit=unit)
+
+
+def _run(fn: JobFn, pairs: list[tuple[JobKey, Any]], *, executor: Executor | WorkerPool, shared: Any,
+         store: JobStore | None, retries: int, progress: bool, ordered: bool, fail_fast: bool, desc: str,
+         unit: str) -> Iterator[tuple[JobKey, Any]]:
+    from tqdm import tqdm
+
     done = [store is not None and key in store for key, _ in pairs]
     order = _InOrder(len(pairs)) if ordered else None
     bar = tqdm(total=len(pairs), initial=sum(done), desc=desc, unit=unit, disable=not progress)
