@@ -7,10 +7,10 @@
 An episode is ``--steps`` steps of DSafeCarRacing-v0 driven by the ``expert`` driver from its own seed,
 in a new env, as the benchmark's episodes are. *wall s* runs from the call to the last result and so
 includes starting the workers (spawning processes, starting Ray and its actors); *first s* is the time
-to the first result, most of it that start-up; *ep/min* is episodes over *wall s*, *ep/min warm* the
-episodes after the first over the time after the first (the rate once the workers run). The local backend
-runs one job at a time, so it is measured with 1 worker only. The last column says whether the
-backend's results equal the first backend's, bit for bit.
+to the first result, most of it that start-up; *ep/min* is episodes over *wall s*; *ep/min warm* is
+the episodes after the first ``workers`` results over the time after them (the rate once every
+worker runs). The local backend runs one job at a time, so it is measured with 1 worker only. The
+last column says whether the backend's results equal the first backend's, bit for bit.
 """
 
 from __future__ import annotations
@@ -42,18 +42,17 @@ def expert_episode(job: dict[str, int], shared: Any) -> dict[str, Any]:
 
 
 def measure(backend: str, workers: int, jobs: dict[int, dict[str, int]], address: str | None) -> dict[str, Any]:
-    """Run ``jobs`` on ``backend``: wall seconds, seconds to the first result, and the results."""
+    """Run ``jobs`` on ``backend``: the results, and the seconds from the call to each of them."""
     from dsafe_agents.evaluation.executors import make_executor, run_jobs
 
     options: dict[str, Any] = {"workers": workers} if address is None else {"workers": workers, "address": address}
     start = time.perf_counter()
-    first = None
-    results = {}
+    times, results = [], {}
     for key, result in run_jobs(expert_episode, jobs, executor=make_executor(backend, **options), retries=0,
                                 progress=False):
-        first = time.perf_counter() - start if first is None else first
+        times.append(time.perf_counter() - start)
         results[key] = result
-    return {"wall": time.perf_counter() - start, "first": first, "results": results}
+    return {"times": times, "results": results}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -84,10 +83,11 @@ def main(argv: list[str] | None = None) -> int:
             m = measure(backend, workers, jobs, args.address)
             reference = m["results"] if reference is None else reference
             same = sorted(m["results"].items()) == sorted(reference.items())
-            rate = args.episodes / m["wall"] * SECONDS_PER_MINUTE
-            warm = (args.episodes - 1) / (m["wall"] - m["first"]) * SECONDS_PER_MINUTE if args.episodes > 1 else None
-            warm_text = "–" if warm is None else f"{warm:.1f}"
-            print(f"{backend:<10} {workers:>7} {m['wall']:>7.1f} {m['first']:>7.1f} {rate:>7.1f} {warm_text:>11} "
+            times = m["times"]
+            rate = args.episodes / times[-1] * SECONDS_PER_MINUTE
+            warm = (f"{(args.episodes - workers) / (times[-1] - times[workers - 1]) * SECONDS_PER_MINUTE:.1f}"
+                    if args.episodes > workers else "–")
+            print(f"{backend:<10} {workers:>7} {times[-1]:>7.1f} {times[0]:>7.1f} {rate:>7.1f} {warm:>11} "
                   f"{str(same):>5}", flush=True)
     return 0
 
