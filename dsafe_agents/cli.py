@@ -4,7 +4,8 @@ Every module in :mod:`dsafe_agents.commands` is one subcommand (``fit_dynamics.p
 is ``dsafe fit-dynamics``). A command module defines ``add_arguments(parser)``
 and ``run(args) -> int``, and its docstring's first line is the help text.
 Command modules import their heavy dependencies (torch, zarr, ...) inside
-``run`` so that ``dsafe --help`` stays fast.
+``run`` so that ``dsafe --help`` stays fast. Every flag's help shows its default once
+(:class:`HelpFormatter`); ``dsafe --version`` prints the package version.
 """
 
 from __future__ import annotations
@@ -15,6 +16,30 @@ import pkgutil
 import sys
 
 import dsafe_agents.commands as _commands
+from dsafe_agents import __version__
+
+_NO_DEFAULT = (None, False, argparse.SUPPRESS)
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Appends ``(default: ...)`` to a flag's help, once: not when the help already names its default, and not for
+    a required flag, a switch or a default of ``None``."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text.lower() or action.required or action.default in _NO_DEFAULT or action.default == []:
+            return text
+        if not action.option_strings and action.nargs not in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return text  # a required positional
+        return f"{text} (default: {_shown(action)})"
+
+
+def _shown(action: argparse.Action) -> str:
+    """The default as it is typed: list items space-separated for a flag of several values."""
+    d = action.default
+    if isinstance(d, (list, tuple)) and action.nargs in (argparse.ONE_OR_MORE, argparse.ZERO_OR_MORE):
+        return " ".join(str(x) for x in d).replace("%", "%%")
+    return str(d).replace("%", "%%")
 
 
 def _command_modules() -> dict[str, object]:
@@ -32,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="dsafe",
         description="Diffusion-SAFE: shared-autonomy driving with diffusion models (paper reproduction).",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}",
+                        help="print the package version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, mod in _command_modules().items():
         doc = (mod.__doc__ or "").strip().splitlines()
@@ -39,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
             name,
             help=doc[0] if doc else name,
             description=(mod.__doc__ or "").strip(),
-            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+            formatter_class=HelpFormatter,
         )
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("dsafe_env", "dsafe_agents")
+FACADE_CONSTANTS = ("__version__",)  # plain values of the package facade, which imports nothing for them
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("dsafe_env",),
     ("dsafe_agents.defaults", "dsafe_agents.configuration"),
@@ -54,7 +55,8 @@ def imports_of(name: str, path: Path, modules: set[str]) -> set[str]:
             if node.level:
                 anchor = package.split(".")[: len(package.split(".")) - (node.level - 1)]
                 base = ".".join(anchor + ([base] if base else []))
-            targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names]
+            names = [a.name for a in node.names if not (base == "dsafe_agents" and a.name in FACADE_CONSTANTS)]
+            targets = [f"{base}.{n}" if f"{base}.{n}" in modules else base for n in names]
         else:
             continue
         for t in targets:
