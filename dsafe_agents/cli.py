@@ -18,8 +18,6 @@ import sys
 import dsafe_agents.commands as _commands
 from dsafe_agents import __version__
 
-_NO_DEFAULT = (None, False, argparse.SUPPRESS)
-
 
 class HelpFormatter(argparse.HelpFormatter):
     """Appends ``(default: ...)`` to a flag's help, once: not when the help already names its default, and not for
@@ -27,7 +25,9 @@ class HelpFormatter(argparse.HelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if "default" in text.lower() or action.required or action.default in _NO_DEFAULT or action.default == []:
+        d = action.default
+        if "default" in text.lower() or action.required or d is None or d is False or d is argparse.SUPPRESS \
+                or (isinstance(d, (list, tuple)) and not d):
             return text
         if not action.option_strings and action.nargs not in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
             return text  # a required positional

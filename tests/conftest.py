@@ -38,3 +38,23 @@ def tiny_models():
         return ev.eval(), cp.eval()
 
     return make
+
+
+@pytest.fixture
+def usage_error(capsys):
+    """``usage_error(argv) -> stderr``: runs ``dsafe *argv`` and checks it is a usage error: exit status 2 and
+    ``dsafe <command>: error: `` on stderr (raised as SystemExit or returned)."""
+    from dsafe_agents.cli import main
+
+    def run(argv: list[str]) -> str:
+        capsys.readouterr()
+        try:
+            rc = main(argv)
+        except SystemExit as e:
+            rc = e.code
+        err = capsys.readouterr().err
+        assert rc == 2, err
+        assert f"dsafe {argv[0]}: error: " in err, err
+        return err
+
+    return run

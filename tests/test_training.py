@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import re
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -210,7 +211,7 @@ def tiny_store(tmp_path_factory):
     return path
 
 
-def test_train_and_eval_commands_on_a_tiny_store(tiny_store, tmp_path, capsys):
+def test_train_and_eval_commands_on_a_tiny_store(tiny_store, tmp_path, capsys, usage_error):
     from dsafe_agents.cli import main
 
     out, cache = tmp_path / "runs", str(tmp_path / "cache")
@@ -239,10 +240,11 @@ def test_train_and_eval_commands_on_a_tiny_store(tiny_store, tmp_path, capsys):
     assert main(["eval", "copilot", "--checkpoint", str(out / "cop" / "copilot.pt"), *ev, "--samples", "3"]) == 0
     text = capsys.readouterr().out
     assert "collision rate" in text and "off-road rate" in text
-    with pytest.raises(SystemExit, match=r"evaluator\.pt.*'evaluator'.*expected 'copilot'"):
-        main(["eval", "copilot", "--checkpoint", str(out / "ev" / "evaluator.pt"), *ev])
-    with pytest.raises(SystemExit, match="--encoder is required"):
-        main(["train", "copilot", "--data", str(tiny_store), "--out", str(out / "x"), *common])
+    err = usage_error(["eval", "copilot", "--checkpoint", str(out / "ev" / "evaluator.pt"), *ev])
+    assert re.search(r"evaluator\.pt.*'evaluator'.*expected 'copilot'", err)
+    assert "--encoder is required" in usage_error(["train", "copilot", "--data", str(tiny_store), "--out",
+                                                   str(out / "x"), *common])
+    assert not (out / "x").exists()
 
 
 # the run dies by a real SIGKILL right after the n-th EMA update (inside step n), then exits with the signal
@@ -283,7 +285,7 @@ def _same_checkpoint_weights(a, b):
     return list(sa) == list(sb) and all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
-def test_train_killed_by_sigkill_and_rerun_ends_on_the_same_weights(tiny_store, resume_ref, tmp_path):
+def test_train_killed_by_sigkill_and_rerun_ends_on_the_same_weights(tiny_store, resume_ref, tmp_path, usage_error):
     import subprocess
     import sys
 
@@ -296,8 +298,8 @@ def test_train_killed_by_sigkill_and_rerun_ends_on_the_same_weights(tiny_store, 
     assert r.returncode == -9, r.stderr
     assert [p.name for p in out.iterdir()] == ["train_state.pt"]  # the output folder exists, with the state
     assert torch.load(out / "train_state.pt", weights_only=True)["step"] == 10
-    with pytest.raises(SystemExit, match=r"train_state\.pt: .* config\.lr is 0\.003 there and 0\.01 here.*--restart"):
-        main([*args, "--lr", "0.01", "--out", str(out)])
+    err = usage_error([*args, "--lr", "0.01", "--out", str(out)])
+    assert re.search(r"train_state\.pt: .* config\.lr is 0\.003 there and 0\.01 here.*--restart", err), err
     assert main([*args, "--out", str(out)]) == 0  # the same command again continues after step 10
     assert _same_checkpoint_weights(out / "copilot.pt", ref / "copilot.pt")  # bit-identical
     m, m_ref = (json.loads((d / "metrics.json").read_text()) for d in (out, ref))
@@ -305,15 +307,16 @@ def test_train_killed_by_sigkill_and_rerun_ends_on_the_same_weights(tiny_store, 
     assert not (out / "train_state.pt").exists()
 
 
-def test_train_interrupted_saves_its_step_and_resume_flags(tiny_store, resume_ref, tmp_path, monkeypatch, capsys):
+def test_train_interrupted_saves_its_step_and_resume_flags(tiny_store, resume_ref, tmp_path, monkeypatch, capsys,
+                                                          usage_error):
     import signal
 
     from dsafe_agents.cli import main
     from dsafe_agents.training import EMA
 
     args, ref, out = _resume_args(tiny_store), resume_ref, tmp_path / "run"
-    with pytest.raises(SystemExit, match=r"--resume: no saved training state .*train_state\.pt"):
-        main([*args, "--resume", "--out", str(out)])
+    assert re.search(r"no saved training state .*train_state\.pt", usage_error([*args, "--resume", "--out", str(out)]))
+    assert not out.exists()
     orig, calls = EMA.update, [0]
 
     def update(self, model):
