@@ -19,9 +19,9 @@ import dsafe_agents.commands as _commands
 from dsafe_agents import __version__
 
 
-class HelpFormatter(argparse.HelpFormatter):
-    """Appends ``(default: ...)`` to a flag's help, once: not when the help already names its default, and not for
-    a required flag, a switch or a default of ``None``."""
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the description's lines (a command's docstring) and appends ``(default: ...)`` to a flag's help, once:
+    not when the help already names its default, and not for a required flag, a switch or a default of ``None``."""
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""

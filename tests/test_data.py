@@ -261,7 +261,7 @@ def test_dsafe_collect_command(tmp_path, capsys):
     (["--env-kwargs", "{num_obstacles: 3}"], "--env-kwargs must be a JSON object"),
     (["--env-kwargs", "[3]"], "--env-kwargs must be a JSON object"),
     (["--env-kwargs", '{"num_obstacle": 3}'], r"cannot make env 'DSafeCarRacing-v0' with kwargs \{'num_obstacle': 3\}"),
-    (["--env-kwargs", '{"num_obstacles": -1}'], "num_obstacles must be a non-negative integer"),
+    (["--env-kwargs", '{"num_obstacles": -1}'], r"num_obstacles=-1 is out of range"),
     (["--env-id", "NoSuchEnv-v0"], "cannot make env 'NoSuchEnv-v0'"),
     (["--driver", "expert", "expret"], "unknown driver 'expret'"),
     (["--episodes", "0"], "episodes must be an integer >= 1, got 0"),

@@ -21,24 +21,29 @@ import argparse
 import json
 from pathlib import Path
 
-PREFIX = "dsafe collect"
+from dsafe_agents.commands._common import usage_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--driver", nargs="+", default=["expert"], metavar="SPEC",
-                        help="driver(s): expert, expert:styled, centerline, human:<preset>, keyboard, joystick, "
-                        "sb3:PATH.zip; several make a mixed dataset (round robin)")
-    parser.add_argument("--episodes", type=int, default=200, help="episodes this collection keeps in the store")
+    from dsafe_agents.data.collect import CollectConfig
+    from dsafe_agents.drivers.registry import driver_specs
+
+    parser.add_argument("--driver", nargs="+", default=list(CollectConfig.drivers), metavar="SPEC",
+                        help=f"driver(s): {', '.join(driver_specs())} or sb3:PATH.zip; several make a mixed "
+                        "dataset (round robin)")
+    parser.add_argument("--episodes", type=int, default=CollectConfig.episodes,
+                        help="episodes this collection keeps in the store")
     parser.add_argument("--out", type=Path, required=True, help="the .zarr store (created or appended to)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the first attempt (attempt k uses SEED+k)")
+    parser.add_argument("--seed", type=int, default=CollectConfig.seed,
+                        help="seed of the first attempt (attempt k uses SEED+k)")
     parser.add_argument("--only-safe", action="store_true", help="drop episodes with a collision or off-road step")
-    parser.add_argument("--env-id", default="DSafeCarRacing-v0", help="Gymnasium env id")
+    parser.add_argument("--env-id", default=CollectConfig.env_id, help="Gymnasium env id")
     parser.add_argument("--env-kwargs", default="{}", help="JSON dict of env arguments, e.g. '{\"num_obstacles\": 8}'")
-    parser.add_argument("--max-attempts", type=int, default=None, help="stop after this many attempts "
-                        "(default 20 x episodes)")
+    parser.add_argument("--max-attempts", type=int, default=None,
+                        help="stop after this many attempts (default: 20 x episodes)")
     parser.add_argument("--zarr-format", type=int, choices=(2, 3), default=None,
-                        help="Zarr format of a new store (default 3; 2 for zarr 2 / diffusion_policy); an existing "
-                        "store keeps its own")
+                        help="Zarr format of a new store: 2 for zarr 2 / diffusion_policy, or 3 (default: 3); an "
+                        "existing store keeps its own")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -57,19 +62,19 @@ def run(args: argparse.Namespace) -> int:
     import sys
     import time
 
-    from dsafe_agents.data.collect import collect
+    from dsafe_agents.data.collect import CollectConfig, collect_dataset
 
     t0 = time.perf_counter()
     try:
-        env_kwargs = parse_env_kwargs(args.env_kwargs)
-        s = collect(args.out, args.driver, args.episodes, seed=args.seed, only_safe=args.only_safe,
-                    env_id=args.env_id, env_kwargs=env_kwargs, max_attempts=args.max_attempts,
-                    progress=not args.no_progress, zarr_format=args.zarr_format)
+        config = CollectConfig(out=args.out, drivers=tuple(args.driver), episodes=args.episodes, seed=args.seed,
+                               only_safe=args.only_safe, env_id=args.env_id,
+                               env_kwargs=parse_env_kwargs(args.env_kwargs), max_attempts=args.max_attempts,
+                               zarr_format=args.zarr_format, progress=not args.no_progress)
+        s = collect_dataset(config)
     except (ValueError, RuntimeError) as e:  # bad arguments, a store that cannot be appended to, no progress
-        print(f"{PREFIX}: {e}", file=sys.stderr)
-        return 2
+        return usage_error("collect", e).code
     except OSError as e:  # the disk refused a write
-        print(f"{PREFIX}: {e}", file=sys.stderr)
+        print(f"dsafe collect: error: {e}", file=sys.stderr)
         return 1
     wall = time.perf_counter() - t0
     print(f"{args.out}: kept {s['kept']} new episodes ({s['steps']} steps), dropped {s['dropped']}, "

@@ -1,8 +1,13 @@
-"""Collect demonstrations into a store: seeds, round-robin drivers, curation, resume."""
+"""Collect demonstrations into a store: seeds, round-robin drivers, curation, resume.
+
+:func:`collect_dataset` runs one collection described by a :class:`CollectConfig` (``dsafe collect``
+is its command line); :func:`collect` takes the same settings as arguments.
+"""
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -143,3 +148,39 @@ def collect(
         env.close()
     return {"kept": kept, "dropped": dropped, "attempts": attempts, "episodes": have, "steps": steps,
             "store_episodes": writer.n_episodes, "store_steps": writer.n_steps}
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """One collection into a store (the arguments of :func:`collect`).
+
+    Attributes:
+        out: the ``.zarr`` store (created or appended to).
+        drivers: driver names (``dsafe_agents.drivers.driver_specs()``, ``sb3:PATH.zip``) or driver objects;
+            attempt ``k`` drives with ``drivers[k % len(drivers)]``.
+        episodes: episodes this collection keeps in the store.
+        seed: seed of the first attempt (attempt ``k`` drives seed ``seed + k``).
+        only_safe: drop episodes with a collision or an off-road step (the curated D_copilot).
+        env_id / env_kwargs: the env, ``gym.make(env_id, **env_kwargs)``.
+        max_attempts: stop after this many attempts (None: 20 x episodes).
+        zarr_format: Zarr format of a new store (None: 3); an existing store keeps its own.
+        progress: show a progress bar.
+    """
+
+    out: Path
+    drivers: tuple[Any, ...] = ("expert",)
+    episodes: int = 200
+    seed: int = 0
+    only_safe: bool = False
+    env_id: str = "DSafeCarRacing-v0"
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    max_attempts: int | None = None
+    zarr_format: int | None = None
+    progress: bool = True
+
+
+def collect_dataset(config: CollectConfig, *, on_episode: Any = None) -> dict:
+    """Run the collection of ``config`` (:func:`collect`, which checks everything before it writes)."""
+    return collect(config.out, list(config.drivers), config.episodes, seed=config.seed, only_safe=config.only_safe,
+                   env_id=config.env_id, env_kwargs=config.env_kwargs, max_attempts=config.max_attempts,
+                   progress=config.progress, on_episode=on_episode, zarr_format=config.zarr_format)
