@@ -13,32 +13,36 @@ print the same figures for the recorded future actions as a reference. The metri
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from dsafe_agents.commands._common import usage_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from dsafe_agents.evaluation.component_eval import SAMPLES
+    from dsafe_agents.evaluation.component_eval import ComponentEvalJob as Job
+
     sub = parser.add_subparsers(dest="model", metavar="MODEL", required=True)
     for kind in ("evaluator", "copilot"):
-        p = sub.add_parser(kind, help=f"metrics of a trained {kind}")
+        p = sub.add_parser(kind, help=f"metrics of a trained {kind}", formatter_class=parser.formatter_class)
         p.add_argument("--checkpoint", type=Path, required=True, help=f"{kind}.pt from `dsafe train {kind}`")
         p.add_argument("--data", type=Path, required=True, help="demonstration store with the test episodes")
-        p.add_argument("--episodes", default="val",
+        p.add_argument("--episodes", default=Job.episodes,
                        help="'val' (the checkpoint's held-out episodes of this store), 'all', or indices '0,3,7'")
-        p.add_argument("--samples", type=int, default=15 if kind == "evaluator" else 10, help="samples per window (K)")
-        p.add_argument("--windows", type=int, default=200, help="test windows (evenly spaced over the episodes)")
-        p.add_argument("--batch", type=int, default=16, help="windows sampled together")
+        p.add_argument("--samples", type=int, default=SAMPLES[kind], help="samples per window (K)")
+        p.add_argument("--windows", type=int, default=Job.windows,
+                       help="test windows (evenly spaced over the episodes)")
+        p.add_argument("--batch", type=int, default=Job.batch, help="windows sampled together")
         p.add_argument("--dynamics", type=Path, default=None, help="bicycle-model JSON (default: the shipped one)")
-        p.add_argument("--seed", type=int, default=0, help="sampling seed")
+        p.add_argument("--seed", type=int, default=Job.seed, help="sampling seed")
         p.add_argument("--threads", type=int, default=1, help="torch threads")
-        p.add_argument("--latent-cache", type=Path, default=Path("runs/latent_cache"), help="latent cache folder")
-        p.add_argument("--out", type=Path, default=None, help="write metrics.json and a figure here")
+        p.add_argument("--latent-cache", type=Path, default=Job.latent_cache, help="latent cache folder")
+        p.add_argument("--out", type=Path, default=None,
+                       help="write eval_<role>.json and a figure of sampled plans here")
         if kind == "copilot":
-            p.add_argument("--f1-tracks", type=int, default=0,
+            p.add_argument("--f1-tracks", type=int, default=Job.f1_tracks,
                            help="also run the F1 trials on this many tracks (episodes) of --f1-data (0: skip)")
-            p.add_argument("--f1-trials", type=int, default=10, help="trials per track")
+            p.add_argument("--f1-trials", type=int, default=Job.f1_trials, help="trials per track")
             p.add_argument("--f1-data", type=Path, default=None, help="human store for the trials (default: --data)")
             p.add_argument("--guided", action="store_true", help="F1 trials with safety-guided plans (diffusion)")
         p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -79,45 +83,22 @@ def _print_copilot(m: dict, args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from dsafe_agents.data.store import open_store
-    from dsafe_agents.evaluation import component_metrics as cm
-    from dsafe_agents.evaluation.plots import plot_sampled_plans
-    from dsafe_agents.policies import load_policy
-    from dsafe_agents.surrogate import BicycleModel
+    from dsafe_agents.evaluation.component_eval import ComponentEvalJob, evaluate_component
 
-    for name in ("threads", "samples", "windows", "batch"):
-        if getattr(args, name) < 1:
-            raise usage_error("eval", f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.threads < 1:
+        raise usage_error("eval", f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
+    f1 = {"f1_tracks": args.f1_tracks, "f1_trials": args.f1_trials, "f1_data": args.f1_data, "guided": args.guided} \
+        if args.model == "copilot" else {}
     try:
-        policy = load_policy(args.checkpoint, args.model)  # a baseline checkpoint is a drop-in replacement
-        dyn = BicycleModel.load(args.dynamics) if args.dynamics else BicycleModel.default()
-        root = open_store(args.data)
-        kw = dict(windows=args.windows, samples=args.samples, episodes=args.episodes, batch=args.batch,
-                  seed=args.seed, latent_cache=args.latent_cache, dynamics=dyn, progress=not args.no_progress,
-                  rollouts=args.out is not None)
-        fn = cm.evaluator_metrics if args.model == "evaluator" else cm.copilot_metrics
-        m = fn(policy, args.data, root, **kw)
-        if args.model == "copilot" and args.f1_tracks > 0:
-            f1_data = args.f1_data or args.data
-            t = cm.copilot_trials(policy, f1_data, open_store(f1_data), tracks=args.f1_tracks, trials=args.f1_trials,
-                                  guided=args.guided, seed=args.seed, latent_cache=args.latent_cache, dynamics=dyn,
-                                  progress=not args.no_progress)
-            m["f1_trials"] = {k: v for k, v in t.items() if k != "per_trial"}
+        job = ComponentEvalJob(role=args.model, checkpoint=args.checkpoint, data=args.data, episodes=args.episodes,
+                               samples=args.samples, windows=args.windows, batch=args.batch, dynamics=args.dynamics,
+                               seed=args.seed, latent_cache=args.latent_cache, out=args.out,
+                               progress=not args.no_progress, **f1)
+        m = evaluate_component(job)
     except (ValueError, FileNotFoundError) as e:
         raise usage_error("eval", e) from e
-    positions = m.pop("positions", None)
-    m.update(checkpoint=str(args.checkpoint), data=str(args.data))
     (_print_evaluator if args.model == "evaluator" else _print_copilot)(m, args)
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        path = args.out / f"eval_{args.model}.json"
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(m, indent=2))
-        tmp.replace(path)
-        fig = plot_sampled_plans(positions["plans_xy"], positions["future_xy"], positions["state"],
-                                 args.out / f"{args.model}_samples.png",
-                                 f"{args.model}: {args.samples} sampled plans (through the surrogate) vs the recorded "
-                                 "future, car frame (world units)")
-        print(f"wrote {path} and {fig}")
+        print(f"wrote {args.out / f'eval_{args.model}.json'} and {args.out / f'{args.model}_samples.png'}")
     return 0
