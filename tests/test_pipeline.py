@@ -24,7 +24,8 @@ def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     from dsafe_agents.evaluation.trigger_calibration import TRIGGER_FIELDS
 
     assert set(manifest["metrics"]["trigger"]["setting"]) == set(TRIGGER_FIELDS) == {
-        "risk_horizon", "risk_threshold", "trigger_replans", "warmup_steps", "risk_margin", "risk_inaction"}
+        "horizon", "threshold", "consecutive", "warmup", "margin", "inaction"}
+    assert manifest["stages"]["train encoder"]["argv"][:2] == ["train", "encoder"]  # each stage's command line
     assert "| diffusion_safe |" in manifest["metrics"]["table_iii"]
     for path in ("encoder/encoder.pt", "copilot/copilot.pt", "evaluator/evaluator.pt", "bicycle.json",
                  "trigger/trigger.json", "handover/records.json", "handover_forced/records.json"):

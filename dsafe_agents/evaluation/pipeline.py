@@ -1,0 +1,421 @@
+"""Rebuild everything from scratch: datasets, encoder, surrogate, evaluator, copilot, their metrics, the benchmark.
+
+:func:`run_pipeline` runs the stages of a :class:`PipelineConfig` into its run folder ``out``; each stage is
+skipped when its output exists and loads, so an interrupted run resumes where it stopped:
+
+1. ``data/copilot.zarr``: D_copilot, styled-expert demonstrations (``expert:styled``: a driving style
+   drawn per episode, ``dsafe_agents/drivers/styled.py``), curated (only safe episodes);
+2. ``data/eval.zarr``: D_eval, a mix of human presets (``aggressive`` is held out of it, so the
+   benchmark measures a human the evaluator never saw);
+3. ``encoder/encoder.pt``: the visual autoencoder on both datasets;
+4. ``bicycle.json``: the surrogate F_hat fitted on both datasets;
+5. ``copilot/copilot.pt`` and ``evaluator/evaluator.pt``;
+6. ``eval/``: component metrics (minADE/minAOE, rollout safety);
+7. ``trigger/trigger.json``: the risk trigger calibrated on unassisted validation drives (track seeds 50000+);
+8. ``handover/``: the handover benchmark on unseen track seeds (100000+) with that trigger;
+9. ``handover_forced/``: the same episodes handed over :data:`FORCED_LEAD` seconds before the unassisted
+   human fails: the handover mechanisms under imminent danger.
+
+``manifest.json`` records the command, the size, seeds, code revision, each stage's equivalent ``dsafe``
+command line and wall time, the datasets' sizes and the measured metrics. ``dsafe pipeline`` is its command
+line, ``dsafe ship --run`` ships its models.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass(frozen=True)
+class PipelineSize:
+    """How big every stage is.
+
+    Attributes:
+        copilot_eps / eval_eps: episodes of D_copilot / D_eval.
+        encoder_steps / policy_steps: optimiser steps of the encoder / of each policy.
+        bench_eps / bench_steps: benchmark track seeds per human / step limit per episode.
+        max_images: the encoder's training images.
+        eval_windows: test windows of the component metrics.
+        calib_eps / calib_steps: trigger-calibration track seeds per driver / step limit per drive.
+    """
+
+    copilot_eps: int
+    eval_eps: int
+    encoder_steps: int
+    policy_steps: int
+    bench_eps: int
+    bench_steps: int
+    max_images: int
+    eval_windows: int
+    calib_eps: int
+    calib_steps: int
+
+
+SIZES = {
+    "quick": PipelineSize(copilot_eps=6, eval_eps=8, encoder_steps=150, policy_steps=200, bench_eps=2,
+                          bench_steps=250, max_images=3000, eval_windows=32, calib_eps=1, calib_steps=120),
+    "default": PipelineSize(copilot_eps=150, eval_eps=120, encoder_steps=2000, policy_steps=8000, bench_eps=20,
+                            bench_steps=600, max_images=20000, eval_windows=200, calib_eps=12, calib_steps=600),
+}
+COPILOT_DRIVER = "expert:styled"  # the expert with a driving style drawn per episode (a broad D_copilot)
+EVAL_HUMANS = ("human:careful", "human:average", "human:novice", "human:distracted")
+BENCH_HUMANS = ("distracted", "aggressive", "novice")
+FORCED_LEAD = 0.4  # s: the handover-under-imminent-danger table hands over this long before the unassisted failure
+COPILOT_SEED, EVAL_SEED = 1000, 2000  # first collection seeds of the datasets (plus the pipeline's seed)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PipelineConfig:
+    """Settings of one pipeline run.
+
+    Attributes:
+        out: run folder (created; resumed when it exists).
+        size: ``"quick"`` (a smoke test, minutes) or ``"default"`` (what the shipped models were built with).
+        seed: base seed of collection and training.
+        workers: worker processes of the calibration and the benchmark.
+        skip_benchmark: stop after the trigger calibration.
+        threads: torch threads of this process (1 is fastest for these small models).
+        progress: progress bars of the collections and the benchmarks.
+    """
+
+    out: Path
+    size: str = "default"
+    seed: int = 0
+    workers: int = 2
+    skip_benchmark: bool = False
+    threads: int = 1
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "out", Path(self.out))
+        if self.size not in SIZES:
+            raise ValueError(f"size must be one of {sorted(SIZES)}, got {self.size!r}")
+        for name in ("workers", "threads"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+
+    @property
+    def sizes(self) -> PipelineSize:
+        return SIZES[self.size]
+
+    def command(self) -> str:
+        """The ``dsafe pipeline`` command line of this run (the manifest's ``command``)."""
+        quick = " --quick" if self.size == "quick" else ""
+        return f"dsafe pipeline --out {self.out}{quick} --seed {self.seed}"
+
+
+class StageError(RuntimeError):
+    """A stage of the pipeline failed; the message names it."""
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage: its name, whether its output exists and loads, how to make it, its ``dsafe`` command line, and
+    what it adds to the manifest's metrics afterwards (also when it was skipped)."""
+
+    name: str
+    done: Callable[[], bool]
+    make: Callable[[], Any]
+    argv: list[str]
+    record: Callable[[dict[str, Any]], None] = field(default=lambda metrics: None)
+
+
+@dataclass(frozen=True)
+class RunPaths:
+    """The outputs of a run folder."""
+
+    out: Path
+
+    @property
+    def copilot_data(self) -> Path:
+        return self.out / "data" / "copilot.zarr"
+
+    @property
+    def eval_data(self) -> Path:
+        return self.out / "data" / "eval.zarr"
+
+    @property
+    def encoder(self) -> Path:
+        return self.out / "encoder" / "encoder.pt"
+
+    @property
+    def dynamics(self) -> Path:
+        return self.out / "bicycle.json"
+
+    @property
+    def latent_cache(self) -> Path:
+        return self.out / "latent_cache"
+
+    @property
+    def trigger(self) -> Path:
+        return self.out / "trigger" / "trigger.json"
+
+    def policy(self, role: str) -> Path:
+        return self.out / role / f"{role}.pt"
+
+    def metrics(self, role: str) -> Path:
+        return self.out / "eval" / f"eval_{role}.json"
+
+    def data_of(self, role: str) -> Path:
+        return self.eval_data if role == "evaluator" else self.copilot_data
+
+
+def loads(path: Path, loader: Callable[[Path], Any]) -> bool:
+    """Whether ``path`` exists and ``loader`` reads it without a ValueError, OSError or RuntimeError."""
+    if not path.exists():
+        return False
+    try:
+        loader(path)
+        return True
+    except (ValueError, OSError, RuntimeError):
+        return False
+
+
+def _has_episodes(n: int) -> Callable[[Path], None]:
+    from dsafe_agents.data.store import open_store
+
+    def check(p: Path) -> None:
+        if open_store(p)["meta/episode_ends"].shape[0] < n:
+            raise ValueError(f"{p}: fewer than {n} episodes")
+
+    return check
+
+
+# ------------------------------------------------------------------ the stages
+def _data_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
+    from dsafe_agents.data.collect import CollectConfig, collect_dataset
+
+    size, s = config.sizes, config.seed
+    stages = []
+    for name, path, drivers, episodes, seed, only_safe in (
+        ("collect D_copilot", paths.copilot_data, (COPILOT_DRIVER,), size.copilot_eps, COPILOT_SEED + s, True),
+        ("collect D_eval", paths.eval_data, EVAL_HUMANS, size.eval_eps, EVAL_SEED + s, False),
+    ):
+        cfg = CollectConfig(out=path, drivers=drivers, episodes=episodes, seed=seed, only_safe=only_safe,
+                            progress=config.progress)
+        argv = ["collect", "--driver", *drivers, "--episodes", str(episodes), *(["--only-safe"] if only_safe else []),
+                "--seed", str(seed), "--out", str(path)]
+        stages.append(Stage(name, lambda p=path, n=episodes: loads(p, _has_episodes(n)),
+                            lambda c=cfg: collect_dataset(c), argv))
+    return stages
+
+
+def _model_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
+    from dsafe_agents.copilot import Copilot
+    from dsafe_agents.evaluator import Evaluator
+    from dsafe_agents.models.encoder import VisualAutoencoder
+    from dsafe_agents.surrogate import BicycleModel, FitConfig
+    from dsafe_agents.training import TrainConfig
+    from dsafe_agents.training.jobs import (
+        ENCODER_TRAINING,
+        POLICY_TRAINING,
+        EncoderJob,
+        PolicyJob,
+        train_encoder_job,
+        train_policy_job,
+    )
+    from dsafe_agents.training.surrogate_fit import SurrogateJob, fit_surrogate_job
+
+    size, s = config.sizes, config.seed
+    cop, evd, enc, dyn, cache = paths.copilot_data, paths.eval_data, paths.encoder, paths.dynamics, paths.latent_cache
+    enc_job = EncoderJob(data=(cop, evd), out=enc.parent, max_images=size.max_images,
+                         train=TrainConfig(**{**ENCODER_TRAINING, "steps": size.encoder_steps, "seed": s,
+                                              "progress": False}))
+    stages = [
+        Stage("train encoder", lambda: loads(enc, VisualAutoencoder.load), lambda: train_encoder_job(enc_job),
+              ["train", "encoder", "--data", str(cop), str(evd), "--out", str(enc.parent), "--steps",
+               str(size.encoder_steps), "--max-images", str(size.max_images), "--seed", str(s), "--no-progress"]),
+        Stage("fit dynamics", lambda: loads(dyn, BicycleModel.load),
+              lambda: fit_surrogate_job(SurrogateJob(data=(cop, evd), out=dyn, fit=FitConfig(seed=s), progress=False)),
+              ["fit-dynamics", "--data", str(cop), str(evd), "--out", str(dyn), "--seed", str(s), "--no-progress"]),
+    ]
+    for role, loader in (("copilot", Copilot.load), ("evaluator", Evaluator.load)):
+        ckpt, data = paths.policy(role), paths.data_of(role)
+        job = PolicyJob(role=role, data=data, encoder=enc, out=ckpt.parent, latent_cache=cache,
+                        train=TrainConfig(**{**POLICY_TRAINING, "steps": size.policy_steps, "seed": s,
+                                             "progress": False}))
+        stages.append(Stage(f"train {role}", lambda c=ckpt, ld=loader: loads(c, ld),
+                            lambda j=job: train_policy_job(j),
+                            ["train", role, "--data", str(data), "--encoder", str(enc), "--out", str(ckpt.parent),
+                             "--steps", str(size.policy_steps), "--seed", str(s), "--latent-cache", str(cache),
+                             "--no-progress"]))
+    return stages
+
+
+def _metric_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
+    from dsafe_agents.evaluation.component_eval import ComponentEvalJob, evaluate_component
+
+    size, stages = config.sizes, []
+    for role in ("evaluator", "copilot"):
+        metrics = paths.metrics(role)
+        job = ComponentEvalJob(role=role, checkpoint=paths.policy(role), data=paths.data_of(role),
+                               dynamics=paths.dynamics, windows=size.eval_windows, latent_cache=paths.latent_cache,
+                               out=metrics.parent, progress=False)
+
+        def record(m: dict[str, Any], role: str = role, path: Path = metrics) -> None:
+            m[role] = json.loads(path.read_text())
+
+        stages.append(Stage(f"eval {role}", metrics.exists, lambda j=job: evaluate_component(j),
+                            ["eval", role, "--checkpoint", str(job.checkpoint), "--data", str(job.data),
+                             "--dynamics", str(paths.dynamics), "--windows", str(size.eval_windows),
+                             "--latent-cache", str(paths.latent_cache), "--out", str(metrics.parent),
+                             "--no-progress"], record))
+
+    def record_trigger(m: dict[str, Any]) -> None:
+        calibrated = json.loads(paths.trigger.read_text())
+        m["trigger"] = {"setting": calibrated["setting"], **calibrated["scores"]}
+
+    stages.append(Stage("calibrate trigger", paths.trigger.exists, lambda: _calibrate(config, paths),
+                        ["calibrate-trigger", "--out", str(paths.trigger.parent), "--evaluator",
+                         str(paths.policy("evaluator")), "--dynamics", str(paths.dynamics), "--episodes",
+                         str(size.calib_eps), "--max-steps", str(size.calib_steps), "--workers", str(config.workers),
+                         "--no-progress"], record_trigger))
+    return stages
+
+
+def _calibrate(config: PipelineConfig, paths: RunPaths) -> dict[str, Any]:
+    """The trigger calibration stage: the run's evaluator and surrogate (the shipped copilot drives no plan)."""
+    from dsafe_agents import configuration
+    from dsafe_agents.evaluation import plots
+    from dsafe_agents.evaluation.trigger_calibration import CalibrationConfig, calibrate
+    from dsafe_agents.evaluator import Evaluator
+    from dsafe_agents.policies import load_default_models
+    from dsafe_agents.surrogate import BicycleModel
+
+    cfg = CalibrationConfig(episodes=config.sizes.calib_eps, max_steps=config.sizes.calib_steps,
+                            workers=config.workers)
+    _, shipped_copilot, _ = load_default_models()
+    models = (Evaluator.load(paths.policy("evaluator")), shipped_copilot, BicycleModel.load(paths.dynamics))
+    out = paths.trigger.parent
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / ".calibration_config.json.tmp"
+    tmp.write_text(json.dumps(configuration.to_dict(cfg), indent=1) + "\n")
+    tmp.replace(out / "calibration_config.json")
+    doc = calibrate(cfg, models, out, progress=False)
+    plots.plot_trigger_calibration(doc["rows"], cfg, out)
+    print(f"[pipeline] trigger: {doc['setting']}")
+    return doc
+
+
+def _benchmark(config: PipelineConfig, paths: RunPaths, folder: str, *, assist: Any, forced_lead: float | None,
+               figures: bool) -> dict[str, str]:
+    """One benchmark stage with the run's models into ``out/folder``; returns its tables."""
+    from dsafe_agents.controller import HANDOVER_METHODS
+    from dsafe_agents.copilot import Copilot
+    from dsafe_agents.evaluation.benchmark import BenchmarkConfig, run_benchmark
+    from dsafe_agents.evaluation.report import FigureOptions, write_figures, write_report
+    from dsafe_agents.evaluator import Evaluator
+    from dsafe_agents.surrogate import BicycleModel
+
+    size = config.sizes
+    cfg = BenchmarkConfig(episodes=size.bench_eps, humans=BENCH_HUMANS, methods=HANDOVER_METHODS,
+                          max_steps=size.bench_steps, workers=config.workers, assist=assist, forced_lead=forced_lead)
+    models = (Evaluator.load(paths.policy("evaluator")), Copilot.load(paths.policy("copilot")),
+              BicycleModel.load(paths.dynamics))
+    t0 = time.perf_counter()
+    result = run_benchmark(cfg, models, progress=config.progress)
+    out = paths.out / folder
+    tables = write_report(out, result, cfg, time.perf_counter() - t0)
+    if figures:
+        write_figures(out, cfg, models, result, FigureOptions())
+    return tables
+
+
+def _benchmark_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
+    from dsafe_agents.controller import SharedAutonomyConfig
+
+    size = config.sizes
+    common = ["benchmark", "--episodes", str(size.bench_eps), "--humans", ",".join(BENCH_HUMANS), "--methods", "all",
+              "--evaluator", str(paths.policy("evaluator")), "--copilot", str(paths.policy("copilot")),
+              "--dynamics", str(paths.dynamics), "--max-steps", str(size.bench_steps), "--workers",
+              str(config.workers)]
+    calibrated = paths.trigger.parent / "config.json"
+    stages = []
+    for name, folder, key, extra, make in (
+        ("handover benchmark", "handover", "table_iii", ["--config", str(calibrated)],
+         lambda: _benchmark(config, paths, "handover", forced_lead=None, figures=True,
+                            assist=SharedAutonomyConfig.from_dict(json.loads(calibrated.read_text())))),
+        ("handover benchmark, forced lead", "handover_forced", "table_iii_forced_lead",
+         ["--forced-lead", str(FORCED_LEAD), "--no-figures"],
+         lambda: _benchmark(config, paths, "handover_forced", forced_lead=FORCED_LEAD, figures=False,
+                            assist=SharedAutonomyConfig())),
+    ):
+        table = paths.out / folder / "table_iii.md"
+
+        def record(m: dict[str, Any], key: str = key, table: Path = table) -> None:
+            m[key] = table.read_text()
+
+        stages.append(Stage(name, table.exists, make, [*common, *extra, "--out", str(table.parent)], record))
+    return stages
+
+
+def stages(config: PipelineConfig) -> list[Stage]:
+    """Every stage of ``config``, in order."""
+    paths = RunPaths(config.out)
+    out = _data_stages(config, paths) + _model_stages(config, paths) + _metric_stages(config, paths)
+    return out if config.skip_benchmark else out + _benchmark_stages(config, paths)
+
+
+# ------------------------------------------------------------------ the run
+class _Manifest:
+    """``out/manifest.json``, kept up to date (atomically) as stages finish."""
+
+    def __init__(self, config: PipelineConfig) -> None:
+        from dsafe_agents.evaluation.shipping import code_revision
+
+        self.path = config.out / "manifest.json"
+        self.doc = json.loads(self.path.read_text()) if self.path.exists() else {"stages": {}}
+        self.doc.update(command=config.command(), size=asdict(config.sizes), seed=config.seed)
+        self.doc["code_revision"] = code_revision()
+
+    def save(self) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.doc, indent=1, default=str))
+        tmp.replace(self.path)
+
+    def run(self, stage: Stage) -> None:
+        """Run ``stage`` unless its output is there, record its wall time, then its metrics."""
+        if stage.done():
+            print(f"[pipeline] {stage.name}: output exists, skipped")
+        else:
+            print(f"[pipeline] {stage.name}: dsafe {' '.join(stage.argv)}", flush=True)
+            t = time.perf_counter()
+            try:
+                stage.make()
+            except (ValueError, RuntimeError, OSError) as e:
+                raise StageError(f"stage {stage.name} failed: {e}") from e
+            self.doc["stages"][stage.name] = {"argv": stage.argv, "wall_s": round(time.perf_counter() - t, 1),
+                                              "code_revision": self.doc["code_revision"]}
+            self.save()
+        stage.record(self.doc.setdefault("metrics", {}))
+
+
+def run_pipeline(config: PipelineConfig) -> dict[str, Any]:
+    """Run (or resume) every stage of ``config`` into ``config.out``; returns the manifest.
+
+    Raises:
+        StageError: a stage failed (the stages before it are kept and skipped by a rerun).
+    """
+    import torch
+
+    from dsafe_agents.data.store import open_store
+
+    torch.set_num_threads(config.threads)
+    config.out.mkdir(parents=True, exist_ok=True)
+    manifest = _Manifest(config)
+    for stage in stages(config):
+        manifest.run(stage)
+    paths = RunPaths(config.out)
+    for name, p in (("copilot", paths.copilot_data), ("eval", paths.eval_data)):
+        ends = open_store(p)["meta/episode_ends"]
+        manifest.doc.setdefault("data", {})[name] = {"episodes": ends.shape[0], "steps": int(ends[-1])}
+    manifest.save()
+    return manifest.doc
