@@ -72,7 +72,7 @@ def tiny_store(tmp_path_factory):
     return path
 
 
-def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys):
+def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys, usage_error):
     from dsafe_agents.cli import main
 
     out = tmp_path / "abl"
@@ -119,5 +119,9 @@ def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys):
         with pytest.raises(SystemExit) as e:  # a usage error: status 2, the command's prefix and the reason
             main(argv_eval)
         assert e.value.code == 2 and "dsafe eval: error: " in (err := capsys.readouterr().err) and message in err
-    with pytest.raises(SystemExit, match="budget steps must be an integer >= 1, got 0"):
-        main([*argv[:argv.index("--steps")], "--steps", "0", "--no-progress"])
+    bad = str(tmp_path / "bad")
+    assert "budget steps must be an integer >= 1, got 0" in usage_error(
+        ["ablate", "--out", bad, "--eval-data", str(tiny_store), "--copilot-data", str(tiny_store), "--steps", "0"])
+    assert "store not found" in usage_error(["ablate", "--out", bad, "--eval-data", str(tmp_path / "no.zarr"),
+                                             "--copilot-data", str(tiny_store)])
+    assert not (tmp_path / "bad").exists()
