@@ -27,7 +27,7 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
         text = action.help or ""
         d = action.default
         if "default" in text.lower() or action.required or d is None or d is False or d is argparse.SUPPRESS \
-                or (isinstance(d, (list, tuple)) and not d):
+                or (isinstance(d, (str, list, tuple)) and not d):
             return text
         if not action.option_strings and action.nargs not in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
             return text  # a required positional
@@ -35,10 +35,12 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 
 def _shown(action: argparse.Action) -> str:
-    """The default as it is typed: list items space-separated for a flag of several values."""
+    """The default as it is typed: the items of a list space-separated for a flag of several values, and
+    comma-separated for a flag of one comma-separated value."""
     d = action.default
-    if isinstance(d, (list, tuple)) and action.nargs in (argparse.ONE_OR_MORE, argparse.ZERO_OR_MORE):
-        return " ".join(str(x) for x in d).replace("%", "%%")
+    if isinstance(d, (list, tuple)):
+        sep = " " if action.nargs in (argparse.ONE_OR_MORE, argparse.ZERO_OR_MORE) else ","
+        return sep.join(str(x) for x in d).replace("%", "%%")
     return str(d).replace("%", "%%")
 
 

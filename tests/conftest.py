@@ -43,7 +43,10 @@ def tiny_models():
 @pytest.fixture
 def usage_error(capsys):
     """``usage_error(argv) -> stderr``: runs ``dsafe *argv`` and checks it is a usage error: exit status 2 and
-    ``dsafe <command>: error: `` on stderr (raised as SystemExit or returned)."""
+    ``dsafe <command>: error: `` (or ``dsafe <command> <subcommand>: error: ``) on stderr, raised as SystemExit
+    or returned."""
+    import re
+
     from dsafe_agents.cli import main
 
     def run(argv: list[str]) -> str:
@@ -54,7 +57,7 @@ def usage_error(capsys):
             rc = e.code
         err = capsys.readouterr().err
         assert rc == 2, err
-        assert f"dsafe {argv[0]}: error: " in err, err
+        assert re.search(rf"^dsafe {re.escape(argv[0])}( [a-z-]+)?: error: ", err, re.MULTILINE), err
         return err
 
     return run

@@ -200,4 +200,5 @@ def test_map_from_photo_command(tmp_path, capsys):
     bad = tmp_path / "bad.npz"
     assert main(["map-from-photo", str(here / "track.jpg"), "--scale", "0.25", "--tape-color", "0,200,0",
                  "--out", str(bad)]) == 2
-    assert "no tape pixel" in capsys.readouterr().out and not bad.exists()
+    err = capsys.readouterr().err
+    assert err.startswith("dsafe map-from-photo: error: ") and "no tape pixel" in err and not bad.exists()

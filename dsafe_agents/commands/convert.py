@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-PREFIX = "dsafe convert"
+from dsafe_agents.commands._common import usage_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,10 +37,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         s = convert_store(args.src, args.dst, zarr_format=args.zarr_format)
     except (ValueError, FileNotFoundError) as e:  # not a store, a damaged one, OUT taken
-        print(f"{PREFIX}: {e}", file=sys.stderr)
-        return 2
+        return usage_error("convert", e).code
     except OSError as e:  # the disk refused a write
-        print(f"{PREFIX}: {e}", file=sys.stderr)
+        print(f"dsafe convert: error: {e}", file=sys.stderr)
         return 1
     print(f"{args.dst}: {s['episodes']} episodes, {s['rows']} rows, Zarr v{s['from_format']} -> v{s['to_format']} "
           f"(format version {s['from_version']} -> {s['to_version']}), every episode checked; "

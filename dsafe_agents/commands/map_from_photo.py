@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dsafe_agents.commands._common import usage_error
+
 
 def _rgb(text: str) -> tuple[int, int, int]:
     parts = text.split(",")
@@ -23,16 +25,25 @@ def _rgb(text: str) -> tuple[int, int, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from dsafe_env.real.track_map import SegmentationConfig as Seg
+
+    def rgb(c: tuple[float, ...]) -> str:
+        return ",".join(f"{x:g}" for x in c)
+
     parser.add_argument("image", type=Path, help="the top-down photograph (RGB)")
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--markers", type=Path, help="JSON of world/pixel point pairs for the homography")
     where.add_argument("--scale", type=float, help="world units per pixel of an orthographic, north-up photo")
     parser.add_argument("--resolution", type=float, default=0.5, help="world units per map cell")
     parser.add_argument("--out", type=Path, default=Path("outputs/map.npz"), help="output .npz")
-    parser.add_argument("--tape-color", type=_rgb, default=None, help="R,G,B of the tape")
-    parser.add_argument("--tape-tolerance", type=float, default=None, help="RGB distance counted as tape")
-    parser.add_argument("--obstacle-color", type=_rgb, default=None, help="R,G,B of the obstacle blocks")
-    parser.add_argument("--obstacle-tolerance", type=float, default=None, help="RGB distance counted as obstacle")
+    parser.add_argument("--tape-color", type=_rgb, default=None,
+                        help=f"R,G,B of the tape (default: {rgb(Seg.tape_color)})")
+    parser.add_argument("--tape-tolerance", type=float, default=None,
+                        help=f"RGB distance counted as tape (default: {Seg.tape_tolerance:g})")
+    parser.add_argument("--obstacle-color", type=_rgb, default=None,
+                        help=f"R,G,B of the obstacle blocks (default: {rgb(Seg.obstacle_color)})")
+    parser.add_argument("--obstacle-tolerance", type=float, default=None,
+                        help=f"RGB distance counted as obstacle (default: {Seg.obstacle_tolerance:g})")
     parser.add_argument("--direction", choices=["ccw", "cw"], default="ccw", help="driving direction")
 
 
@@ -61,8 +72,7 @@ def run(args: argparse.Namespace) -> int:
         track = TrackMap.from_image(args.image, hom, resolution=args.resolution, segmentation=seg,
                                     direction=args.direction)
     except ValueError as e:
-        print(f"dsafe map-from-photo: {e}")
-        return 2
+        return usage_error("map-from-photo", e).code
     args.out.parent.mkdir(parents=True, exist_ok=True)
     track.save(args.out)
     if args.markers is not None:

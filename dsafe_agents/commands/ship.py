@@ -22,12 +22,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--run", type=Path, default=None,
                         help="a `dsafe pipeline` run folder: ships its models, surrogate, trigger and manifest")
-    parser.add_argument("--evaluator", type=Path, default=None, help="evaluator checkpoint")
-    parser.add_argument("--copilot", type=Path, default=None, help="copilot checkpoint")
-    parser.add_argument("--dynamics", type=Path, default=None, help="fitted bicycle-model JSON")
+    parser.add_argument("--evaluator", type=Path, default=None, help="evaluator checkpoint (default: the run's)")
+    parser.add_argument("--copilot", type=Path, default=None, help="copilot checkpoint (default: the run's)")
+    parser.add_argument("--dynamics", type=Path, default=None,
+                        help="fitted bicycle-model JSON (default: the run's)")
     add_config_arguments(parser)
-    parser.add_argument("--out", type=Path, default=DEFAULTS_DIR, help="defaults folder")
-    parser.add_argument("--built-by", default="", help="the command that trained the models (for the manifest)")
+    parser.add_argument("--out", type=Path, default=DEFAULTS_DIR,
+                        help="the folder to write (default: the package's dsafe_agents/defaults)")
+    parser.add_argument("--built-by", default="",
+                        help="the command that trained the models, for the manifest (default: the run's command)")
     parser.add_argument("--metrics", type=Path, nargs="*", default=[],
                         help="metric files to copy into the manifest (JSON or Markdown)")
 
