@@ -38,3 +38,26 @@ def tiny_models():
         return ev.eval(), cp.eval()
 
     return make
+
+
+@pytest.fixture
+def usage_error(capsys):
+    """``usage_error(argv) -> stderr``: runs ``dsafe *argv`` and checks it is a usage error: exit status 2 and
+    ``dsafe <command>: error: `` (or ``dsafe <command> <subcommand>: error: ``) on stderr, raised as SystemExit
+    or returned."""
+    import re
+
+    from dsafe_agents.cli import main
+
+    def run(argv: list[str]) -> str:
+        capsys.readouterr()
+        try:
+            rc = main(argv)
+        except SystemExit as e:
+            rc = e.code
+        err = capsys.readouterr().err
+        assert rc == 2, err
+        assert re.search(rf"^dsafe {re.escape(argv[0])}( [a-z-]+)?: error: ", err, re.MULTILINE), err
+        return err
+
+    return run
