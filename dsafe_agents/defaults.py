@@ -41,7 +41,7 @@ def shipped_config() -> dict[str, Any]:
 
 
 def shipped(name: str) -> Any:
-    """The shipped value of the dotted field ``name`` (e.g. ``"trigger.threshold"``)."""
+    """The shipped value of the dotted field ``name`` (e.g. ``"trigger.risk.threshold"``)."""
     node: Any = shipped_config()
     for part in name.split("."):
         if not isinstance(node, dict) or part not in node:

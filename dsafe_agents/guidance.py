@@ -35,6 +35,7 @@ from dsafe_agents.risk import rollout_positions
 SMOOTHNESS_STABILITY = 2.0  # μ times S's largest curvature must stay under this for a stable descent step
 SMOOTHNESS_CURVATURE = 10.0  # a bound on S's largest curvature in normalised units (Gershgorin, with margin)
 RMS_FLOOR = 1e-8  # the RMS is clamped to this before dividing by it
+MAX_HINGE = 100.0  # world units
 FLAT_RMS = 1e-7  # a plan whose gradient RMS is below this has a flat cost: it gets no push
 
 
@@ -45,6 +46,10 @@ class GuidanceConfig:
     Attributes:
         scale: λ0 of ``λ(k) = λ0 k / K`` (Eq. 12; the paper 0.2), >= 0 and finite; 0 disables the safety term.
         normalize: divide each plan's safety gradient by its RMS (module docstring); off is Eq. 12 as written.
+        hinge: ``None`` is Eq. 5, ``J_safe = Σ_i V(p_{t+i})``, which also pushes safe plans towards the road's
+            centre and, where the road narrows or bends ahead, towards braking. A distance ``h`` (world units,
+            0..100) makes it ``Σ_i min(V(p_{t+i}) - h, 0)`` (beyond the paper): a plan whose rollout stays ``h``
+            inside the safe set is left as the copilot drew it.
         smoothness: μ in ``[0, 0.2)``, beyond the paper: every reverse step also moves the plan by ``-μ ∇S``,
             ``S = Σ_i ||a_{i+1} - a_i||² (+ ||a_0 - a_prev||²`` when the plan continues an executed action``)``
             in real action units. Not scaled by ``k / K``: the last reverse steps are the ones that would
@@ -54,6 +59,7 @@ class GuidanceConfig:
 
     scale: float = shipped_field("guidance.scale")
     normalize: bool = shipped_field("guidance.normalize")
+    hinge: float | None = shipped_field("guidance.hinge")
     smoothness: float = shipped_field("guidance.smoothness")
 
     def __post_init__(self) -> None:
@@ -61,6 +67,8 @@ class GuidanceConfig:
             raise ValueError(f"guidance.scale (lambda0) must be a finite number >= 0, got {self.scale!r}")
         if not isinstance(self.normalize, bool):
             raise ValueError(f"guidance.normalize must be true or false, got {self.normalize!r}")
+        if self.hinge is not None and not 0 <= self.hinge <= MAX_HINGE:
+            raise ValueError(f"guidance.hinge must be None or in [0, {MAX_HINGE:g}] world units, got {self.hinge!r}")
         bound = SMOOTHNESS_STABILITY / SMOOTHNESS_CURVATURE
         if not 0.0 <= self.smoothness < bound:
             raise ValueError(f"guidance.smoothness must be in [0, {bound:g}) (larger is unstable), got "
@@ -69,12 +77,12 @@ class GuidanceConfig:
     @classmethod
     def paper(cls) -> GuidanceConfig:
         """The paper's guidance: λ0 = 0.2 on the normalised gradient, no smoothness term."""
-        return cls(scale=0.2, normalize=True, smoothness=0.0)
+        return cls(scale=0.2, normalize=True, hinge=None, smoothness=0.0)
 
     @classmethod
     def off(cls) -> GuidanceConfig:
         """No guidance at all: the copilot's prior alone (the "w/o guide" row of Table III)."""
-        return cls(scale=0.0, normalize=True, smoothness=0.0)
+        return cls(scale=0.0, normalize=True, hinge=None, smoothness=0.0)
 
 
 def guidance_weight(k: int, num_steps: int, scale: float) -> float:
@@ -83,25 +91,33 @@ def guidance_weight(k: int, num_steps: int, scale: float) -> float:
 
 
 def safety_cost(certificate: Any, dynamics: Any, state: Any, plans: torch.Tensor, prev_action: Any = None,
-                ) -> torch.Tensor:
-    """Eq. 5: ``J_safe(A) = Σ_{i=1}^{t_pred} V(p_{t+i})`` per plan ``(...,)``, differentiable in ``plans``."""
-    return certificate.value_torch(rollout_positions(dynamics, state, plans, prev_action)).sum(dim=-1)
+                hinge: float | None = None) -> torch.Tensor:
+    """Eq. 5: ``J_safe(A) = Σ_{i=1}^{t_pred} V(p_{t+i})`` per plan ``(...,)``, differentiable in ``plans``.
+
+    With ``hinge`` = h: ``Σ_i min(V(p_{t+i}) - h, 0)`` (:class:`GuidanceConfig`).
+    """
+    v = certificate.value_torch(rollout_positions(dynamics, state, plans, prev_action))
+    if hinge is not None:
+        v = torch.clamp(v - hinge, max=0.0)
+    return v.sum(dim=-1)
 
 
 class SafetyTerm:
     """``λ(k) ∇_{x^{0|k}} J_safe(unnormalize(x^{0|k}))`` of Eq. 12 (Alg. 1, lines 8-10, 13)."""
 
     def __init__(self, certificate: Any, dynamics: Any, state: torch.Tensor, unnormalize: Callable,
-                 num_steps: int, *, scale: float, normalize: bool, prev_action: torch.Tensor | None) -> None:
+                 num_steps: int, *, scale: float, normalize: bool, prev_action: torch.Tensor | None,
+                 hinge: float | None = None) -> None:
         self.certificate, self.dynamics, self.state = certificate, dynamics, state
         self.unnormalize, self.num_steps = unnormalize, int(num_steps)
-        self.scale, self.normalize, self.prev_action = scale, normalize, prev_action
+        self.scale, self.normalize, self.prev_action, self.hinge = scale, normalize, prev_action, hinge
 
     def gradient(self, x0_hat: torch.Tensor) -> torch.Tensor:
         """``∇_{x^{0|k}} J_safe`` for each plan of the batch."""
         with torch.enable_grad():
             x = x0_hat.detach().clone().requires_grad_(True)
-            j = safety_cost(self.certificate, self.dynamics, self.state, self.unnormalize(x), self.prev_action)
+            j = safety_cost(self.certificate, self.dynamics, self.state, self.unnormalize(x), self.prev_action,
+                            self.hinge)
             (g,) = torch.autograd.grad(j.sum(), x)
         return g
 
@@ -193,7 +209,7 @@ def make_guidance(
     terms: list = []
     if config.scale > 0:
         terms.append(SafetyTerm(certificate, dynamics, st, unnormalize, num_steps, scale=config.scale,
-                                normalize=config.normalize, prev_action=prev))
+                                normalize=config.normalize, prev_action=prev, hinge=config.hinge))
     if config.smoothness > 0:
         cont = None if continue_from is None else torch.as_tensor(continue_from, dtype=torch.float32)
         terms.append(SmoothnessTerm(unnormalize, weight=config.smoothness, continue_from=cont))

@@ -16,13 +16,14 @@ row, never during the first ``warmup`` steps. ``TriggerConfig.paper()`` is the p
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import torch
 
 from dsafe_agents.defaults import shipped_field
+from dsafe_agents.recovery import recovery_plans, steps_to_unrecoverable
 from dsafe_agents.risk import RiskAssessment, assess_risk, inaction_override, risk_score
 
 MAX_SAMPLES = 1024  # evaluator samples per replan (memory: samples × t_pred × 2 floats, plus rollouts)
@@ -30,6 +31,8 @@ MAX_MARGIN = 100.0  # world units; the tracks are about 13 units wide
 MAX_CONSECUTIVE = 1000  # replans
 MAX_WARMUP = 100_000  # steps (10 Hz)
 MAX_HORIZON = 1000  # steps; the evaluator's own t_pred bounds it further
+MAX_LOOKAHEAD = 100  # steps (10 s)
+MAX_MANOEUVRES = 32  # steering (and longitudinal) values of the recovery manoeuvres
 
 
 @dataclass
@@ -73,6 +76,10 @@ class Trigger(Protocol):
         """Forget everything of the previous episode."""
         ...
 
+    def check_models(self, evaluator: Any) -> None:
+        """ValueError when the trigger's settings do not fit the evaluator (e.g. a horizon beyond its plans)."""
+        ...
+
     def assess(self, situation: Situation) -> TriggerResult:
         """Score one replanning instant and decide whether assistance should start."""
         ...
@@ -95,12 +102,10 @@ def persistent_fire(above: np.ndarray, steps: np.ndarray, consecutive: int, warm
 
 
 @dataclass(frozen=True)
-class TriggerConfig:
-    """The ``trigger`` section of the shared-autonomy config.
+class RiskSettings:
+    """The ``trigger.risk`` section: the paper's risk trigger (Eq. 3-4).
 
     Attributes:
-        kind: a name of :data:`TRIGGERS` (``"risk"``: Eq. 3-4).
-        num_samples: N evaluator samples per replan, 1..1024 (the paper 15).
         threshold: η in (0, 1): fire when the risk score exceeds it (the paper 0.5).
         horizon: steps of each human-intent plan that Eq. 3 scores, >= 1 and at most the evaluator's t_pred;
             ``None`` is the whole plan (the paper's t_pred = 30).
@@ -108,48 +113,118 @@ class TriggerConfig:
             0..100; the paper 0).
         inaction: also score the human's current command held over the horizon; unsafe gives score 1
             (beyond the paper).
-        consecutive: replans in a row whose score exceeds η before firing (1..1000; the paper 1).
+    """
+
+    threshold: float = shipped_field("trigger.risk.threshold")
+    horizon: int | None = shipped_field("trigger.risk.horizon")
+    margin: float = shipped_field("trigger.risk.margin")
+    inaction: bool = shipped_field("trigger.risk.inaction")
+
+    def __post_init__(self) -> None:
+        if not 0 < self.threshold < 1:
+            raise ValueError(f"trigger.risk.threshold (eta) must be in (0, 1), got {self.threshold!r}")
+        if self.horizon is not None:
+            _check_int("trigger.risk.horizon", self.horizon, 1, MAX_HORIZON)
+        _check_margin("trigger.risk.margin", self.margin)
+        _check_bool("trigger.risk.inaction", self.inaction)
+
+
+@dataclass(frozen=True)
+class RecoverySettings:
+    """The ``trigger.recovery`` section: the recoverability trigger and its manoeuvres (:mod:`dsafe_agents.recovery`).
+
+    Attributes:
+        lookahead: fire when holding the human's command for at most this many steps leaves no certified
+            recovery manoeuvre (0..100 steps of 0.1 s; 0 fires only when the state is already unrecoverable).
+        margin: world units a manoeuvre's rollout must stay inside the safe set (0..100): a margin for
+            ``F_hat``'s error.
+        horizon: steps of each manoeuvre (1..100).
+        steers: the manoeuvres' constant steering commands, each in [-1, 1].
+        longitudinals: their constant longitudinal commands, each in [-1, 1] (-1: full brake).
+    """
+
+    lookahead: int = shipped_field("trigger.recovery.lookahead")
+    margin: float = shipped_field("trigger.recovery.margin")
+    horizon: int = shipped_field("trigger.recovery.horizon")
+    steers: tuple[float, ...] = shipped_field("trigger.recovery.steers")
+    longitudinals: tuple[float, ...] = shipped_field("trigger.recovery.longitudinals")
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "steers", tuple(float(x) for x in self.steers))
+        object.__setattr__(self, "longitudinals", tuple(float(x) for x in self.longitudinals))
+        _check_int("trigger.recovery.lookahead", self.lookahead, 0, MAX_LOOKAHEAD)
+        _check_int("trigger.recovery.horizon", self.horizon, 1, MAX_LOOKAHEAD)
+        _check_margin("trigger.recovery.margin", self.margin)
+        for name in ("steers", "longitudinals"):
+            values = getattr(self, name)
+            if not values or len(values) > MAX_MANOEUVRES or not all(-1.0 <= v <= 1.0 for v in values):
+                raise ValueError(f"trigger.recovery.{name} must be 1..{MAX_MANOEUVRES} values in [-1, 1], got "
+                                 f"{values!r}")
+
+    def manoeuvres(self) -> torch.Tensor:
+        """The recovery manoeuvres ``(B, horizon, 2)``."""
+        return recovery_plans(self.horizon, self.steers, self.longitudinals)
+
+
+@dataclass(frozen=True)
+class TriggerConfig:
+    """The ``trigger`` section of the shared-autonomy config.
+
+    Attributes:
+        kind: a name of :data:`TRIGGERS`: ``"risk"`` (the paper's Eq. 3-4) or ``"recoverability"``.
+        num_samples: N evaluator samples per replan (1..1024; the paper 15): the risk score's, and the ones the
+            human plan handed over is chosen from.
+        consecutive: replans in a row whose verdict is "unsafe" before firing (1..1000; the paper 1).
         warmup: no firing during the first steps of an episode (0..100000 steps; the paper 0).
-        auto: fire on the risk score (the paper). False leaves assistance to an explicit request
-            (``SharedAutonomyController.request_takeover``); the score is still computed and reported.
+        auto: fire on the trigger's verdict (the paper). False leaves assistance to an explicit request
+            (``SharedAutonomyController.request_takeover``); the verdict is still computed and reported.
+        risk: the risk trigger's settings.
+        recovery: the recoverability trigger's settings (also the manoeuvres plan selection falls back on).
     """
 
     kind: str = shipped_field("trigger.kind")
     num_samples: int = shipped_field("trigger.num_samples")
-    threshold: float = shipped_field("trigger.threshold")
-    horizon: int | None = shipped_field("trigger.horizon")
-    margin: float = shipped_field("trigger.margin")
-    inaction: bool = shipped_field("trigger.inaction")
     consecutive: int = shipped_field("trigger.consecutive")
     warmup: int = shipped_field("trigger.warmup")
     auto: bool = shipped_field("trigger.auto")
+    risk: RiskSettings = field(default_factory=RiskSettings)
+    recovery: RecoverySettings = field(default_factory=RecoverySettings)
 
     def __post_init__(self) -> None:
         if self.kind not in TRIGGERS:
             raise ValueError(f"trigger.kind must be one of {sorted(TRIGGERS)}, got {self.kind!r}")
         _check_int("trigger.num_samples", self.num_samples, 1, MAX_SAMPLES)
-        if not 0 < self.threshold < 1:
-            raise ValueError(f"trigger.threshold (eta) must be in (0, 1), got {self.threshold!r}")
-        if self.horizon is not None:
-            _check_int("trigger.horizon", self.horizon, 1, MAX_HORIZON)
-        if not 0 <= self.margin <= MAX_MARGIN:
-            raise ValueError(f"trigger.margin must be in [0, {MAX_MARGIN:g}] world units, got {self.margin!r}")
         _check_int("trigger.consecutive", self.consecutive, 1, MAX_CONSECUTIVE)
         _check_int("trigger.warmup", self.warmup, 0, MAX_WARMUP)
-        for name in ("inaction", "auto"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"trigger.{name} must be true or false, got {getattr(self, name)!r}")
+        _check_bool("trigger.auto", self.auto)
 
     @classmethod
-    def paper(cls, **overrides: Any) -> TriggerConfig:
-        """The paper's trigger (Sec. II-G): η = 0.5 over the whole plan, N = 15, no margin, no inaction check."""
-        values = dict(kind="risk", num_samples=15, threshold=0.5, horizon=None, margin=0.0, inaction=False,
-                      consecutive=1, warmup=0, auto=True)
-        return cls(**{**values, **overrides})
+    def paper(cls, **risk: Any) -> TriggerConfig:
+        """The paper's trigger (Sec. II-G): η = 0.5 over the whole plan, N = 15, no margin, no inaction check.
+
+        ``risk`` overrides fields of the risk settings (e.g. ``threshold=0.4``).
+        """
+        settings = RiskSettings(**{**dict(threshold=0.5, horizon=None, margin=0.0, inaction=False), **risk})
+        return cls(kind="risk", num_samples=15, consecutive=1, warmup=0, auto=True, risk=settings)
+
+    @property
+    def needs_intent(self) -> bool:
+        """Whether the trigger reads the evaluator's samples at every replan."""
+        return TRIGGERS[self.kind].needs_intent
 
     def build(self) -> Trigger:
         """The trigger this section describes."""
         return TRIGGERS[self.kind](self)
+
+
+def _check_margin(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_MARGIN:
+        raise ValueError(f"{name} must be in [0, {MAX_MARGIN:g}] world units, got {value!r}")
+
+
+def _check_bool(name: str, value: Any) -> None:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, got {value!r}")
 
 
 def _check_int(name: str, value: Any, lo: int, hi: int) -> None:
@@ -171,29 +246,79 @@ class RiskTrigger:
         self._above: list[bool] = []
         self._steps: list[int] = []
 
+    def check_models(self, evaluator: Any) -> None:
+        h, t_pred = self.config.risk.horizon, int(evaluator.config.t_pred)
+        if self.needs_intent and h is not None and h > t_pred:
+            raise ValueError(f"trigger.risk.horizon={h} exceeds the evaluator's plan horizon t_pred={t_pred}")
+
     def assess(self, situation: Situation) -> TriggerResult:
-        cfg = self.config
+        risk = self.config.risk
         if situation.intent is None:
             raise ValueError("the risk trigger needs the evaluator's human-intent samples (Situation.intent)")
         a = assess_risk(situation.intent, situation.certificate, situation.dynamics, situation.state,
-                        horizon=cfg.horizon, margin=cfg.margin, inaction=cfg.inaction,
+                        horizon=risk.horizon, margin=risk.margin, inaction=risk.inaction,
                         prev_action=situation.prev_action, held_action=situation.human_action)
-        self._above = (self._above + [a.score > cfg.threshold])[-cfg.consecutive:]
-        self._steps = (self._steps + [int(situation.step)])[-cfg.consecutive:]
-        fire = cfg.auto and bool(persistent_fire(self._above, self._steps, cfg.consecutive, cfg.warmup)[-1])
-        return TriggerResult(a.score, fire, a)
+        return TriggerResult(a.score, self._persist(a.score > risk.threshold, situation.step), a)
+
+    def _persist(self, unsafe: bool, step: int) -> bool:
+        """The verdict after persistence and warm-up (:func:`persistent_fire` on the last replans)."""
+        cfg = self.config
+        self._above = (self._above + [unsafe])[-cfg.consecutive:]
+        self._steps = (self._steps + [int(step)])[-cfg.consecutive:]
+        return cfg.auto and bool(persistent_fire(self._above, self._steps, cfg.consecutive, cfg.warmup)[-1])
 
     def scores(self, min_certificate: np.ndarray, held_certificate: np.ndarray | None) -> np.ndarray:
         """Eq. 4 at every replan of a recorded drive from its samples' certificates ``(R, N)`` (calibration)."""
-        held = held_certificate if self.config.inaction else None
-        return inaction_override(risk_score(min_certificate, self.config.margin), held, self.config.margin)
+        risk = self.config.risk
+        held = held_certificate if risk.inaction else None
+        return inaction_override(risk_score(min_certificate, risk.margin), held, risk.margin)
 
     def replay(self, steps: np.ndarray, scores: np.ndarray) -> int | None:
         """The step of the first firing on a recorded drive (its replans' steps and risk scores), or None."""
-        cfg = self.config
-        fire = persistent_fire(np.asarray(scores) > cfg.threshold, steps, cfg.consecutive, cfg.warmup)
-        hit = np.flatnonzero(fire)
-        return int(np.asarray(steps)[hit[0]]) if len(hit) else None
+        return _first_fire(self.config, np.asarray(scores) > self.config.risk.threshold, steps)
 
 
-TRIGGERS: dict[str, type] = {RiskTrigger.name: RiskTrigger}
+def _first_fire(config: TriggerConfig, unsafe: np.ndarray, steps: np.ndarray) -> int | None:
+    hit = np.flatnonzero(persistent_fire(unsafe, steps, config.consecutive, config.warmup))
+    return int(np.asarray(steps)[hit[0]]) if len(hit) else None
+
+
+class RecoverabilityTrigger(RiskTrigger):
+    """Fire at the last replans at which the human's command, held, still leaves a certified recovery.
+
+    The verdict is "unsafe" when holding the human's current command for at most ``recovery.lookahead`` steps
+    leaves no recovery manoeuvre certified (:func:`~dsafe_agents.recovery.steps_to_unrecoverable`). Its score is
+    ``1 - l / (lookahead + 1)`` for the first such number of held steps ``l`` (1: unrecoverable now), 0 when
+    every number of held steps within the lookahead is recoverable: the same check that fires decides the
+    hand-back (``authority.release_threshold``). Persistence and warm-up are the risk trigger's.
+    """
+
+    name: ClassVar[str] = "recoverability"
+    needs_intent: ClassVar[bool] = False
+
+    def __init__(self, config: TriggerConfig) -> None:
+        super().__init__(config)
+        self.manoeuvres = config.recovery.manoeuvres()
+
+    def assess(self, situation: Situation) -> TriggerResult:
+        rec = self.config.recovery
+        held = int(steps_to_unrecoverable(situation.certificate, situation.dynamics, situation.state,
+                                          situation.human_action, self.manoeuvres, max_held=rec.lookahead,
+                                          margin=rec.margin, prev_actions=situation.prev_action)[0])
+        score = recovery_score(held, rec.lookahead)
+        return TriggerResult(score, self._persist(held >= 0, situation.step))
+
+    def replay(self, steps: np.ndarray, scores: np.ndarray) -> int | None:
+        """The first firing on a recorded drive from its replans' recovery scores."""
+        return _first_fire(self.config, np.asarray(scores) > 0, steps)
+
+
+def recovery_score(held_steps: Any, lookahead: int) -> Any:
+    """``1 - l / (lookahead + 1)`` for the first unrecoverable number of held steps ``l`` (``l <= lookahead``);
+    0 when there is none (``l = -1`` or beyond the lookahead). Scalars or arrays."""
+    h = np.asarray(held_steps)
+    out = np.where((h >= 0) & (h <= lookahead), 1.0 - h / (lookahead + 1), 0.0)
+    return float(out) if out.ndim == 0 else out
+
+
+TRIGGERS: dict[str, type] = {cls.name: cls for cls in (RiskTrigger, RecoverabilityTrigger)}

@@ -48,12 +48,12 @@ def test_config_file_and_set_flags_set_the_assist_config(tmp_path):
     add_arguments(parser)
     calibrated = tmp_path / "config.json"  # what `dsafe calibrate-trigger` writes
     calibrated.write_text(json.dumps({"trigger": {"horizon": 10, "threshold": 0.7, "consecutive": 2, "warmup": 20}}))
-    argv = ["--config", str(calibrated), "--set", "trigger.threshold=0.6"]
+    argv = ["--config", str(calibrated), "--set", "trigger.risk.threshold=0.6"]
     cfg = resolve_config(parser.parse_args(argv), "benchmark")
-    assert (cfg.trigger.horizon, cfg.trigger.threshold, cfg.trigger.consecutive, cfg.trigger.warmup) == (10, 0.6, 2, 20)
+    assert (cfg.trigger.risk.horizon, cfg.trigger.risk.threshold, cfg.trigger.consecutive, cfg.trigger.warmup) == (10, 0.6, 2, 20)
     cfg = resolve_config(parser.parse_args(["--set", "selection.candidates=4", "--set", "selection.escalate=false",
-                                            "--set", "trigger.horizon=null"]), "benchmark")
-    assert (cfg.selection.candidates, cfg.selection.escalate, cfg.trigger.horizon) == (4, False, None)
+                                            "--set", "trigger.risk.horizon=null"]), "benchmark")
+    assert (cfg.selection.candidates, cfg.selection.escalate, cfg.trigger.risk.horizon) == (4, False, None)
     (tmp_path / "bad.json").write_text('{"trigger": {"eta": 1}}')
     for argv in (["--config", str(tmp_path / "bad.json")], ["--set", "selection.candidates=0"],
                  ["--set", "selection.certificate_margin=-1"], ["--set", "t_exec=0"], ["--set", "nothing"]):
@@ -71,7 +71,7 @@ def test_forced_handover_comes_the_lead_before_the_unassisted_failure(tmp_path, 
     ev, cp = tiny_models()
     cfg = BenchmarkConfig(episodes=2, humans=("aggressive",), methods=("diffusion_safe", "hard_switch"),
                           max_steps=150, workers=1, forced_lead=1.0,
-                          assist=SharedAutonomyConfig().override({"trigger.threshold": 0.01, "sampler.steps": 2}))
+                          assist=SharedAutonomyConfig().override({"trigger.risk.threshold": 0.01, "sampler.steps": 2}))
     res = run_benchmark(cfg, (ev, cp, BicycleModel()), progress=False)
     failing = {k: v for k, v in res["failures"].items() if v is not None and v >= 10}
     assert failing, "the aggressive human should fail within 15 s on one of the two seeds"

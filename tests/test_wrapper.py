@@ -24,9 +24,9 @@ PINNED = {
     "trigger.warmup": 0,
     # the scripted plans leave the road within 15 steps, and the held-command check would see the scripted
     # human's own command: these tests pin the trigger they are built on
-    "trigger.horizon": 15,
-    "trigger.margin": 0.0,
-    "trigger.inaction": False,
+    "trigger.risk.horizon": 15,
+    "trigger.risk.margin": 0.0,
+    "trigger.risk.inaction": False,
     "t_exec": 2,  # the step indices below assume a replan every 2 steps over a 4-replan ramp
     "authority.ramp_replans": 4,
     "sampler.kind": "ddpm",  # the fakes' exact noise prediction: the full chain
@@ -175,10 +175,10 @@ def test_bad_human_action_is_refused_before_anything_is_applied():
 
 
 def test_config_validation_names_the_field_its_value_and_the_range():
-    for name, value in [("method", "blend"), ("authority.rho_min", 1.5), ("t_exec", 0), ("trigger.threshold", 1.0),
+    for name, value in [("method", "blend"), ("authority.rho_min", 1.5), ("t_exec", 0), ("trigger.risk.threshold", 1.0),
                         ("trigger.num_samples", 0), ("trigger.num_samples", 10**7), ("authority.handback", "slow"),
                         ("authority.release_time", 0), ("selection.continuity", -1.0), ("selection.anchor_fade", 0),
-                        ("selection.anchor_fade", 2.5), ("sampler.steps", 10**6), ("trigger.horizon", 10**6),
+                        ("selection.anchor_fade", 2.5), ("sampler.steps", 10**6), ("trigger.risk.horizon", 10**6),
                         ("selection.certificate_margin", float("inf")), ("seed", -1), ("runtime.jit", "no"),
                         ("selection.candidates", 0), ("trigger.warmup", -1)]:
         with pytest.raises(ValueError, match=re.escape(name) + ".*got"):
@@ -189,23 +189,23 @@ def test_one_nested_field_has_the_same_name_in_python_and_on_the_command_line():
     from dsafe_agents.cli import build_parser
     from dsafe_agents.commands._common import resolve_config
 
-    py = SharedAutonomyConfig().override({"trigger.threshold": 0.55})
-    args = build_parser().parse_args(["config", "--set", "trigger.threshold=0.55"])
-    assert resolve_config(args, "config") == py and py.trigger.threshold == 0.55
+    py = SharedAutonomyConfig().override({"trigger.risk.threshold": 0.55})
+    args = build_parser().parse_args(["config", "--set", "trigger.risk.threshold=0.55"])
+    assert resolve_config(args, "config") == py and py.trigger.risk.threshold == 0.55
     assert py.authority == SharedAutonomyConfig().authority  # the rest is the shipped tree
 
 
 def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to(tiny_models):
     ev, cp = tiny_models(8, 6, steps=4)
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
-                                config=SharedAutonomyConfig().override({"trigger.threshold": 0.01,
-                                                                        "trigger.horizon": None}))
+                                config=SharedAutonomyConfig().override({"trigger.risk.threshold": 0.01,
+                                                                        "trigger.risk.horizon": None}))
     # traced at construction for the shapes the replans use: N evaluator samples, the copilot's candidates
     assert [key[0][0] for key in ev._jit] == [15] and [key[0][0] for key in cp._jit] == [8]
     takeover = lambda t, e: t == 1 and e.request_takeover()  # noqa: E731
     traced = run(env, 6, seed=3, on_step=takeover)
     assert len(ev._jit) == 1 and len(cp._jit) == 1  # the replans used those traces, no other shape
-    off = SharedAutonomyConfig().override({"trigger.threshold": 0.01, "trigger.horizon": None, "runtime.jit": False})
+    off = SharedAutonomyConfig().override({"trigger.risk.threshold": 0.01, "trigger.risk.horizon": None, "runtime.jit": False})
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(), config=off)
     assert ev._jit is None and cp._jit is None
     eager = run(env, 6, seed=3, on_step=takeover)

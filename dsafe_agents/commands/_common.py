@@ -5,7 +5,7 @@ Every command that runs the shared-autonomy loop takes its configuration the sam
 * ``--config FILE``: a (partial) configuration tree in JSON, e.g. the ``config.json`` a run wrote (its
   ``assist`` tree) or the one ``dsafe calibrate-trigger`` writes; fields it omits keep the shipped defaults;
 * ``--set NAME=VALUE`` (repeatable), applied after ``--config``: one field by its dotted name, the same
-  name as in Python (``SharedAutonomyConfig().override({"trigger.threshold": 0.5})``).
+  name as in Python (``SharedAutonomyConfig().override({"trigger.risk.threshold": 0.5})``).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, metavar="FILE",
                         help="a (partial) shared-autonomy configuration tree in JSON; omitted fields are shipped")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
-                        help="override one configuration field by its dotted name, e.g. --set trigger.threshold=0.5 "
+                        help="override one configuration field by its dotted name, e.g. --set trigger.risk.threshold=0.5 "
                              "(repeatable; `dsafe config` lists the fields)")
 
 

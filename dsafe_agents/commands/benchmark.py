@@ -4,7 +4,7 @@ Writes to ``--out`` (``dsafe_agents/evaluation/report.py``): ``records.json`` / 
 ``table_iii.md``, ``trigger.md``, ``paper_window.md``, ``config.json`` (the resolved configuration) and,
 unless ``--no-figures``, ``rho_sweep.png``, ``unsafe_vs_rho.png``, ``rho_min_tradeoff.png``,
 ``command_traces.png`` and ``handover.gif``. The shared-autonomy settings come from ``--config`` and
-``--set`` (e.g. ``--set trigger.threshold=0.5 --set sampler.kind=ddpm``).
+``--set`` (e.g. ``--set trigger.risk.threshold=0.5 --set sampler.kind=ddpm``).
 """
 
 from __future__ import annotations

@@ -3,11 +3,11 @@
 ```python
 from dsafe_agents import SharedAutonomyConfig
 cfg = SharedAutonomyConfig()                                   # the shipped behaviour
-cfg = cfg.override({"trigger.threshold": 0.5, "authority.rho_min": 0.2})
+cfg = cfg.override({"trigger.risk.threshold": 0.5, "authority.rho_min": 0.2})
 cfg.to_dict()                                                  # what a run writes as config.json
 ```
 
-The same dotted names work on the command line (``--set trigger.threshold=0.5``). Every default is read
+The same dotted names work on the command line (``--set trigger.risk.threshold=0.5``). Every default is read
 from ``dsafe_agents/defaults/config.json``, which ``dsafe ship`` writes with the models it ships;
 ``dsafe config`` prints the resolved tree.
 
@@ -89,7 +89,7 @@ class SharedAutonomyConfig:
                 raise ValueError(f"{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
 
     def override(self, overrides: Mapping[str, Any]) -> SharedAutonomyConfig:
-        """A copy with the dotted fields of ``overrides`` replaced, e.g. ``{"trigger.threshold": 0.5}``."""
+        """A copy with the dotted fields of ``overrides`` replaced, e.g. ``{"trigger.risk.threshold": 0.5}``."""
         return configuration.with_overrides(self, overrides)
 
     def to_dict(self) -> dict[str, Any]:

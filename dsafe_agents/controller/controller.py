@@ -75,17 +75,15 @@ class SharedAutonomyController:
         self.evaluator, self.copilot, self.dynamics = evaluator, copilot, dynamics
         if cfg.t_exec > int(copilot.config.t_pred):
             raise ValueError(f"t_exec={cfg.t_exec} exceeds the copilot's plan horizon t_pred={copilot.config.t_pred}")
-        h = cfg.trigger.horizon
-        if h is not None and h > int(evaluator.config.t_pred):
-            raise ValueError(f"trigger.horizon={h} exceeds the evaluator's plan horizon t_pred="
-                             f"{evaluator.config.t_pred}")
         self.method = make_method(cfg.method)
         self.trigger = cfg.trigger.build()
+        self.trigger.check_models(evaluator)
         self.authority = self.method.schedule(cfg.authority, cfg.t_exec)
         self.guidance = self.method.guidance(cfg.guidance)
         self.selection = self.method.selection(cfg.selection)
         self.sampler = cfg.sampler.build()
         self.history = ObservationHistory([evaluator, copilot])
+        self._recoveries = cfg.trigger.recovery.manoeuvres() if self.selection.recovery else None
         self._generator = torch.Generator()
         self.fallbacks = 0
         self.set_jit(cfg.runtime.jit)
@@ -189,9 +187,11 @@ class SharedAutonomyController:
     # -------------------------------------------------------------- the loop
     def _replan(self, a_h: np.ndarray) -> tuple[bool, str | None]:
         """Trigger verdict, authority update and, while active, a new copilot plan."""
-        fallback = None
+        fallback, intent = None, None
         try:
-            fire = self._assess(a_h)
+            if self.trigger.needs_intent:
+                intent = self._sample_intent(a_h)
+            fire = self._assess(a_h, intent)
         except Exception as e:  # a model failure must never stop the car safely being driven
             fallback = f"evaluator: {type(e).__name__}: {e}"
             fire = self.phase != "human"  # keep the current phase; do not trigger on a failure
@@ -202,6 +202,8 @@ class SharedAutonomyController:
             self._plan = self._kept = None
             return triggered, fallback
         try:
+            if intent is None and self.method.plan_rho(self.rho) < 1.0:
+                self._sample_intent(a_h)  # the human plan to partially diffuse
             self._plan = self._copilot_plan()
             self._plan_step = 0
             self._last_safe_plan = self._plan
@@ -210,34 +212,35 @@ class SharedAutonomyController:
             self._plan = None
         return triggered, fallback
 
-    def _assess(self, a_h: np.ndarray) -> bool:
-        """Sample the human-intent plans, ask the trigger, choose the human plan; returns the trigger's fire."""
+    def _sample_intent(self, a_h: np.ndarray) -> torch.Tensor:
+        """N human-intent plans of the evaluator (Eq. 1); the one closest to the command becomes the human plan."""
         w, acts = self.history.window(self.evaluator, with_actions=True)
         plans = self.evaluator.sample(w, acts, n=self.config.trigger.num_samples, generator=self._generator,
                                       sampler=self.sampler)
         plans = torch.as_tensor(plans, dtype=torch.float32)
         if not torch.isfinite(plans).all():
             raise FloatingPointError("evaluator returned non-finite plans")
-        result = self.trigger.assess(Situation(self._t, self.history.state, a_h, self._prev_executed, plans,
+        self._human_plan = human_reference(plans, a_h, self.config.selection)
+        return plans
+
+    def _assess(self, a_h: np.ndarray, intent: torch.Tensor | None) -> bool:
+        """The trigger's verdict on this replan (its score is kept for the hand-back and reported)."""
+        result = self.trigger.assess(Situation(self._t, self.history.state, a_h, self._prev_executed, intent,
                                                self.certificate, self.dynamics))
         self.last_assessment = result.assessment
         self._risk = result.score
-        self._human_plan = human_reference(plans, a_h, self.config.selection)
         return result.fire
 
     def _copilot_plan(self) -> np.ndarray:
         rho = self.method.plan_rho(self.rho)
         w, _ = self.history.window(self.copilot, with_actions=False)
-        ongoing = None  # the rest of the plan being executed: continuity for the choice among safe plans
-        if self._plan is not None and self._plan_step < len(self._plan):
-            ongoing = torch.as_tensor(self._plan[self._plan_step:])
         sel = self.selection
         request = PlanRequest(
             self.copilot, w, self.history.state, self.certificate, self.dynamics, rho,
             None if rho >= 1.0 else torch.as_tensor(self._human_plan), self.guidance, self.sampler,
             candidates=sel.candidates, margin=sel.certificate_margin, escalate=sel.escalate,
             continuity=self.method.continuity(sel, switching=self._plan is None), prev_action=self._prev_executed,
-            reference=ongoing, generator=self._generator,
+            recoveries=self._recoveries, generator=self._generator,
         )
         self._kept = certified_plan(request)  # never keeps a non-finite plan (raises when every candidate is one)
         if sel.escalate:

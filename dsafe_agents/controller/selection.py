@@ -8,12 +8,13 @@ it is shifted to start at that command, the shift fading over ``anchor_fade`` st
 **The certified copilot plan** (beyond the paper; :func:`certified_plan`). Each replan draws
 ``candidates`` guided plans by partial diffusion (Alg. 1) and checks each with the horizon certificate
 (Eq. 3) through ``F_hat``. Among the plans whose certificate exceeds ``certificate_margin`` it keeps the
-one closest to the human plan (the least intervention that is safe) or, at ρ = 1, to the rest of the
-plan being executed, plus ``continuity`` times the jump from the action executed last (the step
-Eq. 15 scores). When no candidate at the ramp's ρ is safe, ``escalate`` tries ρ halfway to 1, then
+one closest to the human plan (the least intervention that is safe) or, at ρ = 1, to the candidates'
+mean (the copilot's typical plan, not merely its safest, which would brake), plus ``continuity`` times
+the jump from the action executed last (the step Eq. 15 scores). When no candidate at the ramp's ρ is safe, ``escalate`` tries ρ halfway to 1, then
 ρ = 1; with smoothness guidance, an emergency level (the last ρ again, no smoothness term) comes
 last, so that a smooth plan is never the reason the car cannot brake. When no level has a safe plan,
-the safest plan of all is kept.
+the safest plan of all is kept, the recovery manoeuvres of :mod:`dsafe_agents.recovery` included when
+``recovery`` is on.
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ class SelectionConfig:
         anchor: shift the human plan handed over to start at the human's current command (False: the
             evaluator's sample as is, the paper).
         anchor_fade: steps over which the anchoring shift fades, 1..1000.
+        recovery: when no copilot plan passes at any level, also score the recovery manoeuvres of
+            ``trigger.recovery`` and keep the safest of all (beyond the paper): the recovery the recoverability
+            trigger counted on is then the one executed.
     """
 
     candidates: int = shipped_field("selection.candidates")
@@ -59,6 +63,7 @@ class SelectionConfig:
     continuity: float = shipped_field("selection.continuity")
     anchor: bool = shipped_field("selection.anchor")
     anchor_fade: int = shipped_field("selection.anchor_fade")
+    recovery: bool = shipped_field("selection.recovery")
 
     def __post_init__(self) -> None:
         c = self.candidates
@@ -72,7 +77,7 @@ class SelectionConfig:
         f = self.anchor_fade
         if isinstance(f, bool) or not isinstance(f, int) or not 1 <= f <= MAX_FADE:
             raise ValueError(f"selection.anchor_fade must be an integer in 1..{MAX_FADE}, got {f!r}")
-        for name in ("escalate", "anchor"):
+        for name in ("escalate", "anchor", "recovery"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"selection.{name} must be true or false, got {getattr(self, name)!r}")
 
@@ -109,7 +114,8 @@ class PlanRequest:
         escalate: try higher ρ when no candidate passes.
         continuity: weight of the jump from ``prev_action`` in the choice.
         prev_action: the action executed last (None at the start).
-        reference: the rest of the plan being executed (the choice's reference at ρ = 1).
+        reference: the plan to stay close to at ρ = 1 (None: the candidates' mean, the copilot's typical plan).
+        recoveries: recovery manoeuvres ``(B, T, 2)`` scored when no copilot plan passes (None: none).
         generator: the random generator of the draws.
     """
 
@@ -128,6 +134,7 @@ class PlanRequest:
     continuity: float = 0.0
     prev_action: Any = None
     reference: torch.Tensor | None = None
+    recoveries: torch.Tensor | None = None
     generator: torch.Generator | None = field(default=None, repr=False)
 
 
@@ -140,6 +147,7 @@ class CertifiedPlan:
     certificate: float  # Eq. 3: the lowest V its surrogate rollout reaches
     safe: bool  # certificate > margin
     levels_tried: int  # levels sampled before one had a safe candidate (or all; the emergency level counts)
+    recovery: bool = False  # the plan is a recovery manoeuvre, not a copilot plan
 
 
 def escalation_levels(rho: float, escalate: bool) -> list[float]:
@@ -183,8 +191,10 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
         r = torch.where(finite, r, torch.full_like(r, -torch.inf))
         safe = r > q.margin
         if bool(safe.any()):
-            cost = choice_cost(plans, human if human is not None else q.reference, q.prev_action, q.continuity,
-                               t_pred)
+            reference = human if human is not None else q.reference
+            if reference is None:
+                reference = plans[finite].mean(dim=0)  # the copilot's typical plan of this replan
+            cost = choice_cost(plans, reference, q.prev_action, q.continuity, t_pred)
             if cost is None:
                 idx = int(torch.argmax(torch.where(safe, r, torch.full_like(r, -torch.inf))))
             else:
@@ -193,6 +203,13 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
         idx = int(torch.argmax(r))
         if best is None or float(r[idx]) > best[0]:
             best = (float(r[idx]), plans[idx], level)
+    if q.recoveries is not None:
+        manoeuvres = fit_horizon(q.recoveries, t_pred)
+        with torch.no_grad():
+            r = horizon_certificate(q.certificate, q.dynamics, q.state, manoeuvres, q.prev_action)
+        idx = int(torch.argmax(r))
+        if float(r[idx]) > best[0]:
+            return CertifiedPlan(manoeuvres[idx], 1.0, float(r[idx]), float(r[idx]) > q.margin, len(levels), True)
     return CertifiedPlan(best[1], best[2], best[0], False, len(levels))
 
 

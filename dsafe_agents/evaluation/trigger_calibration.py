@@ -127,14 +127,26 @@ class CalibrationConfig:
     @property
     def drive_assist(self) -> SharedAutonomyConfig:
         """The drives' settings: the human drives alone while the trigger scores whole plans."""
-        return self.assist.override({"method": "human_only", "trigger.horizon": None})
+        return self.assist.override({"method": "human_only", "trigger.kind": "risk", "trigger.risk.horizon": None})
 
     def trigger(self, **setting: Any) -> TriggerConfig:
-        """The trigger of one grid setting (``horizon``, ``threshold``, ``consecutive``, ``warmup``, ...)."""
-        return configuration.with_overrides(self.assist.trigger, setting)
+        """The risk trigger of one grid setting (``horizon``, ``threshold``, ``consecutive``, ``warmup``, ...)."""
+        return configuration.with_overrides(self.assist.trigger, {"kind": "risk", **trigger_overrides(setting)})
 
 
 TRIGGER_FIELDS = ("horizon", "threshold", "consecutive", "warmup", "margin", "inaction")
+RISK_FIELDS = ("horizon", "threshold", "margin", "inaction")  # the others are the trigger's own
+
+
+def trigger_overrides(setting: dict[str, Any]) -> dict[str, Any]:
+    """A grid setting as dotted overrides of the ``trigger`` section (the risk fields under ``risk.``)."""
+    return {(f"risk.{k}" if k in RISK_FIELDS else k): v for k, v in setting.items()}
+
+
+def trigger_tree(setting: dict[str, Any]) -> dict[str, Any]:
+    """A grid setting as a partial ``trigger`` tree: what ``config.json`` holds for ``--config``."""
+    return {"kind": "risk", **{k: v for k, v in setting.items() if k not in RISK_FIELDS},
+            "risk": {k: setting[k] for k in RISK_FIELDS if k in setting}}
 
 
 def record_drive(driver: str, seed: int, models: tuple[Any, Any, Any], config: CalibrationConfig) -> dict[str, Any]:
@@ -211,7 +223,7 @@ def score_setting(drives: list[dict[str, Any]], horizon_index: int, trigger: Tri
                   risks: list[np.ndarray] | None = None) -> dict[str, Any]:
     """Outcome counts, rates, Youden's J and the mean lead time of one trigger setting on the drives.
 
-    ``horizon_index``: the column of the drives' certificates for ``trigger.horizon``. ``risks``: the drives'
+    ``horizon_index``: the column of the drives' certificates for ``trigger.risk.horizon``. ``risks``: the drives'
     :func:`risk_trace` for this horizon, margin and inaction check, if already computed.
     """
     counts = dict.fromkeys(("timely", "early", "late", "missed", "alarm", "quiet"), 0)
@@ -307,9 +319,9 @@ def load_or_record_drives(config: CalibrationConfig, models: tuple[Any, Any, Any
 def paper_row(rows: list[dict[str, Any]], config: CalibrationConfig) -> dict[str, Any] | None:
     """The grid row of the paper's setting (the longest horizon, η = 0.5, no persistence, margin or inaction)."""
     paper = TriggerConfig.paper()
-    return next((r for r in rows if r["horizon"] == max(config.horizons) and r["threshold"] == paper.threshold
+    return next((r for r in rows if r["horizon"] == max(config.horizons) and r["threshold"] == paper.risk.threshold
                  and r["consecutive"] == paper.consecutive and r["warmup"] == paper.warmup
-                 and r["margin"] == paper.margin and r["inaction"] == paper.inaction), None)
+                 and r["margin"] == paper.risk.margin and r["inaction"] == paper.risk.inaction), None)
 
 
 def calibrate(config: CalibrationConfig, models: tuple[Any, Any, Any], out: Path, progress: bool = True,
@@ -335,7 +347,7 @@ def calibrate(config: CalibrationConfig, models: tuple[Any, Any, Any], out: Path
            "config": config.to_dict(), "drives": [{k: d[k] for k in ("driver", "seed", "failure")} for d in drives],
            "drive_wall_s": None if wall is None else round(wall, 1), "drives_reused": wall is None, "rows": rows}
     for name, content in (("trigger.json", {k: v for k, v in doc.items() if k != "rows"}),
-                          ("config.json", {"trigger": setting})):
+                          ("config.json", {"trigger": trigger_tree(setting)})):
         tmp = out / f".{name}.tmp"
         tmp.write_text(json.dumps(content, indent=1) + "\n")
         os.replace(tmp, out / name)

@@ -1,0 +1,60 @@
+"""Recovery manoeuvres and the recoverability trigger: the last safe moment to intervene."""
+
+import numpy as np
+import pytest
+import torch
+from test_guidance import STATE, straight_road
+
+from dsafe_agents.recovery import held_then_recover, recovery_plans, steps_to_unrecoverable
+from dsafe_agents.surrogate import BicycleModel
+from dsafe_agents.trigger import RecoverabilityTrigger, RecoverySettings, Situation, TriggerConfig, recovery_score
+
+MANOEUVRES = recovery_plans(15, (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0))
+
+
+def test_the_manoeuvres_and_the_held_plans_are_laid_out_as_documented():
+    assert MANOEUVRES.shape == (10, 15, 2)
+    np.testing.assert_allclose(MANOEUVRES[0, 0], [-1.0, -1.0])
+    np.testing.assert_allclose(MANOEUVRES[-1, 0], [1.0, 0.0])
+    plans = held_then_recover([[0.3, 0.5]], MANOEUVRES, 4)
+    assert plans.shape == (1, 5, 10, 19, 2)
+    np.testing.assert_allclose(plans[0, 2, 3, :2], [[0.3, 0.5]] * 2)  # held twice,
+    np.testing.assert_allclose(plans[0, 2, 3, 2:17], MANOEUVRES[3])  # then the manoeuvre,
+    np.testing.assert_allclose(plans[0, 2, 3, 17:], MANOEUVRES[3, -1:].expand(2, 2))  # then its last action
+
+
+def test_a_car_heading_off_the_road_becomes_unrecoverable_after_a_few_held_steps():
+    cert, dyn = straight_road(), BicycleModel()
+    states = torch.stack([STATE, torch.tensor([0.0, 0.0, 0.5, 25.0, 0.0]), torch.tensor([0.0, 4.0, 1.2, 25.0, 0.0])])
+    held = steps_to_unrecoverable(cert, dyn, states, [[0.0, 0.5]] * 3, MANOEUVRES, max_held=10, margin=1.0)
+    assert held[0] == -1  # straight down the middle: always recoverable
+    assert 1 <= held[1] <= 10  # heading out at 0.5 rad: a few held steps leave no way back
+    assert held[2] == 0  # at the edge, pointing out: unrecoverable now
+    single = steps_to_unrecoverable(cert, dyn, states[1], [0.0, 0.5], MANOEUVRES, max_held=10, margin=1.0)
+    assert single.tolist() == [held[1]]  # one situation without the batch axis: the same rule
+    braking = recovery_plans(15, (0.0,), (-1.0,))  # only "brake straight": fewer ways out, unrecoverable sooner
+    assert steps_to_unrecoverable(cert, dyn, states[1], [0.0, 0.5], braking, max_held=10, margin=1.0)[0] <= held[1]
+
+
+def test_the_recoverability_trigger_fires_within_its_lookahead_and_its_score_decides_the_handback():
+    cert, dyn = straight_road(), BicycleModel()
+    heading_out = np.array([0.0, 0.0, 0.5, 25.0, 0.0], np.float32)
+    held = int(steps_to_unrecoverable(cert, dyn, heading_out, [0.0, 0.5], MANOEUVRES, max_held=10, margin=1.0)[0])
+    steers, longs = (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0)
+    for lookahead, fires in ((held - 1, False), (held, True)):
+        recovery = RecoverySettings(lookahead=lookahead, margin=1.0, horizon=15, steers=steers, longitudinals=longs)
+        trig = TriggerConfig(kind="recoverability", consecutive=1, warmup=0, auto=True, recovery=recovery).build()
+        assert isinstance(trig, RecoverabilityTrigger) and not trig.needs_intent
+        res = trig.assess(Situation(0, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn))
+        assert res.fire == fires and res.score == pytest.approx(recovery_score(held, lookahead))
+        safe = trig.assess(Situation(1, STATE.numpy(), np.array([0.0, 0.5]), None, None, cert, dyn))
+        assert not safe.fire and safe.score == 0.0  # the hand-back reads the same check: recoverable, score 0
+    assert recovery_score(-1, 5) == 0.0 and recovery_score(0, 5) == 1.0 and recovery_score(6, 5) == 0.0
+    np.testing.assert_allclose(recovery_score(np.array([-1, 0, 3]), 5), [0.0, 1.0, 0.5])
+
+
+def test_recovery_settings_are_bounded_by_name():
+    for name, value in (("lookahead", -1), ("lookahead", 1000), ("margin", -1.0), ("horizon", 0),
+                        ("steers", (2.0,)), ("longitudinals", ())):
+        with pytest.raises(ValueError, match=f"trigger.recovery.{name}"):
+            RecoverySettings(**{name: value})
