@@ -5,9 +5,8 @@ evaluator's human-intent samples, the certificate and the surrogate), and return
 :class:`TriggerResult`: a risk score in [0, 1] and whether assistance should fire. It may keep state
 between replans (persistence); :meth:`Trigger.reset` clears it at the start of an episode.
 
-The same objects decide at run time (the controller calls :meth:`Trigger.assess`) and in calibration
-(``dsafe calibrate-trigger`` records the drives once and replays the trigger's rule over them with
-:meth:`RiskTrigger.replay`), so one rule decides in both.
+The same objects decide at run time and in calibration: ``dsafe calibrate-trigger`` drives the validation
+drives in closed loop through the controller (:mod:`dsafe_agents.evaluation.trigger_calibration`).
 
 :class:`RiskTrigger` is the paper's: the risk score of Eq. 4 over the evaluator's ``N`` samples, each
 scored by its horizon certificate (Eq. 3), fires when it exceeds ``η`` on ``consecutive`` replans in a
@@ -24,7 +23,7 @@ import torch
 
 from dsafe_agents.defaults import shipped_field
 from dsafe_agents.recovery import recovery_plans, steps_to_unrecoverable
-from dsafe_agents.risk import RiskAssessment, assess_risk, inaction_override, risk_score
+from dsafe_agents.risk import RiskAssessment, assess_risk
 
 MAX_SAMPLES = 1024  # evaluator samples per replan (memory: samples × t_pred × 2 floats, plus rollouts)
 MAX_MARGIN = 100.0  # world units; the tracks are about 13 units wide
@@ -267,21 +266,6 @@ class RiskTrigger:
         self._steps = (self._steps + [int(step)])[-cfg.consecutive:]
         return cfg.auto and bool(persistent_fire(self._above, self._steps, cfg.consecutive, cfg.warmup)[-1])
 
-    def scores(self, min_certificate: np.ndarray, held_certificate: np.ndarray | None) -> np.ndarray:
-        """Eq. 4 at every replan of a recorded drive from its samples' certificates ``(R, N)`` (calibration)."""
-        risk = self.config.risk
-        held = held_certificate if risk.inaction else None
-        return inaction_override(risk_score(min_certificate, risk.margin), held, risk.margin)
-
-    def replay(self, steps: np.ndarray, scores: np.ndarray) -> int | None:
-        """The step of the first firing on a recorded drive (its replans' steps and risk scores), or None."""
-        return _first_fire(self.config, np.asarray(scores) > self.config.risk.threshold, steps)
-
-
-def _first_fire(config: TriggerConfig, unsafe: np.ndarray, steps: np.ndarray) -> int | None:
-    hit = np.flatnonzero(persistent_fire(unsafe, steps, config.consecutive, config.warmup))
-    return int(np.asarray(steps)[hit[0]]) if len(hit) else None
-
 
 class RecoverabilityTrigger(RiskTrigger):
     """Fire at the last replans at which the human's command, held, still leaves a certified recovery.
@@ -307,10 +291,6 @@ class RecoverabilityTrigger(RiskTrigger):
                                           margin=rec.margin, prev_actions=situation.prev_action)[0])
         score = recovery_score(held, rec.lookahead)
         return TriggerResult(score, self._persist(held >= 0, situation.step))
-
-    def replay(self, steps: np.ndarray, scores: np.ndarray) -> int | None:
-        """The first firing on a recorded drive from its replans' recovery scores."""
-        return _first_fire(self.config, np.asarray(scores) > 0, steps)
 
 
 def recovery_score(held_steps: Any, lookahead: int) -> Any:

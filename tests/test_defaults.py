@@ -72,7 +72,7 @@ def test_ship_from_a_pipeline_run_folder(tmp_path):
     Copilot(CopilotConfig(t_obs=4, t_pred=15, use_vision=False, num_diffusion_steps=3, unet=unet)).save(
         run / "copilot" / "copilot.pt")
     BicycleModel().save(run / "bicycle.json")
-    setting = {"horizon": 10, "threshold": 0.6, "consecutive": 2, "warmup": 20}
+    setting = {"kind": "recoverability", "consecutive": 2, "warmup": 20, "recovery": {"lookahead": 3}}
     (run / "trigger" / "config.json").write_text(json.dumps({"trigger": setting}))  # what calibrate-trigger writes
     (run / "manifest.json").write_text(json.dumps({"command": "dsafe pipeline --out run", "seed": 0}))
     out = tmp_path / "defaults"
@@ -81,7 +81,9 @@ def test_ship_from_a_pipeline_run_folder(tmp_path):
     assert shipped["built_by"] == "dsafe pipeline --out run" and shipped["pipeline"]["seed"] == 0
     assert set(shipped["files"]) == {"evaluator.pt", "copilot.pt", "bicycle.json", "config.json"}
     config = json.loads((out / "config.json").read_text())
-    assert {k: config["trigger"][k] for k in setting} == setting and config["authority"]["rho_min"] == 0.2
+    trigger = config["trigger"]
+    assert (trigger["kind"], trigger["consecutive"], trigger["recovery"]["lookahead"]) == ("recoverability", 2, 3)
+    assert config["authority"]["rho_min"] == 0.2
     assert SharedAutonomyConfig.from_dict(config).selection == SharedAutonomyConfig().selection  # the rest as shipped
     for name, meta in shipped["files"].items():
         assert sha256(out / name) == meta["sha256"]

@@ -15,7 +15,7 @@ from dsafe_agents.guidance import GuidanceConfig, SmoothnessTerm, guidance_weigh
 from dsafe_agents.partial_diffusion import diffusion_step_of_ratio, guided_plan, partial_diffusion
 from dsafe_agents.risk import assess_risk, horizon_certificate, risk_score
 from dsafe_agents.surrogate import BicycleModel
-from dsafe_agents.trigger import RiskTrigger, Situation, TriggerConfig, persistent_fire
+from dsafe_agents.trigger import RiskSettings, RiskTrigger, Situation, TriggerConfig, persistent_fire
 from dsafe_env.certificate import SafetyCertificate
 
 PAPER = GuidanceConfig.paper()
@@ -145,7 +145,7 @@ def test_bad_input():
         TriggerConfig(num_samples=0)
     for eta in (0.0, 1.0, 1.5):
         with pytest.raises(ValueError, match="eta"):
-            TriggerConfig(threshold=eta)
+            RiskSettings(threshold=eta)
     with pytest.raises(ValueError, match="state"):
         make_guidance(PAPER, straight_road(), BicycleModel(), [0, float("nan"), 0, 0, 0], cop.unnormalize_actions, 50)
     with pytest.raises(ValueError, match="NaN"):
@@ -194,7 +194,7 @@ def test_risk_horizon_scores_only_the_first_steps():
     assert assess_risk(late_turn, cert, dyn, STATE).score == 1.0
     assert assess_risk(late_turn, cert, dyn, STATE, horizon=8).score == 0.0
     with pytest.raises(ValueError, match="horizon"):
-        TriggerConfig(horizon=0)
+        RiskSettings(horizon=0)
 
 
 def test_certified_plan_with_one_candidate_is_the_guided_plan():
@@ -256,17 +256,16 @@ def test_choice_cost_is_the_mean_distance_plus_the_weighted_first_jump():
     assert choice_cost(plans, None, None, 1.0, 15) is None
 
 
-def test_the_trigger_rule_is_one_function_online_and_in_replay():
+def test_persistence_and_warm_up_fire_as_one_rule_replan_by_replan_and_over_a_drive():
     steps = np.arange(0, 20, 2)
-    risk = np.array([0.9, 0.1, 0.9, 0.9, 0.2, 0.9, 0.9, 0.9, 0.0, 0.0])
+    unsafe = np.array([0.9, 0.1, 0.9, 0.9, 0.2, 0.9, 0.9, 0.9, 0.0, 0.0]) > 0.5
     for consecutive, warmup, expect in ((1, 0, 0), (2, 0, 6), (3, 0, 14), (1, 9, 10)):
-        trig = RiskTrigger(TriggerConfig.paper(consecutive=consecutive, warmup=warmup))
-        assert trig.replay(steps, risk) == expect
-        online = [bool(persistent_fire(risk[: i + 1] > 0.5, steps[: i + 1], consecutive, warmup)[-1])
-                  for i in range(len(risk))]
-        assert steps[online.index(True)] == expect
-    assert RiskTrigger(TriggerConfig.paper(threshold=0.95)).replay(steps, risk) is None
-
+        whole = persistent_fire(unsafe, steps, consecutive, warmup)
+        assert steps[np.argmax(whole)] == expect
+        trig = RiskTrigger(TriggerConfig(kind="risk", consecutive=consecutive, warmup=warmup, auto=True))
+        online = [trig._persist(bool(u), int(t)) for u, t in zip(unsafe, steps, strict=True)]
+        assert online == whole.tolist()  # the controller's replan-by-replan verdicts are the same rule
+    assert not persistent_fire(np.zeros(10, bool), steps, 1, 0).any()
 
 def test_risk_margin_and_the_inaction_hypothesis():
     cert, dyn = straight_road(), BicycleModel()
@@ -280,7 +279,7 @@ def test_risk_margin_and_the_inaction_hypothesis():
     with pytest.raises(ValueError, match="held_action"):
         assess_risk(plans, cert, dyn, STATE, inaction=True)
     with pytest.raises(ValueError, match="margin"):
-        TriggerConfig(margin=-0.5)
+        RiskSettings(margin=-0.5)
 
 
 def _steps(plans: torch.Tensor, prev: torch.Tensor | None = None) -> torch.Tensor:

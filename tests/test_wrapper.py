@@ -205,7 +205,8 @@ def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to(tiny_
     takeover = lambda t, e: t == 1 and e.request_takeover()  # noqa: E731
     traced = run(env, 6, seed=3, on_step=takeover)
     assert len(ev._jit) == 1 and len(cp._jit) == 1  # the replans used those traces, no other shape
-    off = SharedAutonomyConfig().override({"trigger.risk.threshold": 0.01, "trigger.risk.horizon": None, "runtime.jit": False})
+    off = SharedAutonomyConfig().override({"trigger.risk.threshold": 0.01, "trigger.risk.horizon": None,
+                                           "runtime.jit": False})
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(), config=off)
     assert ev._jit is None and cp._jit is None
     eager = run(env, 6, seed=3, on_step=takeover)

@@ -29,8 +29,8 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, metavar="FILE",
                         help="a (partial) shared-autonomy configuration tree in JSON; omitted fields are shipped")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
-                        help="override one configuration field by its dotted name, e.g. --set trigger.risk.threshold=0.5 "
-                             "(repeatable; `dsafe config` lists the fields)")
+                        help="override one configuration field by its dotted name, e.g. "
+                             "--set trigger.risk.threshold=0.5 (repeatable; `dsafe config --fields` lists them)")
 
 
 def resolve_config(args: argparse.Namespace, command: str) -> Any:

@@ -1,10 +1,15 @@
-"""Run the headless handover benchmark (Table III), the trigger analysis, the rho sweeps, command traces and a GIF.
+"""Shared autonomy on whole drives (the primary table), then the handover comparison (Table III), and figures.
 
-Writes to ``--out`` (``dsafe_agents/evaluation/report.py``): ``records.json`` / ``records.csv``,
-``table_iii.md``, ``trigger.md``, ``paper_window.md``, ``config.json`` (the resolved configuration) and,
-unless ``--no-figures``, ``rho_sweep.png``, ``unsafe_vs_rho.png``, ``rho_min_tradeoff.png``,
-``command_traces.png`` and ``handover.gif``. The shared-autonomy settings come from ``--config`` and
-``--set`` (e.g. ``--set trigger.risk.threshold=0.5 --set sampler.kind=ddpm``).
+1. Every driver of ``--drivers`` drives ``--episodes`` track seeds for ``--drive-steps`` steps, alone and
+   assisted (``dsafe_agents/evaluation/drives.py``): failures prevented and introduced, false takeovers,
+   the copilot's share of the drives that never needed it, lead time, progress. Written to ``--out`` as
+   ``drives.json`` / ``drives.csv`` / ``drives.md``.
+2. Table III: each handover method on the episodes of ``--humans`` whose trigger fired
+   (``dsafe_agents/evaluation/report.py``): ``records.json`` / ``records.csv``, ``table_iii.md``,
+   ``trigger.md``, ``paper_window.md``, ``config.json`` and, unless ``--no-figures``, ``rho_sweep.png``,
+   ``unsafe_vs_rho.png``, ``rho_min_tradeoff.png``, ``command_traces.png`` and ``handover.gif``.
+
+The shared-autonomy settings come from ``--config`` and ``--set`` (e.g. ``--set trigger.kind=risk``).
 """
 
 from __future__ import annotations
@@ -26,8 +31,14 @@ def _floats(text: str) -> tuple[float, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--episodes", type=int, default=100, help="track seeds per human preset")
-    parser.add_argument("--humans", default="distracted,aggressive,novice", help="comma-separated human presets")
+    from dsafe_agents.evaluation.drives import DRIVERS
+
+    parser.add_argument("--episodes", type=int, default=30, help="track seeds per driver and per human preset")
+    parser.add_argument("--drivers", default=",".join(DRIVERS),
+                        help="comma-separated drivers of the primary table ('' to skip it)")
+    parser.add_argument("--drive-steps", type=int, default=400, help="steps of a drive of the primary table")
+    parser.add_argument("--humans", default="distracted,aggressive,novice",
+                        help="comma-separated human presets of Table III ('' to skip it)")
     parser.add_argument("--methods", default="all", help="comma-separated methods, or 'all' (the four handovers)")
     parser.add_argument("--out", type=Path, default=Path("outputs/handover"), help="output folder")
     add_model_arguments(parser)
@@ -51,23 +62,47 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from dsafe_agents.controller import HANDOVER_METHODS
-    from dsafe_agents.evaluation.benchmark import BenchmarkConfig, run_benchmark
-    from dsafe_agents.evaluation.report import FigureOptions, write_figures, write_report
+    from dsafe_agents.evaluation.benchmark import BenchmarkConfig
+    from dsafe_agents.evaluation.drives import DrivesConfig, run_drives, write_drives_report
+    from dsafe_agents.evaluation.report import FigureOptions
 
     assist = resolve_config(args, "benchmark")
     methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)
+    drivers = tuple(d for d in args.drivers.split(",") if d)
+    humans = tuple(h for h in args.humans.split(",") if h)
     try:  # a bad flag is reported by name before anything runs or is written
+        drives = DrivesConfig(drivers=drivers, episodes=args.episodes, seed=args.seed, max_steps=args.drive_steps,
+                              workers=args.workers, assist=assist) if drivers else None
         cfg = BenchmarkConfig(
-            episodes=args.episodes, humans=tuple(h for h in args.humans.split(",") if h), methods=methods,
-            seed=args.seed, max_steps=args.max_steps, workers=args.workers, assist=assist,
-            forced_lead=args.forced_lead,
-        )
+            episodes=args.episodes, humans=humans, methods=methods, seed=args.seed, max_steps=args.max_steps,
+            workers=args.workers, assist=assist, forced_lead=args.forced_lead,
+        ) if humans else None
         figures = FigureOptions(sweep_triggers=args.sweep_triggers, rho_min_values=args.rho_min_values,
                                 rho_min_episodes=args.rho_min_episodes)
     except ValueError as e:
         raise usage_error("benchmark", e) from e
     models = load_models(args)
-    print(f"config: {json.dumps(cfg.to_dict(), default=str)}")
+    if drives is not None:
+        print(f"drives: {json.dumps(drives.to_dict(), default=str)}")
+        t0 = time.perf_counter()
+        records = run_drives(drives, models)
+        table = write_drives_report(args.out, records, drives, time.perf_counter() - t0)
+        print("\nShared autonomy on whole drives, each against the same driver alone:\n" + table)
+    if cfg is not None:
+        handovers(args, cfg, models, figures)
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+def handovers(args: argparse.Namespace, cfg, models, figures) -> None:
+    """Table III over the triggered handovers, the trigger analysis and the figures."""
+    import json
+    import time
+
+    from dsafe_agents.evaluation.benchmark import run_benchmark
+    from dsafe_agents.evaluation.report import write_figures, write_report
+
+    print(f"handovers: {json.dumps(cfg.to_dict(), default=str)}")
     t0 = time.perf_counter()
     result = run_benchmark(cfg, models)
     wall = time.perf_counter() - t0
@@ -79,5 +114,3 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_figures:
         for path in write_figures(args.out, cfg, models, result, figures):
             print(f"wrote {path}")
-    print(f"\nwrote {args.out} in {wall / 60:.1f} min of episodes")
-    return 0

@@ -1,12 +1,10 @@
-"""Choose the risk trigger's horizon, threshold, persistence, warm-up, margin and inaction check from drives.
+"""Calibrate the trigger on validation drives: trade-off curves, the operating point, a partial config to ship.
 
-Drives D_eval's presets and the expert unassisted on validation track seeds (disjoint from the datasets'
-and the benchmark's), records the certificate of every evaluator sample and of the held command at every
-replan for every horizon, and replays the grid of trigger settings on those traces with the trigger's own
-rule (``dsafe_agents/evaluation/trigger_calibration.py``). Writes to ``--out``: ``drives.npz`` (the traces;
-reused by a later run with the same drive settings), ``trigger.json`` (the chosen setting, its scores,
-the config), ``config.json`` (the chosen trigger as a partial configuration: ``dsafe benchmark --config``,
-``dsafe ship --config``), ``grid.csv`` (every setting) and ``trigger_calibration.png``.
+Every validation drive runs alone and, for each value of each trigger's threshold, assisted in closed loop
+(``dsafe_agents/evaluation/trigger_calibration.py``). Writes to ``--out``: ``trigger.json`` (every curve
+point: false takeovers, prevented failures, lead time; the chosen point; the config), ``config.json`` (the
+chosen trigger as a partial configuration: ``dsafe benchmark --config``, ``dsafe ship --config``),
+``calibration_config.json`` and ``trigger_tradeoff.png``.
 """
 
 from __future__ import annotations
@@ -23,36 +21,27 @@ from dsafe_agents.commands._common import (
 )
 
 
-def _ints(s: str) -> tuple[int, ...]:
-    return tuple(int(x) for x in s.split(",") if x)
-
-
-def _floats(s: str) -> tuple[float, ...]:
-    return tuple(float(x) for x in s.split(",") if x)
+def _values(kind):
+    return lambda text: tuple(kind(x) for x in text.split(",") if x)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dsafe_agents.evaluation.trigger_calibration import OBJECTIVES, CalibrationConfig
+    from dsafe_agents.evaluation.trigger_calibration import PAPER, RECOVERABILITY, CalibrationConfig
 
     d = CalibrationConfig
     parser.add_argument("--out", type=Path, required=True, help="output folder")
-    add_model_arguments(parser, copilot=False)
+    add_model_arguments(parser)
     parser.add_argument("--drivers", default=",".join(d.drivers), help="comma-separated driver specs")
     parser.add_argument("--episodes", type=int, default=d.episodes, help="track seeds per driver")
     parser.add_argument("--seed", type=int, default=d.seed, help="first validation track seed")
-    parser.add_argument("--max-steps", type=int, default=d.max_steps, help="step limit per drive")
-    parser.add_argument("--horizons", type=_ints, default=d.horizons, help="risk horizons to replay (steps)")
-    parser.add_argument("--thresholds", type=_floats, default=d.thresholds, help="eta values to replay")
-    parser.add_argument("--consecutive", type=_ints, default=d.consecutive, help="consecutive risky replans")
-    parser.add_argument("--warmups", type=_ints, default=d.warmups, help="warm-up steps")
-    parser.add_argument("--margins", type=_floats, default=d.margins, help="risk margins to replay (world units)")
-    parser.add_argument("--inaction", default="both", choices=["both", "on", "off"],
-                        help="replay the held-command check on, off or both")
-    parser.add_argument("--min-lead", type=float, default=d.min_lead, help="a trigger closer to failure is late (s)")
-    parser.add_argument("--max-lead", type=float, default=d.max_lead, help="a trigger further ahead is early (s)")
+    parser.add_argument("--max-steps", type=int, default=d.max_steps, help="steps of a drive")
+    parser.add_argument("--lookaheads", type=_values(int), default=RECOVERABILITY.values,
+                        help="lookaheads (steps) of the recoverability trigger's curve, the calibrated one")
+    parser.add_argument("--thresholds", type=_values(float), default=PAPER.values,
+                        help="eta values of the paper's risk trigger's curve ('' to skip it)")
+    parser.add_argument("--budget", type=float, default=d.false_takeover_budget,
+                        help="the largest false-takeover rate the chosen point may have")
     parser.add_argument("--workers", type=int, default=d.workers, help="worker processes")
-    parser.add_argument("--objective", choices=list(OBJECTIVES), default=d.objective,
-                        help="what the chosen setting maximises (see the module docs)")
     add_config_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -62,42 +51,36 @@ def run(args: argparse.Namespace) -> int:
 
     from dsafe_agents.commands._common import write_config
     from dsafe_agents.evaluation import plots
-    from dsafe_agents.evaluation.trigger_calibration import CalibrationConfig, calibrate
+    from dsafe_agents.evaluation.trigger_calibration import (
+        PAPER,
+        RECOVERABILITY,
+        CalibrationConfig,
+        calibrate,
+        replace_values,
+    )
 
     assist = resolve_config(args, "calibrate-trigger")
+    curves = [replace_values(RECOVERABILITY, args.lookaheads)]
+    if args.thresholds:
+        curves.append(replace_values(PAPER, args.thresholds))
     try:
-        cfg = CalibrationConfig(
-            drivers=tuple(s for s in args.drivers.split(",") if s), episodes=args.episodes, seed=args.seed,
-            max_steps=args.max_steps, horizons=args.horizons, thresholds=args.thresholds,
-            consecutive=args.consecutive, warmups=args.warmups, margins=args.margins,
-            inaction={"both": (False, True), "on": (True,), "off": (False,)}[args.inaction],
-            min_lead=args.min_lead, max_lead=args.max_lead, workers=args.workers, objective=args.objective,
-            assist=assist,
-        )
+        cfg = CalibrationConfig(drivers=tuple(s for s in args.drivers.split(",") if s), episodes=args.episodes,
+                                seed=args.seed, max_steps=args.max_steps, curves=tuple(curves),
+                                false_takeover_budget=args.budget, workers=args.workers, assist=assist)
     except ValueError as e:
         raise usage_error("calibrate-trigger", e) from e
-    # the drives score only the evaluator's plans; the wrapper around them needs some copilot: the shipped one
     models = load_models(args)
-    args.out.mkdir(parents=True, exist_ok=True)
     write_config(args.out, cfg, "calibration_config.json")
-    print(f"config: {json.dumps(cfg.to_dict())}")
+    print(f"config: {json.dumps(cfg.to_dict(), default=str)}")
     doc = calibrate(cfg, models, args.out, progress=not args.no_progress)
-    drives, rows = doc["drives"], doc["rows"]
-    fails = sum(d["failure"] is not None for d in drives)
-    how = f"reusing the {len(drives)} drives of {args.out / 'drives.npz'}" if doc["drives_reused"] else \
-        f"{len(drives)} validation drives in {doc['drive_wall_s']:.0f} s"
-    print(f"{how}, {fails} with a failure")
-    print("| horizon | eta | consecutive | warm-up | margin | inaction | timely | early | late | missed | false alarms "
-          "| J | lead (s) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    paper = doc["paper_setting_scores"]
-    for r in ([paper] if paper else []) + rows[:8]:
-        lead = "–" if r["lead_mean_s"] is None else f"{r['lead_mean_s']:.1f}"
-        print(f"| {r['horizon']} | {r['threshold']} | {r['consecutive']} | {r['warmup']} | "
-              f"{r['margin']} | {'on' if r['inaction'] else 'off'} | "
-              f"{r['timely']}/{r['failing']} | {r['early']} | {r['late']} | {r['missed']} | "
-              f"{r['alarm']}/{r['safe']} | {r['J']:.2f} | {lead} |")
-    print(f"(first row: the paper's setting) chosen: {doc['setting']}")
-    print(f"wrote {plots.plot_trigger_calibration(rows, cfg, args.out)}")
+    print("| trigger | threshold | value | false takeovers | prevented | announced >= 0.5 s | lead, median (s) |")
+    print("|---|---|---|---|---|---|---|")
+    for r in doc["rows"]:
+        lead = "–" if r["lead_median_s"] is None else f"{r['lead_median_s']:.1f}"
+        print(f"| {r['curve']} | {r['parameter']} | {r['value']} | {r['false_takeovers']}/{r['fine']} | "
+              f"{r['prevented']}/{r['needed']} | {r['announced_in_time']}/{r['needed']} | {lead} |")
+    c = doc["chosen"]
+    print(f"chosen: {c['curve']} {c['parameter']} = {c['value']}")
+    print(f"wrote {plots.plot_tradeoff(doc['rows'], c, args.out)}")
     print(f"wrote {args.out / 'trigger.json'} and {args.out / 'config.json'}")
     return 0

@@ -3,10 +3,11 @@
 1. Drives one episode with a centreline-following controller and writes
    ``OUT/demo_track.png``: the safety certificate V (signed distance, world
    units) with the driven path, and the top-down render.
-2. With the shipped default models and configuration (``dsafe_agents/defaults``), runs
-   the handover benchmark on a fixed set of unseen track seeds and writes the
-   Table III-style table, the rho sweeps, the command traces and a handover
-   GIF to ``OUT/handover`` (``--env-only`` skips it);
+2. With the shipped default models and configuration (``dsafe_agents/defaults``), drives
+   every driver on a fixed set of unseen track seeds alone and assisted and prints the primary
+   table (failures prevented and introduced, false takeovers, the copilot's share, lead time,
+   progress), then the Table III-style handover comparison, the rho sweeps, the command traces
+   and a handover GIF, all into ``OUT/handover`` (``--env-only`` skips it);
 3. runs it again handing over ``--forced-lead`` seconds before each unassisted
    failure (the handovers under imminent danger) into ``OUT/handover_forced``.
 """
@@ -24,8 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="track / episode seed of the track picture")
     parser.add_argument("--max-steps", type=int, default=1000, help="step limit of the track picture's episode")
     parser.add_argument("--env-only", action="store_true", help="only the track picture, no benchmark")
-    parser.add_argument("--episodes", type=int, default=3, help="benchmark track seeds per human preset")
-    parser.add_argument("--humans", default="distracted,aggressive,novice", help="benchmark human presets")
+    parser.add_argument("--episodes", type=int, default=3, help="benchmark track seeds per driver and human preset")
+    parser.add_argument("--drive-steps", type=int, default=400, help="steps of a drive of the primary table")
+    parser.add_argument("--humans", default="distracted,aggressive,novice", help="Table III's human presets")
     parser.add_argument("--workers", type=int, default=2, help="benchmark worker processes")
     parser.add_argument("--bench-steps", type=int, default=500, help="step limit of a benchmark episode")
     parser.add_argument("--forced-lead", type=float, default=0.4,
@@ -46,10 +48,27 @@ def run(args: argparse.Namespace) -> int:
         print(f"skipping the handover benchmark: {e}")
         return 0
     humans = tuple(h for h in args.humans.split(",") if h)
+    drives(args.out / "handover", models, assist, args)
     handover(args.out / "handover", models, assist, humans, args, forced_lead=None)
     if args.forced_lead:
         handover(args.out / "handover_forced", models, assist, humans, args, forced_lead=args.forced_lead)
     return 0
+
+
+def drives(out: Path, models, assist, args: argparse.Namespace) -> None:
+    """The primary table: every driver's drives assisted against the same driver alone."""
+    import time
+
+    from dsafe_agents.evaluation.drives import DrivesConfig, run_drives, write_drives_report
+
+    try:
+        cfg = DrivesConfig(episodes=args.episodes, max_steps=args.drive_steps, workers=args.workers, assist=assist)
+    except ValueError as e:
+        raise usage_error("demo", e) from e
+    t0 = time.perf_counter()
+    records = run_drives(cfg, models)
+    table = write_drives_report(out, records, cfg, time.perf_counter() - t0)
+    print(f"\nShared autonomy on whole drives, each against the same driver alone:\n{table}")
 
 
 def handover(out: Path, models, assist, humans, args: argparse.Namespace, *, forced_lead: float | None) -> None:

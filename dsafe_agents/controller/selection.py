@@ -10,11 +10,11 @@ it is shifted to start at that command, the shift fading over ``anchor_fade`` st
 (Eq. 3) through ``F_hat``. Among the plans whose certificate exceeds ``certificate_margin`` it keeps the
 one closest to the human plan (the least intervention that is safe) or, at ρ = 1, to the candidates'
 mean (the copilot's typical plan, not merely its safest, which would brake), plus ``continuity`` times
-the jump from the action executed last (the step Eq. 15 scores). When no candidate at the ramp's ρ is safe, ``escalate`` tries ρ halfway to 1, then
-ρ = 1; with smoothness guidance, an emergency level (the last ρ again, no smoothness term) comes
-last, so that a smooth plan is never the reason the car cannot brake. When no level has a safe plan,
-the safest plan of all is kept, the recovery manoeuvres of :mod:`dsafe_agents.recovery` included when
-``recovery`` is on.
+the jump from the action executed last (the step Eq. 15 scores). When no candidate at the ramp's ρ is
+safe, ``escalate`` tries ρ halfway to 1, then ρ = 1; with smoothness guidance, an emergency level (the
+last ρ again, no smoothness term) comes last, so that a smooth plan is never the reason the car cannot
+brake. When no level has a safe plan, the safest plan of all is kept, the recovery manoeuvres of
+:mod:`dsafe_agents.recovery` included when ``recovery`` is on.
 """
 
 from __future__ import annotations

@@ -80,9 +80,12 @@ def _failed(info: dict[str, Any]) -> bool:
     return bool(info["sdf"] <= 0 or info["collision"])
 
 
-def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, Any] | None = None,
-          ) -> dict[str, Any]:
-    """One drive, alone (``models=None``) or assisted; its record (module docstring)."""
+def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, Any] | None = None, *,
+          stop_at_takeover: bool = False) -> dict[str, Any]:
+    """One drive, alone (``models=None``) or assisted; its record (module docstring).
+
+    ``stop_at_takeover``: end the assisted drive at its first takeover (enough to tell a false takeover).
+    """
     import gymnasium as gym
 
     import dsafe_env  # noqa: F401
@@ -106,7 +109,7 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
             copilot_steps += assist["phase"] != "human"
         if failure is None and _failed(info):
             failure = t
-        if term or trunc:
+        if term or trunc or (stop_at_takeover and takeovers):
             break
     env.close()
     return {"driver": driver, "seed": int(seed), "assisted": models is not None, "steps": steps,
@@ -193,3 +196,28 @@ def drives_table(records: list[dict[str, Any]]) -> str:
                      f"{_pct(s['introduced'], s['drives'])} | {_pct(s['false_takeovers'], s['fine'])} | {share} | "
                      f"{_pct(s['announced_in_time'], s['needed'])} | {lead} | {prog} |")
     return "\n".join(lines)
+
+
+def write_drives_report(out: Any, records: list[dict[str, Any]], config: DrivesConfig, wall_s: float) -> str:
+    """Write ``drives.json``, ``drives.csv`` and ``drives.md`` (the primary table) into ``out``; returns the table."""
+    import csv
+    import json
+    from pathlib import Path
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = drives_table(records)
+    seeds = f"{config.seed}..{config.seed + config.episodes - 1}"
+    header = (f"`dsafe benchmark` drives: {config.episodes} track seeds ({seeds}) per driver, {config.max_steps} "
+              f"steps (10 Hz) each, every drive against the same driver alone; {wall_s / 60:.1f} min\n\n")
+    for name, text in (("drives.json", json.dumps(records, indent=1)), ("drives.md", header + table + "\n")):
+        tmp = out / f".{name}.tmp"
+        tmp.write_text(text)
+        tmp.replace(out / name)
+    tmp = out / ".drives.csv.tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=sorted({k for r in records for k in r}))
+        w.writeheader()
+        w.writerows(records)
+    tmp.replace(out / "drives.csv")
+    return table

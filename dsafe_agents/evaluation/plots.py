@@ -125,28 +125,28 @@ def plot_rho_min(rows: list[dict[str, float]], out_dir: Path) -> Path:
     return _save(fig, out_dir / "rho_min_tradeoff.png")
 
 
-def plot_trigger_calibration(rows: list[dict[str, Any]], config: Any, out_dir: Path) -> Path:
-    """Youden's J and the false-alarm rate of the trigger against η, one line per risk horizon.
-
-    Each point is the best (highest J) persistence and warm-up for that horizon and η.
-    """
+def plot_tradeoff(rows: list[dict[str, Any]], chosen: dict[str, Any] | None, out_dir: Path) -> Path:
+    """Each trigger's curve: prevented failures against false takeovers as its threshold varies, chosen point marked."""
     plt = _plt()
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(9, 3.5), sharex=True)
-    for h in config.horizons:
-        best = []
-        for eta in config.thresholds:
-            cand = [r for r in rows if r["horizon"] == h and r["threshold"] == eta]
-            best.append(max(cand, key=lambda r: (r["J"], -r["alarm"])))
-        ax.plot(config.thresholds, [r["J"] for r in best], "o-", label=f"{h} steps")
-        ax2.plot(config.thresholds, [100 * r["alarm_rate"] for r in best], "o-")
-    ax.set_xlabel("η")
-    ax.set_ylabel("J = P(timely | failure) − P(alarm | safe)")
-    ax2.set_xlabel("η")
-    ax2.set_ylabel("false alarms (% of safe drives)")
-    ax.legend(title="risk horizon", fontsize=7)
-    ax.set_title("trigger calibration")
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    for name in dict.fromkeys(r["curve"] for r in rows):
+        pts = [r for r in rows if r["curve"] == name]
+        x = [100 * r["false_takeover_rate"] for r in pts]
+        y = [100 * r["prevented_rate"] for r in pts]
+        ax.plot(x, y, "o-", label=f"{name} ({pts[0]['parameter'].split('.')[-1]})")
+        for r, xi, yi in zip(pts, x, y, strict=True):
+            ax.annotate(f"{r['value']}", (xi, yi), textcoords="offset points", xytext=(4, -10), fontsize=7)
+    if chosen is not None:
+        ax.plot([100 * chosen["false_takeover_rate"]], [100 * chosen["prevented_rate"]], "k*", markersize=14,
+                label=f"shipped: {chosen['curve']} = {chosen['value']}")
+    ax.set_xlabel("false takeovers (% of drives that never needed one)")
+    ax.set_ylabel("failures prevented (% of drives that fail alone)")
+    ax.set_xlim(-2, 102)
+    ax.set_ylim(-2, 102)
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title("trigger trade-off on the validation drives")
     fig.tight_layout()
-    return _save(fig, out_dir / "trigger_calibration.png")
+    return _save(fig, out_dir / "trigger_tradeoff.png")
 
 
 def plot_command_traces(traces: dict[str, dict[str, Any]], out_dir: Path, title: str) -> Path:

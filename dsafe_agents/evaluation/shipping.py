@@ -65,7 +65,7 @@ def quick_check(evaluator: Any, copilot: Any, dynamics: Any, config: SharedAuton
     """Deterministic figures of the models on a few fixed situations (seeded, a few seconds).
 
     For each seed, the expert drives ``CHECK_WARMUP`` steps through the wrapper in ``human_only``
-    mode with ``config``'s trigger; from the recorded windows the evaluator's risk score and the guided
+    mode with ``config``'s risk trigger (Eq. 3-4); from the recorded windows the evaluator's risk score and the guided
     copilot plan's horizon certificate (Eq. 3) and first action are measured, with the paper's guidance
     (:meth:`GuidanceConfig.paper`: a check of the models, not of the shipped settings).
     """
@@ -77,7 +77,7 @@ def quick_check(evaluator: Any, copilot: Any, dynamics: Any, config: SharedAuton
     from dsafe_agents.risk import horizon_certificate
     from dsafe_agents.wrapper import SharedAutonomyWrapper
 
-    cfg = (config or SharedAutonomyConfig()).override({"method": "human_only", **CHECK_SAMPLER})
+    cfg = (config or SharedAutonomyConfig()).override({"method": "human_only", "trigger.kind": "risk", **CHECK_SAMPLER})
     risk, cert_min, steer = [], [], []
     for seed in CHECK_SEEDS:
         env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), evaluator, copilot, dynamics, config=cfg)

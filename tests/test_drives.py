@@ -1,0 +1,61 @@
+"""The drives benchmark: every assisted drive against the same driver alone on the same seed."""
+
+import json
+
+import pytest
+
+from dsafe_agents.evaluation.drives import DrivesConfig, drive, drives_table, join_runs, run_drives, summarise
+
+
+def run_record(failure=None, takeovers=(), copilot=0, steps=100, progress=0.5, driver="human:novice", seed=1,
+               assisted=True):
+    return {"driver": driver, "seed": seed, "assisted": assisted, "steps": steps, "failure_step": failure,
+            "progress": progress, "lap_complete": False, "mean_speed": 20.0, "takeovers": list(takeovers),
+            "copilot_steps": copilot, "wall_s": 1.0}
+
+
+def test_joined_runs_say_prevented_introduced_false_takeover_and_lead():
+    prevented = join_runs(run_record(failure=50, assisted=False), run_record(takeovers=[44], copilot=10))
+    assert prevented["prevented"] and not prevented["introduced"] and prevented["lead_time_s"] == pytest.approx(0.6)
+    late = join_runs(run_record(failure=50, assisted=False), run_record(failure=52, takeovers=[51]))
+    assert not late["prevented"] and late["lead_time_s"] is None  # the takeover came after the failure alone
+    false = join_runs(run_record(assisted=False), run_record(takeovers=[10], copilot=20))
+    assert false["false_takeover"] and false["copilot_share"] == pytest.approx(0.2) and not false["introduced"]
+    introduced = join_runs(run_record(assisted=False), run_record(failure=70, takeovers=[60]))
+    assert introduced["introduced"] and introduced["false_takeover"]
+    quiet = join_runs(run_record(assisted=False, progress=0.5), run_record(progress=0.45))
+    s = summarise([prevented, late, false, introduced, quiet])
+    assert (s["needed"], s["prevented"], s["fine"], s["false_takeovers"], s["introduced"]) == (2, 1, 3, 2, 1)
+    assert s["announced_in_time"] == 1 and s["progress_ratio_fine"] == pytest.approx((1 + 1 + 0.9) / 3)
+    table = drives_table([prevented, false])
+    assert "| **all** | 2 | 1 | 1/1 (100 %) |" in table and "1/1 (100 %)" in table
+
+
+def test_until_its_first_takeover_an_assisted_drive_is_the_drive_alone(tiny_models):
+    from dsafe_agents.controller import SharedAutonomyConfig
+
+    ev, cp = tiny_models(ev_t_pred=12, cp_t_pred=8)
+    from dsafe_agents.surrogate import BicycleModel
+
+    cfg = DrivesConfig(drivers=("human:distracted",), episodes=1, max_steps=60, workers=1,
+                       assist=SharedAutonomyConfig().override({"method": "human_only", "sampler.steps": 2}))
+    alone, shadow = drive("human:distracted", 7, cfg), drive("human:distracted", 7, cfg, (ev, cp, BicycleModel()))
+    assert (alone["failure_step"], alone["progress"], alone["steps"]) == (shadow["failure_step"], shadow["progress"],
+                                                                        shadow["steps"])  # human_only changes nothing
+    assert shadow["copilot_steps"] == 0
+
+
+def test_run_drives_joins_both_runs_of_every_drive(tiny_models, tmp_path):
+    from dsafe_agents.controller import SharedAutonomyConfig
+    from dsafe_agents.evaluation.drives import write_drives_report
+    from dsafe_agents.surrogate import BicycleModel
+
+    ev, cp = tiny_models(ev_t_pred=12, cp_t_pred=8)
+    cfg = DrivesConfig(drivers=("expert", "human:aggressive"), episodes=1, max_steps=40, workers=1,
+                       assist=SharedAutonomyConfig().override({"sampler.steps": 2}))
+    records = run_drives(cfg, (ev, cp, BicycleModel()), progress=False)
+    assert [(r["driver"], r["seed"]) for r in records] == [("expert", 100_000), ("human:aggressive", 100_000)]
+    table = write_drives_report(tmp_path, records, cfg, 1.0)
+    assert json.loads((tmp_path / "drives.json").read_text()) == records and "| expert | 1 |" in table
+    with pytest.raises(ValueError, match="unknown driver"):
+        DrivesConfig(drivers=("nobody",))
