@@ -3,6 +3,7 @@
 import json
 
 from dsafe_agents.cli import main
+from dsafe_agents.evaluation.sweeps import SweepOptions
 
 
 def test_benchmark_command_writes_tables_records_and_figures(tmp_path, capsys, tiny_models):
@@ -11,11 +12,13 @@ def test_benchmark_command_writes_tables_records_and_figures(tmp_path, capsys, t
         model.save(path)
     out = tmp_path / "bench"
     rc = main(["benchmark", "--episodes", "1", "--humans", "aggressive", "--methods", "diffusion_safe,simple_blend",
+               "--drivers", "expert,human:aggressive", "--drive-steps", "40",
                "--evaluator", str(ev), "--copilot", str(cp), "--workers", "1", "--max-steps", "120",
                "--out", str(out), "--sweep-triggers", "1", "--rho-min-values", "0.3"])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "Table III" in text and "| diffusion_safe |" in text
+    assert "Table III" in text and "| diffusion_safe |" in text and "| **all** | 2 |" in text
+    assert len(json.loads((out / "drives.json").read_text())) == 2
     records = json.loads((out / "records.json").read_text())
     assert {r["method"] for r in records} == {"diffusion_safe", "simple_blend"}
     for r in records:
@@ -74,7 +77,7 @@ def test_forced_handover_comes_the_lead_before_the_unassisted_failure(tmp_path, 
     cfg = BenchmarkConfig(episodes=2, humans=("aggressive",), methods=("diffusion_safe", "hard_switch"),
                           max_steps=150, workers=1, forced_lead=1.0,
                           assist=SharedAutonomyConfig().override({"trigger.risk.threshold": 0.01, "sampler.steps": 2}))
-    res = run_benchmark(cfg, (ev, cp, BicycleModel()), progress=False)
+    res = run_benchmark(cfg, (ev, cp, BicycleModel()), SweepOptions.for_workers(1, progress=False))
     failing = {k: v for k, v in res["failures"].items() if v is not None and v >= 10}
     assert failing, "the aggressive human should fail within 15 s on one of the two seeds"
     for r in res["records"]:
@@ -104,3 +107,38 @@ def test_paired_difference_pairs_handovers_by_human_and_seed():
         paired_difference(records, "a", "c", "jerk")
     assert "0.300 ± 0.16" in table_iii(records, ("a",), decimals=3)
     assert "0.30 ± 0.16" in table_iii(records, ("a",))
+
+
+def test_an_interrupted_benchmark_resumes_without_repeating_finished_episodes(tmp_path, tiny_models, monkeypatch):
+    import pytest
+
+    import dsafe_agents.evaluation.drives as drives_module
+
+    ev, cp = tmp_path / "ev.pt", tmp_path / "cp.pt"
+    for model, path in zip(tiny_models(), (ev, cp), strict=True):
+        model.save(path)
+    argv = ["benchmark", "--episodes", "2", "--drivers", "expert,human:novice", "--drive-steps", "30", "--humans", "",
+            "--evaluator", str(ev), "--copilot", str(cp), "--workers", "1", "--out", str(tmp_path / "b"),
+            "--no-progress", "--set", "sampler.steps=2"]
+    real, calls = drives_module.drive, []
+
+    def run_of(args):
+        return args[0], args[1], args[3] is not None  # driver, seed, assisted
+
+    def interrupted(*args, **kw):
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        calls.append(run_of(args))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(drives_module, "drive", interrupted)
+    assert main(argv) == 130  # interrupted after three of the eight runs
+    kept = list((tmp_path / "b" / "jobs" / "drives" / "jobs").glob("*.npz"))
+    assert len(kept) == 3
+    counted = []
+    monkeypatch.setattr(drives_module, "drive", lambda *a, **k: counted.append(run_of(a)) or real(*a, **k))
+    assert main(argv) == 0
+    assert len(counted) == 5 and not set(counted) & set(calls)  # only the five runs not kept run again
+    assert len(json.loads((tmp_path / "b" / "drives.json").read_text())) == 4
+    with pytest.raises(SystemExit):
+        main([*argv[:-2], "--set", "sampler.steps=3"])  # another sweep in the same folder is refused by name

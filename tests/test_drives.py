@@ -5,6 +5,7 @@ import json
 import pytest
 
 from dsafe_agents.evaluation.drives import DrivesConfig, drive, drives_table, join_runs, run_drives, summarise
+from dsafe_agents.evaluation.sweeps import SweepOptions
 
 
 def run_record(failure=None, takeovers=(), copilot=0, steps=100, progress=0.5, driver="human:novice", seed=1,
@@ -53,7 +54,7 @@ def test_run_drives_joins_both_runs_of_every_drive(tiny_models, tmp_path):
     ev, cp = tiny_models(ev_t_pred=12, cp_t_pred=8)
     cfg = DrivesConfig(drivers=("expert", "human:aggressive"), episodes=1, max_steps=40, workers=1,
                        assist=SharedAutonomyConfig().override({"sampler.steps": 2}))
-    records = run_drives(cfg, (ev, cp, BicycleModel()), progress=False)
+    records = run_drives(cfg, (ev, cp, BicycleModel()), SweepOptions.for_workers(1, progress=False))
     assert [(r["driver"], r["seed"]) for r in records] == [("expert", 100_000), ("human:aggressive", 100_000)]
     table = write_drives_report(tmp_path, records, cfg, 1.0)
     assert json.loads((tmp_path / "drives.json").read_text()) == records and "| expert | 1 |" in table

@@ -87,3 +87,36 @@ def write_config(out: Path, config: Any, name: str = "config.json") -> Path:
     tmp.write_text(json.dumps(configuration.to_dict(config), indent=1) + "\n")
     tmp.replace(path)
     return path
+
+
+def add_sweep_arguments(parser: argparse.ArgumentParser, workers: int = 2) -> None:
+    """``--backend``, ``--address``, ``--workers`` and ``--fresh``: how a sweep of episodes runs and resumes."""
+    from dsafe_agents.evaluation.executors import EXECUTORS
+
+    parser.add_argument("--backend", choices=list(EXECUTORS), default=None,
+                        help="where the episodes run (default: this process for one worker, else processes)")
+    parser.add_argument("--address", default=None,
+                        help="--backend ray: 'auto' or 'ray://host:port' of a running cluster (default: a local one)")
+    parser.add_argument("--workers", type=int, default=workers, help="worker processes (ray: workers of the cluster)")
+    parser.add_argument("--fresh", action="store_true",
+                        help="discard the finished episodes kept in --out/jobs instead of resuming from them")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def sweep_options(args: argparse.Namespace, command: str, part: str = "") -> Any:
+    """The sweep options of the flags; finished episodes are kept in ``--out/jobs`` (resumed unless ``--fresh``)."""
+    import shutil
+
+    from dsafe_agents.evaluation.sweeps import SweepOptions
+
+    store = Path(args.out) / "jobs" / part if part else Path(args.out) / "jobs"
+    if getattr(args, "fresh", False) and store.exists():
+        shutil.rmtree(store)
+    backend = args.backend or ("local" if args.workers == 1 else "processes")
+    try:
+        opts = SweepOptions(backend=backend, workers=args.workers, address=args.address, store=store,
+                            progress=not args.no_progress)
+        opts.executor()  # a bad backend option is named before anything runs
+    except ValueError as e:
+        raise usage_error(command, e) from e
+    return opts

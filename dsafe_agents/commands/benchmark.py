@@ -20,8 +20,10 @@ from pathlib import Path
 from dsafe_agents.commands._common import (
     add_config_arguments,
     add_model_arguments,
+    add_sweep_arguments,
     load_models,
     resolve_config,
+    sweep_options,
     usage_error,
 )
 
@@ -44,11 +46,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_model_arguments(parser)
     parser.add_argument("--seed", type=int, default=100_000, help="first track seed (unseen in training)")
     parser.add_argument("--max-steps", type=int, default=600, help="step limit per episode (10 Hz)")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes")
     parser.add_argument("--forced-lead", type=float, default=None,
                         help="hand over this many seconds before the unassisted failure, risk trigger off "
                              "(episodes whose human never fails are skipped)")
     add_config_arguments(parser)
+    add_sweep_arguments(parser)
     parser.add_argument("--no-figures", action="store_true", help="skip the rho sweeps, traces and GIF")
     parser.add_argument("--sweep-triggers", type=int, default=12, help="trigger situations replanned in the sweeps")
     parser.add_argument("--rho-min-values", type=_floats, default=(0.1, 0.3, 0.5, 0.7, 1.0),
@@ -58,12 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    import time
-
     from dsafe_agents.controller import HANDOVER_METHODS
     from dsafe_agents.evaluation.benchmark import BenchmarkConfig
-    from dsafe_agents.evaluation.drives import DrivesConfig, run_drives, write_drives_report
+    from dsafe_agents.evaluation.drives import DrivesConfig
+    from dsafe_agents.evaluation.executors.store import StoreMismatchError
     from dsafe_agents.evaluation.report import FigureOptions
 
     assist = resolve_config(args, "benchmark")
@@ -82,16 +82,28 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise usage_error("benchmark", e) from e
     models = load_models(args)
+    try:
+        _run(args, drives, cfg, models, figures)
+    except StoreMismatchError as e:
+        raise usage_error("benchmark", f"{e}; use another --out, or --fresh to start over") from e
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+def _run(args: argparse.Namespace, drives, cfg, models, figures) -> None:
+    import json
+    import time
+
+    from dsafe_agents.evaluation.drives import run_drives, write_drives_report
+
     if drives is not None:
         print(f"drives: {json.dumps(drives.to_dict(), default=str)}")
         t0 = time.perf_counter()
-        records = run_drives(drives, models)
+        records = run_drives(drives, models, sweep_options(args, "benchmark", "drives"))
         table = write_drives_report(args.out, records, drives, time.perf_counter() - t0)
         print("\nShared autonomy on whole drives, each against the same driver alone:\n" + table)
     if cfg is not None:
         handovers(args, cfg, models, figures)
-    print(f"\nwrote {args.out}")
-    return 0
 
 
 def handovers(args: argparse.Namespace, cfg, models, figures) -> None:
@@ -104,7 +116,7 @@ def handovers(args: argparse.Namespace, cfg, models, figures) -> None:
 
     print(f"handovers: {json.dumps(cfg.to_dict(), default=str)}")
     t0 = time.perf_counter()
-    result = run_benchmark(cfg, models)
+    result = run_benchmark(cfg, models, sweep_options(args, "benchmark", "handovers"))
     wall = time.perf_counter() - t0
     tables = write_report(args.out, result, cfg, wall)
     print("\nTable III (triggered handover episodes):\n" + tables["table_iii"])

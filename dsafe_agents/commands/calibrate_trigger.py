@@ -15,8 +15,10 @@ from pathlib import Path
 from dsafe_agents.commands._common import (
     add_config_arguments,
     add_model_arguments,
+    add_sweep_arguments,
     load_models,
     resolve_config,
+    sweep_options,
     usage_error,
 )
 
@@ -41,9 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="eta values of the paper's risk trigger's curve ('' to skip it)")
     parser.add_argument("--budget", type=float, default=d.false_takeover_budget,
                         help="the largest false-takeover rate the chosen point may have")
-    parser.add_argument("--workers", type=int, default=d.workers, help="worker processes")
     add_config_arguments(parser)
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_sweep_arguments(parser, workers=d.workers)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -72,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     models = load_models(args)
     write_config(args.out, cfg, "calibration_config.json")
     print(f"config: {json.dumps(cfg.to_dict(), default=str)}")
-    doc = calibrate(cfg, models, args.out, progress=not args.no_progress)
+    doc = calibrate(cfg, models, args.out, sweep_options(args, "calibrate-trigger"))
     print("| trigger | threshold | value | false takeovers | prevented | announced >= 0.5 s | lead, median (s) |")
     print("|---|---|---|---|---|---|---|")
     for r in doc["rows"]:

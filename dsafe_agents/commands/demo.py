@@ -60,13 +60,14 @@ def drives(out: Path, models, assist, args: argparse.Namespace) -> None:
     import time
 
     from dsafe_agents.evaluation.drives import DrivesConfig, run_drives, write_drives_report
+    from dsafe_agents.evaluation.sweeps import SweepOptions
 
     try:
         cfg = DrivesConfig(episodes=args.episodes, max_steps=args.drive_steps, workers=args.workers, assist=assist)
     except ValueError as e:
         raise usage_error("demo", e) from e
     t0 = time.perf_counter()
-    records = run_drives(cfg, models)
+    records = run_drives(cfg, models, SweepOptions.for_workers(args.workers))
     table = write_drives_report(out, records, cfg, time.perf_counter() - t0)
     print(f"\nShared autonomy on whole drives, each against the same driver alone:\n{table}")
 

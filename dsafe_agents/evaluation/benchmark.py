@@ -22,8 +22,10 @@ trigger's timing.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,7 +33,7 @@ import numpy as np
 from dsafe_agents import configuration
 from dsafe_agents.controller import HANDOVER_METHODS, METHODS, SharedAutonomyConfig
 from dsafe_agents.evaluation.metrics import handover_outcome
-from dsafe_agents.evaluation.workers import model_pool, worker_models
+from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
 from dsafe_env.kinematics import CONTROL_PERIOD
 
 
@@ -216,51 +218,43 @@ def forced_step(failure_step: int | None, config: BenchmarkConfig) -> int | None
     return None if t < 0 else t // config.assist.t_exec * config.assist.t_exec
 
 
-def _job(args: tuple) -> dict[str, Any]:
-    kind, human, seed, method, config, forced_step = args
+def episode_job(job: tuple, models: tuple[Any, Any, Any]) -> dict[str, Any]:
+    """A sweep's job: the counterfactual ``("counterfactual", human, seed, None, config, None)`` or an assisted
+    episode ``("assisted", human, seed, method, config, forced_step)``."""
+    kind, human, seed, method, config, forced = job
     if kind == "counterfactual":
-        return {"kind": kind, "human": human, "seed": seed,
-                "failure_step": unassisted_failure(human, seed, config.max_steps, config.env_kwargs)}
-    res = assisted_episode(method, human, seed, worker_models(), config, forced_step=forced_step)
-    return {"kind": kind, "record": res["record"], "context": res["context"]}
+        return {"failure_step": unassisted_failure(human, seed, config.max_steps, config.env_kwargs)}
+    res = assisted_episode(method, human, seed, models, config, forced_step=forced)
+    return {"record": res["record"], "context": res["context"]}
 
 
-def run_benchmark(config: BenchmarkConfig, models: tuple[Any, Any, Any], progress: bool = True) -> dict[str, Any]:
-    """Run every counterfactual and assisted episode; returns records, contexts and the trigger analysis."""
-    from tqdm import tqdm
+def run_benchmark(config: BenchmarkConfig, models: tuple[Any, Any, Any], options: SweepOptions | None = None,
+                  ) -> dict[str, Any]:
+    """Run every counterfactual and assisted episode; returns records, contexts and the trigger analysis.
 
+    ``options``: how the sweep runs (default: ``config.workers`` processes, no store, a progress bar).
+    """
+    opts = options or SweepOptions.for_workers(config.workers)
     seeds = [config.seed + i for i in range(config.episodes)]
-    counterfactuals = [("counterfactual", h, s, None, config, None) for h in config.humans for s in seeds]
-    n_assisted = len(config.humans) * len(seeds) * len(config.methods)
-    bar = tqdm(total=len(counterfactuals) + n_assisted, desc="benchmark episodes", unit="ep", disable=not progress)
-    results: list[dict[str, Any]] = []
-    with model_pool(models, config.workers) as run:
-
-        def run_all(jobs: list[tuple]) -> None:
-            for r in run(_job, jobs):
-                results.append(r)
-                bar.update()
-
-        if config.forced_lead is None:  # one batch: the risk trigger does not need the counterfactual
-            run_all(counterfactuals + [("assisted", h, s, m, config, None) for h in config.humans for s in seeds
-                                       for m in config.methods])
-        else:  # two batches: the counterfactual failure step decides when, and whether, to hand over
-            run_all(counterfactuals)
-            assisted = []
-            for r in list(results):
-                forced = forced_step(r["failure_step"], config)
-                if forced is None:
-                    bar.update(len(config.methods))
-                else:
-                    assisted += [("assisted", r["human"], r["seed"], m, config, forced) for m in config.methods]
-            run_all(assisted)
-    bar.close()
-    failures = {(r["human"], r["seed"]): r["failure_step"] for r in results if r["kind"] == "counterfactual"}
+    pairs = [(h, s) for h in config.humans for s in seeds]
+    counter = [(("counterfactual", h, s), ("counterfactual", h, s, None, config, None)) for h, s in pairs]
+    if config.forced_lead is None:  # one batch: the trigger does not need the counterfactual
+        assisted = [(("assisted", m, h, s), ("assisted", h, s, m, config, None)) for h, s in pairs
+                    for m in config.methods]
+        results = run_sweep(episode_job, counter + assisted, models, opts, config=config, desc="benchmark episodes")
+    else:  # two batches: the counterfactual failure step decides when, and whether, to hand over
+        results = run_sweep(episode_job, counter, models, _part(opts, "counterfactual"), config=config,
+                            desc="counterfactual episodes")
+        assisted = [(("assisted", m, h, s), ("assisted", h, s, m, config, f)) for h, s in pairs
+                    if (f := forced_step(results[("counterfactual", h, s)]["failure_step"], config)) is not None
+                    for m in config.methods]
+        results |= run_sweep(episode_job, assisted, models, _part(opts, "assisted"), config=config,
+                             desc="handover episodes")
+    failures = {(h, s): results[("counterfactual", h, s)]["failure_step"] for h, s in pairs}
     records, contexts = [], []
-    for r in results:
-        if r["kind"] != "assisted":
-            continue
-        rec = r["record"]
+    for key, _ in assisted:
+        r = results[key]
+        rec = dict(r["record"])
         f = failures[(rec["human"], rec["seed"])]
         rec["unassisted_failure_step"] = f
         if rec["triggered"]:
@@ -273,6 +267,10 @@ def run_benchmark(config: BenchmarkConfig, models: tuple[Any, Any, Any], progres
             contexts.append({"method": rec["method"], "human": rec["human"], "seed": rec["seed"], **r["context"]})
     records.sort(key=lambda r: (r["method"], r["human"], r["seed"]))
     return {"records": records, "contexts": contexts, "failures": {f"{h}:{s}": v for (h, s), v in failures.items()}}
+
+
+def _part(options: SweepOptions, part: str) -> SweepOptions:
+    return options if options.store is None else dataclasses.replace(options, store=Path(options.store) / part)
 
 
 def _mean_std(xs: list[float], decimals: int = 2) -> str:

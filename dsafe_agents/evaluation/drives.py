@@ -27,7 +27,7 @@ import numpy as np
 
 from dsafe_agents import configuration
 from dsafe_agents.controller import SharedAutonomyConfig
-from dsafe_agents.evaluation.workers import model_pool, worker_models
+from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
 from dsafe_env.kinematics import CONTROL_PERIOD
 
 DRIVERS = ("expert", "human:careful", "human:average", "human:novice", "human:distracted", "human:aggressive")
@@ -118,25 +118,24 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
             "wall_s": round(time.perf_counter() - start, 2)}
 
 
-def _job(args: tuple[str, int, DrivesConfig, bool]) -> dict[str, Any]:
-    driver, seed, config, assisted = args
-    return drive(driver, seed, config, worker_models() if assisted else None)
+def drive_job(job: tuple[str, int, DrivesConfig, bool, bool], models: tuple[Any, Any, Any]) -> dict[str, Any]:
+    """A sweep's job: ``(driver, seed, config, assisted, stop_at_takeover)`` -> the drive's record."""
+    driver, seed, config, assisted, stop = job
+    return drive(driver, seed, config, models if assisted else None, stop_at_takeover=stop)
 
 
-def run_drives(config: DrivesConfig, models: tuple[Any, Any, Any], progress: bool = True) -> list[dict[str, Any]]:
-    """Every drive of ``config`` alone and assisted; one record per (driver, seed), the two runs joined."""
-    from tqdm import tqdm
+def run_drives(config: DrivesConfig, models: tuple[Any, Any, Any], options: SweepOptions | None = None,
+               ) -> list[dict[str, Any]]:
+    """Every drive of ``config`` alone and assisted; one record per (driver, seed), the two runs joined.
 
-    jobs = [(d, config.seed + i, config, assisted) for d in config.drivers for i in range(config.episodes)
-            for assisted in (False, True)]
-    runs = {}
-    with model_pool(models, config.workers) as run, tqdm(total=len(jobs), desc="drives", unit="drive",
-                                                          disable=not progress) as bar:
-        for r in run(_job, jobs):
-            runs[(r["driver"], r["seed"], r["assisted"])] = r
-            bar.update()
-    return [join_runs(runs[(d, s, False)], runs[(d, s, True)]) for d, s, _ in sorted({k for k in runs})
-            if _ is False]
+    ``options``: how the sweep runs (default: ``config.workers`` processes, no store).
+    """
+    opts = options or SweepOptions.for_workers(config.workers)
+    seeds = [config.seed + i for i in range(config.episodes)]
+    jobs = [(("alone" if not a else "assisted", d, s), (d, s, config, a, False)) for d in config.drivers
+            for s in seeds for a in (False, True)]
+    runs = run_sweep(drive_job, jobs, models, opts, config=config, desc="drives")
+    return [join_runs(runs[("alone", d, s)], runs[("assisted", d, s)]) for d in config.drivers for s in seeds]
 
 
 def join_runs(alone: dict[str, Any], assisted: dict[str, Any]) -> dict[str, Any]:

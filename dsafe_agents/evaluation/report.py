@@ -26,6 +26,7 @@ from dsafe_agents.evaluation.benchmark import (
     table_iii,
     trigger_table,
 )
+from dsafe_agents.evaluation.sweeps import SweepOptions
 
 
 def _atomic_text(path: Path, text: str) -> None:
@@ -97,7 +98,8 @@ def write_figures(out: Path, config: BenchmarkConfig, models: tuple[Any, Any, An
                                   methods=("diffusion_safe",))
         for v in opts.rho_min_values:
             assist = config.assist.override({"authority.rho_min": v})
-            recs = run_benchmark(dataclasses.replace(sub, assist=assist), models, progress=False)["records"]
+            recs = run_benchmark(dataclasses.replace(sub, assist=assist), models,
+                                 SweepOptions.for_workers(config.workers, progress=False))["records"]
             trig = [r for r in recs if r["triggered"]]
             if trig:
                 rows.append({"rho_min": v, "jerk": float(np.mean([r["jerk"] for r in trig])),

@@ -30,8 +30,8 @@ import numpy as np
 
 from dsafe_agents import configuration
 from dsafe_agents.controller import SharedAutonomyConfig
-from dsafe_agents.evaluation.drives import LEAD_GOAL, DrivesConfig, join_runs
-from dsafe_agents.evaluation.workers import model_pool, worker_models
+from dsafe_agents.evaluation.drives import LEAD_GOAL, DrivesConfig, drive_job, join_runs
+from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
 
 CALIBRATION_DRIVERS = ("expert", "human:careful", "human:average", "human:novice", "human:distracted")
 PAPER_TRIGGER = {"trigger.kind": "risk", "trigger.num_samples": 15, "trigger.consecutive": 1, "trigger.warmup": 0,
@@ -112,36 +112,31 @@ class CalibrationConfig:
         return configuration.to_dict(self)
 
 
-def _job(args: tuple) -> dict[str, Any]:
-    from dsafe_agents.evaluation.drives import drive
-
-    key, driver, seed, drives, assisted, stop = args
-    return {"key": key, **drive(driver, seed, drives, worker_models() if assisted else None,
-                                stop_at_takeover=stop)}
-
-
-def curve_points(config: CalibrationConfig, models: tuple[Any, Any, Any], progress: bool = True,
+def curve_points(config: CalibrationConfig, models: tuple[Any, Any, Any], options: SweepOptions | None = None,
                  ) -> list[dict[str, Any]]:
     """Every point of every curve: its false-takeover and prevented rates (module docstring)."""
-    from tqdm import tqdm
-
+    opts = options or SweepOptions.for_workers(config.workers)
     seeds = [config.seed + i for i in range(config.episodes)]
     base = config.drives(config.assist)
-    with model_pool(models, config.workers) as run:
-        alone = {(r["driver"], r["seed"]): r for r in run(_job, [(None, d, s, base, False, False)
-                                                                 for d in config.drivers for s in seeds])}
-        jobs = [((c.name, i), d, s, config.drives(c.config(config.assist, v)), True, alone[(d, s)][
-            "failure_step"] is None) for c in config.curves for i, v in enumerate(c.values)
-            for d in config.drivers for s in seeds]
-        assisted: dict[tuple, list] = {}
-        for r in tqdm(run(_job, jobs), total=len(jobs), desc="calibration drives", unit="drive",
-                      disable=not progress):
-            assisted.setdefault(tuple(r["key"]), []).append(join_runs(alone[(r["driver"], r["seed"])], r))
+    alone_jobs = [(("alone", d, s), (d, s, base, False, False)) for d in config.drivers for s in seeds]
+    alone = run_sweep(drive_job, alone_jobs, models, _store_part(opts, "alone"), config=config, desc="drives alone")
+    jobs = [((c.name, i, d, s), (d, s, config.drives(c.config(config.assist, v)), True,
+                                 alone[("alone", d, s)]["failure_step"] is None))
+            for c in config.curves for i, v in enumerate(c.values) for d in config.drivers for s in seeds]
+    assisted = run_sweep(drive_job, jobs, models, _store_part(opts, "assisted"), config=config,
+                         desc="calibration drives")
     rows = []
     for c in config.curves:
         for i, v in enumerate(c.values):
-            rows.append({"curve": c.name, "parameter": c.parameter, "value": v, **point(assisted[(c.name, i)])})
+            recs = [join_runs(alone[("alone", d, s)], assisted[(c.name, i, d, s)]) for d in config.drivers
+                    for s in seeds]
+            rows.append({"curve": c.name, "parameter": c.parameter, "value": v, **point(recs)})
     return rows
+
+
+def _store_part(options: SweepOptions, part: str) -> SweepOptions:
+    """The options with the store's sub-folder for one part of a sweep."""
+    return options if options.store is None else dataclasses.replace(options, store=Path(options.store) / part)
 
 
 def point(records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -173,14 +168,14 @@ def choose(rows: list[dict[str, Any]], curve: str, budget: float) -> dict[str, A
     return max(within, key=lambda r: (r["prevented_rate"], -r["false_takeover_rate"], r["lead_median_s"] or 0.0))
 
 
-def calibrate(config: CalibrationConfig, models: tuple[Any, Any, Any], out: Path, progress: bool = True,
-              ) -> dict[str, Any]:
+def calibrate(config: CalibrationConfig, models: tuple[Any, Any, Any], out: Path,
+              options: SweepOptions | None = None) -> dict[str, Any]:
     """Run the curves, choose the first curve's operating point and write the outcome into ``out``.
 
     Writes ``trigger.json`` (every point, the chosen one, the config) and ``config.json`` (the chosen trigger
     as a partial configuration tree, for ``--config`` and ``dsafe ship``). Returns the ``trigger.json`` document.
     """
-    rows = curve_points(config, models, progress)
+    rows = curve_points(config, models, options)
     calibrated = config.curves[0]
     best = choose(rows, calibrated.name, config.false_takeover_budget)
     tree = configuration.to_dict(calibrated.config(config.assist, best["value"]).trigger)
