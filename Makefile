@@ -26,8 +26,10 @@ demo: install
 	$(BIN)/dsafe demo --out outputs
 
 # pytest exits 5 when it collected no test: that is a failure here, not a pass.
+# TEST_WORKERS parallel pytest workers (pytest-xdist); 2 fits the project's 2-core machines.
+TEST_WORKERS ?= 2
 test: install
-	$(BIN)/python -m pytest -q; rc=$$?; \
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --durations=10; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 lint: install

@@ -40,7 +40,7 @@ def main() -> None:
     for h in args.horizons:
         risks, unsafe = [], 0
         cfg = SharedAutonomyConfig().override({"method": "human_only", "sampler.kind": "ddim",
-                                               "sampler.steps": SAMPLER_STEPS, "trigger.horizon": h or None})
+                                               "sampler.steps": SAMPLER_STEPS, "trigger.risk.horizon": h or None})
         for seed in args.seeds:
             env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), *models, config=cfg)
             driver = make_driver(args.driver)

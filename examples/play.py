@@ -12,7 +12,7 @@ store format as ``dsafe collect``) before the next starts.
 
 With --assist the env is wrapped in SharedAutonomyWrapper (shipped models, or
 --evaluator/--copilot checkpoints; the shipped SharedAutonomyConfig with any
---set NAME=VALUE overrides, e.g. --set trigger.threshold=0.5): the window draws
+--set NAME=VALUE overrides, e.g. --set trigger.risk.threshold=0.5): the window draws
 the predicted human plan and its shadow car (orange) and the copilot plan
 (blue) while assistance is active, and its title shows the phase, the risk
 score and rho.

@@ -61,3 +61,8 @@ def usage_error(capsys):
         return err
 
     return run
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Tests marked ``slow`` run first, so that the other workers share the rest while they run."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

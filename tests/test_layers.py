@@ -4,7 +4,7 @@ Layers, from the bottom (``docs/architecture.md``)::
 
     dsafe_env ← defaults/configuration ← models, diffusion, surrogate, drivers, data
               ← policies (evaluator, copilot, baselines, training)
-              ← guidance, partial diffusion, risk, trigger ← controller, wrapper ← evaluation ← commands
+              ← guidance, partial diffusion, risk, recovery, trigger ← controller, wrapper ← evaluation ← commands
 
 Every import counts, module-level or inside a function. ``make lint`` and ``make test`` run this file.
 """
@@ -24,7 +24,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
      "dsafe_agents.data"),
     ("dsafe_agents.policy", "dsafe_agents.evaluator", "dsafe_agents.copilot", "dsafe_agents.baselines",
      "dsafe_agents.training", "dsafe_agents.policies"),
-    ("dsafe_agents.risk", "dsafe_agents.guidance", "dsafe_agents.partial_diffusion", "dsafe_agents.trigger"),
+    ("dsafe_agents.risk", "dsafe_agents.recovery", "dsafe_agents.guidance", "dsafe_agents.partial_diffusion",
+     "dsafe_agents.trigger"),
     ("dsafe_agents.controller", "dsafe_agents.wrapper"),
     ("dsafe_agents.evaluation",),
     ("dsafe_agents.commands", "dsafe_agents.cli"),

@@ -6,11 +6,15 @@ shipped models.
 
 import json
 
+import pytest
+
 from dsafe_agents.cli import main
 
+pytestmark = pytest.mark.slow
+
 STAGES = ["collect D_copilot", "collect D_eval", "train encoder", "fit dynamics", "train copilot",
-          "train evaluator", "eval evaluator", "eval copilot", "calibrate trigger", "handover benchmark",
-          "handover benchmark, forced lead"]
+          "train evaluator", "eval evaluator", "eval copilot", "calibrate trigger", "drives benchmark",
+          "handover benchmark", "handover benchmark, forced lead"]
 
 
 def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
@@ -20,15 +24,18 @@ def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     assert list(manifest["stages"]) == STAGES
     assert manifest["command"].startswith("dsafe pipeline --out") and "--quick" in manifest["command"]
     assert manifest["data"]["copilot"]["episodes"] == 6 and manifest["data"]["eval"]["episodes"] == 8
-    assert set(manifest["metrics"]) == {"evaluator", "copilot", "trigger", "table_iii", "table_iii_forced_lead"}
-    from dsafe_agents.evaluation.trigger_calibration import TRIGGER_FIELDS
-
-    assert set(manifest["metrics"]["trigger"]["setting"]) == set(TRIGGER_FIELDS) == {
-        "horizon", "threshold", "consecutive", "warmup", "margin", "inaction"}
+    assert set(manifest["metrics"]) == {"evaluator", "copilot", "trigger", "drives", "table_iii",
+                                        "table_iii_forced_lead"}
+    chosen = manifest["metrics"]["trigger"]["chosen"]
+    assert chosen["parameter"] == "trigger.recovery.lookahead" and chosen["value"] == 2
+    calibrated = json.loads((out / "trigger" / "config.json").read_text())
+    assert calibrated["trigger"]["kind"] == "recoverability" and calibrated["trigger"]["recovery"]["lookahead"] == 2
+    assert "| **all** | 6 |" in manifest["metrics"]["drives"]  # six drivers, one seed each
     assert manifest["stages"]["train encoder"]["argv"][:2] == ["train", "encoder"]  # each stage's command line
     assert "| diffusion_safe |" in manifest["metrics"]["table_iii"]
     for path in ("encoder/encoder.pt", "copilot/copilot.pt", "evaluator/evaluator.pt", "bicycle.json",
-                 "trigger/trigger.json", "handover/records.json", "handover_forced/records.json"):
+                 "trigger/trigger.json", "trigger/trigger_tradeoff.png", "drives/drives.json",
+                 "handover/records.json", "handover_forced/records.json"):
         assert (out / path).stat().st_size > 0, path
     # the forced-lead table hands over only episodes whose unassisted human fails
     for r in json.loads((out / "handover_forced" / "records.json").read_text()):

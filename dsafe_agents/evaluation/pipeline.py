@@ -11,10 +11,13 @@ skipped when its output exists and loads, so an interrupted run resumes where it
 4. ``bicycle.json``: the surrogate F_hat fitted on both datasets;
 5. ``copilot/copilot.pt`` and ``evaluator/evaluator.pt``;
 6. ``eval/``: component metrics (minADE/minAOE, rollout safety);
-7. ``trigger/trigger.json``: the risk trigger calibrated on unassisted validation drives (track seeds 50000+);
-8. ``handover/``: the handover benchmark on unseen track seeds (100000+) with that trigger;
-9. ``handover_forced/``: the same episodes handed over :data:`FORCED_LEAD` seconds before the unassisted
-   human fails: the handover mechanisms under imminent danger.
+7. ``trigger/``: the trigger calibrated in closed loop on validation drives (track seeds 50000+): its
+   trade-off curve and the chosen operating point (``trigger.json``, ``config.json``);
+8. ``drives/``: the primary table on unseen track seeds (100000+): every driver alone and assisted with
+   that trigger (failures prevented and introduced, false takeovers, the copilot's share, lead time);
+9. ``handover/``: Table III, the handover methods on the same seeds with that trigger;
+10. ``handover_forced/``: the same episodes handed over :data:`FORCED_LEAD` seconds before the unassisted
+    human fails: the handover mechanisms under imminent danger.
 
 ``manifest.json`` records the command, the size, seeds, code revision, each stage's equivalent ``dsafe``
 command line and wall time, the datasets' sizes and the measured metrics. ``dsafe pipeline`` is its command
@@ -41,7 +44,11 @@ class PipelineSize:
         bench_eps / bench_steps: benchmark track seeds per human / step limit per episode.
         max_images: the encoder's training images.
         eval_windows: test windows of the component metrics.
-        calib_eps / calib_steps: trigger-calibration track seeds per driver / step limit per drive.
+        calib_eps / calib_steps: trigger-calibration track seeds per driver / steps per drive.
+        calib_lookaheads / calib_thresholds: the recoverability trigger's lookaheads (the calibrated curve) and
+            the paper's trigger's η values (drawn beside it; empty: not run).
+        drive_eps / drive_steps: track seeds per driver / steps per drive of the primary table.
+        figures: draw the benchmark's figures (ρ sweeps, traces, GIF).
     """
 
     copilot_eps: int
@@ -54,13 +61,21 @@ class PipelineSize:
     eval_windows: int
     calib_eps: int
     calib_steps: int
+    calib_lookaheads: tuple[int, ...]
+    calib_thresholds: tuple[float, ...]
+    drive_eps: int
+    drive_steps: int
+    figures: bool
 
 
 SIZES = {
-    "quick": PipelineSize(copilot_eps=6, eval_eps=8, encoder_steps=150, policy_steps=200, bench_eps=2,
-                          bench_steps=250, max_images=3000, eval_windows=32, calib_eps=1, calib_steps=120),
+    "quick": PipelineSize(copilot_eps=6, eval_eps=8, encoder_steps=150, policy_steps=200, bench_eps=1,
+                          bench_steps=200, max_images=3000, eval_windows=32, calib_eps=1, calib_steps=120,
+                          calib_lookaheads=(2,), calib_thresholds=(), drive_eps=1, drive_steps=120, figures=False),
     "default": PipelineSize(copilot_eps=150, eval_eps=120, encoder_steps=2000, policy_steps=8000, bench_eps=20,
-                            bench_steps=600, max_images=20000, eval_windows=200, calib_eps=12, calib_steps=600),
+                            bench_steps=600, max_images=20000, eval_windows=200, calib_eps=12, calib_steps=400,
+                            calib_lookaheads=(0, 1, 2, 3, 4, 5), calib_thresholds=(0.5, 0.7, 0.9), drive_eps=30,
+                            drive_steps=400, figures=True),
 }
 COPILOT_DRIVER = "expert:styled"  # the expert with a driving style drawn per episode (a broad D_copilot)
 EVAL_HUMANS = ("human:careful", "human:average", "human:novice", "human:distracted")
@@ -271,58 +286,98 @@ def _metric_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
 
     def record_trigger(m: dict[str, Any]) -> None:
         calibrated = json.loads(paths.trigger.read_text())
-        m["trigger"] = {"setting": calibrated["setting"], **calibrated["scores"]}
+        m["trigger"] = {"chosen": calibrated["chosen"], "rows": calibrated["rows"]}
 
-    stages.append(Stage("calibrate trigger", paths.trigger.exists, lambda: _calibrate(config, paths),
-                        ["calibrate-trigger", "--out", str(paths.trigger.parent), "--evaluator",
-                         str(paths.policy("evaluator")), "--dynamics", str(paths.dynamics), "--episodes",
-                         str(size.calib_eps), "--max-steps", str(size.calib_steps), "--workers", str(config.workers),
-                         "--no-progress"], record_trigger))
+    size = config.sizes
+    argv = ["calibrate-trigger", "--out", str(paths.trigger.parent), "--evaluator", str(paths.policy("evaluator")),
+            "--copilot", str(paths.policy("copilot")), "--dynamics", str(paths.dynamics), "--episodes",
+            str(size.calib_eps), "--max-steps", str(size.calib_steps), "--lookaheads",
+            ",".join(map(str, size.calib_lookaheads)), "--thresholds", ",".join(map(str, size.calib_thresholds)),
+            "--workers", str(config.workers), "--no-progress"]
+    stages.append(Stage("calibrate trigger", paths.trigger.exists, lambda: _calibrate(config, paths), argv,
+                        record_trigger))
     return stages
 
 
-def _calibrate(config: PipelineConfig, paths: RunPaths) -> dict[str, Any]:
-    """The trigger calibration stage: the run's evaluator and surrogate (the shipped copilot drives no plan)."""
-    from dsafe_agents import configuration
-    from dsafe_agents.evaluation import plots
-    from dsafe_agents.evaluation.trigger_calibration import CalibrationConfig, calibrate
+def _run_models(paths: RunPaths) -> tuple[Any, Any, Any]:
+    """The run's evaluator, copilot and surrogate."""
+    from dsafe_agents.copilot import Copilot
     from dsafe_agents.evaluator import Evaluator
-    from dsafe_agents.policies import load_default_models
     from dsafe_agents.surrogate import BicycleModel
 
-    cfg = CalibrationConfig(episodes=config.sizes.calib_eps, max_steps=config.sizes.calib_steps,
+    return (Evaluator.load(paths.policy("evaluator")), Copilot.load(paths.policy("copilot")),
+            BicycleModel.load(paths.dynamics))
+
+
+def _sweep(config: PipelineConfig, store: Path) -> Any:
+    from dsafe_agents.evaluation.sweeps import SweepOptions
+
+    return SweepOptions.for_workers(config.workers, store=store, progress=config.progress)
+
+
+def _calibrate(config: PipelineConfig, paths: RunPaths) -> dict[str, Any]:
+    """The trigger calibration stage, with the run's models (closed loop)."""
+    from dsafe_agents import configuration
+    from dsafe_agents.evaluation import plots
+    from dsafe_agents.evaluation.trigger_calibration import (
+        PAPER,
+        RECOVERABILITY,
+        CalibrationConfig,
+        calibrate,
+        replace_values,
+    )
+
+    size = config.sizes
+    curves = [replace_values(RECOVERABILITY, size.calib_lookaheads)]
+    if size.calib_thresholds:
+        curves.append(replace_values(PAPER, size.calib_thresholds))
+    cfg = CalibrationConfig(episodes=size.calib_eps, max_steps=size.calib_steps, curves=tuple(curves),
                             workers=config.workers)
-    _, shipped_copilot, _ = load_default_models()
-    models = (Evaluator.load(paths.policy("evaluator")), shipped_copilot, BicycleModel.load(paths.dynamics))
     out = paths.trigger.parent
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / ".calibration_config.json.tmp"
-    tmp.write_text(json.dumps(configuration.to_dict(cfg), indent=1) + "\n")
+    tmp.write_text(json.dumps(configuration.to_dict(cfg), indent=1, default=str) + "\n")
     tmp.replace(out / "calibration_config.json")
-    doc = calibrate(cfg, models, out, progress=False)
-    plots.plot_trigger_calibration(doc["rows"], cfg, out)
-    print(f"[pipeline] trigger: {doc['setting']}")
+    doc = calibrate(cfg, _run_models(paths), out, _sweep(config, out / "jobs"))
+    plots.plot_tradeoff(doc["rows"], doc["chosen"], out)
+    chosen = doc["chosen"]
+    print(f"[pipeline] trigger: {chosen['curve']} {chosen['parameter']} = {chosen['value']}")
     return doc
+
+
+def _calibrated(paths: RunPaths) -> Any:
+    """The shared-autonomy settings with the run's calibrated trigger."""
+    from dsafe_agents.controller import SharedAutonomyConfig
+
+    return SharedAutonomyConfig.from_dict(json.loads((paths.trigger.parent / "config.json").read_text()))
+
+
+def _drives(config: PipelineConfig, paths: RunPaths) -> str:
+    """The primary table with the run's models and calibrated trigger into ``out/drives``."""
+    from dsafe_agents.evaluation.drives import DrivesConfig, run_drives, write_drives_report
+
+    size = config.sizes
+    cfg = DrivesConfig(episodes=size.drive_eps, max_steps=size.drive_steps, workers=config.workers,
+                       assist=_calibrated(paths))
+    out = paths.out / "drives"
+    t0 = time.perf_counter()
+    records = run_drives(cfg, _run_models(paths), _sweep(config, out / "jobs"))
+    return write_drives_report(out, records, cfg, time.perf_counter() - t0)
 
 
 def _benchmark(config: PipelineConfig, paths: RunPaths, folder: str, *, assist: Any, forced_lead: float | None,
                figures: bool) -> dict[str, str]:
-    """One benchmark stage with the run's models into ``out/folder``; returns its tables."""
+    """One Table III stage with the run's models into ``out/folder``; returns its tables."""
     from dsafe_agents.controller import HANDOVER_METHODS
-    from dsafe_agents.copilot import Copilot
     from dsafe_agents.evaluation.benchmark import BenchmarkConfig, run_benchmark
     from dsafe_agents.evaluation.report import FigureOptions, write_figures, write_report
-    from dsafe_agents.evaluator import Evaluator
-    from dsafe_agents.surrogate import BicycleModel
 
     size = config.sizes
     cfg = BenchmarkConfig(episodes=size.bench_eps, humans=BENCH_HUMANS, methods=HANDOVER_METHODS,
                           max_steps=size.bench_steps, workers=config.workers, assist=assist, forced_lead=forced_lead)
-    models = (Evaluator.load(paths.policy("evaluator")), Copilot.load(paths.policy("copilot")),
-              BicycleModel.load(paths.dynamics))
+    models, out = _run_models(paths), paths.out / folder
     t0 = time.perf_counter()
-    result = run_benchmark(cfg, models, progress=config.progress)
-    out = paths.out / folder
+    result = run_benchmark(cfg, models, _sweep(config, out / "jobs"))
     tables = write_report(out, result, cfg, time.perf_counter() - t0)
     if figures:
         write_figures(out, cfg, models, result, FigureOptions())
@@ -330,30 +385,36 @@ def _benchmark(config: PipelineConfig, paths: RunPaths, folder: str, *, assist: 
 
 
 def _benchmark_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
+    """The primary drives table, Table III with the calibrated trigger, Table III under a forced lead."""
     from dsafe_agents.controller import SharedAutonomyConfig
 
     size = config.sizes
-    common = ["benchmark", "--episodes", str(size.bench_eps), "--humans", ",".join(BENCH_HUMANS), "--methods", "all",
-              "--evaluator", str(paths.policy("evaluator")), "--copilot", str(paths.policy("copilot")),
-              "--dynamics", str(paths.dynamics), "--max-steps", str(size.bench_steps), "--workers",
-              str(config.workers)]
-    calibrated = paths.trigger.parent / "config.json"
+    models = ["--evaluator", str(paths.policy("evaluator")), "--copilot", str(paths.policy("copilot")),
+              "--dynamics", str(paths.dynamics), "--workers", str(config.workers)]
+    calibrated = ["--config", str(paths.trigger.parent / "config.json")]
+    drives = ["benchmark", "--episodes", str(size.drive_eps), "--drive-steps", str(size.drive_steps), "--humans", "",
+              *models, *calibrated]
+    handovers = ["benchmark", "--drivers", "", "--episodes", str(size.bench_eps), "--humans", ",".join(BENCH_HUMANS),
+                 "--methods", "all", "--max-steps", str(size.bench_steps), *models]
     stages = []
-    for name, folder, key, extra, make in (
-        ("handover benchmark", "handover", "table_iii", ["--config", str(calibrated)],
-         lambda: _benchmark(config, paths, "handover", forced_lead=None, figures=True,
-                            assist=SharedAutonomyConfig.from_dict(json.loads(calibrated.read_text())))),
-        ("handover benchmark, forced lead", "handover_forced", "table_iii_forced_lead",
-         ["--forced-lead", str(FORCED_LEAD), "--no-figures"],
+    for name, folder, table_name, key, argv, make in (
+        ("drives benchmark", "drives", "drives.md", "drives", [*drives, "--no-figures"],
+         lambda: _drives(config, paths)),
+        ("handover benchmark", "handover", "table_iii.md", "table_iii",
+         [*handovers, *calibrated, *([] if size.figures else ["--no-figures"])],
+         lambda: _benchmark(config, paths, "handover", forced_lead=None, figures=size.figures,
+                            assist=_calibrated(paths))),
+        ("handover benchmark, forced lead", "handover_forced", "table_iii.md", "table_iii_forced_lead",
+         [*handovers, "--forced-lead", str(FORCED_LEAD), "--no-figures"],
          lambda: _benchmark(config, paths, "handover_forced", forced_lead=FORCED_LEAD, figures=False,
                             assist=SharedAutonomyConfig())),
     ):
-        table = paths.out / folder / "table_iii.md"
+        table = paths.out / folder / table_name
 
         def record(m: dict[str, Any], key: str = key, table: Path = table) -> None:
             m[key] = table.read_text()
 
-        stages.append(Stage(name, table.exists, make, [*common, *extra, "--out", str(table.parent)], record))
+        stages.append(Stage(name, table.exists, make, [*argv, "--out", str(table.parent)], record))
     return stages
 
 
