@@ -374,3 +374,25 @@ def test_the_wrapper_refuses_an_env_without_the_dsafe_contract():
     with pytest.raises(TypeError, match="certificate"):
         SharedAutonomyWrapper(gym.make("CarRacing-v3"), ScriptedEvaluator(), GaussianCopilot(STRAIGHT_PLAN),
                               BicycleModel())
+
+
+def test_decisions_run_on_runtime_threads_and_restore_torch_setting(monkeypatch):
+    import torch
+
+    from dsafe_agents import SharedAutonomyController
+
+    with pytest.raises(ValueError, match=r"runtime.threads must be an integer in 1..256 or null, got 0"):
+        SharedAutonomyConfig().override({"runtime.threads": 0})
+    env = gym.make("DSafeCarRacing-v0")
+    obs, _ = env.reset(seed=2)
+    seen = []
+    for threads in (2, None):
+        cfg = SharedAutonomyConfig().override({**PINNED, "runtime.threads": threads})
+        ctrl = SharedAutonomyController(ScriptedEvaluator(t_pred=30), GaussianCopilot(STRAIGHT_PLAN, s=0.2, K=10),
+                                        BicycleModel(), config=cfg)
+        replan = ctrl._replan
+        monkeypatch.setattr(ctrl, "_replan", lambda a, r=replan: (seen.append(torch.get_num_threads()), r(a))[1])
+        ctrl.reset(certificate=env.unwrapped.certificate, seed=2)
+        ctrl.step(obs, [0.0, 0.3])
+        assert torch.get_num_threads() == 1  # the suite's own setting (conftest) is back after the decision
+    assert seen == [2, 1]

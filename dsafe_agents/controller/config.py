@@ -37,6 +37,9 @@ MAX_T_EXEC = 100  # steps; the copilot's own plan horizon bounds it further
 MAX_SEED = 2**63 - 1
 
 
+MAX_THREADS = 256
+
+
 @dataclass(frozen=True)
 class RuntimeConfig:
     """The ``runtime`` section: how a decision is computed (the same decision either way).
@@ -44,13 +47,20 @@ class RuntimeConfig:
     Attributes:
         jit: run the evaluator's and the copilot's U-Nets through :mod:`torch.jit` traces at inference
             (``DiffusionPolicy.enable_jit``): the same numbers as eager mode, less Python overhead per call.
+        threads: torch threads a decision runs on, 1..256 (torch's process-wide setting is restored after it);
+            ``None`` leaves torch's setting alone. One thread is the fastest for these small networks, and
+            several threads slow a decision down badly when the machine has other work (``docs/performance.md``).
     """
 
     jit: bool = shipped_field("runtime.jit")
+    threads: int | None = shipped_field("runtime.threads")
 
     def __post_init__(self) -> None:
         if not isinstance(self.jit, bool):
             raise ValueError(f"runtime.jit must be true or false, got {self.jit!r}")
+        t = self.threads
+        if t is not None and (isinstance(t, bool) or not isinstance(t, int) or not 1 <= t <= MAX_THREADS):
+            raise ValueError(f"runtime.threads must be an integer in 1..{MAX_THREADS} or null, got {t!r}")
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,8 @@ continues the last finite copilot plan, or brakes straight when there is none, a
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -174,7 +176,8 @@ class SharedAutonomyController:
             self.history.record_action(a_h)  # pad the history before the first action with the first action
         triggered, fallback = False, None
         if self._t % self.config.t_exec == 0:
-            triggered, fallback = self._replan(a_h)
+            with torch_threads(self.config.runtime.threads):
+                triggered, fallback = self._replan(a_h)
         executed, fb = self._executed_action(a_h)
         fallback = "; ".join(m for m in (fallback, fb) if m) or None
         executed = np.clip(executed, -1.0, 1.0).astype(np.float32)
@@ -290,3 +293,17 @@ class SharedAutonomyController:
             "human_plan": None if self._human_plan is None else self._human_plan.copy(),
             "prev_action": None if self._prev_executed is None else self._prev_executed.copy(),
         }
+
+
+@contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """Run the block on ``n`` torch threads and restore torch's setting after it (``None``: leave it alone)."""
+    before = torch.get_num_threads()
+    if n is None or n == before:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
