@@ -1,19 +1,25 @@
-"""Decision time per 10 Hz step of the shipped ``SharedAutonomyWrapper``, while the human drives and while assisting.
+"""Decision time per 10 Hz step of ``SharedAutonomyWrapper``, while the human drives and while assisting.
 
-A scripted human (``human:distracted``) drives the default wrapper (shipped models, default
-``SharedAutonomyConfig``, or that config with ``--set`` overrides); a takeover is requested at
-``--takeover-at`` so that every episode has assisted steps. The time of one wrapper step minus the time
+A scripted human (``human:distracted``) drives the wrapper with the shipped models; a takeover is requested
+at ``--takeover-at`` so that every episode has assisted steps. The time of one wrapper step minus the time
 of the env's own step (physics and rendering, which a real car does not spend) is the decision time the
-100 ms control period must hold. Torch runs on one thread (the fastest setting on a 2-core machine).
+100 ms control period must hold. Torch runs on one thread.
 
-Side by side, on the same seeds and interleaved episode by episode: the wrapper as configured (its
-U-Nets through their jit traces, ``runtime.jit``) and the eager peer (``--peer eager``: the same wrapper
-with the U-Nets run eagerly, ``SharedAutonomyController.set_jit(False)``). Printed per variant and phase
-(human drives, assisting): steps, median, p95 and max decision time and the share of steps over the
-control period; then the peer / configured ratio of the medians and of the p95 of each phase.
+Side by side, on the same seeds and interleaved episode by episode, one wrapper per variant (each the
+shipped config with the variant's overrides, then ``--set``):
 
-Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--steps 80] [--takeover-at 20] [--peer eager]
-[--set selection.candidates=4] [--set sampler.steps=5]``
+* ``shipped``: the shipped configuration (the recoverability trigger: no evaluator call while the human
+  drives);
+* ``risk_trigger``: the paper's risk trigger on the shipped models (``trigger.kind=risk``: 15 evaluator
+  samples at every replan);
+* ``eager``: the shipped configuration with the U-Nets run eagerly (``runtime.jit=false``);
+* ``paper_chain``: the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``).
+
+Printed per variant and phase: steps, median, p95 and max decision time and the share of steps over the
+control period; then each variant's median and p95 over the shipped one's.
+
+Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--steps 80] [--takeover-at 20]
+[--variants shipped,risk_trigger,eager,paper_chain] [--set selection.candidates=4]``
 """
 
 from __future__ import annotations
@@ -21,8 +27,6 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -41,7 +45,13 @@ CONTROL_PERIOD_MS = 1000.0 * CONTROL_PERIOD
 TORCH_THREADS = 1  # the fastest setting on the project's 2-core machines
 WARM_UP_SEED = 10_000  # a track outside the timed seeds 0 .. episodes - 1
 WARM_UP_STEPS, WARM_UP_TAKEOVER = 10, 2
-CONFIGURED = "configured"
+SHIPPED = "shipped"
+VARIANTS: dict[str, dict[str, object]] = {
+    SHIPPED: {},
+    "risk_trigger": {"trigger.kind": "risk"},
+    "eager": {"runtime.jit": False},
+    "paper_chain": {"trigger.kind": "risk", "sampler.kind": "ddpm"},
+}
 PHASES = ((False, "human drives"), (True, "assisting"))
 
 
@@ -57,19 +67,6 @@ class TimedEnv(gym.Wrapper):
         out = self.env.step(action)
         self.last_ms = (time.perf_counter() - t) * 1e3
         return out
-
-
-@contextmanager
-def variant(env: SharedAutonomyWrapper, name: str) -> Iterator[None]:
-    """``configured``: the wrapper as built; ``eager``: its U-Nets without their jit traces."""
-    if name == CONFIGURED:
-        yield
-        return
-    env.controller.set_jit(False)
-    try:
-        yield
-    finally:  # re-enabled, the traces start empty: set_jit traces them again here, outside the timed steps
-        env.controller.set_jit(env.config.runtime.jit)
 
 
 def episode(env: SharedAutonomyWrapper, seed: int, steps: int, takeover_at: int) -> list[tuple[bool, float]]:
@@ -91,8 +88,8 @@ def episode(env: SharedAutonomyWrapper, seed: int, steps: int, takeover_at: int)
     return out
 
 
-def summarise(times: dict[str, dict[bool, list[float]]], peer: str) -> None:
-    """Per variant and phase: count, median, p95, max, share over the control period; then peer / configured."""
+def summarise(times: dict[str, dict[bool, list[float]]]) -> None:
+    """Per variant and phase: count, median, p95, max, share over the control period; then variant / shipped."""
     stats: dict[tuple[str, bool], tuple[float, float]] = {}
     for v, by_phase in times.items():
         print(f"variant: {v}")
@@ -106,10 +103,11 @@ def summarise(times: dict[str, dict[bool, list[float]]], peer: str) -> None:
             print(f"  {label:14s} {len(ms):4d} steps  median {stats[v, active][0]:6.1f} ms  "
                   f"p95 {stats[v, active][1]:6.1f} ms  max {ms.max():6.1f} ms  "
                   f"over {CONTROL_PERIOD_MS:.0f} ms: {over:5.1f} %")
-    for active, label in PHASES:
-        if (peer, active) in stats and (CONFIGURED, active) in stats:
-            (pm, pp), (cm, cp) = stats[peer, active], stats[CONFIGURED, active]
-            print(f"{label}, {peer} / {CONFIGURED}: median {pm / cm:.2f}x, p95 {pp / cp:.2f}x")
+    for v in times:
+        for active, label in PHASES:
+            if v != SHIPPED and (v, active) in stats and (SHIPPED, active) in stats:
+                (pm, pp), (cm, cp) = stats[v, active], stats[SHIPPED, active]
+                print(f"{label}, {v} / {SHIPPED}: median {pm / cm:.2f}x, p95 {pp / cp:.2f}x")
 
 
 def main() -> None:
@@ -117,39 +115,43 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3, help="track seeds (from 0) per variant")
     parser.add_argument("--steps", type=int, default=80, help="steps per episode")
     parser.add_argument("--takeover-at", type=int, default=20, help="step at which a takeover is requested")
-    parser.add_argument("--peer", choices=["eager"], default="eager",
-                        help="the variant timed beside the configured wrapper (eager: U-Nets without jit)")
+    parser.add_argument("--variants", default=",".join(VARIANTS),
+                        help=f"comma-separated variants timed beside each other, of {', '.join(VARIANTS)}")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
-                        help="override a SharedAutonomyConfig field by its dotted name, e.g. --set "
-                             "selection.candidates=4 (repeatable)")
+                        help="override a SharedAutonomyConfig field of every variant by its dotted name, e.g. "
+                             "--set selection.candidates=4 (repeatable)")
     args = parser.parse_args()
     for name in ("episodes", "steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     if not 0 <= args.takeover_at < args.steps:
         parser.error(f"--takeover-at must be in [0, --steps), got {args.takeover_at} with --steps {args.steps}")
+    names = [v for v in args.variants.split(",") if v]
+    unknown = [v for v in names if v not in VARIANTS]
+    if unknown or not names:
+        parser.error(f"--variants must name some of {', '.join(VARIANTS)}, got {args.variants!r}")
     try:
-        assist = SharedAutonomyConfig().override(parse_assignments(args.overrides))
+        extra = parse_assignments(args.overrides)
+        configs = {v: SharedAutonomyConfig().override({**VARIANTS[v], **extra}) for v in names}
     except ValueError as e:
         parser.error(str(e))
-    if not assist.runtime.jit:
-        parser.error("the eager peer is timed against the jit-traced wrapper: leave runtime.jit on")
     torch.set_num_threads(TORCH_THREADS)
-    env = SharedAutonomyWrapper(TimedEnv(gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + 1)),
-                                config=assist)
-    print(f"config: {vars(args)}, torch threads {TORCH_THREADS}, assist {assist.to_dict()}")
-    variants = (CONFIGURED, args.peer)
-    times: dict[str, dict[bool, list[float]]] = {v: {False: [], True: []} for v in variants}
-    for v in variants:  # warm-up, not recorded: the first calls of torch and the env are slow
-        with variant(env, v):
-            episode(env, WARM_UP_SEED, WARM_UP_STEPS, WARM_UP_TAKEOVER)
+    from dsafe_agents.policies import load_default_models
+
+    # each variant its own copy of the models: jit traces are state of a model object
+    envs = {v: SharedAutonomyWrapper(TimedEnv(gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + 1)),
+                                     *load_default_models(), config=c) for v, c in configs.items()}
+    print(f"config: {vars(args)}, torch threads {TORCH_THREADS}")
+    times: dict[str, dict[bool, list[float]]] = {v: {False: [], True: []} for v in names}
+    for env in envs.values():  # warm-up, not recorded: the first calls of torch and the env are slow
+        episode(env, WARM_UP_SEED, WARM_UP_STEPS, WARM_UP_TAKEOVER)
     for seed in range(args.episodes):
-        for v in variants:
-            with variant(env, v):
-                for active, ms in episode(env, seed, args.steps, args.takeover_at):
-                    times[v][active].append(ms)
-    summarise(times, args.peer)
-    env.close()
+        for v, env in envs.items():
+            for active, ms in episode(env, seed, args.steps, args.takeover_at):
+                times[v][active].append(ms)
+    summarise(times)
+    for env in envs.values():
+        env.close()
 
 
 if __name__ == "__main__":

@@ -303,10 +303,10 @@ class DSafeCarRacing(TopDownView, CarRacing):
             self.track_headings,
             self.track_half_width,
             int(cfg["num_obstacles"]),
-            float(cfg["obstacle_length"]),
-            float(cfg["obstacle_width"]),
-            float(cfg["start_clearance"]),
-            float(cfg["obstacle_spacing"]),
+            length=float(cfg["obstacle_length"]),
+            width=float(cfg["obstacle_width"]),
+            start_clearance=float(cfg["start_clearance"]),
+            min_spacing=float(cfg["obstacle_spacing"]),
         )
         self._obstacle_arr = np.array([o.as_array() for o in self.obstacles]).reshape(-1, 5)
         if len(self.obstacles) == cfg["num_obstacles"]:

@@ -51,6 +51,7 @@ def place_obstacles(
     headings: np.ndarray,
     half_width: float,
     count: int,
+    *,
     length: float,
     width: float,
     start_clearance: float,

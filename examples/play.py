@@ -3,6 +3,7 @@
     .venv/bin/python examples/play.py --input keyboard --episodes 3 --out data/mine.zarr
     .venv/bin/python examples/play.py --input joystick --seed 100 --out data/mine.zarr
     .venv/bin/python examples/play.py --assist            # drive with the Diffusion-SAFE copilot watching
+    .venv/bin/python examples/play.py --assist --scripted-keys --max-steps 300   # arrow keys pressed by a script
 
 Keyboard: arrows steer / gas / brake; gamepad: left stick steers, right trigger
 gas, left trigger brake (see dsafe_agents/drivers/manual.py). Escape or closing
@@ -15,7 +16,11 @@ With --assist the env is wrapped in SharedAutonomyWrapper (shipped models, or
 --set NAME=VALUE overrides, e.g. --set trigger.risk.threshold=0.5): the window draws
 the predicted human plan and its shadow car (orange) and the copilot plan
 (blue) while assistance is active, and its title shows the phase, the risk
-score and rho.
+score and rho. --scripted-keys presses the arrow keys from a script instead of a
+person (the expert's command turned into key presses, posted as pygame key events
+to the same keyboard driver), so an assisted keyboard drive can be repeated; at
+the end it prints the takeovers, the copilot's share of the steps and the frame
+rate achieved.
 """
 
 from __future__ import annotations
@@ -52,11 +57,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--method", default="diffusion_safe", help="handover method with --assist")
     p.add_argument("--evaluator", default=None, help="evaluator checkpoint for --assist (default: shipped)")
     p.add_argument("--copilot", default=None, help="copilot checkpoint for --assist (default: shipped)")
+    p.add_argument("--scripted-keys", action="store_true",
+                   help="with --assist --input keyboard: arrow keys pressed by a script (the expert's command)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
                    help="with --assist: override a SharedAutonomyConfig field by its dotted name (repeatable)")
     args = p.parse_args(argv)
     if args.overrides and not args.assist:
         p.error("--set configures the shared autonomy of --assist")
+    if args.scripted_keys and not (args.assist and args.input == "keyboard"):
+        p.error("--scripted-keys presses the keyboard's keys of an --assist drive: use it with --assist --input "
+                "keyboard")
     if args.assist:
         if args.out:
             p.error("--assist drives with the copilot's help; record unassisted runs without --assist")
@@ -92,8 +102,41 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+KEY_DEADBAND = 0.15  # |command| below which the script holds no key for that axis
+
+
+class ScriptedKeys:
+    """Arrow-key presses from a driver's command: Right/Left when its steering is beyond the dead band, Up/Down
+    for its gas/brake. Posted as pygame key events, so the keyboard driver reads them as it reads a person."""
+
+    def __init__(self, driver_spec: str = "expert") -> None:
+        import pygame
+
+        from dsafe_agents.drivers import make_driver
+
+        self.driver, self.pg, self.held = make_driver(driver_spec), pygame, set()
+        self.keys = {"left": pygame.K_LEFT, "right": pygame.K_RIGHT, "up": pygame.K_UP, "down": pygame.K_DOWN}
+
+    def reset(self, env, seed: int) -> None:
+        self.driver.reset(env, seed=seed)
+        self.held = set()
+
+    def press(self, obs, info) -> None:
+        """Post the key changes of this step's command."""
+        steer, longitudinal = self.driver.act(obs, info)
+        want = {k for k, on in (("right", steer > KEY_DEADBAND), ("left", steer < -KEY_DEADBAND),
+                                ("up", longitudinal > KEY_DEADBAND), ("down", longitudinal < -KEY_DEADBAND)) if on}
+        for name in self.held - want:
+            self.pg.event.post(self.pg.event.Event(self.pg.KEYUP, key=self.keys[name]))
+        for name in want - self.held:
+            self.pg.event.post(self.pg.event.Event(self.pg.KEYDOWN, key=self.keys[name]))
+        self.held = want
+
+
 def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAutonomyConfig) -> int:
     """Drive by hand under the shared-autonomy wrapper, with its plans drawn and its state in the title."""
+    import time
+
     import gymnasium as gym
     import pygame
 
@@ -104,6 +147,7 @@ def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAuto
     from dsafe_agents.evaluator import Evaluator
 
     driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
+    script = ScriptedKeys() if args.scripted_keys else None
     ev = Evaluator.load(args.evaluator) if args.evaluator else None
     cp = Copilot.load(args.copilot) if args.copilot else None
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs), ev, cp,
@@ -111,15 +155,22 @@ def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAuto
     for k in range(args.episodes):
         obs, info = env.reset(seed=args.seed + k)
         driver.reset(env, seed=args.seed + k)
-        steps, done = 0, False
+        if script is not None:
+            script.reset(env, seed=args.seed + k)
+        steps, done, takeovers, assisted, start = 0, False, 0, 0, time.perf_counter()
         while not done and not driver.quit_requested:
+            if script is not None:
+                script.press(obs, info)
             obs, _, term, trunc, info = env.step(driver.act(obs, info))
             a = info["assist"]
+            takeovers, assisted = takeovers + bool(a["triggered"]), assisted + bool(a["active"])
             env.draw_plans(a)
             pygame.display.set_caption(f"{a['phase']}  risk {a['risk']:.2f}  rho {a['rho']:.2f}")
             steps += 1
             done = term or trunc or (args.max_steps is not None and steps >= args.max_steps)
-        print(f"seed {args.seed + k}: {steps} steps, progress {info['progress']:.0%}")
+        fps = steps / (time.perf_counter() - start)
+        print(f"seed {args.seed + k}: {steps} steps, progress {info['progress']:.0%}, takeovers {takeovers}, "
+              f"copilot share {assisted / max(steps, 1):.1%}, {fps:.1f} frames/s")
         if driver.quit_requested:
             break
     env.close()

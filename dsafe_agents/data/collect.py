@@ -59,6 +59,7 @@ def collect(
     out: str | Path,
     drivers: list[Any],
     episodes: int,
+    *,
     seed: int = 0,
     only_safe: bool = False,
     env_id: str = "DSafeCarRacing-v0",
@@ -66,7 +67,6 @@ def collect(
     max_attempts: int | None = None,
     progress: bool = True,
     on_episode: Any = None,
-    *,
     zarr_format: int | None = None,
 ) -> dict:
     """Drive episodes and append them to the store at ``out`` until it holds ``episodes`` of this collection.

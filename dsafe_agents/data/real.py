@@ -49,6 +49,7 @@ def write_real_episode(
     samples: list[SyncedSample],
     track_map: Any,
     map_name: str,
+    *,
     collision_margin: float = 0.0,
     seed: int = 0,
     driver: str = "joystick",

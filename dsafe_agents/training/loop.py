@@ -129,6 +129,7 @@ def train_policy(
     train: WindowTensors,
     val: WindowTensors | None = None,
     config: TrainConfig | None = None,
+    *,
     fit_normalization: bool = True,
     params: list[torch.nn.Parameter] | None = None,
     generator: torch.Generator | None = None,

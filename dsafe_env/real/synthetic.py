@@ -163,7 +163,8 @@ def synthetic_track_photo(config: SyntheticTrackConfig | None = None, seed: int 
     rng = np.random.default_rng(seed)
     centerline, headings = stadium_centerline(cfg.straight_length, cfg.radius, spacing=1.0)
     obstacles = place_obstacles(rng, centerline, headings, cfg.half_width, int(cfg.num_obstacles),
-                                cfg.obstacle_length, cfg.obstacle_width, cfg.start_clearance, cfg.obstacle_spacing)
+                                length=cfg.obstacle_length, width=cfg.obstacle_width,
+                                start_clearance=cfg.start_clearance, min_spacing=cfg.obstacle_spacing)
 
     # World rectangle of the photo, and the pixel positions of its corners (keystone perspective).
     outer = cfg.radius + cfg.half_width + cfg.tape_width + cfg.margin
