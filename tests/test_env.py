@@ -301,3 +301,33 @@ def test_focused_render_has_a_constant_size_even_at_the_map_edge():
         env.step(np.array([0.0, 1.0], np.float32))  # straight off the road towards the map's edge
         shapes.add(env.render().shape)
     assert shapes == {(360, 360, 3)}
+
+
+def test_record_video_writes_an_mp4_of_an_episode(tmp_path):
+    from gymnasium.wrappers import RecordVideo
+
+    env = RecordVideo(gym.make("DSafeCarRacing-v0", render_mode="rgb_array", max_episode_steps=12), str(tmp_path),
+                      episode_trigger=lambda e: True, disable_logger=True)
+    env.reset(seed=0)
+    for _ in range(12):
+        *_, term, trunc, _ = env.step(np.array([0.0, 0.5], dtype=np.float32))
+        if term or trunc:
+            break
+    env.close()
+    videos = list(tmp_path.glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 1000
+
+
+def test_a_benchmark_frame_carries_the_phase_and_both_commands():
+    from dsafe_agents.evaluation.plots import CAPTION_LINE_PX, caption_frame
+
+    frame = np.full((60, 80, 3), 40, np.uint8)
+    info = {"assist": {"phase": "human", "rho": 0.0, "risk": 0.0, "active": False},
+            "human_action": np.array([0.1, 0.5]), "executed_action": np.array([0.1, 0.5])}
+    human = caption_frame(frame, info)
+    assisting = caption_frame(frame, {**info, "assist": {**info["assist"], "phase": "handover", "active": True,
+                                                          "rho": 0.4}})
+    strip = human.shape[0] - 60
+    assert strip >= 3 * CAPTION_LINE_PX and human.shape[1] == 80
+    np.testing.assert_array_equal(human[strip:], frame)  # the frame itself is untouched below the caption
+    assert (human[:strip] != assisting[:strip]).any()  # the phase and rho are written into the caption

@@ -174,7 +174,7 @@ def assisted_episode(
         trace["plan_rho"].append(a["plan_rho"])
         trace["plan_certificate"].append(a["plan_certificate"])
         if render:
-            frames.append(_frame(env, a))
+            frames.append(_frame(env, info))
         if stop_at is None and context is not None and a["rho"] >= 1.0 - 1e-9:
             stop_at = max(t, context["step"] + nominal_window(assist) - 1) + config.after_window
         if (stop_at is not None and t >= stop_at) or term or trunc:
@@ -203,11 +203,14 @@ def assisted_episode(
     return {"record": record, "trace": trace, "context": context, "frames": frames}
 
 
-def _frame(env: Any, assist: dict[str, Any]) -> np.ndarray:
-    """Top-down frame with the copilot plan, the human plan and the shadow car drawn over it."""
+def _frame(env: Any, info: dict[str, Any]) -> np.ndarray:
+    """Top-down frame with the copilot plan, the human plan and the shadow car drawn over it, and a caption:
+    the phase, ρ, the trigger's score and the human's command beside the executed one."""
+    from dsafe_agents.evaluation.plots import caption_frame
+
     env.unwrapped.render_focus = 45.0
-    env.draw_plans(assist)
-    return env.render()
+    env.draw_plans(info["assist"])
+    return caption_frame(env.render(), info)
 
 
 def forced_step(failure_step: int | None, config: BenchmarkConfig) -> int | None:

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+CAPTION_LINE_PX = 12  # height of one caption line of a frame (PIL's default bitmap font)
+
 
 def _plt():
     import matplotlib
@@ -176,6 +178,26 @@ def plot_command_traces(traces: dict[str, dict[str, Any]], out_dir: Path, title:
     axes[0].set_title(title)
     fig.tight_layout()
     return _save(fig, out_dir / "command_traces.png")
+
+
+def caption_frame(frame: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+    """``frame`` with a caption strip on top: phase, ρ, the trigger's score, and the human's command beside the
+    executed one (``[steer, longitudinal]``), so that a viewer sees when and how control passed."""
+    from PIL import Image, ImageDraw
+
+    a = info["assist"]
+    human, executed = np.asarray(info["human_action"]), np.asarray(info["executed_action"])
+    lines = (f"{a['phase']:8s}  rho {a['rho']:.2f}  score {a['risk']:.2f}",
+             f"human    steer {human[0]:+.2f}  long {human[1]:+.2f}",
+             f"executed steer {executed[0]:+.2f}  long {executed[1]:+.2f}")
+    strip = CAPTION_LINE_PX * len(lines) + 4
+    image = Image.new("RGB", (frame.shape[1], frame.shape[0] + strip), (0, 0, 0))
+    image.paste(Image.fromarray(np.ascontiguousarray(frame[..., :3])), (0, strip))
+    draw = ImageDraw.Draw(image)
+    colour = (90, 160, 255) if a["active"] else (255, 255, 255)
+    for i, text in enumerate(lines):
+        draw.text((4, 2 + CAPTION_LINE_PX * i), text, fill=colour)
+    return np.asarray(image)
 
 
 def write_gif(frames: list[np.ndarray], path: Path, fps: int = 10, max_side: int = 480) -> Path:
