@@ -23,7 +23,9 @@ PINNED = {
     "trigger.consecutive": 1,  # the scripted plans are risky at once: trigger on the first replan
     "trigger.warmup": 0,
     # the scripted plans leave the road within 15 steps, and the held-command check would see the scripted
-    # human's own command: these tests pin the trigger they are built on
+    # human's own command: these tests pin the trigger they are built on (the paper's risk trigger)
+    "trigger.kind": "risk",
+    "selection.recovery": False,
     "trigger.risk.horizon": 15,
     "trigger.risk.margin": 0.0,
     "trigger.risk.inaction": False,
