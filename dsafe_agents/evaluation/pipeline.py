@@ -69,9 +69,9 @@ class PipelineSize:
 
 
 SIZES = {
-    "quick": PipelineSize(copilot_eps=6, eval_eps=8, encoder_steps=150, policy_steps=200, bench_eps=1,
-                          bench_steps=200, max_images=3000, eval_windows=32, calib_eps=1, calib_steps=120,
-                          calib_lookaheads=(2,), calib_thresholds=(), drive_eps=1, drive_steps=120, figures=False),
+    "quick": PipelineSize(copilot_eps=6, eval_eps=8, encoder_steps=80, policy_steps=120, bench_eps=1,
+                          bench_steps=150, max_images=2000, eval_windows=32, calib_eps=1, calib_steps=80,
+                          calib_lookaheads=(2,), calib_thresholds=(), drive_eps=1, drive_steps=80, figures=False),
     "default": PipelineSize(copilot_eps=150, eval_eps=120, encoder_steps=2000, policy_steps=8000, bench_eps=20,
                             bench_steps=600, max_images=20000, eval_windows=200, calib_eps=12, calib_steps=400,
                             calib_lookaheads=(0, 1, 2, 3, 4, 5), calib_thresholds=(0.5, 0.7, 0.9), drive_eps=30,
