@@ -18,9 +18,9 @@ the predicted human plan and its shadow car (orange) and the copilot plan
 (blue) while assistance is active, and its title shows the phase, the risk
 score and rho. --scripted-keys presses the arrow keys from a script instead of a
 person (the expert's command turned into key presses, posted as pygame key events
-to the same keyboard driver), so an assisted keyboard drive can be repeated; at
-the end it prints the takeovers, the copilot's share of the steps and the frame
-rate achieved.
+to the same keyboard driver), so a keyboard drive can be repeated, alone or
+with --assist; with --assist it prints the takeovers, the copilot's share of the
+steps and the frame rate achieved.
 """
 
 from __future__ import annotations
@@ -58,15 +58,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--evaluator", default=None, help="evaluator checkpoint for --assist (default: shipped)")
     p.add_argument("--copilot", default=None, help="copilot checkpoint for --assist (default: shipped)")
     p.add_argument("--scripted-keys", action="store_true",
-                   help="with --assist --input keyboard: arrow keys pressed by a script (the expert's command)")
+                   help="with --input keyboard: arrow keys pressed by a script (the expert's command)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
                    help="with --assist: override a SharedAutonomyConfig field by its dotted name (repeatable)")
     args = p.parse_args(argv)
     if args.overrides and not args.assist:
         p.error("--set configures the shared autonomy of --assist")
-    if args.scripted_keys and not (args.assist and args.input == "keyboard"):
-        p.error("--scripted-keys presses the keyboard's keys of an --assist drive: use it with --assist --input "
-                "keyboard")
+    if args.scripted_keys and (args.input != "keyboard" or args.out):
+        p.error("--scripted-keys presses the keyboard's keys: use it with --input keyboard and without --out")
     if args.assist:
         if args.out:
             p.error("--assist drives with the copilot's help; record unassisted runs without --assist")
@@ -80,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
         return play_assisted(args, json.loads(args.env_kwargs), config)
     env_kwargs = json.loads(args.env_kwargs)
     driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
+    if args.scripted_keys:
+        driver = KeyedDriver(driver, ScriptedKeys())
     env = gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs)
     writer = DemoWriter.open(args.out, "DSafeCarRacing-v0", env_kwargs) if args.out else None
     if writer is not None:
@@ -131,6 +132,29 @@ class ScriptedKeys:
         for name in want - self.held:
             self.pg.event.post(self.pg.event.Event(self.pg.KEYDOWN, key=self.keys[name]))
         self.held = want
+
+
+class KeyedDriver:
+    """The keyboard driver with its keys pressed by a :class:`ScriptedKeys` before each command."""
+
+    def __init__(self, driver, script: ScriptedKeys) -> None:
+        self.driver, self.script = driver, script
+        self.name = driver.name
+
+    @property
+    def quit_requested(self) -> bool:
+        return self.driver.quit_requested
+
+    def params(self) -> dict:
+        return self.driver.params()
+
+    def reset(self, env, seed: int | None = None) -> None:
+        self.driver.reset(env, seed=seed)
+        self.script.reset(env, seed=seed)
+
+    def act(self, obs, info):
+        self.script.press(obs, info)
+        return self.driver.act(obs, info)
 
 
 def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAutonomyConfig) -> int:
