@@ -11,10 +11,12 @@ resumes where it stopped; ``dsafe_agents/evaluation/pipeline.py``):
 4. ``bicycle.json``: the surrogate F_hat fitted on both datasets;
 5. ``copilot/copilot.pt`` and ``evaluator/evaluator.pt``;
 6. ``eval/``: component metrics (minADE/minAOE, rollout safety);
-7. ``trigger/trigger.json``: the risk trigger calibrated on unassisted validation drives
+7. ``trigger/``: the trigger calibrated in closed loop on validation drives with the run's models
    (as ``dsafe calibrate-trigger``, track seeds 50000+);
-8. ``handover/``: the handover benchmark on unseen track seeds (100000+) with that trigger;
-9. ``handover_forced/``: the same episodes handed over 0.4 s before the unassisted human fails
+8. ``drives/``: every driver alone and assisted with that trigger on unseen track seeds (100000+),
+   the primary table;
+9. ``handover/``: Table III on the same seeds with that trigger;
+10. ``handover_forced/``: the same episodes handed over 0.4 s before the unassisted human fails
    (as ``dsafe benchmark --forced-lead``): the handover mechanisms under imminent danger.
 
 ``--quick`` shrinks every stage (a smoke test, minutes); the default size is
