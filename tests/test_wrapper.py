@@ -398,3 +398,26 @@ def test_decisions_run_on_runtime_threads_and_restore_torch_setting(monkeypatch)
         ctrl.step(obs, [0.0, 0.3])
         assert torch.get_num_threads() == 1  # the suite's own setting (conftest) is back after the decision
     assert seen == [2, 1]
+
+
+def test_play_example_scripted_keys_drive_the_keyboard_driver(tmp_path, capsys, tiny_models):
+    import importlib.util
+    import re
+    from pathlib import Path
+
+    path = Path(__file__).parent.parent / "examples" / "play.py"
+    spec = importlib.util.spec_from_file_location("play_example_keys", path)
+    play = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(play)
+    assert play.main(["--scripted-keys", "--max-steps", "30"]) == 0
+    out = capsys.readouterr().out
+    progress = int(re.search(r"progress (\d+)%", out).group(1))
+    assert "30 steps" in out and progress > 0  # the script's Up key moved the car along the track
+    ev, cp = tiny_models(8, 6, steps=4)
+    ev.save(tmp_path / "ev.pt")
+    cp.save(tmp_path / "cp.pt")
+    assert play.main(["--assist", "--scripted-keys", "--evaluator", str(tmp_path / "ev.pt"), "--copilot",
+                      str(tmp_path / "cp.pt"), "--max-steps", "6"]) == 0
+    assert re.search(r"6 steps, .*takeovers \d+, copilot share [\d.]+%, [\d.]+ frames/s", capsys.readouterr().out)
+    with pytest.raises(SystemExit):
+        play.main(["--scripted-keys", "--out", str(tmp_path / "x.zarr")])
