@@ -46,8 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     from dsafe_agents.drivers.manual import JoystickDriver, KeyboardDriver
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--input", choices=["keyboard", "joystick"], default="keyboard")
-    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--input", choices=["keyboard", "joystick"], default="keyboard", help="the human's device")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to drive")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 each)")
     p.add_argument("--out", default=None, help="store to record into (none: just drive)")
     p.add_argument("--env-kwargs", default="{}", help="JSON dict of env arguments")

@@ -42,11 +42,12 @@ def main(argv: list[str] | None = None) -> int:
     from dsafe_agents.drivers.sb3 import SB3Driver
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--obs", choices=["state", "both"], default="state")
-    p.add_argument("--timesteps", type=int, default=20000)
-    p.add_argument("--episode-steps", type=int, default=300)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="outputs/ppo_driver.zip")
+    p.add_argument("--obs", choices=["state", "both"], default="state",
+                   help="the policy's input: the state vector, or the state and the image")
+    p.add_argument("--timesteps", type=int, default=20000, help="PPO environment steps")
+    p.add_argument("--episode-steps", type=int, default=300, help="step limit of an episode")
+    p.add_argument("--seed", type=int, default=0, help="seed of PPO and of the tracks")
+    p.add_argument("--out", default="outputs/ppo_driver.zip", help="where the trained model is saved")
     args = p.parse_args(argv)
     if args.timesteps < 64:
         raise SystemExit(f"--timesteps must be >= 64, got {args.timesteps}")

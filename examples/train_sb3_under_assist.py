@@ -35,15 +35,15 @@ def main(argv: list[str] | None = None) -> int:
     from dsafe_agents.evaluator import Evaluator
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--timesteps", type=int, default=4096)
-    p.add_argument("--episode-steps", type=int, default=300)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--timesteps", type=int, default=4096, help="PPO environment steps")
+    p.add_argument("--episode-steps", type=int, default=300, help="step limit of an episode")
+    p.add_argument("--seed", type=int, default=0, help="seed of PPO and of the tracks")
     p.add_argument("--evaluator", default=None, help="evaluator checkpoint (default: shipped)")
     p.add_argument("--copilot", default=None, help="copilot checkpoint (default: shipped)")
     p.add_argument("--sampler-steps", type=int, default=10, help="strided reverse steps per plan (speed)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
                    help="override a SharedAutonomyConfig field by its dotted name (repeatable)")
-    p.add_argument("--out", default="outputs/ppo_assisted.zip")
+    p.add_argument("--out", default="outputs/ppo_assisted.zip", help="where the trained model is saved")
     args = p.parse_args(argv)
     if args.timesteps < 64:
         raise SystemExit(f"--timesteps must be >= 64, got {args.timesteps}")

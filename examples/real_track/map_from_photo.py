@@ -53,10 +53,11 @@ def check_against_ground_truth(seed: int, hom: Homography, track: TrackMap) -> N
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--image", type=Path, default=HERE / "track.jpg")
-    ap.add_argument("--markers", type=Path, default=HERE / "markers.json")
+    ap.add_argument("--image", type=Path, default=HERE / "track.jpg", help="the top-down photograph")
+    ap.add_argument("--markers", type=Path, default=HERE / "markers.json",
+                    help="JSON of the marker pixels and their world coordinates")
     ap.add_argument("--resolution", type=float, default=0.5, help="world units per map cell")
-    ap.add_argument("--out", type=Path, default=Path("outputs/real_track"))
+    ap.add_argument("--out", type=Path, default=Path("outputs/real_track"), help="output folder")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
 
