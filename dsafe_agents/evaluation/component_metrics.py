@@ -373,14 +373,7 @@ def copilot_trials(
                 win = {k: v for k, v in item.items() if k in ("state", "latent")}
                 state, prev = item["state"][-1], item["past_action"][-1]
                 t0 = time.perf_counter()
-                if guided:
-                    from dsafe_agents.partial_diffusion import guided_plan
-
-                    plan, _ = guided_plan(policy, win, state, u.certificate, dyn, config=guidance, prev_action=prev,
-                                          generator=g, n=1)
-                    plan = plan[0].detach()
-                else:
-                    plan = policy.sample(win, n=1, generator=g)[0]
+                plan = _trial_plan(policy, win, state, prev, u.certificate, dyn, g, guided=guided, guidance=guidance)
                 rec["time"].append(time.perf_counter() - t0)
                 with torch.no_grad():
                     v = float(horizon_certificate(u.certificate, dyn, state, plan, prev))
@@ -391,6 +384,23 @@ def copilot_trials(
                     rec[k].append(val)
                 bar.update(1)
     env.close()
+    return _trial_summary(rec, eps, guided)
+
+
+def _trial_plan(policy: Any, win: dict, state: Any, prev: Any, certificate: Any, dyn: Any,
+                generator: torch.Generator, *, guided: bool, guidance: Any) -> torch.Tensor:
+    """One plan of a trial: the guided plan at ρ = 1 with ``guidance`` when ``guided``, else ``policy.sample``."""
+    if guided:
+        from dsafe_agents.partial_diffusion import guided_plan
+
+        plan, _ = guided_plan(policy, win, state, certificate, dyn, config=guidance, prev_action=prev,
+                              generator=generator, n=1)
+        return plan[0].detach()
+    return policy.sample(win, n=1, generator=generator)[0]
+
+
+def _trial_summary(rec: dict[str, list], eps: list[int], guided: bool) -> dict[str, Any]:
+    """:func:`copilot_trials`'s figures from its per-trial records."""
     pred, off, coll = (np.asarray(rec[k], dtype=bool) for k in ("predicted", "off_road", "collision"))
     track = np.asarray(rec["track"])
     f1 = f1_scores(pred, off | coll)
