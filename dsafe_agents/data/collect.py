@@ -109,17 +109,9 @@ def collect(
     except BaseException:
         env.close()
         raise
-    names = [driver_name(d) for d in built]
-    params = [d.params() if hasattr(d, "params") else {} for d in built]
-    driver_ids = [writer.driver_index(n, p) for n, p in zip(names, params, strict=True)]
+    driver_ids = [writer.driver_index(driver_name(d), d.params() if hasattr(d, "params") else {}) for d in built]
     segment = writer.collection_index({"drivers": specs, "seed": int(seed), "only_safe": bool(only_safe)})
-    seeds = writer.root["meta/episode_seeds"][:]
-    segs = writer.root["meta/episode_segment"][:]
-    attempts = writer.attempts(segment)
-    mine = seeds[segs == segment]
-    if len(mine):  # the attempts counter is written after the episode: trust the store if it is ahead
-        attempts = max(attempts, int(mine.max()) - seed + 1)
-    have = writer.segment_episodes(segment)
+    attempts, have = _resume_point(writer, segment, seed)
     kept = dropped = steps = 0
     bar = tqdm(total=episodes, initial=min(have, episodes), disable=not progress, unit="ep", desc=str(out))
     try:
@@ -148,6 +140,16 @@ def collect(
         env.close()
     return {"kept": kept, "dropped": dropped, "attempts": attempts, "episodes": have, "steps": steps,
             "store_episodes": writer.n_episodes, "store_steps": writer.n_steps}
+
+
+def _resume_point(writer: DemoWriter, segment: int, seed: int) -> tuple[int, int]:
+    """Where a collection resumes: the attempts made so far and the episodes kept in ``segment``."""
+    seeds = writer.root["meta/episode_seeds"][:]
+    mine = seeds[writer.root["meta/episode_segment"][:] == segment]
+    attempts = writer.attempts(segment)
+    if len(mine):  # the attempts counter is written after the episode: trust the store if it is ahead
+        attempts = max(attempts, int(mine.max()) - seed + 1)
+    return attempts, writer.segment_episodes(segment)
 
 
 @dataclass(frozen=True)
