@@ -35,16 +35,22 @@ def fake_episode(seed: int, length: int, start: int) -> Episode:
     return ep
 
 
-@pytest.fixture
-def hand_store(tmp_path):
-    """Episodes of 3 and 5 steps: rows 0-2 and 3-7."""
-    path = tmp_path / "hand.zarr"
+def write_hand_store(path, episodes: list[tuple[int, int]]):
+    """A store of hand-made episodes ``(seed, length)``, one after another; returns ``path``."""
     w = DemoWriter.open(path, "DSafeCarRacing-v0", {})
     d = w.driver_index("fake", {})
     seg = w.collection_index({"source": "hand-made"})
-    w.append(fake_episode(10, 3, 0), driver=d, segment=seg)
-    w.append(fake_episode(11, 5, 3), driver=d, segment=seg)
+    start = 0
+    for seed, length in episodes:
+        w.append(fake_episode(seed, length, start), driver=d, segment=seg)
+        start += length
     return path
+
+
+@pytest.fixture
+def hand_store(tmp_path):
+    """Episodes of 3 and 5 steps: rows 0-2 and 3-7."""
+    return write_hand_store(tmp_path / "hand.zarr", [(10, 3), (11, 5)])
 
 
 def test_store_opens_with_plain_zarr_in_the_replay_buffer_layout(hand_store):

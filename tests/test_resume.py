@@ -32,14 +32,6 @@ STOP_AT = 14  # the EMA update (the last part of a step) after which the run die
 EVERY = 5  # steps between saved states
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 def _windows(n=96, seed=0):
     g = torch.Generator().manual_seed(seed)
     state = torch.randn((n, 3, 5), generator=g)

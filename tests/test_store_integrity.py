@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from test_data import SHORT, fake_episode
+from test_data import SHORT, fake_episode, write_hand_store
 
 from dsafe_agents.data.collect import collect
 from dsafe_agents.data.integrity import BLOCK_BYTES, stream_crc32
@@ -33,15 +33,7 @@ def files(path: Path) -> dict[str, bytes]:
 @pytest.fixture
 def store(tmp_path):
     """Three hand-made episodes of 70, 5 and 60 rows: the image array's 64-row chunks straddle episodes."""
-    path = tmp_path / "c.zarr"
-    w = DemoWriter.open(path, "DSafeCarRacing-v0", {})
-    d = w.driver_index("fake", {})
-    seg = w.collection_index({"source": "hand-made"})
-    start = 0
-    for seed, length in ((1, 70), (2, 5), (3, 60)):
-        w.append(fake_episode(seed, length, start), driver=d, segment=seg)
-        start += length
-    return path
+    return write_hand_store(tmp_path / "c.zarr", [(1, 70), (2, 5), (3, 60)])
 
 
 def test_checksums_are_recorded_per_episode_and_array(store):

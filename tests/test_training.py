@@ -30,14 +30,6 @@ from dsafe_agents.training import (
 SMALL_UNET = UNetConfig(channels=(16, 32), n_groups=4, step_embed_dim=16)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 def test_cosine_warmup_factor():
     f = [cosine_warmup_factor(s, 10, 110) for s in range(111)]
     assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)

@@ -113,6 +113,17 @@ class _LoopVars:
     def state(self, t0: float) -> dict[str, Any]:
         return {**asdict(self), "wall_s": self.wall_s + time.perf_counter() - t0}
 
+    def add_loss(self, step: int, loss: float, *, log_every: int, last_step: int) -> float | None:
+        """Add one step's training loss; at the end of a logged interval, record and return its mean."""
+        self.run += loss
+        self.cnt += 1
+        if self.cnt != log_every and step != last_step:
+            return None
+        mean = self.run / self.cnt
+        self.hist["train_loss"].append((step + 1, mean))
+        self.run, self.cnt = 0.0, 0
+        return mean
+
 
 def _train_identity(cfg: TrainConfig, model: torch.nn.Module, checkpoint: TrainCheckpoint | None,
                     **data: str) -> dict[str, Any]:
@@ -192,12 +203,9 @@ def train_policy(
             opt.step()
             sched.step()
             ema.update(policy)
-            lv.run += loss.item()
-            lv.cnt += 1
-            if lv.cnt == log_every or step == cfg.steps - 1:
-                lv.hist["train_loss"].append((step + 1, lv.run / lv.cnt))
-                bar.set_postfix(loss=f"{lv.run / lv.cnt:.4f}", lr=f"{sched.get_last_lr()[0]:.1e}")
-                lv.run, lv.cnt = 0.0, 0
+            mean = lv.add_loss(step, loss.item(), log_every=log_every, last_step=cfg.steps - 1)
+            if mean is not None:
+                bar.set_postfix(loss=f"{mean:.4f}", lr=f"{sched.get_last_lr()[0]:.1e}")
             _validate_policy(cfg, step, ema, val, lv, bar)
             done(step)
     return _finish_policy(policy, ema, train, val, cfg, lv, t0)
@@ -331,12 +339,9 @@ def train_encoder(
             opt.step()
             sched.step()
             ema.update(model)
-            lv.run += loss.item()
-            lv.cnt += 1
-            if lv.cnt == log_every or step == cfg.steps - 1:
-                lv.hist["train_loss"].append((step + 1, lv.run / lv.cnt))
-                bar.set_postfix(mse=f"{lv.run / lv.cnt:.5f}")
-                lv.run, lv.cnt = 0.0, 0
+            mean = lv.add_loss(step, loss.item(), log_every=log_every, last_step=cfg.steps - 1)
+            if mean is not None:
+                bar.set_postfix(mse=f"{mean:.5f}")
             last = step == cfg.steps - 1
             if val_images is not None and len(val_images) and (last or (cfg.val_every and
                                                                         (step + 1) % cfg.val_every == 0)):
