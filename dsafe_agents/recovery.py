@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from dsafe_agents.risk import error_margin
+
 
 def recovery_plans(horizon: int, steers: tuple[float, ...], longitudinals: tuple[float, ...]) -> torch.Tensor:
     """The manoeuvre family ``(len(steers) * len(longitudinals), horizon, 2)``: every pair held ``horizon`` steps."""
@@ -45,14 +47,15 @@ def held_then_recover(actions: Any, recoveries: torch.Tensor, max_held: int) -> 
 
 def steps_to_unrecoverable(
     certificate: Any, dynamics: Any, states: Any, actions: Any, recoveries: torch.Tensor, *, max_held: int,
-    margin: float, prev_actions: Any = None,
+    margin: float, margin_per_unit: float | None = None, prev_actions: Any = None,
 ) -> np.ndarray:
     """For each of ``R`` situations, the fewest held steps of its command after which no recovery manoeuvre is
     certified; -1 where every number of held steps up to ``max_held`` leaves one.
 
     ``states`` ``(R, 5)``, ``actions`` and ``prev_actions`` ``(R, 2)`` (or a single situation without the R
     axis). 0 means the state is already unrecoverable. Held steps must keep ``V > 0``; a manoeuvre must keep
-    ``V > margin`` over its whole horizon. Returns an int array ``(R,)``.
+    ``V > margin`` over its whole horizon, a margin that grows with the path covered from the start when
+    ``margin_per_unit`` is set (:func:`~dsafe_agents.risk.error_margin`). Returns an int array ``(R,)``.
     """
     states = torch.as_tensor(states, dtype=torch.float32).reshape(-1, 5)
     r = states.shape[0]
@@ -62,13 +65,14 @@ def steps_to_unrecoverable(
     with torch.no_grad():
         pos = dynamics.rollout(states.reshape(r, 1, 1, 5), plans, prev)[..., :2]
         v = certificate.value_torch(pos)  # (R, n, B, total)
+        m = error_margin(pos, states[:, :2].reshape(r, 1, 1, 2), margin, margin_per_unit)
     t = recoveries.shape[1]
     steps = torch.arange(total)
     held = torch.arange(n)[:, None]
     in_held = (steps[None, :] < held)[None, :, None, :]
     in_recovery = ((steps[None, :] >= held) & (steps[None, :] < held + t))[None, :, None, :]
     held_safe = torch.where(in_held, v > 0, torch.ones_like(v, dtype=torch.bool)).all(-1)[..., 0]  # (R, n)
-    recovery_safe = torch.where(in_recovery, v > margin, torch.ones_like(v, dtype=torch.bool)).all(-1).any(-1)
+    recovery_safe = torch.where(in_recovery, v > m, torch.ones_like(v, dtype=torch.bool)).all(-1).any(-1)
     bad = ~(held_safe & recovery_safe)  # (R, n)
     first = torch.where(bad.any(-1), bad.float().argmax(-1), torch.full((r,), -1))
     return first.numpy().astype(np.int64)

@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
+MAX_PER_UNIT = 10.0  # world units of margin per world unit of path (error_margin)
+
 
 def rollout_positions(dynamics: Any, state: Any, plans: Any, prev_action: Any = None) -> torch.Tensor:
     """Positions ``(..., T, 2)`` reached by each plan ``(..., T, 2)`` through ``F_hat`` from ``state``."""
@@ -30,6 +32,43 @@ def rollout_positions(dynamics: Any, state: Any, plans: Any, prev_action: Any = 
     state = torch.as_tensor(state, dtype=torch.float32)
     prev = None if prev_action is None else torch.as_tensor(prev_action, dtype=torch.float32)
     return dynamics.rollout(state, plans, prev)[..., :2]
+
+
+def check_per_unit(name: str, value: Any) -> None:
+    """ValueError unless ``value`` is None or a number in [0, MAX_PER_UNIT] (world units of margin per unit of path)."""
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_PER_UNIT:
+        raise ValueError(f"{name} must be None or in [0, {MAX_PER_UNIT:g}] (margin per world unit of path), got "
+                         f"{value!r}")
+
+
+def error_margin(positions: torch.Tensor, start: Any, margin: float, per_unit: float | None) -> torch.Tensor:
+    """The margin for ``F_hat``'s error over rollouts ``(..., T, 2)``: ``(..., T)`` world units, the same at every step.
+
+    ``min(margin, per_unit * S)``, where ``S`` is the path length (world units) the rollout covers from ``start``
+    ``(..., 2)``: the surrogate's position error grows with the distance it predicts over (``docs/guidance.md``),
+    so a plan that barely moves, such as pulling away from a standstill, needs little margin, while a plan at
+    speed gets the whole ``margin``. ``per_unit=None`` is ``margin`` whatever the path.
+    """
+    if per_unit is None:
+        return torch.full(positions.shape[:-1], float(margin), dtype=positions.dtype)
+    start = torch.as_tensor(start, dtype=positions.dtype)[..., None, :2].expand_as(positions[..., :1, :])
+    path = torch.cat([start, positions], dim=-2).diff(dim=-2).norm(dim=-1).sum(dim=-1, keepdim=True)
+    return torch.clamp(per_unit * path, max=float(margin)).expand(positions.shape[:-1])
+
+
+def certificate_clearance(
+    certificate: Any, dynamics: Any, state: Any, plans: Any, prev_action: Any = None, *, margin: float,
+    per_unit: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 3 and what it clears: ``(R, R - margin)`` per plan ``(...,)``, with ``R = min_k V(p_{t+k})`` and the
+    clearance ``min_k (V(p_{t+k}) - m_k)`` over the :func:`error_margin` ``m_k``; a plan passes when its clearance
+    is positive. With ``per_unit=None`` the clearance is ``R - margin``."""
+    pos = rollout_positions(dynamics, state, plans, prev_action)
+    v = certificate.value_torch(pos)
+    m = error_margin(pos, torch.as_tensor(state, dtype=torch.float32)[..., :2], margin, per_unit)
+    return v.min(dim=-1).values, (v - m).min(dim=-1).values
 
 
 def horizon_certificate(

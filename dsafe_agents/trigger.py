@@ -23,7 +23,7 @@ import torch
 
 from dsafe_agents.defaults import shipped_field
 from dsafe_agents.recovery import recovery_plans, steps_to_unrecoverable
-from dsafe_agents.risk import RiskAssessment, assess_risk
+from dsafe_agents.risk import RiskAssessment, assess_risk, check_per_unit
 
 MAX_SAMPLES = 1024  # evaluator samples per replan (memory: samples × t_pred × 2 floats, plus rollouts)
 MAX_MARGIN = 100.0  # world units; the tracks are about 13 units wide
@@ -137,6 +137,10 @@ class RecoverySettings:
             recovery manoeuvre (0..100 steps of 0.1 s; 0 fires only when the state is already unrecoverable).
         margin: world units a manoeuvre's rollout must stay inside the safe set (0..100): a margin for
             ``F_hat``'s error.
+        margin_per_unit: the margin grows by this much per world unit of path the rollout covers, up to
+            ``margin`` (:func:`~dsafe_agents.risk.error_margin`; 0..10, None: the constant margin): the
+            surrogate's error grows with the distance, so a car at a standstill near the edge is not judged
+            unrecoverable by a margin meant for a car at speed.
         horizon: steps of each manoeuvre (1..100).
         steers: the manoeuvres' constant steering commands, each in [-1, 1].
         longitudinals: their constant longitudinal commands, each in [-1, 1] (-1: full brake).
@@ -144,6 +148,7 @@ class RecoverySettings:
 
     lookahead: int = shipped_field("trigger.recovery.lookahead")
     margin: float = shipped_field("trigger.recovery.margin")
+    margin_per_unit: float | None = shipped_field("trigger.recovery.margin_per_unit")
     horizon: int = shipped_field("trigger.recovery.horizon")
     steers: tuple[float, ...] = shipped_field("trigger.recovery.steers")
     longitudinals: tuple[float, ...] = shipped_field("trigger.recovery.longitudinals")
@@ -154,6 +159,7 @@ class RecoverySettings:
         _check_int("trigger.recovery.lookahead", self.lookahead, 0, MAX_LOOKAHEAD)
         _check_int("trigger.recovery.horizon", self.horizon, 1, MAX_LOOKAHEAD)
         _check_margin("trigger.recovery.margin", self.margin)
+        check_per_unit("trigger.recovery.margin_per_unit", self.margin_per_unit)
         for name in ("steers", "longitudinals"):
             values = getattr(self, name)
             if not values or len(values) > MAX_MANOEUVRES or not all(-1.0 <= v <= 1.0 for v in values):
@@ -288,7 +294,8 @@ class RecoverabilityTrigger(RiskTrigger):
         rec = self.config.recovery
         held = int(steps_to_unrecoverable(situation.certificate, situation.dynamics, situation.state,
                                           situation.human_action, self.manoeuvres, max_held=rec.lookahead,
-                                          margin=rec.margin, prev_actions=situation.prev_action)[0])
+                                          margin=rec.margin, margin_per_unit=rec.margin_per_unit,
+                                          prev_actions=situation.prev_action)[0])
         score = recovery_score(held, rec.lookahead)
         return TriggerResult(score, self._persist(held >= 0, situation.step))
 

@@ -13,7 +13,7 @@ from dsafe_agents.controller.selection import PlanRequest, certified_plan, choic
 from dsafe_agents.diffusion.sampler import DDIMSampler, DDPMSampler, strided_steps
 from dsafe_agents.guidance import GuidanceConfig, SmoothnessTerm, guidance_weight, make_guidance, safety_cost
 from dsafe_agents.partial_diffusion import diffusion_step_of_ratio, guided_plan, partial_diffusion
-from dsafe_agents.risk import assess_risk, horizon_certificate, risk_score
+from dsafe_agents.risk import assess_risk, certificate_clearance, horizon_certificate, risk_score
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.trigger import RiskSettings, RiskTrigger, Situation, TriggerConfig, persistent_fire
 from dsafe_env.certificate import SafetyCertificate
@@ -40,6 +40,19 @@ def certify(copilot, rho, human=None, guidance=PAPER, prev=None, seed=0, **kw):
     return certified_plan(PlanRequest(copilot, None, STATE, straight_road(), BicycleModel(), rho, human, guidance,
                                       kw.pop("sampler", DDPMSampler()), prev_action=prev,
                                       generator=torch.Generator().manual_seed(seed), **kw))
+
+
+def test_the_clearance_of_a_plan_is_eq3_less_a_margin_that_grows_with_the_path():
+    cert, dyn = straight_road(), BicycleModel()
+    plans = torch.cat([STRAIGHT.expand(2, 15, 2), RIGHT.expand(2, 15, 2)])
+    r, clear = certificate_clearance(cert, dyn, STATE, plans, margin=1.0)
+    torch.testing.assert_close(r, horizon_certificate(cert, dyn, STATE, plans))
+    torch.testing.assert_close(clear, r - 1.0)  # a constant margin
+    stopped = torch.tensor([0.0, 3.6, 0.0, 0.0, 0.0])  # 1.4 units from the edge, at a standstill
+    creep = torch.tensor([[0.0, 0.1]] * 15)[None]  # pulling away gently, along the road
+    r, constant = certificate_clearance(cert, dyn, stopped, creep, margin=2.0)
+    _, scaled = certificate_clearance(cert, dyn, stopped, creep, margin=2.0, per_unit=0.17)
+    assert float(r) > 1.0 and float(constant) < 0 < float(scaled)  # little ground covered: little margin needed
 
 
 def test_horizon_certificate_and_risk_score_on_hand_made_samples():

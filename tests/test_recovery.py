@@ -6,6 +6,7 @@ import torch
 from test_guidance import STATE, straight_road
 
 from dsafe_agents.recovery import held_then_recover, recovery_plans, steps_to_unrecoverable
+from dsafe_agents.risk import error_margin
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.trigger import RecoverabilityTrigger, RecoverySettings, Situation, TriggerConfig, recovery_score
 
@@ -51,6 +52,29 @@ def test_the_recoverability_trigger_fires_within_its_lookahead_and_its_score_dec
         assert not safe.fire and safe.score == 0.0  # the hand-back reads the same check: recoverable, score 0
     assert recovery_score(-1, 5) == 0.0 and recovery_score(0, 5) == 1.0 and recovery_score(6, 5) == 0.0
     np.testing.assert_allclose(recovery_score(np.array([-1, 0, 3]), 5), [0.0, 1.0, 0.5])
+
+
+def test_a_margin_that_grows_with_the_path_lets_a_stopped_car_leave_the_edge_and_leaves_a_fast_one_alone():
+    cert, dyn = straight_road(), BicycleModel()
+    stopped = torch.tensor([0.0, 3.5, 0.6, 0.0, 0.0])  # 1.5 units from the edge, facing it, at a standstill
+    go = [0.0, 0.65]  # the driver pulls away
+    constant = steps_to_unrecoverable(cert, dyn, stopped, go, MANOEUVRES, max_held=2, margin=1.0)[0]
+    scaled = steps_to_unrecoverable(cert, dyn, stopped, go, MANOEUVRES, max_held=2, margin=1.0, margin_per_unit=0.17)
+    assert constant == 2 and scaled[0] == -1  # the constant margin would keep the car braking there for good
+    fast = torch.tensor([0.0, 0.0, 0.5, 25.0, 0.0])
+    verdicts = [steps_to_unrecoverable(cert, dyn, fast, [0.0, 0.5], MANOEUVRES, max_held=10, margin=1.0,
+                                       margin_per_unit=p)[0] for p in (None, 0.17)]
+    assert verdicts[0] == verdicts[1] >= 1  # at speed the rollout covers enough ground for the whole margin
+
+
+def test_the_error_margin_grows_with_the_path_covered_up_to_the_margin():
+    line = torch.stack([torch.arange(1, 11, dtype=torch.float32), torch.zeros(10)], dim=-1)  # 1 unit a step
+    m = error_margin(torch.stack([line, 0.2 * line]), torch.zeros(2, 2), 1.5, 0.1)
+    np.testing.assert_allclose(m, [[1.0] * 10, [0.2] * 10], rtol=1e-6)  # 10 units of path, then 2
+    np.testing.assert_allclose(error_margin(line, torch.zeros(2), 0.5, 0.1), np.full(10, 0.5))  # capped
+    np.testing.assert_allclose(error_margin(line, torch.zeros(2), 1.5, None), np.full(10, 1.5))
+    with pytest.raises(ValueError, match="trigger.recovery.margin_per_unit"):
+        RecoverySettings(margin_per_unit=-0.1)
 
 
 def test_recovery_settings_are_bounded_by_name():

@@ -241,7 +241,8 @@ class SharedAutonomyController:
         request = PlanRequest(
             self.copilot, w, self.history.state, self.certificate, self.dynamics, rho,
             None if rho >= 1.0 else torch.as_tensor(self._human_plan), self.guidance, self.sampler,
-            candidates=sel.candidates, margin=sel.certificate_margin, escalate=sel.escalate,
+            candidates=sel.candidates, margin=sel.certificate_margin, margin_per_unit=sel.margin_per_unit,
+            escalate=sel.escalate,
             continuity=self.method.continuity(sel, switching=self._plan is None), prev_action=self._prev_executed,
             recoveries=self._recoveries, generator=self._generator,
         )

@@ -7,7 +7,8 @@ it is shifted to start at that command, the shift fading over ``anchor_fade`` st
 
 **The certified copilot plan** (beyond the paper; :func:`certified_plan`). Each replan draws
 ``candidates`` guided plans by partial diffusion (Alg. 1) and checks each with the horizon certificate
-(Eq. 3) through ``F_hat``. Among the plans whose certificate exceeds ``certificate_margin`` it keeps the
+(Eq. 3) through ``F_hat``. Among the plans whose rollout stays ``certificate_margin`` inside the safe set (a
+margin that shrinks, with ``margin_per_unit``, where the rollout covers little ground) it keeps the
 one closest to the human plan (the least intervention that is safe) or, at ρ = 1, to the candidates'
 mean (the copilot's typical plan, not merely its safest, which would brake), plus ``continuity`` times
 the jump from the action executed last (the step Eq. 15 scores). When no candidate at the ramp's ρ is
@@ -29,7 +30,7 @@ from dsafe_agents.defaults import shipped_field
 from dsafe_agents.diffusion.sampler import Sampler
 from dsafe_agents.guidance import GuidanceConfig, SmoothnessTerm, make_guidance
 from dsafe_agents.partial_diffusion import fit_horizon, partial_diffusion
-from dsafe_agents.risk import horizon_certificate
+from dsafe_agents.risk import certificate_clearance, check_per_unit
 
 MAX_CANDIDATES = 256
 MAX_MARGIN = 100.0  # world units
@@ -47,6 +48,9 @@ class SelectionConfig:
             paper; False: the ramp alone sets ρ).
         certificate_margin: world units by which a candidate's rollout must stay inside the safe set to pass,
             0..100: ``F_hat`` drifts by a few units over a 1.5 s plan (``docs/results.md``).
+        margin_per_unit: the margin grows by this much per world unit of path the rollout covers, up to
+            ``certificate_margin`` (:func:`~dsafe_agents.risk.error_margin`; 0..10, None: the constant margin), so
+            that a car stopped near the edge may still move off.
         continuity: weight, in the choice among safe candidates, of the jump from the action executed last
             to a candidate's first action (>= 0 and finite; 0: closeness to the reference plan alone).
         anchor: shift the human plan handed over to start at the human's current command (False: the
@@ -60,6 +64,7 @@ class SelectionConfig:
     candidates: int = shipped_field("selection.candidates")
     escalate: bool = shipped_field("selection.escalate")
     certificate_margin: float = shipped_field("selection.certificate_margin")
+    margin_per_unit: float | None = shipped_field("selection.margin_per_unit")
     continuity: float = shipped_field("selection.continuity")
     anchor: bool = shipped_field("selection.anchor")
     anchor_fade: int = shipped_field("selection.anchor_fade")
@@ -72,6 +77,7 @@ class SelectionConfig:
         if not 0 <= self.certificate_margin <= MAX_MARGIN:
             raise ValueError(f"selection.certificate_margin must be in [0, {MAX_MARGIN:g}] world units, got "
                              f"{self.certificate_margin!r}")
+        check_per_unit("selection.margin_per_unit", self.margin_per_unit)
         if not 0 <= self.continuity < float("inf"):
             raise ValueError(f"selection.continuity must be a finite number >= 0, got {self.continuity!r}")
         f = self.anchor_fade
@@ -111,6 +117,7 @@ class PlanRequest:
         sampler: the reverse chain.
         candidates: plans drawn per level.
         margin: world units a kept plan's rollout must stay inside the safe set.
+        margin_per_unit: the margin's growth per world unit of path (None: constant).
         escalate: try higher ρ when no candidate passes.
         continuity: weight of the jump from ``prev_action`` in the choice.
         prev_action: the action executed last (None at the start).
@@ -130,6 +137,7 @@ class PlanRequest:
     sampler: Sampler
     candidates: int = 8
     margin: float = 0.0
+    margin_per_unit: float | None = None
     escalate: bool = True
     continuity: float = 0.0
     prev_action: Any = None
@@ -145,7 +153,7 @@ class CertifiedPlan:
     plan: torch.Tensor  # (t_pred, 2) real actions
     rho: float  # the ρ the kept plan was partially diffused from (>= the requested ρ)
     certificate: float  # Eq. 3: the lowest V its surrogate rollout reaches
-    safe: bool  # certificate > margin
+    safe: bool  # the rollout clears the margin (``certificate > margin`` with a constant margin)
     levels_tried: int  # levels sampled before one had a safe candidate (or all; the emergency level counts)
     recovery: bool = False  # the plan is a recovery manoeuvre, not a copilot plan
 
@@ -176,7 +184,7 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
     levels = [(level, False) for level in escalation_levels(q.rho, q.escalate)]
     if q.guidance.smoothness > 0:  # an emergency level: smoothness must never keep the car from braking
         levels.append((levels[-1][0], True))
-    best: tuple[float, torch.Tensor, float] | None = None  # (certificate, plan, ρ) of the safest plan so far
+    best: tuple[float, torch.Tensor, float, float] | None = None  # (clearance, plan, ρ, certificate), the safest
     for i, (level, emergency) in enumerate(levels, start=1):
         guide = guidance.without(SmoothnessTerm) if emergency else guidance
         human = q.human_plan if level < 1.0 else None
@@ -186,31 +194,34 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
         if not bool(finite.any()):
             raise FloatingPointError("copilot returned a non-finite plan")
         with torch.no_grad():  # a non-finite candidate is never kept
-            r = horizon_certificate(q.certificate, q.dynamics, q.state,
-                                    torch.where(finite[:, None, None], plans, 0.0), q.prev_action)
+            r, clear = certificate_clearance(q.certificate, q.dynamics, q.state,
+                                             torch.where(finite[:, None, None], plans, 0.0), q.prev_action,
+                                             margin=q.margin, per_unit=q.margin_per_unit)
         r = torch.where(finite, r, torch.full_like(r, -torch.inf))
-        safe = r > q.margin
+        clear = torch.where(finite, clear, torch.full_like(clear, -torch.inf))
+        safe = clear > 0
         if bool(safe.any()):
             reference = human if human is not None else q.reference
             if reference is None:
                 reference = plans[finite].mean(dim=0)  # the copilot's typical plan of this replan
             cost = choice_cost(plans, reference, q.prev_action, q.continuity, t_pred)
             if cost is None:
-                idx = int(torch.argmax(torch.where(safe, r, torch.full_like(r, -torch.inf))))
+                idx = int(torch.argmax(torch.where(safe, clear, torch.full_like(clear, -torch.inf))))
             else:
                 idx = int(torch.argmin(torch.where(safe, cost, torch.full_like(cost, torch.inf))))
             return CertifiedPlan(plans[idx], level, float(r[idx]), True, i)
-        idx = int(torch.argmax(r))
-        if best is None or float(r[idx]) > best[0]:
-            best = (float(r[idx]), plans[idx], level)
+        idx = int(torch.argmax(clear))
+        if best is None or float(clear[idx]) > best[0]:
+            best = (float(clear[idx]), plans[idx], level, float(r[idx]))
     if q.recoveries is not None:
         manoeuvres = fit_horizon(q.recoveries, t_pred)
         with torch.no_grad():
-            r = horizon_certificate(q.certificate, q.dynamics, q.state, manoeuvres, q.prev_action)
-        idx = int(torch.argmax(r))
-        if float(r[idx]) > best[0]:
-            return CertifiedPlan(manoeuvres[idx], 1.0, float(r[idx]), float(r[idx]) > q.margin, len(levels), True)
-    return CertifiedPlan(best[1], best[2], best[0], False, len(levels))
+            r, clear = certificate_clearance(q.certificate, q.dynamics, q.state, manoeuvres, q.prev_action,
+                                             margin=q.margin, per_unit=q.margin_per_unit)
+        idx = int(torch.argmax(clear))
+        if float(clear[idx]) > best[0]:
+            return CertifiedPlan(manoeuvres[idx], 1.0, float(r[idx]), float(clear[idx]) > 0, len(levels), True)
+    return CertifiedPlan(best[1], best[2], best[3], False, len(levels))
 
 
 def choice_cost(
