@@ -17,9 +17,10 @@ With --assist the env is wrapped in SharedAutonomyWrapper (shipped models, or
 the predicted human plan and its shadow car (orange) and the copilot plan
 (blue) while assistance is active, and its title shows the phase, the risk
 score and rho. --scripted-keys presses the arrow keys from a script instead of a
-person (the expert's command turned into key presses, posted as pygame key events
-to the same keyboard driver), so a keyboard drive can be repeated, alone or
-with --assist; with --assist it prints the takeovers, the copilot's share of the
+person (a driver's command, by default the careful preset's, turned into key
+presses posted as pygame key events to the same keyboard driver, with no gas
+above --script-max-speed), so a keyboard drive can be repeated, alone or with
+--assist; with --assist it prints the takeovers, the copilot's share of the
 steps and the frame rate achieved.
 """
 
@@ -30,6 +31,8 @@ import json
 import os
 import sys
 from typing import TYPE_CHECKING
+
+import numpy as np
 
 if TYPE_CHECKING:
     from dsafe_agents import SharedAutonomyConfig
@@ -58,12 +61,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--evaluator", default=None, help="evaluator checkpoint for --assist (default: shipped)")
     p.add_argument("--copilot", default=None, help="copilot checkpoint for --assist (default: shipped)")
     p.add_argument("--scripted-keys", action="store_true",
-                   help="with --input keyboard: arrow keys pressed by a script (the expert's command)")
+                   help="with --input keyboard: arrow keys pressed by a script that follows --script-driver")
+    p.add_argument("--script-driver", default="human:careful",
+                   help="with --scripted-keys: the driver spec whose commands the keys follow")
+    p.add_argument("--script-max-speed", type=float, default=20.0,
+                   help="with --scripted-keys: no gas at or above this speed (world units/s; 0: no limit)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
                    help="with --assist: override a SharedAutonomyConfig field by its dotted name (repeatable)")
     args = p.parse_args(argv)
     if args.overrides and not args.assist:
         p.error("--set configures the shared autonomy of --assist")
+    if args.script_max_speed < 0:
+        p.error(f"--script-max-speed must be >= 0 (0: no limit), got {args.script_max_speed}")
     if args.scripted_keys and (args.input != "keyboard" or args.out):
         p.error("--scripted-keys presses the keyboard's keys: use it with --input keyboard and without --out")
     if args.assist:
@@ -80,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     env_kwargs = json.loads(args.env_kwargs)
     driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
     if args.scripted_keys:
-        driver = KeyedDriver(driver, ScriptedKeys())
+        driver = KeyedDriver(driver, scripted_keys(args))
     env = gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs)
     writer = DemoWriter.open(args.out, "DSafeCarRacing-v0", env_kwargs) if args.out else None
     if writer is not None:
@@ -107,31 +116,47 @@ KEY_DEADBAND = 0.15  # |command| below which the script holds no key for that ax
 
 
 class ScriptedKeys:
-    """Arrow-key presses from a driver's command: Right/Left when its steering is beyond the dead band, Up/Down
-    for its gas/brake. Posted as pygame key events, so the keyboard driver reads them as it reads a person."""
+    """Arrow-key presses that follow a driver's command, posted as pygame key events, so the keyboard driver reads
+    them as it reads a person.
 
-    def __init__(self, driver_spec: str = "expert") -> None:
+    Each step it holds the steering key (Left, Right or none) that brings the keyboard's ramped steering closest
+    to the driver's, and Up/Down while the driver's gas/brake is beyond the dead band (no Up at or above
+    ``max_speed``, world units/s; None: no limit), as a person keeps to a pace they can steer at.
+    """
+
+    def __init__(self, driver_spec: str = "human:careful", *, max_speed: float | None = None) -> None:
         import pygame
 
         from dsafe_agents.drivers import make_driver
 
-        self.driver, self.pg, self.held = make_driver(driver_spec), pygame, set()
+        self.driver, self.pg, self.held, self.max_speed = make_driver(driver_spec), pygame, set(), max_speed
         self.keys = {"left": pygame.K_LEFT, "right": pygame.K_RIGHT, "up": pygame.K_UP, "down": pygame.K_DOWN}
 
     def reset(self, env, seed: int) -> None:
         self.driver.reset(env, seed=seed)
         self.held = set()
 
-    def press(self, obs, info) -> None:
-        """Post the key changes of this step's command."""
+    def press(self, obs, info, keyboard) -> None:
+        """Post the key changes of this step's command; ``keyboard`` is the :class:`KeyboardDriver` they go to."""
         steer, longitudinal = self.driver.act(obs, info)
-        want = {k for k, on in (("right", steer > KEY_DEADBAND), ("left", steer < -KEY_DEADBAND),
-                                ("up", longitudinal > KEY_DEADBAND), ("down", longitudinal < -KEY_DEADBAND)) if on}
+        reach = {name: keyboard.steer + np.clip(side * keyboard.steer_max - keyboard.steer, -keyboard.steer_rate,
+                                                keyboard.steer_rate)
+                 for name, side in (("none", 0.0), ("right", 1.0), ("left", -1.0))}  # a tie: no key
+        steer_key = min(reach, key=lambda name: abs(reach[name] - steer))
+        want = {steer_key} - {"none"}
+        fast = self.max_speed is not None and info is not None and info.get("speed", 0.0) >= self.max_speed
+        want |= {k for k, on in (("up", longitudinal > KEY_DEADBAND and not fast),
+                                 ("down", longitudinal < -KEY_DEADBAND)) if on}
         for name in self.held - want:
             self.pg.event.post(self.pg.event.Event(self.pg.KEYUP, key=self.keys[name]))
         for name in want - self.held:
             self.pg.event.post(self.pg.event.Event(self.pg.KEYDOWN, key=self.keys[name]))
         self.held = want
+
+
+def scripted_keys(args: argparse.Namespace) -> ScriptedKeys:
+    """The key script of ``--script-driver`` and ``--script-max-speed``."""
+    return ScriptedKeys(args.script_driver, max_speed=args.script_max_speed or None)
 
 
 class KeyedDriver:
@@ -153,7 +178,7 @@ class KeyedDriver:
         self.script.reset(env, seed=seed)
 
     def act(self, obs, info):
-        self.script.press(obs, info)
+        self.script.press(obs, info, self.driver)
         return self.driver.act(obs, info)
 
 
@@ -171,7 +196,8 @@ def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAuto
     from dsafe_agents.evaluator import Evaluator
 
     driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
-    script = ScriptedKeys() if args.scripted_keys else None
+    if args.scripted_keys:
+        driver = KeyedDriver(driver, scripted_keys(args))
     ev = Evaluator.load(args.evaluator) if args.evaluator else None
     cp = Copilot.load(args.copilot) if args.copilot else None
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs), ev, cp,
@@ -179,12 +205,8 @@ def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAuto
     for k in range(args.episodes):
         obs, info = env.reset(seed=args.seed + k)
         driver.reset(env, seed=args.seed + k)
-        if script is not None:
-            script.reset(env, seed=args.seed + k)
         steps, done, takeovers, assisted, start = 0, False, 0, 0, time.perf_counter()
         while not done and not driver.quit_requested:
-            if script is not None:
-                script.press(obs, info)
             obs, _, term, trunc, info = env.step(driver.act(obs, info))
             a = info["assist"]
             takeovers, assisted = takeovers + bool(a["triggered"]), assisted + bool(a["active"])

@@ -400,6 +400,39 @@ def test_decisions_run_on_runtime_threads_and_restore_torch_setting(monkeypatch)
     assert seen == [2, 1]
 
 
+def test_scripted_keys_follow_the_drivers_steering_through_the_keyboards_ramp_and_keep_to_a_pace():
+    import importlib.util
+    from pathlib import Path
+
+    from dsafe_agents.drivers.manual import KeyboardDriver
+
+    path = Path(__file__).parent.parent / "examples" / "play.py"
+    spec = importlib.util.spec_from_file_location("play_example_ramp", path)
+    play = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(play)
+
+    class Commands:  # the driver the keys follow: a fixed steering target, full gas
+        steer = 0.0
+
+        def reset(self, env, seed=None):
+            pass
+
+        def act(self, obs, info):
+            return np.array([self.steer, 1.0])
+
+    script, keyboard = play.ScriptedKeys(max_speed=20.0), KeyboardDriver()
+    script.driver = Commands()
+    driver = play.KeyedDriver(keyboard, script)
+    driver.reset(None, seed=0)
+    steers = []
+    for target in (0.2, 0.2, 0.2, 0.1, -0.6):
+        script.driver.steer = target
+        steers.append(float(driver.act(None, {"speed": 10.0})[0]))
+    # each step the key that brings the ramped steering (0.25 a step) closest to the target; a tie: no key
+    np.testing.assert_allclose(steers, [0.25, 0.0, 0.25, 0.0, -0.25])
+    assert driver.act(None, {"speed": 10.0})[1] == 1.0 and driver.act(None, {"speed": 25.0})[1] == 0.0
+
+
 def test_play_example_scripted_keys_drive_the_keyboard_driver(tmp_path, capsys, tiny_models):
     import importlib.util
     import re

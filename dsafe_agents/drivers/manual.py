@@ -68,6 +68,11 @@ class KeyboardDriver:
         self._steer = 0.0
         self.quit_requested = False
 
+    @property
+    def steer(self) -> float:
+        """The steering command of the last step, in [-steer_max, steer_max]."""
+        return self._steer
+
     def handle(self, event: Any) -> None:
         """Update the held keys from one pygame event."""
         pg = _pygame()
