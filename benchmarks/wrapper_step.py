@@ -13,9 +13,7 @@ shipped config with the variant's overrides, then ``--set``):
 * ``risk_trigger``: the paper's risk trigger on the shipped models (``trigger.kind=risk``: 15 evaluator
   samples at every replan);
 * ``eager``: the shipped configuration with the U-Nets run eagerly (``runtime.jit=false``);
-* ``paper_chain``: the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``);
-* ``warm_start``: the shipped configuration with warm starts at ρ = 0.3 (``selection.warm_start=0.3``);
-* ``warm_start_4``: the same with 4 copilot candidates instead of 8.
+* ``paper_chain``: the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``).
 
 Printed per variant and phase: steps, median, p95 and max decision time and the share of steps over the
 control period; then each variant's median and p95 over the shipped one's.
@@ -53,8 +51,6 @@ VARIANTS: dict[str, dict[str, object]] = {
     "risk_trigger": {"trigger.kind": "risk"},
     "eager": {"runtime.jit": False},
     "paper_chain": {"trigger.kind": "risk", "sampler.kind": "ddpm"},
-    "warm_start": {"selection.warm_start": 0.3},
-    "warm_start_4": {"selection.warm_start": 0.3, "selection.candidates": 4},
 }
 PHASES = ((False, "human drives"), (True, "assisting"))
 

@@ -9,13 +9,7 @@ import pytest
 import torch
 from fakes import GaussianCopilot
 
-from dsafe_agents.controller.selection import (
-    PlanRequest,
-    SelectionConfig,
-    certified_plan,
-    choice_cost,
-    escalation_levels,
-)
+from dsafe_agents.controller.selection import PlanRequest, certified_plan, choice_cost, escalation_levels
 from dsafe_agents.diffusion.sampler import DDIMSampler, DDPMSampler, strided_steps
 from dsafe_agents.guidance import GuidanceConfig, SmoothnessTerm, guidance_weight, make_guidance, safety_cost
 from dsafe_agents.partial_diffusion import diffusion_step_of_ratio, guided_plan, partial_diffusion
@@ -249,31 +243,6 @@ def test_certified_plan_escalates_rho_only_when_the_human_plan_is_unsafe():
     kept = certify(cop, 0.3, gentle, guidance=NONE)
     assert kept.rho == 0.3 and kept.safe and kept.levels_tried == 1
     assert escalation_levels(0.3, True) == [0.3, 0.65, 1.0] and escalation_levels(1.0, True) == [1.0]
-
-
-def test_a_warm_start_diffuses_the_previous_plan_first_and_falls_back_on_noise(monkeypatch):
-    import dsafe_agents.controller.selection as selection
-
-    cop = GaussianCopilot(RIGHT, s=1.0)  # a broad prior: a warm start stays near the plan it starts from
-    seen = []
-    real = selection.partial_diffusion
-
-    def spy(copilot, cond, level, **kw):
-        seen.append((level, kw["human_plan"] is not None))
-        return real(copilot, cond, level, **kw)
-
-    monkeypatch.setattr(selection, "partial_diffusion", spy)
-    warm = certify(cop, 1.0, guidance=NONE, warm_plan=STRAIGHT, warm_rho=0.3)
-    assert seen == [(0.3, True)] and warm.safe and warm.warm and warm.rho == 1.0 and warm.levels_tried == 1
-    assert float((warm.plan - STRAIGHT).abs().mean()) < float((warm.plan - RIGHT).abs().mean())
-    seen.clear()
-    cold = certify(cop, 1.0, guidance=NONE, warm_plan=RIGHT, warm_rho=0.3, margin=100.0)  # nothing passes
-    assert seen == [(0.3, True), (1.0, False)] and not cold.warm and cold.levels_tried == 2
-    seen.clear()
-    certify(cop, 0.5, STRAIGHT, guidance=NONE, warm_plan=STRAIGHT, warm_rho=0.3)  # ρ < 1: no warm start
-    assert seen[0] == (0.5, True)
-    with pytest.raises(ValueError, match="selection.warm_start"):
-        SelectionConfig(warm_start=1.0)
 
 
 def test_certified_plan_continuity_prefers_the_candidate_that_continues_the_last_action():

@@ -40,7 +40,6 @@ from dsafe_agents.controller.config import SharedAutonomyConfig
 from dsafe_agents.controller.history import ObservationHistory
 from dsafe_agents.controller.methods import make_method
 from dsafe_agents.controller.selection import CertifiedPlan, PlanRequest, certified_plan, human_reference
-from dsafe_agents.partial_diffusion import fit_horizon
 from dsafe_agents.risk import RiskAssessment
 from dsafe_agents.trigger import Situation
 from dsafe_env.validation import check_action
@@ -235,14 +234,6 @@ class SharedAutonomyController:
         self._risk = result.score
         return result.fire
 
-    def _warm_plan(self, rho: float) -> torch.Tensor | None:
-        """The previous kept copilot plan shifted to start now, for ``selection.warm_start`` (None: no warm start)."""
-        kept = self._kept
-        if self.selection.warm_start is None or rho < 1.0 or kept is None or not kept.safe or kept.recovery \
-                or self._plan_step >= len(kept.plan):
-            return None
-        return fit_horizon(kept.plan[self._plan_step:], int(self.copilot.config.t_pred))
-
     def _copilot_plan(self) -> np.ndarray:
         rho = self.method.plan_rho(self.rho)
         w, _ = self.history.window(self.copilot, with_actions=False)
@@ -253,8 +244,7 @@ class SharedAutonomyController:
             candidates=sel.candidates, margin=sel.certificate_margin, margin_per_unit=sel.margin_per_unit,
             escalate=sel.escalate,
             continuity=self.method.continuity(sel, switching=self._plan is None), prev_action=self._prev_executed,
-            recoveries=self._recoveries, warm_plan=self._warm_plan(rho), warm_rho=sel.warm_start or 0.0,
-            generator=self._generator,
+            recoveries=self._recoveries, generator=self._generator,
         )
         self._kept = certified_plan(request)  # never keeps a non-finite plan (raises when every candidate is one)
         if sel.escalate:

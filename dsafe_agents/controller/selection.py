@@ -16,11 +16,6 @@ safe, ``escalate`` tries ρ halfway to 1, then ρ = 1; with smoothness guidance,
 last ρ again, no smoothness term) comes last, so that a smooth plan is never the reason the car cannot
 brake. When no level has a safe plan, the safest plan of all is kept, the recovery manoeuvres of
 :mod:`dsafe_agents.recovery` included when ``recovery`` is on.
-
-**Warm starts** (``warm_start``, beyond the paper). While the copilot holds full authority (ρ = 1), the
-first level partially diffuses the previous kept plan, shifted to start now, at ``ρ = warm_start``
-instead of denoising from pure noise: the reverse chain runs only ``warm_start`` of its steps, and the
-plan stays close to the one being driven. When no warm candidate passes, the levels from noise follow.
 """
 
 from __future__ import annotations
@@ -40,6 +35,7 @@ from dsafe_agents.risk import certificate_clearance, check_per_unit
 MAX_CANDIDATES = 256
 MAX_MARGIN = 100.0  # world units
 MAX_FADE = 1000  # steps
+MAX_LEVELS = 4  # ρ levels a certified plan may sample: the three of escalation and the emergency level
 
 
 @dataclass(frozen=True)
@@ -60,8 +56,6 @@ class SelectionConfig:
         anchor: shift the human plan handed over to start at the human's current command (False: the
             evaluator's sample as is, the paper).
         anchor_fade: steps over which the anchoring shift fades, 1..1000.
-        warm_start: at ρ = 1, the ρ in (0, 1) at which the previous kept plan, shifted, is partially diffused
-            first (module docstring); None: every replan from pure noise (the paper).
         recovery: when no copilot plan passes at any level, also score the recovery manoeuvres of
             ``trigger.recovery`` and keep the safest of all (beyond the paper): the recovery the recoverability
             trigger counted on is then the one executed.
@@ -75,7 +69,6 @@ class SelectionConfig:
     anchor: bool = shipped_field("selection.anchor")
     anchor_fade: int = shipped_field("selection.anchor_fade")
     recovery: bool = shipped_field("selection.recovery")
-    warm_start: float | None = shipped_field("selection.warm_start")
 
     def __post_init__(self) -> None:
         c = self.candidates
@@ -90,9 +83,6 @@ class SelectionConfig:
         f = self.anchor_fade
         if isinstance(f, bool) or not isinstance(f, int) or not 1 <= f <= MAX_FADE:
             raise ValueError(f"selection.anchor_fade must be an integer in 1..{MAX_FADE}, got {f!r}")
-        w = self.warm_start
-        if w is not None and (isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 < w < 1):
-            raise ValueError(f"selection.warm_start must be None or a ratio rho in (0, 1), got {w!r}")
         for name in ("escalate", "anchor", "recovery"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"selection.{name} must be true or false, got {getattr(self, name)!r}")
@@ -133,8 +123,6 @@ class PlanRequest:
         prev_action: the action executed last (None at the start).
         reference: the plan to stay close to at ρ = 1 (None: the candidates' mean, the copilot's typical plan).
         recoveries: recovery manoeuvres ``(B, T, 2)`` scored when no copilot plan passes (None: none).
-        warm_plan: at ρ = 1, the previous kept plan shifted to start now ``(T, 2)`` (None: no warm start).
-        warm_rho: the ρ the warm plan is partially diffused from.
         generator: the random generator of the draws.
     """
 
@@ -155,8 +143,6 @@ class PlanRequest:
     prev_action: Any = None
     reference: torch.Tensor | None = None
     recoveries: torch.Tensor | None = None
-    warm_plan: torch.Tensor | None = None
-    warm_rho: float = 0.3
     generator: torch.Generator | None = field(default=None, repr=False)
 
 
@@ -170,7 +156,6 @@ class CertifiedPlan:
     safe: bool  # the rollout clears the margin (``certificate > margin`` with a constant margin)
     levels_tried: int  # levels sampled before one had a safe candidate (or all; the emergency level counts)
     recovery: bool = False  # the plan is a recovery manoeuvre, not a copilot plan
-    warm: bool = False  # the plan was diffused from the previous kept plan (``warm_start``)
 
 
 def escalation_levels(rho: float, escalate: bool) -> list[float]:
@@ -196,15 +181,13 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
     guidance = make_guidance(q.guidance, q.certificate, q.dynamics, q.state, q.copilot.unnormalize_actions,
                              q.copilot.schedule.K, prev_action=q.prev_action,
                              continue_from=q.prev_action if q.continuity > 0 else None)
-    start = q.human_plan if q.rho < 1.0 else None  # the plan each level diffuses; None: from pure noise
-    levels = [(level, False, start if level < 1.0 else None) for level in escalation_levels(q.rho, q.escalate)]
+    levels = [(level, False) for level in escalation_levels(q.rho, q.escalate)]
     if q.guidance.smoothness > 0:  # an emergency level: smoothness must never keep the car from braking
-        levels.append((*levels[-1][:1], True, levels[-1][2]))
-    if q.warm_plan is not None and q.rho >= 1.0:
-        levels.insert(0, (float(q.warm_rho), False, torch.as_tensor(q.warm_plan, dtype=torch.float32)))
+        levels.append((levels[-1][0], True))
     best: tuple[float, torch.Tensor, float, float] | None = None  # (clearance, plan, ρ, certificate), the safest
-    for i, (level, emergency, human) in enumerate(levels, start=1):
+    for i, (level, emergency) in enumerate(levels, start=1):
         guide = guidance.without(SmoothnessTerm) if emergency else guidance
+        human = q.human_plan if level < 1.0 else None
         plans = partial_diffusion(q.copilot, cond, level, human_plan=human, guidance=guide,
                                   generator=q.generator, n=q.candidates, sampler=q.sampler).detach()
         finite = torch.isfinite(plans).flatten(1).all(dim=1)
@@ -226,11 +209,10 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
                 idx = int(torch.argmax(torch.where(safe, clear, torch.full_like(clear, -torch.inf))))
             else:
                 idx = int(torch.argmin(torch.where(safe, cost, torch.full_like(cost, torch.inf))))
-            return CertifiedPlan(plans[idx], max(level, q.rho), float(r[idx]), True, i,
-                                 warm=q.warm_plan is not None and q.rho >= 1.0 and i == 1)
+            return CertifiedPlan(plans[idx], level, float(r[idx]), True, i)
         idx = int(torch.argmax(clear))
         if best is None or float(clear[idx]) > best[0]:
-            best = (float(clear[idx]), plans[idx], max(level, q.rho), float(r[idx]))
+            best = (float(clear[idx]), plans[idx], level, float(r[idx]))
     if q.recoveries is not None:
         manoeuvres = fit_horizon(q.recoveries, t_pred)
         with torch.no_grad():
