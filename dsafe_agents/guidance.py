@@ -9,6 +9,11 @@ of the clean plan ``x^{0|k}`` (Eq. 10); the guidance returns a step that is adde
   rollout (bilinear interpolation), and autograd gives the gradient (Alg. 1, lines 8-10).
 * :class:`SmoothnessTerm`, beyond the paper: ``-μ ∇S`` with ``S`` the plan's squared action steps, the
   steps whose norms Eq. 15 averages.
+* :class:`PaceTerm`, beyond the paper: while the car is slower than a pace speed, a push of every
+  longitudinal command towards more gas, in proportion to the shortfall, so that a copilot that has
+  slowed down (its training data never stands still mid-track) pulls away again; the safety term still
+  pushes back where moving would leave the safe set. The certified plan selection applies it only to
+  the copilot's own plans (ρ = 1), never to a human plan being handed over.
 
 Units. The plan inside the model is normalised (the copilot's action normaliser); ``J_safe`` is a
 function of the real actions ``A = unnormalize(x)``, and the gradient is taken with respect to the
@@ -36,6 +41,7 @@ SMOOTHNESS_STABILITY = 2.0  # μ times S's largest curvature must stay under thi
 SMOOTHNESS_CURVATURE = 10.0  # a bound on S's largest curvature in normalised units (Gershgorin, with margin)
 RMS_FLOOR = 1e-8  # the RMS is clamped to this before dividing by it
 MAX_HINGE = 100.0  # world units
+LONGITUDINAL = 1  # the action channel of the longitudinal command [steer, longitudinal]
 FLAT_RMS = 1e-7  # a plan whose gradient RMS is below this has a flat cost: it gets no push
 
 
@@ -55,12 +61,18 @@ class GuidanceConfig:
             in real action units. Not scaled by ``k / K``: the last reverse steps are the ones that would
             restore the demonstrations' jerk. Below 0.2 the descent is stable (μ times ``S``'s largest
             curvature, 10, stays under 2). 0 is the paper's Eq. 12 alone.
+        pace: ν >= 0, beyond the paper: every reverse step adds ``ν (k / K) max(0, 1 - v / pace_speed)`` to each
+            longitudinal command of the plan (normalised units), ``v`` the car's speed now (:class:`PaceTerm`);
+            0 disables it (the paper).
+        pace_speed: the speed (world units/s, > 0) below which the pace term pushes.
     """
 
     scale: float = shipped_field("guidance.scale")
     normalize: bool = shipped_field("guidance.normalize")
     hinge: float | None = shipped_field("guidance.hinge")
     smoothness: float = shipped_field("guidance.smoothness")
+    pace: float = shipped_field("guidance.pace")
+    pace_speed: float = shipped_field("guidance.pace_speed")
 
     def __post_init__(self) -> None:
         if not 0 <= self.scale < float("inf"):
@@ -69,6 +81,10 @@ class GuidanceConfig:
             raise ValueError(f"guidance.normalize must be true or false, got {self.normalize!r}")
         if self.hinge is not None and not 0 <= self.hinge <= MAX_HINGE:
             raise ValueError(f"guidance.hinge must be None or in [0, {MAX_HINGE:g}] world units, got {self.hinge!r}")
+        if not 0 <= self.pace < float("inf"):
+            raise ValueError(f"guidance.pace must be a finite number >= 0, got {self.pace!r}")
+        if not 0 < self.pace_speed < float("inf"):
+            raise ValueError(f"guidance.pace_speed must be a finite speed > 0 (world units/s), got {self.pace_speed!r}")
         bound = SMOOTHNESS_STABILITY / SMOOTHNESS_CURVATURE
         if not 0.0 <= self.smoothness < bound:
             raise ValueError(f"guidance.smoothness must be in [0, {bound:g}) (larger is unstable), got "
@@ -77,12 +93,12 @@ class GuidanceConfig:
     @classmethod
     def paper(cls) -> GuidanceConfig:
         """The paper's guidance: λ0 = 0.2 on the normalised gradient, no smoothness term."""
-        return cls(scale=0.2, normalize=True, hinge=None, smoothness=0.0)
+        return cls(scale=0.2, normalize=True, hinge=None, smoothness=0.0, pace=0.0)
 
     @classmethod
     def off(cls) -> GuidanceConfig:
         """No guidance at all: the copilot's prior alone (the "w/o guide" row of Table III)."""
-        return cls(scale=0.0, normalize=True, hinge=None, smoothness=0.0)
+        return cls(scale=0.0, normalize=True, hinge=None, smoothness=0.0, pace=0.0)
 
 
 def guidance_weight(k: int, num_steps: int, scale: float) -> float:
@@ -156,6 +172,22 @@ class SmoothnessTerm:
         return -self.weight * self.gradient(x0_hat)
 
 
+class PaceTerm:
+    """``ν (k / K) max(0, 1 - v / v_pace)`` added to every longitudinal command (normalised units; beyond the paper)."""
+
+    def __init__(self, speed: float, num_steps: int, *, weight: float, pace_speed: float) -> None:
+        self.push = weight * max(0.0, 1.0 - float(speed) / pace_speed)
+        self.num_steps = int(num_steps)
+
+    def __call__(self, x0_hat: torch.Tensor, k: int) -> torch.Tensor | None:
+        lam = self.push * k / self.num_steps
+        if lam == 0.0:
+            return None
+        step = torch.zeros_like(x0_hat)
+        step[..., LONGITUDINAL] = lam
+        return step
+
+
 class Guidance:
     """The guidance step of Eq. 12 as a sum of terms: a callable ``(x_k, x0_hat, k) -> step`` for the samplers."""
 
@@ -180,8 +212,9 @@ class Guidance:
                 total = step if total is None else total + step
         return torch.zeros_like(x_k) if total is None else total
 
-    def without(self, kind: type) -> Guidance:
-        """The same guidance without its terms of type ``kind`` (e.g. the emergency level's, no smoothness)."""
+    def without(self, kind: type | tuple[type, ...]) -> Guidance:
+        """The same guidance without its terms of type ``kind`` (a type or a tuple of types; e.g. the emergency
+        level's: no smoothness, no pace)."""
         return Guidance([t for t in self.terms if not isinstance(t, kind)])
 
 
@@ -213,4 +246,7 @@ def make_guidance(
     if config.smoothness > 0:
         cont = None if continue_from is None else torch.as_tensor(continue_from, dtype=torch.float32)
         terms.append(SmoothnessTerm(unnormalize, weight=config.smoothness, continue_from=cont))
+    if config.pace > 0:
+        terms.append(PaceTerm(float(torch.linalg.norm(st[3:5])), num_steps, weight=config.pace,
+                              pace_speed=config.pace_speed))
     return Guidance(terms)

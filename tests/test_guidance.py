@@ -325,6 +325,28 @@ def test_smoothness_guidance_smooths_plans_and_continues_the_executed_action():
             GuidanceConfig(smoothness=bad)
 
 
+def test_the_pace_term_pushes_a_slow_copilot_to_more_gas_and_leaves_a_human_plan_alone():
+    cert, dyn = straight_road(), BicycleModel()
+    cop = GaussianCopilot(STRAIGHT, s=0.3)  # a copilot that coasts
+    slow = torch.tensor([0.0, 0.0, 0.0, 5.0, 0.0])
+    paced = GuidanceConfig(scale=0.0, smoothness=0.0, pace=0.2, pace_speed=20.0)
+    x = torch.zeros(2, 15, 2)
+    step = make_guidance(paced, cert, dyn, slow, cop.unnormalize_actions, 50)(x, x, 25)
+    torch.testing.assert_close(step[..., 1], torch.full((2, 15), 0.2 * (1 - 5 / 20) * 25 / 50))
+    assert not torch.any(step[..., 0])  # the steering is left alone
+    assert not torch.any(make_guidance(paced, cert, dyn, STATE * 2, cop.unnormalize_actions, 50)(x, x, 25))  # fast
+
+    def plan(rho, guidance, human=None):
+        return certified_plan(PlanRequest(cop, None, slow, cert, dyn, rho, human, guidance, DDPMSampler(),
+                                          candidates=4, generator=torch.Generator().manual_seed(0)))
+    off = GuidanceConfig(scale=0.0, smoothness=0.0, pace=0.0)
+    assert float(plan(1.0, paced).plan[:, 1].mean()) > float(plan(1.0, off).plan[:, 1].mean()) + 0.1
+    torch.testing.assert_close(plan(0.5, paced, STRAIGHT).plan, plan(0.5, off, STRAIGHT).plan)
+    for name, bad in (("pace", -0.1), ("pace_speed", 0.0)):
+        with pytest.raises(ValueError, match=f"guidance.{name}"):
+            GuidanceConfig(**{name: bad})
+
+
 def test_guidance_is_the_sum_of_its_terms():
     cert, dyn = straight_road(), BicycleModel()
     unnorm = GaussianCopilot(STRAIGHT).unnormalize_actions

@@ -12,10 +12,10 @@ margin that shrinks, with ``margin_per_unit``, where the rollout covers little g
 one closest to the human plan (the least intervention that is safe) or, at ρ = 1, to the candidates'
 mean (the copilot's typical plan, not merely its safest, which would brake), plus ``continuity`` times
 the jump from the action executed last (the step Eq. 15 scores). When no candidate at the ramp's ρ is
-safe, ``escalate`` tries ρ halfway to 1, then ρ = 1; with smoothness guidance, an emergency level (the
-last ρ again, no smoothness term) comes last, so that a smooth plan is never the reason the car cannot
-brake. When no level has a safe plan, the safest plan of all is kept, the recovery manoeuvres of
-:mod:`dsafe_agents.recovery` included when ``recovery`` is on.
+safe, ``escalate`` tries ρ halfway to 1, then ρ = 1; with smoothness or pace guidance, an emergency
+level (the last ρ again, without those terms) comes last, so that a smooth or paced plan is never the
+reason the car cannot brake. When no level has a safe plan, the safest plan of all is kept, the recovery
+manoeuvres of :mod:`dsafe_agents.recovery` included when ``recovery`` is on.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import torch
 
 from dsafe_agents.defaults import shipped_field
 from dsafe_agents.diffusion.sampler import Sampler
-from dsafe_agents.guidance import GuidanceConfig, SmoothnessTerm, make_guidance
+from dsafe_agents.guidance import GuidanceConfig, PaceTerm, SmoothnessTerm, make_guidance
 from dsafe_agents.partial_diffusion import fit_horizon, partial_diffusion
 from dsafe_agents.risk import certificate_clearance, check_per_unit
 
@@ -182,11 +182,14 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
                              q.copilot.schedule.K, prev_action=q.prev_action,
                              continue_from=q.prev_action if q.continuity > 0 else None)
     levels = [(level, False) for level in escalation_levels(q.rho, q.escalate)]
-    if q.guidance.smoothness > 0:  # an emergency level: smoothness must never keep the car from braking
-        levels.append((levels[-1][0], True))
+    if q.guidance.smoothness > 0 or q.guidance.pace > 0:  # an emergency level: neither smoothness nor pace
+        levels.append((levels[-1][0], True))  # may keep the car from braking
     best: tuple[float, torch.Tensor, float, float] | None = None  # (clearance, plan, ρ, certificate), the safest
     for i, (level, emergency) in enumerate(levels, start=1):
-        guide = guidance.without(SmoothnessTerm) if emergency else guidance
+        if emergency:
+            guide = guidance.without((SmoothnessTerm, PaceTerm))
+        else:  # the pace is the copilot's own: a human plan being handed over is not sped up
+            guide = guidance if level >= 1.0 else guidance.without(PaceTerm)
         human = q.human_plan if level < 1.0 else None
         plans = partial_diffusion(q.copilot, cond, level, human_plan=human, guidance=guide,
                                   generator=q.generator, n=q.candidates, sampler=q.sampler).detach()
