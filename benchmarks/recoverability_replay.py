@@ -73,10 +73,11 @@ def main() -> None:
             s, a, failure, cert = alone(d, seed, args.steps)
             prev = np.concatenate([a[:1], a[:-1]])
             held = steps_to_unrecoverable(cert, dynamics, s, a, manoeuvres, max_held=args.max_lookahead,
-                                          margin=rec.margin, prev_actions=prev)
+                                          margin=rec.margin, margin_per_unit=rec.margin_per_unit, prev_actions=prev)
             drives.append((held, failure))
     fine = sum(f is None for _, f in drives)
-    print(f"{len(drives)} drives, {len(drives) - fine} fail alone; recovery margin {rec.margin}")
+    print(f"{len(drives)} drives, {len(drives) - fine} fail alone; recovery margin {rec.margin}, "
+          f"{rec.margin_per_unit} per unit of path")
     print("| lookahead | persistence | false alarms | announced >= 0.5 s | announced before | lead, median (s) |")
     print("|---|---|---|---|---|---|")
     for lookahead in range(args.max_lookahead + 1):

@@ -351,11 +351,16 @@ def test_guidance_is_the_sum_of_its_terms():
     cert, dyn = straight_road(), BicycleModel()
     unnorm = GaussianCopilot(STRAIGHT).unnormalize_actions
     x = torch.randn(2, 15, 2, generator=torch.Generator().manual_seed(1))
-    both = make_guidance(GuidanceConfig(scale=0.2, smoothness=0.1), cert, dyn, STATE, unnorm, 50)
-    safety = make_guidance(GuidanceConfig(scale=0.2, smoothness=0.0), cert, dyn, STATE, unnorm, 50)
-    smooth = make_guidance(GuidanceConfig(scale=0.0, smoothness=0.1), cert, dyn, STATE, unnorm, 50)
+    both = make_guidance(GuidanceConfig(scale=0.2, smoothness=0.1, pace=0.0), cert, dyn, STATE, unnorm, 50)
+    safety = make_guidance(GuidanceConfig(scale=0.2, smoothness=0.0, pace=0.0), cert, dyn, STATE, unnorm, 50)
+    smooth = make_guidance(GuidanceConfig(scale=0.0, smoothness=0.1, pace=0.0), cert, dyn, STATE, unnorm, 50)
     torch.testing.assert_close(both(x, x, 25), safety(x, x, 25) + smooth(x, x, 25))
     torch.testing.assert_close(both.without(SmoothnessTerm)(x, x, 25), safety(x, x, 25))
+    paced = make_guidance(GuidanceConfig(scale=0.2, smoothness=0.1, pace=0.1, pace_speed=30.0), cert, dyn, STATE,
+                          unnorm, 50)
+    pace = make_guidance(GuidanceConfig(scale=0.0, smoothness=0.0, pace=0.1, pace_speed=30.0), cert, dyn, STATE,
+                         unnorm, 50)
+    torch.testing.assert_close(paced(x, x, 25), both(x, x, 25) + pace(x, x, 25))
 
 
 def test_certified_plan_brakes_unsmoothed_when_no_smooth_plan_is_safe(monkeypatch):
