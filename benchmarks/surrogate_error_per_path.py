@@ -18,6 +18,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 import dsafe_env  # noqa: E402,F401
+from dsafe_agents.data.rollout import run_episode  # noqa: E402
 from dsafe_agents.drivers import make_driver  # noqa: E402
 from dsafe_agents.surrogate import BicycleModel, pose_errors, window_starts  # noqa: E402
 
@@ -26,23 +27,12 @@ DRIVERS = "expert,human:careful,human:average,human:novice,human:distracted"
 
 def record(specs: list[str], seeds: range, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """States ``(T, 5)``, commands ``(T, 2)`` and episode ends of unassisted drives."""
-    states, actions, ends = [], [], []
     env = gym.make("DSafeCarRacing-v0", max_episode_steps=steps)
-    for spec in specs:
-        for seed in seeds:
-            driver = make_driver(spec)
-            obs, info = env.reset(seed=seed)
-            driver.reset(env, seed=seed)
-            for _ in range(steps):
-                action = np.asarray(driver.act(obs, info), dtype=np.float64)
-                states.append(obs["state"].astype(np.float64))
-                actions.append(action)
-                obs, _, term, trunc, info = env.step(action)
-                if term or trunc:
-                    break
-            ends.append(len(states))
+    episodes = [run_episode(env, make_driver(spec), seed, record=True) for spec in specs for seed in seeds]
     env.close()
-    return np.array(states), np.array(actions), np.array(ends)
+    ends = np.cumsum([ep.steps for ep in episodes])
+    return (np.concatenate([ep.data["state"] for ep in episodes]).astype(np.float64),
+            np.concatenate([ep.data["action"] for ep in episodes]).astype(np.float64), ends)
 
 
 def main() -> None:

@@ -32,8 +32,6 @@ import os
 import sys
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 if TYPE_CHECKING:
     from dsafe_agents import SharedAutonomyConfig
 
@@ -139,9 +137,8 @@ class ScriptedKeys:
     def press(self, obs, info, keyboard) -> None:
         """Post the key changes of this step's command; ``keyboard`` is the :class:`KeyboardDriver` they go to."""
         steer, longitudinal = self.driver.act(obs, info)
-        reach = {name: keyboard.steer + np.clip(side * keyboard.steer_max - keyboard.steer, -keyboard.steer_rate,
-                                                keyboard.steer_rate)
-                 for name, side in (("none", 0.0), ("right", 1.0), ("left", -1.0))}  # a tie: no key
+        reach = {name: keyboard.steer_towards(side) for name, side in (("none", 0), ("right", 1), ("left", -1))}
+        # min keeps the first of a tie: no key
         steer_key = min(reach, key=lambda name: abs(reach[name] - steer))
         want = {steer_key} - {"none"}
         fast = self.max_speed is not None and info is not None and info.get("speed", 0.0) >= self.max_speed

@@ -33,6 +33,7 @@ from dsafe_agents.partial_diffusion import fit_horizon, partial_diffusion
 from dsafe_agents.risk import certificate_clearance, check_per_unit
 
 MAX_CANDIDATES = 256
+EMERGENCY_DROPS = (SmoothnessTerm, PaceTerm)  # the guidance terms the emergency level goes without
 MAX_MARGIN = 100.0  # world units
 MAX_FADE = 1000  # steps
 MAX_LEVELS = 4  # ρ levels a certified plan may sample: the three of escalation and the emergency level
@@ -182,12 +183,13 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
                              q.copilot.schedule.K, prev_action=q.prev_action,
                              continue_from=q.prev_action if q.continuity > 0 else None)
     levels = [(level, False) for level in escalation_levels(q.rho, q.escalate)]
-    if q.guidance.smoothness > 0 or q.guidance.pace > 0:  # an emergency level: neither smoothness nor pace
-        levels.append((levels[-1][0], True))  # may keep the car from braking
+    emergency_guide = guidance.without(EMERGENCY_DROPS)
+    if len(emergency_guide.terms) < len(guidance.terms):  # neither smoothness nor pace may keep the car from braking
+        levels.append((levels[-1][0], True))
     best: tuple[float, torch.Tensor, float, float] | None = None  # (clearance, plan, ρ, certificate), the safest
     for i, (level, emergency) in enumerate(levels, start=1):
         if emergency:
-            guide = guidance.without((SmoothnessTerm, PaceTerm))
+            guide = emergency_guide
         else:  # the pace is the copilot's own: a human plan being handed over is not sped up
             guide = guidance if level >= 1.0 else guidance.without(PaceTerm)
         human = q.human_plan if level < 1.0 else None

@@ -68,10 +68,10 @@ class KeyboardDriver:
         self._steer = 0.0
         self.quit_requested = False
 
-    @property
-    def steer(self) -> float:
-        """The steering command of the last step, in [-steer_max, steer_max]."""
-        return self._steer
+    def steer_towards(self, side: float) -> float:
+        """The steering after one more step with Right (``side`` 1), Left (-1) or neither (0) held: it ramps
+        towards ``side * steer_max`` by at most ``steer_rate``."""
+        return self._steer + float(np.clip(side * self.steer_max - self._steer, -self.steer_rate, self.steer_rate))
 
     def handle(self, event: Any) -> None:
         """Update the held keys from one pygame event."""
@@ -88,8 +88,7 @@ class KeyboardDriver:
         pg = _pygame()
         for event in pg.event.get():
             self.handle(event)
-        target = self.steer_max * (("right" in self._held) - ("left" in self._held))
-        self._steer += float(np.clip(target - self._steer, -self.steer_rate, self.steer_rate))
+        self._steer = self.steer_towards(("right" in self._held) - ("left" in self._held))
         up, down = "up" in self._held, "down" in self._held
         a_v = 0.0 if up == down else (self.throttle if up else -1.0)
         return np.array([self._steer, a_v], dtype=np.float32)
