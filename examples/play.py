@@ -73,6 +73,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--script-max-speed must be >= 0 (0: no limit), got {args.script_max_speed}")
     if args.scripted_keys and (args.input != "keyboard" or args.out):
         p.error("--scripted-keys presses the keyboard's keys: use it with --input keyboard and without --out")
+    try:
+        script = scripted_keys(args) if args.scripted_keys else None
+    except ValueError as e:
+        p.error(f"--script-driver: {e}")
     if args.assist:
         if args.out:
             p.error("--assist drives with the copilot's help; record unassisted runs without --assist")
@@ -83,11 +87,11 @@ def main(argv: list[str] | None = None) -> int:
             config = SharedAutonomyConfig().override(parse_assignments(args.overrides))
         except ValueError as e:
             p.error(str(e))
-        return play_assisted(args, json.loads(args.env_kwargs), config)
+        return play_assisted(args, json.loads(args.env_kwargs), config, script)
     env_kwargs = json.loads(args.env_kwargs)
     driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
-    if args.scripted_keys:
-        driver = KeyedDriver(driver, scripted_keys(args))
+    if script is not None:
+        driver = KeyedDriver(driver, script)
     env = gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs)
     writer = DemoWriter.open(args.out, "DSafeCarRacing-v0", env_kwargs) if args.out else None
     if writer is not None:
@@ -179,8 +183,10 @@ class KeyedDriver:
         return self.driver.act(obs, info)
 
 
-def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAutonomyConfig) -> int:
-    """Drive by hand under the shared-autonomy wrapper, with its plans drawn and its state in the title."""
+def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAutonomyConfig,
+                  script: ScriptedKeys | None = None) -> int:
+    """Drive by hand under the shared-autonomy wrapper, with its plans drawn and its state in the title; ``script``
+    presses the keyboard's keys (``--scripted-keys``)."""
     import time
 
     import gymnasium as gym
@@ -193,8 +199,8 @@ def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAuto
     from dsafe_agents.evaluator import Evaluator
 
     driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
-    if args.scripted_keys:
-        driver = KeyedDriver(driver, scripted_keys(args))
+    if script is not None:
+        driver = KeyedDriver(driver, script)
     ev = Evaluator.load(args.evaluator) if args.evaluator else None
     cp = Copilot.load(args.copilot) if args.copilot else None
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs), ev, cp,

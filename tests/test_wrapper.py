@@ -454,3 +454,6 @@ def test_play_example_scripted_keys_drive_the_keyboard_driver(tmp_path, capsys, 
     assert re.search(r"6 steps, .*takeovers \d+, copilot share [\d.]+%, [\d.]+ frames/s", capsys.readouterr().out)
     with pytest.raises(SystemExit):
         play.main(["--scripted-keys", "--out", str(tmp_path / "x.zarr")])
+    with pytest.raises(SystemExit):
+        play.main(["--scripted-keys", "--script-driver", "nobody"])
+    assert "--script-driver" in capsys.readouterr().err
