@@ -31,15 +31,6 @@ def recovery_plans(horizon: int, steers: tuple[float, ...], longitudinals: tuple
     return pairs[:, None, :].expand(-1, int(horizon), 2).contiguous()
 
 
-def pull_away_plans(horizon: int, steers: tuple[float, ...], gas: float, steps: int) -> torch.Tensor:
-    """Pull-away manoeuvres ``(len(steers), horizon, 2)``: each steering command held with ``gas`` for ``steps``
-    steps, then with full braking, so that a car at a standstill creeps off at an angle and stops again within
-    the horizon."""
-    steer = torch.tensor(steers, dtype=torch.float32).reshape(-1, 1, 1).expand(-1, int(horizon), 1)
-    longitudinal = torch.where(torch.arange(int(horizon)) < int(steps), float(gas), -1.0)
-    return torch.cat([steer, longitudinal.reshape(1, -1, 1).expand_as(steer)], dim=-1).contiguous()
-
-
 def held_then_recover(actions: Any, recoveries: torch.Tensor, max_held: int) -> torch.Tensor:
     """Plans ``(R, max_held + 1, B, max_held + T, 2)``: each command of ``actions`` ``(R, 2)`` held ``l`` steps
     (index ``l``), then manoeuvre ``b``; the steps after the manoeuvre repeat its last action (not scored)."""

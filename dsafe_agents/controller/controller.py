@@ -40,7 +40,6 @@ from dsafe_agents.controller.config import SharedAutonomyConfig
 from dsafe_agents.controller.history import ObservationHistory
 from dsafe_agents.controller.methods import make_method
 from dsafe_agents.controller.selection import CertifiedPlan, PlanRequest, certified_plan, human_reference
-from dsafe_agents.recovery import pull_away_plans
 from dsafe_agents.risk import RiskAssessment
 from dsafe_agents.trigger import Situation
 from dsafe_env.validation import check_action
@@ -87,8 +86,6 @@ class SharedAutonomyController:
         self.sampler = cfg.sampler.build()
         self.history = ObservationHistory([evaluator, copilot])
         self._recoveries = cfg.trigger.recovery.manoeuvres() if self.selection.recovery else None
-        rec, pull = cfg.trigger.recovery, self.selection.pull_away
-        self._pull_aways = pull_away_plans(rec.horizon, rec.steers, pull.gas, pull.steps)
         self._generator = torch.Generator()
         self.fallbacks = 0
         self.set_jit(cfg.runtime.jit)
@@ -248,7 +245,6 @@ class SharedAutonomyController:
             escalate=sel.escalate,
             continuity=self.method.continuity(sel, switching=self._plan is None), prev_action=self._prev_executed,
             recoveries=self._recoveries, generator=self._generator,
-            pull_aways=self._pull_aways if sel.pull_away.applies(self.history.state) else None,
         )
         self._kept = certified_plan(request)  # never keeps a non-finite plan (raises when every candidate is one)
         if sel.escalate:

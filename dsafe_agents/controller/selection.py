@@ -14,11 +14,8 @@ mean (the copilot's typical plan, not merely its safest, which would brake), plu
 the jump from the action executed last (the step Eq. 15 scores). When no candidate at the ramp's ρ is
 safe, ``escalate`` tries ρ halfway to 1, then ρ = 1; with smoothness or pace guidance, an emergency
 level (the last ρ again, without those terms) comes last, so that a smooth or paced plan is never the
-reason the car cannot brake. When no level has a safe plan, a car slower than ``pull_away.speed`` keeps the
-certified pull-away manoeuvre (:func:`~dsafe_agents.recovery.pull_away_plans`) that ends deepest inside the
-safe set, so that a car stopped at an angle to the edge creeps off instead of standing there for good;
-otherwise the safest plan of all is kept, the recovery manoeuvres of :mod:`dsafe_agents.recovery` included
-when ``recovery`` is on.
+reason the car cannot brake. When no level has a safe plan, the safest plan of all is kept, the recovery
+manoeuvres of :mod:`dsafe_agents.recovery` included when ``recovery`` is on.
 """
 
 from __future__ import annotations
@@ -33,51 +30,13 @@ from dsafe_agents.defaults import shipped_field
 from dsafe_agents.diffusion.sampler import Sampler
 from dsafe_agents.guidance import GuidanceConfig, PaceTerm, SmoothnessTerm, make_guidance
 from dsafe_agents.partial_diffusion import fit_horizon, partial_diffusion
-from dsafe_agents.risk import certificate_clearance, check_per_unit, rollout_positions
+from dsafe_agents.risk import certificate_clearance, check_per_unit
 
 MAX_CANDIDATES = 256
 EMERGENCY_DROPS = (SmoothnessTerm, PaceTerm)  # the guidance terms the emergency level goes without
 MAX_MARGIN = 100.0  # world units
 MAX_FADE = 1000  # steps
 MAX_LEVELS = 4  # ρ levels a certified plan may sample: the three of escalation and the emergency level
-MAX_PULL_AWAY_SPEED = 10.0  # world units/s
-MAX_PULL_AWAY_STEPS = 100
-
-
-@dataclass(frozen=True)
-class PullAwaySettings:
-    """The ``selection.pull_away`` section: creeping off from a standstill when no copilot plan passes (beyond the
-    paper).
-
-    The copilot's training data never stands still near the edge, so a car that has braked there at an angle
-    draws plans that either coast or drive on at the edge; none passes, and braking, the safest plan, keeps it
-    where it is. The manoeuvres steer each of ``trigger.recovery.steers`` with ``gas`` for ``steps`` steps, then
-    brake (:func:`~dsafe_agents.recovery.pull_away_plans`): each replan turns the car a little further off.
-
-    Attributes:
-        speed: below this speed (world units/s, 0..10; None: never) a certified pull-away manoeuvre is kept when no
-            copilot plan passes, before the safest plan of all.
-        gas: the longitudinal command while the manoeuvres creep, in (0, 1].
-        steps: steps they creep before braking, 1..100.
-    """
-
-    speed: float | None = shipped_field("selection.pull_away.speed")
-    gas: float = shipped_field("selection.pull_away.gas")
-    steps: int = shipped_field("selection.pull_away.steps")
-
-    def __post_init__(self) -> None:
-        if self.speed is not None and not 0 <= self.speed <= MAX_PULL_AWAY_SPEED:
-            raise ValueError(f"selection.pull_away.speed must be None or in [0, {MAX_PULL_AWAY_SPEED:g}] world units/s, "
-                             f"got {self.speed!r}")
-        if not 0 < self.gas <= 1:
-            raise ValueError(f"selection.pull_away.gas must be in (0, 1], got {self.gas!r}")
-        n = self.steps
-        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_PULL_AWAY_STEPS:
-            raise ValueError(f"selection.pull_away.steps must be an integer in 1..{MAX_PULL_AWAY_STEPS}, got {n!r}")
-
-    def applies(self, state: Any) -> bool:
-        """Whether a car in ``state`` ``[x, y, theta, vx, vy]`` is slow enough to pull away."""
-        return self.speed is not None and float(np.linalg.norm(np.asarray(state, dtype=np.float64)[3:5])) < self.speed
 
 
 @dataclass(frozen=True)
@@ -101,7 +60,6 @@ class SelectionConfig:
         recovery: when no copilot plan passes at any level, also score the recovery manoeuvres of
             ``trigger.recovery`` and keep the safest of all (beyond the paper): the recovery the recoverability
             trigger counted on is then the one executed.
-        pull_away: the pull-away manoeuvres of a car at a standstill (:class:`PullAwaySettings`).
     """
 
     candidates: int = shipped_field("selection.candidates")
@@ -112,7 +70,6 @@ class SelectionConfig:
     anchor: bool = shipped_field("selection.anchor")
     anchor_fade: int = shipped_field("selection.anchor_fade")
     recovery: bool = shipped_field("selection.recovery")
-    pull_away: PullAwaySettings = field(default_factory=PullAwaySettings)
 
     def __post_init__(self) -> None:
         c = self.candidates
@@ -167,7 +124,6 @@ class PlanRequest:
         prev_action: the action executed last (None at the start).
         reference: the plan to stay close to at ρ = 1 (None: the candidates' mean, the copilot's typical plan).
         recoveries: recovery manoeuvres ``(B, T, 2)`` scored when no copilot plan passes (None: none).
-        pull_aways: pull-away manoeuvres ``(P, T, 2)`` tried first when no copilot plan passes (None: none).
         generator: the random generator of the draws.
     """
 
@@ -188,7 +144,6 @@ class PlanRequest:
     prev_action: Any = None
     reference: torch.Tensor | None = None
     recoveries: torch.Tensor | None = None
-    pull_aways: torch.Tensor | None = None
     generator: torch.Generator | None = field(default=None, repr=False)
 
 
@@ -263,8 +218,6 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
         idx = int(torch.argmax(clear))
         if best is None or float(clear[idx]) > best[0]:
             best = (float(clear[idx]), plans[idx], level, float(r[idx]))
-    if q.pull_aways is not None and (kept := pull_away(q, t_pred, len(levels))) is not None:
-        return kept
     if q.recoveries is not None:
         manoeuvres = fit_horizon(q.recoveries, t_pred)
         with torch.no_grad():
@@ -274,22 +227,6 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
         if float(clear[idx]) > best[0]:
             return CertifiedPlan(manoeuvres[idx], 1.0, float(r[idx]), float(clear[idx]) > 0, len(levels), True)
     return CertifiedPlan(best[1], best[2], best[3], False, len(levels))
-
-
-def pull_away(request: PlanRequest, t_pred: int, levels_tried: int) -> CertifiedPlan | None:
-    """Of ``request.pull_aways``, the certified manoeuvre whose rollout ends deepest inside the safe set; None when
-    none clears the margin."""
-    q = request
-    plans = fit_horizon(q.pull_aways, t_pred)
-    with torch.no_grad():
-        r, clear = certificate_clearance(q.certificate, q.dynamics, q.state, plans, q.prev_action, margin=q.margin,
-                                         per_unit=q.margin_per_unit)
-        end = q.certificate.value_torch(rollout_positions(q.dynamics, q.state, plans, q.prev_action)[..., -1, :])
-    certified = clear > 0
-    if not bool(certified.any()):
-        return None
-    idx = int(torch.argmax(torch.where(certified, end, torch.full_like(end, -torch.inf))))
-    return CertifiedPlan(plans[idx], 1.0, float(r[idx]), True, levels_tried, True)
 
 
 def choice_cost(
