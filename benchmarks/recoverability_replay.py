@@ -7,7 +7,8 @@ persistence ``c`` is then replayed: the trigger would fire at the first step whe
 within ``L`` for ``c`` replans in a row. Printed per (L, c): false alarms on the drives that never fail,
 failures announced at least 0.5 s ahead, failures announced at all before they happen, and the median lead.
 
-Usage: ``python benchmarks/recoverability_replay.py [--episodes 20] [--steps 400] [--max-lookahead 8]``
+Usage: ``python benchmarks/recoverability_replay.py [--episodes 20] [--steps 400] [--max-lookahead 8]
+[--set trigger.recovery.NAME=VALUE ...]``
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import dsafe_env  # noqa: E402,F401
+from dsafe_agents.configuration import parse_assignments  # noqa: E402
 from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.drivers import make_driver  # noqa: E402
 from dsafe_agents.evaluation.drives import LEAD_GOAL  # noqa: E402
@@ -63,9 +65,14 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20, help="validation track seeds per driver")
     parser.add_argument("--steps", type=int, default=400, help="steps of a drive")
     parser.add_argument("--max-lookahead", type=int, default=8, help="the largest lookahead L replayed")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
+                        help="override a SharedAutonomyConfig field by its dotted name (repeatable)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    rec = SharedAutonomyConfig().trigger.recovery
+    try:
+        rec = SharedAutonomyConfig().override(parse_assignments(args.overrides)).trigger.recovery
+    except ValueError as e:
+        parser.error(str(e))
     manoeuvres, dynamics = rec.manoeuvres(), load_default_models()[2]
     drives = []
     for d in CALIBRATION_DRIVERS:
