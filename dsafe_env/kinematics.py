@@ -5,6 +5,8 @@ This is the equation of the kinematic surrogate ``F_hat`` of the paper
 plans through it differentiably (``dsafe_agents.surrogate``), and the map-track
 environment (``DSafeMapTrack-v0``) drives its car with it. The same function
 serves both: it takes numpy arrays or torch tensors and uses the matching ops.
+:func:`bicycle_rollout_vjp` is the rollout's reverse pass written out (torch),
+the gradient the safety guidance needs with respect to a plan's actions.
 
 Model state ``q = [x, y, theta, v, delta]``: position, heading of the forward
 axis, forward speed (>= 0) and front-wheel angle (positive = left). One step
@@ -92,6 +94,16 @@ def bicycle_step(q: Any, action: Any, p: Any) -> Any:
     return stack([x, y, th, v, d])
 
 
+def _steering_weights(ar: Any, p: Any) -> Any:
+    """``W[k, j]`` of the steering lag unrolled over a plan (``ar`` = ``0 .. T-1``): ``lag * c^(k-j)`` for ``j <= k``.
+
+    ``delta_k = c^(k+1) delta_0 + sum_j W[k, j] target_j`` with ``c = 1 - lag`` and ``target_j = -steer_max a_s,j``.
+    """
+    c = 1 - p.steer_lag
+    lags = ar[:, None] - ar[None, :]  # k - j
+    return p.steer_lag * (c ** (lags * (lags >= 0))) * (lags >= 0)
+
+
 def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     """Roll ``actions`` ``(..., T, 2)`` from ``q0`` ``(..., 5)``: model states ``(..., T, 5)`` of steps 1..T.
 
@@ -110,11 +122,8 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
         cumsum, ar = (lambda a: torch.cumsum(a, dim=-1)), torch.arange(actions.shape[-2], dtype=actions.dtype)
     x0, y0, th0, v0, d0 = (q0[..., i] for i in range(5))
     a_s, a_v = actions[..., 0], actions[..., 1]
-    # steering lag: delta_k = c^k delta_0 + lag * sum_{j<=k} c^(k-j) target_j, with c = 1 - lag
     c = 1 - p.steer_lag
-    lags = ar[:, None] - ar[None, :]  # k - j
-    weights = p.steer_lag * (c ** (lags * (lags >= 0))) * (lags >= 0)
-    d = (-p.steer_max * a_s) @ weights.T + (c ** (ar + 1)) * d0[..., None]
+    d = (-p.steer_max * a_s) @ _steering_weights(ar, p).T + (c ** (ar + 1)) * d0[..., None]
     gas, brake = p.accel * relu(a_v), p.brake * relu(-a_v)
     speeds, v = [], v0
     for k in range(actions.shape[-2]):
@@ -125,6 +134,75 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     x = x0[..., None] + cumsum(p.dt * v * cos(th))
     y = y0[..., None] + cumsum(p.dt * v * sin(th))
     return stack([x, y, th, v, d])
+
+
+def _reverse_cumsum(a: Any) -> Any:
+    """``out_i = sum_{k >= i} a_k`` along the last axis: the adjoint of a cumulative sum."""
+    return a.flip(-1).cumsum(-1).flip(-1)
+
+
+def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, states: Any = None) -> Any:
+    """The vector-Jacobian product ``grad_states^T d(states) / d(actions)`` of :func:`bicycle_rollout` (torch).
+
+    ``grad_states`` ``(..., T, m)`` is the gradient of a scalar with respect to the first ``m <= 5`` channels
+    ``[x, y, theta, v, delta]`` of the rollout's states (e.g. ``m = 2``: positions only); the result is that
+    scalar's gradient with respect to ``actions`` ``(..., T, 2)``, the one autograd gives through
+    :func:`bicycle_rollout`. The reverse pass of the module docstring's equation, step by step: the position
+    sums, the heading sum (with understeer), the steering lag's weights, and the speed recursion stepped
+    backwards (``max(., 0)`` has slope 0 at its kink, as ``torch.relu``). ``states``, if given, is the
+    rollout ``bicycle_rollout(q0, actions, p)`` already computed. Parameters are treated as constants; no
+    autograd graph is recorded. ``q0`` and ``actions`` must have the same batch dims.
+    """
+    import torch
+
+    with torch.no_grad():
+        if states is None:
+            states = bicycle_rollout(q0, actions, p)
+        m = grad_states.shape[-1]
+        if not 1 <= m <= 5 or grad_states.shape[:-1] != states.shape[:-1]:
+            raise ValueError(f"grad_states must have shape {tuple(states.shape[:-1])} + (m,) with 1 <= m <= 5, got "
+                             f"{tuple(grad_states.shape)}")
+        grad = torch.nn.functional.pad(grad_states.to(states.dtype), (0, 5 - m))
+        gx, gy, gth, gv, gd = grad.unbind(-1)
+        th, v, d = states[..., 2], states[..., 3], states[..., 4]
+        # x_k = x0 + sum_{i<=k} dt v_i cos(theta_i): summand i receives the gradients of every x_k with k >= i
+        ex, ey = _reverse_cumsum(gx), _reverse_cumsum(gy)
+        cos_th, sin_th = torch.cos(th), torch.sin(th)
+        gth = gth + p.dt * v * (ey * cos_th - ex * sin_th)
+        gv = gv + p.dt * (ex * cos_th + ey * sin_th)
+        # theta_k = theta0 + sum_{i<=k} w_i, w = dt v tan(delta) / (L (1 + u v^2))
+        ew = _reverse_cumsum(gth)
+        tan_d = torch.tan(d)
+        understeer = 1 + p.understeer * v * v
+        gd = gd + ew * p.dt * v * (1 + tan_d * tan_d) / (p.wheelbase * understeer)
+        gv = gv + ew * p.dt * tan_d * (1 - p.understeer * v * v) / (p.wheelbase * understeer * understeer)
+        # delta = (-steer_max a_s) @ W^T + ...
+        ar = torch.arange(actions.shape[-2], dtype=actions.dtype, device=actions.device)
+        g_steer = -p.steer_max * (gd @ _steering_weights(ar, p))
+        g_speed = _speed_recursion_vjp(q0[..., 3], actions[..., 1], v, gv, p)
+        return torch.stack([g_steer, g_speed], dim=-1).to(actions.dtype)
+
+
+def _speed_recursion_vjp(v0: Any, a_v: Any, v: Any, gv: Any, p: Any) -> Any:
+    """Gradient w.r.t. ``a_v`` ``(..., T)`` of the speed recursion, given the gradient ``gv`` on its speeds ``v``.
+
+    ``v_k = max(z_k, 0)``, ``z_k = v_{k-1} + dt (accel max(a_v, 0) / (1 + f v_{k-1}) - brake max(-a_v, 0) - drag
+    v_{k-1})``: the adjoint runs from the last step back, each ``z_k`` passing its gradient where ``v_k > 0``.
+    """
+    import torch
+
+    v_prev = torch.cat([v0[..., None], v[..., :-1]], dim=-1)
+    falloff = 1 + p.accel_falloff * v_prev
+    gas = p.accel * torch.relu(a_v)
+    dz_dvprev = 1 + p.dt * (-gas * p.accel_falloff / (falloff * falloff) - p.drag)
+    dz_dav = p.dt * (p.accel * (a_v > 0) / falloff + p.brake * (a_v < 0))
+    moving = v > 0
+    gz, carry = [], torch.zeros_like(v0)
+    for k in range(a_v.shape[-1] - 1, -1, -1):
+        g = torch.where(moving[..., k], gv[..., k] + carry, 0.0)
+        carry = g * dz_dvprev[..., k]
+        gz.append(g)
+    return torch.stack(gz[::-1], dim=-1) * dz_dav
 
 
 def model_state(obs_state: Any, delta: Any = 0.0) -> Any:
