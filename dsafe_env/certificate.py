@@ -14,7 +14,9 @@ are continuous inside a cell. Two query paths share the same grid:
 
 * :meth:`SafetyCertificate.value` / :meth:`SafetyCertificate.gradient` in numpy,
 * :meth:`SafetyCertificate.value_torch`, differentiable with respect to the
-  positions (used by the risk score, Eq. 3-4, and the safety guidance, Eq. 5/12).
+  positions (used by the risk score, Eq. 3-4), and
+  :meth:`SafetyCertificate.value_and_gradient_torch`, the value with its
+  gradient written out (used by the safety guidance, Eq. 5/12).
 
 Positions outside the grid get :attr:`SafetyCertificate.outside_value` (a
 negative constant) and zero gradient, so a rollout that leaves the map can
@@ -198,11 +200,9 @@ class SafetyCertificate:
             self._torch_cache[key] = torch.as_tensor(self.grid, dtype=dtype, device=device)
         return self._torch_cache[key]
 
-    def value_torch(self, p: torch.Tensor) -> torch.Tensor:
-        """Bilinear ``V(p)`` for a tensor of positions ``(..., 2)``, differentiable in ``p``.
-
-        Outside the grid the result is :attr:`outside_value` with zero gradient.
-        """
+    def _bilinear_torch(self, p: torch.Tensor):
+        """``(inside, V inside the grid, t, u, corners)`` of positions ``(..., 2)``: the cell fractions ``t``
+        (along x) and ``u`` (along y) and the four corner samples ``g00, g10, g01, g11``."""
         import torch
 
         if p.shape[-1] != 2:
@@ -213,7 +213,7 @@ class SafetyCertificate:
         fj = (p[..., 1] - self.origin[1]) / self.resolution
         inside = (fi >= 0) & (fi <= w - 1) & (fj >= 0) & (fj <= h - 1)
         # Clamp before indexing so that outside points (and NaN) index safely;
-        # torch.where below then cuts their gradient to zero.
+        # torch.where then cuts their gradient to zero.
         fi_c = torch.nan_to_num(fi).clamp(0, w - 1)
         fj_c = torch.nan_to_num(fj).clamp(0, h - 1)
         i0 = fi_c.detach().floor().long().clamp(max=w - 2)
@@ -227,7 +227,32 @@ class SafetyCertificate:
         g01 = flat[idx + w]
         g11 = flat[idx + w + 1]
         v = (1 - t) * (1 - u) * g00 + t * (1 - u) * g10 + (1 - t) * u * g01 + t * u * g11
+        return inside, v, t, u, (g00, g10, g01, g11)
+
+    def value_torch(self, p: torch.Tensor) -> torch.Tensor:
+        """Bilinear ``V(p)`` for a tensor of positions ``(..., 2)``, differentiable in ``p``.
+
+        Outside the grid the result is :attr:`outside_value` with zero gradient.
+        """
+        import torch
+
+        inside, v, *_ = self._bilinear_torch(p)
         return torch.where(inside, v, torch.full_like(v, self.outside_value))
+
+    def value_and_gradient_torch(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(V(p), dV/dp)`` for positions ``(..., 2)``: :meth:`value_torch` and its spatial gradient ``(..., 2)``.
+
+        The gradient is the bilinear patch's, the one autograd gives through :meth:`value_torch` (and
+        :meth:`gradient` in numpy): zero outside the grid. No autograd graph is recorded.
+        """
+        import torch
+
+        with torch.no_grad():
+            inside, v, t, u, (g00, g10, g01, g11) = self._bilinear_torch(p)
+            dx = ((1 - u) * (g10 - g00) + u * (g11 - g01)) / self.resolution
+            dy = ((1 - t) * (g01 - g00) + t * (g11 - g10)) / self.resolution
+            grad = torch.where(inside[..., None], torch.stack([dx, dy], dim=-1), 0.0)
+            return torch.where(inside, v, torch.full_like(v, self.outside_value)), grad
 
     # ---------------------------------------------------------------- misc
     def state_dict(self) -> dict[str, Any]:
