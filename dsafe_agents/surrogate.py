@@ -18,6 +18,7 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 from types import SimpleNamespace
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 
 from dsafe_agents.defaults import verify_shipped
-from dsafe_env.kinematics import BicycleParams, bicycle_rollout, model_state
+from dsafe_env.kinematics import BicycleParams, bicycle_rollout, bicycle_rollout_vjp, model_state
 
 FORMAT_VERSION = 1
 DEFAULT_PATH = Path(__file__).parent / "defaults" / "bicycle.json"
@@ -75,17 +76,8 @@ class BicycleModel(torch.nn.Module):
         return BicycleParams(**values)
 
     # -------------------------------------------------------------- rollout
-    def rollout(
-        self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """Poses ``(..., T, 3)`` = ``[x, y, theta]`` after each of ``actions`` ``(..., T, 2)``.
-
-        ``state`` is ``(..., 5)`` env states (broadcast against the plans'
-        batch dims), ``prev_action`` ``(..., 2)`` the action applied before
-        the plan starts. Actions are clipped to [-1, 1] as the env clips them
-        (so guidance gains nothing by pushing past the limits). Differentiable
-        with respect to ``actions`` and the parameters.
-        """
+    def _prepared(self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None):
+        """``(q0, clipped actions, params)`` of a rollout, broadcast to one batch shape (:meth:`rollout`)."""
         state = torch.as_tensor(state)
         actions = torch.as_tensor(actions)
         dtype = actions.dtype if actions.is_floating_point() else torch.float32
@@ -100,9 +92,47 @@ class BicycleModel(torch.nn.Module):
         delta0 = 0.0 if prev_action is None else -p.steer_max * torch.as_tensor(prev_action, dtype=dtype)[..., 0]
         q0 = model_state(state.to(dtype), delta0)
         batch = torch.broadcast_shapes(q0.shape[:-1], actions.shape[:-2])
-        q0 = q0.expand(*batch, 5)
-        actions = actions.expand(*batch, *actions.shape[-2:])
+        return q0.expand(*batch, 5), actions.expand(*batch, *actions.shape[-2:]), p
+
+    def rollout(
+        self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Poses ``(..., T, 3)`` = ``[x, y, theta]`` after each of ``actions`` ``(..., T, 2)``.
+
+        ``state`` is ``(..., 5)`` env states (broadcast against the plans'
+        batch dims), ``prev_action`` ``(..., 2)`` the action applied before
+        the plan starts. Actions are clipped to [-1, 1] as the env clips them
+        (so guidance gains nothing by pushing past the limits). Differentiable
+        with respect to ``actions`` and the parameters.
+        """
+        q0, actions, p = self._prepared(state, actions, prev_action)
         return bicycle_rollout(q0, actions, p)[..., :3]
+
+    def rollout_and_vjp(
+        self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, Callable[[torch.Tensor], torch.Tensor]]:
+        """:meth:`rollout`'s poses and their vector-Jacobian product with respect to ``actions``, without autograd.
+
+        Returns ``(poses, vjp)``: ``vjp(grad_poses)`` maps the gradient of a scalar with respect to the first
+        ``m <= 3`` pose channels ``(..., T, m)`` (``m = 2``: positions) to its gradient with respect to
+        ``actions``, of ``actions``' shape: the one autograd gives through :meth:`rollout`, the clip to
+        [-1, 1] included (slope 0 beyond it). The parameters are frozen floats here (no gradient for them).
+        """
+        actions = torch.as_tensor(actions)
+        with torch.no_grad():
+            q0, clipped, p = self._prepared(state, actions, prev_action)
+            states = bicycle_rollout(q0, clipped, p)
+        raw = actions.to(clipped.dtype)
+        in_range = (raw >= -1.0) & (raw <= 1.0)
+
+        def vjp(grad_poses: torch.Tensor) -> torch.Tensor:
+            if grad_poses.shape[-1] > 3:
+                raise ValueError(f"grad_poses must have at most the 3 pose channels [x, y, theta], got "
+                                 f"{tuple(grad_poses.shape)}")
+            g = bicycle_rollout_vjp(q0, clipped, p, grad_poses, states=states)
+            return torch.where(in_range, g, 0.0).sum_to_size(actions.shape)
+
+        return states[..., :3], vjp
 
     def forward(self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None = None):
         return self.rollout(state, actions, prev_action)
