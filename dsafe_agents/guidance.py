@@ -5,8 +5,12 @@ of the clean plan ``x^{0|k}`` (Eq. 10); the guidance returns a step that is adde
 (Eq. 12). :class:`Guidance` is a sum of small terms, each a callable ``(x0_hat, k) -> step``:
 
 * :class:`SafetyTerm`, the paper's ``λ(k) ∇J_safe``: the estimate is rolled out from the current state
-  through the differentiable surrogate ``F_hat``, ``J_safe`` (Eq. 5) is the certificate summed along the
-  rollout (bilinear interpolation), and autograd gives the gradient (Alg. 1, lines 8-10).
+  through the surrogate ``F_hat``, ``J_safe`` (Eq. 5) is the certificate summed along the rollout (bilinear
+  interpolation), and its gradient (Alg. 1, lines 8-10) is the reverse-mode adjoint written out: the
+  certificate's bilinear slope at each rolled-out position (``SafetyCertificate.value_and_gradient_torch``)
+  carried back through the rollout (``BicycleModel.rollout_and_vjp``), so a guidance call is one rollout
+  without an autograd graph and a short explicit backward pass. A certificate or surrogate without those
+  methods (a stand-in) is differentiated by autograd through ``value_torch`` and ``rollout``.
 * :class:`SmoothnessTerm`, beyond the paper: ``-μ ∇S`` with ``S`` the plan's squared action steps, the
   steps whose norms Eq. 15 averages.
 * :class:`PaceTerm`, beyond the paper: while the car is slower than a pace speed, a push of every
@@ -17,7 +21,9 @@ of the clean plan ``x^{0|k}`` (Eq. 10); the guidance returns a step that is adde
 
 Units. The plan inside the model is normalised (the copilot's action normaliser); ``J_safe`` is a
 function of the real actions ``A = unnormalize(x)``, and the gradient is taken with respect to the
-normalised ``x^{0|k}``, the space the posterior mean lives in. With the raw certificate (world units)
+normalised ``x^{0|k}``, the space the posterior mean lives in. ``unnormalize`` is taken to be the action
+normaliser's per-channel affine map ``(x + 1) / 2 (max - min) + min``: its Jacobian is diagonal, the slope
+``unnormalize(1) - unnormalize(0)`` (:func:`affine_slope`). With the raw certificate (world units)
 that gradient is large and grows with speed, so by default (``GuidanceConfig.normalize``) each plan's
 gradient is divided by its RMS: ``λ0`` is then the RMS size of the guidance step in normalised action
 units, independent of speed and horizon. ``normalize=False`` is the literal Eq. 12.
@@ -118,6 +124,17 @@ def safety_cost(certificate: Any, dynamics: Any, state: Any, plans: torch.Tensor
     return v.sum(dim=-1)
 
 
+def affine_slope(unnormalize: Callable, like: torch.Tensor) -> torch.Tensor:
+    """The diagonal Jacobian of a per-element affine ``unnormalize`` (the action normaliser's map), shaped like
+    ``like``: ``unnormalize(1) - unnormalize(0)``."""
+    return unnormalize(torch.ones_like(like)) - unnormalize(torch.zeros_like(like))
+
+
+def _has_adjoint(certificate: Any, dynamics: Any) -> bool:
+    """Whether the certificate and the surrogate give their gradients without autograd (the library's do)."""
+    return hasattr(certificate, "value_and_gradient_torch") and hasattr(dynamics, "rollout_and_vjp")
+
+
 class SafetyTerm:
     """``λ(k) ∇_{x^{0|k}} J_safe(unnormalize(x^{0|k}))`` of Eq. 12 (Alg. 1, lines 8-10, 13)."""
 
@@ -129,7 +146,24 @@ class SafetyTerm:
         self.scale, self.normalize, self.prev_action, self.hinge = scale, normalize, prev_action, hinge
 
     def gradient(self, x0_hat: torch.Tensor) -> torch.Tensor:
-        """``∇_{x^{0|k}} J_safe`` for each plan of the batch."""
+        """``∇_{x^{0|k}} J_safe`` (Eq. 5) for each plan of the batch: the adjoint of the rollout and the
+        certificate (module docstring), or autograd for a certificate or surrogate without one."""
+        if not _has_adjoint(self.certificate, self.dynamics):
+            return self._autograd_gradient(x0_hat)
+        with torch.no_grad():
+            x = x0_hat.detach()
+            plans = torch.as_tensor(self.unnormalize(x), dtype=torch.float32)
+            if not torch.isfinite(plans).all():
+                raise ValueError("plans contain NaN or infinite actions")
+            state = torch.as_tensor(self.state, dtype=torch.float32)
+            prev = None if self.prev_action is None else torch.as_tensor(self.prev_action, dtype=torch.float32)
+            poses, vjp = self.dynamics.rollout_and_vjp(state, plans, prev)
+            v, dv = self.certificate.value_and_gradient_torch(poses[..., :2])
+            if self.hinge is not None:  # min(V - h, 0) passes V's gradient where V - h <= 0
+                dv = torch.where((v - self.hinge <= 0.0)[..., None], dv, 0.0)
+            return (vjp(dv) * affine_slope(self.unnormalize, x)).to(x.dtype)
+
+    def _autograd_gradient(self, x0_hat: torch.Tensor) -> torch.Tensor:
         with torch.enable_grad():
             x = x0_hat.detach().clone().requires_grad_(True)
             j = safety_cost(self.certificate, self.dynamics, self.state, self.unnormalize(x), self.prev_action,
@@ -158,15 +192,17 @@ class SmoothnessTerm:
         self.unnormalize, self.weight, self.continue_from = unnormalize, weight, continue_from
 
     def gradient(self, x0_hat: torch.Tensor) -> torch.Tensor:
-        """``∇_x S`` for each plan of the batch."""
-        with torch.enable_grad():
-            x = x0_hat.detach().clone().requires_grad_(True)
+        """``∇_x S`` for each plan of the batch: with ``d_i = a_i - a_{i-1}`` (``d_0 = a_0 - a_prev``, or 0 for a
+        free first action), ``∂S/∂a_i = 2 (d_i - d_{i+1})`` (``d_T = 0``), times the unnormalize slope."""
+        with torch.no_grad():
+            x = x0_hat.detach()
             a = self.unnormalize(x)
-            s = (a[..., 1:, :] - a[..., :-1, :]).pow(2).sum(dim=(-1, -2))
-            if self.continue_from is not None:
-                s = s + (a[..., 0, :] - self.continue_from).pow(2).sum(dim=-1)
-            (g,) = torch.autograd.grad(s.sum(), x)
-        return g
+            steps = a[..., 1:, :] - a[..., :-1, :]
+            start = torch.zeros_like(a[..., :1, :])
+            first = start if self.continue_from is None else a[..., :1, :] - self.continue_from
+            d = torch.cat([first, steps], dim=-2)
+            later = torch.cat([steps, start], dim=-2)
+            return (2 * (d - later) * affine_slope(self.unnormalize, x)).to(x.dtype)
 
     def __call__(self, x0_hat: torch.Tensor, k: int) -> torch.Tensor | None:
         return -self.weight * self.gradient(x0_hat)
