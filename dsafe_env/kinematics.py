@@ -20,7 +20,9 @@ of ``dt`` under the action ``[a_s, a_v]`` (``a_s = +1`` steers right):
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass, fields
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -136,9 +138,17 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     return stack([x, y, th, v, d])
 
 
-def _reverse_cumsum(a: Any) -> Any:
-    """``out_i = sum_{k >= i} a_k`` along the last axis: the adjoint of a cumulative sum."""
-    return a.flip(-1).cumsum(-1).flip(-1)
+def _reverse_cumsum(a: Any, dim: int = -1) -> Any:
+    """``out_i = sum_{k >= i} a_k`` along ``dim``: the adjoint of a cumulative sum."""
+    return a.flip(dim).cumsum(dim).flip(dim)
+
+
+@functools.lru_cache(maxsize=16)
+def _frozen_steering_weights(n: int, steer_lag: float, dtype: Any, device: Any) -> Any:
+    """:func:`_steering_weights` of a plan of ``n`` steps for a fixed steering lag, computed once."""
+    import torch
+
+    return _steering_weights(torch.arange(n, dtype=dtype, device=device), SimpleNamespace(steer_lag=steer_lag))
 
 
 def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, states: Any = None) -> Any:
@@ -147,11 +157,11 @@ def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, stat
     ``grad_states`` ``(..., T, m)`` is the gradient of a scalar with respect to the first ``m <= 5`` channels
     ``[x, y, theta, v, delta]`` of the rollout's states (e.g. ``m = 2``: positions only); the result is that
     scalar's gradient with respect to ``actions`` ``(..., T, 2)``, the one autograd gives through
-    :func:`bicycle_rollout`. The reverse pass of the module docstring's equation, step by step: the position
-    sums, the heading sum (with understeer), the steering lag's weights, and the speed recursion stepped
-    backwards (``max(., 0)`` has slope 0 at its kink, as ``torch.relu``). ``states``, if given, is the
-    rollout ``bicycle_rollout(q0, actions, p)`` already computed. Parameters are treated as constants; no
-    autograd graph is recorded. ``q0`` and ``actions`` must have the same batch dims.
+    :func:`bicycle_rollout`. The reverse pass of the module docstring's equation: the position sums, the heading
+    sum (with understeer), the steering lag's weights, and the speed recursion (``max(., 0)`` has slope 0 at its
+    kink, as ``torch.relu``). ``states``, if given, is the rollout ``bicycle_rollout(q0, actions, p)`` already
+    computed. The parameters are constants (floats); no autograd graph is recorded. ``q0`` and ``actions`` must
+    have the same batch dims.
     """
     import torch
 
@@ -163,22 +173,22 @@ def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, stat
             raise ValueError(f"grad_states must have shape {tuple(states.shape[:-1])} + (m,) with 1 <= m <= 5, got "
                              f"{tuple(grad_states.shape)}")
         grad = torch.nn.functional.pad(grad_states.to(states.dtype), (0, 5 - m))
-        gx, gy, gth, gv, gd = grad.unbind(-1)
         th, v, d = states[..., 2], states[..., 3], states[..., 4]
         # x_k = x0 + sum_{i<=k} dt v_i cos(theta_i): summand i receives the gradients of every x_k with k >= i
-        ex, ey = _reverse_cumsum(gx), _reverse_cumsum(gy)
+        ex, ey = (p.dt * _reverse_cumsum(grad[..., :2], dim=-2)).unbind(-1)
         cos_th, sin_th = torch.cos(th), torch.sin(th)
-        gth = gth + p.dt * v * (ey * cos_th - ex * sin_th)
-        gv = gv + p.dt * (ex * cos_th + ey * sin_th)
+        gth = grad[..., 2] + v * (ey * cos_th - ex * sin_th)
+        gv = grad[..., 3] + ex * cos_th + ey * sin_th
         # theta_k = theta0 + sum_{i<=k} w_i, w = dt v tan(delta) / (L (1 + u v^2))
-        ew = _reverse_cumsum(gth)
+        ew = (p.dt / p.wheelbase) * _reverse_cumsum(gth)
         tan_d = torch.tan(d)
-        understeer = 1 + p.understeer * v * v
-        gd = gd + ew * p.dt * v * (1 + tan_d * tan_d) / (p.wheelbase * understeer)
-        gv = gv + ew * p.dt * tan_d * (1 - p.understeer * v * v) / (p.wheelbase * understeer * understeer)
+        slip = p.understeer * v * v
+        understeer = 1 + slip
+        gd = grad[..., 4] + ew * v * (1 + tan_d * tan_d) / understeer
+        gv = gv + ew * tan_d * (1 - slip) / (understeer * understeer)
         # delta = (-steer_max a_s) @ W^T + ...
-        ar = torch.arange(actions.shape[-2], dtype=actions.dtype, device=actions.device)
-        g_steer = -p.steer_max * (gd @ _steering_weights(ar, p))
+        weights = _frozen_steering_weights(actions.shape[-2], float(p.steer_lag), actions.dtype, actions.device)
+        g_steer = (-p.steer_max) * (gd @ weights)
         g_speed = _speed_recursion_vjp(q0[..., 3], actions[..., 1], v, gv, p)
         return torch.stack([g_steer, g_speed], dim=-1).to(actions.dtype)
 
@@ -187,22 +197,22 @@ def _speed_recursion_vjp(v0: Any, a_v: Any, v: Any, gv: Any, p: Any) -> Any:
     """Gradient w.r.t. ``a_v`` ``(..., T)`` of the speed recursion, given the gradient ``gv`` on its speeds ``v``.
 
     ``v_k = max(z_k, 0)``, ``z_k = v_{k-1} + dt (accel max(a_v, 0) / (1 + f v_{k-1}) - brake max(-a_v, 0) - drag
-    v_{k-1})``: the adjoint runs from the last step back, each ``z_k`` passing its gradient where ``v_k > 0``.
+    v_{k-1})``. With ``r_k = [v_k > 0] dz_k/dv_{k-1}``, the total gradient on ``v_k`` is
+    ``G_k = gv_k + r_{k+1} G_{k+1}``, solved at once as ``G_k = sum_{j>=k} (prod_{k<i<=j} r_i) gv_j``; ``z_k``
+    receives ``[v_k > 0] G_k``.
     """
     import torch
 
-    v_prev = torch.cat([v0[..., None], v[..., :-1]], dim=-1)
-    falloff = 1 + p.accel_falloff * v_prev
-    gas = p.accel * torch.relu(a_v)
-    dz_dvprev = 1 + p.dt * (-gas * p.accel_falloff / (falloff * falloff) - p.drag)
-    dz_dav = p.dt * (p.accel * (a_v > 0) / falloff + p.brake * (a_v < 0))
+    falloff = 1 + p.accel_falloff * torch.cat([v0[..., None], v[..., :-1]], dim=-1)  # 1 + f v_{k-1}
     moving = v > 0
-    gz, carry = [], torch.zeros_like(v0)
-    for k in range(a_v.shape[-1] - 1, -1, -1):
-        g = torch.where(moving[..., k], gv[..., k] + carry, 0.0)
-        carry = g * dz_dvprev[..., k]
-        gz.append(g)
-    return torch.stack(gz[::-1], dim=-1) * dz_dav
+    gas_slope = (p.dt * p.accel * p.accel_falloff) * torch.relu(a_v) / (falloff * falloff)
+    slope = torch.where(moving, (1 - p.dt * p.drag) - gas_slope, 0.0)
+    n = a_v.shape[-1]
+    later = torch.ones(n, n, dtype=torch.bool, device=v.device).triu(1)  # [k, i]: i > k
+    products = torch.where(later, slope[..., None, :], 1.0).cumprod(dim=-1)  # [k, j]: prod_{k<i<=j} r_i, j >= k
+    total = (torch.where(later.T, 0.0, products) @ gv[..., None])[..., 0]
+    dz_dav = torch.where(a_v > 0, (p.dt * p.accel) / falloff, torch.where(a_v < 0, p.dt * p.brake, 0.0))
+    return torch.where(moving, total * dz_dav, 0.0)
 
 
 def model_state(obs_state: Any, delta: Any = 0.0) -> Any:
