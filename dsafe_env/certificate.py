@@ -249,9 +249,11 @@ class SafetyCertificate:
 
         with torch.no_grad():
             inside, v, t, u, (g00, g10, g01, g11) = self._bilinear_torch(p)
-            dx = ((1 - u) * (g10 - g00) + u * (g11 - g01)) / self.resolution
-            dy = ((1 - t) * (g01 - g00) + t * (g11 - g10)) / self.resolution
-            grad = torch.where(inside[..., None], torch.stack([dx, dy], dim=-1), 0.0)
+            # V = g00 + t dx0 + u dy0 + t u twist on the cell (t, u in cell widths)
+            dx0, dy0 = g10 - g00, g01 - g00
+            twist = g11 - g10 - dy0
+            slope = torch.stack([dx0 + u * twist, dy0 + t * twist], dim=-1) / self.resolution
+            grad = torch.where(inside[..., None], slope, 0.0)
             return torch.where(inside, v, torch.full_like(v, self.outside_value)), grad
 
     # ---------------------------------------------------------------- misc
