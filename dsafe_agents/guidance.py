@@ -262,10 +262,10 @@ def make_guidance(
 
     Args:
         config: the guidance section.
-        certificate: the map's safety certificate (``value_torch``).
-        dynamics: the surrogate ``F_hat`` (``rollout``).
+        certificate: the map's safety certificate (``value_and_gradient_torch``, else ``value_torch``).
+        dynamics: the surrogate ``F_hat`` (``rollout_and_vjp``, else ``rollout``).
         state: the current env state ``[x, y, theta, vx, vy]``.
-        unnormalize: maps normalised plans to real actions (differentiable).
+        unnormalize: maps normalised plans to real actions, per-element affine (the action normaliser's map).
         num_steps: K of the schedule.
         prev_action: the action applied before the plan starts (initial wheel angle of the rollout).
         continue_from: the executed action the plan continues, for the smoothness term's first step
