@@ -5,6 +5,8 @@ This is the equation of the kinematic surrogate ``F_hat`` of the paper
 plans through it differentiably (``dsafe_agents.surrogate``), and the map-track
 environment (``DSafeMapTrack-v0``) drives its car with it. The same function
 serves both: it takes numpy arrays or torch tensors and uses the matching ops.
+:func:`bicycle_rollout_vjp` is the rollout's reverse pass written out (torch),
+the gradient the safety guidance needs with respect to a plan's actions.
 
 Model state ``q = [x, y, theta, v, delta]``: position, heading of the forward
 axis, forward speed (>= 0) and front-wheel angle (positive = left). One step
@@ -18,7 +20,9 @@ of ``dt`` under the action ``[a_s, a_v]`` (``a_s = +1`` steers right):
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass, fields
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -92,6 +96,16 @@ def bicycle_step(q: Any, action: Any, p: Any) -> Any:
     return stack([x, y, th, v, d])
 
 
+def _steering_weights(ar: Any, p: Any) -> Any:
+    """``W[k, j]`` of the steering lag unrolled over a plan (``ar`` = ``0 .. T-1``): ``lag * c^(k-j)`` for ``j <= k``.
+
+    ``delta_k = c^(k+1) delta_0 + sum_j W[k, j] target_j`` with ``c = 1 - lag`` and ``target_j = -steer_max a_s,j``.
+    """
+    c = 1 - p.steer_lag
+    lags = ar[:, None] - ar[None, :]  # k - j
+    return p.steer_lag * (c ** (lags * (lags >= 0))) * (lags >= 0)
+
+
 def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     """Roll ``actions`` ``(..., T, 2)`` from ``q0`` ``(..., 5)``: model states ``(..., T, 5)`` of steps 1..T.
 
@@ -110,11 +124,8 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
         cumsum, ar = (lambda a: torch.cumsum(a, dim=-1)), torch.arange(actions.shape[-2], dtype=actions.dtype)
     x0, y0, th0, v0, d0 = (q0[..., i] for i in range(5))
     a_s, a_v = actions[..., 0], actions[..., 1]
-    # steering lag: delta_k = c^k delta_0 + lag * sum_{j<=k} c^(k-j) target_j, with c = 1 - lag
     c = 1 - p.steer_lag
-    lags = ar[:, None] - ar[None, :]  # k - j
-    weights = p.steer_lag * (c ** (lags * (lags >= 0))) * (lags >= 0)
-    d = (-p.steer_max * a_s) @ weights.T + (c ** (ar + 1)) * d0[..., None]
+    d = (-p.steer_max * a_s) @ _steering_weights(ar, p).T + (c ** (ar + 1)) * d0[..., None]
     gas, brake = p.accel * relu(a_v), p.brake * relu(-a_v)
     speeds, v = [], v0
     for k in range(actions.shape[-2]):
@@ -125,6 +136,83 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     x = x0[..., None] + cumsum(p.dt * v * cos(th))
     y = y0[..., None] + cumsum(p.dt * v * sin(th))
     return stack([x, y, th, v, d])
+
+
+def _reverse_cumsum(a: Any, dim: int = -1) -> Any:
+    """``out_i = sum_{k >= i} a_k`` along ``dim``: the adjoint of a cumulative sum."""
+    return a.flip(dim).cumsum(dim).flip(dim)
+
+
+@functools.lru_cache(maxsize=16)
+def _frozen_steering_weights(n: int, steer_lag: float, dtype: Any, device: Any) -> Any:
+    """:func:`_steering_weights` of a plan of ``n`` steps for a fixed steering lag, computed once."""
+    import torch
+
+    return _steering_weights(torch.arange(n, dtype=dtype, device=device), SimpleNamespace(steer_lag=steer_lag))
+
+
+def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, states: Any = None) -> Any:
+    """The vector-Jacobian product ``grad_states^T d(states) / d(actions)`` of :func:`bicycle_rollout` (torch).
+
+    ``grad_states`` ``(..., T, m)`` is the gradient of a scalar with respect to the first ``m <= 5`` channels
+    ``[x, y, theta, v, delta]`` of the rollout's states (e.g. ``m = 2``: positions only); the result is that
+    scalar's gradient with respect to ``actions`` ``(..., T, 2)``, the one autograd gives through
+    :func:`bicycle_rollout`. The reverse pass of the module docstring's equation: the position sums, the heading
+    sum (with understeer), the steering lag's weights, and the speed recursion (``max(., 0)`` has slope 0 at its
+    kink, as ``torch.relu``). ``states``, if given, is the rollout ``bicycle_rollout(q0, actions, p)`` already
+    computed. The parameters are constants (floats); no autograd graph is recorded. ``q0`` and ``actions`` must
+    have the same batch dims.
+    """
+    import torch
+
+    with torch.no_grad():
+        if states is None:
+            states = bicycle_rollout(q0, actions, p)
+        m = grad_states.shape[-1]
+        if not 1 <= m <= 5 or grad_states.shape[:-1] != states.shape[:-1]:
+            raise ValueError(f"grad_states must have shape {tuple(states.shape[:-1])} + (m,) with 1 <= m <= 5, got "
+                             f"{tuple(grad_states.shape)}")
+        grad = torch.nn.functional.pad(grad_states.to(states.dtype), (0, 5 - m))
+        th, v, d = states[..., 2], states[..., 3], states[..., 4]
+        # x_k = x0 + sum_{i<=k} dt v_i cos(theta_i): summand i receives the gradients of every x_k with k >= i
+        ex, ey = (p.dt * _reverse_cumsum(grad[..., :2], dim=-2)).unbind(-1)
+        cos_th, sin_th = torch.cos(th), torch.sin(th)
+        gth = grad[..., 2] + v * (ey * cos_th - ex * sin_th)
+        gv = grad[..., 3] + ex * cos_th + ey * sin_th
+        # theta_k = theta0 + sum_{i<=k} w_i, w = dt v tan(delta) / (L (1 + u v^2))
+        ew = (p.dt / p.wheelbase) * _reverse_cumsum(gth)
+        tan_d = torch.tan(d)
+        slip = p.understeer * v * v
+        understeer = 1 + slip
+        gd = grad[..., 4] + ew * v * (1 + tan_d * tan_d) / understeer
+        gv = gv + ew * tan_d * (1 - slip) / (understeer * understeer)
+        # delta = (-steer_max a_s) @ W^T + ...
+        weights = _frozen_steering_weights(actions.shape[-2], float(p.steer_lag), actions.dtype, actions.device)
+        g_steer = (-p.steer_max) * (gd @ weights)
+        g_speed = _speed_recursion_vjp(q0[..., 3], actions[..., 1], v, gv, p)
+        return torch.stack([g_steer, g_speed], dim=-1).to(actions.dtype)
+
+
+def _speed_recursion_vjp(v0: Any, a_v: Any, v: Any, gv: Any, p: Any) -> Any:
+    """Gradient w.r.t. ``a_v`` ``(..., T)`` of the speed recursion, given the gradient ``gv`` on its speeds ``v``.
+
+    ``v_k = max(z_k, 0)``, ``z_k = v_{k-1} + dt (accel max(a_v, 0) / (1 + f v_{k-1}) - brake max(-a_v, 0) - drag
+    v_{k-1})``. With ``r_k = [v_k > 0] dz_k/dv_{k-1}``, the total gradient on ``v_k`` is
+    ``G_k = gv_k + r_{k+1} G_{k+1}``, solved at once as ``G_k = sum_{j>=k} (prod_{k<i<=j} r_i) gv_j``; ``z_k``
+    receives ``[v_k > 0] G_k``.
+    """
+    import torch
+
+    falloff = 1 + p.accel_falloff * torch.cat([v0[..., None], v[..., :-1]], dim=-1)  # 1 + f v_{k-1}
+    moving = v > 0
+    gas_slope = (p.dt * p.accel * p.accel_falloff) * torch.relu(a_v) / (falloff * falloff)
+    slope = torch.where(moving, (1 - p.dt * p.drag) - gas_slope, 0.0)
+    n = a_v.shape[-1]
+    later = torch.ones(n, n, dtype=torch.bool, device=v.device).triu(1)  # [k, i]: i > k
+    products = torch.where(later, slope[..., None, :], 1.0).cumprod(dim=-1)  # [k, j]: prod_{k<i<=j} r_i, j >= k
+    total = (torch.where(later.T, 0.0, products) @ gv[..., None])[..., 0]
+    dz_dav = torch.where(a_v > 0, (p.dt * p.accel) / falloff, torch.where(a_v < 0, p.dt * p.brake, 0.0))
+    return torch.where(moving, total * dz_dav, 0.0)
 
 
 def model_state(obs_state: Any, delta: Any = 0.0) -> Any:
