@@ -90,7 +90,7 @@ def main() -> None:
     state = obs["state"].astype(np.float32)
     rng = np.random.default_rng(0)
     ew, cw = window(ev, state, rng), window(cp, state, rng)
-    trig, sel, guide = defaults.trigger, defaults.selection, defaults.guidance
+    trig, sel, guide = defaults.trigger.risk, defaults.selection, defaults.guidance
     m = sel.candidates
     gen = torch.Generator().manual_seed(0)
     human = torch.zeros(ev.config.t_pred, 2)

@@ -1,0 +1,110 @@
+"""Whether the recovery manoeuvres that ``F_hat`` certifies also recover the simulated car.
+
+The recoverability trigger (``dsafe_agents/recovery.py``) counts on a manoeuvre of ``trigger.recovery`` (a
+constant steering command held with braking or coasting) when it lets the driver go on. This script drives
+each driver alone on a few validation seeds, and at every ``--every``-th step replays the drive up to that
+step in the simulator and then runs each manoeuvre there for its horizon. For each manoeuvre it compares
+the lowest certificate value the simulated car reaches with the one ``F_hat`` predicts, and prints, by speed
+band and manoeuvre kind (straight or steered, braking or coasting), how often ``F_hat`` certifies a manoeuvre
+(``V > margin`` along its rollout) that leaves the safe set in the simulator.
+
+Usage: ``python benchmarks/recovery_fidelity.py [--episodes 3] [--every 20] [--steps 200]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections import defaultdict
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import dsafe_env  # noqa: E402,F401
+from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
+from dsafe_agents.drivers import make_driver  # noqa: E402
+from dsafe_agents.evaluation.trigger_calibration import CALIBRATION_DRIVERS  # noqa: E402
+from dsafe_agents.risk import certificate_clearance  # noqa: E402
+from dsafe_agents.surrogate import BicycleModel  # noqa: E402
+
+FIRST_SEED = 50_000  # the calibration's validation seeds
+SPEED_BANDS = (0.0, 10.0, 30.0, 50.0, float("inf"))  # world units / s
+
+
+def drive(env: gym.Env, driver: str, seed: int, steps: int) -> list[np.ndarray]:
+    """The commands of one unassisted drive, up to its end or its first failure."""
+    drv = make_driver(driver)
+    obs, info = env.reset(seed=seed)
+    drv.reset(env, seed=seed)
+    actions = []
+    for _ in range(steps):
+        actions.append(np.asarray(drv.act(obs, info), np.float32))
+        obs, _, term, trunc, info = env.step(actions[-1])
+        if term or trunc or info["sdf"] <= 0 or info["collision"]:
+            break
+    return actions
+
+
+def simulated_min_v(env: gym.Env, seed: int, prefix: list[np.ndarray],
+                    manoeuvre: np.ndarray) -> tuple[float, np.ndarray]:
+    """Replay ``prefix`` from ``reset(seed)``, then run ``manoeuvre`` ``(T, 2)``: the lowest ``V`` it reaches and
+    the state it starts from."""
+    obs, info = env.reset(seed=seed)
+    for a in prefix:
+        obs, *_, info = env.step(a)
+    start, low = obs["state"].copy(), float("inf")
+    for a in manoeuvre:
+        obs, _, term, trunc, info = env.step(a)
+        low = min(low, float(info["sdf"]) if not info["collision"] else -1.0)
+        if term or trunc:
+            break
+    return low, start
+
+
+def band(speed: float) -> str:
+    i = int(np.searchsorted(SPEED_BANDS, speed, side="right")) - 1
+    return f"{SPEED_BANDS[i]:g}-{SPEED_BANDS[i + 1]:g}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=3, help="validation track seeds per driver")
+    parser.add_argument("--every", type=int, default=20, help="test the manoeuvres at every this many steps")
+    parser.add_argument("--steps", type=int, default=200, help="steps of a drive")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    rec = SharedAutonomyConfig().trigger.recovery
+    manoeuvres, dynamics = rec.manoeuvres(), BicycleModel.default()
+    env = gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + rec.horizon)
+    counts: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0, 0])  # certified, of them unsafe, tested
+    for d in CALIBRATION_DRIVERS:
+        for seed in tqdm(range(FIRST_SEED, FIRST_SEED + args.episodes), desc=d):
+            actions = drive(env, d, seed, args.steps)
+            for t in range(args.every, len(actions), args.every):
+                prev = torch.as_tensor(actions[t - 1])
+                for plan in manoeuvres:
+                    low, start = simulated_min_v(env, seed, actions[:t], plan.numpy())
+                    _, clear = certificate_clearance(env.unwrapped.certificate, dynamics, start, plan[None], prev,
+                                                     margin=rec.margin, per_unit=rec.margin_per_unit)
+                    steer, lon = float(plan[0, 0]), float(plan[0, 1])
+                    kind = f"{'straight' if steer == 0 else 'steered'}, {'braking' if lon < 0 else 'coasting'}"
+                    c = counts[(band(float(np.linalg.norm(start[3:5]))), kind)]
+                    certified = float(clear[0]) > 0
+                    c[0] += certified
+                    c[1] += certified and low <= 0
+                    c[2] += 1
+    env.close()
+    print(f"recovery margin {rec.margin}, {rec.margin_per_unit} per unit of path; {rec.horizon}-step manoeuvres")
+    print("| speed (units/s) | manoeuvre | tested | certified by F_hat | of those, unsafe in the simulator |")
+    print("|---|---|---|---|---|")
+    for (b, kind), (cert, bad, n) in sorted(counts.items(), key=lambda kv: (float(kv[0][0].split('-')[0]), kv[0][1])):
+        share = f"{bad}/{cert} ({100 * bad / cert:.0f} %)" if cert else "–"
+        print(f"| {b} | {kind} | {n} | {cert} | {share} |")
+
+
+if __name__ == "__main__":
+    main()
