@@ -27,12 +27,12 @@ import numpy as np
 import torch
 
 from dsafe_agents.defaults import verify_shipped
-from dsafe_env.kinematics import BicycleParams, bicycle_rollout, bicycle_rollout_vjp, model_state
+from dsafe_env.kinematics import BicycleParams, bicycle_rollout, bicycle_rollout_vjp, model_state, steering_target
 
 FORMAT_VERSION = 1
 DEFAULT_PATH = Path(__file__).parent / "defaults" / "bicycle.json"
 # Positive parameters are fitted in log space, the steering lag in logit space;
-# the wheelbase is CarRacing's geometry and stays fixed (only steer_max / wheelbase
+# the wheelbase and the wheels' steering limit are CarRacing's geometry and stay fixed (only steer_max / wheelbase
 # is identifiable from trajectories).
 _LOG_PARAMS = ("steer_max", "accel", "brake", "drag", "understeer", "accel_falloff")
 _SMALL_PARAM_FLOOR = 1e-6
@@ -45,6 +45,7 @@ class BicycleModel(torch.nn.Module):
         super().__init__()
         p = params or BicycleParams()
         self.wheelbase = float(p.wheelbase)
+        self.steer_limit = float(p.steer_limit)
         self.dt = float(p.dt)
         for name in _LOG_PARAMS:
             v = max(getattr(p, name), _SMALL_PARAM_FLOOR if name in ("understeer", "accel_falloff") else 1e-9)
@@ -59,7 +60,7 @@ class BicycleModel(torch.nn.Module):
         Floats keep a differentiated rollout (guidance, at every reverse step) from recording the
         parameters' share of the graph when nothing asks for their gradient.
         """
-        ns = SimpleNamespace(wheelbase=self.wheelbase, dt=self.dt)
+        ns = SimpleNamespace(wheelbase=self.wheelbase, steer_limit=self.steer_limit, dt=self.dt)
         fitting = torch.is_grad_enabled() and self.logit_steer_lag.requires_grad
         for name in _LOG_PARAMS:
             value = getattr(self, f"log_{name}").exp()
@@ -89,7 +90,7 @@ class BicycleModel(torch.nn.Module):
         if not torch.isfinite(state).all():
             raise ValueError("state contains NaN or infinite values")
         p = self._params(dtype)
-        delta0 = 0.0 if prev_action is None else -p.steer_max * torch.as_tensor(prev_action, dtype=dtype)[..., 0]
+        delta0 = 0.0 if prev_action is None else steering_target(torch.as_tensor(prev_action, dtype=dtype)[..., 0], p)
         q0 = model_state(state.to(dtype), delta0)
         batch = torch.broadcast_shapes(q0.shape[:-1], actions.shape[:-2])
         return q0.expand(*batch, 5), actions.expand(*batch, *actions.shape[-2:]), p

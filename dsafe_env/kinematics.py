@@ -12,7 +12,7 @@ Model state ``q = [x, y, theta, v, delta]``: position, heading of the forward
 axis, forward speed (>= 0) and front-wheel angle (positive = left). One step
 of ``dt`` under the action ``[a_s, a_v]`` (``a_s = +1`` steers right):
 
-    delta' = delta + k_steer * (-steer_max * a_s - delta)          (first-order steering lag)
+    delta' = delta + k_steer * (clip(-steer_max * a_s, ±steer_limit) - delta)    (first-order steering lag)
     v'     = max(v + dt * (accel * max(a_v, 0) / (1 + accel_falloff * v) - brake * max(-a_v, 0) - drag * v), 0)
     theta' = theta + dt * v' * tan(delta') / (wheelbase * (1 + understeer * v'^2))
     x'     = x + dt * v' * cos(theta'),   y' = y + dt * v' * sin(theta')
@@ -40,7 +40,9 @@ class BicycleParams:
     """
 
     wheelbase: float = 3.24  # distance between front and rear axle
-    steer_max: float = 0.4  # front-wheel angle at |a_s| = 1 (rad)
+    steer_max: float = 0.4  # front-wheel angle per unit of a_s (rad), up to steer_limit
+    # CarRacing's front-wheel joint limit (rad): its wheels turn to the commanded angle a_s rad, at most 0.4
+    steer_limit: float = 0.4
     steer_lag: float = 0.5  # fraction of the steering error closed per step, in (0, 1]
     accel: float = 25.0  # acceleration at full throttle (units / s^2)
     brake: float = 60.0  # deceleration at a_v = -1 (units / s^2)
@@ -56,7 +58,7 @@ class BicycleParams:
             v = getattr(self, f.name)
             if not np.isfinite(v):
                 raise ValueError(f"BicycleParams.{f.name} must be finite, got {v!r}")
-        for name in ("wheelbase", "steer_max", "dt"):
+        for name in ("wheelbase", "steer_max", "steer_limit", "dt"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"BicycleParams.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0 < self.steer_lag <= 1:
@@ -78,6 +80,15 @@ def _ops(x: Any):
     return torch.cos, torch.sin, torch.tan, torch.relu, (lambda xs: torch.stack(xs, dim=-1))
 
 
+def steering_target(a_s: Any, p: Any) -> Any:
+    """The front-wheel angle (rad) the steering command ``a_s`` turns the wheels to: ``-steer_max a_s``, limited to
+    ``±steer_limit`` (the module docstring's ``clip``)."""
+    target = -p.steer_max * a_s
+    if isinstance(target, np.ndarray) or np.isscalar(target):
+        return np.clip(target, -p.steer_limit, p.steer_limit)
+    return target.clamp(-p.steer_limit, p.steer_limit)
+
+
 def bicycle_step(q: Any, action: Any, p: Any) -> Any:
     """One step of the kinematic bicycle (module docstring), batched over leading dims.
 
@@ -88,7 +99,7 @@ def bicycle_step(q: Any, action: Any, p: Any) -> Any:
     cos, sin, tan, relu, stack = _ops(q)
     x, y, th, v, d = q[..., 0], q[..., 1], q[..., 2], q[..., 3], q[..., 4]
     a_s, a_v = action[..., 0], action[..., 1]
-    d = d + p.steer_lag * (-p.steer_max * a_s - d)
+    d = d + p.steer_lag * (steering_target(a_s, p) - d)
     v = relu(v + p.dt * (p.accel * relu(a_v) / (1 + p.accel_falloff * v) - p.brake * relu(-a_v) - p.drag * v))
     th = th + p.dt * v * tan(d) / (p.wheelbase * (1 + p.understeer * v * v))
     x = x + p.dt * v * cos(th)
@@ -99,7 +110,8 @@ def bicycle_step(q: Any, action: Any, p: Any) -> Any:
 def _steering_weights(ar: Any, p: Any) -> Any:
     """``W[k, j]`` of the steering lag unrolled over a plan (``ar`` = ``0 .. T-1``): ``lag * c^(k-j)`` for ``j <= k``.
 
-    ``delta_k = c^(k+1) delta_0 + sum_j W[k, j] target_j`` with ``c = 1 - lag`` and ``target_j = -steer_max a_s,j``.
+    ``delta_k = c^(k+1) delta_0 + sum_j W[k, j] target_j`` with ``c = 1 - lag`` and ``target_j`` the
+    :func:`steering_target` of ``a_s,j``.
     """
     c = 1 - p.steer_lag
     lags = ar[:, None] - ar[None, :]  # k - j
@@ -125,7 +137,7 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     x0, y0, th0, v0, d0 = (q0[..., i] for i in range(5))
     a_s, a_v = actions[..., 0], actions[..., 1]
     c = 1 - p.steer_lag
-    d = (-p.steer_max * a_s) @ _steering_weights(ar, p).T + (c ** (ar + 1)) * d0[..., None]
+    d = steering_target(a_s, p) @ _steering_weights(ar, p).T + (c ** (ar + 1)) * d0[..., None]
     gas, brake = p.accel * relu(a_v), p.brake * relu(-a_v)
     speeds, v = [], v0
     for k in range(actions.shape[-2]):
@@ -186,9 +198,10 @@ def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, stat
         understeer = 1 + slip
         gd = grad[..., 4] + ew * v * (1 + tan_d * tan_d) / understeer
         gv = gv + ew * tan_d * (1 - slip) / (understeer * understeer)
-        # delta = (-steer_max a_s) @ W^T + ...
+        # delta = steering_target(a_s) @ W^T + ...: the target's slope is -steer_max inside the limit, 0 past it
         weights = _frozen_steering_weights(actions.shape[-2], float(p.steer_lag), actions.dtype, actions.device)
-        g_steer = (-p.steer_max) * (gd @ weights)
+        turning = (p.steer_max * actions[..., 0]).abs() <= p.steer_limit  # past the limit the wheels stay put
+        g_steer = torch.where(turning, (-p.steer_max) * (gd @ weights), 0.0)
         g_speed = _speed_recursion_vjp(q0[..., 3], actions[..., 1], v, gv, p)
         return torch.stack([g_steer, g_speed], dim=-1).to(actions.dtype)
 

@@ -21,6 +21,26 @@ def test_numpy_and_torch_rollouts_agree_and_steering_sign():
     assert out_np[-1, 2] < 0 and out_np[-1, 1] < 0  # a_s = +1 turns right (clockwise)
 
 
+def test_the_wheels_turn_no_further_than_the_steering_limit():
+    p = BicycleParams(steer_max=0.96, steer_lag=1.0)  # the shipped gain: 0.4 rad is reached at |a_s| = 0.42
+    q0 = model_state(np.array([0.0, 0.0, 0.0, 10.0, 0.0]))
+    plans = np.stack([np.tile([a, 0.0], (8, 1)) for a in (0.3, 0.5, 1.0, -1.0)])
+    q = bicycle_rollout(np.broadcast_to(q0, (4, 5)), plans, p)
+    np.testing.assert_allclose(q[:, :, 4], np.array([-0.288, -0.4, -0.4, 0.4])[:, None] * np.ones(8))
+    np.testing.assert_allclose(q[1], q[2])  # half and full lock: the same path
+    stepped = bicycle_step(np.broadcast_to(q0, (4, 5)), plans[:, 0], p)
+    np.testing.assert_allclose(stepped[:, 4], q[:, 0, 4])
+    torch_q = bicycle_rollout(torch.tensor(np.broadcast_to(q0, (4, 5)).copy()), torch.tensor(plans), p)
+    np.testing.assert_allclose(torch_q.numpy(), q, atol=1e-12)
+    with pytest.raises(ValueError, match="steer_limit"):
+        BicycleParams(steer_limit=0.0)
+    stopped = BicycleModel(p).rollout(torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0]), torch.zeros(1, 2),
+                                      prev_action=torch.tensor([1.0, 0.0]))
+    assert float(stopped[0, 2]) == 0.0  # a stopped car does not turn, whatever its wheels
+    model = BicycleModel.default()
+    assert model.steer_limit == pytest.approx(0.4) and model.to_params().steer_limit == pytest.approx(0.4)
+
+
 def test_the_unrolled_rollout_is_the_step_applied_t_times():
     p = BicycleParams(steer_lag=0.3, understeer=2e-3, accel_falloff=0.04)
     rng = np.random.default_rng(1)
