@@ -13,13 +13,14 @@ shipped config with the variant's overrides, then ``--set``):
 * ``risk_trigger``: the paper's risk trigger on the shipped models (``trigger.kind=risk``: 15 evaluator
   samples at every replan);
 * ``eager``: the shipped configuration with the U-Nets run eagerly (``runtime.jit=false``);
+* ``onnx``: the shipped configuration with the U-Nets on onnxruntime (``runtime.onnx=true``; needs onnxruntime);
 * ``paper_chain``: the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``).
 
 Printed per variant and phase: steps, median, p95 and max decision time and the share of steps over the
 control period; then each variant's median and p95 over the shipped one's.
 
 Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--steps 80] [--takeover-at 20]
-[--variants shipped,risk_trigger,eager,paper_chain] [--set selection.candidates=4]``
+[--variants shipped,risk_trigger,eager,onnx,paper_chain] [--set selection.candidates=4]``
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ VARIANTS: dict[str, dict[str, object]] = {
     SHIPPED: {},
     "risk_trigger": {"trigger.kind": "risk"},
     "eager": {"runtime.jit": False},
+    "onnx": {"runtime.onnx": True},
     "paper_chain": {"trigger.kind": "risk", "sampler.kind": "ddpm"},
 }
 PHASES = ((False, "human drives"), (True, "assisting"))

@@ -227,6 +227,7 @@ class DiffusionPolicy(nn.Module):
         self.set_stats(stats if stats is not None else Normalizer.identity(cfg.latent_dim))
         self.train_info: dict[str, Any] = {}
         self._jit: dict[tuple, Any] | None = None
+        self._onnx = False  # compile the traced calls for onnxruntime instead of torch.jit (enable_jit)
         self.sampler: Sampler = DDPMSampler()  # the paper's K-step chain; pass another to sample / denoise
 
     # ------------------------------------------------------------ normalisation
@@ -331,17 +332,26 @@ class DiffusionPolicy(nn.Module):
             return self._traced(cond, x_k, k)
         return self.unet(x_k, k, cond)
 
-    def enable_jit(self, enabled: bool = True) -> None:
+    def enable_jit(self, enabled: bool = True, *, onnx: bool = False) -> None:
         """Run inference-time ε_θ calls (under ``no_grad``) through the U-Net traced with :mod:`torch.jit`, one
         trace per input shape, kept while enabled: about 1.4× faster small-batch forwards on CPU (the Python
         overhead of the module calls goes; ``benchmarks/model_latency.py --trace``). The trace shares the
         U-Net's parameters (not frozen), so it follows weight updates and loaded state dicts, and it runs the
         same kernels as eager mode: the same numbers. Training and anything that needs gradients stay eager.
-        ``SharedAutonomyWrapper`` turns it on for its models (``runtime.jit`` of ``SharedAutonomyConfig``)."""
+        ``SharedAutonomyWrapper`` turns it on for its models (``runtime.jit`` of ``SharedAutonomyConfig``).
+
+        With ``onnx`` each shape is exported to onnxruntime instead (:class:`~dsafe_agents.diffusion.unet_onnx.
+        OnnxUnet`, ``runtime.onnx``): 2-3× faster than the trace here, numbers within about 1e-6 of eager mode,
+        and a copy of the weights, so the cache is rebuilt at every call of this method."""
+        if onnx:
+            from dsafe_agents.diffusion.unet_onnx import _onnxruntime
+
+            _onnxruntime()  # a missing dependency is an error now, not at the first handover
         if not enabled:
             self._jit = None
-        elif self._jit is None:
+        elif self._jit is None or onnx or self._onnx:
             self._jit = {}
+        self._onnx = bool(onnx) and enabled
 
     def __getstate__(self) -> dict[str, Any]:
         # traces cannot be pickled (a spawned worker gets the model without them and traces again)
@@ -370,9 +380,14 @@ class DiffusionPolicy(nn.Module):
         key = (tuple(x_k.shape), x_k.dtype, x_k.device)  # cond is (m, cond_dim): x_k's shape decides
         fn = self._jit.get(key)
         if fn is None:
-            with warnings.catch_warnings():  # torch.jit is deprecated in favour of torch.compile, and still works
-                warnings.simplefilter("ignore")
-                fn = torch.jit.trace(self.unet, (x_k, kt, cond), check_trace=False)
+            if self._onnx:
+                from dsafe_agents.diffusion.unet_onnx import OnnxUnet
+
+                fn = OnnxUnet(self.unet, (x_k, kt, cond), threads=torch.get_num_threads())
+            else:
+                with warnings.catch_warnings():  # torch.jit is deprecated in favour of torch.compile, and works
+                    warnings.simplefilter("ignore")
+                    fn = torch.jit.trace(self.unet, (x_k, kt, cond), check_trace=False)
             self._jit[key] = fn
         return fn(x_k, kt, cond)
 

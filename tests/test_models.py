@@ -1,6 +1,7 @@
 """Visual encoder, evaluator / copilot: windows, sampling, reproducibility, checkpoints and bad input."""
 
 import os
+import sys
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from dsafe_agents.controller.config import RuntimeConfig
 from dsafe_agents.copilot import Copilot, CopilotConfig
 from dsafe_agents.diffusion import UNetConfig
 from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
@@ -261,3 +263,30 @@ def test_jit_inference_matches_eager(copilot):
         assert torch.equal(clone.predict_noise(cond, x, 3), copilot.predict_noise(cond, x, 3))
     copilot.enable_jit(False)
     assert copilot._jit is None
+
+
+def test_onnx_inference_is_close_to_eager_and_rebuilt_when_enabled_again(copilot, monkeypatch):
+    from dsafe_agents.diffusion.unet_onnx import OnnxUnet
+
+    cond = copilot.encode_condition(window(4, batch=2, actions=False))
+    x = torch.randn(6, 5, 2, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        eager = copilot.unet(x, torch.full((6,), 3), cond.repeat_interleave(3, 0))
+        copilot.enable_jit(onnx=True)
+        out = copilot.predict_noise(cond, x, 3)
+        assert isinstance(next(iter(copilot._jit.values())), OnnxUnet)
+        torch.testing.assert_close(out, eager, rtol=1e-4, atol=1e-5)  # close, not to the bit
+        for p in copilot.unet.parameters():  # the session holds a copy of the weights made at export
+            p.mul_(0.5)
+        assert not torch.allclose(copilot.predict_noise(cond, x, 3), copilot.unet(x, 3, cond.repeat_interleave(3, 0)))
+        copilot.enable_jit(onnx=True)  # enabling again exports the current weights
+        torch.testing.assert_close(copilot.predict_noise(cond, x, 3), copilot.unet(x, 3, cond.repeat_interleave(3, 0)),
+                                   rtol=1e-4, atol=1e-5)
+        copilot.enable_jit()  # back to the jit trace: the same numbers as eager mode
+        assert torch.equal(copilot.predict_noise(cond, x, 3), copilot.unet(x, 3, cond.repeat_interleave(3, 0)))
+    copilot.enable_jit(False)
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # as if it were not installed
+    with pytest.raises(ImportError, match="diffusion-safe\\[onnx\\]"):
+        copilot.enable_jit(onnx=True)
+    with pytest.raises(ValueError, match="runtime.onnx"):
+        RuntimeConfig(onnx="yes")

@@ -50,14 +50,19 @@ class RuntimeConfig:
         threads: torch threads a decision runs on, 1..256 (torch's process-wide setting is restored after it);
             ``None`` leaves torch's setting alone. One thread is the fastest for these small networks, and
             several threads slow a decision down badly when the machine has other work (``docs/performance.md``).
+        onnx: run those inference-time U-Net calls through onnxruntime instead of the traces (needs
+            ``pip install 'diffusion-safe[onnx]'``; the outputs agree with torch's to about 1e-6, not to the bit;
+            ``dsafe_agents/diffusion/unet_onnx.py``). Used whether or not ``jit`` is on.
     """
 
     jit: bool = shipped_field("runtime.jit")
     threads: int | None = shipped_field("runtime.threads")
+    onnx: bool = shipped_field("runtime.onnx")
 
     def __post_init__(self) -> None:
-        if not isinstance(self.jit, bool):
-            raise ValueError(f"runtime.jit must be true or false, got {self.jit!r}")
+        for name in ("jit", "onnx"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"runtime.{name} must be true or false, got {getattr(self, name)!r}")
         t = self.threads
         if t is not None and (isinstance(t, bool) or not isinstance(t, int) or not 1 <= t <= MAX_THREADS):
             raise ValueError(f"runtime.threads must be an integer in 1..{MAX_THREADS} or null, got {t!r}")

@@ -88,7 +88,7 @@ class SharedAutonomyController:
         self._recoveries = cfg.trigger.recovery.manoeuvres() if self.selection.recovery else None
         self._generator = torch.Generator()
         self.fallbacks = 0
-        self.set_jit(cfg.runtime.jit)
+        self.set_jit(cfg.runtime.jit or cfg.runtime.onnx, onnx=cfg.runtime.onnx)
         self.certificate: Any = None
         self._reset_state()
 
@@ -99,8 +99,9 @@ class SharedAutonomyController:
 
         return cls(*load_default_models(), config=config)
 
-    def set_jit(self, enabled: bool) -> None:
-        """Run the models' U-Nets through jit traces (``DiffusionPolicy.enable_jit``) or eagerly.
+    def set_jit(self, enabled: bool, *, onnx: bool = False) -> None:
+        """Run the models' U-Nets through jit traces, or onnxruntime with ``onnx`` (``DiffusionPolicy.enable_jit``),
+        or eagerly.
 
         When enabled, the shapes the replans use (N evaluator samples, the copilot's candidates) are traced
         now: the first handover is when a traced call's start-up cost would hurt. Models without jit support
@@ -109,7 +110,7 @@ class SharedAutonomyController:
         for model, batch in ((self.evaluator, self.config.trigger.num_samples),
                              (self.copilot, self.selection.candidates)):
             if hasattr(model, "enable_jit"):
-                model.enable_jit(enabled)
+                model.enable_jit(enabled, onnx=onnx)
             if hasattr(model, "warm_up_jit"):
                 model.warm_up_jit(batch)
 
