@@ -107,12 +107,13 @@ class SharedAutonomyController:
         now: the first handover is when a traced call's start-up cost would hurt. Models without jit support
         are left alone.
         """
-        for model, batch in ((self.evaluator, self.config.trigger.num_samples),
-                             (self.copilot, self.selection.candidates)):
-            if hasattr(model, "enable_jit"):
-                model.enable_jit(enabled, onnx=onnx)
-            if hasattr(model, "warm_up_jit"):
-                model.warm_up_jit(batch)
+        with torch_threads(self.config.runtime.threads):  # an onnxruntime session takes the decision's threads
+            for model, batch in ((self.evaluator, self.config.trigger.num_samples),
+                                 (self.copilot, self.selection.candidates)):
+                if hasattr(model, "enable_jit"):
+                    model.enable_jit(enabled, onnx=onnx)
+                if hasattr(model, "warm_up_jit"):
+                    model.warm_up_jit(batch)
 
     # ------------------------------------------------------------------ state
     def _reset_state(self) -> None:
