@@ -22,31 +22,16 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from recoverability_replay import FIRST_SEED, alone  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import dsafe_env  # noqa: E402,F401
 from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
-from dsafe_agents.drivers import make_driver  # noqa: E402
 from dsafe_agents.evaluation.trigger_calibration import CALIBRATION_DRIVERS  # noqa: E402
 from dsafe_agents.risk import certificate_clearance  # noqa: E402
 from dsafe_agents.surrogate import BicycleModel  # noqa: E402
 
-FIRST_SEED = 50_000  # the calibration's validation seeds
 SPEED_BANDS = (0.0, 10.0, 30.0, 50.0, float("inf"))  # world units / s
-
-
-def drive(env: gym.Env, driver: str, seed: int, steps: int) -> list[np.ndarray]:
-    """The commands of one unassisted drive, up to its end or its first failure."""
-    drv = make_driver(driver)
-    obs, info = env.reset(seed=seed)
-    drv.reset(env, seed=seed)
-    actions = []
-    for _ in range(steps):
-        actions.append(np.asarray(drv.act(obs, info), np.float32))
-        obs, _, term, trunc, info = env.step(actions[-1])
-        if term or trunc or info["sdf"] <= 0 or info["collision"]:
-            break
-    return actions
 
 
 def simulated_min_v(env: gym.Env, seed: int, prefix: list[np.ndarray],
@@ -83,7 +68,7 @@ def main() -> None:
     counts: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0, 0])  # certified, of them unsafe, tested
     for d in CALIBRATION_DRIVERS:
         for seed in tqdm(range(FIRST_SEED, FIRST_SEED + args.episodes), desc=d):
-            actions = drive(env, d, seed, args.steps)
+            actions = list(alone(d, seed, args.steps)[1])  # the commands up to its end or first failure
             for t in range(args.every, len(actions), args.every):
                 prev = torch.as_tensor(actions[t - 1])
                 for plan in manoeuvres:

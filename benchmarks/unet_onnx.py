@@ -13,28 +13,16 @@ from __future__ import annotations
 
 import argparse
 import io
-import time
 import warnings
 
 import numpy as np
 import torch
+from model_latency import timed  # the same timing loop as the other U-Net figures (benchmarks/)
 
 from dsafe_agents.policies import load_default_models
 
 TORCH_THREADS = 1
 DIFFUSION_STEP = 10  # any k of the chain: the network's cost does not depend on it
-WARM_UP_CALLS = 10
-
-
-def median_ms(fn, repeats: int) -> float:
-    for _ in range(WARM_UP_CALLS):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(times))
 
 
 def main() -> None:
@@ -74,7 +62,7 @@ def main() -> None:
                  lambda s=session, f=feeds: s.run(None, f))
         with torch.no_grad():
             for r in range(args.rounds):
-                eager, jit, onnx = (median_ms(fn, args.repeats) for fn in paths)
+                eager, jit, onnx = (float(np.median(timed(fn, args.repeats))) for fn in paths)
                 print(f"  round {r + 1}: eager {eager:.3f} ms, jit {jit:.3f} ms, onnxruntime {onnx:.3f} ms; "
                       f"jit / onnxruntime {jit / onnx:.2f}x")
 

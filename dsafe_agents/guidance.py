@@ -41,7 +41,7 @@ from typing import Any
 import torch
 
 from dsafe_agents.defaults import shipped_field
-from dsafe_agents.risk import rollout_positions
+from dsafe_agents.risk import finite_plans, rollout_positions
 
 SMOOTHNESS_STABILITY = 2.0  # μ times S's largest curvature must stay under this for a stable descent step
 SMOOTHNESS_CURVATURE = 10.0  # a bound on S's largest curvature in normalised units (Gershgorin, with margin)
@@ -152,9 +152,7 @@ class SafetyTerm:
             return self._autograd_gradient(x0_hat)
         with torch.no_grad():
             x = x0_hat.detach()
-            plans = torch.as_tensor(self.unnormalize(x), dtype=torch.float32)
-            if not torch.isfinite(plans).all():
-                raise ValueError("plans contain NaN or infinite actions")
+            plans = finite_plans(self.unnormalize(x))
             state = torch.as_tensor(self.state, dtype=torch.float32)
             prev = None if self.prev_action is None else torch.as_tensor(self.prev_action, dtype=torch.float32)
             poses, vjp = self.dynamics.rollout_and_vjp(state, plans, prev)

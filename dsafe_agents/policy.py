@@ -344,9 +344,9 @@ class DiffusionPolicy(nn.Module):
         OnnxUnet`, ``runtime.onnx``): 2-3× faster than the trace here, numbers within about 1e-6 of eager mode,
         and a copy of the weights, so the cache is rebuilt at every call of this method."""
         if onnx:
-            from dsafe_agents.diffusion.unet_onnx import _onnxruntime
+            from dsafe_agents.diffusion.unet_onnx import require_onnxruntime
 
-            _onnxruntime()  # a missing dependency is an error now, not at the first handover
+            require_onnxruntime()  # a missing dependency is an error now, not at the first handover
         if not enabled:
             self._jit = None
         elif self._jit is None or onnx or self._onnx:

@@ -24,11 +24,17 @@ import torch
 MAX_PER_UNIT = 10.0  # world units of margin per world unit of path (error_margin)
 
 
-def rollout_positions(dynamics: Any, state: Any, plans: Any, prev_action: Any = None) -> torch.Tensor:
-    """Positions ``(..., T, 2)`` reached by each plan ``(..., T, 2)`` through ``F_hat`` from ``state``."""
+def finite_plans(plans: Any) -> torch.Tensor:
+    """``plans`` as a float32 tensor; ValueError if any action is NaN or infinite."""
     plans = torch.as_tensor(plans, dtype=torch.float32)
     if not torch.isfinite(plans).all():
         raise ValueError("plans contain NaN or infinite actions")
+    return plans
+
+
+def rollout_positions(dynamics: Any, state: Any, plans: Any, prev_action: Any = None) -> torch.Tensor:
+    """Positions ``(..., T, 2)`` reached by each plan ``(..., T, 2)`` through ``F_hat`` from ``state``."""
+    plans = finite_plans(plans)
     state = torch.as_tensor(state, dtype=torch.float32)
     prev = None if prev_action is None else torch.as_tensor(prev_action, dtype=torch.float32)
     return dynamics.rollout(state, plans, prev)[..., :2]

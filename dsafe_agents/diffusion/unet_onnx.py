@@ -20,7 +20,8 @@ INSTALL_HINT = "pip install 'diffusion-safe[onnx]' (onnx and onnxruntime)"
 INPUT_NAMES = ("x", "k", "c")
 
 
-def _onnxruntime() -> Any:
+def require_onnxruntime() -> Any:
+    """The onnxruntime module; ImportError naming the extra to install when it is missing."""
     try:
         import onnxruntime
     except ImportError as e:
@@ -38,7 +39,7 @@ class OnnxUnet:
     """
 
     def __init__(self, unet: torch.nn.Module, example: tuple[torch.Tensor, ...], *, threads: int = 1) -> None:
-        ort = _onnxruntime()
+        ort = require_onnxruntime()
         buffer = io.BytesIO()
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the exporter's tracer warnings on the U-Net's shape checks
