@@ -43,7 +43,7 @@ def expert_episode(job: dict[str, int], shared: Any) -> dict[str, Any]:
 
 def measure(backend: str, workers: int, jobs: dict[int, dict[str, int]], address: str | None) -> dict[str, Any]:
     """Run ``jobs`` on ``backend``: the results, and the seconds from the call to each of them."""
-    from dsafe_agents.evaluation.executors import make_executor, run_jobs
+    from dsafe_agents.executors import make_executor, run_jobs
 
     options: dict[str, Any] = {"workers": workers} if address is None else {"workers": workers, "address": address}
     start = time.perf_counter()
@@ -56,7 +56,7 @@ def measure(backend: str, workers: int, jobs: dict[int, dict[str, int]], address
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dsafe_agents.evaluation.executors import EXECUTORS
+    from dsafe_agents.executors import EXECUTORS
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=12, help="episodes per backend and worker count")

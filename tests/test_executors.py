@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from dsafe_agents.evaluation.executors import (
+from dsafe_agents.evaluation.workers import model_pool
+from dsafe_agents.executors import (
     EXECUTORS,
     JobsFailed,
     JobStore,
@@ -26,7 +27,6 @@ from dsafe_agents.evaluation.executors import (
     make_executor,
     run_jobs,
 )
-from dsafe_agents.evaluation.workers import model_pool
 
 TESTS = Path(__file__).parent
 ROOT = TESTS.parent
@@ -215,7 +215,7 @@ KILLED_RUN = textwrap.dedent("""
     import sys
     sys.path[:0] = [{tests!r}, {root!r}]
     import executor_jobs
-    from dsafe_agents.evaluation.executors import JobStore, make_executor, run_jobs
+    from dsafe_agents.executors import JobStore, make_executor, run_jobs
     import os
     jobs = {{i: {{"i": i, "dir": {dir!r}, "main_pid": os.getpid()}} for i in range({n})}}
     with JobStore({store!r}, config={{"n": {n}}}) as store:

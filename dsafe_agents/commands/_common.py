@@ -91,7 +91,7 @@ def write_config(out: Path, config: Any, name: str = "config.json") -> Path:
 
 def add_sweep_arguments(parser: argparse.ArgumentParser, workers: int = 2) -> None:
     """``--backend``, ``--address``, ``--workers`` and ``--fresh``: how a sweep of episodes runs and resumes."""
-    from dsafe_agents.evaluation.executors import EXECUTORS
+    from dsafe_agents.executors import EXECUTORS
 
     parser.add_argument("--backend", choices=list(EXECUTORS), default=None,
                         help="where the episodes run (default: this process for one worker, else processes)")

@@ -63,8 +63,8 @@ def run(args: argparse.Namespace) -> int:
     from dsafe_agents.controller import HANDOVER_METHODS
     from dsafe_agents.evaluation.benchmark import BenchmarkConfig
     from dsafe_agents.evaluation.drives import DrivesConfig
-    from dsafe_agents.evaluation.executors.store import StoreMismatchError
     from dsafe_agents.evaluation.report import FigureOptions
+    from dsafe_agents.executors.store import StoreMismatchError
 
     assist = resolve_config(args, "benchmark")
     methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)

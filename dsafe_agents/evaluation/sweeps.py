@@ -1,7 +1,7 @@
 """How a sweep of episodes runs: on which backend, with how many workers, and where finished episodes are kept.
 
 The benchmark, the trigger calibration and the drives all hand their episodes to :func:`run_sweep`. It
-runs them through :mod:`dsafe_agents.evaluation.executors` (``local``, ``processes`` or ``ray``), writes
+runs them through :mod:`dsafe_agents.executors` (``local``, ``processes`` or ``ray``), writes
 each finished episode into a job store as it arrives (``SweepOptions.store``), and on a rerun of the same
 sweep skips what is stored: an interrupted sweep resumes. A failing episode is reported and retried; the
 others are kept. Results do not depend on the backend or the number of workers (every episode takes its
@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from dsafe_agents import configuration
-from dsafe_agents.evaluation.executors import JobStore, make_executor, run_jobs
+from dsafe_agents.executors import JobStore, make_executor, run_jobs
 
 RETRIES = 1  # a failing episode is run once more before it is reported as failed
 

@@ -1,6 +1,6 @@
 """Episodes in worker processes that share one set of models (the benchmark, the trigger calibration).
 
-A thin layer over :mod:`dsafe_agents.evaluation.executors` for job functions that take the job alone
+A thin layer over :mod:`dsafe_agents.executors` for job functions that take the job alone
 and read the models with :func:`worker_models`. Each worker (or this process, with one worker) runs
 torch with one thread, the fastest for these small models on a shared CPU.
 """
@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from dsafe_agents.evaluation.executors import make_executor, run_jobs
+from dsafe_agents.executors import make_executor, run_jobs
 
 _MODELS: Any = None
 

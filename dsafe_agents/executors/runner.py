@@ -8,7 +8,7 @@ from collections.abc import Iterable, Iterator, Mapping
 from contextlib import ExitStack
 from typing import Any
 
-from dsafe_agents.evaluation.executors.backends import (
+from dsafe_agents.executors.backends import (
     INTERRUPT,
     OK,
     Executor,
@@ -17,7 +17,7 @@ from dsafe_agents.evaluation.executors.backends import (
     WorkerPool,
     make_executor,
 )
-from dsafe_agents.evaluation.executors.store import JobKey, JobStore, canonical_key
+from dsafe_agents.executors.store import JobKey, JobStore, canonical_key
 
 
 class JobsFailed(RuntimeError):

@@ -24,7 +24,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from dsafe_agents.evaluation.executors import codec
+from dsafe_agents.executors import codec
 
 STORE_FORMAT = 1
 MANIFEST = "manifest.json"

@@ -1,6 +1,6 @@
 """Run a sweep's jobs (episodes, drives) on one backend of several, resumably.
 
-    from dsafe_agents.evaluation.executors import JobStore, make_executor, run_jobs
+    from dsafe_agents.executors import JobStore, make_executor, run_jobs
 
     with JobStore("runs/sweep/store", config=config) as store:
         for key, result in run_jobs(episode, jobs, executor=make_executor("processes", workers=2),
@@ -11,7 +11,7 @@ Backends (:data:`EXECUTORS`): ``local`` (this process), ``processes`` (spawned w
 ``ray`` (a local Ray instance or a cluster; ``pip install "diffusion-safe[ray]"``). See docs/scaling.md.
 """
 
-from dsafe_agents.evaluation.executors.backends import (
+from dsafe_agents.executors.backends import (
     EXECUTORS,
     Executor,
     JobError,
@@ -23,8 +23,8 @@ from dsafe_agents.evaluation.executors.backends import (
     make_executor,
     register,
 )
-from dsafe_agents.evaluation.executors.runner import JobsFailed, run_jobs
-from dsafe_agents.evaluation.executors.store import JobKey, JobStore, StoreMismatchError, config_fingerprint
+from dsafe_agents.executors.runner import JobsFailed, run_jobs
+from dsafe_agents.executors.store import JobKey, JobStore, StoreMismatchError, config_fingerprint
 
 __all__ = [
     "EXECUTORS",
