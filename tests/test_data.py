@@ -206,6 +206,26 @@ def test_interrupted_collection_keeps_finished_episodes_and_resumes(tmp_path):
     assert collect(path, ["expert", "human:average"], 4, seed=100, env_kwargs=SHORT, progress=False)["kept"] == 0
 
 
+def test_collection_on_two_worker_processes_writes_the_same_store(tmp_path):
+    from dsafe_agents.drivers import CallableDriver
+    from dsafe_agents.executors import make_executor
+
+    drivers = ["expert", "human:average"]
+    collect(tmp_path / "local.zarr", drivers, 3, seed=100, env_kwargs=SHORT, progress=False)
+    s = collect(tmp_path / "pool.zarr", drivers, 3, seed=100, env_kwargs=SHORT, progress=False,
+                executor=make_executor("processes", workers=2))
+    assert s["kept"] == 3 and s["attempts"] == 3
+    local, pool = open_store(tmp_path / "local.zarr"), open_store(tmp_path / "pool.zarr")
+    for name in ("data/image", "data/state", "data/action", "data/sdf", "meta/episode_ends", "meta/episode_seeds",
+                 "meta/episode_driver"):
+        np.testing.assert_array_equal(pool[name][:], local[name][:], err_msg=name)
+    # a driver that cannot be pickled is refused before the store is made
+    with pytest.raises(ValueError, match="cannot be sent to processes workers"):
+        collect(tmp_path / "lambda.zarr", [CallableDriver(lambda o: [0.0, 0.1], name="lambda")], 1,
+                env_kwargs=SHORT, progress=False, executor="processes")
+    assert not (tmp_path / "lambda.zarr").exists()
+
+
 def test_a_crash_mid_episode_write_is_trimmed_on_reopen(hand_store):
     w = DemoWriter.open(hand_store, "DSafeCarRacing-v0", {})
     partial = fake_episode(12, 4, 8).data

@@ -89,15 +89,38 @@ def write_config(out: Path, config: Any, name: str = "config.json") -> Path:
     return path
 
 
-def add_sweep_arguments(parser: argparse.ArgumentParser, workers: int = 2) -> None:
-    """``--backend``, ``--address``, ``--workers`` and ``--fresh``: how a sweep of episodes runs and resumes."""
+def add_executor_arguments(parser: argparse.ArgumentParser, workers: int = 2, what: str = "episodes") -> None:
+    """``--backend``, ``--address`` and ``--workers``: where the command's independent jobs run."""
     from dsafe_agents.executors import EXECUTORS
 
     parser.add_argument("--backend", choices=list(EXECUTORS), default=None,
-                        help="where the episodes run (default: this process for one worker, else processes)")
+                        help=f"where the {what} run (default: this process for one worker, else processes)")
     parser.add_argument("--address", default=None,
                         help="--backend ray: 'auto' or 'ray://host:port' of a running cluster (default: a local one)")
     parser.add_argument("--workers", type=int, default=workers, help="worker processes (ray: workers of the cluster)")
+
+
+def backend_of(args: argparse.Namespace) -> str:
+    """``--backend``, or this process for one worker and a process pool for more."""
+    return args.backend or ("local" if args.workers == 1 else "processes")
+
+
+def executor_of(args: argparse.Namespace, command: str) -> Any:
+    """The executor of ``--backend/--address/--workers`` (a usage error naming a bad option)."""
+    from dsafe_agents.executors import make_executor
+
+    options: dict[str, Any] = {"workers": args.workers}
+    if args.address is not None:
+        options["address"] = args.address
+    try:
+        return make_executor(backend_of(args), **options)
+    except ValueError as e:
+        raise usage_error(command, e) from e
+
+
+def add_sweep_arguments(parser: argparse.ArgumentParser, workers: int = 2) -> None:
+    """:func:`add_executor_arguments`, ``--fresh`` and ``--no-progress``: how a sweep of episodes runs and resumes."""
+    add_executor_arguments(parser, workers)
     parser.add_argument("--fresh", action="store_true",
                         help="discard the finished episodes kept in --out/jobs instead of resuming from them")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -112,9 +135,8 @@ def sweep_options(args: argparse.Namespace, command: str, part: str = "") -> Any
     store = Path(args.out) / "jobs" / part if part else Path(args.out) / "jobs"
     if getattr(args, "fresh", False) and store.exists():
         shutil.rmtree(store)
-    backend = args.backend or ("local" if args.workers == 1 else "processes")
     try:
-        opts = SweepOptions(backend=backend, workers=args.workers, address=args.address, store=store,
+        opts = SweepOptions(backend=backend_of(args), workers=args.workers, address=args.address, store=store,
                             progress=not args.no_progress)
         opts.executor()  # a bad backend option is named before anything runs
     except ValueError as e:

@@ -13,6 +13,8 @@ or an off-road step (the curated D_copilot of the paper). Every argument,
 the drivers and the env are checked before anything is written; a bad one
 exits with code 2 and leaves the disk as it was. --zarr-format 2 writes a
 store that zarr 2 and diffusion_policy's ReplayBuffer open (docs/datasets.md).
+--workers N (--backend processes|ray) drives N attempts at once; they are
+written in attempt order, so the store is the same as with one worker.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import argparse
 import json
 from pathlib import Path
 
-from dsafe_agents.commands._common import usage_error
+from dsafe_agents.commands._common import add_executor_arguments, executor_of, usage_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,6 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zarr-format", type=int, choices=(2, 3), default=None,
                         help="Zarr format of a new store: 2 for zarr 2 / diffusion_policy, or 3 (default: 3); an "
                         "existing store keeps its own")
+    add_executor_arguments(parser, workers=1, what="attempts")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -69,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
         config = CollectConfig(out=args.out, drivers=tuple(args.driver), episodes=args.episodes, seed=args.seed,
                                only_safe=args.only_safe, env_id=args.env_id,
                                env_kwargs=parse_env_kwargs(args.env_kwargs), max_attempts=args.max_attempts,
-                               zarr_format=args.zarr_format, progress=not args.no_progress)
+                               zarr_format=args.zarr_format, progress=not args.no_progress,
+                               executor=executor_of(args, "collect"))
         s = collect_dataset(config)
     except (ValueError, RuntimeError) as e:  # bad arguments, a store that cannot be appended to, no progress
         return usage_error("collect", e).code

@@ -7,6 +7,9 @@ is its command line); :func:`collect` takes the same settings as arguments.
 from __future__ import annotations
 
 import os
+import pickle
+from collections.abc import Iterator
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,6 +71,7 @@ def collect(
     progress: bool = True,
     on_episode: Any = None,
     zarr_format: int | None = None,
+    executor: Any = "local",
 ) -> dict:
     """Drive episodes and append them to the store at ``out`` until it holds ``episodes`` of this collection.
 
@@ -78,6 +82,11 @@ def collect(
     Run again with the same arguments, it resumes where it stopped: every
     finished episode is already in the store. ``zarr_format`` (2 or 3) is that
     of a new store (default 3; see :class:`~dsafe_agents.data.store.DemoWriter`).
+
+    ``executor`` (a backend name or an :class:`~dsafe_agents.executors.Executor`) drives the attempts:
+    ``"local"`` one after another in this process, ``processes`` or ``ray`` several at once. They are
+    written in attempt order whatever the backend, so the store is the same on every backend; at most
+    one attempt per worker is driven past the last one kept, and dropped.
 
     Every argument, the drivers and the env (``gym.make(env_id, **env_kwargs)``)
     are checked before anything is written: a bad one leaves the disk as it was.
@@ -103,6 +112,7 @@ def collect(
     specs = [d if isinstance(d, str) else driver_name(b) for d, b in zip(drivers, built, strict=True)]
     if max_attempts is None:
         max_attempts = 20 * episodes
+    executor = _checked_executor(executor, built)
     env = make_env(env_id, env_kwargs)
     try:
         writer = DemoWriter.open(out, env_id, env_kwargs, zarr_format=zarr_format)
@@ -114,27 +124,30 @@ def collect(
     attempts, have = _resume_point(writer, segment, seed)
     kept = dropped = steps = 0
     bar = tqdm(total=episodes, initial=min(have, episodes), disable=not progress, unit="ep", desc=str(out))
+    todo = range(attempts, max_attempts) if have < episodes else range(0)
     try:
-        while have < episodes:
-            if attempts >= max_attempts:
-                raise RuntimeError(f"gave up after {attempts} attempts with {have}/{episodes} episodes kept "
-                                   f"(--only-safe={only_safe}); raise --max-attempts or use a safer driver")
-            k = attempts % len(built)
-            ep: Episode = run_episode(env, built[k], seed + attempts, record=True)
-            keep = ep.safe or not only_safe
-            if keep:
-                writer.append(ep, driver=driver_ids[k], segment=segment)
-                have += 1
-                kept += 1
-                steps += ep.steps
-                bar.update(1)
-            else:
-                dropped += 1
-            attempts += 1
-            writer.set_attempts(segment, attempts)
-            bar.set_postfix(dropped=dropped, steps=writer.n_steps)
-            if on_episode is not None:
-                on_episode(ep, keep)
+        with closing(_driven(built, seed, todo, env=env, env_id=env_id, env_kwargs=env_kwargs,
+                             executor=executor)) as driven:  # closing stops the workers once enough are kept
+            for attempt, ep in driven:
+                keep = ep.safe or not only_safe
+                if keep:
+                    writer.append(ep, driver=driver_ids[attempt % len(built)], segment=segment)
+                    have += 1
+                    kept += 1
+                    steps += ep.steps
+                    bar.update(1)
+                else:
+                    dropped += 1
+                attempts = attempt + 1
+                writer.set_attempts(segment, attempts)
+                bar.set_postfix(dropped=dropped, steps=writer.n_steps)
+                if on_episode is not None:
+                    on_episode(ep, keep)
+                if have >= episodes:
+                    break
+        if have < episodes:
+            raise RuntimeError(f"gave up after {attempts} attempts with {have}/{episodes} episodes kept "
+                               f"(--only-safe={only_safe}); raise --max-attempts or use a safer driver")
     finally:
         bar.close()
         env.close()
@@ -152,6 +165,46 @@ def _resume_point(writer: DemoWriter, segment: int, seed: int) -> tuple[int, int
     return attempts, writer.segment_episodes(segment)
 
 
+def _drive_attempt(job: tuple[int, int], shared: tuple[list[Any], str, dict | None]) -> Episode:
+    """One attempt on a worker (a job of :func:`~dsafe_agents.executors.run_jobs`): ``job`` is (seed, driver index)."""
+    episode_seed, k = job
+    drivers, env_id, env_kwargs = shared
+    env = make_env(env_id, env_kwargs)
+    try:
+        return run_episode(env, drivers[k], episode_seed, record=True)
+    finally:
+        env.close()
+
+
+def _checked_executor(executor: Any, drivers: list[Any]) -> Any:
+    """``executor`` as an Executor, if the drivers can be sent to its workers (ValueError naming one that cannot)."""
+    from dsafe_agents.executors import make_executor
+
+    executor = make_executor(executor) if isinstance(executor, str) else executor
+    if executor.name != "local":
+        for d in drivers:
+            try:
+                pickle.dumps(d)
+            except Exception as e:
+                raise ValueError(f"driver {d!r} cannot be sent to {executor.name} workers ({e}); "
+                                 "collect it in this process (--workers 1)") from e
+    return executor
+
+
+def _driven(drivers: list[Any], seed: int, attempts: range, *, env: Any, env_id: str, env_kwargs: dict | None,
+            executor: Any) -> Iterator[tuple[int, Episode]]:
+    """``(attempt, episode)`` for each attempt in order: in this process on ``env``, or on ``executor``'s workers."""
+    from dsafe_agents.executors import run_jobs
+
+    if executor.name == "local":
+        for a in attempts:
+            yield a, run_episode(env, drivers[a % len(drivers)], seed + a, record=True)
+        return
+    jobs = [(a, (seed + a, a % len(drivers))) for a in attempts]
+    yield from run_jobs(_drive_attempt, jobs, executor=executor, shared=(drivers, env_id, env_kwargs),
+                        ordered=True, fail_fast=True, progress=False)
+
+
 @dataclass(frozen=True)
 class CollectConfig:
     """One collection into a store (the arguments of :func:`collect`).
@@ -167,6 +220,8 @@ class CollectConfig:
         max_attempts: stop after this many attempts (None: 20 x episodes).
         zarr_format: Zarr format of a new store (None: 3); an existing store keeps its own.
         progress: show a progress bar.
+        executor: where the attempts are driven: a backend name (``"local"``, ``"processes"``, ``"ray"``) or an
+            :class:`~dsafe_agents.executors.Executor` (e.g. ``make_executor("processes", workers=2)``).
     """
 
     out: Path
@@ -179,10 +234,12 @@ class CollectConfig:
     max_attempts: int | None = None
     zarr_format: int | None = None
     progress: bool = True
+    executor: Any = "local"
 
 
 def collect_dataset(config: CollectConfig, *, on_episode: Any = None) -> dict:
     """Run the collection of ``config`` (:func:`collect`, which checks everything before it writes)."""
     return collect(config.out, list(config.drivers), config.episodes, seed=config.seed, only_safe=config.only_safe,
                    env_id=config.env_id, env_kwargs=config.env_kwargs, max_attempts=config.max_attempts,
-                   progress=config.progress, on_episode=on_episode, zarr_format=config.zarr_format)
+                   progress=config.progress, on_episode=on_episode, zarr_format=config.zarr_format,
+                   executor=config.executor)
