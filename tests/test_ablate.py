@@ -95,6 +95,14 @@ def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys, usage_error):
     assert ev["minADE_K"] == pytest.approx(np.mean(ev["minADE_K_per_track"]))
     meta = json.loads((out / "ablate.json").read_text())
     assert meta["config"]["budget"]["trials"] == 2 and meta["stage_wall_s_total"] > 0
+    # on two worker processes: the same checkpoints' records
+    pool = tmp_path / "abl_pool"
+    assert main([*argv[:2], str(pool), *argv[3:argv.index("--tables") + 1], "4", "--no-progress",
+                 "--workers", "2"]) == 0
+    for name in ("diffusion", "lstm_gmm", "bet"):
+        a, b = (json.loads((o / "records" / f"evaluator_{name}_default.json").read_text()) for o in (out, pool))
+        assert a["minADE_K_per_track"] == b["minADE_K_per_track"] and a["minAOE_K"] == b["minAOE_K"], name
+    assert not (pool / "records" / "copilot_bet_default.json").exists()
     # a second run reuses every finished stage
     assert main(argv) == 0
     assert json.loads((out / "ablate.json").read_text())["wall_s_this_invocation"] < meta["wall_s_this_invocation"]

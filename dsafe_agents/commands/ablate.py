@@ -11,7 +11,8 @@ on the held-out episodes of ``--eval-data``; copilots: F1 / collision / off-road
 execution on ``--tracks`` tracks of ``--eval-data`` × ``--trials``), and writes one JSON record per
 variant under ``OUT/records/``, ``OUT/tables.md`` (the four Markdown tables) and ``OUT/ablate.json``
 (config, budget, wall times). Finished stages are reused when the command is run again
-(``dsafe_agents/evaluation/ablation.py``).
+(``dsafe_agents/evaluation/ablation.py``). ``--workers N`` (``--backend processes|ray``) trains and
+measures N checkpoints at once, after the shared encoder.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from dsafe_agents.commands._common import usage_error
+from dsafe_agents.commands._common import add_executor_arguments, executor_of, usage_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,6 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "--dynamics")
     parser.add_argument("--seed", type=int, default=AblationConfig.seed,
                         help="seed of splits, initialisations and sampling")
+    add_executor_arguments(parser, workers=1, what="trainings")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -65,8 +67,9 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"store not found: {p}")
     except ValueError as e:
         raise usage_error("ablate", e) from e
+    executor = executor_of(args, "ablate")
     try:
-        result = run_ablation(config)
+        result = run_ablation(config, executor=executor)
     except (ValueError, RuntimeError, OSError) as e:  # a stage failed; the finished ones are kept
         print(f"dsafe ablate: error: {e}", file=sys.stderr)
         return 1

@@ -211,7 +211,7 @@ class _Runner:
         if not path.is_file():
             t0 = time.perf_counter()
             fit_surrogate_job(SurrogateJob(data=(self.c.eval_data, self.c.copilot_data), out=path,
-                                           fit=FitConfig(seed=self.c.seed)))
+                                           fit=FitConfig(seed=self.c.seed), progress=self.c.progress))
             self.walls["fit-dynamics"] = time.perf_counter() - t0
         return path
 
@@ -401,42 +401,95 @@ def _write_text(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def run_ablation(config: AblationConfig) -> dict[str, Any]:
+def _variant(role: str, name: str) -> Variant:
+    return next(v for v in (EVALUATOR_VARIANTS if role == "evaluator" else COPILOT_VARIANTS) if v.name == name)
+
+
+def train_and_measure(job: tuple[str, str, str, bool], config: AblationConfig) -> dict[str, Any]:
+    """Train one checkpoint of the tables and measure it (a job of :func:`~dsafe_agents.executors.run_jobs`).
+
+    ``job`` is ``(role, backbone, variant name, guided)``; returns its records (``records``, keyed as the
+    tables read them) and the wall times of the stages it ran (``walls``). The encoder and the fitted
+    ``F_hat`` must already be in ``config.out``.
+    """
+    role, backbone, name, guided = job
+    r = _Runner(config)
+    ckpt = r.train(role, backbone, _variant(role, name))
+    key = f"{backbone}_{name}"
+    recs = {}
+    if guided:
+        recs[f"{role}_{key}_guided"] = r.measure(role, f"{key}_guided", ckpt, guided=True)
+    if not guided or name == "default":
+        recs[f"{role}_{key}"] = r.measure(role, key, ckpt)
+    return {"records": recs, "walls": r.walls}
+
+
+def _warm_latent_cache(r: _Runner) -> None:
+    """Encode both stores once, before the workers start, so that no two of them encode the same store."""
+    from dsafe_agents.data.store import open_store
+    from dsafe_agents.models import VisualAutoencoder
+    from dsafe_agents.training.data import store_latents
+
+    encoder = VisualAutoencoder.load(r.encoder())
+    for store in dict.fromkeys((r.c.eval_data, r.c.copilot_data)):
+        store_latents(encoder, open_store(store), store, r.cache, r.c.progress)
+
+
+def run_ablation(config: AblationConfig, *, executor: Any = "local") -> dict[str, Any]:
     """Train and measure every variant of ``config`` into ``config.out``; returns ``ablate.json``'s content
     with the tables (``"tables_md"``) and the records (``"records"``).
 
+    The encoder and ``F_hat`` are made here first; then every checkpoint is a job
+    (:func:`train_and_measure`) on ``executor`` (a backend name or an
+    :class:`~dsafe_agents.executors.Executor`), several at once on ``processes`` or ``ray``. The workers write
+    into ``config.out``, so on a Ray cluster it and the stores must be on a filesystem every node shares.
+
     Raises:
         FileNotFoundError: a store that does not exist (before anything is written).
+        JobsFailed: checkpoints that failed, after the others were trained, measured and written.
     """
+    import dataclasses
+
     import torch
 
-    from dsafe_agents.training.jobs import write_json
+    from dsafe_agents.executors import make_executor, run_jobs
 
     for p in (config.eval_data, config.copilot_data):
         if not p.exists():
             raise FileNotFoundError(f"store not found: {p}")
+    executor = make_executor(executor) if isinstance(executor, str) else executor
     torch.set_num_threads(config.threads)
     record = config.record()
     print("ablation config:", json.dumps(record, indent=2), flush=True)
     config.out.mkdir(parents=True, exist_ok=True)
     r = _Runner(config)
     t_start = time.perf_counter()
+    _warm_latent_cache(r)
     recs: dict[str, dict] = {}
-    for role, backbone, variant, guided in jobs(config):
-        ckpt = r.train(role, backbone, variant)
-        key = f"{backbone}_{variant.name}"
-        if guided:
-            recs[f"{role}_{key}_guided"] = r.measure(role, f"{key}_guided", ckpt, guided=True)
-        if not guided or variant.name == "default":
-            recs[f"{role}_{key}"] = r.measure(role, key, ckpt)
-        _write_text(config.out / "tables.md", tables_markdown(recs, r.b, config.guided))  # partial, as they come
-    wall = time.perf_counter() - t_start
-    md = tables_markdown(recs, r.b, config.guided)
-    _write_text(config.out / "tables.md", md)
-    meta_path = config.out / "ablate.json"
-    prev = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    walls = {**prev.get("stage_wall_s", {}), **r.walls}
+    worker_config = config if executor.name == "local" else dataclasses.replace(config, progress=False)
+    todo = [((role, f"{backbone}_{v.name}"), (role, backbone, v.name, guided))
+            for role, backbone, v, guided in jobs(config)]
+    try:
+        for _, done in run_jobs(train_and_measure, todo, executor=executor, shared=worker_config,
+                                progress=config.progress and executor.name != "local", desc="ablation",
+                                unit="model"):
+            recs.update(done["records"])
+            r.walls.update(done["walls"])
+            _write_text(config.out / "tables.md", tables_markdown(recs, r.b, config.guided))  # partial, as they come
+    finally:
+        md = tables_markdown(recs, r.b, config.guided)
+        _write_text(config.out / "tables.md", md)
+        meta = _write_meta(config.out / "ablate.json", record, r.walls, time.perf_counter() - t_start)
+    return {**meta, "tables_md": md, "records": recs}
+
+
+def _write_meta(path: Path, record: dict[str, Any], walls: dict[str, float], wall: float) -> dict[str, Any]:
+    """``ablate.json``: the settings, this invocation's wall time and every stage's, of earlier invocations too."""
+    from dsafe_agents.training.jobs import write_json
+
+    prev = json.loads(path.read_text()) if path.is_file() else {}
+    walls = {**prev.get("stage_wall_s", {}), **walls}
     meta = {"config": record, "wall_s_this_invocation": wall, "stage_wall_s": walls,
             "stage_wall_s_total": sum(walls.values())}
-    write_json(meta, meta_path)
-    return {**meta, "tables_md": md, "records": recs}
+    write_json(meta, path)
+    return meta
