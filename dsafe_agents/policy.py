@@ -312,10 +312,32 @@ class DiffusionPolicy(nn.Module):
         return (z - self.latent_mean) / self.latent_std
 
     # ------------------------------------------------------------- the model
+    @property
+    def network_device(self) -> torch.device:
+        """Where the networks run (:meth:`place_networks`); the rest of the policy stays where ``.to()`` put it."""
+        return next(self.unet.parameters()).device
+
+    def place_networks(self, device: torch.device | str) -> None:
+        """Run the networks (ε_θ, the observation encoder, the visual encoder) on ``device``, and nothing else.
+
+        The windows, the normalisation, the plans and everything a decision does with them (guidance, the
+        certificate, ``F_hat``) stay on the CPU, where these small tensors are fastest; each network call
+        moves its inputs to ``device`` and its output back (``runtime.device``). Traced calls are redone.
+        """
+        for net in (self.unet, self.obs_encoder, self.encoder):
+            if net is not None:
+                net.to(device)
+        if self._jit is not None:
+            self._jit = {}
+
+    def _condition(self, feats: torch.Tensor) -> torch.Tensor:
+        dev = self.network_device
+        return self.obs_encoder(feats.to(dev)).to(feats.device)
+
     def encode_condition(self, obs_window: Mapping[str, Any], action_window: Any = None) -> torch.Tensor:
         """The conditioning vector C ``(B, cond_dim)`` (B = 1 for an unbatched window); compute once per plan."""
         feats, _ = self._window(obs_window, action_window)
-        return self.obs_encoder(feats)
+        return self._condition(feats)
 
     def predict_noise(self, cond: torch.Tensor, x_k: torch.Tensor, k: int | torch.Tensor) -> torch.Tensor:
         """ε_θ(C, x^k, k) on normalised plans ``x_k (M, t_pred, 2)``.
@@ -328,6 +350,13 @@ class DiffusionPolicy(nn.Module):
             if m % b:
                 raise ValueError(f"x_k batch {m} is not a multiple of the condition batch {b}")
             cond = cond.repeat_interleave(m // b, dim=0) if b > 1 else cond
+        dev = self.network_device
+        if x_k.device != dev:  # networks placed on another device: inputs there, the output back
+            k = k.to(dev) if isinstance(k, torch.Tensor) else k
+            return self._network_call(cond.to(dev), x_k.to(dev), k).to(x_k.device)
+        return self._network_call(cond, x_k, k)
+
+    def _network_call(self, cond: torch.Tensor, x_k: torch.Tensor, k: int | torch.Tensor) -> torch.Tensor:
         if self._jit is not None and not torch.is_grad_enabled():
             return self._traced(cond, x_k, k)
         return self.unet(x_k, k, cond)
@@ -347,6 +376,9 @@ class DiffusionPolicy(nn.Module):
             from dsafe_agents.diffusion.unet_onnx import require_onnxruntime
 
             require_onnxruntime()  # a missing dependency is an error now, not at the first handover
+            if self.network_device.type != "cpu":
+                raise ValueError(f"onnx runs the U-Net on the CPU, and this policy's networks are on "
+                                 f"{self.network_device}: set runtime.onnx to false or runtime.device to cpu")
         if not enabled:
             self._jit = None
         elif self._jit is None or onnx or self._onnx:
@@ -376,7 +408,8 @@ class DiffusionPolicy(nn.Module):
     def _traced(self, cond: torch.Tensor, x_k: torch.Tensor, k: int | torch.Tensor) -> torch.Tensor:
         m = x_k.shape[0]
         cond = cond.expand(m, -1)
-        kt = k.to(torch.long) if isinstance(k, torch.Tensor) and k.ndim == 1 else torch.full((m,), int(k))
+        kt = k.to(torch.long) if isinstance(k, torch.Tensor) and k.ndim == 1 else \
+            torch.full((m,), int(k), device=x_k.device)
         key = (tuple(x_k.shape), x_k.dtype, x_k.device)  # cond is (m, cond_dim): x_k's shape decides
         fn = self._jit.get(key)
         if fn is None:
@@ -431,7 +464,7 @@ class DiffusionPolicy(nn.Module):
         if isinstance(n, bool) or int(n) != n or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         feats, batched = self._window(obs_window, action_window)
-        cond = self.obs_encoder(feats)
+        cond = self._condition(feats)
         b, t = cond.shape[0], self.config.t_pred
         dev = cond.device
         x = torch.randn((b * n, t, ACTION_DIM), generator=generator, device=dev)

@@ -19,7 +19,7 @@ PACKAGES = ("dsafe_env", "dsafe_agents")
 FACADE_CONSTANTS = ("__version__",)  # plain values of the package facade, which imports nothing for them
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("dsafe_env",),
-    ("dsafe_agents.defaults", "dsafe_agents.configuration", "dsafe_agents.executors"),
+    ("dsafe_agents.defaults", "dsafe_agents.configuration", "dsafe_agents.executors", "dsafe_agents.devices"),
     ("dsafe_agents.models", "dsafe_agents.diffusion", "dsafe_agents.surrogate", "dsafe_agents.drivers",
      "dsafe_agents.data"),
     ("dsafe_agents.policy", "dsafe_agents.evaluator", "dsafe_agents.copilot", "dsafe_agents.baselines",

@@ -31,12 +31,15 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
                         help="override one configuration field by its dotted name, e.g. "
                              "--set trigger.risk.threshold=0.5 (repeatable; `dsafe config --fields` lists them)")
+    parser.add_argument("--device", default=None, metavar="{auto,cpu,cuda,cuda:N}",
+                        help="where the networks of a decision run: --set runtime.device=DEVICE (default: shipped)")
 
 
 def resolve_config(args: argparse.Namespace, command: str) -> Any:
     """The shared-autonomy configuration of ``--config`` and ``--set``, or a usage error naming the bad value."""
     from dsafe_agents import configuration
     from dsafe_agents.controller import SharedAutonomyConfig
+    from dsafe_agents.devices import resolve_device
 
     try:
         cfg = SharedAutonomyConfig()
@@ -48,7 +51,11 @@ def resolve_config(args: argparse.Namespace, command: str) -> Any:
             if isinstance(data, dict) and isinstance(data.get("assist"), dict):
                 data = data["assist"]  # the config.json of a benchmark or calibration run
             cfg = SharedAutonomyConfig.from_dict(data)
-        return cfg.override(configuration.parse_assignments(args.overrides))
+        device = getattr(args, "device", None)
+        cfg = cfg.override(configuration.parse_assignments(
+            [*args.overrides, *([f"runtime.device={device}"] if device is not None else [])]))
+        resolve_device(cfg.runtime.device, "runtime.device")  # a GPU that is not there is named before any run
+        return cfg
     except ValueError as e:
         raise usage_error(command, e) from e
 

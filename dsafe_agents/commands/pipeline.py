@@ -40,8 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="the small smoke-test size")
     parser.add_argument("--seed", type=int, default=PipelineConfig.seed, help="base seed of collection and training")
     parser.add_argument("--workers", type=int, default=PipelineConfig.workers,
-                        help="worker processes of the calibration and the benchmark")
+                        help="worker processes of the collections, the calibration and the benchmark")
     parser.add_argument("--skip-benchmark", action="store_true", help="stop after the trigger calibration")
+    parser.add_argument("--device", default=PipelineConfig.device, metavar="{auto,cpu,cuda,cuda:N}",
+                        help="where the encoder and the policies train (auto: the GPU where torch sees one)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         config = PipelineConfig(out=args.out, size="quick" if args.quick else "default", seed=args.seed,
-                                workers=args.workers, skip_benchmark=args.skip_benchmark)
+                                workers=args.workers, skip_benchmark=args.skip_benchmark, device=args.device)
     except ValueError as e:
         raise usage_error("pipeline", e) from e
     try:

@@ -34,6 +34,7 @@ def _default(job: type, name: str) -> Any:
 
 
 def _common(p: argparse.ArgumentParser, training: dict[str, Any]) -> None:
+    from dsafe_agents.training import TrainConfig
     from dsafe_agents.training.jobs import TrainingJob
 
     p.add_argument("--out", type=Path, required=True, help="run folder (created)")
@@ -48,6 +49,8 @@ def _common(p: argparse.ArgumentParser, training: dict[str, Any]) -> None:
                    help="(policies) save the EMA weights of the best validation loss, not the last ones")
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the initialisation and the noise")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small models)")
+    p.add_argument("--device", default=_default(TrainConfig, "device"), metavar="{auto,cpu,cuda,cuda:N}",
+                   help="where the model trains (auto: the GPU where torch sees one, else the CPU)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--checkpoint-every", type=int, default=_default(TrainingJob, "checkpoint_every"),
                    help="steps between saves of the training state into --out/train_state.pt (0: only at an "
@@ -97,7 +100,7 @@ def _train_config(args: argparse.Namespace) -> Any:
 
     return TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                        val_every=args.val_every, seed=args.seed, progress=not args.no_progress,
-                       keep_best=args.keep_best)
+                       keep_best=args.keep_best, device=args.device)
 
 
 def _run_settings(args: argparse.Namespace) -> dict[str, Any]:

@@ -29,6 +29,7 @@ from dsafe_agents.controller.authority import AuthorityConfig
 from dsafe_agents.controller.methods import METHODS
 from dsafe_agents.controller.selection import SelectionConfig
 from dsafe_agents.defaults import shipped_field
+from dsafe_agents.devices import check_device
 from dsafe_agents.diffusion.sampler import SamplerConfig
 from dsafe_agents.guidance import GuidanceConfig
 from dsafe_agents.trigger import TriggerConfig
@@ -53,13 +54,18 @@ class RuntimeConfig:
         onnx: run those inference-time U-Net calls through onnxruntime instead of the traces (needs
             ``pip install 'diffusion-safe[onnx]'``; the outputs agree with torch's to about 1e-6, not to the bit;
             ``dsafe_agents/diffusion/unet_onnx.py``). Used whether or not ``jit`` is on.
+        device: where the networks of a decision run: ``cpu``, ``auto`` (the GPU where torch sees one),
+            ``cuda`` or ``cuda:N`` (``DiffusionPolicy.place_networks``). Everything else of a decision stays on
+            the CPU. ``onnx`` needs ``cpu``.
     """
 
     jit: bool = shipped_field("runtime.jit")
     threads: int | None = shipped_field("runtime.threads")
     onnx: bool = shipped_field("runtime.onnx")
+    device: str = shipped_field("runtime.device")
 
     def __post_init__(self) -> None:
+        check_device(self.device, "runtime.device")
         for name in ("jit", "onnx"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"runtime.{name} must be true or false, got {getattr(self, name)!r}")

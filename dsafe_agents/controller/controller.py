@@ -40,6 +40,7 @@ from dsafe_agents.controller.config import SharedAutonomyConfig
 from dsafe_agents.controller.history import ObservationHistory
 from dsafe_agents.controller.methods import make_method
 from dsafe_agents.controller.selection import CertifiedPlan, PlanRequest, certified_plan, human_reference
+from dsafe_agents.devices import resolve_device
 from dsafe_agents.risk import RiskAssessment
 from dsafe_agents.trigger import Situation
 from dsafe_env.validation import check_action
@@ -88,6 +89,7 @@ class SharedAutonomyController:
         self._recoveries = cfg.trigger.recovery.manoeuvres() if self.selection.recovery else None
         self._generator = torch.Generator()
         self.fallbacks = 0
+        self.place_networks(cfg.runtime.device)
         self.set_jit(cfg.runtime.jit or cfg.runtime.onnx, onnx=cfg.runtime.onnx)
         self.certificate: Any = None
         self._reset_state()
@@ -98,6 +100,18 @@ class SharedAutonomyController:
         from dsafe_agents.policies import load_default_models
 
         return cls(*load_default_models(), config=config)
+
+    def place_networks(self, device: str) -> None:
+        """Run the models' networks on ``device`` (``runtime.device``: cpu, auto, cuda, cuda:N); the rest of a
+        decision stays on the CPU. Models without ``place_networks`` are left where they are.
+
+        Raises:
+            ValueError: a bad setting, or a GPU that torch does not see.
+        """
+        target = resolve_device(device, "runtime.device")
+        for model in (self.evaluator, self.copilot):
+            if hasattr(model, "place_networks"):
+                model.place_networks(target)
 
     def set_jit(self, enabled: bool, *, onnx: bool = False) -> None:
         """Run the models' U-Nets through jit traces, or onnxruntime with ``onnx`` (``DiffusionPolicy.enable_jit``),

@@ -91,8 +91,9 @@ def epsilon_loss(
     tensor of steps ``(B,)``. ``reduction="none"`` returns the per-sample loss ``(B,)``.
     """
     b = x0.shape[0]
-    k = torch.randint(1, schedule.K + 1, (b,), generator=generator, device=x0.device)
-    noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
+    drawn_on = generator.device if generator is not None else x0.device  # a CPU generator serves a GPU model too
+    k = torch.randint(1, schedule.K + 1, (b,), generator=generator, device=drawn_on).to(x0.device)
+    noise = torch.randn(x0.shape, generator=generator, device=drawn_on, dtype=x0.dtype).to(x0.device)
     pred = eps_fn(q_sample(x0, k, noise, schedule), k)
     per = ((pred - noise) ** 2).reshape(b, -1).mean(1)
     if reduction == "none":

@@ -33,6 +33,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dsafe_agents.devices import check_device
+
 
 @dataclass(frozen=True)
 class PipelineSize:
@@ -92,10 +94,11 @@ class PipelineConfig:
         out: run folder (created; resumed when it exists).
         size: ``"quick"`` (a smoke test, minutes) or ``"default"`` (what the shipped models were built with).
         seed: base seed of collection and training.
-        workers: worker processes of the calibration and the benchmark.
+        workers: worker processes of the collections, the calibration and the benchmark.
         skip_benchmark: stop after the trigger calibration.
         threads: torch threads of this process (1 is fastest for these small models).
         progress: progress bars of the collections and the benchmarks.
+        device: where the encoder and the policies train (``TrainConfig.device``: auto, cpu, cuda, cuda:N).
     """
 
     out: Path
@@ -105,9 +108,11 @@ class PipelineConfig:
     skip_benchmark: bool = False
     threads: int = 1
     progress: bool = True
+    device: str = "auto"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))
+        check_device(self.device, "pipeline device")
         if self.size not in SIZES:
             raise ValueError(f"size must be one of {sorted(SIZES)}, got {self.size!r}")
         for name in ("workers", "threads"):
@@ -215,9 +220,9 @@ def _data_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
         ("collect D_eval", paths.eval_data, EVAL_HUMANS, size.eval_eps, EVAL_SEED + s, False),
     ):
         cfg = CollectConfig(out=path, drivers=drivers, episodes=episodes, seed=seed, only_safe=only_safe,
-                            progress=config.progress)
+                            progress=config.progress, executor=_sweep(config, None).executor())
         argv = ["collect", "--driver", *drivers, "--episodes", str(episodes), *(["--only-safe"] if only_safe else []),
-                "--seed", str(seed), "--out", str(path)]
+                "--seed", str(seed), "--out", str(path), "--workers", str(config.workers)]
         stages.append(Stage(name, lambda p=path, n=episodes: loads(p, _has_episodes(n)),
                             lambda c=cfg: collect_dataset(c), argv))
     return stages
@@ -243,11 +248,12 @@ def _model_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
     cop, evd, enc, dyn, cache = paths.copilot_data, paths.eval_data, paths.encoder, paths.dynamics, paths.latent_cache
     enc_job = EncoderJob(data=(cop, evd), out=enc.parent, max_images=size.max_images,
                          train=TrainConfig(**{**ENCODER_TRAINING, "steps": size.encoder_steps, "seed": s,
-                                              "progress": False}))
+                                              "progress": False, "device": config.device}))
     stages = [
         Stage("train encoder", lambda: loads(enc, VisualAutoencoder.load), lambda: train_encoder_job(enc_job),
               ["train", "encoder", "--data", str(cop), str(evd), "--out", str(enc.parent), "--steps",
-               str(size.encoder_steps), "--max-images", str(size.max_images), "--seed", str(s), "--no-progress"]),
+               str(size.encoder_steps), "--max-images", str(size.max_images), "--seed", str(s), "--device",
+               config.device, "--no-progress"]),
         Stage("fit dynamics", lambda: loads(dyn, BicycleModel.load),
               lambda: fit_surrogate_job(SurrogateJob(data=(cop, evd), out=dyn, fit=FitConfig(seed=s), progress=False)),
               ["fit-dynamics", "--data", str(cop), str(evd), "--out", str(dyn), "--seed", str(s), "--no-progress"]),
@@ -256,12 +262,12 @@ def _model_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
         ckpt, data = paths.policy(role), paths.data_of(role)
         job = PolicyJob(role=role, data=data, encoder=enc, out=ckpt.parent, latent_cache=cache,
                         train=TrainConfig(**{**POLICY_TRAINING, "steps": size.policy_steps, "seed": s,
-                                             "progress": False}))
+                                             "progress": False, "device": config.device}))
         stages.append(Stage(f"train {role}", lambda c=ckpt, ld=loader: loads(c, ld),
                             lambda j=job: train_policy_job(j),
                             ["train", role, "--data", str(data), "--encoder", str(enc), "--out", str(ckpt.parent),
                              "--steps", str(size.policy_steps), "--seed", str(s), "--latent-cache", str(cache),
-                             "--no-progress"]))
+                             "--device", config.device, "--no-progress"]))
     return stages
 
 
@@ -309,7 +315,7 @@ def _run_models(paths: RunPaths) -> tuple[Any, Any, Any]:
             BicycleModel.load(paths.dynamics))
 
 
-def _sweep(config: PipelineConfig, store: Path) -> Any:
+def _sweep(config: PipelineConfig, store: Path | None) -> Any:
     from dsafe_agents.evaluation.sweeps import SweepOptions
 
     return SweepOptions.for_workers(config.workers, store=store, progress=config.progress)

@@ -92,13 +92,15 @@ class VisualAutoencoder(nn.Module):
 
     @torch.no_grad()
     def encode(self, images: np.ndarray | torch.Tensor, batch_size: int = 512) -> torch.Tensor:
-        """uint8 images ``(B, 96, 96, 3)`` (or one ``(96, 96, 3)``) → latents ``(B, latent_dim)`` float32."""
+        """uint8 images ``(B, 96, 96, 3)`` (or one ``(96, 96, 3)``) → latents ``(B, latent_dim)`` float32, on the
+        images' device (the CPU for numpy images) wherever the network runs."""
         x = images_to_tensor(images)
+        dev = next(self.parameters()).device
         was = self.training
         self.eval()
-        out = torch.cat([self.encode_tensor(x[i : i + batch_size]) for i in range(0, x.shape[0], batch_size)])
+        out = torch.cat([self.encode_tensor(x[i : i + batch_size].to(dev)) for i in range(0, x.shape[0], batch_size)])
         self.train(was)
-        return out
+        return out.to(x.device)
 
     def to_payload(self, train_info: dict[str, Any] | None = None) -> dict[str, Any]:
         """The checkpoint dict (plain config + tensors), also embedded in policy checkpoints."""

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from dsafe_agents.devices import check_device, resolve_device
 from dsafe_agents.models.encoder import VisualAutoencoder, images_to_tensor
 from dsafe_agents.policy import DiffusionPolicy, Normalizer
 from dsafe_agents.training.data import WindowTensors
@@ -43,6 +44,9 @@ class TrainConfig:
             validation loss had higher rollout collision / off-road rates than the last weights).
         seed: seeds the initialisation, the batch order and the diffusion noise.
         progress: show a tqdm bar.
+        device: where the model trains: ``auto`` (the GPU where torch sees one, else the CPU), ``cpu``, ``cuda``
+            or ``cuda:N`` (:mod:`dsafe_agents.devices`). The batches' random draws come from a CPU generator on
+            every device; the trained model is saved from the CPU and loads anywhere.
     """
 
     steps: int = 3000
@@ -57,8 +61,10 @@ class TrainConfig:
     keep_best: bool = False
     seed: int = 0
     progress: bool = True
+    device: str = "auto"
 
     def __post_init__(self) -> None:
+        check_device(self.device, "train device")
         for name in ("steps", "batch_size", "val_max"):
             if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
@@ -71,6 +77,15 @@ class TrainConfig:
             raise ValueError(f"weight_decay and grad_clip must be >= 0, got {self.weight_decay}, {self.grad_clip}")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
+
+
+def on_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    """A batch dict with every tensor on ``device`` (the same tensors when they are there already)."""
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def _device_of(model: torch.nn.Module) -> torch.device:
+    return next(model.parameters()).device
 
 
 def fit_stats(policy: DiffusionPolicy, train: WindowTensors) -> Normalizer:
@@ -92,7 +107,7 @@ def policy_val_loss(
     total = 0.0
     for i in range(0, len(idx), batch_size):
         sel = idx[i : i + batch_size]
-        total += float(policy.loss(data.batch(sel), g)) * len(sel)
+        total += float(policy.loss(on_device(data.batch(sel), _device_of(policy)), g)) * len(sel)
     return total / len(idx)
 
 
@@ -130,7 +145,7 @@ def _train_identity(cfg: TrainConfig, model: torch.nn.Module, checkpoint: TrainC
     """What a resumed training state must match: the loop's settings (not the bar), the model, the data."""
     if checkpoint is None:
         return {}
-    settings = {k: v for k, v in asdict(cfg).items() if k != "progress"}
+    settings = {k: v for k, v in asdict(cfg).items() if k not in ("progress", "device")}  # a run may resume elsewhere
     return {"config": settings, "model": config_dict(model), "kind": getattr(model, "KIND", type(model).__name__),
             **data, "run": checkpoint.run}
 
@@ -170,6 +185,8 @@ def train_policy(
     g = generator if generator is not None else torch.Generator().manual_seed(cfg.seed)
     if fit_normalization:
         fit_stats(policy, train)
+    device = resolve_device(cfg.device, "train device")
+    policy.to(device)  # before the optimiser and the EMA copy are made
     params = _model_params(policy) if params is None else params
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = cosine_warmup_scheduler(opt, cfg.warmup_steps, cfg.steps)
@@ -193,7 +210,7 @@ def train_policy(
     with session.steps(lambda: lv.state(t0)) as done:
         for step in bar:
             idx = torch.randint(0, n, (bs,), generator=g)
-            loss = policy.loss(train.batch(idx), g)
+            loss = policy.loss(on_device(train.batch(idx), device), g)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite training loss at step {step}: {float(loss)}")
             opt.zero_grad(set_to_none=True)
@@ -277,7 +294,7 @@ def reconstruction_errors(model: VisualAutoencoder, images: Any, batch_size: int
     model.eval()
     total, ob_se, ob_n = 0.0, 0.0, 0.0
     for i in range(0, len(idx), batch_size):
-        x = images_to_tensor(np.asarray(images[idx[i : i + batch_size]]))
+        x = images_to_tensor(np.asarray(images[idx[i : i + batch_size]])).to(_device_of(model))
         rec = model(x)
         total += float(F.mse_loss(rec, x, reduction="sum")) / x[0].numel()
         m = obstacle_mask(x)
@@ -309,6 +326,8 @@ def train_encoder(
     cfg = config or TrainConfig(steps=1500, batch_size=64, lr=1e-3, val_every=500)
     torch.manual_seed(cfg.seed)
     g = torch.Generator().manual_seed(cfg.seed)
+    device = resolve_device(cfg.device, "train device")
+    model.to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = cosine_warmup_scheduler(opt, cfg.warmup_steps, cfg.steps)
     ema = EMA(model, cfg.ema_decay)
@@ -332,7 +351,7 @@ def train_encoder(
     with session.steps(lambda: lv.state(t0)) as done:
         for step in bar:
             idx = torch.randint(0, n, (bs,), generator=g).numpy()
-            x = images_to_tensor(images[np.sort(idx)])
+            x = images_to_tensor(images[np.sort(idx)]).to(device)
             loss = weighted_mse(model(x), x, obstacle_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
