@@ -86,6 +86,8 @@ def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys, usage_error):
     for row in ("| Ours |", "| LSTM-GMM |", "| BET |", "| Ours (guided) |", "| Ours (unguided) |"):
         assert row in md
     assert "Table IV" in md and "Table V" in md and "Table I:" in md  # Table IV needs the default evaluator
+    breakdown = md[md.index("Copilot trials by instant"):]
+    assert "| bet_default |" in breakdown and breakdown.count("/") >= 2 * 4  # (unsafe/trials) at both instants
     rec = json.loads((out / "records" / "copilot_bet_default.json").read_text())
     assert rec["backbone"] == "bet" and rec["tracks"] == 2 and rec["trials"] == 4
     assert rec["tp"] + rec["fp"] + rec["fn"] + rec["tn"] == 4 and rec["replay_error_max"] < 1e-6

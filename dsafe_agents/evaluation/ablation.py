@@ -20,6 +20,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class AblationBudget:
@@ -372,9 +374,37 @@ def _baseline_tables(recs: dict[str, dict], guided: bool) -> list[str]:
     return out
 
 
+def _instant_rates(rec: dict[str, Any]) -> tuple[str, str]:
+    """The executed plans' unsafe rate (off-road or collision) at risky and at calm trial instants."""
+    trial = rec["per_trial"]
+    risky = np.asarray(trial["risky"], dtype=bool)
+    unsafe = np.asarray(trial["off_road"], dtype=bool) | np.asarray(trial["collision"], dtype=bool)
+    cells = []
+    for where in (risky, ~risky):
+        cells.append(f"{unsafe[where].mean():.2f} ({int(unsafe[where].sum())}/{int(where.sum())})" if where.any()
+                     else "n/a")
+    return cells[0], cells[1]
+
+
+def _trial_breakdown(recs: dict[str, dict]) -> list[str]:
+    """The copilot trials split by instant: where the human's own recorded next ``t_pred`` steps were unsafe
+    (risky) and where they were not (calm); a plan that fails at a calm instant is the copilot's doing."""
+    rows = [(k, r) for k, r in recs.items() if k.startswith("copilot_") and "per_trial" in r]
+    if not rows:
+        return []
+    out = ["**Copilot trials by instant** (executed plans that left the road or collided; risky: the human's own "
+           "recorded next t_pred steps were unsafe; calm: they were not)", "",
+           "| Copilot record | Unsafe at risky instants | Unsafe at calm instants |", "|---|---|---|"]
+    for key, r in rows:
+        risky, calm = _instant_rates(r)
+        out.append(f"| {key.removeprefix('copilot_')} | {risky} | {calm} |")
+    return out + [""]
+
+
 def tables_markdown(recs: dict[str, dict], budget: AblationBudget, guided: bool) -> str:
-    """The four Markdown tables from the records (keys ``<role>_<backbone>_<name>[_guided]``)."""
-    return "\n".join(_ablation_tables(recs, budget, guided) + _baseline_tables(recs, guided))
+    """The four Markdown tables from the records (keys ``<role>_<backbone>_<name>[_guided]``), and the copilot
+    trials split by instant."""
+    return "\n".join(_ablation_tables(recs, budget, guided) + _baseline_tables(recs, guided) + _trial_breakdown(recs))
 
 
 # ------------------------------------------------------------------ the run
