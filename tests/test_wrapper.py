@@ -313,6 +313,25 @@ def test_escalation_raises_the_ramp_when_the_human_plan_fails_the_certificate():
     assert hard[0]["assist"]["plan_rho"] == 1.0
 
 
+def test_a_plan_escalated_to_full_authority_does_not_undo_a_hand_back(monkeypatch):
+    """Whether the car goes back is the trigger's call on the driver: a hand-back whose partially diffused plans
+    fail the certificate (so the kept plan is the copilot's own, at ρ = 1) still ramps down to the human."""
+    import dataclasses
+
+    import dsafe_agents.controller.controller as controller_module
+
+    real = controller_module.certified_plan
+    monkeypatch.setattr(controller_module, "certified_plan",
+                        lambda request: dataclasses.replace(real(request), rho=1.0, safe=True))
+    env = wrapped(evaluator=ScriptedEvaluator(steer=0.0, throttle=0.3, t_pred=30), trigger__auto=False,
+                  authority__release_time=0.2)
+    env.reset(seed=0)
+    env.request_takeover()
+    phases = [i["assist"]["phase"] for i in run(env, 40, on_step=lambda t, e: t == 0 and e.request_takeover())]
+    assert "copilot" in phases and "handback" in phases
+    assert phases[-1] == "human" and phases.index("human", phases.index("handback")) > phases.index("handback")
+
+
 def test_a_hard_switch_chooses_its_first_plan_without_the_humans_last_action(monkeypatch):
     import dsafe_agents.controller.controller as controller_module
 
