@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from dsafe_agents.guidance import GuidanceConfig
+
 
 @dataclass(frozen=True)
 class AblationBudget:
@@ -75,6 +77,10 @@ OVERRIDES = {"steps": "optimiser steps", "batch_size": "batch size", "encoder_st
              "encoder_images": "encoder images", "eval_windows": "evaluator test windows",
              "tracks": "copilot tracks", "trials": "trials per track"}
 ENCODER_MAX_BATCH = 32  # the encoder trains on at most this many images per step
+# The guided copilot rows use the paper's guidance (Eq. 12 alone). The shipped pace and smoothness terms are
+# for the closed loop, which replans every step: held open-loop for the whole plan, the pace term's speed
+# takes the default copilot off the road at 58 % of the calm instants (10 % with Eq. 12 alone).
+TRIAL_GUIDANCE = GuidanceConfig.paper()
 
 
 @dataclass(frozen=True)
@@ -187,6 +193,7 @@ class AblationConfig:
         return {"command": self.command(), "budget_name": self.budget, "budget": asdict(self.resolved_budget()),
                 "tables": list(self.tables), "guided": self.guided, "seed": self.seed,
                 "eval_data": str(self.eval_data), "copilot_data": str(self.copilot_data), "dynamics": dynamics,
+                "trial_guidance": asdict(TRIAL_GUIDANCE),
                 "torch_threads": self.threads, "torch": torch.__version__,
                 "machine": platform.processor() or platform.machine()}
 
@@ -280,7 +287,7 @@ class _Runner:
                                   samples=self.b.samples, episodes="val", **common)
         else:
             m = copilot_trials(model, self.c.eval_data, root, tracks=self.b.tracks, trials=self.b.trials,
-                               guided=guided, **common)
+                               guided=guided, guidance=TRIAL_GUIDANCE, **common)
         wall = time.perf_counter() - t0
         self.walls[f"eval/{role}/{key}"] = wall
         rec = {"role": role, "key": key, "checkpoint": str(ckpt), "backbone": getattr(model, "KIND", "diffusion"),
@@ -337,7 +344,7 @@ def _ablation_tables(recs: dict[str, dict], budget: AblationBudget, guided: bool
                 out.append(_evaluator_row(v.label, f"{v.t_obs}/{v.t_pred}", r))
         out.append("")
     if any(k.startswith("copilot_diffusion") for k in recs):
-        kind = "safety-guided plans (ρ = 1)" if guided else "unguided plans"
+        kind = "plans guided by Eq. 12 alone (ρ = 1)" if guided else "unguided plans"
         out += [f"**Table II: copilot ablations** (diffusion, {kind}; {budget.tracks} tracks × {budget.trials} "
                 "trials; rates mean ± std over tracks)", "",
                 "| Copilot | Horizon Obs/Pred | " + CO_HEAD, "|---|---|---|---|---|---|---|"]
