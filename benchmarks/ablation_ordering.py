@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dsafe_agents.evaluation.ablation import unsafe_by_instant
+
 EVALUATORS = ("no_position", "no_action", "no_vision", "obs15", "obs25", "pred25", "pred35")
 COPILOTS = ("no_position", "no_vision", "obs5", "obs15", "pred10", "pred20")
 
@@ -57,13 +59,6 @@ def evaluator_rows(records: Path, backbones: tuple[str, ...]) -> list[str]:
     return rows
 
 
-def _unsafe(r: dict, risky: bool) -> tuple[int, int]:
-    t = r["per_trial"]
-    at = np.asarray(t["risky"], dtype=bool) == risky
-    bad = np.asarray(t["off_road"], dtype=bool) | np.asarray(t["collision"], dtype=bool)
-    return int(bad[at].sum()), int(at.sum())
-
-
 def copilot_rows(records: Path, backbones: tuple[str, ...]) -> list[str]:
     rows = ["| copilot | F1 | unsafe, calm instants | unsafe, risky instants | TP/FP/FN/TN |", "|---|---|---|---|---|"]
     names = ["diffusion_default_guided", "diffusion_default"] + [f"diffusion_{v}_guided" for v in COPILOTS] + \
@@ -72,7 +67,8 @@ def copilot_rows(records: Path, backbones: tuple[str, ...]) -> list[str]:
         r = _load(records, f"copilot_{name}")
         if r is None:
             continue
-        (cb, cn), (rb, rn) = _unsafe(r, False), _unsafe(r, True)
+        counts = unsafe_by_instant(r)
+        (cb, cn), (rb, rn) = counts["calm"], counts["risky"]
         rows.append(f"| {name} | {r['f1']:.2f} | {cb}/{cn} ({cb / max(cn, 1):.2f}) | {rb}/{rn} ({rb / max(rn, 1):.2f}) "
                     f"| {r['tp']}/{r['fp']}/{r['fn']}/{r['tn']} |")
     return rows

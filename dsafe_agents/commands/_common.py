@@ -114,13 +114,10 @@ def backend_of(args: argparse.Namespace) -> str:
 
 def executor_of(args: argparse.Namespace, command: str) -> Any:
     """The executor of ``--backend/--address/--workers`` (a usage error naming a bad option)."""
-    from dsafe_agents.executors import make_executor
+    from dsafe_agents.evaluation.sweeps import SweepOptions
 
-    options: dict[str, Any] = {"workers": args.workers}
-    if args.address is not None:
-        options["address"] = args.address
     try:
-        return make_executor(backend_of(args), **options)
+        return SweepOptions(backend=backend_of(args), workers=args.workers, address=args.address).executor()
     except ValueError as e:
         raise usage_error(command, e) from e
 

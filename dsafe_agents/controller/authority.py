@@ -128,10 +128,10 @@ class AuthoritySchedule:
         return False
 
     def raise_to(self, rho: float) -> None:
-        """Escalation: ρ rises to the level the certificate needed; it never falls back within a handover. The
-        controller does not call it during a hand-back: whether the car goes back is the trigger's call on the
-        driver's commands, not the copilot's on its own plans."""
-        if rho > self.rho + EPS:
+        """Escalation: ρ rises to the level the certificate needed; it never falls back within a handover. A
+        hand-back is left alone: whether the car goes back is the trigger's call on the driver's commands, not
+        the copilot's on its own plans."""
+        if self.phase != "handback" and rho > self.rho + EPS:
             self.rho = rho
             self.phase = "copilot" if rho >= 1.0 - EPS else "handover"
 

@@ -263,7 +263,7 @@ class SharedAutonomyController:
             recoveries=self._recoveries, generator=self._generator,
         )
         self._kept = certified_plan(request)  # never keeps a non-finite plan (raises when every candidate is one)
-        if sel.escalate and self.phase != "handback":  # the trigger, not the copilot's plan, decides a hand-back
+        if sel.escalate:
             self.authority.raise_to(self._kept.rho)
         return self._kept.plan.numpy()
 

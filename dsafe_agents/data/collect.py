@@ -178,9 +178,9 @@ def _drive_attempt(job: tuple[int, int], shared: tuple[list[Any], str, dict | No
 
 def _checked_executor(executor: Any, drivers: list[Any]) -> Any:
     """``executor`` as an Executor, if the drivers can be sent to its workers (ValueError naming one that cannot)."""
-    from dsafe_agents.executors import make_executor
+    from dsafe_agents.executors import as_executor
 
-    executor = make_executor(executor) if isinstance(executor, str) else executor
+    executor = as_executor(executor)
     if executor.name != "local":
         for d in drivers:
             try:

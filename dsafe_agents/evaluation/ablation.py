@@ -381,16 +381,19 @@ def _baseline_tables(recs: dict[str, dict], guided: bool) -> list[str]:
     return out
 
 
-def _instant_rates(rec: dict[str, Any]) -> tuple[str, str]:
-    """The executed plans' unsafe rate (off-road or collision) at risky and at calm trial instants."""
+def unsafe_by_instant(rec: dict[str, Any]) -> dict[str, tuple[int, int]]:
+    """A copilot record's executed plans that left the road or collided, as ``(unsafe, trials)``, at the ``risky``
+    trial instants (the human's own recorded next ``t_pred`` steps were unsafe) and at the ``calm`` ones."""
     trial = rec["per_trial"]
     risky = np.asarray(trial["risky"], dtype=bool)
     unsafe = np.asarray(trial["off_road"], dtype=bool) | np.asarray(trial["collision"], dtype=bool)
-    cells = []
-    for where in (risky, ~risky):
-        cells.append(f"{unsafe[where].mean():.2f} ({int(unsafe[where].sum())}/{int(where.sum())})" if where.any()
-                     else "n/a")
-    return cells[0], cells[1]
+    return {name: (int(unsafe[where].sum()), int(where.sum())) for name, where in (("risky", risky), ("calm", ~risky))}
+
+
+def _instant_rates(rec: dict[str, Any]) -> tuple[str, str]:
+    """The cells of :func:`unsafe_by_instant`: rate (unsafe/trials) at risky and at calm instants."""
+    counts = unsafe_by_instant(rec)
+    return tuple(f"{bad / n:.2f} ({bad}/{n})" if n else "n/a" for bad, n in (counts["risky"], counts["calm"]))
 
 
 def _trial_breakdown(recs: dict[str, dict]) -> list[str]:
@@ -438,25 +441,21 @@ def _write_text(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def _variant(role: str, name: str) -> Variant:
-    return next(v for v in (EVALUATOR_VARIANTS if role == "evaluator" else COPILOT_VARIANTS) if v.name == name)
-
-
-def train_and_measure(job: tuple[str, str, str, bool], config: AblationConfig) -> dict[str, Any]:
+def train_and_measure(job: tuple[str, str, Variant, bool], config: AblationConfig) -> dict[str, Any]:
     """Train one checkpoint of the tables and measure it (a job of :func:`~dsafe_agents.executors.run_jobs`).
 
-    ``job`` is ``(role, backbone, variant name, guided)``; returns its records (``records``, keyed as the
+    ``job`` is ``(role, backbone, variant, guided)``; returns its records (``records``, keyed as the
     tables read them) and the wall times of the stages it ran (``walls``). The encoder and the fitted
     ``F_hat`` must already be in ``config.out``.
     """
-    role, backbone, name, guided = job
+    role, backbone, variant, guided = job
     r = _Runner(config)
-    ckpt = r.train(role, backbone, _variant(role, name))
-    key = f"{backbone}_{name}"
+    ckpt = r.train(role, backbone, variant)
+    key = f"{backbone}_{variant.name}"
     recs = {}
     if guided:
         recs[f"{role}_{key}_guided"] = r.measure(role, f"{key}_guided", ckpt, guided=True)
-    if not guided or name == "default":
+    if not guided or variant.name == "default":
         recs[f"{role}_{key}"] = r.measure(role, key, ckpt)
     return {"records": recs, "walls": r.walls}
 
@@ -489,12 +488,12 @@ def run_ablation(config: AblationConfig, *, executor: Any = "local") -> dict[str
 
     import torch
 
-    from dsafe_agents.executors import make_executor, run_jobs
+    from dsafe_agents.executors import as_executor, run_jobs
 
     for p in (config.eval_data, config.copilot_data):
         if not p.exists():
             raise FileNotFoundError(f"store not found: {p}")
-    executor = make_executor(executor) if isinstance(executor, str) else executor
+    executor = as_executor(executor)
     torch.set_num_threads(config.threads)
     record = config.record()
     print("ablation config:", json.dumps(record, indent=2), flush=True)
@@ -504,8 +503,7 @@ def run_ablation(config: AblationConfig, *, executor: Any = "local") -> dict[str
     _warm_latent_cache(r)
     recs: dict[str, dict] = {}
     worker_config = config if executor.name == "local" else dataclasses.replace(config, progress=False)
-    todo = [((role, f"{backbone}_{v.name}"), (role, backbone, v.name, guided))
-            for role, backbone, v, guided in jobs(config)]
+    todo = [((job[0], f"{job[1]}_{job[2].name}"), job) for job in jobs(config)]
     try:
         for _, done in run_jobs(train_and_measure, todo, executor=executor, shared=worker_config,
                                 progress=config.progress and executor.name != "local", desc="ablation",

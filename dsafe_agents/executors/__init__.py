@@ -20,6 +20,7 @@ from dsafe_agents.executors.backends import (
     ProcessExecutor,
     RayExecutor,
     WorkerPool,
+    as_executor,
     make_executor,
     register,
 )
@@ -39,6 +40,7 @@ __all__ = [
     "RayExecutor",
     "StoreMismatchError",
     "WorkerPool",
+    "as_executor",
     "config_fingerprint",
     "make_executor",
     "register",

@@ -159,6 +159,11 @@ def register(cls: type[Executor]) -> type[Executor]:
     return cls
 
 
+def as_executor(executor: Executor | str) -> Executor:
+    """``executor`` itself, or the executor of a backend name (with its default options)."""
+    return make_executor(executor) if isinstance(executor, str) else executor
+
+
 def make_executor(backend: str, **options: Any) -> Executor:
     """The executor of ``backend`` (a name in :data:`EXECUTORS`) with its ``options`` (e.g. ``workers``, ``address``).
 

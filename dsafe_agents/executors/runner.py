@@ -15,7 +15,7 @@ from dsafe_agents.executors.backends import (
     JobError,
     JobFn,
     WorkerPool,
-    make_executor,
+    as_executor,
 )
 from dsafe_agents.executors.store import JobKey, JobStore, canonical_key
 
@@ -110,10 +110,8 @@ def run_jobs(
         raise ValueError(f"retries must be an int >= 0, got {retries!r}")
     if isinstance(executor, WorkerPool) and shared is not None:
         raise ValueError("shared objects go to Executor.open() when the pool is opened, not to run_jobs with a pool")
-    if isinstance(executor, str):
-        executor = make_executor(executor)
-    return _run(fn, pairs, executor=executor, shared=shared, store=store, retries=retries, progress=progress,
-                ordered=ordered, fail_fast=fail_fast, desc=desc, unit=unit)
+    return _run(fn, pairs, executor=as_executor(executor), shared=shared, store=store, retries=retries,
+                progress=progress, ordered=ordered, fail_fast=fail_fast, desc=desc, unit=unit)
 
 
 def _run(fn: JobFn, pairs: list[tuple[JobKey, Any]], *, executor: Executor | WorkerPool, shared: Any,
