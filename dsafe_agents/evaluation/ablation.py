@@ -79,7 +79,7 @@ OVERRIDES = {"steps": "optimiser steps", "batch_size": "batch size", "encoder_st
 ENCODER_MAX_BATCH = 32  # the encoder trains on at most this many images per step
 # The guided copilot rows use the paper's guidance (Eq. 12 alone). The shipped pace and smoothness terms are
 # for the closed loop, which replans every step: held open-loop for the whole plan, the pace term's speed
-# takes the default copilot off the road at 58 % of the calm instants (10 % with Eq. 12 alone).
+# makes the default copilot's plans unsafe at 58 % of the calm instants (5 % with Eq. 12 alone).
 TRIAL_GUIDANCE = GuidanceConfig.paper()
 
 
