@@ -9,18 +9,18 @@ Side by side, on the same seeds and interleaved episode by episode, one wrapper 
 shipped config with the variant's overrides, then ``--set``):
 
 * ``shipped``: the shipped configuration (the recoverability trigger: no evaluator call while the human
-  drives);
+  drives; the U-Nets on onnxruntime);
+* ``torch_jit``: the shipped configuration with the U-Nets on their torch jit traces (``runtime.onnx=false``);
 * ``risk_trigger``: the paper's risk trigger on the shipped models (``trigger.kind=risk``: 15 evaluator
   samples at every replan);
-* ``eager``: the shipped configuration with the U-Nets run eagerly (``runtime.jit=false``);
-* ``onnx``: the shipped configuration with the U-Nets on onnxruntime (``runtime.onnx=true``; needs onnxruntime);
+* ``eager``: the U-Nets run eagerly by torch (``runtime.jit=false``, ``runtime.onnx=false``);
 * ``paper_chain``: the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``).
 
 Printed per variant and phase: steps, median, p95 and max decision time and the share of steps over the
 control period; then each variant's median and p95 over the shipped one's.
 
 Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--steps 80] [--takeover-at 20]
-[--variants shipped,risk_trigger,eager,onnx,paper_chain] [--set selection.candidates=4]``
+[--variants shipped,torch_jit,risk_trigger,eager,paper_chain] [--set selection.candidates=4]``
 """
 
 from __future__ import annotations
@@ -49,9 +49,9 @@ WARM_UP_STEPS, WARM_UP_TAKEOVER = 10, 2
 SHIPPED = "shipped"
 VARIANTS: dict[str, dict[str, object]] = {
     SHIPPED: {},
+    "torch_jit": {"runtime.onnx": False},
     "risk_trigger": {"trigger.kind": "risk"},
-    "eager": {"runtime.jit": False},
-    "onnx": {"runtime.onnx": True},
+    "eager": {"runtime.jit": False, "runtime.onnx": False},
     "paper_chain": {"trigger.kind": "risk", "sampler.kind": "ddpm"},
 }
 PHASES = ((False, "human drives"), (True, "assisting"))

@@ -369,16 +369,15 @@ class DiffusionPolicy(nn.Module):
         same kernels as eager mode: the same numbers. Training and anything that needs gradients stay eager.
         ``SharedAutonomyWrapper`` turns it on for its models (``runtime.jit`` of ``SharedAutonomyConfig``).
 
-        With ``onnx`` each shape is exported to onnxruntime instead (:class:`~dsafe_agents.diffusion.unet_onnx.
-        OnnxUnet`, ``runtime.onnx``): 2-3× faster than the trace here, numbers within about 1e-6 of eager mode,
-        and a copy of the weights, so the cache is rebuilt at every call of this method."""
+        With ``onnx`` the U-Net is exported to onnxruntime instead, one session for every batch size
+        (:func:`~dsafe_agents.diffusion.unet_onnx.onnx_unet`, ``runtime.onnx``): 2-3× faster than the trace here,
+        numbers within about 1e-6 of eager mode, and a copy of the weights, so the cache is rebuilt at every call
+        of this method. Only calls on the CPU use it: networks placed on another device run the trace there.
+        """
         if onnx:
             from dsafe_agents.diffusion.unet_onnx import require_onnxruntime
 
             require_onnxruntime()  # a missing dependency is an error now, not at the first handover
-            if self.network_device.type != "cpu":
-                raise ValueError(f"onnx runs the U-Net on the CPU, and this policy's networks are on "
-                                 f"{self.network_device}: set runtime.onnx to false or runtime.device to cpu")
         if not enabled:
             self._jit = None
         elif self._jit is None or onnx or self._onnx:
@@ -410,13 +409,15 @@ class DiffusionPolicy(nn.Module):
         cond = cond.expand(m, -1)
         kt = k.to(torch.long) if isinstance(k, torch.Tensor) and k.ndim == 1 else \
             torch.full((m,), int(k), device=x_k.device)
-        key = (tuple(x_k.shape), x_k.dtype, x_k.device)  # cond is (m, cond_dim): x_k's shape decides
+        onnx = self._onnx and x_k.device.type == "cpu"
+        # cond is (m, cond_dim): x_k's shape decides; one onnxruntime session takes every batch size
+        key = ("onnx", x_k.dtype) if onnx else (tuple(x_k.shape), x_k.dtype, x_k.device)
         fn = self._jit.get(key)
         if fn is None:
-            if self._onnx:
-                from dsafe_agents.diffusion.unet_onnx import OnnxUnet
+            if onnx:
+                from dsafe_agents.diffusion.unet_onnx import onnx_unet
 
-                fn = OnnxUnet(self.unet, (x_k, kt, cond), threads=torch.get_num_threads())
+                fn = onnx_unet(self.unet, (x_k, kt, cond), threads=torch.get_num_threads())
             else:
                 with warnings.catch_warnings():  # torch.jit is deprecated in favour of torch.compile, and works
                     warnings.simplefilter("ignore")

@@ -77,23 +77,46 @@ class BicycleModel(torch.nn.Module):
         return BicycleParams(**values)
 
     # -------------------------------------------------------------- rollout
+    def _frozen_params(self) -> SimpleNamespace:
+        """:meth:`_params` as plain floats, recomputed only when a parameter has changed (its version counter)."""
+        versions = tuple(p._version for p in self.parameters())
+        if getattr(self, "_frozen", (None,))[0] != versions:
+            with torch.no_grad():
+                self._frozen = (versions, self._params(torch.float64))
+        return self._frozen[1]
+
+    @staticmethod
+    def _check_inputs(state: torch.Tensor | np.ndarray, actions: torch.Tensor | np.ndarray) -> None:
+        if state.shape[-1] != 5:
+            raise ValueError(f"state must have shape (..., 5) = [x, y, theta, vx, vy], got {tuple(state.shape)}")
+        if actions.ndim < 2 or actions.shape[-1] != 2:
+            raise ValueError(f"actions must have shape (..., T, 2), got {tuple(actions.shape)}")
+        if not bool((state == state).all() and (abs(state) != float("inf")).all()):
+            raise ValueError("state contains NaN or infinite values")
+
     def _prepared(self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None):
         """``(q0, clipped actions, params)`` of a rollout, broadcast to one batch shape (:meth:`rollout`)."""
         state = torch.as_tensor(state)
         actions = torch.as_tensor(actions)
         dtype = actions.dtype if actions.is_floating_point() else torch.float32
         actions = actions.to(dtype).clamp(-1.0, 1.0)
-        if state.shape[-1] != 5:
-            raise ValueError(f"state must have shape (..., 5) = [x, y, theta, vx, vy], got {tuple(state.shape)}")
-        if actions.ndim < 2 or actions.shape[-1] != 2:
-            raise ValueError(f"actions must have shape (..., T, 2), got {tuple(actions.shape)}")
-        if not torch.isfinite(state).all():
-            raise ValueError("state contains NaN or infinite values")
+        self._check_inputs(state, actions)
         p = self._params(dtype)
         delta0 = 0.0 if prev_action is None else steering_target(torch.as_tensor(prev_action, dtype=dtype)[..., 0], p)
         q0 = model_state(state.to(dtype), delta0)
         batch = torch.broadcast_shapes(q0.shape[:-1], actions.shape[:-2])
         return q0.expand(*batch, 5), actions.expand(*batch, *actions.shape[-2:]), p
+
+    def _prepared_numpy(self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None):
+        """:meth:`_prepared` in float64 numpy with the frozen parameters (:meth:`rollout_and_vjp`)."""
+        state = np.asarray(state, dtype=np.float64)
+        actions = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
+        self._check_inputs(state, actions)
+        p = self._frozen_params()
+        delta0 = 0.0 if prev_action is None else steering_target(np.asarray(prev_action, dtype=np.float64)[..., 0], p)
+        q0 = model_state(state, delta0)
+        batch = np.broadcast_shapes(q0.shape[:-1], actions.shape[:-2])
+        return np.broadcast_to(q0, (*batch, 5)), np.broadcast_to(actions, (*batch, *actions.shape[-2:])), p
 
     def rollout(
         self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None = None
@@ -118,22 +141,22 @@ class BicycleModel(torch.nn.Module):
         ``m <= 3`` pose channels ``(..., T, m)`` (``m = 2``: positions) to its gradient with respect to
         ``actions``, of ``actions``' shape: the one autograd gives through :meth:`rollout`, the clip to
         [-1, 1] included (slope 0 beyond it). The parameters are frozen floats here (no gradient for them).
+        Both run in numpy (:func:`~dsafe_env.kinematics.bicycle_rollout_vjp`), tensors in and out.
         """
         actions = torch.as_tensor(actions)
-        with torch.no_grad():
-            q0, clipped, p = self._prepared(state, actions, prev_action)
-            states = bicycle_rollout(q0, clipped, p)
-        raw = actions.to(clipped.dtype)
-        in_range = (raw >= -1.0) & (raw <= 1.0)
+        dtype = actions.dtype if actions.is_floating_point() else torch.float32
+        q0, clipped, p = self._prepared_numpy(state, actions.detach(), prev_action)
+        states = bicycle_rollout(q0, clipped, p)
+        in_range = np.abs(actions.detach().numpy()) <= 1.0
 
         def vjp(grad_poses: torch.Tensor) -> torch.Tensor:
             if grad_poses.shape[-1] > 3:
                 raise ValueError(f"grad_poses must have at most the 3 pose channels [x, y, theta], got "
                                  f"{tuple(grad_poses.shape)}")
-            g = bicycle_rollout_vjp(q0, clipped, p, grad_poses, states=states)
-            return torch.where(in_range, g, 0.0).sum_to_size(actions.shape)
+            g = bicycle_rollout_vjp(q0, clipped, p, np.asarray(grad_poses, dtype=np.float64), states=states)
+            return torch.from_numpy(np.where(in_range, g, 0.0)).to(dtype).sum_to_size(actions.shape)
 
-        return states[..., :3], vjp
+        return torch.from_numpy(states[..., :3]).to(dtype), vjp
 
     def forward(self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None = None):
         return self.rollout(state, actions, prev_action)

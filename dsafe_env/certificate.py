@@ -12,11 +12,12 @@ The grid comes from an exact Euclidean distance transform
 is queried with bilinear interpolation so that ``V`` and its spatial gradient
 are continuous inside a cell. Two query paths share the same grid:
 
-* :meth:`SafetyCertificate.value` / :meth:`SafetyCertificate.gradient` in numpy,
+* :meth:`SafetyCertificate.value`, :meth:`SafetyCertificate.gradient` and
+  :meth:`SafetyCertificate.value_and_gradient` in numpy (the last, through
+  :meth:`SafetyCertificate.value_and_gradient_torch`, is the safety guidance's
+  value and gradient, Eq. 5/12), and
 * :meth:`SafetyCertificate.value_torch`, differentiable with respect to the
-  positions (used by the risk score, Eq. 3-4), and
-  :meth:`SafetyCertificate.value_and_gradient_torch`, the value with its
-  gradient written out (used by the safety guidance, Eq. 5/12).
+  positions (used by the risk score, Eq. 3-4).
 
 Positions outside the grid get :attr:`SafetyCertificate.outside_value` (a
 negative constant) and zero gradient, so a rollout that leaves the map can
@@ -183,13 +184,23 @@ class SafetyCertificate:
 
     def gradient(self, p: np.ndarray) -> np.ndarray:
         """Spatial gradient ``(dV/dx, dV/dy)`` of the bilinear ``V`` at ``(..., 2)``; zero outside."""
+        return self.value_and_gradient(p)[1]
+
+    def value_and_gradient(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(V(p), dV/dp)`` for world positions ``(..., 2)``: :meth:`value` and :meth:`gradient` in one lookup.
+
+        The gradient is the bilinear patch's, zero outside the grid (where ``V`` is :attr:`outside_value`).
+        """
         inside, i0, j0, t, u = self._corners(p)
         g = self.grid
         g00, g10 = g[j0, i0], g[j0, i0 + 1]
         g01, g11 = g[j0 + 1, i0], g[j0 + 1, i0 + 1]
-        dx = ((1 - u) * (g10 - g00) + u * (g11 - g01)) / self.resolution
-        dy = ((1 - t) * (g01 - g00) + t * (g11 - g10)) / self.resolution
-        return np.where(inside[..., None], np.stack([dx, dy], axis=-1), 0.0)
+        # V = g00 + t dx0 + u dy0 + t u twist on the cell (t, u in cell widths)
+        dx0, dy0 = g10 - g00, g01 - g00
+        twist = g11 - g10 - dy0
+        v = np.where(inside, g00 + t * dx0 + u * dy0 + t * u * twist, self.outside_value)
+        slope = np.stack([dx0 + u * twist, dy0 + t * twist], axis=-1) / self.resolution
+        return v, np.where(inside[..., None], slope, 0.0)
 
     # --------------------------------------------------------- torch queries
     def _torch_grid(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
@@ -240,21 +251,16 @@ class SafetyCertificate:
         return torch.where(inside, v, torch.full_like(v, self.outside_value))
 
     def value_and_gradient_torch(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(V(p), dV/dp)`` for positions ``(..., 2)``: :meth:`value_torch` and its spatial gradient ``(..., 2)``.
+        """``(V(p), dV/dp)`` for positions ``(..., 2)``: :meth:`value_and_gradient` on a tensor, in ``p``'s dtype.
 
-        The gradient is the bilinear patch's, the one autograd gives through :meth:`value_torch` (and
-        :meth:`gradient` in numpy): zero outside the grid. No autograd graph is recorded.
+        The gradient is the one autograd gives through :meth:`value_torch`: zero outside the grid. It is
+        computed in numpy, which is several times faster than torch on the guidance's few hundred positions;
+        no autograd graph is recorded.
         """
         import torch
 
-        with torch.no_grad():
-            inside, v, t, u, (g00, g10, g01, g11) = self._bilinear_torch(p)
-            # V = g00 + t dx0 + u dy0 + t u twist on the cell (t, u in cell widths)
-            dx0, dy0 = g10 - g00, g01 - g00
-            twist = g11 - g10 - dy0
-            slope = torch.stack([dx0 + u * twist, dy0 + t * twist], dim=-1) / self.resolution
-            grad = torch.where(inside[..., None], slope, 0.0)
-            return torch.where(inside, v, torch.full_like(v, self.outside_value)), grad
+        v, grad = self.value_and_gradient(p.detach().cpu().numpy())
+        return torch.from_numpy(v).to(p.dtype), torch.from_numpy(grad).to(p.dtype)
 
     # ---------------------------------------------------------------- misc
     def state_dict(self) -> dict[str, Any]:

@@ -5,7 +5,7 @@ This is the equation of the kinematic surrogate ``F_hat`` of the paper
 plans through it differentiably (``dsafe_agents.surrogate``), and the map-track
 environment (``DSafeMapTrack-v0``) drives its car with it. The same function
 serves both: it takes numpy arrays or torch tensors and uses the matching ops.
-:func:`bicycle_rollout_vjp` is the rollout's reverse pass written out (torch),
+:func:`bicycle_rollout_vjp` is the rollout's reverse pass written out (numpy),
 the gradient the safety guidance needs with respect to a plan's actions.
 
 Model state ``q = [x, y, theta, v, delta]``: position, heading of the forward
@@ -137,7 +137,9 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     x0, y0, th0, v0, d0 = (q0[..., i] for i in range(5))
     a_s, a_v = actions[..., 0], actions[..., 1]
     c = 1 - p.steer_lag
-    d = steering_target(a_s, p) @ _steering_weights(ar, p).T + (c ** (ar + 1)) * d0[..., None]
+    frozen = isinstance(actions, np.ndarray) and isinstance(p.steer_lag, float)
+    weights = _frozen_steering_weights(actions.shape[-2], p.steer_lag) if frozen else _steering_weights(ar, p)
+    d = steering_target(a_s, p) @ weights.T + (c ** (ar + 1)) * d0[..., None]
     gas, brake = p.accel * relu(a_v), p.brake * relu(-a_v)
     speeds, v = [], v0
     for k in range(actions.shape[-2]):
@@ -150,21 +152,19 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     return stack([x, y, th, v, d])
 
 
-def _reverse_cumsum(a: Any, dim: int = -1) -> Any:
-    """``out_i = sum_{k >= i} a_k`` along ``dim``: the adjoint of a cumulative sum."""
-    return a.flip(dim).cumsum(dim).flip(dim)
+def _reverse_cumsum(a: np.ndarray, axis: int = -1) -> np.ndarray:
+    """``out_i = sum_{k >= i} a_k`` along ``axis``: the adjoint of a cumulative sum."""
+    return np.flip(np.cumsum(np.flip(a, axis), axis), axis)
 
 
 @functools.lru_cache(maxsize=16)
-def _frozen_steering_weights(n: int, steer_lag: float, dtype: Any, device: Any) -> Any:
+def _frozen_steering_weights(n: int, steer_lag: float) -> np.ndarray:
     """:func:`_steering_weights` of a plan of ``n`` steps for a fixed steering lag, computed once."""
-    import torch
-
-    return _steering_weights(torch.arange(n, dtype=dtype, device=device), SimpleNamespace(steer_lag=steer_lag))
+    return _steering_weights(np.arange(n, dtype=np.float64), SimpleNamespace(steer_lag=steer_lag))
 
 
 def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, states: Any = None) -> Any:
-    """The vector-Jacobian product ``grad_states^T d(states) / d(actions)`` of :func:`bicycle_rollout` (torch).
+    """The vector-Jacobian product ``grad_states^T d(states) / d(actions)`` of :func:`bicycle_rollout`.
 
     ``grad_states`` ``(..., T, m)`` is the gradient of a scalar with respect to the first ``m <= 5`` channels
     ``[x, y, theta, v, delta]`` of the rollout's states (e.g. ``m = 2``: positions only); the result is that
@@ -172,60 +172,65 @@ def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, stat
     :func:`bicycle_rollout`. The reverse pass of the module docstring's equation: the position sums, the heading
     sum (with understeer), the steering lag's weights, and the speed recursion (``max(., 0)`` has slope 0 at its
     kink, as ``torch.relu``). ``states``, if given, is the rollout ``bicycle_rollout(q0, actions, p)`` already
-    computed. The parameters are constants (floats); no autograd graph is recorded. ``q0`` and ``actions`` must
-    have the same batch dims.
+    computed. The parameters are constants (floats). ``q0`` and ``actions`` must have the same batch dims.
+
+    Computed in numpy, where the guidance's small arrays (a few plans of 15 steps) cost a quarter of the time
+    of the same operations in torch (``benchmarks/guidance_gradient.py``). Torch tensors are taken too, and
+    the result is then a tensor of ``actions``' dtype, with no autograd graph.
     """
-    import torch
+    if not isinstance(actions, np.ndarray):
+        import torch
 
-    with torch.no_grad():
-        if states is None:
-            states = bicycle_rollout(q0, actions, p)
-        m = grad_states.shape[-1]
-        if not 1 <= m <= 5 or grad_states.shape[:-1] != states.shape[:-1]:
-            raise ValueError(f"grad_states must have shape {tuple(states.shape[:-1])} + (m,) with 1 <= m <= 5, got "
-                             f"{tuple(grad_states.shape)}")
-        grad = torch.nn.functional.pad(grad_states.to(states.dtype), (0, 5 - m))
-        th, v, d = states[..., 2], states[..., 3], states[..., 4]
-        # x_k = x0 + sum_{i<=k} dt v_i cos(theta_i): summand i receives the gradients of every x_k with k >= i
-        ex, ey = (p.dt * _reverse_cumsum(grad[..., :2], dim=-2)).unbind(-1)
-        cos_th, sin_th = torch.cos(th), torch.sin(th)
-        gth = grad[..., 2] + v * (ey * cos_th - ex * sin_th)
-        gv = grad[..., 3] + ex * cos_th + ey * sin_th
-        # theta_k = theta0 + sum_{i<=k} w_i, w = dt v tan(delta) / (L (1 + u v^2))
-        ew = (p.dt / p.wheelbase) * _reverse_cumsum(gth)
-        tan_d = torch.tan(d)
-        slip = p.understeer * v * v
-        understeer = 1 + slip
-        gd = grad[..., 4] + ew * v * (1 + tan_d * tan_d) / understeer
-        gv = gv + ew * tan_d * (1 - slip) / (understeer * understeer)
-        # delta = steering_target(a_s) @ W^T + ...: the target's slope is -steer_max inside the limit, 0 past it
-        weights = _frozen_steering_weights(actions.shape[-2], float(p.steer_lag), actions.dtype, actions.device)
-        turning = (p.steer_max * actions[..., 0]).abs() <= p.steer_limit  # past the limit the wheels stay put
-        g_steer = torch.where(turning, (-p.steer_max) * (gd @ weights), 0.0)
-        g_speed = _speed_recursion_vjp(q0[..., 3], actions[..., 1], v, gv, p)
-        return torch.stack([g_steer, g_speed], dim=-1).to(actions.dtype)
+        as_np = lambda t: None if t is None else t.detach().cpu().numpy()  # noqa: E731
+        out = bicycle_rollout_vjp(as_np(q0), as_np(actions), p, as_np(grad_states), states=as_np(states))
+        return torch.from_numpy(out).to(actions.dtype)
+    if states is None:
+        states = bicycle_rollout(q0, actions, p)
+    m = grad_states.shape[-1]
+    if not 1 <= m <= 5 or grad_states.shape[:-1] != states.shape[:-1]:
+        raise ValueError(f"grad_states must have shape {tuple(states.shape[:-1])} + (m,) with 1 <= m <= 5, got "
+                         f"{tuple(grad_states.shape)}")
+    grad = np.zeros(states.shape, dtype=states.dtype)
+    grad[..., :m] = grad_states
+    th, v, d = states[..., 2], states[..., 3], states[..., 4]
+    # x_k = x0 + sum_{i<=k} dt v_i cos(theta_i): summand i receives the gradients of every x_k with k >= i
+    ex, ey = np.moveaxis(p.dt * _reverse_cumsum(grad[..., :2], axis=-2), -1, 0)
+    cos_th, sin_th = np.cos(th), np.sin(th)
+    gth = grad[..., 2] + v * (ey * cos_th - ex * sin_th)
+    gv = grad[..., 3] + ex * cos_th + ey * sin_th
+    # theta_k = theta0 + sum_{i<=k} w_i, w = dt v tan(delta) / (L (1 + u v^2))
+    ew = (p.dt / p.wheelbase) * _reverse_cumsum(gth)
+    tan_d = np.tan(d)
+    slip = p.understeer * v * v
+    understeer = 1 + slip
+    gd = grad[..., 4] + ew * v * (1 + tan_d * tan_d) / understeer
+    gv = gv + ew * tan_d * (1 - slip) / (understeer * understeer)
+    # delta = steering_target(a_s) @ W^T + ...: the target's slope is -steer_max inside the limit, 0 past it
+    weights = _frozen_steering_weights(actions.shape[-2], float(p.steer_lag))
+    turning = np.abs(p.steer_max * actions[..., 0]) <= p.steer_limit  # past the limit the wheels stay put
+    g_steer = np.where(turning, (-p.steer_max) * (gd @ weights), 0.0)
+    g_speed = _speed_recursion_vjp(q0[..., 3], actions[..., 1], v, gv, p)
+    return np.stack([g_steer, g_speed], axis=-1).astype(actions.dtype)
 
 
-def _speed_recursion_vjp(v0: Any, a_v: Any, v: Any, gv: Any, p: Any) -> Any:
+def _speed_recursion_vjp(v0: np.ndarray, a_v: np.ndarray, v: np.ndarray, gv: np.ndarray, p: Any) -> np.ndarray:
     """Gradient w.r.t. ``a_v`` ``(..., T)`` of the speed recursion, given the gradient ``gv`` on its speeds ``v``.
 
     ``v_k = max(z_k, 0)``, ``z_k = v_{k-1} + dt (accel max(a_v, 0) / (1 + f v_{k-1}) - brake max(-a_v, 0) - drag
     v_{k-1})``. With ``r_k = [v_k > 0] dz_k/dv_{k-1}``, the total gradient on ``v_k`` is
-    ``G_k = gv_k + r_{k+1} G_{k+1}``, solved at once as ``G_k = sum_{j>=k} (prod_{k<i<=j} r_i) gv_j``; ``z_k``
-    receives ``[v_k > 0] G_k``.
+    ``G_k = gv_k + r_{k+1} G_{k+1}``, run backwards from ``G_T = gv_T``; ``z_k`` receives ``[v_k > 0] G_k``.
     """
-    import torch
-
-    falloff = 1 + p.accel_falloff * torch.cat([v0[..., None], v[..., :-1]], dim=-1)  # 1 + f v_{k-1}
+    falloff = 1 + p.accel_falloff * np.concatenate([v0[..., None], v[..., :-1]], axis=-1)  # 1 + f v_{k-1}
     moving = v > 0
-    gas_slope = (p.dt * p.accel * p.accel_falloff) * torch.relu(a_v) / (falloff * falloff)
-    slope = torch.where(moving, (1 - p.dt * p.drag) - gas_slope, 0.0)
-    n = a_v.shape[-1]
-    later = torch.ones(n, n, dtype=torch.bool, device=v.device).triu(1)  # [k, i]: i > k
-    products = torch.where(later, slope[..., None, :], 1.0).cumprod(dim=-1)  # [k, j]: prod_{k<i<=j} r_i, j >= k
-    total = (torch.where(later.T, 0.0, products) @ gv[..., None])[..., 0]
-    dz_dav = torch.where(a_v > 0, (p.dt * p.accel) / falloff, torch.where(a_v < 0, p.dt * p.brake, 0.0))
-    return torch.where(moving, total * dz_dav, 0.0)
+    gas_slope = (p.dt * p.accel * p.accel_falloff) * np.maximum(a_v, 0.0) / (falloff * falloff)
+    slope = np.where(moving, (1 - p.dt * p.drag) - gas_slope, 0.0)
+    total = np.empty_like(gv)
+    carried = np.zeros_like(gv[..., 0])
+    for k in range(gv.shape[-1] - 1, -1, -1):
+        total[..., k] = gv[..., k] + carried
+        carried = slope[..., k] * total[..., k]
+    dz_dav = np.where(a_v > 0, (p.dt * p.accel) / falloff, np.where(a_v < 0, p.dt * p.brake, 0.0))
+    return np.where(moving, total * dz_dav, 0.0)
 
 
 def model_state(obs_state: Any, delta: Any = 0.0) -> Any:

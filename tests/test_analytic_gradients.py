@@ -81,7 +81,7 @@ def test_the_surrogates_vjp_clips_like_autograd_and_sums_broadcast_plans(dtype, 
     beyond = a.abs() > 1
     assert beyond.any() and (~beyond).any()
     poses, vjp = model.rollout_and_vjp(state, a, prev)
-    assert torch.equal(poses, model.rollout(state, a, prev))
+    close(poses, model.rollout(state, a, prev), dtype)  # the same rollout, run in numpy
     for channels in (3, 2):
         grad = torch.randn(*poses.shape[:-1], channels, generator=gen, dtype=dtype)
         ref = autograd_vjp(lambda x: model.rollout(state, x, prev), a, grad)
@@ -120,7 +120,7 @@ def test_the_certificates_slope_is_autograds_inside_and_zero_outside(dtype):
     v_ref = cert.value_torch(x)
     v_ref.sum().backward()
     v, grad = cert.value_and_gradient_torch(p)
-    assert torch.equal(v, v_ref.detach())
+    close(v, v_ref.detach(), dtype)
     close(grad, x.grad, dtype)
     x_min, x_max, y_min, y_max = cert.extent
     outside = ~((p[:, 0] >= x_min) & (p[:, 0] <= x_max) & (p[:, 1] >= y_min) & (p[:, 1] <= y_max))

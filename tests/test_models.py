@@ -266,6 +266,8 @@ def test_jit_inference_matches_eager(copilot):
 
 
 def test_onnx_inference_is_close_to_eager_and_rebuilt_when_enabled_again(copilot, monkeypatch):
+    import pickle
+
     from dsafe_agents.diffusion.unet_onnx import OnnxUnet
 
     cond = copilot.encode_condition(window(4, batch=2, actions=False))
@@ -282,11 +284,38 @@ def test_onnx_inference_is_close_to_eager_and_rebuilt_when_enabled_again(copilot
         copilot.enable_jit(onnx=True)  # enabling again exports the current weights
         torch.testing.assert_close(copilot.predict_noise(cond, x, 3), copilot.unet(x, 3, cond.repeat_interleave(3, 0)),
                                    rtol=1e-4, atol=1e-5)
+        session = next(iter(copilot._jit.values()))
+        copilot.predict_noise(cond, x[:2], 3)  # another batch size: the same session
+        assert list(copilot._jit.values()) == [session]
+        twin = pickle.loads(pickle.dumps(copilot))  # the same weights in another policy: no second export
+        twin.enable_jit(onnx=True)
+        twin.predict_noise(cond, x, 3)
+        assert next(iter(twin._jit.values())) is session
         copilot.enable_jit()  # back to the jit trace: the same numbers as eager mode
         assert torch.equal(copilot.predict_noise(cond, x, 3), copilot.unet(x, 3, cond.repeat_interleave(3, 0)))
     copilot.enable_jit(False)
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # as if it were not installed
-    with pytest.raises(ImportError, match="diffusion-safe\\[onnx\\]"):
+    with pytest.raises(ImportError, match="runtime.onnx=false"):
         copilot.enable_jit(onnx=True)
     with pytest.raises(ValueError, match="runtime.onnx"):
         RuntimeConfig(onnx="yes")
+
+
+def test_onnx_sessions_are_shared_only_by_the_same_weights_and_plan_shape():
+    from dsafe_agents.diffusion.unet_onnx import onnx_unet
+
+    torch.manual_seed(0)
+    unet = UNetConfig(channels=(8, 16), n_groups=4)
+    config = CopilotConfig(t_obs=2, t_pred=8, use_vision=False, num_diffusion_steps=3, cond_dim=16, unet=unet)
+    a, b = Copilot(config).unet, Copilot(config).unet
+    b.load_state_dict(a.state_dict())  # the same weights; a U-Net's weights do not depend on the plan length
+
+    def example(t_pred, batch=3):
+        return torch.zeros(batch, t_pred, 2), torch.ones(batch, dtype=torch.long), torch.zeros(batch, 16)
+
+    assert onnx_unet(a, example(8)) is onnx_unet(b, example(8, batch=5))
+    assert onnx_unet(a, example(8)) is not onnx_unet(a, example(12))  # the export fixes the plan length
+    assert onnx_unet(a, example(8)) is not onnx_unet(a, example(8), threads=2)
+    with torch.no_grad():
+        next(b.parameters()).add_(1.0)
+    assert onnx_unet(a, example(8)) is not onnx_unet(b, example(8))

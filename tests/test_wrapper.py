@@ -199,20 +199,27 @@ def test_one_nested_field_has_the_same_name_in_python_and_on_the_command_line():
 
 def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to(tiny_models):
     ev, cp = tiny_models(8, 6, steps=4)
+    settings = {"trigger.risk.threshold": 0.01, "trigger.risk.horizon": None}
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
-                                config=SharedAutonomyConfig().override({"trigger.risk.threshold": 0.01,
-                                                                        "trigger.risk.horizon": None}))
+                                config=SharedAutonomyConfig().override({**settings, "runtime.onnx": False}))
     # traced at construction for the shapes the replans use: N evaluator samples, the copilot's candidates
     assert [key[0][0] for key in ev._jit] == [15] and [key[0][0] for key in cp._jit] == [8]
     takeover = lambda t, e: t == 1 and e.request_takeover()  # noqa: E731
     traced = run(env, 6, seed=3, on_step=takeover)
     assert len(ev._jit) == 1 and len(cp._jit) == 1  # the replans used those traces, no other shape
-    off = SharedAutonomyConfig().override({"trigger.risk.threshold": 0.01, "trigger.risk.horizon": None,
-                                           "runtime.jit": False})
-    env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(), config=off)
+    env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
+                                config=SharedAutonomyConfig().override({**settings, "runtime.jit": False,
+                                                                        "runtime.onnx": False}))
     assert ev._jit is None and cp._jit is None
     eager = run(env, 6, seed=3, on_step=takeover)
     assert [i["executed_action"].tolist() for i in traced] == [i["executed_action"].tolist() for i in eager]
+    # the shipped runtime: one onnxruntime session per model, for every batch size
+    env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
+                                config=SharedAutonomyConfig().override(settings))
+    assert SharedAutonomyConfig().runtime.onnx and list(ev._jit) == list(cp._jit) == [("onnx", torch.float32)]
+    shipped = run(env, 6, seed=3, on_step=takeover)
+    assert [i["assist"]["active"] for i in shipped] == [i["assist"]["active"] for i in eager]
+    assert list(ev._jit) == list(cp._jit) == [("onnx", torch.float32)]
 
 
 def test_wrapped_env_passes_the_checkers_with_real_models(tiny_models):

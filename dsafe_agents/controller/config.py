@@ -51,12 +51,13 @@ class RuntimeConfig:
         threads: torch threads a decision runs on, 1..256 (torch's process-wide setting is restored after it);
             ``None`` leaves torch's setting alone. One thread is the fastest for these small networks, and
             several threads slow a decision down badly when the machine has other work (``docs/performance.md``).
-        onnx: run those inference-time U-Net calls through onnxruntime instead of the traces (needs
-            ``pip install 'diffusion-safe[onnx]'``; the outputs agree with torch's to about 1e-6, not to the bit;
-            ``dsafe_agents/diffusion/unet_onnx.py``). Used whether or not ``jit`` is on.
+        onnx: run those inference-time U-Net calls through onnxruntime instead of the traces, on the CPU (the
+            shipped setting, 2-3× faster than the traces here; the outputs agree with torch's to about 1e-6, not
+            to the bit; ``dsafe_agents/diffusion/unet_onnx.py``). Used whether or not ``jit`` is on; networks
+            placed on another device run the traces there. False: the torch path alone.
         device: where the networks of a decision run: ``cpu``, ``auto`` (the GPU where torch sees one),
             ``cuda`` or ``cuda:N`` (``DiffusionPolicy.place_networks``). Everything else of a decision stays on
-            the CPU. ``onnx`` needs ``cpu``.
+            the CPU.
     """
 
     jit: bool = shipped_field("runtime.jit")
