@@ -9,7 +9,8 @@ of the clean plan ``x^{0|k}`` (Eq. 10); the guidance returns a step that is adde
   interpolation), and its gradient (Alg. 1, lines 8-10) is the reverse-mode adjoint written out: the
   certificate's bilinear slope at each rolled-out position (``SafetyCertificate.value_and_gradient_torch``)
   carried back through the rollout (``BicycleModel.rollout_and_vjp``), so a guidance call is one rollout
-  without an autograd graph and a short explicit backward pass. A certificate or surrogate without those
+  without an autograd graph and a short explicit backward pass, both in numpy, where these few hundred
+  numbers cost a quarter of torch's per-operation overhead. A certificate or surrogate without those
   methods (a stand-in) is differentiated by autograd through ``value_torch`` and ``rollout``.
 * :class:`SmoothnessTerm`, beyond the paper: ``-μ ∇S`` with ``S`` the plan's squared action steps, the
   steps whose norms Eq. 15 averages.

@@ -109,6 +109,8 @@ class BicycleModel(torch.nn.Module):
 
     def _prepared_numpy(self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None):
         """:meth:`_prepared` in float64 numpy with the frozen parameters (:meth:`rollout_and_vjp`)."""
+        state, actions, prev_action = (t.detach().cpu() if isinstance(t, torch.Tensor) else t
+                                       for t in (state, actions, prev_action))
         state = np.asarray(state, dtype=np.float64)
         actions = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
         self._check_inputs(state, actions)
@@ -127,10 +129,24 @@ class BicycleModel(torch.nn.Module):
         batch dims), ``prev_action`` ``(..., 2)`` the action applied before
         the plan starts. Actions are clipped to [-1, 1] as the env clips them
         (so guidance gains nothing by pushing past the limits). Differentiable
-        with respect to ``actions`` and the parameters.
+        with respect to ``actions`` and the parameters; when no gradient is asked for (``torch.no_grad``, or
+        nothing that requires one), the same rollout runs in numpy, several times faster on small batches.
         """
+        if not self._records_graph(state, actions, prev_action):  # the same rollout, faster in numpy
+            floating = isinstance(actions, torch.Tensor) and actions.is_floating_point()
+            dtype = actions.dtype if floating else torch.float32
+            q0, clipped, p = self._prepared_numpy(state, actions, prev_action)
+            return torch.from_numpy(bicycle_rollout(q0, clipped, p)[..., :3]).to(dtype)
         q0, actions, p = self._prepared(state, actions, prev_action)
         return bicycle_rollout(q0, actions, p)[..., :3]
+
+    def _records_graph(self, *inputs: object) -> bool:
+        """Whether a rollout of ``inputs`` must record an autograd graph: grad mode is on and an input or a
+        parameter asks for a gradient."""
+        if not torch.is_grad_enabled():
+            return False
+        tensors = [t for t in inputs if isinstance(t, torch.Tensor)] + list(self.parameters())
+        return any(t.requires_grad for t in tensors)
 
     def rollout_and_vjp(
         self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None = None

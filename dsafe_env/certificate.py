@@ -243,10 +243,14 @@ class SafetyCertificate:
     def value_torch(self, p: torch.Tensor) -> torch.Tensor:
         """Bilinear ``V(p)`` for a tensor of positions ``(..., 2)``, differentiable in ``p``.
 
-        Outside the grid the result is :attr:`outside_value` with zero gradient.
+        Outside the grid the result is :attr:`outside_value` with zero gradient. When no gradient is asked for
+        (``torch.no_grad``, or positions that do not require one), the same value comes from numpy (:meth:`value`),
+        several times faster on the few hundred positions of a rollout.
         """
         import torch
 
+        if not (torch.is_grad_enabled() and p.requires_grad):
+            return torch.from_numpy(np.asarray(self.value(p.detach().cpu().numpy()))).to(p.dtype)
         inside, v, *_ = self._bilinear_torch(p)
         return torch.where(inside, v, torch.full_like(v, self.outside_value))
 
