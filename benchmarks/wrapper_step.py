@@ -9,24 +9,18 @@ Side by side, on the same seeds and interleaved episode by episode, one wrapper 
 shipped config with the variant's overrides, then ``--set``):
 
 * ``shipped``: the shipped configuration (the recoverability trigger: no evaluator call while the human
-  drives; the handover's human plan from 5 evaluator samples of a 4-step chain; the copilot's 10-step
-  chain; the U-Nets on onnxruntime);
+  drives; the U-Nets on onnxruntime);
 * ``torch_jit``: the shipped configuration with the U-Nets on their torch jit traces (``runtime.onnx=false``);
-* ``full_intent``: the human plan from 15 evaluator samples of the copilot's 10-step chain
-  (``trigger.num_samples=15``, ``sampler.intent_steps=null``);
-* ``full_intent_jit``: the same on the torch jit traces (``runtime.onnx=false``);
 * ``risk_trigger``: the paper's risk trigger on the shipped models (``trigger.kind=risk``: 15 evaluator
-  samples of the 10-step chain at every replan);
+  samples at every replan);
 * ``eager``: the U-Nets run eagerly by torch (``runtime.jit=false``, ``runtime.onnx=false``);
-* ``paper_chain``: the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``) and the
-  paper's guidance (``GuidanceConfig.paper()``).
+* ``paper_chain``: the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``).
 
 Printed per variant and phase: steps, median, p95 and max decision time and the share of steps over the
 control period; then each variant's median and p95 over the shipped one's.
 
 Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--steps 80] [--takeover-at 20]
-[--variants shipped,torch_jit,full_intent,full_intent_jit,risk_trigger,eager,paper_chain]
-[--set selection.candidates=4]``
+[--variants shipped,torch_jit,risk_trigger,eager,paper_chain] [--set selection.candidates=4]``
 """
 
 from __future__ import annotations
@@ -34,7 +28,6 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from dataclasses import asdict
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -46,7 +39,6 @@ import dsafe_env  # noqa: E402,F401
 from dsafe_agents.configuration import parse_assignments  # noqa: E402
 from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.drivers import make_driver  # noqa: E402
-from dsafe_agents.guidance import GuidanceConfig  # noqa: E402
 from dsafe_agents.wrapper import SharedAutonomyWrapper  # noqa: E402
 from dsafe_env.kinematics import CONTROL_PERIOD  # noqa: E402
 
@@ -55,17 +47,12 @@ TORCH_THREADS = 1  # the fastest setting on the project's 2-core machines
 WARM_UP_SEED = 10_000  # a track outside the timed seeds 0 .. episodes - 1
 WARM_UP_STEPS, WARM_UP_TAKEOVER = 10, 2
 SHIPPED = "shipped"
-FULL_INTENT = {"trigger.num_samples": 15, "sampler.intent_steps": None}
-RISK_TRIGGER = {"trigger.kind": "risk", "trigger.num_samples": 15, "sampler.intent_steps": None}
-PAPER_GUIDANCE = {f"guidance.{k}": v for k, v in asdict(GuidanceConfig.paper()).items()}
 VARIANTS: dict[str, dict[str, object]] = {
     SHIPPED: {},
     "torch_jit": {"runtime.onnx": False},
-    "full_intent": FULL_INTENT,
-    "full_intent_jit": {**FULL_INTENT, "runtime.onnx": False},
-    "risk_trigger": RISK_TRIGGER,
+    "risk_trigger": {"trigger.kind": "risk"},
     "eager": {"runtime.jit": False, "runtime.onnx": False},
-    "paper_chain": {**RISK_TRIGGER, "sampler.kind": "ddpm", **PAPER_GUIDANCE},
+    "paper_chain": {"trigger.kind": "risk", "sampler.kind": "ddpm"},
 }
 PHASES = ((False, "human drives"), (True, "assisting"))
 

@@ -58,9 +58,8 @@ class GuidanceConfig:
 
     Attributes:
         scale: λ0 of ``λ(k) = λ0 k / K`` (Eq. 12; the paper 0.2), >= 0 and finite; 0 disables the safety term.
-            It is applied at every reverse step, so its total push grows with the chain's steps: the same push
-            as λ0 on a strided chain of ``S`` steps takes about ``λ0 · Σ_S(k/K) / Σ_S'(k/K)`` on one of ``S'``
-            (0.2 on the shipped 10-step chain, ``Σ k/K = 5.5``, is 0.44 on a 4-step one, ``Σ k/K = 2.5``).
+            It is applied at every reverse step, so its total push grows with the chain's steps: 0.2 on the
+            shipped 10-step chain (``Σ k/K = 5.5``) is about 0.44 on a 4-step one (``Σ k/K = 2.5``).
         normalize: divide each plan's safety gradient by its RMS (module docstring); off is Eq. 12 as written.
         hinge: ``None`` is Eq. 5, ``J_safe = Σ_i V(p_{t+i})``, which also pushes safe plans towards the road's
             centre and, where the road narrows or bends ahead, towards braking. A distance ``h`` (world units,

@@ -178,8 +178,7 @@ class TriggerConfig:
     Attributes:
         kind: a name of :data:`TRIGGERS`: ``"risk"`` (the paper's Eq. 3-4) or ``"recoverability"``.
         num_samples: N evaluator samples per replan (1..1024; the paper 15): the risk score's, and the ones the
-            human plan handed over is chosen from (with the recoverability trigger, their only use: the
-            shipped 5 hand over as well as 15 on the development drives, ``docs/performance.md``).
+            human plan handed over is chosen from.
         consecutive: replans in a row whose verdict is "unsafe" before firing (1..1000; the paper 1).
         warmup: no firing during the first steps of an episode (0..100000 steps; the paper 0).
         auto: fire on the trigger's verdict (the paper). False leaves assistance to an explicit request

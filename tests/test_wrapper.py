@@ -203,8 +203,7 @@ def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to(tiny_
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
                                 config=SharedAutonomyConfig().override({**settings, "runtime.onnx": False}))
     # traced at construction for the shapes the replans use: N evaluator samples, the copilot's candidates
-    samples, candidates = env.config.trigger.num_samples, env.config.selection.candidates
-    assert [key[0][0] for key in ev._jit] == [samples] and [key[0][0] for key in cp._jit] == [candidates]
+    assert [key[0][0] for key in ev._jit] == [15] and [key[0][0] for key in cp._jit] == [8]
     takeover = lambda t, e: t == 1 and e.request_takeover()  # noqa: E731
     traced = run(env, 6, seed=3, on_step=takeover)
     assert len(ev._jit) == 1 and len(cp._jit) == 1  # the replans used those traces, no other shape
@@ -484,28 +483,3 @@ def test_play_example_scripted_keys_drive_the_keyboard_driver(tmp_path, capsys, 
     with pytest.raises(SystemExit):
         play.main(["--scripted-keys", "--script-driver", "nobody"])
     assert "--script-driver" in capsys.readouterr().err
-
-
-def test_the_human_plan_comes_from_the_evaluators_chain_and_the_copilot_plans_from_its_own(tiny_models):
-    ev, cp = tiny_models(8, 6, steps=12)
-    chains = {"evaluator": [], "copilot": []}
-    sample, denoise = ev.sample, cp.denoise
-
-    def recording_sample(*args, sampler=None, **kwargs):
-        chains["evaluator"].append(sampler.steps)
-        return sample(*args, sampler=sampler, **kwargs)
-
-    def recording_denoise(*args, sampler=None, **kwargs):
-        chains["copilot"].append(sampler.steps)
-        return denoise(*args, sampler=sampler, **kwargs)
-
-    ev.sample, cp.denoise = recording_sample, recording_denoise
-    config = SharedAutonomyConfig().override({"sampler.steps": 6, "sampler.intent_steps": 2, "runtime.onnx": False})
-    env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(), config=config)
-    run(env, 4, seed=3, on_step=lambda t, e: t == 1 and e.request_takeover())
-    assert chains["evaluator"] and set(chains["evaluator"]) == {2}  # the handover's human plans
-    assert chains["copilot"] and set(chains["copilot"]) == {6}
-    with pytest.raises(ValueError, match="sampler.intent_steps"):
-        SharedAutonomyConfig().override({"sampler.intent_steps": 0})
-    unset = SharedAutonomyConfig().override({"sampler.steps": 6, "sampler.intent_steps": None})
-    assert unset.sampler.build_intent().steps == 6  # None: the copilot's chain

@@ -85,7 +85,6 @@ class SharedAutonomyController:
         self.guidance = self.method.guidance(cfg.guidance)
         self.selection = self.method.selection(cfg.selection)
         self.sampler = cfg.sampler.build()
-        self.intent_sampler = cfg.sampler.build_intent()
         self.history = ObservationHistory([evaluator, copilot])
         self._recoveries = cfg.trigger.recovery.manoeuvres() if self.selection.recovery else None
         self._generator = torch.Generator()
@@ -236,7 +235,7 @@ class SharedAutonomyController:
         """N human-intent plans of the evaluator (Eq. 1); the one closest to the command becomes the human plan."""
         w, acts = self.history.window(self.evaluator, with_actions=True)
         plans = self.evaluator.sample(w, acts, n=self.config.trigger.num_samples, generator=self._generator,
-                                      sampler=self.intent_sampler)
+                                      sampler=self.sampler)
         plans = torch.as_tensor(plans, dtype=torch.float32)
         if not torch.isfinite(plans).all():
             raise FloatingPointError("evaluator returned non-finite plans")

@@ -23,7 +23,7 @@ the final plan to the normalised action range once, when the policy asks for it 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
 import torch
@@ -164,29 +164,18 @@ class SamplerConfig:
         kind: a name of :data:`SAMPLERS`: ``"ddpm"`` (the paper's K-step chain) or ``"ddim"`` (strided).
         steps: network calls per plan of ``"ddim"`` (1..1000; at most ``k_start`` are used); ignored by
             ``"ddpm"``.
-        intent_steps: network calls per human-intent plan of the evaluator with ``"ddim"`` (1..1000; None: ``steps``).
-            The handover noises the human plan to ``ρ >= ρ_min`` before the copilot denoises it (Eq. 13), so the
-            evaluator's chain can be shorter than the copilot's, whose plans are executed.
     """
 
     kind: str = shipped_field("sampler.kind")
     steps: int = shipped_field("sampler.steps")
-    intent_steps: int | None = shipped_field("sampler.intent_steps")
 
     def __post_init__(self) -> None:
         if self.kind not in SAMPLERS:
             raise ValueError(f"sampler.kind must be one of {sorted(SAMPLERS)}, got {self.kind!r}")
-        for name in ("steps", "intent_steps"):
-            s = getattr(self, name)
-            if (s is not None or name == "steps") and (
-                    isinstance(s, bool) or not isinstance(s, int) or not 1 <= s <= MAX_STEPS):
-                raise ValueError(f"sampler.{name} must be an integer in 1..{MAX_STEPS}"
-                                 f"{' or null' if name == 'intent_steps' else ''}, got {s!r}")
+        s = self.steps
+        if isinstance(s, bool) or not isinstance(s, int) or not 1 <= s <= MAX_STEPS:
+            raise ValueError(f"sampler.steps must be an integer in 1..{MAX_STEPS}, got {s!r}")
 
     def build(self) -> Sampler:
-        """The sampler this section describes (the copilot's chain)."""
+        """The sampler this section describes."""
         return SAMPLERS[self.kind].from_config(self)
-
-    def build_intent(self) -> Sampler:
-        """The evaluator's chain for human-intent plans: :meth:`build` with ``intent_steps`` steps."""
-        return SAMPLERS[self.kind].from_config(replace(self, steps=self.intent_steps or self.steps))
