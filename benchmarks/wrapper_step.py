@@ -14,7 +14,8 @@ shipped config with the variant's overrides, then ``--set``):
 * ``risk_trigger``: the paper's risk trigger on the shipped models (``trigger.kind=risk``: 15 evaluator
   samples at every replan);
 * ``eager``: the U-Nets run eagerly by torch (``runtime.jit=false``, ``runtime.onnx=false``);
-* ``paper_chain``: the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``).
+* ``paper_chain``: the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``) and the
+  paper's guidance (``GuidanceConfig.paper()``).
 
 Printed per variant and phase: steps, median, p95 and max decision time and the share of steps over the
 control period; then each variant's median and p95 over the shipped one's.
@@ -28,6 +29,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from dataclasses import asdict
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -39,6 +41,7 @@ import dsafe_env  # noqa: E402,F401
 from dsafe_agents.configuration import parse_assignments  # noqa: E402
 from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.drivers import make_driver  # noqa: E402
+from dsafe_agents.guidance import GuidanceConfig  # noqa: E402
 from dsafe_agents.wrapper import SharedAutonomyWrapper  # noqa: E402
 from dsafe_env.kinematics import CONTROL_PERIOD  # noqa: E402
 
@@ -47,12 +50,13 @@ TORCH_THREADS = 1  # the fastest setting on the project's 2-core machines
 WARM_UP_SEED = 10_000  # a track outside the timed seeds 0 .. episodes - 1
 WARM_UP_STEPS, WARM_UP_TAKEOVER = 10, 2
 SHIPPED = "shipped"
+PAPER_GUIDANCE = {f"guidance.{name}": value for name, value in asdict(GuidanceConfig.paper()).items()}
 VARIANTS: dict[str, dict[str, object]] = {
     SHIPPED: {},
     "torch_jit": {"runtime.onnx": False},
     "risk_trigger": {"trigger.kind": "risk"},
     "eager": {"runtime.jit": False, "runtime.onnx": False},
-    "paper_chain": {"trigger.kind": "risk", "sampler.kind": "ddpm"},
+    "paper_chain": {"trigger.kind": "risk", "sampler.kind": "ddpm", **PAPER_GUIDANCE},
 }
 PHASES = ((False, "human drives"), (True, "assisting"))
 
