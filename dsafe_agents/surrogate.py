@@ -52,6 +52,7 @@ class BicycleModel(torch.nn.Module):
             self.register_parameter(f"log_{name}", torch.nn.Parameter(torch.tensor(math.log(v), dtype=torch.float64)))
         lag = min(max(p.steer_lag, 1e-4), 1 - 1e-4)
         self.logit_steer_lag = torch.nn.Parameter(torch.tensor(math.log(lag / (1 - lag)), dtype=torch.float64))
+        self._frozen: tuple[tuple[int, ...], SimpleNamespace] | None = None  # (parameter versions, float params)
 
     # --------------------------------------------------------------- params
     def _params(self, dtype: torch.dtype) -> SimpleNamespace:
@@ -80,7 +81,7 @@ class BicycleModel(torch.nn.Module):
     def _frozen_params(self) -> SimpleNamespace:
         """:meth:`_params` as plain floats, recomputed only when a parameter has changed (its version counter)."""
         versions = tuple(p._version for p in self.parameters())
-        if getattr(self, "_frozen", (None,))[0] != versions:
+        if self._frozen is None or self._frozen[0] != versions:
             with torch.no_grad():
                 self._frozen = (versions, self._params(torch.float64))
         return self._frozen[1]
@@ -91,7 +92,7 @@ class BicycleModel(torch.nn.Module):
             raise ValueError(f"state must have shape (..., 5) = [x, y, theta, vx, vy], got {tuple(state.shape)}")
         if actions.ndim < 2 or actions.shape[-1] != 2:
             raise ValueError(f"actions must have shape (..., T, 2), got {tuple(actions.shape)}")
-        if not bool((state == state).all() and (abs(state) != float("inf")).all()):
+        if not bool(torch.isfinite(torch.as_tensor(state)).all()):
             raise ValueError("state contains NaN or infinite values")
 
     def _prepared(self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None):
@@ -161,7 +162,7 @@ class BicycleModel(torch.nn.Module):
         """
         actions = torch.as_tensor(actions)
         dtype = actions.dtype if actions.is_floating_point() else torch.float32
-        q0, clipped, p = self._prepared_numpy(state, actions.detach(), prev_action)
+        q0, clipped, p = self._prepared_numpy(state, actions, prev_action)
         states = bicycle_rollout(q0, clipped, p)
         in_range = np.abs(actions.detach().numpy()) <= 1.0
 

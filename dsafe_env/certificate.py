@@ -212,8 +212,7 @@ class SafetyCertificate:
         return self._torch_cache[key]
 
     def _bilinear_torch(self, p: torch.Tensor):
-        """``(inside, V inside the grid, t, u, corners)`` of positions ``(..., 2)``: the cell fractions ``t``
-        (along x) and ``u`` (along y) and the four corner samples ``g00, g10, g01, g11``."""
+        """``(inside, V inside the grid)`` of positions ``(..., 2)``, differentiable in ``p``."""
         import torch
 
         if p.shape[-1] != 2:
@@ -238,7 +237,7 @@ class SafetyCertificate:
         g01 = flat[idx + w]
         g11 = flat[idx + w + 1]
         v = (1 - t) * (1 - u) * g00 + t * (1 - u) * g10 + (1 - t) * u * g01 + t * u * g11
-        return inside, v, t, u, (g00, g10, g01, g11)
+        return inside, v
 
     def value_torch(self, p: torch.Tensor) -> torch.Tensor:
         """Bilinear ``V(p)`` for a tensor of positions ``(..., 2)``, differentiable in ``p``.
@@ -251,7 +250,7 @@ class SafetyCertificate:
 
         if not (torch.is_grad_enabled() and p.requires_grad):
             return torch.from_numpy(np.asarray(self.value(p.detach().cpu().numpy()))).to(p.dtype)
-        inside, v, *_ = self._bilinear_torch(p)
+        inside, v = self._bilinear_torch(p)
         return torch.where(inside, v, torch.full_like(v, self.outside_value))
 
     def value_and_gradient_torch(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -22,7 +22,7 @@ import torch
 INSTALL_HINT = "pip install onnx onnxruntime (dependencies of diffusion-safe)"
 INPUT_NAMES = ("x", "k", "c")
 BATCH_AXES = {name: {0: "batch"} for name in (*INPUT_NAMES, "eps")}
-MAX_SESSIONS = 8  # exported U-Nets kept per process (two per controller's models)
+MAX_SESSIONS = 8  # exported U-Nets kept per process (a controller's evaluator and copilot use two)
 _SESSIONS: OrderedDict[tuple, OnnxUnet] = OrderedDict()
 
 
