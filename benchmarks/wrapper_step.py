@@ -142,11 +142,9 @@ def main() -> None:
     except ValueError as e:
         parser.error(str(e))
     torch.set_num_threads(TORCH_THREADS)
-    from dsafe_agents.policies import load_default_models
-
     # each variant its own copy of the models: jit traces are state of a model object
     envs = {v: SharedAutonomyWrapper(TimedEnv(gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + 1)),
-                                     *load_default_models(), config=c) for v, c in configs.items()}
+                                     *c.models.load(), config=c) for v, c in configs.items()}
     print(f"config: {vars(args)}, torch threads {TORCH_THREADS}")
     times: dict[str, dict[bool, list[float]]] = {v: {False: [], True: []} for v in names}
     for env in envs.values():  # warm-up, not recorded: the first calls of torch and the env are slow

@@ -34,8 +34,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from dsafe_agents.diffusion.sampler import DDPMSampler, Sampler
-from dsafe_agents.diffusion.sampling import Guidance, epsilon_loss
+from dsafe_agents.diffusion.sampler import MAX_STEPS, DDIMSampler, DDPMSampler, Sampler
+from dsafe_agents.diffusion.sampling import Guidance, coef_at, epsilon_loss
 from dsafe_agents.diffusion.schedule import CosineSchedule
 from dsafe_agents.diffusion.unet import ConditionalUnet1D, UNetConfig
 from dsafe_agents.models.checkpoint import load_checkpoint, save_checkpoint
@@ -93,6 +93,11 @@ class PolicyConfig(WindowFeatures):
         obs_hidden: hidden width of the observation-encoder MLP.
         clip_sample: clamp the final plan to the training action range ([-1, 1] normalised).
         unet: the 1-D U-Net's architecture.
+        distilled_steps: None for a model trained by ε-prediction (any chain samples it); for a few-step student
+            (:mod:`dsafe_agents.training.distill`), the DDIM steps it was distilled for, 1..1000: its own chain
+            (:attr:`DiffusionPolicy.sampler`).
+        predicts_plan: the U-Net outputs the clean plan ``x^0`` instead of ε (:meth:`DiffusionPolicy.noise_of_output`):
+            the parametrisation of a student of very few steps, whose first jump starts where ``ᾱ_k`` is tiny.
     """
 
     t_obs: int = 10
@@ -106,12 +111,19 @@ class PolicyConfig(WindowFeatures):
     obs_hidden: int = 256
     clip_sample: bool = True
     unet: UNetConfig = field(default_factory=UNetConfig)
+    distilled_steps: int | None = None
+    predicts_plan: bool = False
 
     def __post_init__(self) -> None:
         for name in ("t_obs", "t_pred", "latent_dim", "num_diffusion_steps", "cond_dim", "obs_hidden"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        d = self.distilled_steps
+        if d is not None and (isinstance(d, bool) or not isinstance(d, int) or not 1 <= d <= MAX_STEPS):
+            raise ValueError(f"distilled_steps must be None or an integer in 1..{MAX_STEPS}, got {d!r}")
+        if not isinstance(self.predicts_plan, bool):
+            raise ValueError(f"predicts_plan must be true or false, got {self.predicts_plan!r}")
         if isinstance(self.unet, Mapping):
             object.__setattr__(self, "unet", UNetConfig(**self.unet))
 
@@ -119,6 +131,13 @@ class PolicyConfig(WindowFeatures):
         d = asdict(self)
         d["unet"]["channels"] = list(d["unet"]["channels"])
         return d
+
+
+def own_chain(model: Any) -> Sampler | None:
+    """A few-step student's own chain (``config.distilled_steps``, :mod:`dsafe_agents.training.distill`), or None
+    for a model that any chain samples (the caller's configured sampler then does)."""
+    config = getattr(model, "config", None)
+    return model.sampler if getattr(config, "distilled_steps", None) is not None else None
 
 
 def state_features(state: torch.Tensor, use_position: bool = True) -> torch.Tensor:
@@ -228,7 +247,8 @@ class DiffusionPolicy(nn.Module):
         self.train_info: dict[str, Any] = {}
         self._jit: dict[tuple, Any] | None = None
         self._onnx = False  # compile the traced calls for onnxruntime instead of torch.jit (enable_jit)
-        self.sampler: Sampler = DDPMSampler()  # the paper's K-step chain; pass another to sample / denoise
+        # the paper's K-step chain, or a student's own; pass another to sample / denoise
+        self.sampler: Sampler = DDPMSampler() if cfg.distilled_steps is None else DDIMSampler(cfg.distilled_steps)
 
     # ------------------------------------------------------------ normalisation
     def set_stats(self, stats: Normalizer) -> None:
@@ -343,7 +363,8 @@ class DiffusionPolicy(nn.Module):
         """ε_θ(C, x^k, k) on normalised plans ``x_k (M, t_pred, 2)``.
 
         ``cond`` is ``(B, cond_dim)`` with ``M`` a multiple of ``B``: rows ``b*n .. b*n+n-1`` of
-        ``x_k`` (``n = M / B``) are the samples of condition ``b``.
+        ``x_k`` (``n = M / B``) are the samples of condition ``b``. A student's U-Net predicts the clean plan
+        (:meth:`noise_of_output`); the samplers get its ε.
         """
         m, b = x_k.shape[0], cond.shape[0]
         if m != b:
@@ -352,9 +373,20 @@ class DiffusionPolicy(nn.Module):
             cond = cond.repeat_interleave(m // b, dim=0) if b > 1 else cond
         dev = self.network_device
         if x_k.device != dev:  # networks placed on another device: inputs there, the output back
-            k = k.to(dev) if isinstance(k, torch.Tensor) else k
-            return self._network_call(cond.to(dev), x_k.to(dev), k).to(x_k.device)
-        return self._network_call(cond, x_k, k)
+            k_dev = k.to(dev) if isinstance(k, torch.Tensor) else k
+            out = self._network_call(cond.to(dev), x_k.to(dev), k_dev).to(x_k.device)
+        else:
+            out = self._network_call(cond, x_k, k)
+        return self.noise_of_output(out, x_k, k)
+
+    def noise_of_output(self, out: torch.Tensor, x_k: torch.Tensor, k: int | torch.Tensor) -> torch.Tensor:
+        """ε from the U-Net's output: the output itself, or, for a model whose U-Net predicts the clean plan ``x^0``
+        (``predicts_plan``: well conditioned where ``ᾱ_k`` is tiny, where ε would have to be exact to a thousandth),
+        ``ε = (x^k − √ᾱ_k x^0) / √(1 − ᾱ_k)`` (Eq. 13 solved for ε)."""
+        if not self.config.predicts_plan:
+            return out
+        s = self.schedule
+        return (x_k - coef_at(s.sqrt_alpha_bars, k, x_k) * out) / coef_at(s.sqrt_one_minus_alpha_bars, k, x_k)
 
     def _network_call(self, cond: torch.Tensor, x_k: torch.Tensor, k: int | torch.Tensor) -> torch.Tensor:
         if self._jit is not None and not torch.is_grad_enabled():
@@ -479,7 +511,8 @@ class DiffusionPolicy(nn.Module):
         x0 = self.normalize_actions(batch["future_action"])
         if x0.shape[1:] != (self.config.t_pred, ACTION_DIM):
             raise ValueError(f"future_action: expected (B, {self.config.t_pred}, 2), got {tuple(x0.shape)}")
-        return epsilon_loss(lambda x, k: self.unet(x, k, cond), x0, self.schedule, generator)
+        return epsilon_loss(lambda x, k: self.noise_of_output(self.unet(x, k, cond), x, k), x0, self.schedule,
+                            generator)
 
     # ----------------------------------------------------------- checkpoints
     def to_payload(self) -> dict[str, Any]:

@@ -23,7 +23,6 @@ import numpy as np
 import torch
 
 from dsafe_agents.controller import SharedAutonomyConfig, SharedAutonomyController
-from dsafe_agents.policies import load_default_models
 from dsafe_agents.surrogate import BicycleModel
 
 PLAN_COLOURS = {"copilot plan": (40, 120, 255), "human plan": (255, 140, 0)}
@@ -68,7 +67,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if method is not None:
             cfg = cfg.override({"method": method})
         if evaluator is None or copilot is None:
-            d_ev, d_cp, d_dyn = load_default_models()
+            d_ev, d_cp, d_dyn = cfg.models.load()
             evaluator = evaluator if evaluator is not None else d_ev
             copilot = copilot if copilot is not None else d_cp
             dynamics = dynamics if dynamics is not None else d_dyn

@@ -11,6 +11,24 @@ import torch  # noqa: E402
 TINY_UNET = {"channels": (8, 16), "n_groups": 4}
 
 
+def centerline_store(path, *, episodes: int, max_steps: int):
+    """A demonstration store at ``path`` of ``episodes`` drives of the centreline driver (seeds 0..), with images."""
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents.data.rollout import run_episode
+    from dsafe_agents.data.store import DemoWriter
+    from dsafe_agents.drivers import CenterlineDriver
+
+    env = gym.make("DSafeCarRacing-v0")
+    w = DemoWriter.open(path, "DSafeCarRacing-v0", {})
+    d, s = w.driver_index("centerline", {}), w.collection_index({"test": 1})
+    for seed in range(episodes):
+        w.append(run_episode(env, CenterlineDriver(), seed, record=True, max_steps=max_steps), d, s)
+    env.close()
+    return path
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _one_thread():
     """Small tensors on a shared 2-core machine: one torch thread is the fastest and the kindest."""

@@ -55,21 +55,9 @@ def test_trial_instants_and_unsafe_ahead():
 
 @pytest.fixture(scope="module")
 def tiny_store(tmp_path_factory):
-    import gymnasium as gym
+    from conftest import centerline_store
 
-    import dsafe_env  # noqa: F401
-    from dsafe_agents.data.rollout import run_episode
-    from dsafe_agents.data.store import DemoWriter
-    from dsafe_agents.drivers import CenterlineDriver
-
-    path = tmp_path_factory.mktemp("store") / "tiny.zarr"
-    env = gym.make("DSafeCarRacing-v0")
-    w = DemoWriter.open(path, "DSafeCarRacing-v0", {})
-    d, s = w.driver_index("centerline", {}), w.collection_index({"test": 1})
-    for seed in range(3):
-        w.append(run_episode(env, CenterlineDriver(), seed, record=True, max_steps=60), d, s)
-    env.close()
-    return path
+    return centerline_store(tmp_path_factory.mktemp("store") / "tiny.zarr", episodes=3, max_steps=60)
 
 
 def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys, usage_error):

@@ -69,15 +69,15 @@ def add_model_arguments(parser: argparse.ArgumentParser, *, copilot: bool = True
                         help="fitted surrogate JSON of `dsafe fit-dynamics` (default: the shipped one)")
 
 
-def load_models(args: argparse.Namespace) -> tuple[Any, Any, Any]:
-    """The evaluator, copilot and surrogate of the model flags, the shipped ones where a flag is unset."""
+def load_models(args: argparse.Namespace, config: Any) -> tuple[Any, Any, Any]:
+    """The evaluator, copilot and surrogate of the model flags; where a flag is unset, the shipped ones that the
+    shared-autonomy ``config``'s ``models`` section names."""
     from dsafe_agents.copilot import Copilot
     from dsafe_agents.evaluator import Evaluator
-    from dsafe_agents.policies import load_default_models
     from dsafe_agents.surrogate import BicycleModel
 
     ev_path, cp_path = args.evaluator, getattr(args, "copilot", None)
-    ev, cp, dyn = load_default_models() if ev_path is None or cp_path is None else (None, None, None)
+    ev, cp, dyn = config.models.load() if ev_path is None or cp_path is None else (None, None, None)
     ev = Evaluator.load(ev_path) if ev_path else ev
     cp = Copilot.load(cp_path) if cp_path else cp
     dyn = BicycleModel.load(args.dynamics) if args.dynamics else (dyn or BicycleModel.default())

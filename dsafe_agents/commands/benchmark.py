@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
                                 rho_min_episodes=args.rho_min_episodes)
     except ValueError as e:
         raise usage_error("benchmark", e) from e
-    models = load_models(args)
+    models = load_models(args, assist)
     try:
         _run(args, drives, cfg, models, figures)
     except StoreMismatchError as e:

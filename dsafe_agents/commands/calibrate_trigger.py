@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
                                 false_takeover_budget=args.budget, workers=args.workers, assist=assist)
     except ValueError as e:
         raise usage_error("calibrate-trigger", e) from e
-    models = load_models(args)
+    models = load_models(args, assist)
     write_config(args.out, cfg, "calibration_config.json")
     print(f"config: {json.dumps(cfg.to_dict(), default=str)}")
     doc = calibrate(cfg, models, args.out, sweep_options(args, "calibrate-trigger"))

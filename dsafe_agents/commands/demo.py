@@ -39,11 +39,9 @@ def run(args: argparse.Namespace) -> int:
     track_picture(args)
     if args.env_only:
         return 0
-    from dsafe_agents.policies import load_default_models
-
     assist = resolve_config(args, "demo")
     try:
-        models = load_default_models()
+        models = assist.models.load()
     except FileNotFoundError as e:
         print(f"skipping the handover benchmark: {e}")
         return 0

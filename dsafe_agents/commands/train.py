@@ -65,7 +65,14 @@ def _common(p: argparse.ArgumentParser, training: dict[str, Any]) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from dsafe_agents.baselines.cli import add_model_arguments
-    from dsafe_agents.training.jobs import ENCODER_TRAINING, POLICY_TRAINING, EncoderJob, PolicyJob
+    from dsafe_agents.training.jobs import (
+        ENCODER_TRAINING,
+        POLICY_TRAINING,
+        STUDENT_TRAINING,
+        EncoderJob,
+        PolicyJob,
+        StudentJob,
+    )
 
     sub = parser.add_subparsers(dest="model", metavar="MODEL", required=True)
     enc = sub.add_parser("encoder", help="the visual autoencoder (MSE reconstruction)",
@@ -93,6 +100,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--latent-cache", type=Path, default=_default(PolicyJob, "latent_cache"),
                        help="folder for the precomputed latents of a store")
         _common(p, POLICY_TRAINING)
+    stu = sub.add_parser("student", help="a few-step student distilled from a trained evaluator or copilot",
+                         formatter_class=parser.formatter_class)
+    stu.add_argument("--teacher", type=Path, required=True, help="the teacher's checkpoint (evaluator.pt, copilot.pt)")
+    stu.add_argument("--data", type=Path, required=True, help="demonstration store (the teacher's own)")
+    stu.add_argument("--student-steps", type=int, default=_default(StudentJob, "student_steps"),
+                     help="DDIM jumps of the student's chain")
+    stu.add_argument("--teacher-steps", type=int, default=_default(StudentJob, "teacher_steps"),
+                     help="steps of the teacher's DDIM chain the student learns to land on (the shipped sampler.steps)")
+    stu.add_argument("--draws", type=int, default=_default(StudentJob, "draws"),
+                     help="noise draws (teacher chains) per training window")
+    stu.add_argument("--predicts-noise", action="store_true",
+                     help="the student's U-Net predicts ε, as the teacher's, and starts as the teacher's own chain of "
+                          "--student-steps (default: it predicts the clean plan, what one or two jumps need)")
+    stu.add_argument("--latent-cache", type=Path, default=_default(StudentJob, "latent_cache"),
+                     help="folder for the precomputed latents of a store")
+    _common(stu, STUDENT_TRAINING)
 
 
 def _train_config(args: argparse.Namespace) -> Any:
@@ -146,6 +169,29 @@ def _run_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_student(args: argparse.Namespace) -> int:
+    from dsafe_agents.training.distill import describe
+    from dsafe_agents.training.jobs import StudentJob, distill_student_job
+
+    try:
+        job = StudentJob(teacher=args.teacher, data=args.data, student_steps=args.student_steps,
+                         teacher_steps=args.teacher_steps, draws=args.draws, predicts_plan=not args.predicts_noise,
+                         latent_cache=args.latent_cache,
+                         **_run_settings(args))
+    except ValueError as e:
+        raise usage_error("train", e) from e
+    info = _train(distill_student_job, job)
+    vl = info["val_loss"][-1][1] if info["val_loss"] else float("nan")
+    print(f"final train loss {info['train_loss'][-1][1]:.5f}, validation loss (EMA) {vl:.5f}, "
+          f"wall {info['wall_s']:.0f} s")
+    print(describe(info["gap"]))
+    print(f"wrote {job.checkpoint_path}")
+    return 0
+
+
+RUNS = {"encoder": _run_encoder, "student": _run_student}  # the policies' roles run _run_policy
+
+
 def _train(fn: Any, job: Any) -> dict[str, Any]:
     """``fn(job)``, with bad data, a bad model option or a saved state of another run as a usage error."""
     from dsafe_agents.training.resume import ResumeError
@@ -167,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
     from dsafe_agents.training import TrainingInterrupted
 
     try:
-        return _run_encoder(args) if args.model == "encoder" else _run_policy(args)
+        return RUNS.get(args.model, _run_policy)(args)
     except TrainingInterrupted as e:
         print(f"dsafe train {args.model}: {e}", file=sys.stderr)
         return 128 + e.signum

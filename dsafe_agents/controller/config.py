@@ -15,7 +15,8 @@ Sections: ``trigger`` (when assistance starts, :mod:`dsafe_agents.trigger`), ``a
 and hand-back, :mod:`~dsafe_agents.controller.authority`), ``guidance`` (the copilot's guidance terms,
 :mod:`dsafe_agents.guidance`), ``selection`` (the human plan and the certified copilot plan,
 :mod:`~dsafe_agents.controller.selection`), ``sampler`` (the reverse chain,
-:mod:`dsafe_agents.diffusion.sampler`) and ``runtime`` (how the decision is computed, not what it is).
+:mod:`dsafe_agents.diffusion.sampler`), ``runtime`` (how the decision is computed, not what it is) and ``models``
+(which shipped checkpoints a loop without models of its own loads).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from dsafe_agents.defaults import shipped_field
 from dsafe_agents.devices import check_device
 from dsafe_agents.diffusion.sampler import SamplerConfig
 from dsafe_agents.guidance import GuidanceConfig
+from dsafe_agents.policies import SHIPPED_CHECKPOINTS, check_shipped_name, load_default_models
 from dsafe_agents.trigger import TriggerConfig
 
 MAX_T_EXEC = 100  # steps; the copilot's own plan horizon bounds it further
@@ -39,6 +41,31 @@ MAX_SEED = 2**63 - 1
 
 
 MAX_THREADS = 256
+
+
+@dataclass(frozen=True)
+class ModelsConfig:
+    """The ``models`` section: the shipped checkpoints a loop loads when it is given no models of its own
+    (``SharedAutonomyWrapper(env)``, ``SharedAutonomyController.default()``, the commands without ``--evaluator``
+    or ``--copilot``; :func:`~dsafe_agents.policies.load_default_models`).
+
+    Attributes:
+        evaluator: ``evaluator.pt``, the teacher, sampled with the ``sampler`` section's chain, or
+            ``evaluator_student.pt``, its few-step student, sampled with its own chain (``dsafe train student``,
+            :mod:`dsafe_agents.training.distill`).
+        copilot: ``copilot.pt`` or ``copilot_student.pt``, likewise.
+    """
+
+    evaluator: str = shipped_field("models.evaluator")
+    copilot: str = shipped_field("models.copilot")
+
+    def __post_init__(self) -> None:
+        for role in SHIPPED_CHECKPOINTS:
+            check_shipped_name(role, getattr(self, role))
+
+    def load(self) -> tuple[Any, Any, Any]:
+        """The shipped evaluator, copilot and surrogate this section names."""
+        return load_default_models(self.evaluator, self.copilot)
 
 
 @dataclass(frozen=True)
@@ -83,7 +110,7 @@ class SharedAutonomyConfig:
         method: a name of :data:`~dsafe_agents.controller.methods.METHODS` (``diffusion_safe`` is the paper's).
         t_exec: steps executed between two replanning instants, 1..100 and at most the copilot's t_pred.
         seed: seed of the decision's random draws when ``reset`` gets no seed (0 .. 2**63 - 1).
-        trigger, authority, guidance, selection, sampler, runtime: the sections.
+        trigger, authority, guidance, selection, sampler, runtime, models: the sections.
     """
 
     method: str = shipped_field("method")
@@ -95,6 +122,7 @@ class SharedAutonomyConfig:
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    models: ModelsConfig = field(default_factory=ModelsConfig)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -106,7 +134,8 @@ class SharedAutonomyConfig:
         if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= MAX_SEED:
             raise ValueError(f"seed must be an integer in 0..2**63-1, got {s!r}")
         for name, cls in (("trigger", TriggerConfig), ("authority", AuthorityConfig), ("guidance", GuidanceConfig),
-                          ("selection", SelectionConfig), ("sampler", SamplerConfig), ("runtime", RuntimeConfig)):
+                          ("selection", SelectionConfig), ("sampler", SamplerConfig), ("runtime", RuntimeConfig),
+                          ("models", ModelsConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ValueError(f"{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
 

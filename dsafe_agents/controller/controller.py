@@ -41,6 +41,7 @@ from dsafe_agents.controller.history import ObservationHistory
 from dsafe_agents.controller.methods import make_method
 from dsafe_agents.controller.selection import CertifiedPlan, PlanRequest, certified_plan, human_reference
 from dsafe_agents.devices import resolve_device
+from dsafe_agents.policy import own_chain
 from dsafe_agents.risk import RiskAssessment
 from dsafe_agents.trigger import Situation
 from dsafe_env.validation import check_action
@@ -85,6 +86,8 @@ class SharedAutonomyController:
         self.guidance = self.method.guidance(cfg.guidance)
         self.selection = self.method.selection(cfg.selection)
         self.sampler = cfg.sampler.build()
+        self.samplers = {role: own_chain(model) or self.sampler for role, model in
+                         (("evaluator", evaluator), ("copilot", copilot))}
         self.history = ObservationHistory([evaluator, copilot])
         self._recoveries = cfg.trigger.recovery.manoeuvres() if self.selection.recovery else None
         self._generator = torch.Generator()
@@ -96,10 +99,9 @@ class SharedAutonomyController:
 
     @classmethod
     def default(cls, config: SharedAutonomyConfig | None = None) -> SharedAutonomyController:
-        """A controller with the shipped evaluator, copilot and surrogate."""
-        from dsafe_agents.policies import load_default_models
-
-        return cls(*load_default_models(), config=config)
+        """A controller with the shipped evaluator, copilot and surrogate (the ``models`` section names which)."""
+        config = config or SharedAutonomyConfig()
+        return cls(*config.models.load(), config=config)
 
     def place_networks(self, device: str) -> None:
         """Run the models' networks on ``device`` (``runtime.device``: cpu, auto, cuda, cuda:N); the rest of a
@@ -235,7 +237,7 @@ class SharedAutonomyController:
         """N human-intent plans of the evaluator (Eq. 1); the one closest to the command becomes the human plan."""
         w, acts = self.history.window(self.evaluator, with_actions=True)
         plans = self.evaluator.sample(w, acts, n=self.config.trigger.num_samples, generator=self._generator,
-                                      sampler=self.sampler)
+                                      sampler=self.samplers["evaluator"])
         plans = torch.as_tensor(plans, dtype=torch.float32)
         if not torch.isfinite(plans).all():
             raise FloatingPointError("evaluator returned non-finite plans")
@@ -256,7 +258,7 @@ class SharedAutonomyController:
         sel = self.selection
         request = PlanRequest(
             self.copilot, w, self.history.state, self.certificate, self.dynamics, rho,
-            None if rho >= 1.0 else torch.as_tensor(self._human_plan), self.guidance, self.sampler,
+            None if rho >= 1.0 else torch.as_tensor(self._human_plan), self.guidance, self.samplers["copilot"],
             candidates=sel.candidates, margin=sel.certificate_margin, margin_per_unit=sel.margin_per_unit,
             escalate=sel.escalate,
             continuity=self.method.continuity(sel, switching=self._plan is None), prev_action=self._prev_executed,

@@ -29,7 +29,7 @@ from typing import ClassVar, Protocol
 import torch
 
 from dsafe_agents.defaults import shipped_field
-from dsafe_agents.diffusion.sampling import EpsFn, Guidance, reverse_step, tweedie_x0
+from dsafe_agents.diffusion.sampling import EpsFn, Guidance, coef_at, reverse_step, tweedie_x0
 from dsafe_agents.diffusion.schedule import CosineSchedule
 
 MAX_STEPS = 1000  # a bound on any chain's network calls per plan (the schedules here have K = 50)
@@ -102,17 +102,32 @@ def strided_steps(k_start: int, num_steps: int) -> list[int]:
 
 
 def ddim_step(
-    x_k: torch.Tensor, eps: torch.Tensor, x0: torch.Tensor, k: int, k_next: int, schedule: CosineSchedule,
-    *, eta: float = 0.0, noise: torch.Tensor | None = None,
+    x_k: torch.Tensor, eps: torch.Tensor, x0: torch.Tensor, k: int | torch.Tensor, k_next: int | torch.Tensor,
+    schedule: CosineSchedule, *, eta: float = 0.0, noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """One strided DDIM update ``x^k → x^{k'}`` from ε and the Tweedie estimate ``x0`` (module docstring)."""
-    ab = schedule.alpha_bars.to(x_k.dtype)
-    a_k, a_n = ab[k], ab[k_next]
+    """One strided DDIM update ``x^k → x^{k'}`` from ε and the Tweedie estimate ``x0`` (module docstring); ``k`` and
+    ``k_next`` are ints or long tensors ``(B,)``."""
+    a_k, a_n = coef_at(schedule.alpha_bars, k, x_k), coef_at(schedule.alpha_bars, k_next, x_k)
     sigma = eta * torch.sqrt((1 - a_n) / (1 - a_k)) * torch.sqrt(1 - a_k / a_n)
     x = a_n.sqrt() * x0 + torch.sqrt((1 - a_n - sigma**2).clamp(min=0)) * eps
     if noise is not None:
         x = x + sigma * noise
     return x
+
+
+def ddim_jump(
+    x_k: torch.Tensor, eps: torch.Tensor, k: int | torch.Tensor, k_next: int | torch.Tensor,
+    schedule: CosineSchedule, *, clip: bool, eta: float = 0.0, noise: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The whole deterministic part of a DDIM update: the Tweedie estimate (Eq. 10), clamped to [-1, 1] with ε
+    recomputed from it when ``clip`` (module docstring), then :func:`ddim_step`. Returns ``(x^{k'}, x^{0|k})``, the
+    estimate as the update used it. Differentiable in ``eps``."""
+    x0 = tweedie_x0(x_k, eps, k, schedule)
+    if clip:
+        x0 = x0.clamp(-1.0, 1.0)
+        eps = (x_k - coef_at(schedule.sqrt_alpha_bars, k, x_k) * x0) / coef_at(schedule.sqrt_one_minus_alpha_bars,
+                                                                               k, x_k)
+    return ddim_step(x_k, eps, x0, k, k_next, schedule, eta=eta, noise=noise), x0
 
 
 @dataclass(frozen=True)
@@ -134,21 +149,16 @@ class DDIMSampler:
 
     def run(self, eps_fn, x_start, k_start, schedule, *, generator=None, guidance=None, clip=False):
         ks = strided_steps(_check_start(k_start, schedule), self.steps)
-        ab = schedule.alpha_bars.to(x_start.dtype)
         x = x_start
         for k, k_next in zip(ks[:-1], ks[1:], strict=True):
-            with torch.no_grad():
-                eps = eps_fn(x, k)
-                x0 = tweedie_x0(x, eps, k, schedule)
-                if clip:
-                    x0 = x0.clamp(-1.0, 1.0)
-                    eps = (x - ab[k].sqrt() * x0) / (1 - ab[k]).sqrt()
             noise = None
             if self.eta > 0 and k_next > 0:
                 noise = torch.randn(x.shape, generator=generator, dtype=x.dtype)
-            x_new = ddim_step(x, eps, x0, k, k_next, schedule, eta=self.eta, noise=noise)
-            if guidance is not None:
-                x_new = x_new + guidance(x, x0, k).detach()
+            with torch.no_grad():
+                eps = eps_fn(x, k)
+                x_new, x0 = ddim_jump(x, eps, k, k_next, schedule, clip=clip, eta=self.eta, noise=noise)
+                if guidance is not None:
+                    x_new = x_new + guidance(x, x0, k).detach()
             x = x_new
         return x.clamp(-1, 1) if clip else x
 

@@ -20,7 +20,7 @@ EpsFn = Callable[[torch.Tensor, int], torch.Tensor]
 Guidance = Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor]
 
 
-def _at(coef: torch.Tensor, k: int | torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+def coef_at(coef: torch.Tensor, k: int | torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``coef[k]`` shaped to broadcast against ``x`` (scalar for int k, (B,1,..) for tensor k)."""
     if isinstance(k, torch.Tensor) and k.ndim > 0:
         c = coef.to(x.device)[k.to(x.device).long()]
@@ -34,19 +34,19 @@ def q_sample(x0: torch.Tensor, k: int | torch.Tensor, noise: torch.Tensor, sched
     ``k = 0`` returns ``x0`` unchanged (ᾱ_0 = 1), so partial diffusion with ρ = 0 keeps the plan.
     """
     schedule.check_step(k, allow_zero=True)
-    return _at(schedule.sqrt_alpha_bars, k, x0) * x0 + _at(schedule.sqrt_one_minus_alpha_bars, k, x0) * noise
+    return coef_at(schedule.sqrt_alpha_bars, k, x0) * x0 + coef_at(schedule.sqrt_one_minus_alpha_bars, k, x0) * noise
 
 
 def q_step(x_prev: torch.Tensor, k: int | torch.Tensor, noise: torch.Tensor, schedule: CosineSchedule) -> torch.Tensor:
     """One forward step ``x^k = √α_k x^{k-1} + √β_k ξ`` (the single-step kernel that Eq. 13 composes)."""
     schedule.check_step(k)
-    return _at(schedule.alphas, k, x_prev).sqrt() * x_prev + _at(schedule.betas, k, x_prev).sqrt() * noise
+    return coef_at(schedule.alphas, k, x_prev).sqrt() * x_prev + coef_at(schedule.betas, k, x_prev).sqrt() * noise
 
 
 def tweedie_x0(x_k: torch.Tensor, eps: torch.Tensor, k: int | torch.Tensor, schedule: CosineSchedule) -> torch.Tensor:
     """Tweedie one-step clean-plan estimate (Eq. 10): ``x^{0|k} = (x^k − √(1 − ᾱ_k) ε) / √ᾱ_k``."""
     schedule.check_step(k, allow_zero=True)
-    return (x_k - _at(schedule.sqrt_one_minus_alpha_bars, k, x_k) * eps) / _at(schedule.sqrt_alpha_bars, k, x_k)
+    return (x_k - coef_at(schedule.sqrt_one_minus_alpha_bars, k, x_k) * eps) / coef_at(schedule.sqrt_alpha_bars, k, x_k)
 
 
 def posterior_mean(
@@ -54,7 +54,7 @@ def posterior_mean(
 ) -> torch.Tensor:
     """DDPM posterior mean (Eq. 11): ``μ = α_k (x^k − γ_k ε)`` with Eq. 7's α_k = 1/√α_k, γ_k = β_k/√(1−ᾱ_k)."""
     schedule.check_step(k)
-    return _at(schedule.mean_coef, k, x_k) * (x_k - _at(schedule.gammas, k, x_k) * eps)
+    return coef_at(schedule.mean_coef, k, x_k) * (x_k - coef_at(schedule.gammas, k, x_k) * eps)
 
 
 def reverse_step(
@@ -74,7 +74,7 @@ def reverse_step(
     mean = posterior_mean(x_k, eps, k, schedule)
     if guidance_step is not None:
         mean = mean + guidance_step
-    return mean + _at(schedule.sigmas, k, x_k) * noise
+    return mean + coef_at(schedule.sigmas, k, x_k) * noise
 
 
 def epsilon_loss(

@@ -27,6 +27,7 @@ from dsafe_agents.evaluation.benchmark import (
     trigger_table,
 )
 from dsafe_agents.evaluation.sweeps import SweepOptions
+from dsafe_agents.policy import own_chain
 
 
 def _atomic_text(path: Path, text: str) -> None:
@@ -89,7 +90,8 @@ def write_figures(out: Path, config: BenchmarkConfig, models: tuple[Any, Any, An
     if ctx:
         rhos = np.linspace(0.0, 1.0, 6)
         sweep = plots.rho_sweep(ctx, models, rhos, config.assist.guidance, samples=opts.sweep_samples,
-                                sampler=config.assist.sampler.build(), env_kwargs=config.env_kwargs)
+                                sampler=own_chain(models[1]) or config.assist.sampler.build(),
+                                env_kwargs=config.env_kwargs)
         written += plots.plot_rho_sweep(rhos, sweep, out)
     triggered = [r for r in records if r["method"] == "diffusion_safe" and r["triggered"]]
     if opts.rho_min_values and triggered:

@@ -112,6 +112,19 @@ def _file_entry(path: Path, source: Any) -> dict[str, Any]:
     return {"source": str(source), "bytes": path.stat().st_size, "sha256": sha256(path)}
 
 
+def _students(students: dict[str, Path], classes: dict[str, Any]) -> dict[str, tuple[Any, Path]]:
+    """``{<role>_student.pt: (model, source)}`` for the students to ship, each loaded and checked to be one."""
+    out = {}
+    for role, path in students.items():
+        if role not in classes:
+            raise ValueError(f"a student's role must be one of {sorted(classes)}, got {role!r}")
+        model = classes[role].load(path)
+        if model.config.distilled_steps is None:
+            raise ValueError(f"{path}: is a {role} teacher, not a few-step student (`dsafe train student`)")
+        out[f"{role}_student.pt"] = (model, Path(path))
+    return out
+
+
 def ship(
     out: Path,
     *,
@@ -122,10 +135,13 @@ def ship(
     built_by: str = "",
     metrics: dict[str, Any] | None = None,
     pipeline: dict[str, Any] | None = None,
+    students: dict[str, Path] | None = None,
 ) -> dict[str, Any]:
     """Write the defaults folder ``out`` (module docstring) and return its manifest.
 
-    Every input is loaded and checked before anything is written; each file is replaced atomically.
+    ``students`` maps a role (``evaluator``, ``copilot``) to the checkpoint of its few-step student (``dsafe train
+    student``), shipped as ``<role>_student.pt``. The ``models`` section of ``config`` may name only files shipped
+    here. Every input is loaded and checked before anything is written; each file is replaced atomically.
     """
     from dsafe_agents.copilot import Copilot
     from dsafe_agents.evaluator import Evaluator
@@ -134,9 +150,15 @@ def ship(
 
     ev, cp = Evaluator.load(evaluator), Copilot.load(copilot)
     BicycleModel.load(dynamics)  # refuse a bad surrogate file before writing anything
+    shipping = {"evaluator.pt": (ev, evaluator), "copilot.pt": (cp, copilot),
+                **_students(students or {}, {"evaluator": Evaluator, "copilot": Copilot})}
+    for role in ("evaluator", "copilot"):
+        if getattr(config.models, role) not in shipping:
+            raise ValueError(f"config models.{role}={getattr(config.models, role)!r} is not among the files shipped "
+                             f"({', '.join(shipping)})")
     out.mkdir(parents=True, exist_ok=True)
     files = {}
-    for name, model, src in (("evaluator.pt", ev, evaluator), ("copilot.pt", cp, copilot)):
+    for name, (model, src) in shipping.items():
         files[name] = _file_entry(save_checkpoint(half_precision(model.to_payload()), out / name), src)
     tmp = out / ".bicycle.json.tmp"
     shutil.copyfile(dynamics, tmp)
@@ -149,7 +171,7 @@ def ship(
     manifest = {
         "built_by": built_by, "code_revision": code_revision(), "files": files,
         "total_bytes": sum(f["bytes"] for f in files.values()),
-        "evaluator_train_info": ev.train_info, "copilot_train_info": cp.train_info,
+        **{f"{name.removesuffix('.pt')}_train_info": model.train_info for name, (model, _) in shipping.items()},
         "metrics": metrics or {}, "quick_check": quick_check(*shipped, config),
     }
     if pipeline is not None:

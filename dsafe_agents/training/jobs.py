@@ -29,6 +29,7 @@ from dsafe_agents.training.resume import DEFAULT_EVERY, TRAIN_STATE_FILE, TrainC
 # the optimisation each job trains with unless told otherwise (the shipped models' settings)
 ENCODER_TRAINING: dict[str, Any] = {"steps": 1500, "batch_size": 64, "lr": 1e-3}
 POLICY_TRAINING: dict[str, Any] = {"steps": 3000, "batch_size": 256, "lr": 3e-3}
+STUDENT_TRAINING: dict[str, Any] = {"steps": 2000, "batch_size": 256, "lr": 3e-4}  # a fine-tune of the teacher
 IMAGE_SHAPE = (96, 96, 3)  # the env's observation image
 MIN_VAL_IMAGES = 256  # held-out images of the encoder: a tenth of max_images, at least this many
 ROW_SLAB = 4096  # store rows read at once when gathering images
@@ -337,6 +338,112 @@ def train_policy_job(job: PolicyJob) -> dict[str, Any]:
     loss_name = "ε-prediction loss" if job.backbone == "diffusion" else f"{policy.KIND} loss"
     loss_plot(hist, job.out / "loss.png", f"{job.role} {loss_name}")
     metrics = {"config": policy.config.to_dict(), **policy.train_info}
+    write_json(metrics, job.out / "metrics.json")
+    ck.discard()
+    return metrics
+
+
+# ------------------------------------------------------------------ students
+@dataclass(frozen=True, kw_only=True)
+class StudentJob(TrainingJob):
+    """A few-step student of a trained diffusion evaluator or copilot (:mod:`dsafe_agents.training.distill`).
+
+    Attributes:
+        teacher: the teacher's checkpoint.
+        data: the demonstration store whose windows the student learns on (the teacher's own).
+        student_steps: DDIM jumps of the student's chain, 1..1000.
+        teacher_steps: steps of the teacher's DDIM chain that the student learns to land on (the shipped
+            ``sampler.steps``); each student step must be one of its steps.
+        draws: noise draws (teacher chains) per training window, >= 1.
+        predicts_plan: the student's U-Net predicts the clean plan (``PolicyConfig.predicts_plan``: what a student of
+            one or two jumps needs); False: ε, as the teacher's, so that it starts as the teacher's own chain of
+            ``student_steps``.
+        latent_cache: folder for the store's precomputed latents (shared with the training jobs).
+    """
+
+    teacher: Path
+    data: Path
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(**STUDENT_TRAINING))
+    student_steps: int = 2
+    teacher_steps: int = 10
+    draws: int = 2
+    predicts_plan: bool = True
+    latent_cache: Path = Path("runs/latent_cache")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not isinstance(self.predicts_plan, bool):
+            raise ValueError(f"predicts_plan must be true or false, got {self.predicts_plan!r}")
+        for name in ("student_steps", "teacher_steps", "draws"):
+            _int_at_least(name, getattr(self, name), 1)
+        for name in ("teacher", "data", "latent_cache"):
+            object.__setattr__(self, name, Path(getattr(self, name)))
+
+    @property
+    def checkpoint_path(self) -> Path:
+        """The trained student: ``out/student.pt``."""
+        return self.out / "student.pt"
+
+
+def _load_teacher(job: StudentJob) -> Any:
+    from dsafe_agents.policies import load_policy
+    from dsafe_agents.policy import DiffusionPolicy
+    from dsafe_agents.training.distill import student_schedule
+
+    teacher = load_policy(job.teacher)
+    if not isinstance(teacher, DiffusionPolicy):
+        raise ValueError(f"{job.teacher}: a {teacher.KIND} baseline has no diffusion chain to distil")
+    if teacher.config.distilled_steps is not None:
+        raise ValueError(f"{job.teacher}: is already a {teacher.config.distilled_steps}-step student")
+    student_schedule(teacher.schedule.K, job.student_steps, job.teacher_steps)
+    return teacher
+
+
+def distill_student_job(job: StudentJob) -> dict[str, Any]:
+    """Distil the student of ``job`` and write ``student.pt``, ``loss.png`` and ``metrics.json`` into ``job.out``.
+
+    Raises:
+        ValueError: a teacher that cannot be distilled, a store without episodes; ``ResumeError`` for a saved
+            state of another run.
+        TrainingInterrupted: a signal stopped the run after saving its state.
+    """
+    from dsafe_agents.data.store import episode_ranges, open_store
+    from dsafe_agents.data.windows import WindowDataset, split_episodes
+    from dsafe_agents.training.data import WindowTensors, file_key, store_latents
+    from dsafe_agents.training.distill import distillation_loss, make_student, student_gap, teacher_paths
+    from dsafe_agents.training.figures import loss_plot
+    from dsafe_agents.training.loop import train_policy
+
+    job.check_state()
+    teacher = _load_teacher(job)
+    cfg, prog = teacher.config, job.train.progress
+    root = open_store(job.data)
+    n_ep = len(episode_ranges(root))
+    if n_ep == 0:
+        raise ValueError(f"{job.data}: the store has no episodes")
+    train_eps, val_eps = split_episodes(n_ep, job.val_fraction, job.train.seed)
+    latents = store_latents(teacher.encoder, root, job.data, job.latent_cache, prog) if cfg.use_vision else None
+    windows = {name: WindowTensors.from_items(WindowDataset(root, cfg.t_obs, cfg.t_pred, eps, latents), prog, name)
+               for name, eps in (("train", train_eps), ("val", val_eps)) if eps}
+    paths = {name: teacher_paths(teacher, w, student_steps=job.student_steps, teacher_steps=job.teacher_steps,
+                                 draws=job.draws, seed=job.train.seed + i, progress=prog)
+             for i, (name, w) in enumerate(windows.items())}
+    print(f"student of {job.teacher}: {len(paths['train'])} teacher chains of {job.teacher_steps} steps from "
+          f"{len(train_eps)} episodes ({job.draws} per window), {len(paths.get('val', ()))} held out")
+    ck = job.checkpoint({"teacher": file_key(job.teacher), "data": str(job.data.resolve()),
+                         "student_steps": job.student_steps, "teacher_steps": job.teacher_steps,
+                         "draws": job.draws, "predicts_plan": job.predicts_plan, "val_fraction": job.val_fraction})
+    student = make_student(teacher, job.student_steps, predicts_plan=job.predicts_plan)
+    hist = train_policy(student, paths["train"], paths.get("val"), job.train, fit_normalization=False,
+                        loss=distillation_loss, desc=f"distil a {job.student_steps}-step student", checkpoint=ck)
+    gap = student_gap(student, teacher, windows.get("val", windows["train"]), teacher_steps=job.teacher_steps,
+                      seed=job.train.seed)
+    student.train_info.update(teacher=str(job.teacher), data=str(job.data), teacher_steps=job.teacher_steps,
+                              student_steps=job.student_steps, draws=job.draws, seed=job.train.seed, gap=gap)
+    job.out.mkdir(parents=True, exist_ok=True)
+    student.save(job.checkpoint_path)
+    loss_plot(hist, job.out / "loss.png", f"{job.student_steps}-step student of the {teacher.KIND} (plan MSE)")
+    metrics = {"config": student.config.to_dict(), **student.train_info}
     write_json(metrics, job.out / "metrics.json")
     ck.discard()
     return metrics

@@ -10,6 +10,7 @@ and continues from it (:mod:`dsafe_agents.training.resume`).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -96,18 +97,27 @@ def fit_stats(policy: DiffusionPolicy, train: WindowTensors) -> Normalizer:
     return stats
 
 
+LossFn = Callable[[DiffusionPolicy, dict[str, torch.Tensor], torch.Generator], torch.Tensor]
+
+
+def own_loss(policy: DiffusionPolicy, batch: dict[str, torch.Tensor], generator: torch.Generator) -> torch.Tensor:
+    """The policy's own training loss (ε-prediction for the diffusion policies): :func:`train_policy`'s default."""
+    return policy.loss(batch, generator)
+
+
 @torch.no_grad()
 def policy_val_loss(
-    policy: DiffusionPolicy, data: WindowTensors, max_windows: int = 4096, seed: int = 1234, batch_size: int = 1024
+    policy: DiffusionPolicy, data: WindowTensors, max_windows: int = 4096, seed: int = 1234, batch_size: int = 1024,
+    *, loss: LossFn = own_loss,
 ) -> float:
-    """Mean ε-loss over (up to ``max_windows``, evenly spaced) windows with fixed noise: comparable across calls."""
+    """Mean loss over (up to ``max_windows``, evenly spaced) windows with fixed noise: comparable across calls."""
     n = len(data)
     idx = torch.linspace(0, n - 1, min(n, max_windows)).round().long().unique()
     g = torch.Generator().manual_seed(seed)
     total = 0.0
     for i in range(0, len(idx), batch_size):
         sel = idx[i : i + batch_size]
-        total += float(policy.loss(on_device(data.batch(sel), _device_of(policy)), g)) * len(sel)
+        total += float(loss(policy, on_device(data.batch(sel), _device_of(policy)), g)) * len(sel)
     return total / len(idx)
 
 
@@ -161,13 +171,16 @@ def train_policy(
     generator: torch.Generator | None = None,
     desc: str | None = None,
     checkpoint: TrainCheckpoint | None = None,
+    loss: LossFn = own_loss,
 ) -> dict[str, Any]:
     """Train ``policy`` in place on its own ``loss`` (ε-prediction for the diffusion policies); it ends
     on the EMA weights.
 
     ``params`` are the trained parameters (default: the observation encoder and the U-Net),
     ``generator`` the batch sampler's generator (default: seeded with ``config.seed``), ``desc``
-    the progress bar's label; the baselines pass their own (:mod:`dsafe_agents.baselines.training`).
+    the progress bar's label; the baselines pass their own (:mod:`dsafe_agents.baselines.training`). ``loss``
+    is the training and validation loss (default the policy's own; the few-step students pass
+    :func:`~dsafe_agents.training.distill.distillation_loss`).
     ``checkpoint`` saves the full training state periodically and continues from a saved one
     (:mod:`dsafe_agents.training.resume`): a resumed run ends on the same weights.
 
@@ -210,30 +223,31 @@ def train_policy(
     with session.steps(lambda: lv.state(t0)) as done:
         for step in bar:
             idx = torch.randint(0, n, (bs,), generator=g)
-            loss = policy.loss(on_device(train.batch(idx), device), g)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite training loss at step {step}: {float(loss)}")
+            value = loss(policy, on_device(train.batch(idx), device), g)
+            if not torch.isfinite(value):
+                raise FloatingPointError(f"non-finite training loss at step {step}: {float(value)}")
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            value.backward()
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             opt.step()
             sched.step()
             ema.update(policy)
-            mean = lv.add_loss(step, loss.item(), log_every=log_every, last_step=cfg.steps - 1)
+            mean = lv.add_loss(step, value.item(), log_every=log_every, last_step=cfg.steps - 1)
             if mean is not None:
                 bar.set_postfix(loss=f"{mean:.4f}", lr=f"{sched.get_last_lr()[0]:.1e}")
-            _validate_policy(cfg, step, ema, val, lv, bar)
+            _validate_policy(cfg, step, ema, val, lv, bar, loss)
             done(step)
     return _finish_policy(policy, ema, train, val, cfg, lv, t0)
 
 
-def _validate_policy(cfg: TrainConfig, step: int, ema: EMA, val: WindowTensors | None, lv: _LoopVars, bar) -> None:
+def _validate_policy(cfg: TrainConfig, step: int, ema: EMA, val: WindowTensors | None, lv: _LoopVars, bar,
+                     loss: LossFn) -> None:
     """The EMA weights' validation loss after ``step`` when due; keeps the best weights with ``keep_best``."""
     last = step == cfg.steps - 1
     if val is not None and len(val) and (last or (cfg.val_every and (step + 1) % cfg.val_every == 0)):
         ema.model.eval()
-        vl = policy_val_loss(ema.model, val, cfg.val_max)
+        vl = policy_val_loss(ema.model, val, cfg.val_max, loss=loss)
         lv.hist["val_loss"].append((step + 1, vl))
         bar.write(f"step {step + 1}: val loss (EMA) {vl:.4f}")
         if cfg.keep_best and (lv.best is None or vl < lv.best[0]):
