@@ -95,9 +95,8 @@ class PolicyConfig(WindowFeatures):
         unet: the 1-D U-Net's architecture.
         distilled_steps: None for a model trained by ε-prediction (any chain samples it); for a few-step student
             (:mod:`dsafe_agents.training.distill`), the DDIM steps it was distilled for, 1..1000: its own chain
-            (:attr:`DiffusionPolicy.sampler`).
-        predicts_plan: the U-Net outputs the clean plan ``x^0`` instead of ε (:meth:`DiffusionPolicy.noise_of_output`):
-            the parametrisation of a student of very few steps, whose first jump starts where ``ᾱ_k`` is tiny.
+            (:attr:`DiffusionPolicy.sampler`). A student's U-Net predicts the clean plan, not ε
+            (:meth:`DiffusionPolicy.noise_of_output`).
     """
 
     t_obs: int = 10
@@ -112,7 +111,6 @@ class PolicyConfig(WindowFeatures):
     clip_sample: bool = True
     unet: UNetConfig = field(default_factory=UNetConfig)
     distilled_steps: int | None = None
-    predicts_plan: bool = False
 
     def __post_init__(self) -> None:
         for name in ("t_obs", "t_pred", "latent_dim", "num_diffusion_steps", "cond_dim", "obs_hidden"):
@@ -122,8 +120,6 @@ class PolicyConfig(WindowFeatures):
         d = self.distilled_steps
         if d is not None and (isinstance(d, bool) or not isinstance(d, int) or not 1 <= d <= MAX_STEPS):
             raise ValueError(f"distilled_steps must be None or an integer in 1..{MAX_STEPS}, got {d!r}")
-        if not isinstance(self.predicts_plan, bool):
-            raise ValueError(f"predicts_plan must be true or false, got {self.predicts_plan!r}")
         if isinstance(self.unet, Mapping):
             object.__setattr__(self, "unet", UNetConfig(**self.unet))
 
@@ -380,10 +376,10 @@ class DiffusionPolicy(nn.Module):
         return self.noise_of_output(out, x_k, k)
 
     def noise_of_output(self, out: torch.Tensor, x_k: torch.Tensor, k: int | torch.Tensor) -> torch.Tensor:
-        """ε from the U-Net's output: the output itself, or, for a model whose U-Net predicts the clean plan ``x^0``
-        (``predicts_plan``: well conditioned where ``ᾱ_k`` is tiny, where ε would have to be exact to a thousandth),
-        ``ε = (x^k − √ᾱ_k x^0) / √(1 − ᾱ_k)`` (Eq. 13 solved for ε)."""
-        if not self.config.predicts_plan:
+        """ε from the U-Net's output: the output itself, or, for a few-step student (``distilled_steps``), whose U-Net
+        predicts the clean plan ``x^0`` (well conditioned where ``ᾱ_k`` is tiny, the first of its jumps, where ε
+        would have to be exact to a thousandth), ``ε = (x^k − √ᾱ_k x^0) / √(1 − ᾱ_k)`` (Eq. 13 solved for ε)."""
+        if self.config.distilled_steps is None:
             return out
         s = self.schedule
         return (x_k - coef_at(s.sqrt_alpha_bars, k, x_k) * out) / coef_at(s.sqrt_one_minus_alpha_bars, k, x_k)

@@ -17,7 +17,6 @@ from dsafe_agents.training import TrainConfig, WindowTensors, fit_stats, train_p
 from dsafe_agents.training.distill import (
     PATH_KEY,
     distillation_loss,
-    landing_slope,
     make_student,
     student_gap,
     student_schedule,
@@ -86,7 +85,7 @@ def test_teacher_paths_are_the_teacher_chain_at_the_student_steps(teacher):
 
 
 def test_distillation_brings_the_students_chain_to_the_teachers(teacher, tmp_path):
-    student = make_student(teacher, 2, predicts_plan=True)
+    student = make_student(teacher, 2)
     assert student.config.distilled_steps == 2 and isinstance(student.sampler, DDIMSampler)
     assert student.sampler.steps == 2 and own_chain(student) is student.sampler and own_chain(teacher) is None
     assert isinstance(teacher.sampler, DDPMSampler)
@@ -104,31 +103,10 @@ def test_distillation_brings_the_students_chain_to_the_teachers(teacher, tmp_pat
     assert loaded.config.distilled_steps == 2 and loaded.sampler.steps == 2
 
 
-def test_a_noise_predicting_student_starts_as_the_teachers_short_chain_and_improves(teacher):
-    student = make_student(teacher, 5, predicts_plan=False)
-    before = student_gap(student, teacher, _windows(seed=2), teacher_steps=10)
-    assert before["student"] == pytest.approx(before["teacher_5_steps"])  # the same weights, the same chain
-    paths = teacher_paths(teacher, _windows(seed=1), student_steps=5, teacher_steps=10, draws=2, seed=0)
-    train_policy(student, paths, None, TrainConfig(steps=300, batch_size=64, lr=1e-3, warmup_steps=10,
-                                                   val_every=0, progress=False),
-                 fit_normalization=False, loss=distillation_loss)
-    after = student_gap(student, teacher, _windows(seed=2), teacher_steps=10)
-    assert after["student"] < 0.8 * before["student"], (before, after)
-
-
-def test_the_landing_slope_is_the_jumps_derivative_in_noise():
-    sched = Copilot(CopilotConfig(t_obs=3, t_pred=6, use_vision=False, unet=SMALL_UNET)).schedule
-    x, eps, d = torch.randn(3, 6, 2), torch.randn(3, 6, 2), 1e-3 * torch.randn(3, 6, 2)
-    k, k_next = torch.tensor([40, 30, 10]), torch.tensor([30, 0, 5])
-    base, _ = ddim_jump(x, eps, k, k_next, sched, clip=False)
-    moved, _ = ddim_jump(x, eps + d, k, k_next, sched, clip=False)
-    assert torch.allclose(moved - base, landing_slope(x, k, k_next, sched) * d, atol=1e-5)
-
-
 def test_distillation_loss_refuses_paths_of_another_student(teacher):
     paths = teacher_paths(teacher, _windows(n=4), student_steps=5, teacher_steps=10, draws=1, seed=0)
     with pytest.raises(ValueError, match="holds 6 plans per window, a 2-step student needs 3"):
-        distillation_loss(make_student(teacher, 2, predicts_plan=True), paths.batch(slice(None)),
+        distillation_loss(make_student(teacher, 2), paths.batch(slice(None)),
                           torch.Generator())
 
 
@@ -140,7 +118,7 @@ def test_the_controller_samples_a_student_with_its_own_chain(teacher):
     evaluator = Evaluator(EvaluatorConfig(t_obs=3, t_pred=6, use_vision=False, cond_dim=16, obs_hidden=32,
                                           unet=SMALL_UNET))
     cfg = SharedAutonomyConfig().override({"runtime.onnx": False, "runtime.jit": False})
-    student = make_student(evaluator, 2, predicts_plan=True)
+    student = make_student(evaluator, 2)
     ctrl = SharedAutonomyController(student, teacher, BicycleModel.default(), config=cfg)
     assert ctrl.samplers["evaluator"].steps == 2 and ctrl.samplers["copilot"] is ctrl.sampler
     assert ctrl.sampler == cfg.sampler.build()
@@ -159,7 +137,7 @@ def test_train_student_command(tiny_store, tmp_path, capsys, usage_error):
                  "--steps", "6", "--val-every", "3", "--draws", "2", *common]) == 0
     assert "mean action distance from the teacher's plans: student" in capsys.readouterr().out
     student = DiffusionPolicy.load(out / "stu" / "student.pt")
-    assert student.KIND == "copilot" and student.config.distilled_steps == 2 and student.config.predicts_plan
+    assert student.KIND == "copilot" and student.config.distilled_steps == 2
     info = json.loads((out / "stu" / "metrics.json").read_text())
     assert info["teacher_steps"] == 10 and info["draws"] == 2 and info["gap"]["student"] > 0
     assert len(info["val_loss"]) == 2 and (out / "stu" / "loss.png").stat().st_size > 0

@@ -110,9 +110,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="steps of the teacher's DDIM chain the student learns to land on (the shipped sampler.steps)")
     stu.add_argument("--draws", type=int, default=_default(StudentJob, "draws"),
                      help="noise draws (teacher chains) per training window")
-    stu.add_argument("--predicts-noise", action="store_true",
-                     help="the student's U-Net predicts ε, as the teacher's, and starts as the teacher's own chain of "
-                          "--student-steps (default: it predicts the clean plan, what one or two jumps need)")
     stu.add_argument("--latent-cache", type=Path, default=_default(StudentJob, "latent_cache"),
                      help="folder for the precomputed latents of a store")
     _common(stu, STUDENT_TRAINING)
@@ -175,8 +172,7 @@ def _run_student(args: argparse.Namespace) -> int:
 
     try:
         job = StudentJob(teacher=args.teacher, data=args.data, student_steps=args.student_steps,
-                         teacher_steps=args.teacher_steps, draws=args.draws, predicts_plan=not args.predicts_noise,
-                         latent_cache=args.latent_cache,
+                         teacher_steps=args.teacher_steps, draws=args.draws, latent_cache=args.latent_cache,
                          **_run_settings(args))
     except ValueError as e:
         raise usage_error("train", e) from e

@@ -24,7 +24,6 @@ from typing import Any
 import torch
 
 from dsafe_agents.diffusion.sampler import DDIMSampler, ddim_jump, strided_steps
-from dsafe_agents.diffusion.sampling import coef_at
 from dsafe_agents.policy import DiffusionPolicy
 from dsafe_agents.training.data import WindowTensors
 
@@ -41,12 +40,12 @@ def student_schedule(num_steps: int, student_steps: int, teacher_steps: int) -> 
     return student
 
 
-def make_student(teacher: DiffusionPolicy, student_steps: int, *, predicts_plan: bool) -> DiffusionPolicy:
+def make_student(teacher: DiffusionPolicy, student_steps: int) -> DiffusionPolicy:
     """A copy of ``teacher`` (weights, normalisation, embedded encoder) marked as a ``student_steps`` student.
 
-    With ``predicts_plan`` its U-Net's output is read as the clean plan (the teacher's ε read so: a poor start
-    that distillation must undo); without, it starts as the teacher's own ``student_steps``-step chain."""
-    config = dataclasses.replace(teacher.config, distilled_steps=int(student_steps), predicts_plan=bool(predicts_plan))
+    Its U-Net's output is read as the clean plan (``PolicyConfig.distilled_steps``), so the teacher's ε read so is
+    a poor start that distillation undoes."""
+    config = dataclasses.replace(teacher.config, distilled_steps=int(student_steps))
     student = type(teacher)(config, teacher.stats, teacher.encoder)
     student.obs_encoder.load_state_dict(teacher.obs_encoder.state_dict())
     student.unet.load_state_dict(teacher.unet.state_dict())
@@ -93,10 +92,9 @@ def distillation_loss(student: DiffusionPolicy, batch: dict[str, torch.Tensor],
     """The error of one student jump ``x^{k_i} → x^{k_{i+1}}`` (the jump ``i`` drawn per window) from the teacher's
     ``x^{k_i}``, against the teacher's ``x^{k_{i+1}}`` (module docstring).
 
-    The error is the squared distance where the jump (clamped as the sampler clamps it) lands, in normalised plan
-    units, for a student that predicts the plan (``predicts_plan``). For an ε-predicting one it is divided by the
-    jump's slope in ε squared, :func:`landing_slope`, which is several hundred at the first jump from ``K``: an
-    error in ε then weighs as in ε-prediction, and the descent is not dominated by that one jump.
+    The error is the squared distance, in normalised plan units, to where the jump lands, clamped as the sampler
+    clamps it. The student predicts the plan (``PolicyConfig.distilled_steps``): with ε, the landing's slope in ε
+    is several hundred at the first jump from ``K``.
     """
     path = batch[PATH_KEY]
     ks = torch.tensor(strided_steps(student.schedule.K, int(student.config.distilled_steps)), device=path.device)
@@ -110,17 +108,7 @@ def distillation_loss(student: DiffusionPolicy, batch: dict[str, torch.Tensor],
     k, k_next = ks[jump], ks[jump + 1]
     eps = student.predict_noise(student.encode_condition(batch), x_k, k)
     landed, _ = ddim_jump(x_k, eps, k, k_next, student.schedule, clip=student.config.clip_sample)
-    error = (landed - target) ** 2
-    if not student.config.predicts_plan:
-        error = error / landing_slope(x_k, k, k_next, student.schedule) ** 2
-    return error.mean()
-
-
-def landing_slope(like: torch.Tensor, k: torch.Tensor, k_next: torch.Tensor, schedule: Any) -> torch.Tensor:
-    """``d x^{k'} / d ε`` of the unclamped DDIM jump ``k → k'`` (``x' = √ᾱ' x^{0|k} + √(1 − ᾱ') ε`` with Tweedie's
-    ``x^{0|k}``, Eq. 10): ``√(1 − ᾱ') − √(ᾱ'/ᾱ) √(1 − ᾱ)``, shaped to broadcast against ``like``."""
-    a_k, a_n = coef_at(schedule.alpha_bars, k, like), coef_at(schedule.alpha_bars, k_next, like)
-    return torch.sqrt(1 - a_n) - torch.sqrt(a_n / a_k) * torch.sqrt(1 - a_k)
+    return ((landed - target) ** 2).mean()
 
 
 @torch.no_grad()

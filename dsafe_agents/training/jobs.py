@@ -355,9 +355,6 @@ class StudentJob(TrainingJob):
         teacher_steps: steps of the teacher's DDIM chain that the student learns to land on (the shipped
             ``sampler.steps``); each student step must be one of its steps.
         draws: noise draws (teacher chains) per training window, >= 1.
-        predicts_plan: the student's U-Net predicts the clean plan (``PolicyConfig.predicts_plan``: what a student of
-            one or two jumps needs); False: ε, as the teacher's, so that it starts as the teacher's own chain of
-            ``student_steps``.
         latent_cache: folder for the store's precomputed latents (shared with the training jobs).
     """
 
@@ -367,13 +364,10 @@ class StudentJob(TrainingJob):
     student_steps: int = 2
     teacher_steps: int = 10
     draws: int = 2
-    predicts_plan: bool = True
     latent_cache: Path = Path("runs/latent_cache")
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not isinstance(self.predicts_plan, bool):
-            raise ValueError(f"predicts_plan must be true or false, got {self.predicts_plan!r}")
         for name in ("student_steps", "teacher_steps", "draws"):
             _int_at_least(name, getattr(self, name), 1)
         for name in ("teacher", "data", "latent_cache"):
@@ -432,8 +426,8 @@ def distill_student_job(job: StudentJob) -> dict[str, Any]:
           f"{len(train_eps)} episodes ({job.draws} per window), {len(paths.get('val', ()))} held out")
     ck = job.checkpoint({"teacher": file_key(job.teacher), "data": str(job.data.resolve()),
                          "student_steps": job.student_steps, "teacher_steps": job.teacher_steps,
-                         "draws": job.draws, "predicts_plan": job.predicts_plan, "val_fraction": job.val_fraction})
-    student = make_student(teacher, job.student_steps, predicts_plan=job.predicts_plan)
+                         "draws": job.draws, "val_fraction": job.val_fraction})
+    student = make_student(teacher, job.student_steps)
     hist = train_policy(student, paths["train"], paths.get("val"), job.train, fit_normalization=False,
                         loss=distillation_loss, desc=f"distil a {job.student_steps}-step student", checkpoint=ck)
     gap = student_gap(student, teacher, windows.get("val", windows["train"]), teacher_steps=job.teacher_steps,
