@@ -9,19 +9,21 @@ Side by side, on the same seeds and interleaved episode by episode, one wrapper 
 shipped config with the variant's overrides, then ``--set``):
 
 * ``shipped``: the shipped configuration (the recoverability trigger: no evaluator call while the human
-  drives; the U-Nets on onnxruntime);
+  drives; the U-Nets on onnxruntime; the evaluator's 2-step student, ``models.evaluator=evaluator_student.pt``);
+* ``teachers``: the shipped configuration with the evaluator teacher on the 10-step chain
+  (``models.evaluator=evaluator.pt``);
 * ``torch_jit``: the shipped configuration with the U-Nets on their torch jit traces (``runtime.onnx=false``);
 * ``risk_trigger``: the paper's risk trigger on the shipped models (``trigger.kind=risk``: 15 evaluator
   samples at every replan);
 * ``eager``: the U-Nets run eagerly by torch (``runtime.jit=false``, ``runtime.onnx=false``);
-* ``paper_chain``: the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``) and the
-  paper's guidance (``GuidanceConfig.paper()``).
+* ``paper_chain``: the teachers, the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``)
+  and the paper's guidance (``GuidanceConfig.paper()``).
 
 Printed per variant and phase: steps, median, p95 and max decision time and the share of steps over the
 control period; then each variant's median and p95 over the shipped one's.
 
 Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--steps 80] [--takeover-at 20]
-[--variants shipped,torch_jit,risk_trigger,eager,paper_chain] [--set selection.candidates=4]``
+[--variants shipped,teachers,torch_jit,risk_trigger,eager,paper_chain] [--set selection.candidates=4]``
 """
 
 from __future__ import annotations
@@ -51,12 +53,14 @@ WARM_UP_SEED = 10_000  # a track outside the timed seeds 0 .. episodes - 1
 WARM_UP_STEPS, WARM_UP_TAKEOVER = 10, 2
 SHIPPED = "shipped"
 PAPER_GUIDANCE = {f"guidance.{name}": value for name, value in asdict(GuidanceConfig.paper()).items()}
+TEACHERS = {"models.evaluator": "evaluator.pt", "models.copilot": "copilot.pt"}
 VARIANTS: dict[str, dict[str, object]] = {
     SHIPPED: {},
+    "teachers": TEACHERS,
     "torch_jit": {"runtime.onnx": False},
     "risk_trigger": {"trigger.kind": "risk"},
     "eager": {"runtime.jit": False, "runtime.onnx": False},
-    "paper_chain": {"trigger.kind": "risk", "sampler.kind": "ddpm", **PAPER_GUIDANCE},
+    "paper_chain": {**TEACHERS, "trigger.kind": "risk", "sampler.kind": "ddpm", **PAPER_GUIDANCE},
 }
 PHASES = ((False, "human drives"), (True, "assisting"))
 
