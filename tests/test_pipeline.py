@@ -13,7 +13,7 @@ from dsafe_agents.cli import main
 pytestmark = pytest.mark.slow
 
 STAGES = ["collect D_copilot", "collect D_eval", "train encoder", "fit dynamics", "train copilot",
-          "train evaluator", "eval evaluator", "eval copilot", "calibrate trigger", "drives benchmark",
+          "train evaluator", "distil evaluator student", "eval evaluator", "eval copilot", "calibrate trigger", "drives benchmark",
           "handover benchmark", "handover benchmark, forced lead"]
 
 
@@ -33,7 +33,11 @@ def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     assert "| **all** | 6 |" in manifest["metrics"]["drives"]  # six drivers, one seed each
     assert manifest["stages"]["train encoder"]["argv"][:2] == ["train", "encoder"]  # each stage's command line
     assert "| diffusion_safe |" in manifest["metrics"]["table_iii"]
+    assert manifest["stages"]["distil evaluator student"]["argv"][:2] == ["train", "student"]
+    assert manifest["stages"]["drives benchmark"]["argv"][manifest["stages"]["drives benchmark"]["argv"].index(
+        "--evaluator") + 1].endswith("evaluator_student/student.pt")  # the benchmarks run the shipped choice
     for path in ("encoder/encoder.pt", "copilot/copilot.pt", "evaluator/evaluator.pt", "bicycle.json",
+                 "evaluator_student/student.pt",
                  "trigger/trigger.json", "trigger/trigger_tradeoff.png", "drives/drives.json",
                  "handover/records.json", "handover_forced/records.json"):
         assert (out / path).stat().st_size > 0, path

@@ -9,7 +9,8 @@ skipped when its output exists and loads, so an interrupted run resumes where it
    benchmark measures a human the evaluator never saw);
 3. ``encoder/encoder.pt``: the visual autoencoder on both datasets;
 4. ``bicycle.json``: the surrogate F_hat fitted on both datasets;
-5. ``copilot/copilot.pt`` and ``evaluator/evaluator.pt``;
+5. ``copilot/copilot.pt`` and ``evaluator/evaluator.pt``, and ``evaluator_student/student.pt``, the evaluator's
+   2-step student (``dsafe train student``); the later stages run the models the shipped ``models`` section names;
 6. ``eval/``: component metrics (minADE/minAOE, rollout safety);
 7. ``trigger/``: the trigger calibrated in closed loop on validation drives (track seeds 50000+): its
    trade-off curve and the chosen operating point (``trigger.json``, ``config.json``);
@@ -43,6 +44,7 @@ class PipelineSize:
     Attributes:
         copilot_eps / eval_eps: episodes of D_copilot / D_eval.
         encoder_steps / policy_steps: optimiser steps of the encoder / of each policy.
+        student_steps: optimiser steps of the evaluator's few-step student.
         bench_eps / bench_steps: benchmark track seeds per human / step limit per episode.
         max_images: the encoder's training images.
         eval_windows: test windows of the component metrics.
@@ -57,6 +59,7 @@ class PipelineSize:
     eval_eps: int
     encoder_steps: int
     policy_steps: int
+    student_steps: int
     bench_eps: int
     bench_steps: int
     max_images: int
@@ -71,10 +74,11 @@ class PipelineSize:
 
 
 SIZES = {
-    "quick": PipelineSize(copilot_eps=6, eval_eps=8, encoder_steps=80, policy_steps=120, bench_eps=1,
+    "quick": PipelineSize(copilot_eps=6, eval_eps=8, encoder_steps=80, policy_steps=120, student_steps=20, bench_eps=1,
                           bench_steps=150, max_images=2000, eval_windows=32, calib_eps=1, calib_steps=80,
                           calib_lookaheads=(2,), calib_thresholds=(), drive_eps=1, drive_steps=80, figures=False),
-    "default": PipelineSize(copilot_eps=150, eval_eps=120, encoder_steps=2000, policy_steps=8000, bench_eps=20,
+    "default": PipelineSize(copilot_eps=150, eval_eps=120, encoder_steps=2000, policy_steps=8000, student_steps=3000,
+                            bench_eps=20,
                             bench_steps=600, max_images=20000, eval_windows=200, calib_eps=12, calib_steps=400,
                             calib_lookaheads=(0, 1, 2, 3, 4, 5), calib_thresholds=(0.5, 0.7, 0.9), drive_eps=30,
                             drive_steps=400, figures=True),
@@ -181,6 +185,14 @@ class RunPaths:
     def policy(self, role: str) -> Path:
         return self.out / role / f"{role}.pt"
 
+    def student(self, role: str) -> Path:
+        """The few-step student of ``role``'s policy (``dsafe train student``)."""
+        return self.out / f"{role}_student" / "student.pt"
+
+    def model(self, role: str, shipped_name: str) -> Path:
+        """The run's checkpoint that ships as ``shipped_name`` (``models`` section): the policy or its student."""
+        return self.student(role) if shipped_name == f"{role}_student.pt" else self.policy(role)
+
     def metrics(self, role: str) -> Path:
         return self.out / "eval" / f"eval_{role}.json"
 
@@ -268,10 +280,28 @@ def _model_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
                             ["train", role, "--data", str(data), "--encoder", str(enc), "--out", str(ckpt.parent),
                              "--steps", str(size.policy_steps), "--seed", str(s), "--latent-cache", str(cache),
                              "--device", config.device, "--no-progress"]))
+    stages.append(_student_stage(config, paths, "evaluator", Evaluator.load))
     return stages
 
 
+def _student_stage(config: PipelineConfig, paths: RunPaths, role: str, loader: Callable[[Path], Any]) -> Stage:
+    """The few-step student of ``role``'s policy, distilled on its own data."""
+    from dsafe_agents.training import TrainConfig
+    from dsafe_agents.training.jobs import STUDENT_TRAINING, StudentJob, distill_student_job
+
+    size, s = config.sizes, config.seed
+    student, teacher, data = paths.student(role), paths.policy(role), paths.data_of(role)
+    job = StudentJob(teacher=teacher, data=data, out=student.parent, latent_cache=paths.latent_cache,
+                     train=TrainConfig(**{**STUDENT_TRAINING, "steps": size.student_steps, "seed": s,
+                                          "progress": False, "device": config.device}))
+    return Stage(f"distil {role} student", lambda: loads(student, loader), lambda: distill_student_job(job),
+                 ["train", "student", "--teacher", str(teacher), "--data", str(data), "--out", str(student.parent),
+                  "--steps", str(size.student_steps), "--seed", str(s), "--latent-cache", str(paths.latent_cache),
+                  "--device", config.device, "--no-progress"])
+
+
 def _metric_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
+    from dsafe_agents.controller import SharedAutonomyConfig
     from dsafe_agents.evaluation.component_eval import ComponentEvalJob, evaluate_component
 
     size, stages = config.sizes, []
@@ -295,8 +325,10 @@ def _metric_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
         m["trigger"] = {"chosen": calibrated["chosen"], "rows": calibrated["rows"]}
 
     size = config.sizes
-    argv = ["calibrate-trigger", "--out", str(paths.trigger.parent), "--evaluator", str(paths.policy("evaluator")),
-            "--copilot", str(paths.policy("copilot")), "--dynamics", str(paths.dynamics), "--episodes",
+    shipped = SharedAutonomyConfig().models
+    argv = ["calibrate-trigger", "--out", str(paths.trigger.parent),
+            "--evaluator", str(paths.model("evaluator", shipped.evaluator)),
+            "--copilot", str(paths.model("copilot", shipped.copilot)), "--dynamics", str(paths.dynamics), "--episodes",
             str(size.calib_eps), "--max-steps", str(size.calib_steps), "--lookaheads",
             ",".join(map(str, size.calib_lookaheads)), "--thresholds", ",".join(map(str, size.calib_thresholds)),
             "--workers", str(config.workers), "--no-progress"]
@@ -305,14 +337,14 @@ def _metric_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
     return stages
 
 
-def _run_models(paths: RunPaths) -> tuple[Any, Any, Any]:
-    """The run's evaluator, copilot and surrogate."""
+def _run_models(paths: RunPaths, assist: Any) -> tuple[Any, Any, Any]:
+    """The run's evaluator, copilot and surrogate: the policies or their students, as ``assist.models`` names them."""
     from dsafe_agents.copilot import Copilot
     from dsafe_agents.evaluator import Evaluator
     from dsafe_agents.surrogate import BicycleModel
 
-    return (Evaluator.load(paths.policy("evaluator")), Copilot.load(paths.policy("copilot")),
-            BicycleModel.load(paths.dynamics))
+    return (Evaluator.load(paths.model("evaluator", assist.models.evaluator)),
+            Copilot.load(paths.model("copilot", assist.models.copilot)), BicycleModel.load(paths.dynamics))
 
 
 def _sweep(config: PipelineConfig, store: Path | None) -> Any:
@@ -344,7 +376,7 @@ def _calibrate(config: PipelineConfig, paths: RunPaths) -> dict[str, Any]:
     tmp = out / ".calibration_config.json.tmp"
     tmp.write_text(json.dumps(configuration.to_dict(cfg), indent=1, default=str) + "\n")
     tmp.replace(out / "calibration_config.json")
-    doc = calibrate(cfg, _run_models(paths), out, _sweep(config, out / "jobs"))
+    doc = calibrate(cfg, _run_models(paths, cfg.assist), out, _sweep(config, out / "jobs"))
     plots.plot_tradeoff(doc["rows"], doc["chosen"], out)
     chosen = doc["chosen"]
     print(f"[pipeline] trigger: {chosen['curve']} {chosen['parameter']} = {chosen['value']}")
@@ -367,7 +399,7 @@ def _drives(config: PipelineConfig, paths: RunPaths) -> str:
                        assist=_calibrated(paths))
     out = paths.out / "drives"
     t0 = time.perf_counter()
-    records = run_drives(cfg, _run_models(paths), _sweep(config, out / "jobs"))
+    records = run_drives(cfg, _run_models(paths, cfg.assist), _sweep(config, out / "jobs"))
     return write_drives_report(out, records, cfg, time.perf_counter() - t0)
 
 
@@ -381,7 +413,7 @@ def _benchmark(config: PipelineConfig, paths: RunPaths, folder: str, *, assist: 
     size = config.sizes
     cfg = BenchmarkConfig(episodes=size.bench_eps, humans=BENCH_HUMANS, methods=HANDOVER_METHODS,
                           max_steps=size.bench_steps, workers=config.workers, assist=assist, forced_lead=forced_lead)
-    models, out = _run_models(paths), paths.out / folder
+    models, out = _run_models(paths, assist), paths.out / folder
     t0 = time.perf_counter()
     result = run_benchmark(cfg, models, _sweep(config, out / "jobs"))
     tables = write_report(out, result, cfg, time.perf_counter() - t0)
@@ -395,7 +427,9 @@ def _benchmark_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
     from dsafe_agents.controller import SharedAutonomyConfig
 
     size = config.sizes
-    models = ["--evaluator", str(paths.policy("evaluator")), "--copilot", str(paths.policy("copilot")),
+    shipped = SharedAutonomyConfig().models
+    models = ["--evaluator", str(paths.model("evaluator", shipped.evaluator)),
+              "--copilot", str(paths.model("copilot", shipped.copilot)),
               "--dynamics", str(paths.dynamics), "--workers", str(config.workers)]
     calibrated = ["--config", str(paths.trigger.parent / "config.json")]
     drives = ["benchmark", "--episodes", str(size.drive_eps), "--drive-steps", str(size.drive_steps), "--humans", "",

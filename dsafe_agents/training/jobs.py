@@ -29,7 +29,7 @@ from dsafe_agents.training.resume import DEFAULT_EVERY, TRAIN_STATE_FILE, TrainC
 # the optimisation each job trains with unless told otherwise (the shipped models' settings)
 ENCODER_TRAINING: dict[str, Any] = {"steps": 1500, "batch_size": 64, "lr": 1e-3}
 POLICY_TRAINING: dict[str, Any] = {"steps": 3000, "batch_size": 256, "lr": 3e-3}
-STUDENT_TRAINING: dict[str, Any] = {"steps": 2000, "batch_size": 256, "lr": 3e-4}  # a fine-tune of the teacher
+STUDENT_TRAINING: dict[str, Any] = {"steps": 3000, "batch_size": 256, "lr": 1e-3}
 IMAGE_SHAPE = (96, 96, 3)  # the env's observation image
 MIN_VAL_IMAGES = 256  # held-out images of the encoder: a tenth of max_images, at least this many
 ROW_SLAB = 4096  # store rows read at once when gathering images
