@@ -55,20 +55,21 @@ def test_load_default_of_each_kind():
         DiffusionPolicy.load_default()
 
 
-def test_ship_from_a_pipeline_run_folder(tmp_path):
+def test_ship_from_a_pipeline_run_folder(tmp_path, usage_error):
     from dsafe_agents.cli import main
     from dsafe_agents.copilot import Copilot, CopilotConfig
     from dsafe_agents.diffusion.unet import UNetConfig
     from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
     from dsafe_agents.surrogate import BicycleModel
+    from dsafe_agents.training.distill import make_student
 
     torch.manual_seed(0)
     unet = UNetConfig(channels=(8, 16), n_groups=4)
     run = tmp_path / "run"
     for d in ("evaluator", "copilot", "trigger"):
         (run / d).mkdir(parents=True)
-    Evaluator(EvaluatorConfig(t_obs=4, t_pred=30, use_vision=False, num_diffusion_steps=3, unet=unet)).save(
-        run / "evaluator" / "evaluator.pt")
+    evaluator = Evaluator(EvaluatorConfig(t_obs=4, t_pred=30, use_vision=False, num_diffusion_steps=10, unet=unet))
+    evaluator.save(run / "evaluator" / "evaluator.pt")
     Copilot(CopilotConfig(t_obs=4, t_pred=15, use_vision=False, num_diffusion_steps=3, unet=unet)).save(
         run / "copilot" / "copilot.pt")
     BicycleModel().save(run / "bicycle.json")
@@ -76,19 +77,37 @@ def test_ship_from_a_pipeline_run_folder(tmp_path):
     (run / "trigger" / "config.json").write_text(json.dumps({"trigger": setting}))  # what calibrate-trigger writes
     (run / "manifest.json").write_text(json.dumps({"command": "dsafe pipeline --out run", "seed": 0}))
     out = tmp_path / "defaults"
-    assert main(["ship", "--run", str(run), "--out", str(out), "--set", "authority.rho_min=0.2"]) == 0
+    teacher = ["--set", "models.evaluator=evaluator.pt"]
+    assert main(["ship", "--run", str(run), "--out", str(out), *teacher]) == 0  # a run without a student
+    assert set(json.loads((out / "manifest.json").read_text())["files"]) == {"evaluator.pt", "copilot.pt",
+                                                                             "bicycle.json", "config.json"}
+    (run / "evaluator_student").mkdir()
+    make_student(evaluator, 2).save(run / "evaluator_student" / "student.pt")
+    assert main(["ship", "--run", str(run), "--out", str(out), "--set", "authority.rho_min=0.2",
+                 "--set", "models.evaluator=evaluator_student.pt"]) == 0
     shipped = json.loads((out / "manifest.json").read_text())
     assert shipped["built_by"] == "dsafe pipeline --out run" and shipped["pipeline"]["seed"] == 0
-    assert set(shipped["files"]) == {"evaluator.pt", "copilot.pt", "bicycle.json", "config.json"}
+    assert set(shipped["files"]) == {"evaluator.pt", "evaluator_student.pt", "copilot.pt", "bicycle.json",
+                                     "config.json"}
+    assert shipped["evaluator_student_train_info"] == {} and Evaluator.load(
+        out / "evaluator_student.pt").config.distilled_steps == 2
     config = json.loads((out / "config.json").read_text())
     trigger = config["trigger"]
     assert (trigger["kind"], trigger["consecutive"], trigger["recovery"]["lookahead"]) == ("recoverability", 2, 3)
     assert config["authority"]["rho_min"] == 0.2
     assert SharedAutonomyConfig.from_dict(config).selection == SharedAutonomyConfig().selection  # the rest as shipped
+    assert config["models"]["evaluator"] == "evaluator_student.pt"
     for name, meta in shipped["files"].items():
         assert sha256(out / name) == meta["sha256"]
     with pytest.raises(SystemExit):
         main(["ship", "--run", str(tmp_path / "nothing"), "--out", str(out)])
+    err = usage_error(["ship", "--run", str(run), "--out", str(tmp_path / "x"), "--set",
+                       "models.copilot=copilot_student.pt"])
+    assert "models.copilot='copilot_student.pt' is not among the files shipped" in err
+    assert "--set models.copilot=copilot.pt" in err and not (tmp_path / "x").exists()
+    err = usage_error(["ship", "--run", str(run), "--out", str(tmp_path / "x"),
+                       "--evaluator-student", str(run / "evaluator" / "evaluator.pt")])
+    assert "evaluator.pt: is the evaluator's teacher, not a few-step student" in err
 
 
 def test_every_config_default_is_read_from_the_shipped_file():

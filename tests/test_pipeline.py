@@ -13,8 +13,8 @@ from dsafe_agents.cli import main
 pytestmark = pytest.mark.slow
 
 STAGES = ["collect D_copilot", "collect D_eval", "train encoder", "fit dynamics", "train copilot",
-          "train evaluator", "distil evaluator student", "eval evaluator", "eval copilot", "calibrate trigger", "drives benchmark",
-          "handover benchmark", "handover benchmark, forced lead"]
+          "train evaluator", "distil evaluator student", "eval evaluator", "eval copilot", "calibrate trigger",
+          "drives benchmark", "handover benchmark", "handover benchmark, forced lead"]
 
 
 def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):

@@ -483,3 +483,37 @@ def test_play_example_scripted_keys_drive_the_keyboard_driver(tmp_path, capsys, 
     with pytest.raises(SystemExit):
         play.main(["--scripted-keys", "--script-driver", "nobody"])
     assert "--script-driver" in capsys.readouterr().err
+
+
+def test_the_history_encodes_each_image_once_per_distinct_encoder(monkeypatch):
+    import copy
+
+    from dsafe_agents.controller.history import ObservationHistory
+    from dsafe_agents.copilot import Copilot, CopilotConfig
+    from dsafe_agents.diffusion.unet import UNetConfig
+    from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
+    from dsafe_agents.models.encoder import EncoderConfig, VisualAutoencoder
+
+    torch.manual_seed(0)
+    enc = VisualAutoencoder(EncoderConfig(latent_dim=8, channels=(4, 4, 4, 4)))
+    unet = UNetConfig(channels=(8, 16), n_groups=4)
+    ev = Evaluator(EvaluatorConfig(t_obs=3, t_pred=6, latent_dim=8, unet=unet), encoder=enc)
+    cp = Copilot(CopilotConfig(t_obs=2, t_pred=4, latent_dim=8, unet=unet), encoder=copy.deepcopy(enc))
+    calls = []
+    orig = VisualAutoencoder.encode
+    monkeypatch.setattr(VisualAutoencoder, "encode", lambda self, images: calls.append(self) or orig(self, images))
+    obs = {"image": np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8),
+           "state": np.zeros(5, np.float32)}
+    shared = ObservationHistory([ev, cp])  # two encoder objects, the same weights: one encoding per image
+    shared.record_observation(obs)
+    assert len(calls) == 1 and enc.training is False
+    assert np.array_equal(shared.window(cp, with_actions=False)[0]["latent"][-1],
+                          cp.encoder.encode(obs["image"][None])[0].numpy())
+    with torch.no_grad():
+        cp.encoder.enc_fc.bias.add_(1.0)
+    calls.clear()
+    ObservationHistory([ev, cp]).record_observation(obs)  # different weights: each encodes
+    assert len(calls) == 2
+    enc.train()
+    enc.encode(obs["image"][None])
+    assert enc.training  # encode leaves a module in training mode as it found it

@@ -1,7 +1,8 @@
 """The observation history: the windows ``O_t`` and ``A^H_t`` the models condition on (paper Sec. II-C).
 
 The history keeps the last ``t_obs`` states, the visual latents of the same steps (each image is
-encoded once per encoder, however many models share it) and the human's past actions. A window is
+encoded once per encoder, however many models share it: models whose encoders have the same weights when
+the history is built share one) and the human's past actions. A window is
 padded at the start of an episode by repeating the first frame (and the first action), as the
 training windows are.
 """
@@ -31,23 +32,26 @@ class ObservationHistory:
     def __init__(self, models: Sequence[Any]) -> None:
         self.models = list(models)
         self.length = max(int(m.config.t_obs) for m in self.models)
-        self.encoders: list[Any] = []
+        self.encoders: dict[str, Any] = {}  # fingerprint of the weights -> the encoder that encodes for all
+        self._key: dict[int, str] = {}  # id of each model's encoder -> its fingerprint
         for m in self.models:
             enc = getattr(m, "encoder", None)
-            if _uses_vision(m) and enc is not None and all(enc is not e for e in self.encoders):
-                self.encoders.append(enc)
+            if _uses_vision(m) and enc is not None and id(enc) not in self._key:
+                key = enc.fingerprint() if hasattr(enc, "fingerprint") else str(id(enc))
+                self._key[id(enc)] = key
+                self.encoders.setdefault(key, enc)
         self.reset()
 
     def reset(self) -> None:
         self.states: deque[np.ndarray] = deque(maxlen=self.length)
         self.actions: deque[np.ndarray] = deque(maxlen=self.length)
-        self.latents: dict[int, deque[np.ndarray]] = {id(e): deque(maxlen=self.length) for e in self.encoders}
+        self.latents: dict[str, deque[np.ndarray]] = {k: deque(maxlen=self.length) for k in self.encoders}
 
     def record_observation(self, observation: dict[str, np.ndarray]) -> None:
         """Append one observation ``{"image", "state"}``: its state and one latent per encoder."""
         self.states.append(np.asarray(observation["state"], dtype=np.float32))
-        for enc in self.encoders:
-            self.latents[id(enc)].append(enc.encode(observation["image"][None])[0].numpy())
+        for key, enc in self.encoders.items():
+            self.latents[key].append(enc.encode(observation["image"][None])[0].numpy())
 
     def record_action(self, action: np.ndarray) -> None:
         """Append the human's action of the step just taken."""
@@ -66,7 +70,7 @@ class ObservationHistory:
             enc = getattr(model, "encoder", None)
             if enc is None:
                 raise ValueError(f"{type(model).__name__} conditions on vision but has no embedded encoder")
-            w["latent"] = _last(self.latents[id(enc)], t)
+            w["latent"] = _last(self.latents[self._key[id(enc)]], t)
         actions = None
         if with_actions and getattr(model.config, "use_action_history", False):
             actions = _last(self.actions, t)

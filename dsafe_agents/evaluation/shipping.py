@@ -120,7 +120,7 @@ def _students(students: dict[str, Path], classes: dict[str, Any]) -> dict[str, t
             raise ValueError(f"a student's role must be one of {sorted(classes)}, got {role!r}")
         model = classes[role].load(path)
         if model.config.distilled_steps is None:
-            raise ValueError(f"{path}: is a {role} teacher, not a few-step student (`dsafe train student`)")
+            raise ValueError(f"{path}: is the {role}'s teacher, not a few-step student (`dsafe train student`)")
         out[f"{role}_student.pt"] = (model, Path(path))
     return out
 
@@ -155,7 +155,7 @@ def ship(
     for role in ("evaluator", "copilot"):
         if getattr(config.models, role) not in shipping:
             raise ValueError(f"config models.{role}={getattr(config.models, role)!r} is not among the files shipped "
-                             f"({', '.join(shipping)})")
+                             f"({', '.join(shipping)}): pass its student, or --set models.{role}={role}.pt")
     out.mkdir(parents=True, exist_ok=True)
     files = {}
     for name, (model, src) in shipping.items():

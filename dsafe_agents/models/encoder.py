@@ -8,6 +8,7 @@ per control step.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -97,10 +98,21 @@ class VisualAutoencoder(nn.Module):
         x = images_to_tensor(images)
         dev = next(self.parameters()).device
         was = self.training
-        self.eval()
+        if was:  # switching modes walks every submodule: a millisecond per control step when done needlessly
+            self.eval()
         out = torch.cat([self.encode_tensor(x[i : i + batch_size].to(dev)) for i in range(0, x.shape[0], batch_size)])
-        self.train(was)
+        if was:
+            self.train()
         return out.to(x.device)
+
+    def fingerprint(self) -> str:
+        """A sha1 of the weights: the same encoder, standalone or embedded in a policy, has one fingerprint (the
+        latent cache's key; the observation history encodes each image once per fingerprint)."""
+        h = hashlib.sha1()
+        for k, v in sorted(self.state_dict().items()):
+            h.update(k.encode())
+            h.update(v.detach().cpu().contiguous().numpy().tobytes())
+        return h.hexdigest()
 
     def to_payload(self, train_info: dict[str, Any] | None = None) -> dict[str, Any]:
         """The checkpoint dict (plain config + tensors), also embedded in policy checkpoints."""

@@ -142,21 +142,12 @@ def file_key(path: Path) -> str:
     return f"{p}|{st.st_size}|{st.st_mtime_ns}"
 
 
-def encoder_fingerprint(encoder: Any) -> str:
-    """A hash of the encoder's weights: the same encoder, standalone or embedded in a policy, has one key."""
-    h = hashlib.sha1()
-    for k, v in sorted(encoder.state_dict().items()):
-        h.update(k.encode())
-        h.update(v.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
-
-
 def store_latents(encoder: Any, root: Any, store_path: Path, cache_dir: Path, progress: bool = False) -> np.ndarray:
     """Latents of every row of a demonstration store (cached, keyed by the weights, see :func:`cached_latents`)."""
     images = root["data/image"]
     ends = np.asarray(root["meta/episode_ends"][:])
     total = int(ends[-1]) if len(ends) else 0
-    enc_key = encoder_fingerprint(encoder)
+    enc_key = encoder.fingerprint()
     store_key = f"{Path(store_path).resolve()}|{total}|{hashlib.sha1(ends.tobytes()).hexdigest()}"
     z = cached_latents(encoder, enc_key, _Rows(images, total), store_key, cache_dir, progress)
     return z

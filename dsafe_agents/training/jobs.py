@@ -307,7 +307,7 @@ def train_policy_job(job: PolicyJob) -> dict[str, Any]:
     from dsafe_agents.data.store import episode_ranges, open_store
     from dsafe_agents.data.windows import WindowDataset, split_episodes
     from dsafe_agents.models import VisualAutoencoder
-    from dsafe_agents.training.data import WindowTensors, encoder_fingerprint, store_latents
+    from dsafe_agents.training.data import WindowTensors, store_latents
     from dsafe_agents.training.figures import loss_plot
 
     job.check_state()
@@ -326,7 +326,7 @@ def train_policy_job(job: PolicyJob) -> dict[str, Any]:
     print(f"{job.role}: {len(train)} training windows from {len(train_eps)} episodes, "
           f"{0 if val is None else len(val)} validation windows from {len(val_eps)} episodes")
     ck = job.checkpoint({"data": str(job.data.resolve()), "backbone": job.backbone,
-                         "encoder": None if encoder is None else encoder_fingerprint(encoder),
+                         "encoder": None if encoder is None else encoder.fingerprint(),
                          "val_fraction": job.val_fraction, "train_episodes": train_eps, "val_episodes": val_eps})
     torch.manual_seed(job.train.seed)
     policy, fit = _untrained_policy(job, pcfg, encoder)
