@@ -1,4 +1,4 @@
-"""Train the visual encoder, the evaluator or the copilot on demonstration stores (Sec. II-C, II-G).
+"""Train the visual encoder, the evaluator, the copilot or a few-step student on demonstration stores (Sec. II-C, II-G).
 
 ``dsafe train encoder --data data/eval.zarr data/copilot.zarr --out runs/encoder``
 trains the autoencoder (MSE), reports the held-out reconstruction MSE and saves
@@ -8,7 +8,10 @@ data/eval.zarr --encoder runs/encoder/encoder.pt --out runs/evaluator`` (and
 (cached under ``--latent-cache``), trains the diffusion policy by
 ε-prediction with AdamW, cosine LR with warm-up and EMA, validates on held-out
 episodes and saves ``evaluator.pt`` / ``copilot.pt`` (EMA weights, config,
-normalisation, the embedded encoder) with ``metrics.json`` and ``loss.png``.
+normalisation, the embedded encoder) with ``metrics.json`` and ``loss.png``. ``dsafe train student
+--teacher runs/evaluator/evaluator.pt --data data/eval.zarr --out runs/evaluator_student`` distils a
+trained evaluator or copilot into a chain of ``--student-steps`` DDIM jumps that lands where its
+``--teacher-steps`` chain does (``dsafe_agents/training/distill.py``) and saves ``student.pt``.
 
 Training resumes: every ``--checkpoint-every`` steps, and when interrupted (Ctrl-C, SIGTERM),
 the full training state goes to ``--out/train_state.pt`` (atomic). The same command run again
