@@ -16,8 +16,9 @@ from dsafe_agents.surrogate import BicycleModel
 
 BASELINE_KINDS = (LSTMGMM, BehaviorTransformer)  # importing the classes registers their checkpoint kinds
 ROLES = {"evaluator": Evaluator, "copilot": Copilot}
-# per role, the checkpoints `dsafe ship` may write: the teacher and its few-step student (`dsafe train student`)
-SHIPPED_CHECKPOINTS = {role: (f"{role}.pt", f"{role}_student.pt") for role in ROLES}
+# per role, the checkpoints `dsafe ship` may write: the evaluator and its few-step student (`dsafe train student`), the
+# copilot (a copilot's student also partially diffuses from k_rho < K, which it is not distilled for)
+SHIPPED_CHECKPOINTS = {"evaluator": ("evaluator.pt", "evaluator_student.pt"), "copilot": ("copilot.pt",)}
 
 
 def load_baseline(path: str | os.PathLike, role: str | None = None) -> BaselinePolicy:

@@ -101,10 +101,12 @@ def test_ship_from_a_pipeline_run_folder(tmp_path, usage_error):
         assert sha256(out / name) == meta["sha256"]
     with pytest.raises(SystemExit):
         main(["ship", "--run", str(tmp_path / "nothing"), "--out", str(out)])
-    err = usage_error(["ship", "--run", str(run), "--out", str(tmp_path / "x"), "--set",
-                       "models.copilot=copilot_student.pt"])
-    assert "models.copilot='copilot_student.pt' is not among the files shipped" in err
-    assert "--set models.copilot=copilot.pt" in err and not (tmp_path / "x").exists()
+    (run / "evaluator_student" / "student.pt").rename(run / "elsewhere.pt")
+    err = usage_error(["ship", "--run", str(run), "--out", str(tmp_path / "x")])  # the config names the student
+    assert "models.evaluator='evaluator_student.pt' is not among the files shipped" in err
+    assert "--set models.evaluator=evaluator.pt" in err and not (tmp_path / "x").exists()
+    with pytest.raises(ValueError, match="models.copilot must be one of"):
+        SharedAutonomyConfig().override({"models.copilot": "copilot_student.pt"})
     err = usage_error(["ship", "--run", str(run), "--out", str(tmp_path / "x"),
                        "--evaluator-student", str(run / "evaluator" / "evaluator.pt")])
     assert "evaluator.pt: is the evaluator's teacher, not a few-step student" in err

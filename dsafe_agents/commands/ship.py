@@ -1,7 +1,7 @@
 """Export trained models as the package's shipped defaults (half precision) with their configuration and manifest.
 
 Writes ``evaluator.pt``, ``copilot.pt`` (float16 payloads, loaded back into float32 weights), their few-step
-students ``evaluator_student.pt`` / ``copilot_student.pt`` when given (``dsafe train student``),
+student ``evaluator_student.pt`` when given (``dsafe train student``),
 ``bicycle.json``, ``config.json`` (the shared-autonomy configuration the models ship with: the current
 shipped one, with ``--config`` and ``--set`` on top, e.g. the ``config.json`` of ``dsafe
 calibrate-trigger``) and ``manifest.json`` into ``--out`` (default: the package's
@@ -27,10 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--copilot", type=Path, default=None, help="copilot checkpoint (default: the run's)")
     parser.add_argument("--dynamics", type=Path, default=None,
                         help="fitted bicycle-model JSON (default: the run's)")
-    for role in ("evaluator", "copilot"):
-        parser.add_argument(f"--{role}-student", type=Path, default=None,
-                            help=f"a few-step student of the {role} (`dsafe train student`), shipped as "
-                                 f"{role}_student.pt (default: the run's {role}_student/student.pt, if it has one)")
+    parser.add_argument("--evaluator-student", type=Path, default=None,
+                        help="a few-step student of the evaluator (`dsafe train student`), shipped as "
+                             "evaluator_student.pt (default: the run's evaluator_student/student.pt, if it has one)")
     add_config_arguments(parser)
     parser.add_argument("--out", type=Path, default=DEFAULTS_DIR,
                         help="the folder to write (default: the package's dsafe_agents/defaults)")
@@ -57,10 +56,9 @@ def run(args: argparse.Namespace) -> int:
         args.evaluator = args.evaluator or args.run / "evaluator" / "evaluator.pt"
         args.copilot = args.copilot or args.run / "copilot" / "copilot.pt"
         args.dynamics = args.dynamics or args.run / "bicycle.json"
-        for role in ("evaluator", "copilot"):
-            found = args.run / f"{role}_student" / "student.pt"
-            if getattr(args, f"{role}_student") is None and found.exists():
-                setattr(args, f"{role}_student", found)
+        found = args.run / "evaluator_student" / "student.pt"
+        if args.evaluator_student is None and found.exists():
+            args.evaluator_student = found
         calibrated = args.run / "trigger" / "config.json"
         if args.config is None and calibrated.exists():
             args.config = calibrated
@@ -73,8 +71,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         manifest = ship(args.out, evaluator=args.evaluator, copilot=args.copilot, dynamics=args.dynamics,
                         config=config, built_by=args.built_by, metrics=metrics, pipeline=pipeline,
-                        students={role: getattr(args, f"{role}_student") for role in ("evaluator", "copilot")
-                                  if getattr(args, f"{role}_student") is not None})
+                        students={} if args.evaluator_student is None else {"evaluator": args.evaluator_student})
     except (ValueError, FileNotFoundError) as e:
         raise usage_error("ship", e) from e
     print(json.dumps({k: manifest[k] for k in ("files", "total_bytes", "quick_check")}, indent=1))

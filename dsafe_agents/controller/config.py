@@ -53,7 +53,8 @@ class ModelsConfig:
         evaluator: ``evaluator.pt``, the teacher, sampled with the ``sampler`` section's chain, or
             ``evaluator_student.pt``, its few-step student, sampled with its own chain (``dsafe train student``,
             :mod:`dsafe_agents.training.distill`).
-        copilot: ``copilot.pt`` or ``copilot_student.pt``, likewise.
+        copilot: ``copilot.pt`` (a copilot's student, benchmarked with ``--copilot PATH``, is not shipped: partial
+            diffusion starts its chain at ``k_ρ < K``, where it was not distilled).
     """
 
     evaluator: str = shipped_field("models.evaluator")

@@ -117,7 +117,7 @@ def _students(students: dict[str, Path], classes: dict[str, Any]) -> dict[str, t
     out = {}
     for role, path in students.items():
         if role not in classes:
-            raise ValueError(f"a student's role must be one of {sorted(classes)}, got {role!r}")
+            raise ValueError(f"only the {' and '.join(sorted(classes))} ship a student, got one for {role!r}")
         model = classes[role].load(path)
         if model.config.distilled_steps is None:
             raise ValueError(f"{path}: is the {role}'s teacher, not a few-step student (`dsafe train student`)")
@@ -139,9 +139,10 @@ def ship(
 ) -> dict[str, Any]:
     """Write the defaults folder ``out`` (module docstring) and return its manifest.
 
-    ``students`` maps a role (``evaluator``, ``copilot``) to the checkpoint of its few-step student (``dsafe train
-    student``), shipped as ``<role>_student.pt``. The ``models`` section of ``config`` may name only files shipped
-    here. Every input is loaded and checked before anything is written; each file is replaced atomically.
+    ``students`` maps a role to the checkpoint of its few-step student (``dsafe train student``), shipped as
+    ``<role>_student.pt`` (the evaluator's: :data:`~dsafe_agents.policies.SHIPPED_CHECKPOINTS`). The ``models``
+    section of ``config`` may name only files shipped here. Every input is loaded and checked before anything is
+    written; each file is replaced atomically.
     """
     from dsafe_agents.copilot import Copilot
     from dsafe_agents.evaluator import Evaluator
@@ -151,7 +152,7 @@ def ship(
     ev, cp = Evaluator.load(evaluator), Copilot.load(copilot)
     BicycleModel.load(dynamics)  # refuse a bad surrogate file before writing anything
     shipping = {"evaluator.pt": (ev, evaluator), "copilot.pt": (cp, copilot),
-                **_students(students or {}, {"evaluator": Evaluator, "copilot": Copilot})}
+                **_students(students or {}, {"evaluator": Evaluator})}
     for role in ("evaluator", "copilot"):
         if getattr(config.models, role) not in shipping:
             raise ValueError(f"config models.{role}={getattr(config.models, role)!r} is not among the files shipped "
