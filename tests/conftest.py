@@ -29,6 +29,31 @@ def centerline_store(path, *, episodes: int, max_steps: int):
     return path
 
 
+@pytest.fixture
+def sigint_at_update(monkeypatch):
+    """``arm(n)``: a Ctrl-C (SIGINT) right after the n-th EMA update of the training loop, inside step n;
+    ``arm(None)`` restores the loop."""
+    import signal
+
+    from dsafe_agents.training import EMA
+
+    orig, calls = EMA.update, [0]
+
+    def update(self, model):
+        orig(self, model)
+        calls[0] += 1
+        if calls[0] == at[0]:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    at = [None]
+
+    def arm(n):
+        at[0], calls[0] = n, 0
+        monkeypatch.setattr(EMA, "update", orig if n is None else update)
+
+    return arm
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _one_thread():
     """Small tensors on a shared 2-core machine: one torch thread is the fastest and the kindest."""

@@ -149,12 +149,9 @@ def test_train_student_command(tiny_store, tmp_path, capsys, usage_error):
     assert "is already a 2-step student" in err
 
 
-def test_an_interrupted_student_resumes_to_the_weights_of_an_uninterrupted_run(tiny_store, tmp_path, monkeypatch,
+def test_an_interrupted_student_resumes_to_the_weights_of_an_uninterrupted_run(tiny_store, tmp_path, sigint_at_update,
                                                                                capsys):
-    import signal
-
     from dsafe_agents.cli import main
-    from dsafe_agents.training import EMA
 
     common = ["--val-fraction", "0.34", "--no-progress", "--latent-cache", str(tmp_path / "cache")]
     assert main(["train", "copilot", "--data", str(tiny_store), "--out", str(tmp_path / "cop"), "--no-vision",
@@ -162,18 +159,10 @@ def test_an_interrupted_student_resumes_to_the_weights_of_an_uninterrupted_run(t
     args = ["train", "student", "--teacher", str(tmp_path / "cop" / "copilot.pt"), "--data", str(tiny_store),
             "--steps", "8", "--batch-size", "16", "--val-every", "4", "--checkpoint-every", "2", *common]
     assert main([*args, "--out", str(tmp_path / "whole")]) == 0
-    orig, calls = EMA.update, [0]
-
-    def update(self, model):
-        orig(self, model)
-        calls[0] += 1
-        if calls[0] == 5:
-            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C inside step 5
-
-    monkeypatch.setattr(EMA, "update", update)
+    sigint_at_update(5)  # Ctrl-C inside step 5
     assert main([*args, "--out", str(tmp_path / "cut")]) == 130
     assert "SIGINT after step 5 of 8" in capsys.readouterr().err
-    monkeypatch.setattr(EMA, "update", orig)
+    sigint_at_update(None)
     assert main([*args, "--resume", "--out", str(tmp_path / "cut")]) == 0
     whole, cut = (DiffusionPolicy.load(tmp_path / d / "student.pt") for d in ("whole", "cut"))
     assert all(torch.equal(a, b) for a, b in zip(whole.state_dict().values(), cut.state_dict().values(), strict=True))

@@ -287,36 +287,24 @@ def test_train_killed_by_sigkill_and_rerun_ends_on_the_same_weights(tiny_store, 
     assert not (out / "train_state.pt").exists()
 
 
-def test_train_interrupted_saves_its_step_and_resume_flags(tiny_store, resume_ref, tmp_path, monkeypatch, capsys,
+def test_train_interrupted_saves_its_step_and_resume_flags(tiny_store, resume_ref, tmp_path, sigint_at_update, capsys,
                                                           usage_error):
-    import signal
-
     from dsafe_agents.cli import main
-    from dsafe_agents.training import EMA
 
     args, ref, out = _resume_args(tiny_store), resume_ref, tmp_path / "run"
     assert re.search(r"no saved training state .*train_state\.pt", usage_error([*args, "--resume", "--out", str(out)]))
     assert not out.exists()
-    orig, calls = EMA.update, [0]
-
-    def update(self, model):
-        orig(self, model)
-        calls[0] += 1
-        if calls[0] == 12:
-            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C inside step 12
-
-    monkeypatch.setattr(EMA, "update", update)
+    sigint_at_update(12)  # Ctrl-C inside step 12
     assert main([*args, "--out", str(out)]) == 130
     assert "SIGINT after step 12 of 20" in capsys.readouterr().err
-    monkeypatch.setattr(EMA, "update", orig)
+    sigint_at_update(None)
     assert torch.load(out / "train_state.pt", weights_only=True)["step"] == 12
     assert main([*args, "--resume", "--out", str(out)]) == 0
     assert _same_checkpoint_weights(out / "copilot.pt", ref / "copilot.pt")
     assert json.loads((out / "metrics.json").read_text())["resumed_at"] == [12]
-    monkeypatch.setattr(EMA, "update", update)
-    calls[0] = 0
+    sigint_at_update(12)
     assert main([*args, "--out", str(out)]) == 130
-    monkeypatch.setattr(EMA, "update", orig)
+    sigint_at_update(None)
     assert main([*args, "--restart", "--out", str(out)]) == 0  # starts over: no resume
     assert "resumed_at" not in json.loads((out / "metrics.json").read_text())
     assert _same_checkpoint_weights(out / "copilot.pt", ref / "copilot.pt")

@@ -162,9 +162,7 @@ def _run_policy(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise usage_error("train", e) from e
     info = _train(train_policy_job, job)
-    vl = info["val_loss"][-1][1] if info["val_loss"] else float("nan")
-    print(f"final train loss {info['train_loss'][-1][1]:.4f}, validation loss (EMA) {vl:.4f}, "
-          f"wall {info['wall_s']:.0f} s")
+    _print_losses(info, digits=4)
     print(f"wrote {job.checkpoint_path}")
     return 0
 
@@ -180,12 +178,17 @@ def _run_student(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise usage_error("train", e) from e
     info = _train(distill_student_job, job)
-    vl = info["val_loss"][-1][1] if info["val_loss"] else float("nan")
-    print(f"final train loss {info['train_loss'][-1][1]:.5f}, validation loss (EMA) {vl:.5f}, "
-          f"wall {info['wall_s']:.0f} s")
+    _print_losses(info, digits=5)
     print(describe(info["gap"]))
     print(f"wrote {job.checkpoint_path}")
     return 0
+
+
+def _print_losses(info: dict[str, Any], *, digits: int) -> None:
+    """The last training and validation losses of a policy run's history, and its wall time."""
+    vl = info["val_loss"][-1][1] if info["val_loss"] else float("nan")
+    print(f"final train loss {info['train_loss'][-1][1]:.{digits}f}, validation loss (EMA) {vl:.{digits}f}, "
+          f"wall {info['wall_s']:.0f} s")
 
 
 RUNS = {"encoder": _run_encoder, "student": _run_student}  # the policies' roles run _run_policy

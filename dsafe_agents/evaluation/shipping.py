@@ -112,13 +112,16 @@ def _file_entry(path: Path, source: Any) -> dict[str, Any]:
     return {"source": str(source), "bytes": path.stat().st_size, "sha256": sha256(path)}
 
 
-def _students(students: dict[str, Path], classes: dict[str, Any]) -> dict[str, tuple[Any, Path]]:
+def _students(students: dict[str, Path]) -> dict[str, tuple[Any, Path]]:
     """``{<role>_student.pt: (model, source)}`` for the students to ship, each loaded and checked to be one."""
+    from dsafe_agents.policies import ROLES, SHIPPED_CHECKPOINTS
+
     out = {}
     for role, path in students.items():
-        if role not in classes:
-            raise ValueError(f"only the {' and '.join(sorted(classes))} ship a student, got one for {role!r}")
-        model = classes[role].load(path)
+        if f"{role}_student.pt" not in SHIPPED_CHECKPOINTS.get(role, ()):
+            shipping = [r for r, names in SHIPPED_CHECKPOINTS.items() if f"{r}_student.pt" in names]
+            raise ValueError(f"only the {' and '.join(shipping)} ship a student, got one for {role!r}")
+        model = ROLES[role].load(path)
         if model.config.distilled_steps is None:
             raise ValueError(f"{path}: is the {role}'s teacher, not a few-step student (`dsafe train student`)")
         out[f"{role}_student.pt"] = (model, Path(path))
@@ -152,7 +155,7 @@ def ship(
     ev, cp = Evaluator.load(evaluator), Copilot.load(copilot)
     BicycleModel.load(dynamics)  # refuse a bad surrogate file before writing anything
     shipping = {"evaluator.pt": (ev, evaluator), "copilot.pt": (cp, copilot),
-                **_students(students or {}, {"evaluator": Evaluator})}
+                **_students(students or {})}
     for role in ("evaluator", "copilot"):
         if getattr(config.models, role) not in shipping:
             raise ValueError(f"config models.{role}={getattr(config.models, role)!r} is not among the files shipped "
