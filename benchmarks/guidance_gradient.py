@@ -5,7 +5,8 @@ One ``SafetyTerm.gradient`` call for the copilot's batch of candidate plans (``s
 with the car under way, the shipped surrogate ``F_hat``, the shipped copilot's action normaliser and the shipped
 guidance settings. Side by side, interleaved call by call on the same plans:
 
-* ``adjoint``: the library's gradient (the rollout and its explicit reverse pass, in numpy);
+* ``adjoint``: the library's gradient (the rollout and its explicit reverse pass, in numpy), with the
+  conversion of the estimate to numpy and back that a reverse step pays;
 * ``autograd``: the reference, ``torch.autograd.grad`` of ``safety_cost`` through the same rollout and certificate;
 * ``forward``: ``safety_cost`` alone under ``torch.no_grad`` (the rollout and the certificate, no gradient), the
   part of either that no backward pass can save.
@@ -32,7 +33,7 @@ import dsafe_env  # noqa: E402,F401
 from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.copilot import Copilot  # noqa: E402
 from dsafe_agents.defaults import DEFAULTS_DIR, verify_shipped  # noqa: E402
-from dsafe_agents.guidance import SafetyTerm, safety_cost  # noqa: E402
+from dsafe_agents.guidance import Guidance, SafetyTerm, safety_cost  # noqa: E402
 from dsafe_agents.surrogate import BicycleModel  # noqa: E402
 
 TORCH_THREADS = 1  # the fastest setting on the project's 2-core machines
@@ -83,8 +84,9 @@ def main() -> None:
                       prev_action=torch.tensor(PREV_ACTION), hinge=guide.hinge)
     gen = torch.Generator().manual_seed(args.seed)
     x = torch.rand(args.candidates, copilot.config.t_pred, 2, generator=gen) * 2 - 1
-    variants = {"adjoint": term.gradient, "autograd": lambda p: autograd_gradient(term, p),
-                "forward": lambda p: forward_cost(term, p)}
+    as_plan = Guidance([term], copilot.unnormalize_actions).estimate  # the numpy estimate the terms take
+    variants = {"adjoint": lambda p: torch.from_numpy(term.gradient(as_plan(p))),
+                "autograd": lambda p: autograd_gradient(term, p), "forward": lambda p: forward_cost(term, p)}
     print(f"config: {vars(args)}, {args.candidates} plans x {copilot.config.t_pred} steps, guidance {guide}, "
           f"torch threads {TORCH_THREADS}, torch {torch.__version__}")
     diff = float((variants["adjoint"](x) - variants["autograd"](x)).abs().max())

@@ -2,15 +2,17 @@
 
 At every reverse step the sampler hands the guidance the noisy plan ``x^k`` and the Tweedie estimate
 of the clean plan ``x^{0|k}`` (Eq. 10); the guidance returns a step that is added to the posterior mean
-(Eq. 12). :class:`Guidance` is a sum of small terms, each a callable ``(x0_hat, k) -> step``:
+(Eq. 12). :class:`Guidance` is a sum of small terms, each a callable ``(estimate, k) -> step`` on the
+estimate as float64 numpy (:class:`PlanEstimate`):
 
 * :class:`SafetyTerm`, the paper's ``λ(k) ∇J_safe``: the estimate is rolled out from the current state
   through the surrogate ``F_hat``, ``J_safe`` (Eq. 5) is the certificate summed along the rollout (bilinear
   interpolation), and its gradient (Alg. 1, lines 8-10) is the reverse-mode adjoint written out: the
-  certificate's bilinear slope at each rolled-out position (``SafetyCertificate.value_and_gradient_torch``)
-  carried back through the rollout (``BicycleModel.rollout_and_vjp``), so a guidance call is one rollout
-  without an autograd graph and a short explicit backward pass, both in numpy, where these few hundred
-  numbers cost a quarter of torch's per-operation overhead. A certificate or surrogate without those
+  certificate's bilinear slope at each rolled-out position (``SafetyCertificate.value_and_gradient``)
+  carried back through the rollout (:meth:`~dsafe_agents.surrogate.BicycleModel.plan_rollout`, whose start
+  is computed once per replan), so a guidance call is one rollout without an autograd graph and a short
+  explicit backward pass, both in numpy, where these few hundred numbers cost a fraction of torch's
+  per-operation overhead. A certificate or surrogate without those
   methods (a stand-in) is differentiated by autograd through ``value_torch`` and ``rollout``.
 * :class:`SmoothnessTerm`, beyond the paper: ``-μ ∇S`` with ``S`` the plan's squared action steps, the
   steps whose norms Eq. 15 averages.
@@ -39,10 +41,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from dsafe_agents.defaults import shipped_field
-from dsafe_agents.risk import finite_plans, rollout_positions
+from dsafe_agents.risk import rollout_positions
 
 SMOOTHNESS_STABILITY = 2.0  # μ times S's largest curvature must stay under this for a stable descent step
 SMOOTHNESS_CURVATURE = 10.0  # a bound on S's largest curvature in normalised units (Gershgorin, with margin)
@@ -133,9 +136,24 @@ def affine_slope(unnormalize: Callable, like: torch.Tensor) -> torch.Tensor:
     return unnormalize(torch.ones_like(like)) - unnormalize(torch.zeros_like(like))
 
 
+@dataclass(frozen=True)
+class PlanEstimate:
+    """The Tweedie estimate ``x^{0|k}`` a guidance term is given, in float64 numpy.
+
+    Attributes:
+        x: the estimate in normalised action units ``(B, T, 2)``.
+        actions: ``unnormalize(x)``, real action units.
+        slope: ``d actions / d x``, the affine map's diagonal Jacobian (:func:`affine_slope`), shaped like ``x``.
+    """
+
+    x: np.ndarray
+    actions: np.ndarray
+    slope: np.ndarray
+
+
 def _has_adjoint(certificate: Any, dynamics: Any) -> bool:
     """Whether the certificate and the surrogate give their gradients without autograd (the library's do)."""
-    return hasattr(certificate, "value_and_gradient_torch") and hasattr(dynamics, "rollout_and_vjp")
+    return hasattr(certificate, "value_and_gradient") and hasattr(dynamics, "plan_rollout")
 
 
 class SafetyTerm:
@@ -147,42 +165,37 @@ class SafetyTerm:
         self.certificate, self.dynamics, self.state = certificate, dynamics, state
         self.unnormalize, self.num_steps = unnormalize, int(num_steps)
         self.scale, self.normalize, self.prev_action, self.hinge = scale, normalize, prev_action, hinge
+        self.rollout = dynamics.plan_rollout(state, prev_action) if _has_adjoint(certificate, dynamics) else None
 
-    def gradient(self, x0_hat: torch.Tensor) -> torch.Tensor:
+    def gradient(self, plan: PlanEstimate) -> np.ndarray:
         """``∇_{x^{0|k}} J_safe`` (Eq. 5) for each plan of the batch: the adjoint of the rollout and the
         certificate (module docstring), or autograd for a certificate or surrogate without one."""
-        if not _has_adjoint(self.certificate, self.dynamics):
-            return self._autograd_gradient(x0_hat)
-        with torch.no_grad():
-            x = x0_hat.detach()
-            plans = finite_plans(self.unnormalize(x))
-            state = torch.as_tensor(self.state, dtype=torch.float32)
-            prev = None if self.prev_action is None else torch.as_tensor(self.prev_action, dtype=torch.float32)
-            poses, vjp = self.dynamics.rollout_and_vjp(state, plans, prev)
-            v, dv = self.certificate.value_and_gradient_torch(poses[..., :2])
-            if self.hinge is not None:  # min(V - h, 0) passes V's gradient where V - h <= 0
-                dv = torch.where((v - self.hinge <= 0.0)[..., None], dv, 0.0)
-            return (vjp(dv) * affine_slope(self.unnormalize, x)).to(x.dtype)
+        if self.rollout is None:
+            return self._autograd_gradient(plan)
+        poses, vjp = self.rollout(plan.actions)
+        v, dv = self.certificate.value_and_gradient(poses[..., :2])
+        if self.hinge is not None:  # min(V - h, 0) passes V's gradient where V - h <= 0
+            dv = np.where((v - self.hinge <= 0.0)[..., None], dv, 0.0)
+        return vjp(dv) * plan.slope
 
-    def _autograd_gradient(self, x0_hat: torch.Tensor) -> torch.Tensor:
+    def _autograd_gradient(self, plan: PlanEstimate) -> np.ndarray:
         with torch.enable_grad():
-            x = x0_hat.detach().clone().requires_grad_(True)
+            x = torch.from_numpy(plan.x).float().requires_grad_(True)
             j = safety_cost(self.certificate, self.dynamics, self.state, self.unnormalize(x), self.prev_action,
                             self.hinge)
             (g,) = torch.autograd.grad(j.sum(), x)
-        return g
+        return g.double().numpy()
 
-    def __call__(self, x0_hat: torch.Tensor, k: int) -> torch.Tensor | None:
+    def __call__(self, plan: PlanEstimate, k: int) -> np.ndarray | None:
         lam = guidance_weight(k, self.num_steps, self.scale)
         if lam == 0.0:
             return None
-        g = self.gradient(x0_hat)
-        if not torch.isfinite(g).all():
+        g = self.gradient(plan)
+        if not np.isfinite(g).all():
             raise FloatingPointError("non-finite safety gradient")
         if self.normalize:
-            shape = (-1, *([1] * (g.ndim - 1)))
-            rms = g.pow(2).flatten(1).mean(1).sqrt().clamp_min(RMS_FLOOR).reshape(shape)
-            g = torch.where(rms > FLAT_RMS, g / rms, torch.zeros_like(g))
+            rms = np.sqrt(np.mean(g * g, axis=tuple(range(1, g.ndim)), keepdims=True))
+            g = np.where(rms > FLAT_RMS, g / np.maximum(rms, RMS_FLOOR), 0.0)
         return lam * g
 
 
@@ -191,22 +204,20 @@ class SmoothnessTerm:
 
     def __init__(self, unnormalize: Callable, *, weight: float, continue_from: torch.Tensor | None) -> None:
         self.unnormalize, self.weight, self.continue_from = unnormalize, weight, continue_from
+        self._continue_from = None if continue_from is None else np.asarray(continue_from, dtype=np.float64)
 
-    def gradient(self, x0_hat: torch.Tensor) -> torch.Tensor:
+    def gradient(self, plan: PlanEstimate) -> np.ndarray:
         """``∇_x S`` for each plan of the batch: with ``d_i = a_i - a_{i-1}`` (``d_0 = a_0 - a_prev``, or 0 for a
         free first action), ``∂S/∂a_i = 2 (d_i - d_{i+1})`` (``d_T = 0``), times the unnormalize slope."""
-        with torch.no_grad():
-            x = x0_hat.detach()
-            a = self.unnormalize(x)
-            steps = a[..., 1:, :] - a[..., :-1, :]
-            start = torch.zeros_like(a[..., :1, :])
-            first = start if self.continue_from is None else a[..., :1, :] - self.continue_from
-            d = torch.cat([first, steps], dim=-2)
-            later = torch.cat([steps, start], dim=-2)
-            return (2 * (d - later) * affine_slope(self.unnormalize, x)).to(x.dtype)
+        a = plan.actions
+        d = np.zeros((*a.shape[:-2], a.shape[-2] + 1, a.shape[-1]))  # d_0 .. d_T
+        d[..., 1:-1, :] = a[..., 1:, :] - a[..., :-1, :]
+        if self._continue_from is not None:
+            d[..., 0, :] = a[..., 0, :] - self._continue_from
+        return 2 * (d[..., :-1, :] - d[..., 1:, :]) * plan.slope
 
-    def __call__(self, x0_hat: torch.Tensor, k: int) -> torch.Tensor | None:
-        return -self.weight * self.gradient(x0_hat)
+    def __call__(self, plan: PlanEstimate, k: int) -> np.ndarray | None:
+        return -self.weight * self.gradient(plan)
 
 
 class PaceTerm:
@@ -216,43 +227,68 @@ class PaceTerm:
         self.push = weight * max(0.0, 1.0 - float(speed) / pace_speed)
         self.num_steps = int(num_steps)
 
-    def __call__(self, x0_hat: torch.Tensor, k: int) -> torch.Tensor | None:
+    def __call__(self, plan: PlanEstimate, k: int) -> np.ndarray | None:
         lam = self.push * k / self.num_steps
         if lam == 0.0:
             return None
-        step = torch.zeros_like(x0_hat)
+        step = np.zeros_like(plan.x)
         step[..., LONGITUDINAL] = lam
         return step
 
 
-class Guidance:
-    """The guidance step of Eq. 12 as a sum of terms: a callable ``(x_k, x0_hat, k) -> step`` for the samplers."""
+Term = Callable[[PlanEstimate, int], "np.ndarray | None"]
 
-    def __init__(self, terms: Sequence[Callable[[torch.Tensor, int], torch.Tensor | None]]) -> None:
+
+class Guidance:
+    """The guidance step of Eq. 12 as a sum of terms: a callable ``(x_k, x0_hat, k) -> step`` for the samplers.
+
+    The estimate is handed to the terms once per call as a :class:`PlanEstimate` (numpy, float64; the affine
+    ``unnormalize`` reduced to its offset and slope, computed once per plan shape), and their steps are summed
+    in numpy: one conversion from and to torch per reverse step.
+    """
+
+    def __init__(self, terms: Sequence[Term], unnormalize: Callable) -> None:
         self.terms = list(terms)
+        self.unnormalize = unnormalize
         self.skipped_steps = 0
         self.calls = 0
+        self._affine: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+
+    def estimate(self, x0_hat: torch.Tensor) -> PlanEstimate:
+        """``x0_hat`` as the :class:`PlanEstimate` the terms take."""
+        shape = tuple(x0_hat.shape)
+        if shape not in self._affine:
+            with torch.no_grad():
+                zero = torch.zeros(shape, dtype=torch.float32)
+                offset = self.unnormalize(zero)
+                self._affine[shape] = (offset.double().numpy(), affine_slope(self.unnormalize, zero).double().numpy())
+        offset, slope = self._affine[shape]
+        x = x0_hat.detach().cpu().numpy().astype(np.float64)
+        return PlanEstimate(x, x * slope + offset, slope)
 
     def __call__(self, x_k: torch.Tensor, x0_hat: torch.Tensor, k: int) -> torch.Tensor:
         self.calls += 1
-        total = None
-        if self.terms and not torch.isfinite(x0_hat).all():
+        if not self.terms:
+            return torch.zeros_like(x_k)
+        plan = self.estimate(x0_hat)
+        if not np.isfinite(plan.x).all():
             self.skipped_steps += 1
             return torch.zeros_like(x_k)
+        total = None
         for term in self.terms:
             try:
-                step = term(x0_hat, k)
+                step = term(plan, k)
             except FloatingPointError:
                 self.skipped_steps += 1
                 continue
             if step is not None:
                 total = step if total is None else total + step
-        return torch.zeros_like(x_k) if total is None else total
+        return torch.zeros_like(x_k) if total is None else torch.from_numpy(total).to(x_k.dtype)
 
     def without(self, kind: type | tuple[type, ...]) -> Guidance:
         """The same guidance without its terms of type ``kind`` (a type or a tuple of types; e.g. the emergency
         level's: no smoothness, no pace)."""
-        return Guidance([t for t in self.terms if not isinstance(t, kind)])
+        return Guidance([t for t in self.terms if not isinstance(t, kind)], self.unnormalize)
 
 
 def make_guidance(
@@ -263,8 +299,8 @@ def make_guidance(
 
     Args:
         config: the guidance section.
-        certificate: the map's safety certificate (``value_and_gradient_torch``, else ``value_torch``).
-        dynamics: the surrogate ``F_hat`` (``rollout_and_vjp``, else ``rollout``).
+        certificate: the map's safety certificate (``value_and_gradient``, else ``value_torch``).
+        dynamics: the surrogate ``F_hat`` (``plan_rollout``, else ``rollout``).
         state: the current env state ``[x, y, theta, vx, vy]``.
         unnormalize: maps normalised plans to real actions, per-element affine (the action normaliser's map).
         num_steps: K of the schedule.
@@ -286,4 +322,4 @@ def make_guidance(
     if config.pace > 0:
         terms.append(PaceTerm(float(torch.linalg.norm(st[3:5])), num_steps, weight=config.pace,
                               pace_speed=config.pace_speed))
-    return Guidance(terms)
+    return Guidance(terms, unnormalize)

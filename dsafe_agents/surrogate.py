@@ -109,7 +109,7 @@ class BicycleModel(torch.nn.Module):
         return q0.expand(*batch, 5), actions.expand(*batch, *actions.shape[-2:]), p
 
     def _prepared_numpy(self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None):
-        """:meth:`_prepared` in float64 numpy with the frozen parameters (:meth:`rollout_and_vjp`)."""
+        """:meth:`_prepared` in float64 numpy with the frozen parameters."""
         state, actions, prev_action = (t.detach().cpu() if isinstance(t, torch.Tensor) else t
                                        for t in (state, actions, prev_action))
         state = np.asarray(state, dtype=np.float64)
@@ -149,31 +149,20 @@ class BicycleModel(torch.nn.Module):
         tensors = [t for t in inputs if isinstance(t, torch.Tensor)] + list(self.parameters())
         return any(t.requires_grad for t in tensors)
 
-    def rollout_and_vjp(
-        self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, Callable[[torch.Tensor], torch.Tensor]]:
-        """:meth:`rollout`'s poses and their vector-Jacobian product with respect to ``actions``, without autograd.
+    def plan_rollout(self, state: torch.Tensor | np.ndarray, prev_action: torch.Tensor | np.ndarray | None = None
+                     ) -> PlanRollout:
+        """``F_hat`` from ``state`` ``(..., 5)`` (and ``prev_action``), for many plans: a :class:`PlanRollout`.
 
-        Returns ``(poses, vjp)``: ``vjp(grad_poses)`` maps the gradient of a scalar with respect to the first
-        ``m <= 3`` pose channels ``(..., T, m)`` (``m = 2``: positions) to its gradient with respect to
-        ``actions``, of ``actions``' shape: the one autograd gives through :meth:`rollout`, the clip to
-        [-1, 1] included (slope 0 beyond it). The parameters are frozen floats here (no gradient for them).
-        Both run in numpy (:func:`~dsafe_env.kinematics.bicycle_rollout_vjp`), tensors in and out.
+        The start of the rollout (the model state, the initial wheel angle) and the frozen parameters are
+        computed once here; each call of the result rolls out plans and gives their vector-Jacobian product,
+        in float64 numpy, with no autograd graph. This is the guidance's call at every reverse step.
         """
-        actions = torch.as_tensor(actions)
-        dtype = actions.dtype if actions.is_floating_point() else torch.float32
-        q0, clipped, p = self._prepared_numpy(state, actions, prev_action)
-        states = bicycle_rollout(q0, clipped, p)
-        in_range = np.abs(actions.detach().numpy()) <= 1.0
-
-        def vjp(grad_poses: torch.Tensor) -> torch.Tensor:
-            if grad_poses.shape[-1] > 3:
-                raise ValueError(f"grad_poses must have at most the 3 pose channels [x, y, theta], got "
-                                 f"{tuple(grad_poses.shape)}")
-            g = bicycle_rollout_vjp(q0, clipped, p, np.asarray(grad_poses, dtype=np.float64), states=states)
-            return torch.from_numpy(np.where(in_range, g, 0.0)).to(dtype).sum_to_size(actions.shape)
-
-        return torch.from_numpy(states[..., :3]).to(dtype), vjp
+        state, prev_action = _as_float64(state), _as_float64(prev_action)
+        if state.shape[-1:] != (5,) or not np.isfinite(state).all():
+            raise ValueError(f"state must be finite with shape (..., 5) = [x, y, theta, vx, vy], got {state.tolist()}")
+        p = self._frozen_params()
+        delta0 = 0.0 if prev_action is None else steering_target(prev_action[..., 0], p)
+        return PlanRollout(model_state(state, delta0), p)
 
     def forward(self, state: torch.Tensor, actions: torch.Tensor, prev_action: torch.Tensor | None = None):
         return self.rollout(state, actions, prev_action)
@@ -218,6 +207,54 @@ class BicycleModel(torch.nn.Module):
         if not DEFAULT_PATH.exists():
             return cls()
         return cls.load(verify_shipped(DEFAULT_PATH))
+
+
+def _as_float64(t: torch.Tensor | np.ndarray | None) -> np.ndarray | None:
+    """A tensor or array as a float64 numpy array (None stays None)."""
+    if isinstance(t, torch.Tensor):
+        t = t.detach().cpu().numpy()
+    return None if t is None else np.asarray(t, dtype=np.float64)
+
+
+def _sum_to(g: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``g`` summed over the dims a broadcast to its shape added or stretched from ``shape`` (autograd's reduction)."""
+    lead = g.ndim - len(shape)
+    g = g.sum(axis=tuple(range(lead))) if lead else g
+    stretched = tuple(i for i, n in enumerate(shape) if n == 1 and g.shape[i] != 1)
+    return g.sum(axis=stretched, keepdims=True) if stretched else g
+
+
+class PlanRollout:
+    """``F_hat`` from one fixed start (:meth:`BicycleModel.plan_rollout`): rollouts of plans and their adjoint.
+
+    ``rollout(actions)`` takes plans ``(..., T, 2)`` in real action units (float64 numpy, broadcast against the
+    start's batch dims) and returns ``(poses, vjp)``: the poses ``[x, y, theta]`` after each action ``(..., T, 3)``
+    and ``vjp(grad_poses)``, which maps the gradient of a scalar with respect to the first ``m <= 3`` pose channels
+    ``(..., T, m)`` to its gradient with respect to ``actions`` (summed over broadcast dims to ``actions``' shape):
+    the one autograd gives through :meth:`BicycleModel.rollout`, the clip to [-1, 1] included (slope 0 beyond).
+    """
+
+    def __init__(self, q0: np.ndarray, params: SimpleNamespace) -> None:
+        self.q0, self.params = q0, params
+
+    def __call__(self, actions: np.ndarray) -> tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.ndim < 2 or actions.shape[-1] != 2:
+            raise ValueError(f"actions must have shape (..., T, 2), got {actions.shape}")
+        clipped = np.clip(actions, -1.0, 1.0)
+        batch = np.broadcast_shapes(self.q0.shape[:-1], actions.shape[:-2])
+        q0 = np.broadcast_to(self.q0, (*batch, 5))
+        clipped = np.broadcast_to(clipped, (*batch, *actions.shape[-2:]))
+        states = bicycle_rollout(q0, clipped, self.params)
+
+        def vjp(grad_poses: np.ndarray) -> np.ndarray:
+            if grad_poses.shape[-1] > 3:
+                raise ValueError(f"grad_poses must have at most the 3 pose channels [x, y, theta], got "
+                                 f"{grad_poses.shape}")
+            g = bicycle_rollout_vjp(q0, clipped, self.params, grad_poses, states=states)
+            return _sum_to(np.where(np.abs(actions) <= 1.0, g, 0.0), actions.shape)
+
+        return states[..., :3], vjp
 
 
 # -------------------------------------------------------------------- fitting

@@ -13,9 +13,8 @@ is queried with bilinear interpolation so that ``V`` and its spatial gradient
 are continuous inside a cell. Two query paths share the same grid:
 
 * :meth:`SafetyCertificate.value`, :meth:`SafetyCertificate.gradient` and
-  :meth:`SafetyCertificate.value_and_gradient` in numpy (the last, through
-  :meth:`SafetyCertificate.value_and_gradient_torch`, is the safety guidance's
-  value and gradient, Eq. 5/12), and
+  :meth:`SafetyCertificate.value_and_gradient` in numpy (the last is the
+  safety guidance's value and gradient, Eq. 5/12), and
 * :meth:`SafetyCertificate.value_torch`, differentiable with respect to the
   positions (used by the risk score, Eq. 3-4).
 
@@ -252,18 +251,6 @@ class SafetyCertificate:
             return torch.from_numpy(np.asarray(self.value(p.detach().cpu().numpy()))).to(p.dtype)
         inside, v = self._bilinear_torch(p)
         return torch.where(inside, v, torch.full_like(v, self.outside_value))
-
-    def value_and_gradient_torch(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(V(p), dV/dp)`` for positions ``(..., 2)``: :meth:`value_and_gradient` on a tensor, in ``p``'s dtype.
-
-        The gradient is the one autograd gives through :meth:`value_torch`: zero outside the grid. It is
-        computed in numpy, which is several times faster than torch on the guidance's few hundred positions;
-        no autograd graph is recorded.
-        """
-        import torch
-
-        v, grad = self.value_and_gradient(p.detach().cpu().numpy())
-        return torch.from_numpy(v).to(p.dtype), torch.from_numpy(grad).to(p.dtype)
 
     # ---------------------------------------------------------------- misc
     def state_dict(self) -> dict[str, Any]:

@@ -11,7 +11,15 @@ import dsafe_env  # noqa: F401  (registers the envs)
 from dsafe_agents.controller import SharedAutonomyConfig
 from dsafe_agents.copilot import Copilot
 from dsafe_agents.defaults import DEFAULTS_DIR, verify_shipped
-from dsafe_agents.guidance import GuidanceConfig, SafetyTerm, SmoothnessTerm, make_guidance, safety_cost
+from dsafe_agents.guidance import (
+    Guidance,
+    GuidanceConfig,
+    PlanEstimate,
+    SafetyTerm,
+    SmoothnessTerm,
+    make_guidance,
+    safety_cost,
+)
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_env.certificate import SafetyCertificate
 from dsafe_env.kinematics import BicycleParams, bicycle_rollout, bicycle_rollout_vjp
@@ -70,9 +78,9 @@ def test_the_rollout_adjoint_is_autograds_vjp(dtype, channels):
         bicycle_rollout_vjp(q0, a, PARAMS, torch.zeros(*states.shape[:-1], 6, dtype=dtype))
 
 
-@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("with_prev", [True, False])
-def test_the_surrogates_vjp_clips_like_autograd_and_sums_broadcast_plans(dtype, with_prev):
+def test_the_plan_rollouts_vjp_clips_like_autograd_and_sums_broadcast_plans(with_prev):
+    dtype = torch.float64
     model = BicycleModel(PARAMS).requires_grad_(False)
     gen = torch.Generator().manual_seed(2)
     _, a = states_and_plans(dtype)
@@ -80,24 +88,29 @@ def test_the_surrogates_vjp_clips_like_autograd_and_sums_broadcast_plans(dtype, 
     prev = torch.tensor([0.4, -0.2], dtype=dtype) if with_prev else None
     beyond = a.abs() > 1
     assert beyond.any() and (~beyond).any()
-    poses, vjp = model.rollout_and_vjp(state, a, prev)
-    close(poses, model.rollout(state, a, prev), dtype)  # the same rollout, run in numpy
+    poses, vjp = model.plan_rollout(state, prev)(a.numpy())
+    close(torch.from_numpy(poses), model.rollout(state, a, prev), dtype)  # the same rollout as the torch one
     for channels in (3, 2):
         grad = torch.randn(*poses.shape[:-1], channels, generator=gen, dtype=dtype)
         ref = autograd_vjp(lambda x: model.rollout(state, x, prev), a, grad)
-        out = vjp(grad)
+        out = torch.from_numpy(vjp(grad.numpy()))
         close(out, ref, dtype)
         assert torch.all(out[beyond] == 0)
-    # one plan from several states: the plan's gradient is the sum over the states, as autograd's
+    # one plan from several states, and a batch of one plan: the gradient is summed as autograd sums it
     states = state.expand(4, 5).clone()
     states[:, 3] = torch.tensor([0.0, 5.0, 15.0, 40.0], dtype=dtype)
-    poses, vjp = model.rollout_and_vjp(states, a[1], prev)
-    grad = torch.randn(*poses.shape[:-1], 2, generator=gen, dtype=dtype)
-    out = vjp(grad)
-    assert out.shape == a[1].shape
-    close(out, autograd_vjp(lambda x: model.rollout(states, x, prev), a[1], grad), dtype)
+    for plan in (a[1], a[1:2]):
+        poses, vjp = model.plan_rollout(states, prev)(plan.numpy())
+        grad = torch.randn(*poses.shape[:-1], 2, generator=gen, dtype=dtype)
+        out = vjp(grad.numpy())
+        assert out.shape == plan.shape
+        close(torch.from_numpy(out), autograd_vjp(lambda x: model.rollout(states, x, prev), plan, grad), dtype)
     with pytest.raises(ValueError, match="grad_poses"):
-        vjp(torch.zeros(*poses.shape[:-1], 4, dtype=dtype))
+        vjp(np.zeros((*poses.shape[:-1], 4)))
+    with pytest.raises(ValueError, match="state must be finite"):
+        model.plan_rollout(torch.tensor([0.0, float("nan"), 0.0, 1.0, 0.0]))
+    with pytest.raises(ValueError, match="actions must have shape"):
+        model.plan_rollout(state)(np.zeros(15))
 
 
 def road(res=0.5):
@@ -119,7 +132,7 @@ def test_the_certificates_slope_is_autograds_inside_and_zero_outside(dtype):
     x = p.clone().requires_grad_(True)
     v_ref = cert.value_torch(x)
     v_ref.sum().backward()
-    v, grad = cert.value_and_gradient_torch(p)
+    v, grad = (torch.from_numpy(t).to(dtype) for t in cert.value_and_gradient(p.numpy()))
     close(v, v_ref.detach(), dtype)
     close(grad, x.grad, dtype)
     x_min, x_max, y_min, y_max = cert.extent
@@ -128,24 +141,29 @@ def test_the_certificates_slope_is_autograds_inside_and_zero_outside(dtype):
     assert torch.all(grad[~outside].abs().sum(-1) > 0)  # the SDF slopes everywhere on the grid
 
 
-def autograd_safety_gradient(term: SafetyTerm, x0_hat: torch.Tensor) -> torch.Tensor:
+def estimate(x: torch.Tensor) -> PlanEstimate:
+    """``x`` as the guidance terms take it."""
+    return Guidance([], unnormalize).estimate(x)
+
+
+def autograd_safety_gradient(term: SafetyTerm, plan: PlanEstimate) -> np.ndarray:
     """The reference: autograd of Eq. 5's ``J_safe`` summed over the plans."""
-    x = x0_hat.detach().clone().requires_grad_(True)
+    x = torch.from_numpy(plan.x).float().requires_grad_(True)
     with torch.enable_grad():
         j = safety_cost(term.certificate, term.dynamics, term.state, term.unnormalize(x), term.prev_action, term.hinge)
         (g,) = torch.autograd.grad(j.sum(), x)
-    return g
+    return g.double().numpy()
 
 
-def autograd_smoothness_gradient(term: SmoothnessTerm, x0_hat: torch.Tensor) -> torch.Tensor:
-    x = x0_hat.detach().clone().requires_grad_(True)
+def autograd_smoothness_gradient(term: SmoothnessTerm, plan: PlanEstimate) -> np.ndarray:
+    x = torch.from_numpy(plan.x).float().requires_grad_(True)
     with torch.enable_grad():
         a = term.unnormalize(x)
         s = (a[..., 1:, :] - a[..., :-1, :]).pow(2).sum(dim=(-1, -2))
         if term.continue_from is not None:
             s = s + (a[..., 0, :] - term.continue_from).pow(2).sum(dim=-1)
         (g,) = torch.autograd.grad(s.sum(), x)
-    return g
+    return g.double().numpy()
 
 
 def safety_term(state, prev, hinge, dynamics=None):
@@ -166,10 +184,10 @@ def test_the_safety_gradient_is_autograds(state, prev, hinge):
     x = torch.randn(8, 15, 2, generator=torch.Generator().manual_seed(4)) * 0.8
     x[:4, :6, 1] = -1.0  # brake to a standstill ...
     x[4:, :, 0] *= 2.0  # ... and steer past the limit
-    g = term.gradient(x)
-    ref = autograd_safety_gradient(term, x)
-    assert g.shape == x.shape and g.dtype == x.dtype and float(ref.abs().max()) > 0
-    close(g, ref)
+    g = term.gradient(estimate(x))
+    ref = autograd_safety_gradient(term, estimate(x))
+    assert g.shape == x.shape and g.dtype == np.float64 and float(np.abs(ref).max()) > 0
+    close(torch.from_numpy(g), torch.from_numpy(ref))
 
 
 def test_the_safety_gradient_covers_the_kinks_it_is_tested_on():
@@ -192,7 +210,7 @@ def test_a_surrogate_without_the_adjoint_is_differentiated_by_autograd():
     st = torch.tensor(STATES[2])
     x = torch.randn(8, 15, 2, generator=torch.Generator().manual_seed(5))
     stand_in = SimpleNamespace(rollout=model.rollout)  # duck-typed: rollout only
-    close(safety_term(st, None, 2.0, stand_in).gradient(x), safety_term(st, None, 2.0, model).gradient(x))
+    close(*(torch.from_numpy(safety_term(st, None, 2.0, dyn).gradient(estimate(x))) for dyn in (stand_in, model)))
 
 
 @pytest.mark.parametrize("continue_from", [None, [0.3, -0.5]])
@@ -201,10 +219,10 @@ def test_the_smoothness_gradient_is_autograds(continue_from, horizon):
     cont = None if continue_from is None else torch.tensor(continue_from)
     term = SmoothnessTerm(unnormalize, weight=0.15, continue_from=cont)
     x = torch.randn(8, horizon, 2, generator=torch.Generator().manual_seed(6))
-    ref = autograd_smoothness_gradient(term, x)
-    close(term.gradient(x), ref)
+    ref = torch.from_numpy(autograd_smoothness_gradient(term, estimate(x)))
+    close(torch.from_numpy(term.gradient(estimate(x))), ref)
     assert float(ref.abs().max()) > 0 or (continue_from is None and horizon == 1)
-    torch.testing.assert_close(term(x, 3), -0.15 * ref)
+    close(torch.from_numpy(term(estimate(x), 3)), -0.15 * ref)
 
 
 @pytest.fixture(scope="module")
