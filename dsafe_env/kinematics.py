@@ -28,6 +28,9 @@ from typing import Any
 import numpy as np
 
 CONTROL_PERIOD = 0.1  # seconds per env step: every environment here runs at 10 Hz (Sec. II-B)
+# Up to this many plans per call, the speed recursion (the one loop over a plan's steps) runs on Python floats:
+# on the guidance's 8 plans of 15 steps about 3x faster than numpy's per-column calls, at 64 plans 2x slower.
+FLOAT_LOOP_MAX_PLANS = 32
 
 
 @dataclass(frozen=True)
@@ -141,15 +144,34 @@ def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     weights = _frozen_steering_weights(actions.shape[-2], p.steer_lag) if frozen else _steering_weights(ar, p)
     d = steering_target(a_s, p) @ weights.T + (c ** (ar + 1)) * d0[..., None]
     gas, brake = p.accel * relu(a_v), p.brake * relu(-a_v)
-    speeds, v = [], v0
-    for k in range(actions.shape[-2]):
-        v = relu(v + p.dt * (gas[..., k] / (1 + p.accel_falloff * v) - brake[..., k] - p.drag * v))
-        speeds.append(v)
-    v = stack(speeds)
+    if isinstance(gas, np.ndarray) and gas[..., 0].size <= FLOAT_LOOP_MAX_PLANS:
+        v = _speeds_on_floats(v0, gas, brake, p)
+    else:
+        speeds, v = [], v0
+        for k in range(actions.shape[-2]):
+            v = relu(v + p.dt * (gas[..., k] / (1 + p.accel_falloff * v) - brake[..., k] - p.drag * v))
+            speeds.append(v)
+        v = stack(speeds)
     th = th0[..., None] + cumsum(p.dt * v * tan(d) / (p.wheelbase * (1 + p.understeer * v * v)))
     x = x0[..., None] + cumsum(p.dt * v * cos(th))
     y = y0[..., None] + cumsum(p.dt * v * sin(th))
     return stack([x, y, th, v, d])
+
+
+def _speeds_on_floats(v0: np.ndarray, gas: np.ndarray, brake: np.ndarray, p: Any) -> np.ndarray:
+    """The speed recursion of :func:`bicycle_rollout` on Python floats, plan by plan: the same float64 operations in
+    the same order (so the same numbers), without numpy's per-call overhead on a few plans' columns."""
+    dt, falloff, drag = float(p.dt), float(p.accel_falloff), float(p.drag)
+    rows = []
+    for v, gas_row, brake_row in zip(np.broadcast_to(v0, gas.shape[:-1]).ravel().tolist(),
+                                     gas.reshape(-1, gas.shape[-1]).tolist(), brake.reshape(-1, gas.shape[-1]).tolist(),
+                                     strict=True):
+        row = []
+        for g, b in zip(gas_row, brake_row, strict=True):
+            v = max(v + dt * (g / (1 + falloff * v) - b - drag * v), 0.0)
+            row.append(v)
+        rows.append(row)
+    return np.array(rows, dtype=np.float64).reshape(gas.shape)
 
 
 def _reverse_cumsum(a: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -224,13 +246,30 @@ def _speed_recursion_vjp(v0: np.ndarray, a_v: np.ndarray, v: np.ndarray, gv: np.
     moving = v > 0
     gas_slope = (p.dt * p.accel * p.accel_falloff) * np.maximum(a_v, 0.0) / (falloff * falloff)
     slope = np.where(moving, (1 - p.dt * p.drag) - gas_slope, 0.0)
+    total = _carried_back(gv, slope)
+    dz_dav = np.where(a_v > 0, (p.dt * p.accel) / falloff, np.where(a_v < 0, p.dt * p.brake, 0.0))
+    return np.where(moving, total * dz_dav, 0.0)
+
+
+def _carried_back(gv: np.ndarray, slope: np.ndarray) -> np.ndarray:
+    """``G_k = gv_k + slope_{k+1} G_{k+1}`` run backwards from ``G_T = gv_T`` (:func:`_speed_recursion_vjp`): on Python
+    floats plan by plan for a few plans (as :func:`_speeds_on_floats`), else on numpy columns."""
+    if gv[..., 0].size <= FLOAT_LOOP_MAX_PLANS:
+        rows = []
+        for gv_row, slope_row in zip(gv.reshape(-1, gv.shape[-1]).tolist(), slope.reshape(-1, gv.shape[-1]).tolist(),
+                                     strict=True):
+            row, carried = [0.0] * len(gv_row), 0.0
+            for k in range(len(gv_row) - 1, -1, -1):
+                row[k] = gv_row[k] + carried
+                carried = slope_row[k] * row[k]
+            rows.append(row)
+        return np.array(rows, dtype=np.float64).reshape(gv.shape)
     total = np.empty_like(gv)
     carried = np.zeros_like(gv[..., 0])
     for k in range(gv.shape[-1] - 1, -1, -1):
         total[..., k] = gv[..., k] + carried
         carried = slope[..., k] * total[..., k]
-    dz_dav = np.where(a_v > 0, (p.dt * p.accel) / falloff, np.where(a_v < 0, p.dt * p.brake, 0.0))
-    return np.where(moving, total * dz_dav, 0.0)
+    return total
 
 
 def model_state(obs_state: Any, delta: Any = 0.0) -> Any:
