@@ -176,13 +176,26 @@ def test_bad_human_action_is_refused_before_anything_is_applied():
         wrapped().step(np.zeros(2))
 
 
+@pytest.mark.parametrize("kind", ["risk", "recoverability"])
+def test_the_human_plan_comes_from_intent_samples_unless_the_trigger_draws_its_own(kind):
+    ev = ScriptedEvaluator(steer=1.0, throttle=1.0, t_pred=30)
+    drawn = []
+    sample = ev.sample
+    ev.sample = lambda *a, n=15, **kw: drawn.append(n) or sample(*a, n=n, **kw)
+    env = wrapped(evaluator=ev, trigger__kind=kind, trigger__num_samples=9, selection__intent_samples=3)
+    trace = run(env, 12, on_step=lambda t, e: e.request_takeover() if t == 0 else None)
+    handing_over = [i for i in trace if i["assist"]["phase"] == "handover"]
+    assert handing_over and all(i["assist"]["human_plan"] is not None for i in handing_over)
+    assert set(drawn) == ({9} if kind == "risk" else {3})  # the risk trigger's samples serve the handover too
+
+
 def test_config_validation_names_the_field_its_value_and_the_range():
     for name, value in [("method", "blend"), ("authority.rho_min", 1.5), ("t_exec", 0), ("trigger.risk.threshold", 1.0),
                         ("trigger.num_samples", 0), ("trigger.num_samples", 10**7), ("authority.handback", "slow"),
                         ("authority.release_time", 0), ("selection.continuity", -1.0), ("selection.anchor_fade", 0),
                         ("selection.anchor_fade", 2.5), ("sampler.steps", 10**6), ("trigger.risk.horizon", 10**6),
                         ("selection.certificate_margin", float("inf")), ("seed", -1), ("runtime.jit", "no"),
-                        ("selection.candidates", 0), ("trigger.warmup", -1)]:
+                        ("selection.candidates", 0), ("selection.intent_samples", 0), ("trigger.warmup", -1)]:
         with pytest.raises(ValueError, match=re.escape(name) + ".*got"):
             SharedAutonomyConfig().override({name: value})
 

@@ -124,11 +124,11 @@ class SharedAutonomyController:
         are left alone.
         """
         with torch_threads(self.config.runtime.threads):  # an onnxruntime session takes the decision's threads
-            for model, batch in ((self.evaluator, self.config.trigger.num_samples),
-                                 (self.copilot, self.selection.candidates)):
+            for model, batches in ((self.evaluator, {self.config.trigger.num_samples, self.selection.intent_samples}),
+                                   (self.copilot, {self.selection.candidates})):
                 if hasattr(model, "enable_jit"):
                     model.enable_jit(enabled, onnx=onnx)
-                if hasattr(model, "warm_up_jit"):
+                for batch in sorted(batches) if hasattr(model, "warm_up_jit") else ():
                     model.warm_up_jit(batch)
 
     # ------------------------------------------------------------------ state
@@ -211,7 +211,7 @@ class SharedAutonomyController:
         fallback, intent = None, None
         try:
             if self.trigger.needs_intent:
-                intent = self._sample_intent(a_h)
+                intent = self._sample_intent(a_h, self.config.trigger.num_samples)
             fire = self._assess(a_h, intent)
         except Exception as e:  # a model failure must never stop the car safely being driven
             fallback = f"evaluator: {type(e).__name__}: {e}"
@@ -224,7 +224,7 @@ class SharedAutonomyController:
             return triggered, fallback
         try:
             if intent is None and self.method.plan_rho(self.rho) < 1.0:
-                self._sample_intent(a_h)  # the human plan to partially diffuse
+                self._sample_intent(a_h, self.selection.intent_samples)  # the human plan to partially diffuse
             self._plan = self._copilot_plan()
             self._plan_step = 0
             self._last_safe_plan = self._plan
@@ -233,10 +233,10 @@ class SharedAutonomyController:
             self._plan = None
         return triggered, fallback
 
-    def _sample_intent(self, a_h: np.ndarray) -> torch.Tensor:
-        """N human-intent plans of the evaluator (Eq. 1); the one closest to the command becomes the human plan."""
+    def _sample_intent(self, a_h: np.ndarray, n: int) -> torch.Tensor:
+        """``n`` human-intent plans of the evaluator (Eq. 1); the one closest to the command becomes the human plan."""
         w, acts = self.history.window(self.evaluator, with_actions=True)
-        plans = self.evaluator.sample(w, acts, n=self.config.trigger.num_samples, generator=self._generator,
+        plans = self.evaluator.sample(w, acts, n=n, generator=self._generator,
                                       sampler=self.samplers["evaluator"])
         plans = torch.as_tensor(plans, dtype=torch.float32)
         if not torch.isfinite(plans).all():

@@ -1,6 +1,7 @@
 """Plan selection: the human plan that is handed over, and the certified copilot plan that is kept.
 
-**The human plan.** Of the evaluator's ``N`` human-intent samples, the one whose first action is closest
+**The human plan.** Of the evaluator's human-intent samples (the risk trigger's ``N``, or ``intent_samples``
+drawn for the handover alone when the trigger draws none), the one whose first action is closest
 to the human's command at this step is the plan handed over (:func:`human_reference`). With ``anchor``
 it is shifted to start at that command, the shift fading over ``anchor_fade`` steps
 (:func:`anchor_plan`): the evaluator predicts this step's action too, but the controller observes it.
@@ -31,6 +32,7 @@ from dsafe_agents.diffusion.sampler import Sampler
 from dsafe_agents.guidance import GuidanceConfig, PaceTerm, SmoothnessTerm, make_guidance
 from dsafe_agents.partial_diffusion import fit_horizon, partial_diffusion
 from dsafe_agents.risk import certificate_clearance, check_per_unit
+from dsafe_agents.trigger import MAX_SAMPLES
 
 MAX_CANDIDATES = 256
 EMERGENCY_DROPS = (SmoothnessTerm, PaceTerm)  # the guidance terms the emergency level goes without
@@ -45,6 +47,10 @@ class SelectionConfig:
 
     Attributes:
         candidates: guided copilot plans drawn per replan, 1..256 (1 is the paper's single sample).
+        intent_samples: evaluator samples drawn per replan for the human plan handed over while ρ < 1, when the
+            trigger draws none itself (the recoverability trigger), 1..1024; the risk trigger's
+            ``trigger.num_samples`` serve both. Fewer samples, the same handovers (``docs/results.md``): the
+            plan closest to the command is found among a few.
         escalate: while ρ < 1, raise ρ when no candidate at the ramp's ρ passes the certificate (beyond the
             paper; False: the ramp alone sets ρ).
         certificate_margin: world units by which a candidate's rollout must stay inside the safe set to pass,
@@ -63,6 +69,7 @@ class SelectionConfig:
     """
 
     candidates: int = shipped_field("selection.candidates")
+    intent_samples: int = shipped_field("selection.intent_samples")
     escalate: bool = shipped_field("selection.escalate")
     certificate_margin: float = shipped_field("selection.certificate_margin")
     margin_per_unit: float | None = shipped_field("selection.margin_per_unit")
@@ -75,6 +82,9 @@ class SelectionConfig:
         c = self.candidates
         if isinstance(c, bool) or not isinstance(c, int) or not 1 <= c <= MAX_CANDIDATES:
             raise ValueError(f"selection.candidates must be an integer in 1..{MAX_CANDIDATES}, got {c!r}")
+        n = self.intent_samples
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_SAMPLES:
+            raise ValueError(f"selection.intent_samples must be an integer in 1..{MAX_SAMPLES}, got {n!r}")
         if not 0 <= self.certificate_margin <= MAX_MARGIN:
             raise ValueError(f"selection.certificate_margin must be in [0, {MAX_MARGIN:g}] world units, got "
                              f"{self.certificate_margin!r}")

@@ -23,7 +23,6 @@ the final plan to the normalised action range once, when the policy asks for it 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
@@ -34,7 +33,6 @@ from dsafe_agents.diffusion.sampling import EpsFn, Guidance, coef_at, reverse_st
 from dsafe_agents.diffusion.schedule import CosineSchedule
 
 MAX_STEPS = 1000  # a bound on any chain's network calls per plan (the schedules here have K = 50)
-CALL_ROUNDING = 1e-9  # steps k / K is rounded up to whole calls past this float error
 
 
 class Sampler(Protocol):
@@ -109,7 +107,10 @@ def ddim_step(
 ) -> torch.Tensor:
     """One strided DDIM update ``x^k → x^{k'}`` from ε and the Tweedie estimate ``x0`` (module docstring); ``k`` and
     ``k_next`` are ints or long tensors ``(B,)``."""
-    a_k, a_n = coef_at(schedule.alpha_bars, k, x_k), coef_at(schedule.alpha_bars, k_next, x_k)
+    a_n = coef_at(schedule.alpha_bars, k_next, x_k)
+    if eta == 0.0:  # σ = 0: the deterministic update, without computing σ
+        return a_n.sqrt() * x0 + torch.sqrt((1 - a_n).clamp(min=0)) * eps
+    a_k = coef_at(schedule.alpha_bars, k, x_k)
     sigma = eta * torch.sqrt((1 - a_n) / (1 - a_k)) * torch.sqrt(1 - a_k / a_n)
     x = a_n.sqrt() * x0 + torch.sqrt((1 - a_n - sigma**2).clamp(min=0)) * eps
     if noise is not None:
@@ -134,16 +135,10 @@ def ddim_jump(
 
 @dataclass(frozen=True)
 class DDIMSampler:
-    """Strided DDIM in ``steps`` network calls (``eta`` in [0, 1]: 0 deterministic, 1 DDPM's variance).
-
-    With ``proportional``, a partial chain (``k_start < K``, partial diffusion's ``k_ρ``) makes its share of a
-    full chain's calls, ``ceil(steps k_start / K)``, as the DDPM chain makes ``k_start`` of its ``K`` steps: the
-    stride of every chain is about ``K / steps``. Without, every chain makes ``min(steps, k_start)`` calls.
-    """
+    """Strided DDIM in ``steps`` network calls (``eta`` in [0, 1]: 0 deterministic, 1 DDPM's variance)."""
 
     steps: int = 10
     eta: float = 0.0
-    proportional: bool = False
     name: ClassVar[str] = "ddim"
 
     def __post_init__(self) -> None:
@@ -153,17 +148,10 @@ class DDIMSampler:
 
     @classmethod
     def from_config(cls, config: SamplerConfig) -> DDIMSampler:
-        return cls(config.steps, proportional=config.proportional)
-
-    def calls(self, k_start: int, num_steps: int) -> int:
-        """Network calls of a chain from ``k_start`` on a schedule of ``num_steps`` (K) steps (class docstring)."""
-        if not self.proportional:
-            return self.steps
-        return max(1, math.ceil(self.steps * k_start / num_steps - CALL_ROUNDING))
+        return cls(config.steps)
 
     def run(self, eps_fn, x_start, k_start, schedule, *, generator=None, guidance=None, clip=False):
-        k_start = _check_start(k_start, schedule)
-        ks = strided_steps(k_start, self.calls(k_start, schedule.K))
+        ks = strided_steps(_check_start(k_start, schedule), self.steps)
         x = x_start
         for k, k_next in zip(ks[:-1], ks[1:], strict=True):
             noise = None
@@ -187,15 +175,12 @@ class SamplerConfig:
 
     Attributes:
         kind: a name of :data:`SAMPLERS`: ``"ddpm"`` (the paper's K-step chain) or ``"ddim"`` (strided).
-        steps: network calls per plan of ``"ddim"`` from ``K`` (1..1000; at most ``k_start`` are used); ignored
-            by ``"ddpm"``.
-        proportional: a partial chain of ``"ddim"`` (partial diffusion from ``k_ρ < K``) makes its share
-            ``ceil(steps k_ρ / K)`` of the calls (:class:`DDIMSampler`); false: ``steps`` calls from any start.
+        steps: network calls per plan of ``"ddim"`` (1..1000; at most ``k_start`` are used); ignored by
+            ``"ddpm"``.
     """
 
     kind: str = shipped_field("sampler.kind")
     steps: int = shipped_field("sampler.steps")
-    proportional: bool = shipped_field("sampler.proportional")
 
     def __post_init__(self) -> None:
         if self.kind not in SAMPLERS:
@@ -203,8 +188,6 @@ class SamplerConfig:
         s = self.steps
         if isinstance(s, bool) or not isinstance(s, int) or not 1 <= s <= MAX_STEPS:
             raise ValueError(f"sampler.steps must be an integer in 1..{MAX_STEPS}, got {s!r}")
-        if not isinstance(self.proportional, bool):
-            raise ValueError(f"sampler.proportional must be true or false, got {self.proportional!r}")
 
     def build(self) -> Sampler:
         """The sampler this section describes."""
