@@ -162,8 +162,7 @@ class SafetyCertificate:
         f = self.world_to_grid(p)
         fi, fj = f[..., 0], f[..., 1]
         inside = (fi >= 0) & (fi <= w - 1) & (fj >= 0) & (fj <= h - 1)
-        fi_c = np.clip(np.nan_to_num(fi), 0, w - 1)
-        fj_c = np.clip(np.nan_to_num(fj), 0, h - 1)
+        fi_c, fj_c = np.moveaxis(np.clip(np.nan_to_num(f), 0, (w - 1, h - 1)), -1, 0)
         i0 = np.minimum(fi_c.astype(np.int64), w - 2)
         j0 = np.minimum(fj_c.astype(np.int64), h - 2)
         return inside, i0, j0, fi_c - i0, fj_c - j0
