@@ -33,11 +33,37 @@ import threading
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import numba
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 
 if TYPE_CHECKING:  # torch is imported lazily: `import dsafe_env` stays light.
     import torch
+
+
+@numba.njit(cache=True)
+def _bilinear_kernel(grid, x0, y0, resolution, outside_value, p, v, slope):  # pragma: no cover  (compiled)
+    """Bilinear ``V`` at the ``N`` world positions ``p`` ``(N, 2)`` into ``v`` ``(N,)``, and its slope into ``slope``
+    ``(N, 2)`` unless that has no rows: on the cell ``(i0, j0)`` with fractions ``(t, u)``,
+    ``V = g00 + t dx + u dy + t u twist``. Outside the grid (or at NaN) ``V`` is ``outside_value``, its slope 0."""
+    h, w = grid.shape
+    with_slope = slope.shape[0] > 0
+    for n in range(p.shape[0]):
+        fi, fj = (p[n, 0] - x0) / resolution, (p[n, 1] - y0) / resolution
+        if not (0.0 <= fi <= w - 1 and 0.0 <= fj <= h - 1):
+            v[n] = outside_value
+            if with_slope:
+                slope[n, 0] = slope[n, 1] = 0.0
+            continue
+        i0, j0 = min(int(fi), w - 2), min(int(fj), h - 2)
+        t, u = fi - i0, fj - j0
+        g00, g10, g01, g11 = grid[j0, i0], grid[j0, i0 + 1], grid[j0 + 1, i0], grid[j0 + 1, i0 + 1]
+        dx, dy = g10 - g00, g01 - g00
+        twist = g11 - g10 - dy
+        v[n] = g00 + t * dx + u * dy + t * u * twist
+        if with_slope:
+            slope[n, 0] = (dx + u * twist) / resolution
+            slope[n, 1] = (dy + t * twist) / resolution
 
 
 def signed_distance_grid(mask: np.ndarray, resolution: float) -> np.ndarray:
@@ -154,30 +180,22 @@ class SafetyCertificate:
         return np.asarray(ij, dtype=np.float64) * self.resolution + np.asarray(self.origin)
 
     # --------------------------------------------------------- numpy queries
-    def _corners(self, p: np.ndarray):
+    def _lookup(self, p: np.ndarray, *, gradient: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(V, dV/dp)`` at world positions ``(..., 2)`` through :func:`_bilinear_kernel` (the slope only with
+        ``gradient``)."""
         p = np.asarray(p, dtype=np.float64)
         if p.shape[-1:] != (2,):
             raise ValueError(f"positions must have shape (..., 2), got {p.shape}")
-        h, w = self.grid.shape
-        f = self.world_to_grid(p)
-        fi, fj = f[..., 0], f[..., 1]
-        inside = (fi >= 0) & (fi <= w - 1) & (fj >= 0) & (fj <= h - 1)
-        fi_c, fj_c = np.moveaxis(np.clip(np.nan_to_num(f), 0, (w - 1, h - 1)), -1, 0)
-        i0 = np.minimum(fi_c.astype(np.int64), w - 2)
-        j0 = np.minimum(fj_c.astype(np.int64), h - 2)
-        return inside, i0, j0, fi_c - i0, fj_c - j0
+        flat = np.ascontiguousarray(p).reshape(-1, 2)
+        v = np.empty(len(flat))
+        slope = np.empty((len(flat), 2)) if gradient else np.empty((0, 2))
+        _bilinear_kernel(self.grid, self.origin[0], self.origin[1], self.resolution, self.outside_value, flat, v,
+                         slope)
+        return v.reshape(p.shape[:-1]), slope.reshape(p.shape) if gradient else None
 
     def value(self, p: np.ndarray) -> np.ndarray | float:
         """Bilinear ``V(p)`` for world positions of shape ``(..., 2)``."""
-        inside, i0, j0, t, u = self._corners(p)
-        g = self.grid
-        v = (
-            (1 - t) * (1 - u) * g[j0, i0]
-            + t * (1 - u) * g[j0, i0 + 1]
-            + (1 - t) * u * g[j0 + 1, i0]
-            + t * u * g[j0 + 1, i0 + 1]
-        )
-        v = np.where(inside, v, self.outside_value)
+        v = self._lookup(p, gradient=False)[0]
         return float(v) if v.ndim == 0 else v
 
     def gradient(self, p: np.ndarray) -> np.ndarray:
@@ -189,16 +207,7 @@ class SafetyCertificate:
 
         The gradient is the bilinear patch's, zero outside the grid (where ``V`` is :attr:`outside_value`).
         """
-        inside, i0, j0, t, u = self._corners(p)
-        g = self.grid
-        g00, g10 = g[j0, i0], g[j0, i0 + 1]
-        g01, g11 = g[j0 + 1, i0], g[j0 + 1, i0 + 1]
-        # V = g00 + t dx0 + u dy0 + t u twist on the cell (t, u in cell widths)
-        dx0, dy0 = g10 - g00, g01 - g00
-        twist = g11 - g10 - dy0
-        v = np.where(inside, g00 + t * dx0 + u * dy0 + t * u * twist, self.outside_value)
-        slope = np.stack([dx0 + u * twist, dy0 + t * twist], axis=-1) / self.resolution
-        return v, np.where(inside[..., None], slope, 0.0)
+        return self._lookup(p, gradient=True)
 
     # --------------------------------------------------------- torch queries
     def _torch_grid(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:

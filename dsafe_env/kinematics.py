@@ -5,8 +5,10 @@ This is the equation of the kinematic surrogate ``F_hat`` of the paper
 plans through it differentiably (``dsafe_agents.surrogate``), and the map-track
 environment (``DSafeMapTrack-v0``) drives its car with it. The same function
 serves both: it takes numpy arrays or torch tensors and uses the matching ops.
-:func:`bicycle_rollout_vjp` is the rollout's reverse pass written out (numpy),
-the gradient the safety guidance needs with respect to a plan's actions.
+:func:`bicycle_rollout_vjp` is the rollout's reverse pass written out, the
+gradient the safety guidance needs with respect to a plan's actions. On numpy
+arrays both run as compiled loops (numba): a decision rolls out a few plans of
+15 steps at every reverse step, where numpy's per-call overhead would dominate.
 
 Model state ``q = [x, y, theta, v, delta]``: position, heading of the forward
 axis, forward speed (>= 0) and front-wheel angle (positive = left). One step
@@ -20,17 +22,13 @@ of ``dt`` under the action ``[a_s, a_v]`` (``a_s = +1`` steers right):
 
 from __future__ import annotations
 
-import functools
 from dataclasses import asdict, dataclass, fields
-from types import SimpleNamespace
 from typing import Any
 
+import numba
 import numpy as np
 
 CONTROL_PERIOD = 0.1  # seconds per env step: every environment here runs at 10 Hz (Sec. II-B)
-# Up to this many plans per call, the speed recursion (the one loop over a plan's steps) runs on Python floats:
-# on the guidance's 8 plans of 15 steps about 3x faster than numpy's per-column calls, at 64 plans 2x slower.
-FLOAT_LOOP_MAX_PLANS = 32
 
 
 @dataclass(frozen=True)
@@ -124,65 +122,70 @@ def _steering_weights(ar: Any, p: Any) -> Any:
 def bicycle_rollout(q0: Any, actions: Any, p: Any) -> Any:
     """Roll ``actions`` ``(..., T, 2)`` from ``q0`` ``(..., 5)``: model states ``(..., T, 5)`` of steps 1..T.
 
-    The same model as :func:`bicycle_step` applied ``T`` times, with only the speed recurrence (the one
-    nonlinear in the state) stepped in a loop: the steering lag is a linear recurrence, unrolled as a
-    lower-triangular weighting of the commands, and heading and position are cumulative sums once the
-    speeds and wheel angles are known. Guidance differentiates this rollout at every reverse step, so it is
-    written as a few vectorised operations over the plan rather than a loop of small ones.
+    The same model as :func:`bicycle_step` applied ``T`` times. Numpy arrays with float parameters (every
+    inference-time rollout: the trigger, the certified plan choice, the guidance at every reverse step) run
+    it step by step in one compiled loop (:func:`_rollout_kernel`, numba), plan after plan: on a few plans
+    of 15 steps, a fraction of the cost of even a few vectorised numpy calls. Torch tensors (fitting the
+    surrogate, autograd) run it vectorised over the plan: the steering lag, a linear recurrence, unrolled as
+    a lower-triangular weighting of the commands, heading and position as cumulative sums once the speeds
+    and wheel angles are known, and only the speed recurrence stepped in a loop.
     """
-    cos, sin, tan, relu, stack = _ops(q0)
-    if isinstance(q0, np.ndarray):
-        cumsum, ar = (lambda a: np.cumsum(a, axis=-1)), np.arange(actions.shape[-2], dtype=np.float64)
-    else:
-        import torch
+    if isinstance(q0, np.ndarray) and isinstance(actions, np.ndarray) and isinstance(p.steer_lag, float):
+        q0, actions, shape = _as_plans(q0, actions)
+        out = np.empty((*actions.shape[:-1], 5))
+        _rollout_kernel(q0, actions, *_kernel_params(p), out)
+        return out.reshape(*shape, 5)
+    import torch
 
-        cumsum, ar = (lambda a: torch.cumsum(a, dim=-1)), torch.arange(actions.shape[-2], dtype=actions.dtype)
+    cos, sin, tan, relu, stack = _ops(q0)
+    ar = torch.arange(actions.shape[-2], dtype=actions.dtype)
     x0, y0, th0, v0, d0 = (q0[..., i] for i in range(5))
     a_s, a_v = actions[..., 0], actions[..., 1]
     c = 1 - p.steer_lag
-    frozen = isinstance(actions, np.ndarray) and isinstance(p.steer_lag, float)
-    weights = _frozen_steering_weights(actions.shape[-2], p.steer_lag) if frozen else _steering_weights(ar, p)
-    d = steering_target(a_s, p) @ weights.T + (c ** (ar + 1)) * d0[..., None]
+    d = steering_target(a_s, p) @ _steering_weights(ar, p).T + (c ** (ar + 1)) * d0[..., None]
     gas, brake = p.accel * relu(a_v), p.brake * relu(-a_v)
-    if isinstance(gas, np.ndarray) and gas[..., 0].size <= FLOAT_LOOP_MAX_PLANS:
-        v = _speeds_on_floats(v0, gas, brake, p)
-    else:
-        speeds, v = [], v0
-        for k in range(actions.shape[-2]):
-            v = relu(v + p.dt * (gas[..., k] / (1 + p.accel_falloff * v) - brake[..., k] - p.drag * v))
-            speeds.append(v)
-        v = stack(speeds)
-    th = th0[..., None] + cumsum(p.dt * v * tan(d) / (p.wheelbase * (1 + p.understeer * v * v)))
-    x = x0[..., None] + cumsum(p.dt * v * cos(th))
-    y = y0[..., None] + cumsum(p.dt * v * sin(th))
+    speeds, v = [], v0
+    for k in range(actions.shape[-2]):
+        v = relu(v + p.dt * (gas[..., k] / (1 + p.accel_falloff * v) - brake[..., k] - p.drag * v))
+        speeds.append(v)
+    v = stack(speeds)
+    th = th0[..., None] + torch.cumsum(p.dt * v * tan(d) / (p.wheelbase * (1 + p.understeer * v * v)), dim=-1)
+    x = x0[..., None] + torch.cumsum(p.dt * v * cos(th), dim=-1)
+    y = y0[..., None] + torch.cumsum(p.dt * v * sin(th), dim=-1)
     return stack([x, y, th, v, d])
 
 
-def _speeds_on_floats(v0: np.ndarray, gas: np.ndarray, brake: np.ndarray, p: Any) -> np.ndarray:
-    """The speed recursion of :func:`bicycle_rollout` on Python floats, plan by plan: the same float64 operations in
-    the same order (so the same numbers), without numpy's per-call overhead on a few plans' columns."""
-    dt, falloff, drag = float(p.dt), float(p.accel_falloff), float(p.drag)
-    rows = []
-    for v, gas_row, brake_row in zip(np.broadcast_to(v0, gas.shape[:-1]).ravel().tolist(),
-                                     gas.reshape(-1, gas.shape[-1]).tolist(), brake.reshape(-1, gas.shape[-1]).tolist(),
-                                     strict=True):
-        row = []
-        for g, b in zip(gas_row, brake_row, strict=True):
-            v = max(v + dt * (g / (1 + falloff * v) - b - drag * v), 0.0)
-            row.append(v)
-        rows.append(row)
-    return np.array(rows, dtype=np.float64).reshape(gas.shape)
+def _as_plans(q0: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    """``q0`` and ``actions`` broadcast to one batch shape and flattened to ``(N, 5)`` and ``(N, T, 2)`` C-contiguous
+    float64 (the kernels' layout), and the batch shape + ``(T,)`` to restore."""
+    batch = np.broadcast_shapes(q0.shape[:-1], actions.shape[:-2])
+    t = actions.shape[-2]
+    q0 = np.ascontiguousarray(np.broadcast_to(q0, (*batch, 5)), dtype=np.float64).reshape(-1, 5)
+    actions = np.ascontiguousarray(np.broadcast_to(actions, (*batch, t, 2)), dtype=np.float64).reshape(-1, t, 2)
+    return q0, actions, (*batch, t)
 
 
-def _reverse_cumsum(a: np.ndarray, axis: int = -1) -> np.ndarray:
-    """``out_i = sum_{k >= i} a_k`` along ``axis``: the adjoint of a cumulative sum."""
-    return np.flip(np.cumsum(np.flip(a, axis), axis), axis)
+def _kernel_params(p: Any) -> tuple[float, ...]:
+    """The parameters as the kernels take them (floats, in their argument order)."""
+    return tuple(float(getattr(p, name)) for name in ("steer_max", "steer_limit", "steer_lag", "accel", "brake", "drag",
+                                                      "understeer", "accel_falloff", "wheelbase", "dt"))
 
 
-@functools.lru_cache(maxsize=16)
-def _frozen_steering_weights(n: int, steer_lag: float) -> np.ndarray:
-    """:func:`_steering_weights` of a plan of ``n`` steps for a fixed steering lag, computed once."""
-    return _steering_weights(np.arange(n, dtype=np.float64), SimpleNamespace(steer_lag=steer_lag))
+@numba.njit(cache=True)
+def _rollout_kernel(q0, actions, steer_max, steer_limit, lag, accel, brake, drag, understeer, falloff, wheelbase, dt,
+                    out):  # pragma: no cover  (compiled; tested through bicycle_rollout)
+    """:func:`bicycle_step` ``T`` times for each of ``N`` plans: ``q0`` ``(N, 5)``, ``actions`` ``(N, T, 2)`` → ``out``
+    ``(N, T, 5)``."""
+    for n in range(actions.shape[0]):
+        x, y, th, v, d = q0[n, 0], q0[n, 1], q0[n, 2], q0[n, 3], q0[n, 4]
+        for k in range(actions.shape[1]):
+            a_s, a_v = actions[n, k, 0], actions[n, k, 1]
+            d = d + lag * (min(max(-steer_max * a_s, -steer_limit), steer_limit) - d)
+            v = max(v + dt * (accel * max(a_v, 0.0) / (1.0 + falloff * v) - brake * max(-a_v, 0.0) - drag * v), 0.0)
+            th = th + dt * v * np.tan(d) / (wheelbase * (1.0 + understeer * v * v))
+            x = x + dt * v * np.cos(th)
+            y = y + dt * v * np.sin(th)
+            out[n, k, 0], out[n, k, 1], out[n, k, 2], out[n, k, 3], out[n, k, 4] = x, y, th, v, d
 
 
 def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, states: Any = None) -> Any:
@@ -191,14 +194,12 @@ def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, stat
     ``grad_states`` ``(..., T, m)`` is the gradient of a scalar with respect to the first ``m <= 5`` channels
     ``[x, y, theta, v, delta]`` of the rollout's states (e.g. ``m = 2``: positions only); the result is that
     scalar's gradient with respect to ``actions`` ``(..., T, 2)``, the one autograd gives through
-    :func:`bicycle_rollout`. The reverse pass of the module docstring's equation: the position sums, the heading
-    sum (with understeer), the steering lag's weights, and the speed recursion (``max(., 0)`` has slope 0 at its
-    kink, as ``torch.relu``). ``states``, if given, is the rollout ``bicycle_rollout(q0, actions, p)`` already
-    computed. The parameters are constants (floats). ``q0`` and ``actions`` must have the same batch dims.
-
-    Computed in numpy, where the guidance's small arrays (a few plans of 15 steps) cost a quarter of the time
-    of the same operations in torch (``benchmarks/guidance_gradient.py``). Torch tensors are taken too, and
-    the result is then a tensor of ``actions``' dtype, with no autograd graph.
+    :func:`bicycle_rollout`. The reverse pass of the module docstring's step, run backwards over the plan in one
+    compiled loop (:func:`_rollout_vjp_kernel`): the position sums, the heading sum (with understeer), the
+    steering lag, and the speed recursion (``max(., 0)`` has slope 0 at its kink, as ``torch.relu``). ``states``,
+    if given, is the rollout ``bicycle_rollout(q0, actions, p)`` already computed. The parameters are constants
+    (floats). ``q0`` and ``actions`` must have the same batch dims. Torch tensors are taken too, and the result
+    is then a tensor of ``actions``' dtype, with no autograd graph.
     """
     if not isinstance(actions, np.ndarray):
         import torch
@@ -212,64 +213,53 @@ def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, stat
     if not 1 <= m <= 5 or grad_states.shape[:-1] != states.shape[:-1]:
         raise ValueError(f"grad_states must have shape {tuple(states.shape[:-1])} + (m,) with 1 <= m <= 5, got "
                          f"{tuple(grad_states.shape)}")
-    grad = np.zeros(states.shape, dtype=states.dtype)
-    grad[..., :m] = grad_states
-    th, v, d = states[..., 2], states[..., 3], states[..., 4]
-    # x_k = x0 + sum_{i<=k} dt v_i cos(theta_i): summand i receives the gradients of every x_k with k >= i
-    ex, ey = np.moveaxis(p.dt * _reverse_cumsum(grad[..., :2], axis=-2), -1, 0)
-    cos_th, sin_th = np.cos(th), np.sin(th)
-    gth = grad[..., 2] + v * (ey * cos_th - ex * sin_th)
-    gv = grad[..., 3] + ex * cos_th + ey * sin_th
-    # theta_k = theta0 + sum_{i<=k} w_i, w = dt v tan(delta) / (L (1 + u v^2))
-    ew = (p.dt / p.wheelbase) * _reverse_cumsum(gth)
-    tan_d = np.tan(d)
-    slip = p.understeer * v * v
-    understeer = 1 + slip
-    gd = grad[..., 4] + ew * v * (1 + tan_d * tan_d) / understeer
-    gv = gv + ew * tan_d * (1 - slip) / (understeer * understeer)
-    # delta = steering_target(a_s) @ W^T + ...: the target's slope is -steer_max inside the limit, 0 past it
-    weights = _frozen_steering_weights(actions.shape[-2], float(p.steer_lag))
-    turning = np.abs(p.steer_max * actions[..., 0]) <= p.steer_limit  # past the limit the wheels stay put
-    g_steer = np.where(turning, (-p.steer_max) * (gd @ weights), 0.0)
-    g_speed = _speed_recursion_vjp(q0[..., 3], actions[..., 1], v, gv, p)
-    return np.stack([g_steer, g_speed], axis=-1).astype(actions.dtype)
+    q0_flat, a_flat, shape = _as_plans(q0, actions)
+    grad = np.zeros((*a_flat.shape[:-1], 5))
+    grad[..., :m] = grad_states.reshape(*a_flat.shape[:-1], m)
+    out = np.empty_like(a_flat)
+    _rollout_vjp_kernel(q0_flat, a_flat, np.ascontiguousarray(states, dtype=np.float64).reshape(-1, shape[-1], 5),
+                        grad, *_kernel_params(p), out)
+    return out.reshape(*shape, 2).astype(actions.dtype)
 
 
-def _speed_recursion_vjp(v0: np.ndarray, a_v: np.ndarray, v: np.ndarray, gv: np.ndarray, p: Any) -> np.ndarray:
-    """Gradient w.r.t. ``a_v`` ``(..., T)`` of the speed recursion, given the gradient ``gv`` on its speeds ``v``.
+@numba.njit(cache=True)
+def _rollout_vjp_kernel(q0, actions, states, grad, steer_max, steer_limit, lag, accel, brake, drag, understeer, falloff,
+                        wheelbase, dt, out):  # pragma: no cover  (compiled; tested through bicycle_rollout_vjp)
+    """The reverse pass of :func:`_rollout_kernel`: ``grad`` ``(N, T, 5)`` on its states → ``out`` ``(N, T, 2)``.
 
-    ``v_k = max(z_k, 0)``, ``z_k = v_{k-1} + dt (accel max(a_v, 0) / (1 + f v_{k-1}) - brake max(-a_v, 0) - drag
-    v_{k-1})``. With ``r_k = [v_k > 0] dz_k/dv_{k-1}``, the total gradient on ``v_k`` is
-    ``G_k = gv_k + r_{k+1} G_{k+1}``, run backwards from ``G_T = gv_T``; ``z_k`` receives ``[v_k > 0] G_k``.
+    Backwards from the last step, the adjoints of ``x, y`` and ``theta`` accumulate (each step adds to them);
+    the speed's and the wheel angle's are carried back through their recursions, ``dv_k/dv_{k-1}`` (zero when
+    the car stands, ``v_k = 0``) and ``d delta_k / d delta_{k-1} = 1 - lag``.
     """
-    falloff = 1 + p.accel_falloff * np.concatenate([v0[..., None], v[..., :-1]], axis=-1)  # 1 + f v_{k-1}
-    moving = v > 0
-    gas_slope = (p.dt * p.accel * p.accel_falloff) * np.maximum(a_v, 0.0) / (falloff * falloff)
-    slope = np.where(moving, (1 - p.dt * p.drag) - gas_slope, 0.0)
-    total = _carried_back(gv, slope)
-    dz_dav = np.where(a_v > 0, (p.dt * p.accel) / falloff, np.where(a_v < 0, p.dt * p.brake, 0.0))
-    return np.where(moving, total * dz_dav, 0.0)
-
-
-def _carried_back(gv: np.ndarray, slope: np.ndarray) -> np.ndarray:
-    """``G_k = gv_k + slope_{k+1} G_{k+1}`` run backwards from ``G_T = gv_T`` (:func:`_speed_recursion_vjp`): on Python
-    floats plan by plan for a few plans (as :func:`_speeds_on_floats`), else on numpy columns."""
-    if gv[..., 0].size <= FLOAT_LOOP_MAX_PLANS:
-        rows = []
-        for gv_row, slope_row in zip(gv.reshape(-1, gv.shape[-1]).tolist(), slope.reshape(-1, gv.shape[-1]).tolist(),
-                                     strict=True):
-            row, carried = [0.0] * len(gv_row), 0.0
-            for k in range(len(gv_row) - 1, -1, -1):
-                row[k] = gv_row[k] + carried
-                carried = slope_row[k] * row[k]
-            rows.append(row)
-        return np.array(rows, dtype=np.float64).reshape(gv.shape)
-    total = np.empty_like(gv)
-    carried = np.zeros_like(gv[..., 0])
-    for k in range(gv.shape[-1] - 1, -1, -1):
-        total[..., k] = gv[..., k] + carried
-        carried = slope[..., k] * total[..., k]
-    return total
+    for n in range(actions.shape[0]):
+        ax = ay = ath = av_next = ad_next = 0.0
+        for k in range(actions.shape[1] - 1, -1, -1):
+            th, v, d = states[n, k, 2], states[n, k, 3], states[n, k, 4]
+            v_prev = states[n, k - 1, 3] if k > 0 else q0[n, 3]
+            a_s, a_v = actions[n, k, 0], actions[n, k, 1]
+            ax += grad[n, k, 0]
+            ay += grad[n, k, 1]
+            cos_th, sin_th = np.cos(th), np.sin(th)
+            ath += grad[n, k, 2] + dt * v * (ay * cos_th - ax * sin_th)
+            tan_d = np.tan(d)
+            slip = understeer * v * v
+            # w_k = dt v tan(delta) / (L (1 + u v^2)) adds to theta_k
+            av = grad[n, k, 3] + av_next + dt * (ax * cos_th + ay * sin_th) + ath * (
+                dt / wheelbase) * tan_d * (1.0 - slip) / ((1.0 + slip) * (1.0 + slip))
+            ad = grad[n, k, 4] + (1.0 - lag) * ad_next + ath * (dt / wheelbase) * v * (1.0 + tan_d * tan_d) / (
+                1.0 + slip)
+            # the target's slope is -steer_max inside the wheels' limit, 0 past it
+            out[n, k, 0] = -steer_max * lag * ad if abs(steer_max * a_s) <= steer_limit else 0.0
+            falloff_prev = 1.0 + falloff * v_prev
+            if v > 0.0:
+                dz = dt * accel / falloff_prev if a_v > 0.0 else (dt * brake if a_v < 0.0 else 0.0)
+                out[n, k, 1] = av * dz
+                gas_slope = dt * accel * falloff * max(a_v, 0.0) / (falloff_prev * falloff_prev)
+                av_next = av * ((1.0 - dt * drag) - gas_slope)
+            else:
+                out[n, k, 1] = 0.0
+                av_next = 0.0
+            ad_next = ad
 
 
 def model_state(obs_state: Any, delta: Any = 0.0) -> Any:

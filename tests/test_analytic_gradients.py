@@ -22,7 +22,7 @@ from dsafe_agents.guidance import (
 )
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_env.certificate import SafetyCertificate
-from dsafe_env.kinematics import FLOAT_LOOP_MAX_PLANS, BicycleParams, bicycle_rollout, bicycle_rollout_vjp
+from dsafe_env.kinematics import BicycleParams, bicycle_rollout, bicycle_rollout_vjp
 
 # the kinks of relu and of the speed's floor at 0 are exercised, and every term of the model is non-zero
 PARAMS = BicycleParams(steer_lag=0.6, accel=100.0, brake=200.0, drag=0.05, understeer=2e-3, accel_falloff=0.03)
@@ -78,18 +78,18 @@ def test_the_rollout_adjoint_is_autograds_vjp(dtype, channels):
         bicycle_rollout_vjp(q0, a, PARAMS, torch.zeros(*states.shape[:-1], 6, dtype=dtype))
 
 
-def test_the_speed_recursion_on_floats_gives_numpys_numbers():
-    """A few plans run the speed recursion on Python floats, many on numpy columns: the same numbers, to the bit."""
-    q0, a = (t.numpy() for t in states_and_plans(torch.float64, n=2 * FLOAT_LOOP_MAX_PLANS))
-    a = np.clip(a, -1, 1)
-    grad = np.random.default_rng(0).normal(size=(*a.shape[:-1], 5))
-    many = bicycle_rollout(q0, a, PARAMS)
-    assert (many[..., 3] == 0).any() and (many[..., 3] > 0).any()
-    few = np.concatenate([bicycle_rollout(q0[i:i + 8], a[i:i + 8], PARAMS) for i in range(0, len(a), 8)])
-    np.testing.assert_array_equal(few, many)
-    vjp_few = np.concatenate([bicycle_rollout_vjp(q0[i:i + 8], a[i:i + 8], PARAMS, grad[i:i + 8])
-                              for i in range(0, len(a), 8)])
-    np.testing.assert_array_equal(vjp_few, bicycle_rollout_vjp(q0, a, PARAMS, grad))
+def test_the_compiled_numpy_rollout_is_the_torch_rollout():
+    """Numpy arrays run the rollout in a compiled loop, tensors vectorised: the same states, broadcast alike."""
+    q0, a = states_and_plans(torch.float64, n=12)
+    a = a.clamp(-1, 1)
+    a[5:, :, 0] = 1.0  # steer past the wheels' limit
+    ref = bicycle_rollout(q0, a, PARAMS)
+    out = bicycle_rollout(q0.numpy(), a.numpy(), PARAMS)
+    assert isinstance(out, np.ndarray) and out.shape == (12, 15, 5)
+    close(torch.from_numpy(out), ref, torch.float64)
+    one_start = bicycle_rollout(q0[3].numpy(), a.reshape(3, 4, 15, 2).numpy(), PARAMS)  # (5,) against (3, 4, T, 2)
+    close(torch.from_numpy(one_start), bicycle_rollout(q0[3].expand(12, 5), a, PARAMS).reshape(3, 4, 15, 5),
+          torch.float64)
 
 
 @pytest.mark.parametrize("with_prev", [True, False])

@@ -215,8 +215,10 @@ def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to(tiny_
     settings = {"trigger.risk.threshold": 0.01, "trigger.risk.horizon": None}
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
                                 config=SharedAutonomyConfig().override({**settings, "runtime.onnx": False}))
-    # traced at construction for the shapes the replans use: N evaluator samples, the copilot's candidates
-    assert [key[0][0] for key in ev._jit] == [15] and [key[0][0] for key in cp._jit] == [8]
+    # traced at construction for the shapes the replans use: the evaluator's samples for the human plan (the shipped
+    # trigger draws none itself), the copilot's candidates
+    intents = SharedAutonomyConfig().selection.intent_samples
+    assert [key[0][0] for key in ev._jit] == [intents] and [key[0][0] for key in cp._jit] == [8]
     takeover = lambda t, e: t == 1 and e.request_takeover()  # noqa: E731
     traced = run(env, 6, seed=3, on_step=takeover)
     assert len(ev._jit) == 1 and len(cp._jit) == 1  # the replans used those traces, no other shape

@@ -119,16 +119,17 @@ class SharedAutonomyController:
         """Run the models' U-Nets through jit traces, or onnxruntime with ``onnx`` (``DiffusionPolicy.enable_jit``),
         or eagerly.
 
-        When enabled, the shapes the replans use (N evaluator samples, the copilot's candidates) are traced
+        When enabled, the shapes the replans use (the evaluator's samples: the trigger's N, or
+        ``selection.intent_samples`` when the trigger draws none; the copilot's candidates) are traced
         now: the first handover is when a traced call's start-up cost would hurt. Models without jit support
         are left alone.
         """
         with torch_threads(self.config.runtime.threads):  # an onnxruntime session takes the decision's threads
-            for model, batches in ((self.evaluator, {self.config.trigger.num_samples, self.selection.intent_samples}),
-                                   (self.copilot, {self.selection.candidates})):
+            intents = self.config.trigger.num_samples if self.trigger.needs_intent else self.selection.intent_samples
+            for model, batch in ((self.evaluator, intents), (self.copilot, self.selection.candidates)):
                 if hasattr(model, "enable_jit"):
                     model.enable_jit(enabled, onnx=onnx)
-                for batch in sorted(batches) if hasattr(model, "warm_up_jit") else ():
+                if hasattr(model, "warm_up_jit"):
                     model.warm_up_jit(batch)
 
     # ------------------------------------------------------------------ state
