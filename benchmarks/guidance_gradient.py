@@ -5,7 +5,7 @@ One ``SafetyTerm.gradient`` call for the copilot's batch of candidate plans (``s
 with the car under way, the shipped surrogate ``F_hat``, the shipped copilot's action normaliser and the shipped
 guidance settings. Side by side, interleaved call by call on the same plans:
 
-* ``adjoint``: the library's gradient (the rollout and its explicit reverse pass, in numpy), with the
+* ``adjoint``: the library's gradient (the rollout and its explicit reverse pass, compiled loops on numpy), with the
   conversion of the estimate to numpy and back that a reverse step pays;
 * ``autograd``: the reference, ``torch.autograd.grad`` of ``safety_cost`` through the same rollout and certificate;
 * ``forward``: ``safety_cost`` alone under ``torch.no_grad`` (the rollout and the certificate, no gradient), the

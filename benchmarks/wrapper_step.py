@@ -9,7 +9,9 @@ Side by side, on the same seeds and interleaved episode by episode, one wrapper 
 shipped config with the variant's overrides, then ``--set``):
 
 * ``shipped``: the shipped configuration (the recoverability trigger: no evaluator call while the human
-  drives; the U-Nets on onnxruntime; the evaluator's 2-step student, ``models.evaluator=evaluator_student.pt``);
+  drives; the U-Nets on onnxruntime; while ρ < 1 the handover's human plan from ``selection.intent_samples``
+  samples of the evaluator's 2-step student, ``models.evaluator=evaluator_student.pt``; the guidance's
+  rollout, adjoint and certificate as compiled loops);
 * ``teachers``: the shipped configuration with the evaluator teacher on the 10-step chain
   (``models.evaluator=evaluator.pt``);
 * ``torch_jit``: the shipped configuration with the U-Nets on their torch jit traces (``runtime.onnx=false``);

@@ -209,17 +209,21 @@ def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAuto
         obs, info = env.reset(seed=args.seed + k)
         driver.reset(env, seed=args.seed + k)
         steps, done, takeovers, assisted, start = 0, False, 0, 0, time.perf_counter()
+        assisted_time = 0.0  # seconds of the frames the copilot drove: its frame rate is the one that must hold
         while not done and not driver.quit_requested:
+            frame_start = time.perf_counter()
             obs, _, term, trunc, info = env.step(driver.act(obs, info))
             a = info["assist"]
             takeovers, assisted = takeovers + bool(a["triggered"]), assisted + bool(a["active"])
             env.draw_plans(a)
             pygame.display.set_caption(f"{a['phase']}  risk {a['risk']:.2f}  rho {a['rho']:.2f}")
             steps += 1
+            assisted_time += (time.perf_counter() - frame_start) if a["active"] else 0.0
             done = term or trunc or (args.max_steps is not None and steps >= args.max_steps)
         fps = steps / (time.perf_counter() - start)
+        copilot_fps = f", {assisted / assisted_time:.1f} while the copilot drives" if assisted else ""
         print(f"seed {args.seed + k}: {steps} steps, progress {info['progress']:.0%}, takeovers {takeovers}, "
-              f"copilot share {assisted / max(steps, 1):.1%}, {fps:.1f} frames/s")
+              f"copilot share {assisted / max(steps, 1):.1%}, {fps:.1f} frames/s{copilot_fps}")
         if driver.quit_requested:
             break
     env.close()
