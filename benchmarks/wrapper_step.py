@@ -12,8 +12,9 @@ shipped config with the variant's overrides, then ``--set``):
   drives; the U-Nets on onnxruntime; while ρ < 1 the handover's human plan from ``selection.intent_samples``
   samples of the evaluator's 2-step student, ``models.evaluator=evaluator_student.pt``; the guidance's
   rollout, adjoint and certificate as compiled loops);
-* ``teachers``: the shipped configuration with the evaluator teacher on the 10-step chain
-  (``models.evaluator=evaluator.pt``);
+* ``teachers``: the teachers' 10-step path: the evaluator teacher on its 10-step chain, 15 samples for the
+  human plan, the U-Nets on torch jit traces (``models.evaluator=evaluator.pt``, ``runtime.onnx=false``,
+  ``selection.intent_samples=15``);
 * ``torch_jit``: the shipped configuration with the U-Nets on their torch jit traces (``runtime.onnx=false``);
 * ``risk_trigger``: the paper's risk trigger on the shipped models (``trigger.kind=risk``: 15 evaluator
   samples at every replan);
@@ -58,7 +59,7 @@ PAPER_GUIDANCE = {f"guidance.{name}": value for name, value in asdict(GuidanceCo
 TEACHERS = {"models.evaluator": "evaluator.pt", "models.copilot": "copilot.pt"}
 VARIANTS: dict[str, dict[str, object]] = {
     SHIPPED: {},
-    "teachers": TEACHERS,
+    "teachers": {**TEACHERS, "runtime.onnx": False, "selection.intent_samples": 15},
     "torch_jit": {"runtime.onnx": False},
     "risk_trigger": {"trigger.kind": "risk"},
     "eager": {"runtime.jit": False, "runtime.onnx": False},

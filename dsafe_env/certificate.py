@@ -37,6 +37,8 @@ import numba
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 
+from dsafe_env.kinematics import kernel_array
+
 if TYPE_CHECKING:  # torch is imported lazily: `import dsafe_env` stays light.
     import torch
 
@@ -64,6 +66,12 @@ def _bilinear_kernel(grid, x0, y0, resolution, outside_value, p, v, slope):  # p
         if with_slope:
             slope[n, 0] = (dx + u * twist) / resolution
             slope[n, 1] = (dy + t * twist) / resolution
+
+
+def warm_up_kernels() -> None:
+    """Compile :func:`_bilinear_kernel`, or load it from numba's on-disk cache, now rather than at the first query
+    of a control loop (:func:`dsafe_env.kinematics.warm_up_kernels`)."""
+    SafetyCertificate(np.zeros((2, 2), dtype=np.float32), (0.0, 0.0), 1.0, -1.0).value_and_gradient(np.zeros((1, 2)))
 
 
 def signed_distance_grid(mask: np.ndarray, resolution: float) -> np.ndarray:
@@ -186,7 +194,7 @@ class SafetyCertificate:
         p = np.asarray(p, dtype=np.float64)
         if p.shape[-1:] != (2,):
             raise ValueError(f"positions must have shape (..., 2), got {p.shape}")
-        flat = np.ascontiguousarray(p).reshape(-1, 2)
+        flat = kernel_array(p, (-1, 2))
         v = np.empty(len(flat))
         slope = np.empty((len(flat), 2)) if gradient else np.empty((0, 2))
         _bilinear_kernel(self.grid, self.origin[0], self.origin[1], self.resolution, self.outside_value, flat, v,

@@ -160,9 +160,22 @@ def _as_plans(q0: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarr
     float64 (the kernels' layout), and the batch shape + ``(T,)`` to restore."""
     batch = np.broadcast_shapes(q0.shape[:-1], actions.shape[:-2])
     t = actions.shape[-2]
-    q0 = np.ascontiguousarray(np.broadcast_to(q0, (*batch, 5)), dtype=np.float64).reshape(-1, 5)
-    actions = np.ascontiguousarray(np.broadcast_to(actions, (*batch, t, 2)), dtype=np.float64).reshape(-1, t, 2)
-    return q0, actions, (*batch, t)
+    return kernel_array(np.broadcast_to(q0, (*batch, 5)), (-1, 5)), kernel_array(
+        np.broadcast_to(actions, (*batch, t, 2)), (-1, t, 2)), (*batch, t)
+
+
+def kernel_array(a: np.ndarray, shape: tuple[int, ...], dtype: type = np.float64) -> np.ndarray:
+    """``a`` as a writeable C-contiguous array of ``dtype`` and ``shape``, copied only where needed: numba compiles a
+    kernel once per layout, and a read-only view (a broadcast, a frozen buffer) would be a second one."""
+    a = np.ascontiguousarray(a, dtype=dtype).reshape(shape)
+    return a if a.flags.writeable else a.copy()
+
+
+def warm_up_kernels() -> None:
+    """Compile the numpy rollout's kernels, or load them from numba's on-disk cache, now: the first call of a process
+    takes 0.1-0.5 s, which a controller pays when it is built rather than at its first decision."""
+    q0, actions = np.zeros((1, 5)), np.zeros((1, 1, 2))
+    bicycle_rollout_vjp(q0, actions, BicycleParams(), np.zeros((1, 1, 5)))
 
 
 def _kernel_params(p: Any) -> tuple[float, ...]:
@@ -217,8 +230,7 @@ def bicycle_rollout_vjp(q0: Any, actions: Any, p: Any, grad_states: Any, *, stat
     grad = np.zeros((*a_flat.shape[:-1], 5))
     grad[..., :m] = grad_states.reshape(*a_flat.shape[:-1], m)
     out = np.empty_like(a_flat)
-    _rollout_vjp_kernel(q0_flat, a_flat, np.ascontiguousarray(states, dtype=np.float64).reshape(-1, shape[-1], 5),
-                        grad, *_kernel_params(p), out)
+    _rollout_vjp_kernel(q0_flat, a_flat, kernel_array(states, (-1, shape[-1], 5)), grad, *_kernel_params(p), out)
     return out.reshape(*shape, 2).astype(actions.dtype)
 
 

@@ -21,6 +21,7 @@ from dsafe_agents.guidance import (
     safety_cost,
 )
 from dsafe_agents.surrogate import BicycleModel
+from dsafe_env import certificate, kinematics
 from dsafe_env.certificate import SafetyCertificate
 from dsafe_env.kinematics import BicycleParams, bicycle_rollout, bicycle_rollout_vjp
 
@@ -90,6 +91,24 @@ def test_the_compiled_numpy_rollout_is_the_torch_rollout():
     one_start = bicycle_rollout(q0[3].numpy(), a.reshape(3, 4, 15, 2).numpy(), PARAMS)  # (5,) against (3, 4, T, 2)
     close(torch.from_numpy(one_start), bicycle_rollout(q0[3].expand(12, 5), a, PARAMS).reshape(3, 4, 15, 5),
           torch.float64)
+
+
+def test_read_only_and_broadcast_inputs_reuse_the_warmed_up_kernels():
+    """A controller warms the compiled loops up once; read-only or broadcast inputs (views numba would type as a
+    second layout, compiled at the first such call of a drive) run the same compiled kernels."""
+    kinematics.warm_up_kernels()
+    certificate.warm_up_kernels()
+    kernels = (kinematics._rollout_kernel, kinematics._rollout_vjp_kernel, certificate._bilinear_kernel)
+    compiled = [len(kernel.signatures) for kernel in kernels]
+    q0 = np.broadcast_to(np.array([0.0, 0.0, 0.3, 20.0, 0.0]), (3, 5))  # read-only
+    a = np.full((3, 4, 2), 0.5)
+    a.flags.writeable = False
+    states = bicycle_rollout(q0, a, PARAMS)
+    states.flags.writeable = False
+    bicycle_rollout_vjp(q0, a, PARAMS, np.ones((3, 4, 2)), states=states)
+    cert = SafetyCertificate(np.ones((3, 3), dtype=np.float32), (0.0, 0.0), 1.0, -1.0)
+    assert cert.value(np.broadcast_to(np.array([0.5, 0.5]), (4, 2))).tolist() == [1.0] * 4
+    assert [len(kernel.signatures) for kernel in kernels] == compiled
 
 
 @pytest.mark.parametrize("with_prev", [True, False])

@@ -44,6 +44,8 @@ from dsafe_agents.devices import resolve_device
 from dsafe_agents.policy import own_chain
 from dsafe_agents.risk import RiskAssessment
 from dsafe_agents.trigger import Situation
+from dsafe_env.certificate import warm_up_kernels as warm_up_certificate
+from dsafe_env.kinematics import warm_up_kernels as warm_up_rollout
 from dsafe_env.validation import check_action
 
 BRAKE_STRAIGHT = np.array([0.0, -1.0], dtype=np.float32)
@@ -94,6 +96,8 @@ class SharedAutonomyController:
         self.fallbacks = 0
         self.place_networks(cfg.runtime.device)
         self.set_jit(cfg.runtime.jit or cfg.runtime.onnx, onnx=cfg.runtime.onnx)
+        warm_up_rollout()  # the compiled F_hat and certificate loops, before the first decision
+        warm_up_certificate()
         self.certificate: Any = None
         self._reset_state()
 
