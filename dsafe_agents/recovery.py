@@ -34,13 +34,9 @@ def recovery_plans(horizon: int, steers: tuple[float, ...], longitudinals: tuple
 def held_then_recover(actions: Any, recoveries: torch.Tensor, max_held: int) -> torch.Tensor:
     """Plans ``(R, max_held + 1, B, max_held + T, 2)``: each command of ``actions`` ``(R, 2)`` held ``l`` steps
     (index ``l``), then manoeuvre ``b``; the steps after the manoeuvre repeat its last action (not scored)."""
+    a = torch.as_tensor(actions, dtype=torch.float32).reshape(-1, 1, 1, 1, 2)
     b, t, _ = recoveries.shape
     n = int(max_held)
-    a = torch.as_tensor(actions, dtype=torch.float32)
-    if a.ndim == 3:  # a sequence of held commands (R, n, 2), the last repeated past it (masked)
-        a = torch.cat([a, a[:, -1:].expand(-1, t, 2)], dim=1)[:, : n + t].reshape(-1, 1, 1, n + t, 2)
-    else:
-        a = a.reshape(-1, 1, 1, 1, 2)
     steps = torch.arange(n + t).reshape(1, 1, -1)
     held = torch.arange(n + 1).reshape(-1, 1, 1)
     idx = (steps - held).clamp(0, t - 1)  # (n + 1, 1, n + t): the manoeuvre step each plan step runs

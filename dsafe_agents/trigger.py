@@ -152,7 +152,6 @@ class RecoverySettings:
     horizon: int = shipped_field("trigger.recovery.horizon")
     steers: tuple[float, ...] = shipped_field("trigger.recovery.steers")
     longitudinals: tuple[float, ...] = shipped_field("trigger.recovery.longitudinals")
-    trend: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "steers", tuple(float(x) for x in self.steers))
@@ -297,15 +296,6 @@ class RecoverabilityTrigger(RiskTrigger):
                                           situation.human_action, self.manoeuvres, max_held=rec.lookahead,
                                           margin=rec.margin, margin_per_unit=rec.margin_per_unit,
                                           prev_actions=situation.prev_action)[0])
-        if rec.trend and held >= 0 and situation.prev_action is not None:
-            a = np.asarray(situation.human_action, dtype=np.float32)
-            change = a - np.asarray(situation.prev_action, dtype=np.float32)
-            seq = np.clip(a + np.arange(max(rec.lookahead, 1))[:, None] * change, -1.0, 1.0)[None]
-            trend = int(steps_to_unrecoverable(situation.certificate, situation.dynamics, situation.state, seq,
-                                               self.manoeuvres, max_held=rec.lookahead, margin=rec.margin,
-                                               margin_per_unit=rec.margin_per_unit,
-                                               prev_actions=situation.prev_action)[0])
-            held = -1 if trend < 0 else max(held, trend)
         score = recovery_score(held, rec.lookahead)
         return TriggerResult(score, self._persist(held >= 0, situation.step))
 
