@@ -80,7 +80,8 @@ def main() -> None:
             s, a, failure, cert = alone(d, seed, args.steps)
             prev = np.concatenate([a[:1], a[:-1]])
             held = steps_to_unrecoverable(cert, dynamics, s, a, manoeuvres, max_held=args.max_lookahead,
-                                          margin=rec.margin, margin_per_unit=rec.margin_per_unit, prev_actions=prev)
+                                          margin=rec.margin, margin_per_unit=rec.margin_per_unit, prev_actions=prev,
+                                          margin_per_speed=rec.margin_per_speed, margin_speed=rec.margin_speed)
             drives.append((held, failure))
     fine = sum(f is None for _, f in drives)
     print(f"{len(drives)} drives, {len(drives) - fine} fail alone; recovery margin {rec.margin}, "

@@ -8,7 +8,7 @@ the lowest certificate value the simulated car reaches with the one ``F_hat`` pr
 band and manoeuvre kind (straight or steered, braking or coasting), how often ``F_hat`` certifies a manoeuvre
 (``V > margin`` along its rollout) that leaves the safe set in the simulator.
 
-Usage: ``python benchmarks/recovery_fidelity.py [--episodes 3] [--every 20] [--steps 200]``
+Usage: ``python benchmarks/recovery_fidelity.py [--episodes 3] [--every 20] [--steps 200] [--drivers expert,...]``
 """
 
 from __future__ import annotations
@@ -60,13 +60,18 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3, help="validation track seeds per driver")
     parser.add_argument("--every", type=int, default=20, help="test the manoeuvres at every this many steps")
     parser.add_argument("--steps", type=int, default=200, help="steps of a drive")
+    parser.add_argument("--drivers", default=",".join(CALIBRATION_DRIVERS),
+                        help="comma-separated driver specs (default: the trigger calibration's drivers)")
     args = parser.parse_args()
+    drivers = [d for d in args.drivers.split(",") if d]
+    if not drivers:
+        parser.error("--drivers names no driver")
     torch.set_num_threads(1)
     rec = SharedAutonomyConfig().trigger.recovery
     manoeuvres, dynamics = rec.manoeuvres(), BicycleModel.default()
     env = gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + rec.horizon)
     counts: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0, 0])  # certified, of them unsafe, tested
-    for d in CALIBRATION_DRIVERS:
+    for d in drivers:
         for seed in tqdm(range(FIRST_SEED, FIRST_SEED + args.episodes), desc=d):
             actions = list(alone(d, seed, args.steps)[1])  # the commands up to its end or first failure
             for t in range(args.every, len(actions), args.every):

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dsafe_agents.risk import error_margin
+from dsafe_agents.risk import error_margin, speed_margin
 
 
 def recovery_plans(horizon: int, steers: tuple[float, ...], longitudinals: tuple[float, ...]) -> torch.Tensor:
@@ -48,6 +48,7 @@ def held_then_recover(actions: Any, recoveries: torch.Tensor, max_held: int) -> 
 def steps_to_unrecoverable(
     certificate: Any, dynamics: Any, states: Any, actions: Any, recoveries: torch.Tensor, *, max_held: int,
     margin: float, margin_per_unit: float | None = None, prev_actions: Any = None,
+    margin_per_speed: float | None = None, margin_speed: float = 0.0,
 ) -> np.ndarray:
     """For each of ``R`` situations, the fewest held steps of its command after which no recovery manoeuvre is
     certified; -1 where every number of held steps up to ``max_held`` leaves one.
@@ -55,7 +56,9 @@ def steps_to_unrecoverable(
     ``states`` ``(R, 5)``, ``actions`` and ``prev_actions`` ``(R, 2)`` (or a single situation without the R
     axis). 0 means the state is already unrecoverable. Held steps must keep ``V > 0``; a manoeuvre must keep
     ``V > margin`` over its whole horizon, a margin that grows with the path covered from the start when
-    ``margin_per_unit`` is set (:func:`~dsafe_agents.risk.error_margin`). Returns an int array ``(R,)``.
+    ``margin_per_unit`` is set (:func:`~dsafe_agents.risk.error_margin`), up to a cap that grows with the
+    situation's speed above ``margin_speed`` when ``margin_per_speed`` is set
+    (:func:`~dsafe_agents.risk.speed_margin`). Returns an int array ``(R,)``.
     """
     states = torch.as_tensor(states, dtype=torch.float32).reshape(-1, 5)
     r = states.shape[0]
@@ -65,7 +68,8 @@ def steps_to_unrecoverable(
     with torch.no_grad():
         pos = dynamics.rollout(states.reshape(r, 1, 1, 5), plans, prev)[..., :2]
         v = certificate.value_torch(pos)  # (R, n, B, total)
-        m = error_margin(pos, states[:, :2].reshape(r, 1, 1, 2), margin, margin_per_unit)
+        cap = speed_margin(margin, states[:, 3:5].norm(dim=-1), margin_per_speed, margin_speed)
+        m = error_margin(pos, states[:, :2].reshape(r, 1, 1, 2), cap.reshape(r, 1, 1, 1), margin_per_unit)
     t = recoveries.shape[1]
     steps = torch.arange(total)
     held = torch.arange(n)[:, None]

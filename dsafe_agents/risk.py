@@ -22,6 +22,8 @@ import numpy as np
 import torch
 
 MAX_PER_UNIT = 10.0  # world units of margin per world unit of path (error_margin)
+MAX_PER_SPEED = 10.0  # world units of margin per world unit / s of speed (speed_margin)
+MAX_SPEED = 1000.0  # world units / s; the cars here reach about 70
 
 
 def finite_plans(plans: Any) -> torch.Tensor:
@@ -49,19 +51,46 @@ def check_per_unit(name: str, value: Any) -> None:
                          f"{value!r}")
 
 
-def error_margin(positions: torch.Tensor, start: Any, margin: float, per_unit: float | None) -> torch.Tensor:
+def error_margin(positions: torch.Tensor, start: Any, margin: float | torch.Tensor,
+                 per_unit: float | None) -> torch.Tensor:
     """The margin for ``F_hat``'s error over rollouts ``(..., T, 2)``: ``(..., T)`` world units, the same at every step.
 
     ``min(margin, per_unit * S)``, where ``S`` is the path length (world units) the rollout covers from ``start``
     ``(..., 2)``: the surrogate's position error grows with the distance it predicts over (``docs/guidance.md``),
     so a plan that barely moves, such as pulling away from a standstill, needs little margin, while a plan at
-    speed gets the whole ``margin``. ``per_unit=None`` is ``margin`` whatever the path.
+    speed gets the whole ``margin``. ``per_unit=None`` is ``margin`` whatever the path. ``margin`` is a number or
+    a tensor that broadcasts against ``(..., 1)`` (one per rollout, e.g. :func:`speed_margin`).
     """
+    cap = torch.as_tensor(margin, dtype=positions.dtype)
     if per_unit is None:
-        return torch.full(positions.shape[:-1], float(margin), dtype=positions.dtype)
+        return torch.zeros(positions.shape[:-1], dtype=positions.dtype) + cap
     start = torch.as_tensor(start, dtype=positions.dtype)[..., None, :2].expand_as(positions[..., :1, :])
     path = torch.cat([start, positions], dim=-2).diff(dim=-2).norm(dim=-1).sum(dim=-1, keepdim=True)
-    return torch.clamp(per_unit * path, max=float(margin)).expand(positions.shape[:-1])
+    return torch.minimum(per_unit * path, cap).expand(positions.shape[:-1])
+
+
+def speed_margin(margin: float, speed: Any, per_speed: float | None, knee: float) -> torch.Tensor:
+    """The largest margin for ``F_hat``'s error at the car's ``speed`` (world units/s, any shape), the cap of
+    :func:`error_margin`: ``margin + per_speed * max(speed - knee, 0)``; ``margin`` at every speed with
+    ``per_speed=None``.
+
+    Braking hard into a bend above about 50 units/s, the simulated car ends 1-3 units closer to the edge than
+    ``F_hat`` predicts (the kinematic bicycle steers as well while braking as while rolling), while below
+    ``knee`` the constant margin holds (``docs/results.md``, what stands in the way).
+    """
+    speed = torch.as_tensor(speed, dtype=torch.float32)
+    if per_speed is None:
+        return torch.full(speed.shape, float(margin))
+    return float(margin) + per_speed * (speed - knee).clamp(min=0.0)
+
+
+def check_per_speed(name: str, value: Any) -> None:
+    """ValueError unless ``value`` is None or a number in [0, MAX_PER_SPEED] (world units of margin per unit/s)."""
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_PER_SPEED:
+        raise ValueError(f"{name} must be None or in [0, {MAX_PER_SPEED:g}] (margin per world unit/s of speed), "
+                         f"got {value!r}")
 
 
 def certificate_clearance(

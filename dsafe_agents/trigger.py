@@ -23,7 +23,7 @@ import torch
 
 from dsafe_agents.defaults import shipped_field
 from dsafe_agents.recovery import recovery_plans, steps_to_unrecoverable
-from dsafe_agents.risk import RiskAssessment, assess_risk, check_per_unit
+from dsafe_agents.risk import MAX_SPEED, RiskAssessment, assess_risk, check_per_speed, check_per_unit
 
 MAX_SAMPLES = 1024  # evaluator samples per replan (memory: samples × t_pred × 2 floats, plus rollouts)
 MAX_MARGIN = 100.0  # world units; the tracks are about 13 units wide
@@ -141,6 +141,10 @@ class RecoverySettings:
             ``margin`` (:func:`~dsafe_agents.risk.error_margin`; 0..10, None: the constant margin): the
             surrogate's error grows with the distance, so a car at a standstill near the edge is not judged
             unrecoverable by a margin meant for a car at speed.
+        margin_per_speed: above ``margin_speed`` the largest margin grows by this much per world unit/s of the
+            car's speed (:func:`~dsafe_agents.risk.speed_margin`; 0..10, None: ``margin`` at every speed): braking
+            into a bend at speed, ``F_hat`` is optimistic by more than ``margin``.
+        margin_speed: the speed (world units/s, 0..1000) above which ``margin_per_speed`` applies.
         horizon: steps of each manoeuvre (1..100).
         steers: the manoeuvres' constant steering commands, each in [-1, 1].
         longitudinals: their constant longitudinal commands, each in [-1, 1] (-1: full brake).
@@ -152,6 +156,8 @@ class RecoverySettings:
     horizon: int = shipped_field("trigger.recovery.horizon")
     steers: tuple[float, ...] = shipped_field("trigger.recovery.steers")
     longitudinals: tuple[float, ...] = shipped_field("trigger.recovery.longitudinals")
+    margin_per_speed: float | None = shipped_field("trigger.recovery.margin_per_speed")
+    margin_speed: float = shipped_field("trigger.recovery.margin_speed")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "steers", tuple(float(x) for x in self.steers))
@@ -160,6 +166,11 @@ class RecoverySettings:
         _check_int("trigger.recovery.horizon", self.horizon, 1, MAX_LOOKAHEAD)
         _check_margin("trigger.recovery.margin", self.margin)
         check_per_unit("trigger.recovery.margin_per_unit", self.margin_per_unit)
+        check_per_speed("trigger.recovery.margin_per_speed", self.margin_per_speed)
+        if isinstance(self.margin_speed, bool) or not isinstance(self.margin_speed, (int, float)) or not (
+                0 <= self.margin_speed <= MAX_SPEED):
+            raise ValueError(f"trigger.recovery.margin_speed must be in [0, {MAX_SPEED:g}] world units/s, got "
+                             f"{self.margin_speed!r}")
         for name in ("steers", "longitudinals"):
             values = getattr(self, name)
             if not values or len(values) > MAX_MANOEUVRES or not all(-1.0 <= v <= 1.0 for v in values):
@@ -295,7 +306,8 @@ class RecoverabilityTrigger(RiskTrigger):
         held = int(steps_to_unrecoverable(situation.certificate, situation.dynamics, situation.state,
                                           situation.human_action, self.manoeuvres, max_held=rec.lookahead,
                                           margin=rec.margin, margin_per_unit=rec.margin_per_unit,
-                                          prev_actions=situation.prev_action)[0])
+                                          prev_actions=situation.prev_action, margin_per_speed=rec.margin_per_speed,
+                                          margin_speed=rec.margin_speed)[0])
         score = recovery_score(held, rec.lookahead)
         return TriggerResult(score, self._persist(held >= 0, situation.step))
 

@@ -6,7 +6,7 @@ import torch
 from test_guidance import STATE, straight_road
 
 from dsafe_agents.recovery import held_then_recover, recovery_plans, steps_to_unrecoverable
-from dsafe_agents.risk import error_margin
+from dsafe_agents.risk import error_margin, speed_margin
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.trigger import RecoverabilityTrigger, RecoverySettings, Situation, TriggerConfig, recovery_score
 
@@ -67,6 +67,27 @@ def test_a_margin_that_grows_with_the_path_lets_a_stopped_car_leave_the_edge_and
     assert verdicts[0] == verdicts[1] >= 1  # at speed the rollout covers enough ground for the whole margin
 
 
+def test_a_margin_that_grows_with_speed_fires_earlier_at_speed_and_changes_nothing_below_its_knee():
+    np.testing.assert_allclose(speed_margin(1.0, torch.tensor([0.0, 40.0, 50.0, 60.0]), 0.1, 40.0),
+                               [1.0, 1.0, 2.0, 3.0])
+    np.testing.assert_allclose(speed_margin(1.0, torch.tensor([60.0]), None, 40.0), [1.0])
+    line = torch.stack([torch.arange(1, 11, dtype=torch.float32), torch.zeros(10)], dim=-1)
+    caps = torch.tensor([[1.0], [3.0]])  # one cap per rollout
+    np.testing.assert_allclose(error_margin(torch.stack([line, line]), torch.zeros(2, 2), caps, 0.2),
+                               [[1.0] * 10, [2.0] * 10])  # 10 units of path: min(0.2 * 10, cap)
+    cert, dyn = straight_road(), BicycleModel()
+    states = torch.tensor([[0.0, 0.0, 0.5, 25.0, 0.0], [0.0, 0.0, 0.5, 50.0, 0.0]])  # heading out, slow and fast
+    command = [[0.0, 0.5]] * 2
+
+    def held(**speed):
+        return steps_to_unrecoverable(cert, dyn, states, command, MANOEUVRES, max_held=10, margin=1.0,
+                                      margin_per_unit=0.17, **speed)
+
+    plain, grown = held(), held(margin_per_speed=0.1, margin_speed=40.0)
+    assert grown[0] == plain[0]  # below the knee: the same verdict
+    assert 0 <= grown[1] < plain[1]  # at 50 units/s the larger margin runs out of held steps sooner
+
+
 def test_the_error_margin_grows_with_the_path_covered_up_to_the_margin():
     line = torch.stack([torch.arange(1, 11, dtype=torch.float32), torch.zeros(10)], dim=-1)  # 1 unit a step
     m = error_margin(torch.stack([line, 0.2 * line]), torch.zeros(2, 2), 1.5, 0.1)
@@ -79,6 +100,7 @@ def test_the_error_margin_grows_with_the_path_covered_up_to_the_margin():
 
 def test_recovery_settings_are_bounded_by_name():
     for name, value in (("lookahead", -1), ("lookahead", 1000), ("margin", -1.0), ("horizon", 0),
-                        ("steers", (2.0,)), ("longitudinals", ())):
+                        ("steers", (2.0,)), ("longitudinals", ()), ("margin_per_speed", -0.1),
+                        ("margin_per_speed", True), ("margin_speed", -1.0), ("margin_speed", "fast")):
         with pytest.raises(ValueError, match=f"trigger.recovery.{name}"):
             RecoverySettings(**{name: value})
