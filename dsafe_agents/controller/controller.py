@@ -42,7 +42,7 @@ from dsafe_agents.controller.methods import make_method
 from dsafe_agents.controller.selection import CertifiedPlan, PlanRequest, certified_plan, human_reference
 from dsafe_agents.devices import resolve_device
 from dsafe_agents.policy import own_chain
-from dsafe_agents.risk import RiskAssessment, speed_margin
+from dsafe_agents.risk import RiskAssessment
 from dsafe_agents.trigger import Situation
 from dsafe_env.certificate import warm_up_kernels as warm_up_certificate
 from dsafe_env.kinematics import warm_up_kernels as warm_up_rollout
@@ -257,13 +257,6 @@ class SharedAutonomyController:
         self._risk = result.score
         return result.fire
 
-    def _selection_margin(self) -> float:
-        sel, rec = self.selection, self.config.trigger.recovery
-        if not getattr(sel, "speed_margin", False):
-            return sel.certificate_margin
-        speed = float(np.linalg.norm(np.asarray(self.history.state)[3:5]))
-        return float(speed_margin(sel.certificate_margin, speed, rec.margin_per_speed, rec.margin_speed))
-
     def _copilot_plan(self) -> np.ndarray:
         rho = self.method.plan_rho(self.rho)
         w, _ = self.history.window(self.copilot, with_actions=False)
@@ -271,7 +264,7 @@ class SharedAutonomyController:
         request = PlanRequest(
             self.copilot, w, self.history.state, self.certificate, self.dynamics, rho,
             None if rho >= 1.0 else torch.as_tensor(self._human_plan), self.guidance, self.samplers["copilot"],
-            candidates=sel.candidates, margin=self._selection_margin(), margin_per_unit=sel.margin_per_unit,
+            candidates=sel.candidates, margin=sel.certificate_margin, margin_per_unit=sel.margin_per_unit,
             escalate=sel.escalate,
             continuity=self.method.continuity(sel, switching=self._plan is None), prev_action=self._prev_executed,
             recoveries=self._recoveries, generator=self._generator,
