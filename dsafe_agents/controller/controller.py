@@ -224,9 +224,6 @@ class SharedAutonomyController:
         if self._takeover_requested:
             fire, self._takeover_requested = True, False
         triggered = self.authority.update(fire, self._risk)
-        urgent = self.selection.urgent_speed
-        if triggered and urgent is not None and float(np.linalg.norm(np.asarray(self.history.state)[3:5])) > urgent:
-            self.authority.raise_to(1.0)
         if self.phase == "human":
             self._plan = self._kept = None
             return triggered, fallback

@@ -73,7 +73,6 @@ class SelectionConfig:
     escalate: bool = shipped_field("selection.escalate")
     certificate_margin: float = shipped_field("selection.certificate_margin")
     margin_per_unit: float | None = shipped_field("selection.margin_per_unit")
-    urgent_speed: float | None = None
     continuity: float = shipped_field("selection.continuity")
     anchor: bool = shipped_field("selection.anchor")
     anchor_fade: int = shipped_field("selection.anchor_fade")
