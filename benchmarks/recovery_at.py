@@ -26,7 +26,7 @@ from recovery_fidelity import simulated_min_v  # noqa: E402
 import dsafe_env  # noqa: E402,F401
 from dsafe_agents.configuration import parse_assignments  # noqa: E402
 from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
-from dsafe_agents.risk import error_margin, rollout_positions, speed_margin  # noqa: E402
+from dsafe_agents.risk import certificate_clearance, speed_margin  # noqa: E402
 from dsafe_agents.surrogate import BicycleModel  # noqa: E402
 
 
@@ -56,13 +56,11 @@ def main() -> None:
             break
         for plan in manoeuvres:
             low, start = simulated_min_v(env, args.seed, actions[:t], plan.numpy())
-            state = torch.as_tensor(start, dtype=torch.float32)
-            pos = rollout_positions(dynamics, state, plan, torch.as_tensor(actions[t - 1]))
-            cap = speed_margin(rec.margin, state[3:5].norm(), rec.margin_per_speed, rec.margin_speed)
-            clear = float((env.unwrapped.certificate.value_torch(pos) - error_margin(
-                pos, state[:2], cap, rec.margin_per_unit)).min())
             speed = float(np.linalg.norm(start[3:5]))
-            print(f"| {t} | {speed:.1f} | {float(plan[0, 0]):+.2f}, {float(plan[0, 1]):+.2f} | {clear:+.2f} | "
+            cap = speed_margin(rec.margin, speed, rec.margin_per_speed, rec.margin_speed)
+            _, clear = certificate_clearance(env.unwrapped.certificate, dynamics, start, plan,
+                                             torch.as_tensor(actions[t - 1]), margin=cap, per_unit=rec.margin_per_unit)
+            print(f"| {t} | {speed:.1f} | {float(plan[0, 0]):+.2f}, {float(plan[0, 1]):+.2f} | {float(clear):+.2f} | "
                   f"{low:+.2f} |")
     env.close()
 

@@ -42,13 +42,22 @@ def rollout_positions(dynamics: Any, state: Any, plans: Any, prev_action: Any = 
     return dynamics.rollout(state, plans, prev)[..., :2]
 
 
-def check_per_unit(name: str, value: Any) -> None:
-    """ValueError unless ``value`` is None or a number in [0, MAX_PER_UNIT] (world units of margin per unit of path)."""
+def _check_rate(name: str, value: Any, limit: float, unit: str) -> None:
+    """ValueError unless ``value`` is None or a number in [0, ``limit``] (a margin's growth, in ``unit``)."""
     if value is None:
         return
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_PER_UNIT:
-        raise ValueError(f"{name} must be None or in [0, {MAX_PER_UNIT:g}] (margin per world unit of path), got "
-                         f"{value!r}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= limit:
+        raise ValueError(f"{name} must be None or in [0, {limit:g}] ({unit}), got {value!r}")
+
+
+def check_per_unit(name: str, value: Any) -> None:
+    """ValueError unless ``value`` is None or a number in [0, MAX_PER_UNIT] (world units of margin per unit of path)."""
+    _check_rate(name, value, MAX_PER_UNIT, "margin per world unit of path")
+
+
+def check_per_speed(name: str, value: Any) -> None:
+    """ValueError unless ``value`` is None or a number in [0, MAX_PER_SPEED] (world units of margin per unit/s)."""
+    _check_rate(name, value, MAX_PER_SPEED, "margin per world unit/s of speed")
 
 
 def error_margin(positions: torch.Tensor, start: Any, margin: float | torch.Tensor,
@@ -84,18 +93,10 @@ def speed_margin(margin: float, speed: Any, per_speed: float | None, knee: float
     return float(margin) + per_speed * (speed - knee).clamp(min=0.0)
 
 
-def check_per_speed(name: str, value: Any) -> None:
-    """ValueError unless ``value`` is None or a number in [0, MAX_PER_SPEED] (world units of margin per unit/s)."""
-    if value is None:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_PER_SPEED:
-        raise ValueError(f"{name} must be None or in [0, {MAX_PER_SPEED:g}] (margin per world unit/s of speed), "
-                         f"got {value!r}")
-
 
 def certificate_clearance(
-    certificate: Any, dynamics: Any, state: Any, plans: Any, prev_action: Any = None, *, margin: float,
-    per_unit: float | None = None,
+    certificate: Any, dynamics: Any, state: Any, plans: Any, prev_action: Any = None, *,
+    margin: float | torch.Tensor, per_unit: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 3 and what it clears: ``(R, R - margin)`` per plan ``(...,)``, with ``R = min_k V(p_{t+k})`` and the
     clearance ``min_k (V(p_{t+k}) - m_k)`` over the :func:`error_margin` ``m_k``; a plan passes when its clearance

@@ -167,10 +167,7 @@ class RecoverySettings:
         _check_margin("trigger.recovery.margin", self.margin)
         check_per_unit("trigger.recovery.margin_per_unit", self.margin_per_unit)
         check_per_speed("trigger.recovery.margin_per_speed", self.margin_per_speed)
-        if isinstance(self.margin_speed, bool) or not isinstance(self.margin_speed, (int, float)) or not (
-                0 <= self.margin_speed <= MAX_SPEED):
-            raise ValueError(f"trigger.recovery.margin_speed must be in [0, {MAX_SPEED:g}] world units/s, got "
-                             f"{self.margin_speed!r}")
+        _check_range("trigger.recovery.margin_speed", self.margin_speed, MAX_SPEED, "world units/s")
         for name in ("steers", "longitudinals"):
             values = getattr(self, name)
             if not values or len(values) > MAX_MANOEUVRES or not all(-1.0 <= v <= 1.0 for v in values):
@@ -233,9 +230,13 @@ class TriggerConfig:
         return TRIGGERS[self.kind](self)
 
 
+def _check_range(name: str, value: Any, hi: float, unit: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= hi:
+        raise ValueError(f"{name} must be in [0, {hi:g}] {unit}, got {value!r}")
+
+
 def _check_margin(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_MARGIN:
-        raise ValueError(f"{name} must be in [0, {MAX_MARGIN:g}] world units, got {value!r}")
+    _check_range(name, value, MAX_MARGIN, "world units")
 
 
 def _check_bool(name: str, value: Any) -> None:
