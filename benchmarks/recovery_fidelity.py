@@ -28,7 +28,7 @@ from tqdm import tqdm  # noqa: E402
 import dsafe_env  # noqa: E402,F401
 from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.evaluation.trigger_calibration import CALIBRATION_DRIVERS  # noqa: E402
-from dsafe_agents.risk import certificate_clearance  # noqa: E402
+from dsafe_agents.risk import certificate_clearance, speed_margin  # noqa: E402
 from dsafe_agents.surrogate import BicycleModel  # noqa: E402
 
 SPEED_BANDS = (0.0, 10.0, 30.0, 50.0, float("inf"))  # world units / s
@@ -78,8 +78,10 @@ def main() -> None:
                 prev = torch.as_tensor(actions[t - 1])
                 for plan in manoeuvres:
                     low, start = simulated_min_v(env, seed, actions[:t], plan.numpy())
+                    cap = speed_margin(rec.margin, float(np.linalg.norm(start[3:5])), rec.margin_per_speed,
+                                       rec.margin_speed)  # the trigger's margin at this speed
                     _, clear = certificate_clearance(env.unwrapped.certificate, dynamics, start, plan[None], prev,
-                                                     margin=rec.margin, per_unit=rec.margin_per_unit)
+                                                     margin=cap, per_unit=rec.margin_per_unit)
                     steer, lon = float(plan[0, 0]), float(plan[0, 1])
                     kind = f"{'straight' if steer == 0 else 'steered'}, {'braking' if lon < 0 else 'coasting'}"
                     c = counts[(band(float(np.linalg.norm(start[3:5]))), kind)]
@@ -88,7 +90,8 @@ def main() -> None:
                     c[1] += certified and low <= 0
                     c[2] += 1
     env.close()
-    print(f"recovery margin {rec.margin}, {rec.margin_per_unit} per unit of path; {rec.horizon}-step manoeuvres")
+    print(f"recovery margin {rec.margin}, {rec.margin_per_unit} per unit of path, up to {rec.margin_per_speed} "
+          f"more per unit/s above {rec.margin_speed} units/s; {rec.horizon}-step manoeuvres")
     print("| speed (units/s) | manoeuvre | tested | certified by F_hat | of those, unsafe in the simulator |")
     print("|---|---|---|---|---|")
     for (b, kind), (cert, bad, n) in sorted(counts.items(), key=lambda kv: (float(kv[0][0].split('-')[0]), kv[0][1])):
