@@ -173,7 +173,8 @@ def kernel_array(a: np.ndarray, shape: tuple[int, ...], dtype: type = np.float64
 
 def warm_up_kernels() -> None:
     """Compile the numpy rollout's kernels, or load them from numba's on-disk cache, now: the first call of a process
-    takes 0.1-0.5 s, which a controller pays when it is built rather than at its first decision."""
+    pays for it (``docs/performance.md``), and a controller pays it when it is built rather than at its first
+    decision."""
     q0, actions = np.zeros((1, 5)), np.zeros((1, 1, 2))
     bicycle_rollout_vjp(q0, actions, BicycleParams(), np.zeros((1, 1, 5)))
 
