@@ -58,8 +58,9 @@ def main() -> None:
     path = a.run / "drives.json" if a.run.is_dir() else a.run
     if not path.is_file():
         p.error(f"no drives.json at {path}: pass a `dsafe benchmark --out` folder of whole drives")
-    if a.window < 1:
-        p.error(f"--window must be at least 1 step, got {a.window}")
+    for flag, value in (("--window", a.window), ("--max-steps", a.max_steps)):
+        if value < 1:
+            p.error(f"{flag} must be at least 1 step, got {value}")
     drives = [d for d in json.loads(path.read_text()) if d["false_takeover"]]
     print(f"{len(drives)} false takeovers in {path}")
     for d in drives:
