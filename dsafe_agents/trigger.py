@@ -46,8 +46,6 @@ class Situation:
         intent: ``(N, T, 2)`` human-intent samples of the evaluator (Eq. 1), or None if not drawn.
         certificate: the map's safety certificate ``V``.
         dynamics: the surrogate ``F_hat``.
-        assisting: whether the copilot holds authority (any phase but ``human``): the verdict then decides
-            whether the car goes back to the human.
     """
 
     step: int
@@ -57,7 +55,6 @@ class Situation:
     intent: torch.Tensor | None
     certificate: Any
     dynamics: Any
-    assisting: bool = False
 
 
 @dataclass
@@ -148,9 +145,6 @@ class RecoverySettings:
             car's speed (:func:`~dsafe_agents.risk.speed_margin`; 0..10, None: ``margin`` at every speed): braking
             into a bend at speed, ``F_hat`` is optimistic by more than ``margin``.
         margin_speed: the speed (world units/s, 0..1000) above which ``margin_per_speed`` applies.
-        release_margin: ``margin`` while the copilot holds authority, where the check decides the hand-back
-            (world units, 0..100; None: ``margin``): a larger one is hysteresis, so that the car goes back only
-            when the driver's command clears more than it took to keep the driver in charge.
         horizon: steps of each manoeuvre (1..100).
         steers: the manoeuvres' constant steering commands, each in [-1, 1].
         longitudinals: their constant longitudinal commands, each in [-1, 1] (-1: full brake).
@@ -164,7 +158,6 @@ class RecoverySettings:
     longitudinals: tuple[float, ...] = shipped_field("trigger.recovery.longitudinals")
     margin_per_speed: float | None = shipped_field("trigger.recovery.margin_per_speed")
     margin_speed: float = shipped_field("trigger.recovery.margin_speed")
-    release_margin: float | None = shipped_field("trigger.recovery.release_margin")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "steers", tuple(float(x) for x in self.steers))
@@ -175,8 +168,6 @@ class RecoverySettings:
         check_per_unit("trigger.recovery.margin_per_unit", self.margin_per_unit)
         check_per_speed("trigger.recovery.margin_per_speed", self.margin_per_speed)
         _check_range("trigger.recovery.margin_speed", self.margin_speed, MAX_SPEED, "world units/s")
-        if self.release_margin is not None:
-            _check_margin("trigger.recovery.release_margin", self.release_margin)
         for name in ("steers", "longitudinals"):
             values = getattr(self, name)
             if not values or len(values) > MAX_MANOEUVRES or not all(-1.0 <= v <= 1.0 for v in values):
@@ -301,8 +292,7 @@ class RecoverabilityTrigger(RiskTrigger):
     leaves no recovery manoeuvre certified (:func:`~dsafe_agents.recovery.steps_to_unrecoverable`). Its score is
     ``1 - l / (lookahead + 1)`` for the first such number of held steps ``l`` (1: unrecoverable now), 0 when
     every number of held steps within the lookahead is recoverable: the same check that fires decides the
-    hand-back (``authority.release_threshold``), with ``recovery.release_margin`` while the copilot holds
-    authority. Persistence and warm-up are the risk trigger's.
+    hand-back (``authority.release_threshold``). Persistence and warm-up are the risk trigger's.
     """
 
     name: ClassVar[str] = "recoverability"
@@ -314,10 +304,9 @@ class RecoverabilityTrigger(RiskTrigger):
 
     def assess(self, situation: Situation) -> TriggerResult:
         rec = self.config.recovery
-        margin = rec.release_margin if situation.assisting and rec.release_margin is not None else rec.margin
         held = int(steps_to_unrecoverable(situation.certificate, situation.dynamics, situation.state,
                                           situation.human_action, self.manoeuvres, max_held=rec.lookahead,
-                                          margin=margin, margin_per_unit=rec.margin_per_unit,
+                                          margin=rec.margin, margin_per_unit=rec.margin_per_unit,
                                           prev_actions=situation.prev_action, margin_per_speed=rec.margin_per_speed,
                                           margin_speed=rec.margin_speed)[0])
         score = recovery_score(held, rec.lookahead)

@@ -104,18 +104,3 @@ def test_recovery_settings_are_bounded_by_name():
                         ("margin_per_speed", True), ("margin_speed", -1.0), ("margin_speed", "fast")):
         with pytest.raises(ValueError, match=f"trigger.recovery.{name}"):
             RecoverySettings(**{name: value})
-
-
-def test_a_release_margin_holds_the_car_until_the_command_clears_more_than_the_takeover_needed():
-    cert, dyn = straight_road(), BicycleModel()
-    heading_out = np.array([0.0, 0.0, 0.5, 25.0, 0.0], np.float32)
-    held = int(steps_to_unrecoverable(cert, dyn, heading_out, [0.0, 0.5], MANOEUVRES, max_held=10, margin=1.0)[0])
-    recovery = RecoverySettings(lookahead=held - 1, margin=1.0, release_margin=3.0, margin_per_unit=None, horizon=15,
-                                steers=(-1.0, -0.5, 0.0, 0.5, 1.0), longitudinals=(-1.0, 0.0))
-    trig = TriggerConfig(kind="recoverability", consecutive=1, warmup=0, auto=True, recovery=recovery).build()
-    driving = trig.assess(Situation(0, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn))
-    holding = trig.assess(Situation(1, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn, assisting=True))
-    assert not driving.fire and driving.score == 0.0  # the driver keeps the car
-    assert holding.score > 0.0  # but the copilot does not give it back in the same situation
-    with pytest.raises(ValueError, match="trigger.recovery.release_margin"):
-        RecoverySettings(release_margin=-1.0)

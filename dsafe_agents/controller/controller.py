@@ -252,7 +252,7 @@ class SharedAutonomyController:
     def _assess(self, a_h: np.ndarray, intent: torch.Tensor | None) -> bool:
         """The trigger's verdict on this replan (its score is kept for the hand-back and reported)."""
         result = self.trigger.assess(Situation(self._t, self.history.state, a_h, self._prev_executed, intent,
-                                               self.certificate, self.dynamics, assisting=self.phase != "human"))
+                                               self.certificate, self.dynamics))
         self.last_assessment = result.assessment
         self._risk = result.score
         return result.fire
