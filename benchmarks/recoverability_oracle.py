@@ -2,8 +2,9 @@
 
 The driver drives the seed alone. At each ``STEP`` the trigger's check is asked twice:
 
-* as shipped (``F_hat``, the margin for its error): the held steps of the driver's command after which no
-  manoeuvre is certified (``steps_to_unrecoverable``; -1: none within the lookahead, so no takeover);
+* as shipped (``F_hat`` or the learned surrogate of ``trigger.recovery.surrogate``, the margin for its error):
+  the held steps of the driver's command after which no manoeuvre is certified (``steps_to_unrecoverable``;
+  -1: none within the lookahead, so no takeover);
 * in the simulator: the drive is replayed up to the step, the driver's command is held ``l`` steps
   (``l = 0 .. lookahead``) and then each manoeuvre of ``trigger.recovery`` runs for its horizon. Printed per
   ``l`` is the lowest ``V`` (collision: -1) of the best manoeuvre over the held and the manoeuvre's steps:
@@ -52,14 +53,15 @@ def main() -> None:
     states, actions, _, certificate = alone(args.driver, args.seed, max(args.steps) + 1)
     env = gym.make("DSafeCarRacing-v0", max_episode_steps=max(args.steps) + rec.lookahead + rec.horizon + 1)
     held_cols = " | ".join(f"simulator, held {n}" for n in range(rec.lookahead + 1))
-    print(f"| step | speed | F_hat: held steps to unrecoverable | {held_cols} |")
+    print(f"| step | speed | check: held steps to unrecoverable | {held_cols} |")
     print("|---|---|---|" + "---|" * (rec.lookahead + 1))
     for t in sorted(args.steps):
         if t >= len(actions):
             print(f"step {t}: the drive ended at step {len(actions) - 1}")
             break
         prefix, command = list(actions[:t]), actions[t]
-        held = int(steps_to_unrecoverable(certificate, dynamics, states[t], command, manoeuvres, max_held=rec.lookahead,
+        check = rec.check_dynamics(dynamics, certificate, states[t], states[t - 1])
+        held = int(steps_to_unrecoverable(certificate, check, states[t], command, manoeuvres, max_held=rec.lookahead,
                                           margin=rec.margin, margin_per_unit=rec.margin_per_unit,
                                           prev_actions=actions[t - 1], margin_per_speed=rec.margin_per_speed,
                                           margin_speed=rec.margin_speed)[0])

@@ -46,6 +46,7 @@ class Situation:
         intent: ``(N, T, 2)`` human-intent samples of the evaluator (Eq. 1), or None if not drawn.
         certificate: the map's safety certificate ``V``.
         dynamics: the surrogate ``F_hat``.
+        prev_state: the car's state a step earlier (None at the first step): its yaw rate for a learned surrogate.
     """
 
     step: int
@@ -55,6 +56,7 @@ class Situation:
     intent: torch.Tensor | None
     certificate: Any
     dynamics: Any
+    prev_state: np.ndarray | None = None
 
 
 @dataclass
@@ -145,6 +147,9 @@ class RecoverySettings:
             car's speed (:func:`~dsafe_agents.risk.speed_margin`; 0..10, None: ``margin`` at every speed): braking
             into a bend at speed, ``F_hat`` is optimistic by more than ``margin``.
         margin_speed: the speed (world units/s, 0..1000) above which ``margin_per_speed`` applies.
+        surrogate: the learned surrogate the manoeuvres are rolled out through
+            (:mod:`dsafe_agents.learned_surrogate`): a file shipped in ``dsafe_agents/defaults`` or a path;
+            None rolls them out through ``F_hat``.
         horizon: steps of each manoeuvre (1..100).
         steers: the manoeuvres' constant steering commands, each in [-1, 1].
         longitudinals: their constant longitudinal commands, each in [-1, 1] (-1: full brake).
@@ -158,6 +163,7 @@ class RecoverySettings:
     longitudinals: tuple[float, ...] = shipped_field("trigger.recovery.longitudinals")
     margin_per_speed: float | None = shipped_field("trigger.recovery.margin_per_speed")
     margin_speed: float = shipped_field("trigger.recovery.margin_speed")
+    surrogate: str | None = shipped_field("trigger.recovery.surrogate")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "steers", tuple(float(x) for x in self.steers))
@@ -168,6 +174,8 @@ class RecoverySettings:
         check_per_unit("trigger.recovery.margin_per_unit", self.margin_per_unit)
         check_per_speed("trigger.recovery.margin_per_speed", self.margin_per_speed)
         _check_range("trigger.recovery.margin_speed", self.margin_speed, MAX_SPEED, "world units/s")
+        if self.surrogate is not None and (not isinstance(self.surrogate, str) or not self.surrogate):
+            raise ValueError(f"trigger.recovery.surrogate must be None or a file name or path, got {self.surrogate!r}")
         for name in ("steers", "longitudinals"):
             values = getattr(self, name)
             if not values or len(values) > MAX_MANOEUVRES or not all(-1.0 <= v <= 1.0 for v in values):
@@ -177,6 +185,15 @@ class RecoverySettings:
     def manoeuvres(self) -> torch.Tensor:
         """The recovery manoeuvres ``(B, horizon, 2)``."""
         return recovery_plans(self.horizon, self.steers, self.longitudinals)
+
+    def check_dynamics(self, dynamics: Any, certificate: Any, state: Any, prev_state: Any) -> Any:
+        """What the manoeuvres are rolled out through at one situation: ``dynamics`` (``F_hat``), or the learned
+        ``surrogate`` on ``certificate`` from the yaw rate between ``prev_state`` and ``state``."""
+        if self.surrogate is None:
+            return dynamics
+        from dsafe_agents.learned_surrogate import LearnedSurrogate, yaw_rate
+
+        return LearnedSurrogate.named(self.surrogate).bind(certificate, yaw_rate(prev_state, state))
 
 
 @dataclass(frozen=True)
@@ -301,10 +318,15 @@ class RecoverabilityTrigger(RiskTrigger):
     def __init__(self, config: TriggerConfig) -> None:
         super().__init__(config)
         self.manoeuvres = config.recovery.manoeuvres()
+        if config.recovery.surrogate is not None:  # loaded (and checked) when the trigger is built
+            from dsafe_agents.learned_surrogate import LearnedSurrogate
+
+            LearnedSurrogate.named(config.recovery.surrogate)
 
     def assess(self, situation: Situation) -> TriggerResult:
         rec = self.config.recovery
-        held = int(steps_to_unrecoverable(situation.certificate, situation.dynamics, situation.state,
+        dynamics = rec.check_dynamics(situation.dynamics, situation.certificate, situation.state, situation.prev_state)
+        held = int(steps_to_unrecoverable(situation.certificate, dynamics, situation.state,
                                           situation.human_action, self.manoeuvres, max_held=rec.lookahead,
                                           margin=rec.margin, margin_per_unit=rec.margin_per_unit,
                                           prev_actions=situation.prev_action, margin_per_speed=rec.margin_per_speed,

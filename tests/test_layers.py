@@ -20,7 +20,8 @@ FACADE_CONSTANTS = ("__version__",)  # plain values of the package facade, which
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("dsafe_env",),
     ("dsafe_agents.defaults", "dsafe_agents.configuration", "dsafe_agents.executors", "dsafe_agents.devices"),
-    ("dsafe_agents.models", "dsafe_agents.diffusion", "dsafe_agents.surrogate", "dsafe_agents.drivers",
+    ("dsafe_agents.models", "dsafe_agents.diffusion", "dsafe_agents.surrogate", "dsafe_agents.learned_surrogate",
+     "dsafe_agents.drivers",
      "dsafe_agents.data"),
     ("dsafe_agents.policy", "dsafe_agents.evaluator", "dsafe_agents.copilot", "dsafe_agents.baselines",
      "dsafe_agents.training", "dsafe_agents.policies"),

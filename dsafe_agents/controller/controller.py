@@ -251,8 +251,10 @@ class SharedAutonomyController:
 
     def _assess(self, a_h: np.ndarray, intent: torch.Tensor | None) -> bool:
         """The trigger's verdict on this replan (its score is kept for the hand-back and reported)."""
+        states = self.history.states
         result = self.trigger.assess(Situation(self._t, self.history.state, a_h, self._prev_executed, intent,
-                                               self.certificate, self.dynamics))
+                                               self.certificate, self.dynamics,
+                                               prev_state=states[-2] if len(states) > 1 else None))
         self.last_assessment = result.assessment
         self._risk = result.score
         return result.fire

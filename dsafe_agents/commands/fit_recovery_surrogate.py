@@ -1,0 +1,90 @@
+"""Fit the learned surrogate of the recoverability check (beyond the paper).
+
+Drives the calibration drivers with recovery manoeuvres mixed in (:mod:`dsafe_agents.data.manoeuvres`, track
+seeds 3000+ by default, disjoint from every other seed range of the project), fits
+:class:`~dsafe_agents.learned_surrogate.LearnedSurrogate` on their one-step transitions, and prints its error on
+the held-out drives' manoeuvres beside the shipped ``F_hat``'s. ``trigger.recovery.surrogate`` names the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from dsafe_agents.commands._common import usage_error
+
+FIRST_SEED = 3000  # the learned surrogate's data: disjoint from the datasets' (1000+, 2000+) and all others
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from dsafe_agents.evaluation.trigger_calibration import CALIBRATION_DRIVERS
+    from dsafe_agents.learned_surrogate import LearnedSurrogateFit
+
+    d = LearnedSurrogateFit()
+    parser.add_argument("--out", type=Path, required=True, help="output file of the fitted model (.pt)")
+    parser.add_argument("--drivers", default=",".join(CALIBRATION_DRIVERS), help="comma-separated driver specs")
+    parser.add_argument("--seeds", type=int, default=12, help="track seeds per driver")
+    parser.add_argument("--seed", type=int, default=FIRST_SEED, help="first track seed")
+    parser.add_argument("--steps", type=int, default=400, help="steps per drive (10 Hz)")
+    parser.add_argument("--hidden", type=int, default=d.hidden, help="units of each hidden layer")
+    parser.add_argument("--iterations", type=int, default=d.iterations, help="Adam steps")
+    parser.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    parser.add_argument("--val-fraction", type=float, default=d.val_fraction, help="share of the drives held out")
+    parser.add_argument("--fit-seed", type=int, default=d.seed, help="seed of the split, the batches and the drives")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+    import torch
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents.controller import SharedAutonomyConfig
+    from dsafe_agents.data.manoeuvres import collect_manoeuvre_drives
+    from dsafe_agents.learned_surrogate import (
+        LearnedSurrogateFit,
+        fit_learned_surrogate,
+        manoeuvre_errors,
+        manoeuvre_errors_table,
+    )
+    from dsafe_agents.surrogate import BicycleModel
+
+    drivers = [d for d in args.drivers.split(",") if d]
+    try:
+        if args.seeds < 1:
+            raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+        fit = LearnedSurrogateFit(hidden=args.hidden, iterations=args.iterations, lr=args.lr,
+                                  val_fraction=args.val_fraction, seed=args.fit_seed)
+        family = SharedAutonomyConfig().trigger.recovery.manoeuvres().numpy()
+        drives = collect_manoeuvre_drives(drivers, range(args.seed, args.seed + args.seeds), steps=args.steps,
+                                          family=family, seed=args.fit_seed, progress=not args.no_progress)
+        model, report = fit_learned_surrogate(drives, fit, progress=not args.no_progress)
+    except ValueError as e:
+        raise usage_error("fit-recovery-surrogate", e) from e
+    env = gym.make("DSafeCarRacing-v0")
+    certificates = {}
+    for i in report["held_out_drives"]:
+        env.reset(seed=int(drives.seeds[i]))
+        certificates[i] = env.unwrapped.certificate
+    env.close()
+    f_hat = BicycleModel.default()
+
+    def bicycle(state, plan, prev, cert, yaw):
+        with torch.no_grad():
+            return f_hat.rollout(torch.as_tensor(state), torch.as_tensor(plan), torch.as_tensor(prev)).numpy()
+
+    def learned(state, plan, prev, cert, yaw):
+        return model.rollout(state, plan, prev, certificate=cert, yaw_rate=yaw)
+
+    errors = manoeuvre_errors(drives, report["held_out_drives"], certificates, {"F_hat": bicycle, "learned": learned},
+                              horizon=family.shape[1])
+    table = manoeuvre_errors_table(errors, ("F_hat", "learned"))
+    report |= {"drivers": drivers, "seeds": [args.seed, args.seed + args.seeds - 1], "steps": args.steps,
+               "held_out_manoeuvres": int(len(errors["speed"])), "errors_table": table}
+    model.save(args.out, report)
+    print(f"{report['transitions']} transitions, loss {report['train_loss']:.4f} (held out {report['val_loss']:.4f}), "
+          f"fit in {report['fit_seconds']:.1f} s")
+    print(f"the held-out drives' manoeuvres from the road ({report['held_out_manoeuvres']}):")
+    print("\n".join(table))
+    print(f"wrote {args.out}")
+    return 0
