@@ -48,7 +48,7 @@ def held_then_recover(actions: Any, recoveries: torch.Tensor, max_held: int) -> 
 def steps_to_unrecoverable(
     certificate: Any, dynamics: Any, states: Any, actions: Any, recoveries: torch.Tensor, *, max_held: int,
     margin: float, margin_per_unit: float | None = None, prev_actions: Any = None,
-    margin_per_speed: float | None = None, margin_speed: float = 0.0,
+    margin_per_speed: float | None = None, margin_speed: float = 0.0, substeps: int = 1,
 ) -> np.ndarray:
     """For each of ``R`` situations, the fewest held steps of its command after which no recovery manoeuvre is
     certified; -1 where every number of held steps up to ``max_held`` leaves one.
@@ -58,7 +58,8 @@ def steps_to_unrecoverable(
     ``V > margin`` over its whole horizon, a margin that grows with the path covered from the start when
     ``margin_per_unit`` is set (:func:`~dsafe_agents.risk.error_margin`), up to a cap that grows with the
     situation's speed above ``margin_speed`` when ``margin_per_speed`` is set
-    (:func:`~dsafe_agents.risk.speed_margin`). Returns an int array ``(R,)``.
+    (:func:`~dsafe_agents.risk.speed_margin`). ``substeps`` > 1 reads ``V`` at that many points along each step's
+    path and keeps the lowest (:func:`path_values`). Returns an int array ``(R,)``.
     """
     states = torch.as_tensor(states, dtype=torch.float32).reshape(-1, 5)
     r = states.shape[0]
@@ -67,7 +68,7 @@ def steps_to_unrecoverable(
     prev = None if prev_actions is None else torch.as_tensor(prev_actions, dtype=torch.float32).reshape(r, 1, 1, 2)
     with torch.no_grad():
         pos = dynamics.rollout(states.reshape(r, 1, 1, 5), plans, prev)[..., :2]
-        v = certificate.value_torch(pos)  # (R, n, B, total)
+        v = path_values(certificate, states[:, :2].reshape(r, 1, 1, 1, 2), pos, substeps)  # (R, n, B, total)
         cap = speed_margin(margin, states[:, 3:5].norm(dim=-1), margin_per_speed, margin_speed)
         m = error_margin(pos, states[:, :2].reshape(r, 1, 1, 2), cap.reshape(r, 1, 1, 1), margin_per_unit)
     t = recoveries.shape[1]
@@ -80,3 +81,16 @@ def steps_to_unrecoverable(
     bad = ~(held_safe & recovery_safe)  # (R, n)
     first = torch.where(bad.any(-1), bad.float().argmax(-1), torch.full((r,), -1))
     return first.numpy().astype(np.int64)
+
+
+def path_values(certificate: Any, start: torch.Tensor, positions: torch.Tensor, substeps: int) -> torch.Tensor:
+    """The lowest ``V`` over each step's path ``(..., T)``: at ``substeps`` points evenly along the segment from the
+    previous position (``start`` ``(..., 1, 2)`` before the first) to each of ``positions`` ``(..., T, 2)``, the last
+    of them the position itself. The env checks collisions at 5 physics substeps per step, so at speed a path that
+    clips an obstacle between two 10 Hz positions is a collision that ``V`` at the positions alone does not see."""
+    if substeps == 1:
+        return certificate.value_torch(positions)
+    prev = torch.cat([start.expand(*positions.shape[:-2], 1, 2), positions[..., :-1, :]], dim=-2)
+    frac = torch.arange(1, substeps + 1, dtype=positions.dtype) / substeps
+    points = prev[..., None, :] + (positions - prev)[..., None, :] * frac[:, None]  # (..., T, S, 2)
+    return certificate.value_torch(points).min(dim=-1).values

@@ -147,6 +147,8 @@ class RecoverySettings:
             car's speed (:func:`~dsafe_agents.risk.speed_margin`; 0..10, None: ``margin`` at every speed): braking
             into a bend at speed, ``F_hat`` is optimistic by more than ``margin``.
         margin_speed: the speed (world units/s, 0..1000) above which ``margin_per_speed`` applies.
+        substeps: points along each step's path at which ``V`` is read (1..20; 1: the 10 Hz positions only,
+            :func:`~dsafe_agents.recovery.path_values`).
         surrogate: the learned surrogate the manoeuvres are rolled out through
             (:mod:`dsafe_agents.learned_surrogate`): a file shipped in ``dsafe_agents/defaults`` or a path;
             None rolls them out through ``F_hat``.
@@ -164,6 +166,7 @@ class RecoverySettings:
     margin_per_speed: float | None = shipped_field("trigger.recovery.margin_per_speed")
     margin_speed: float = shipped_field("trigger.recovery.margin_speed")
     surrogate: str | None = shipped_field("trigger.recovery.surrogate")
+    substeps: int = shipped_field("trigger.recovery.substeps")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "steers", tuple(float(x) for x in self.steers))
@@ -174,6 +177,7 @@ class RecoverySettings:
         check_per_unit("trigger.recovery.margin_per_unit", self.margin_per_unit)
         check_per_speed("trigger.recovery.margin_per_speed", self.margin_per_speed)
         _check_range("trigger.recovery.margin_speed", self.margin_speed, MAX_SPEED, "world units/s")
+        _check_int("trigger.recovery.substeps", self.substeps, 1, 20)
         if self.surrogate is not None and (not isinstance(self.surrogate, str) or not self.surrogate):
             raise ValueError(f"trigger.recovery.surrogate must be None or a file name or path, got {self.surrogate!r}")
         for name in ("steers", "longitudinals"):
@@ -330,7 +334,7 @@ class RecoverabilityTrigger(RiskTrigger):
                                           situation.human_action, self.manoeuvres, max_held=rec.lookahead,
                                           margin=rec.margin, margin_per_unit=rec.margin_per_unit,
                                           prev_actions=situation.prev_action, margin_per_speed=rec.margin_per_speed,
-                                          margin_speed=rec.margin_speed)[0])
+                                          margin_speed=rec.margin_speed, substeps=rec.substeps)[0])
         score = recovery_score(held, rec.lookahead)
         return TriggerResult(score, self._persist(held >= 0, situation.step))
 

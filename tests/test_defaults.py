@@ -60,6 +60,7 @@ def test_ship_from_a_pipeline_run_folder(tmp_path, usage_error):
     from dsafe_agents.copilot import Copilot, CopilotConfig
     from dsafe_agents.diffusion.unet import UNetConfig
     from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
+    from dsafe_agents.learned_surrogate import LearnedSurrogate
     from dsafe_agents.surrogate import BicycleModel
     from dsafe_agents.training.distill import make_student
 
@@ -73,14 +74,15 @@ def test_ship_from_a_pipeline_run_folder(tmp_path, usage_error):
     Copilot(CopilotConfig(t_obs=4, t_pred=15, use_vision=False, num_diffusion_steps=3, unet=unet)).save(
         run / "copilot" / "copilot.pt")
     BicycleModel().save(run / "bicycle.json")
+    LearnedSurrogate(8).save(run / "recovery_surrogate.pt")
     setting = {"kind": "recoverability", "consecutive": 2, "warmup": 20, "recovery": {"lookahead": 3}}
     (run / "trigger" / "config.json").write_text(json.dumps({"trigger": setting}))  # what calibrate-trigger writes
     (run / "manifest.json").write_text(json.dumps({"command": "dsafe pipeline --out run", "seed": 0}))
     out = tmp_path / "defaults"
     teacher = ["--set", "models.evaluator=evaluator.pt"]
     assert main(["ship", "--run", str(run), "--out", str(out), *teacher]) == 0  # a run without a student
-    assert set(json.loads((out / "manifest.json").read_text())["files"]) == {"evaluator.pt", "copilot.pt",
-                                                                             "bicycle.json", "config.json"}
+    assert set(json.loads((out / "manifest.json").read_text())["files"]) == {
+        "evaluator.pt", "copilot.pt", "bicycle.json", "recovery_surrogate.pt", "config.json"}
     (run / "evaluator_student").mkdir()
     make_student(evaluator, 2).save(run / "evaluator_student" / "student.pt")
     assert main(["ship", "--run", str(run), "--out", str(out), "--set", "authority.rho_min=0.2",
@@ -88,7 +90,7 @@ def test_ship_from_a_pipeline_run_folder(tmp_path, usage_error):
     shipped = json.loads((out / "manifest.json").read_text())
     assert shipped["built_by"] == "dsafe pipeline --out run" and shipped["pipeline"]["seed"] == 0
     assert set(shipped["files"]) == {"evaluator.pt", "evaluator_student.pt", "copilot.pt", "bicycle.json",
-                                     "config.json"}
+                                     "recovery_surrogate.pt", "config.json"}
     assert shipped["evaluator_student_train_info"] == {} and Evaluator.load(
         out / "evaluator_student.pt").config.distilled_steps == 2
     config = json.loads((out / "config.json").read_text())
@@ -110,6 +112,9 @@ def test_ship_from_a_pipeline_run_folder(tmp_path, usage_error):
     err = usage_error(["ship", "--run", str(run), "--out", str(tmp_path / "x"),
                        "--evaluator-student", str(run / "evaluator" / "evaluator.pt")])
     assert "evaluator.pt: is the evaluator's teacher, not a few-step student" in err
+    (run / "recovery_surrogate.pt").unlink()  # the shipped trigger names its learned surrogate
+    err = usage_error(["ship", "--run", str(run), "--out", str(tmp_path / "x"), *teacher])
+    assert "trigger.recovery.surrogate='recovery_surrogate.pt' is not shipped here" in err
 
 
 def test_every_config_default_is_read_from_the_shipped_file():

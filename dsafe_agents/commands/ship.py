@@ -2,7 +2,8 @@
 
 Writes ``evaluator.pt``, ``copilot.pt`` (float16 payloads, loaded back into float32 weights), their few-step
 student ``evaluator_student.pt`` when given (``dsafe train student``),
-``bicycle.json``, ``config.json`` (the shared-autonomy configuration the models ship with: the current
+``bicycle.json``, the check's learned surrogate ``recovery_surrogate.pt`` when given, ``config.json`` (the
+shared-autonomy configuration the models ship with: the current
 shipped one, with ``--config`` and ``--set`` on top, e.g. the ``config.json`` of ``dsafe
 calibrate-trigger``) and ``manifest.json`` into ``--out`` (default: the package's
 ``dsafe_agents/defaults``), replacing each file atomically. ``--run`` takes everything from one
@@ -30,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--evaluator-student", type=Path, default=None,
                         help="a few-step student of the evaluator (`dsafe train student`), shipped as "
                              "evaluator_student.pt (default: the run's evaluator_student/student.pt, if it has one)")
+    parser.add_argument("--recovery-surrogate", type=Path, default=None,
+                        help="the recoverability check's learned surrogate (`dsafe fit-recovery-surrogate`), shipped "
+                             "as recovery_surrogate.pt (default: the run's recovery_surrogate.pt, if it has one)")
     add_config_arguments(parser)
     parser.add_argument("--out", type=Path, default=DEFAULTS_DIR,
                         help="the folder to write (default: the package's dsafe_agents/defaults)")
@@ -59,6 +63,9 @@ def run(args: argparse.Namespace) -> int:
         found = args.run / "evaluator_student" / "student.pt"
         if args.evaluator_student is None and found.exists():
             args.evaluator_student = found
+        found = args.run / "recovery_surrogate.pt"
+        if args.recovery_surrogate is None and found.exists():
+            args.recovery_surrogate = found
         calibrated = args.run / "trigger" / "config.json"
         if args.config is None and calibrated.exists():
             args.config = calibrated
@@ -71,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         manifest = ship(args.out, evaluator=args.evaluator, copilot=args.copilot, dynamics=args.dynamics,
                         config=config, built_by=args.built_by, metrics=metrics, pipeline=pipeline,
-                        students={} if args.evaluator_student is None else {"evaluator": args.evaluator_student})
+                        students={} if args.evaluator_student is None else {"evaluator": args.evaluator_student},
+                        recovery_surrogate=args.recovery_surrogate)
     except (ValueError, FileNotFoundError) as e:
         raise usage_error("ship", e) from e
     print(json.dumps({k: manifest[k] for k in ("files", "total_bytes", "quick_check")}, indent=1))

@@ -28,6 +28,7 @@ CHECK_SEEDS = (900_001, 900_002, 900_003)
 CHECK_WARMUP = 40  # steps the expert drives before the check's windows are taken
 CHECK_PLANS = 4  # guided copilot plans per check situation
 CHECK_SAMPLER = {"sampler.kind": "ddim", "sampler.steps": 10}  # the check's fixed reverse chain
+RECOVERY_SURROGATE = "recovery_surrogate.pt"  # the shipped name of the recoverability check's learned surrogate
 
 
 def half_precision(obj: Any) -> Any:
@@ -139,16 +140,20 @@ def ship(
     metrics: dict[str, Any] | None = None,
     pipeline: dict[str, Any] | None = None,
     students: dict[str, Path] | None = None,
+    recovery_surrogate: Path | None = None,
 ) -> dict[str, Any]:
     """Write the defaults folder ``out`` (module docstring) and return its manifest.
 
     ``students`` maps a role to the checkpoint of its few-step student (``dsafe train student``), shipped as
-    ``<role>_student.pt`` (the evaluator's: :data:`~dsafe_agents.policies.SHIPPED_CHECKPOINTS`). The ``models``
-    section of ``config`` may name only files shipped here. Every input is loaded and checked before anything is
-    written; each file is replaced atomically.
+    ``<role>_student.pt`` (the evaluator's: :data:`~dsafe_agents.policies.SHIPPED_CHECKPOINTS`).
+    ``recovery_surrogate`` is the learned surrogate of the recoverability check (``dsafe fit-recovery-surrogate``),
+    shipped as ``recovery_surrogate.pt``. The ``models`` section of ``config`` and its
+    ``trigger.recovery.surrogate`` may name only files shipped here. Every input is loaded and checked before
+    anything is written; each file is replaced atomically.
     """
     from dsafe_agents.copilot import Copilot
     from dsafe_agents.evaluator import Evaluator
+    from dsafe_agents.learned_surrogate import LearnedSurrogate
     from dsafe_agents.models.checkpoint import save_checkpoint
     from dsafe_agents.surrogate import BicycleModel
 
@@ -156,6 +161,13 @@ def ship(
     BicycleModel.load(dynamics)  # refuse a bad surrogate file before writing anything
     shipping = {"evaluator.pt": (ev, evaluator), "copilot.pt": (cp, copilot),
                 **_students(students or {})}
+    named = config.trigger.recovery.surrogate
+    if recovery_surrogate is not None:
+        LearnedSurrogate.load(recovery_surrogate)  # refuse a bad file before writing anything
+    if named is not None and (recovery_surrogate is None or named != RECOVERY_SURROGATE):
+        raise ValueError(f"config trigger.recovery.surrogate={named!r} is not shipped here: pass the file as "
+                         f"--recovery-surrogate (shipped as {RECOVERY_SURROGATE}), or --set "
+                         "trigger.recovery.surrogate=null")
     for role in ("evaluator", "copilot"):
         if getattr(config.models, role) not in shipping:
             raise ValueError(f"config models.{role}={getattr(config.models, role)!r} is not among the files shipped "
@@ -168,6 +180,11 @@ def ship(
     shutil.copyfile(dynamics, tmp)
     tmp.replace(out / "bicycle.json")
     files["bicycle.json"] = _file_entry(out / "bicycle.json", dynamics)
+    if recovery_surrogate is not None:
+        tmp = out / f".{RECOVERY_SURROGATE}.tmp"
+        shutil.copyfile(recovery_surrogate, tmp)
+        tmp.replace(out / RECOVERY_SURROGATE)
+        files[RECOVERY_SURROGATE] = _file_entry(out / RECOVERY_SURROGATE, recovery_surrogate)
     files["config.json"] = _file_entry(write_json(out / "config.json", config.to_dict()), "dsafe ship")
     # the check runs on the exported (half-precision) files, as a user loads them
     shipped = (Evaluator.load(out / "evaluator.pt"), Copilot.load(out / "copilot.pt"),
