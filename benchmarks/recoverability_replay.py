@@ -2,9 +2,9 @@
 
 Every driver drives ``--episodes`` validation track seeds alone. At every step, the number of held steps of
 the driver's command after which no recovery manoeuvre is certified (``steps_to_unrecoverable``, the
-shipped surrogate, manoeuvres and margin) is computed up to ``--max-lookahead``. Each lookahead ``L`` and
-persistence ``c`` is then replayed: the trigger would fire at the first step where the check is unsafe
-within ``L`` for ``c`` replans in a row. Printed per (L, c): false alarms on the drives that never fail,
+shipped check: its surrogate, manoeuvres, margin and substeps) is computed up to ``--max-lookahead``. Each
+lookahead ``L`` and persistence ``c`` is then replayed: the trigger would fire at the first step where the check
+is unsafe within ``L`` for ``c`` replans in a row. Printed per (L, c): false alarms on the drives that never fail,
 failures announced at least 0.5 s ahead, failures announced at all before they happen, and the median lead.
 
 Usage: ``python benchmarks/recoverability_replay.py [--episodes 20] [--steps 400] [--max-lookahead 8]
@@ -29,6 +29,7 @@ from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.drivers import make_driver  # noqa: E402
 from dsafe_agents.evaluation.drives import LEAD_GOAL  # noqa: E402
 from dsafe_agents.evaluation.trigger_calibration import CALIBRATION_DRIVERS  # noqa: E402
+from dsafe_agents.learned_surrogate import LearnedSurrogate, wrap_angle  # noqa: E402
 from dsafe_agents.policies import load_default_models  # noqa: E402
 from dsafe_agents.recovery import steps_to_unrecoverable  # noqa: E402
 from dsafe_agents.trigger import persistent_fire  # noqa: E402
@@ -79,9 +80,14 @@ def main() -> None:
         for seed in tqdm(range(FIRST_SEED, FIRST_SEED + args.episodes), desc=d):
             s, a, failure, cert = alone(d, seed, args.steps)
             prev = np.concatenate([a[:1], a[:-1]])
-            held = steps_to_unrecoverable(cert, dynamics, s, a, manoeuvres, max_held=args.max_lookahead,
+            check = dynamics
+            if rec.surrogate is not None:  # the learned surrogate, from each step's yaw rate
+                yaws = np.r_[0.0, wrap_angle(np.diff(s[:, 2])) / CONTROL_PERIOD].reshape(-1, 1, 1)
+                check = LearnedSurrogate.named(rec.surrogate).bind(cert, yaws)
+            held = steps_to_unrecoverable(cert, check, s, a, manoeuvres, max_held=args.max_lookahead,
                                           margin=rec.margin, margin_per_unit=rec.margin_per_unit, prev_actions=prev,
-                                          margin_per_speed=rec.margin_per_speed, margin_speed=rec.margin_speed)
+                                          margin_per_speed=rec.margin_per_speed, margin_speed=rec.margin_speed,
+                                          substeps=rec.substeps)
             drives.append((held, failure))
     fine = sum(f is None for _, f in drives)
     print(f"{len(drives)} drives, {len(drives) - fine} fail alone; recovery margin {rec.margin}, "

@@ -8,7 +8,8 @@ the lowest certificate value the simulated car reaches with the one ``F_hat`` pr
 band and manoeuvre kind (straight or steered, braking or coasting), how often ``F_hat`` certifies a manoeuvre
 (``V > margin`` along its rollout) that leaves the safe set in the simulator.
 
-Usage: ``python benchmarks/recovery_fidelity.py [--episodes 3] [--every 20] [--steps 200] [--drivers expert,...]``
+Usage: ``python benchmarks/recovery_fidelity.py [--episodes 3] [--every 20] [--steps 200] [--drivers expert,...]
+[--set trigger.recovery.NAME=VALUE ...]``
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from recoverability_replay import FIRST_SEED, alone  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import dsafe_env  # noqa: E402,F401
+from dsafe_agents.configuration import parse_assignments  # noqa: E402
 from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.evaluation.trigger_calibration import CALIBRATION_DRIVERS  # noqa: E402
 from dsafe_agents.risk import certificate_clearance, speed_margin  # noqa: E402
@@ -62,12 +64,17 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="steps of a drive")
     parser.add_argument("--drivers", default=",".join(CALIBRATION_DRIVERS),
                         help="comma-separated driver specs (default: the trigger calibration's drivers)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
+                        help="override a trigger.recovery field by its dotted name (repeatable): the margin certified")
     args = parser.parse_args()
     drivers = [d for d in args.drivers.split(",") if d]
     if not drivers:
         parser.error("--drivers names no driver")
     torch.set_num_threads(1)
-    rec = SharedAutonomyConfig().trigger.recovery
+    try:
+        rec = SharedAutonomyConfig().override(parse_assignments(args.overrides)).trigger.recovery
+    except ValueError as e:
+        parser.error(str(e))
     manoeuvres, dynamics = rec.manoeuvres(), BicycleModel.default()
     env = gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + rec.horizon)
     counts: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0, 0])  # certified, of them unsafe, tested

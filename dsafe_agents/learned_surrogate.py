@@ -124,8 +124,9 @@ class LearnedSurrogate(torch.nn.Module):
             out[:, k, 0], out[:, k, 1], out[:, k, 2] = x, y, theta
         return out.reshape(*batch, t_len, 3)
 
-    def bind(self, certificate: Any, yaw_rate: float) -> BoundSurrogate:
-        """This model on one map from one yaw rate, with ``F_hat``'s ``rollout(state, actions, prev_action)``."""
+    def bind(self, certificate: Any, yaw_rate: Any) -> BoundSurrogate:
+        """This model on one map from a yaw rate (rad/s; a float, or an array that broadcasts against the plans'
+        batch dims), with ``F_hat``'s ``rollout(state, actions, prev_action)``."""
         return BoundSurrogate(self, certificate, yaw_rate)
 
     # ------------------------------------------------------------------- io
@@ -185,8 +186,8 @@ class BoundSurrogate:
     """A :class:`LearnedSurrogate` on one map from one yaw rate: ``rollout(state, actions, prev_action)`` gives torch
     poses as ``F_hat``'s does, so that :func:`~dsafe_agents.recovery.steps_to_unrecoverable` takes either."""
 
-    def __init__(self, model: LearnedSurrogate, certificate: Any, yaw_rate: float) -> None:
-        self.model, self.certificate, self.yaw_rate = model, certificate, float(yaw_rate)
+    def __init__(self, model: LearnedSurrogate, certificate: Any, yaw_rate: Any) -> None:
+        self.model, self.certificate, self.yaw_rate = model, certificate, np.asarray(yaw_rate, dtype=np.float64)
 
     def rollout(self, state: Any, actions: Any, prev_action: Any = None) -> torch.Tensor:
         as_np = lambda t: None if t is None else (t.detach().cpu().numpy() if isinstance(t, torch.Tensor) else t)  # noqa: E731
