@@ -292,6 +292,22 @@ def fit_learned_surrogate(drives: Any, config: LearnedSurrogateFit | None = None
     return model.requires_grad_(False).eval(), report
 
 
+def fit_recovery_surrogate_job(out: str | Path, *, drivers: Any, seeds: Any, steps: int, family: np.ndarray,
+                               fit: LearnedSurrogateFit, progress: bool = False,
+                               ) -> tuple[LearnedSurrogate, dict[str, Any], Any]:
+    """Drive ``drivers`` on ``seeds`` with the recovery manoeuvres ``family`` ``(B, H, 2)`` mixed in
+    (:mod:`dsafe_agents.data.manoeuvres`), fit a model on them and save it to ``out``: the model, its report
+    and the drives (``dsafe fit-recovery-surrogate``, the pipeline's stage)."""
+    from dsafe_agents.data.manoeuvres import collect_manoeuvre_drives
+
+    seeds = [int(s) for s in seeds]
+    drives = collect_manoeuvre_drives(drivers, seeds, steps=steps, family=family, seed=fit.seed, progress=progress)
+    model, report = fit_learned_surrogate(drives, fit, progress=progress)
+    report |= {"drivers": list(drivers), "seeds": [seeds[0], seeds[-1]], "steps": int(steps)}
+    model.save(out, report)
+    return model, report, drives
+
+
 def manoeuvre_errors(drives: Any, drive_ids: Any, certificates: Any, rollouts: dict[str, Any], *,
                      horizon: int) -> dict[str, Any]:
     """Each model's error on the recorded manoeuvres of some drives: per manoeuvre that starts on the road in

@@ -12,7 +12,8 @@ from dsafe_agents.cli import main
 
 pytestmark = pytest.mark.slow
 
-STAGES = ["collect D_copilot", "collect D_eval", "train encoder", "fit dynamics", "train copilot",
+STAGES = ["collect D_copilot", "collect D_eval", "train encoder", "fit dynamics", "fit recovery surrogate",
+          "train copilot",
           "train evaluator", "distil evaluator student", "eval evaluator", "eval copilot", "calibrate trigger",
           "drives benchmark", "handover benchmark", "handover benchmark, forced lead"]
 
@@ -30,6 +31,7 @@ def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     assert chosen["parameter"] == "trigger.recovery.lookahead" and chosen["value"] == 2
     calibrated = json.loads((out / "trigger" / "config.json").read_text())
     assert calibrated["trigger"]["kind"] == "recoverability" and calibrated["trigger"]["recovery"]["lookahead"] == 2
+    assert calibrated["trigger"]["recovery"]["surrogate"] == str(out / "recovery_surrogate.pt")  # the run's own
     assert "| **all** | 6 |" in manifest["metrics"]["drives"]  # six drivers, one seed each
     assert manifest["stages"]["train encoder"]["argv"][:2] == ["train", "encoder"]  # each stage's command line
     assert "| diffusion_safe |" in manifest["metrics"]["table_iii"]
@@ -37,6 +39,7 @@ def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     assert manifest["stages"]["drives benchmark"]["argv"][manifest["stages"]["drives benchmark"]["argv"].index(
         "--evaluator") + 1].endswith("evaluator_student/student.pt")  # the benchmarks run the shipped choice
     for path in ("encoder/encoder.pt", "copilot/copilot.pt", "evaluator/evaluator.pt", "bicycle.json",
+                 "recovery_surrogate.pt",
                  "evaluator_student/student.pt",
                  "trigger/trigger.json", "trigger/trigger_tradeoff.png", "drives/drives.json",
                  "handover/records.json", "handover_forced/records.json"):

@@ -13,10 +13,9 @@ from pathlib import Path
 
 from dsafe_agents.commands._common import usage_error
 
-FIRST_SEED = 3000  # the learned surrogate's data: disjoint from the datasets' (1000+, 2000+) and all others
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from dsafe_agents.data.manoeuvres import FIRST_SEED
     from dsafe_agents.evaluation.trigger_calibration import CALIBRATION_DRIVERS
     from dsafe_agents.learned_surrogate import LearnedSurrogateFit
 
@@ -40,10 +39,9 @@ def run(args: argparse.Namespace) -> int:
 
     import dsafe_env  # noqa: F401
     from dsafe_agents.controller import SharedAutonomyConfig
-    from dsafe_agents.data.manoeuvres import collect_manoeuvre_drives
     from dsafe_agents.learned_surrogate import (
         LearnedSurrogateFit,
-        fit_learned_surrogate,
+        fit_recovery_surrogate_job,
         manoeuvre_errors,
         manoeuvre_errors_table,
     )
@@ -56,9 +54,9 @@ def run(args: argparse.Namespace) -> int:
         fit = LearnedSurrogateFit(hidden=args.hidden, iterations=args.iterations, lr=args.lr,
                                   val_fraction=args.val_fraction, seed=args.fit_seed)
         family = SharedAutonomyConfig().trigger.recovery.manoeuvres().numpy()
-        drives = collect_manoeuvre_drives(drivers, range(args.seed, args.seed + args.seeds), steps=args.steps,
-                                          family=family, seed=args.fit_seed, progress=not args.no_progress)
-        model, report = fit_learned_surrogate(drives, fit, progress=not args.no_progress)
+        model, report, drives = fit_recovery_surrogate_job(
+            args.out, drivers=drivers, seeds=range(args.seed, args.seed + args.seeds), steps=args.steps,
+            family=family, fit=fit, progress=not args.no_progress)
     except ValueError as e:
         raise usage_error("fit-recovery-surrogate", e) from e
     env = gym.make("DSafeCarRacing-v0")
@@ -79,8 +77,7 @@ def run(args: argparse.Namespace) -> int:
     errors = manoeuvre_errors(drives, report["held_out_drives"], certificates, {"F_hat": bicycle, "learned": learned},
                               horizon=family.shape[1])
     table = manoeuvre_errors_table(errors, ("F_hat", "learned"))
-    report |= {"drivers": drivers, "seeds": [args.seed, args.seed + args.seeds - 1], "steps": args.steps,
-               "held_out_manoeuvres": int(len(errors["speed"])), "errors_table": table}
+    report |= {"held_out_manoeuvres": int(len(errors["speed"])), "errors_table": table}
     model.save(args.out, report)
     print(f"{report['transitions']} transitions, loss {report['train_loss']:.4f} (held out {report['val_loss']:.4f}), "
           f"fit in {report['fit_seconds']:.1f} s")

@@ -8,7 +8,8 @@ resumes where it stopped; ``dsafe_agents/evaluation/pipeline.py``):
 2. ``data/eval.zarr``: D_eval, a mix of human presets (``aggressive`` is held
    out of it, so the benchmark measures a human the evaluator never saw);
 3. ``encoder/encoder.pt``: the visual autoencoder on both datasets;
-4. ``bicycle.json``: the surrogate F_hat fitted on both datasets;
+4. ``bicycle.json``: the surrogate F_hat fitted on both datasets, and ``recovery_surrogate.pt``: the recovery
+   check's learned surrogate on drives with recovery manoeuvres mixed in (track seeds 3000+);
 5. ``copilot/copilot.pt`` and ``evaluator/evaluator.pt``;
 6. ``eval/``: component metrics (minADE/minAOE, rollout safety);
 7. ``trigger/``: the trigger calibrated in closed loop on validation drives with the run's models

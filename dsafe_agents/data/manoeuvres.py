@@ -18,6 +18,7 @@ import numpy as np
 DRIVE_STEPS = (20, 60)  # steps the driver drives between manoeuvres (drawn uniformly, 10 Hz)
 SPRINT_STEPS = (5, 20)  # steps of a sprint at full throttle before a manoeuvre
 SPRINT_SHARE = 0.4  # share of the manoeuvres that follow a sprint
+FIRST_SEED = 3000  # track seeds of these drives: disjoint from the datasets' (1000+, 2000+) and every other range
 
 
 @dataclass

@@ -8,7 +8,8 @@ skipped when its output exists and loads, so an interrupted run resumes where it
 2. ``data/eval.zarr``: D_eval, a mix of human presets (``aggressive`` is held out of it, so the
    benchmark measures a human the evaluator never saw);
 3. ``encoder/encoder.pt``: the visual autoencoder on both datasets;
-4. ``bicycle.json``: the surrogate F_hat fitted on both datasets;
+4. ``bicycle.json``: the surrogate F_hat fitted on both datasets, and ``recovery_surrogate.pt``: the recovery
+   check's learned surrogate on drives with recovery manoeuvres mixed in (track seeds 3000+);
 5. ``copilot/copilot.pt`` and ``evaluator/evaluator.pt``, and ``evaluator_student/student.pt``, the evaluator's
    2-step student (``dsafe train student``); the later stages run the models the shipped ``models`` section names;
 6. ``eval/``: component metrics (minADE/minAOE, rollout safety);
@@ -52,6 +53,8 @@ class PipelineSize:
         calib_lookaheads / calib_thresholds: the recoverability trigger's lookaheads (the calibrated curve) and
             the paper's trigger's η values (drawn beside it; empty: not run).
         drive_eps / drive_steps: track seeds per driver / steps per drive of the primary table.
+        surrogate_seeds / surrogate_steps: track seeds per calibration driver / steps per drive of the recovery
+            check's learned surrogate (its drives with recovery manoeuvres mixed in).
         figures: draw the benchmark's figures (ρ sweeps, traces, GIF).
     """
 
@@ -70,18 +73,21 @@ class PipelineSize:
     calib_thresholds: tuple[float, ...]
     drive_eps: int
     drive_steps: int
+    surrogate_seeds: int
+    surrogate_steps: int
     figures: bool
 
 
 SIZES = {
     "quick": PipelineSize(copilot_eps=6, eval_eps=8, encoder_steps=80, policy_steps=120, student_steps=20, bench_eps=1,
                           bench_steps=150, max_images=2000, eval_windows=32, calib_eps=1, calib_steps=80,
-                          calib_lookaheads=(2,), calib_thresholds=(), drive_eps=1, drive_steps=80, figures=False),
+                          calib_lookaheads=(2,), calib_thresholds=(), drive_eps=1, drive_steps=80, surrogate_seeds=1,
+                          surrogate_steps=120, figures=False),
     "default": PipelineSize(copilot_eps=150, eval_eps=120, encoder_steps=2000, policy_steps=8000, student_steps=3000,
                             bench_eps=20,
                             bench_steps=600, max_images=20000, eval_windows=200, calib_eps=12, calib_steps=400,
                             calib_lookaheads=(0, 1, 2, 3, 4, 5), calib_thresholds=(0.5, 0.7, 0.9), drive_eps=30,
-                            drive_steps=400, figures=True),
+                            drive_steps=400, surrogate_seeds=60, surrogate_steps=400, figures=True),
 }
 COPILOT_DRIVER = "expert:styled"  # the expert with a driving style drawn per episode (a broad D_copilot)
 EVAL_HUMANS = ("human:careful", "human:average", "human:novice", "human:distracted")
@@ -173,6 +179,10 @@ class RunPaths:
     @property
     def dynamics(self) -> Path:
         return self.out / "bicycle.json"
+
+    @property
+    def recovery_surrogate(self) -> Path:
+        return self.out / "recovery_surrogate.pt"
 
     @property
     def latent_cache(self) -> Path:
@@ -269,6 +279,7 @@ def _model_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
         Stage("fit dynamics", lambda: loads(dyn, BicycleModel.load),
               lambda: fit_surrogate_job(SurrogateJob(data=(cop, evd), out=dyn, fit=FitConfig(seed=s), progress=False)),
               ["fit-dynamics", "--data", str(cop), str(evd), "--out", str(dyn), "--seed", str(s), "--no-progress"]),
+        _recovery_surrogate_stage(config, paths),
     ]
     for role, loader in (("copilot", Copilot.load), ("evaluator", Evaluator.load)):
         ckpt, data = paths.policy(role), paths.data_of(role)
@@ -282,6 +293,33 @@ def _model_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
                              "--device", config.device, "--no-progress"]))
     stages.append(_student_stage(config, paths, "evaluator", Evaluator.load))
     return stages
+
+
+def _recovery_surrogate_stage(config: PipelineConfig, paths: RunPaths) -> Stage:
+    """The recoverability check's learned surrogate on drives with recovery manoeuvres (track seeds 3000+)."""
+    from dsafe_agents.controller import SharedAutonomyConfig
+    from dsafe_agents.data.manoeuvres import FIRST_SEED
+    from dsafe_agents.evaluation.trigger_calibration import CALIBRATION_DRIVERS
+    from dsafe_agents.learned_surrogate import LearnedSurrogate, LearnedSurrogateFit, fit_recovery_surrogate_job
+
+    size, out = config.sizes, paths.recovery_surrogate
+    seeds = range(FIRST_SEED, FIRST_SEED + size.surrogate_seeds)
+
+    def fit() -> None:
+        family = SharedAutonomyConfig().trigger.recovery.manoeuvres().numpy()
+        fit_recovery_surrogate_job(out, drivers=CALIBRATION_DRIVERS, seeds=seeds, steps=size.surrogate_steps,
+                                   family=family, fit=LearnedSurrogateFit(seed=config.seed))
+
+    return Stage("fit recovery surrogate", lambda: loads(out, LearnedSurrogate.load), fit,
+                 ["fit-recovery-surrogate", "--out", str(out), "--seeds", str(size.surrogate_seeds), "--steps",
+                  str(size.surrogate_steps), "--fit-seed", str(config.seed), "--no-progress"])
+
+
+def with_run_surrogate(assist: Any, paths: RunPaths) -> Any:
+    """``assist`` with the recoverability check on the run's own learned surrogate (when it names one)."""
+    if assist.trigger.recovery.surrogate is None:
+        return assist
+    return assist.override({"trigger.recovery.surrogate": str(paths.recovery_surrogate)})
 
 
 def _student_stage(config: PipelineConfig, paths: RunPaths, role: str, loader: Callable[[Path], Any]) -> Stage:
@@ -356,6 +394,7 @@ def _sweep(config: PipelineConfig, store: Path | None) -> Any:
 def _calibrate(config: PipelineConfig, paths: RunPaths) -> dict[str, Any]:
     """The trigger calibration stage, with the run's models (closed loop)."""
     from dsafe_agents import configuration
+    from dsafe_agents.controller import SharedAutonomyConfig
     from dsafe_agents.evaluation import plots
     from dsafe_agents.evaluation.trigger_calibration import (
         PAPER,
@@ -370,7 +409,7 @@ def _calibrate(config: PipelineConfig, paths: RunPaths) -> dict[str, Any]:
     if size.calib_thresholds:
         curves.append(replace_values(PAPER, size.calib_thresholds))
     cfg = CalibrationConfig(episodes=size.calib_eps, max_steps=size.calib_steps, curves=tuple(curves),
-                            workers=config.workers)
+                            workers=config.workers, assist=with_run_surrogate(SharedAutonomyConfig(), paths))
     out = paths.trigger.parent
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / ".calibration_config.json.tmp"
@@ -445,9 +484,10 @@ def _benchmark_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
          lambda: _benchmark(config, paths, "handover", forced_lead=None, figures=size.figures,
                             assist=_calibrated(paths))),
         ("handover benchmark, forced lead", "handover_forced", "table_iii.md", "table_iii_forced_lead",
-         [*handovers, "--forced-lead", str(FORCED_LEAD), "--no-figures"],
+         [*handovers, "--forced-lead", str(FORCED_LEAD), "--no-figures", "--set",
+          f"trigger.recovery.surrogate={paths.recovery_surrogate}"],
          lambda: _benchmark(config, paths, "handover_forced", forced_lead=FORCED_LEAD, figures=False,
-                            assist=SharedAutonomyConfig())),
+                            assist=with_run_surrogate(SharedAutonomyConfig(), paths))),
     ):
         table = paths.out / folder / table_name
 

@@ -164,6 +164,9 @@ def ship(
     named = config.trigger.recovery.surrogate
     if recovery_surrogate is not None:
         LearnedSurrogate.load(recovery_surrogate)  # refuse a bad file before writing anything
+        if named is not None and Path(named).resolve() == Path(recovery_surrogate).resolve():
+            named = RECOVERY_SURROGATE  # a run's config names its own file: shipped under the shipped name
+            config = config.override({"trigger.recovery.surrogate": named})
     if named is not None and (recovery_surrogate is None or named != RECOVERY_SURROGATE):
         raise ValueError(f"config trigger.recovery.surrogate={named!r} is not shipped here: pass the file as "
                          f"--recovery-surrogate (shipped as {RECOVERY_SURROGATE}), or --set "
