@@ -1,8 +1,9 @@
 """The files shipped with the package (``dsafe_agents/defaults``) and the shipped configuration.
 
 ``dsafe ship`` writes the folder: the evaluator and copilot checkpoints, the fitted surrogate
-(``bicycle.json``), ``config.json`` (the shared-autonomy configuration the shipped models were
-calibrated and measured with) and ``manifest.json`` (provenance, checksums, measured figures).
+(``bicycle.json``), the recovery check's learned surrogate (``recovery_surrogate.pt``), ``config.json``
+(the shared-autonomy configuration the shipped models were calibrated and measured with) and
+``manifest.json`` (provenance, checksums, measured figures).
 
 Every default of the shared-autonomy configuration tree is read from ``config.json`` through
 :func:`shipped_field`; no default value is written anywhere else in the code.
