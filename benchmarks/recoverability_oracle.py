@@ -23,32 +23,18 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 from recoverability_replay import alone  # noqa: E402
-from recovery_fidelity import simulated_min_v  # noqa: E402
+from recovery_fidelity import add_drive_steps, parse_drive_steps, simulated_min_v  # noqa: E402
 
 import dsafe_env  # noqa: E402,F401
-from dsafe_agents.configuration import parse_assignments  # noqa: E402
-from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.recovery import steps_to_unrecoverable  # noqa: E402
 from dsafe_agents.surrogate import BicycleModel  # noqa: E402
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("driver", help="a driver spec, e.g. human:novice")
-    parser.add_argument("seed", type=int, help="track seed")
-    parser.add_argument("steps", type=int, nargs="+", help="steps of the drive to ask the check at")
-    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
-                        help="override a SharedAutonomyConfig field by its dotted name (repeatable)")
-    args = parser.parse_args()
-    if min(args.steps) < 1:
-        parser.error(f"steps must be at least 1, got {min(args.steps)}")
-    torch.set_num_threads(1)
-    try:
-        rec = SharedAutonomyConfig().override(parse_assignments(args.overrides)).trigger.recovery
-    except ValueError as e:
-        parser.error(str(e))
+    add_drive_steps(parser, example="human:novice", steps_help="steps of the drive to ask the check at")
+    args, rec = parse_drive_steps(parser)
     manoeuvres, dynamics = rec.manoeuvres(), BicycleModel.default()
     states, actions, _, certificate = alone(args.driver, args.seed, max(args.steps) + 1)
     env = gym.make("DSafeCarRacing-v0", max_episode_steps=max(args.steps) + rec.lookahead + rec.horizon + 1)

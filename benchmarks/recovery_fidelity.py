@@ -32,6 +32,7 @@ from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.evaluation.trigger_calibration import CALIBRATION_DRIVERS  # noqa: E402
 from dsafe_agents.risk import certificate_clearance, speed_margin  # noqa: E402
 from dsafe_agents.surrogate import BicycleModel  # noqa: E402
+from dsafe_agents.trigger import RecoverySettings  # noqa: E402
 
 SPEED_BANDS = (0.0, 10.0, 30.0, 50.0, float("inf"))  # world units / s
 
@@ -52,6 +53,38 @@ def simulated_min_v(env: gym.Env, seed: int, prefix: list[np.ndarray],
     return low, start
 
 
+def add_recovery_overrides(parser: argparse.ArgumentParser) -> None:
+    """``--set NAME=VALUE`` (repeatable): the overrides that :func:`recovery_settings` applies."""
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
+                        help="override a SharedAutonomyConfig field by its dotted name (repeatable)")
+
+
+def add_drive_steps(parser: argparse.ArgumentParser, *, example: str, steps_help: str) -> None:
+    """The positional ``DRIVER SEED STEP [STEP ...]`` of the scripts that look at one drive, and ``--set``."""
+    parser.add_argument("driver", help=f"a driver spec, e.g. {example}")
+    parser.add_argument("seed", type=int, help="track seed")
+    parser.add_argument("steps", type=int, nargs="+", help=steps_help)
+    add_recovery_overrides(parser)
+
+
+def recovery_settings(parser: argparse.ArgumentParser, overrides: list[str]) -> RecoverySettings:
+    """The shipped ``trigger.recovery`` with ``--set`` ``overrides`` (a bad one is the parser's error), on one torch
+    thread."""
+    torch.set_num_threads(1)
+    try:
+        return SharedAutonomyConfig().override(parse_assignments(overrides)).trigger.recovery
+    except ValueError as e:
+        parser.error(str(e))
+
+
+def parse_drive_steps(parser: argparse.ArgumentParser) -> tuple[argparse.Namespace, RecoverySettings]:
+    """The arguments of :func:`add_drive_steps` (a step below 1 is the parser's error) and the recovery settings."""
+    args = parser.parse_args()
+    if min(args.steps) < 1:
+        parser.error(f"steps must be at least 1, got {min(args.steps)}")
+    return args, recovery_settings(parser, args.overrides)
+
+
 def band(speed: float) -> str:
     i = int(np.searchsorted(SPEED_BANDS, speed, side="right")) - 1
     return f"{SPEED_BANDS[i]:g}-{SPEED_BANDS[i + 1]:g}"
@@ -64,17 +97,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="steps of a drive")
     parser.add_argument("--drivers", default=",".join(CALIBRATION_DRIVERS),
                         help="comma-separated driver specs (default: the trigger calibration's drivers)")
-    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
-                        help="override a trigger.recovery field by its dotted name (repeatable): the margin certified")
+    add_recovery_overrides(parser)
     args = parser.parse_args()
     drivers = [d for d in args.drivers.split(",") if d]
     if not drivers:
         parser.error("--drivers names no driver")
-    torch.set_num_threads(1)
-    try:
-        rec = SharedAutonomyConfig().override(parse_assignments(args.overrides)).trigger.recovery
-    except ValueError as e:
-        parser.error(str(e))
+    rec = recovery_settings(parser, args.overrides)
     manoeuvres, dynamics = rec.manoeuvres(), BicycleModel.default()
     env = gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + rec.horizon)
     counts: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0, 0])  # certified, of them unsafe, tested

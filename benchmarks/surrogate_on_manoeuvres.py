@@ -19,15 +19,16 @@ import os
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
-import gymnasium as gym  # noqa: E402
 import torch  # noqa: E402
 
-import dsafe_env  # noqa: E402,F401
 from dsafe_agents.controller import SharedAutonomyConfig  # noqa: E402
 from dsafe_agents.data.manoeuvres import collect_manoeuvre_drives  # noqa: E402
 from dsafe_agents.evaluation.trigger_calibration import CALIBRATION_DRIVERS  # noqa: E402
-from dsafe_agents.learned_surrogate import LearnedSurrogate, manoeuvre_errors, manoeuvre_errors_table  # noqa: E402
-from dsafe_agents.surrogate import BicycleModel  # noqa: E402
+from dsafe_agents.learned_surrogate import (  # noqa: E402
+    LearnedSurrogate,
+    compare_on_manoeuvres,
+    manoeuvre_errors_table,
+)
 
 
 def main() -> None:
@@ -46,26 +47,11 @@ def main() -> None:
     drives = collect_manoeuvre_drives([d for d in args.drivers.split(",") if d],
                                       range(args.seed, args.seed + args.seeds), steps=args.steps, family=family,
                                       seed=args.seed, progress=True)
-    env = gym.make("DSafeCarRacing-v0")
-    certificates = {}
-    for i, seed in enumerate(drives.seeds):
-        env.reset(seed=int(seed))
-        certificates[i] = env.unwrapped.certificate
-    env.close()
-    f_hat = BicycleModel.default()
-
-    def bicycle(state, plan, prev, cert, yaw):
-        with torch.no_grad():
-            return f_hat.rollout(torch.as_tensor(state), torch.as_tensor(plan), torch.as_tensor(prev)).numpy()
-
-    rollouts = {"F_hat": bicycle}
     name = args.surrogate or rec.surrogate
-    if name:
-        learned = LearnedSurrogate.named(name)
-        rollouts["learned"] = lambda s, a, pa, c, y: learned.rollout(s, a, pa, certificate=c, yaw_rate=y)
-    errors = manoeuvre_errors(drives, range(len(drives.seeds)), certificates, rollouts, horizon=family.shape[1])
+    errors = compare_on_manoeuvres(drives, range(len(drives.seeds)), LearnedSurrogate.named(name) if name else None,
+                                   horizon=family.shape[1])
     print(f"{len(errors['speed'])} manoeuvres started on the road")
-    print("\n".join(manoeuvre_errors_table(errors, tuple(rollouts))))
+    print("\n".join(manoeuvre_errors_table(errors, ("F_hat", "learned") if name else ("F_hat",))))
 
 
 if __name__ == "__main__":

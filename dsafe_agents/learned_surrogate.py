@@ -168,13 +168,19 @@ class LearnedSurrogate(torch.nn.Module):
 
     @classmethod
     def named(cls, name: str) -> LearnedSurrogate:
-        """A shipped model by file name (checked against the manifest) or a model file by path; loaded once."""
-        shipped = DEFAULTS_DIR / name
-        if os.sep not in name and shipped.exists():
-            return _load_cached(str(verify_shipped(shipped).resolve()))
-        if not Path(name).is_file():
-            raise FileNotFoundError(f"learned surrogate {name!r}: neither a file in {DEFAULTS_DIR} nor a path")
-        return _load_cached(str(Path(name).resolve()))
+        """A shipped model by file name (checked against the manifest) or a model file by path; found, checked and
+        loaded once per name, so that a check at every replan pays only a lookup."""
+        return _named(name)
+
+
+@functools.cache
+def _named(name: str) -> LearnedSurrogate:
+    shipped = DEFAULTS_DIR / name
+    if os.sep not in name and shipped.exists():
+        return _load_cached(str(verify_shipped(shipped).resolve()))
+    if not Path(name).is_file():
+        raise FileNotFoundError(f"learned surrogate {name!r}: neither a file in {DEFAULTS_DIR} nor a path")
+    return _load_cached(str(Path(name).resolve()))
 
 
 @functools.cache
@@ -335,6 +341,33 @@ def manoeuvre_errors(drives: Any, drive_ids: Any, certificates: Any, rollouts: d
                 rows[f"{name}_pos_end"].append(float(err[-1]))
                 rows[f"{name}_lowest_v"].append(float(np.min(cert.value(pos.astype(np.float64)))))
     return {k: np.asarray(v) for k, v in rows.items()}
+
+
+def compare_on_manoeuvres(drives: Any, drive_ids: Any, learned: LearnedSurrogate | None, *,
+                          horizon: int) -> dict[str, Any]:
+    """:func:`manoeuvre_errors` of the shipped ``F_hat`` and, when given, of ``learned`` on the drives
+    ``drive_ids``, each on its own track's certificate (rebuilt from its seed)."""
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents.surrogate import BicycleModel
+
+    env = gym.make("DSafeCarRacing-v0")
+    certificates = {}
+    for i in drive_ids:
+        env.reset(seed=int(drives.seeds[i]))
+        certificates[i] = env.unwrapped.certificate
+    env.close()
+    f_hat = BicycleModel.default()
+
+    def bicycle(state, plan, prev, cert, yaw):
+        with torch.no_grad():
+            return f_hat.rollout(torch.as_tensor(state), torch.as_tensor(plan), torch.as_tensor(prev)).numpy()
+
+    rollouts = {"F_hat": bicycle}
+    if learned is not None:
+        rollouts["learned"] = lambda s, a, pa, c, y: learned.rollout(s, a, pa, certificate=c, yaw_rate=y)
+    return manoeuvre_errors(drives, drive_ids, certificates, rollouts, horizon=horizon)
 
 
 def manoeuvre_errors_table(errors: dict[str, Any], names: tuple[str, ...]) -> list[str]:

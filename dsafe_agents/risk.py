@@ -93,7 +93,6 @@ def speed_margin(margin: float, speed: Any, per_speed: float | None, knee: float
     return float(margin) + per_speed * (speed - knee).clamp(min=0.0)
 
 
-
 def certificate_clearance(
     certificate: Any, dynamics: Any, state: Any, plans: Any, prev_action: Any = None, *,
     margin: float | torch.Tensor, per_unit: float | None = None,

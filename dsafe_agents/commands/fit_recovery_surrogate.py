@@ -34,18 +34,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import gymnasium as gym
-    import torch
-
-    import dsafe_env  # noqa: F401
     from dsafe_agents.controller import SharedAutonomyConfig
     from dsafe_agents.learned_surrogate import (
         LearnedSurrogateFit,
+        compare_on_manoeuvres,
         fit_recovery_surrogate_job,
-        manoeuvre_errors,
         manoeuvre_errors_table,
     )
-    from dsafe_agents.surrogate import BicycleModel
 
     drivers = [d for d in args.drivers.split(",") if d]
     try:
@@ -59,23 +54,7 @@ def run(args: argparse.Namespace) -> int:
             family=family, fit=fit, progress=not args.no_progress)
     except ValueError as e:
         raise usage_error("fit-recovery-surrogate", e) from e
-    env = gym.make("DSafeCarRacing-v0")
-    certificates = {}
-    for i in report["held_out_drives"]:
-        env.reset(seed=int(drives.seeds[i]))
-        certificates[i] = env.unwrapped.certificate
-    env.close()
-    f_hat = BicycleModel.default()
-
-    def bicycle(state, plan, prev, cert, yaw):
-        with torch.no_grad():
-            return f_hat.rollout(torch.as_tensor(state), torch.as_tensor(plan), torch.as_tensor(prev)).numpy()
-
-    def learned(state, plan, prev, cert, yaw):
-        return model.rollout(state, plan, prev, certificate=cert, yaw_rate=yaw)
-
-    errors = manoeuvre_errors(drives, report["held_out_drives"], certificates, {"F_hat": bicycle, "learned": learned},
-                              horizon=family.shape[1])
+    errors = compare_on_manoeuvres(drives, report["held_out_drives"], model, horizon=family.shape[1])
     table = manoeuvre_errors_table(errors, ("F_hat", "learned"))
     report |= {"held_out_manoeuvres": int(len(errors["speed"])), "errors_table": table}
     model.save(args.out, report)
