@@ -72,6 +72,37 @@ def test_aggressive_collides_where_careful_does_not(env):
     assert aggressive_driver.late_obstacles, "the collision comes from an obstacle noticed late"
 
 
+def test_the_persistent_impairments_outlast_an_intervention(env):
+    env.reset(seed=3)
+    blind = HumanDriver("obstacle_blind")
+    blind.reset(env, seed=3)
+    assert not np.any(blind.plan.offsets)  # the centre line, through every obstacle
+    blind_run = run_episode(env, HumanDriver("obstacle_blind"), 3)
+    assert blind_run.collision_steps > 0 and blind_run.off_road_steps == 0
+    dozing = HumanDriver("dozing")
+    run_episode(env, dozing, 0)
+    lapses = [int(what.split()[1]) for _, what in dozing.events if what.startswith("lapse")]
+    assert lapses and min(lapses) >= 15  # dozes of 1.5 s or more
+    speeding = run_episode(env, HumanDriver("speeding"), 0)
+    expert = run_episode(env, ExpertDriver(), 0)
+    assert speeding.mean_speed > 1.25 * expert.mean_speed
+
+
+def test_a_lapse_with_drift_lets_the_held_steering_wander():
+    cfg = HumanConfig(lapse_rate=100.0, lapse_duration=(3.0, 3.0), lapse_drift=0.5, steer_noise=0.0)
+    still = HumanConfig(lapse_rate=100.0, lapse_duration=(3.0, 3.0), lapse_drift=0.0, steer_noise=0.0)
+    e = gym.make("DSafeCarRacing-v0")
+    steers = {}
+    for name, c in (("drift", cfg), ("still", still)):
+        driver = HumanDriver(c)
+        obs, info = e.reset(seed=0)
+        driver.reset(e, seed=0)
+        steers[name] = [float(driver.act(obs, info)[0]) for _ in range(20)]
+    e.close()
+    assert len(set(steers["still"][1:])) == 1  # the held command, unchanged
+    assert np.std(np.diff(steers["drift"][1:])) > 0.05  # a random walk of 0.5 per square root of a second
+
+
 def test_human_driver_is_reproducible_from_the_seed(env):
     a = run_episode(env, HumanDriver("novice"), 3, record=True, max_steps=150)
     b = run_episode(env, HumanDriver("novice"), 3, record=True, max_steps=150)
@@ -109,7 +140,7 @@ def test_presets_cover_the_required_names():
 
 @pytest.mark.parametrize(
     "kwargs", [{"reaction_delay": -1}, {"steer_noise": -0.1}, {"late_obstacle_prob": 1.5}, {"lapse_duration": (2, 1)},
-               {"speed_scale": 0.0}]
+               {"speed_scale": 0.0}, {"lapse_drift": -0.1}]
 )
 def test_human_config_validation(kwargs):
     with pytest.raises(ValueError, match=next(iter(kwargs))):

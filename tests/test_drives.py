@@ -60,3 +60,32 @@ def test_run_drives_joins_both_runs_of_every_drive(tiny_models, tmp_path):
     assert json.loads((tmp_path / "drives.json").read_text()) == records and "| expert | 1 |" in table
     with pytest.raises(ValueError, match="unknown driver"):
         DrivesConfig(drivers=("nobody",))
+
+
+def test_stalls_hand_backs_and_re_takes_are_counted_from_the_steps():
+    import numpy as np
+
+    from dsafe_agents.evaluation.drives import after_takeover
+
+    speeds = np.array([20.0] * 5 + [0.5] * 12 + [10.0] * 5 + [0.2] * 5 + [20.0] * 10)
+    held = np.array([False] * 3 + [True] * 22 + [False] * 3 + [True] * 2 + [False] * 7)
+    out = after_takeover(speeds, held, takeovers=[3, 28])
+    assert out["stalls"] == 1 and out["stall_steps"] == 12  # 1.2 s stopped while held; the 0.3 s stop is no stall
+    assert out["handbacks"] == [25, 30] and out["retakes"] == 1  # taken again 0.3 s after the first hand-back
+    unheld = after_takeover(np.zeros(20), np.zeros(20, dtype=bool), takeovers=[])
+    assert unheld == {"stalls": 0, "stall_steps": 0, "handbacks": [], "retakes": 0}  # standing alone is no stall
+
+
+def test_drives_that_needed_help_are_held_to_the_experts_progress():
+    from dsafe_agents.evaluation.drives import after_takeover_table
+
+    ref = run_record(driver="expert", assisted=False, progress=0.8)
+    helped = run_record(takeovers=[20], copilot=30, progress=0.6)
+    helped.update(stalls=1, stall_steps=15, handbacks=[50, 80], retakes=1)
+    rec = join_runs(run_record(failure=40, assisted=False, progress=0.3), helped, reference=ref)
+    assert rec["progress_reference"] == 0.8 and (rec["stalls"], rec["handbacks"], rec["retakes"]) == (1, 2, 1)
+    s = summarise([rec])
+    assert s["progress_needed_vs_reference"] == pytest.approx(0.75) and s["copilot_share_needed"] == pytest.approx(0.3)
+    assert (s["stalled_drives"], s["stall_s"], s["takeovers_per_taken_drive"]) == (1, pytest.approx(1.5), 1.0)
+    table = after_takeover_table([rec])
+    assert "| **all** | 1 | 75 % | 30.0 % | 1/1 (100 %) | 1.5 | 1.0 | 2 | 1/2 (50 %) |" in table

@@ -13,7 +13,9 @@ Each factor is one field of :class:`HumanConfig`:
   > 1 looks far (smooth but cuts bends);
 * **speed preference**: ``speed_scale`` multiplies the expert's speed profile;
 * **attention lapses**: at a rate of ``lapse_rate`` per second the driver
-  stops attending and holds the last command for ``lapse_duration`` seconds;
+  stops attending and holds the last command for ``lapse_duration`` seconds,
+  the held steering drifting as a random walk of ``lapse_drift`` per square
+  root of a second (a driver dozing off with the throttle held);
 * **late reaction to obstacles**: each obstacle is, with probability
   ``late_obstacle_prob``, noticed only ``late_obstacle_distance`` units before
   it, so the swerve around it is short and sharp (or too late);
@@ -25,6 +27,11 @@ Every random draw comes from a generator seeded by the episode seed, so a
 (preset, seed) pair always drives the same way. :data:`PRESETS` holds the
 named drivers; their measured profiles are in ``docs/results.md``
 (``benchmarks/drivers.py``).
+
+Three presets are *persistent* impairments, which outlast any one intervention: ``obstacle_blind``
+never sees the obstacles and follows the centre line (``PlanConfig.avoid_obstacles = False``),
+``dozing`` dozes off for 1.5-3.5 s at a time with the command held and the steering drifting, and
+``speeding`` drives every bend far too fast. No dataset or calibration of the project contains them.
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ import numpy as np
 
 from dsafe_agents.drivers.base import StaticMap
 from dsafe_agents.drivers.expert import ExpertConfig, ExpertDriver
-from dsafe_agents.drivers.planning import Plan
+from dsafe_agents.drivers.planning import Plan, PlanConfig
 from dsafe_env.kinematics import CONTROL_PERIOD as DT  # the env's control period (s), the drivers' step
 
 
@@ -55,6 +62,8 @@ class HumanConfig:
         speed_scale: multiplies the expert's speed profile (> 0).
         lapse_rate: attention lapses per second (>= 0).
         lapse_duration: ``(min, max)`` seconds of a lapse, drawn uniformly (0 <= min <= max).
+        lapse_drift: std of the held steering's random walk during a lapse, per square root of a second (>= 0;
+            0 holds the steering still).
         late_obstacle_prob: probability that an obstacle is noticed late, in [0, 1].
         late_obstacle_distance: how far before a late-noticed block the swerve starts (world units, > 0).
         swerve_rate: abrupt swerves per second (>= 0).
@@ -71,6 +80,7 @@ class HumanConfig:
     speed_scale: float = 1.0
     lapse_rate: float = 0.0
     lapse_duration: tuple[float, float] = (0.5, 1.5)
+    lapse_drift: float = 0.0
     late_obstacle_prob: float = 0.0
     late_obstacle_distance: float = 10.0
     swerve_rate: float = 0.0
@@ -89,7 +99,7 @@ class HumanConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"HumanConfig.{name} must be a positive number, got {v!r}")
-        for name in ("steer_noise", "lapse_rate", "swerve_rate"):
+        for name in ("steer_noise", "lapse_rate", "lapse_drift", "swerve_rate"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"HumanConfig.{name} must be a non-negative number, got {v!r}")
@@ -123,11 +133,20 @@ PRESETS: dict[str, HumanConfig] = {
     "aggressive": HumanConfig(reaction_delay=1, steer_noise=0.03, lookahead_scale=1.3, speed_scale=1.3,
                               late_obstacle_prob=0.3, late_obstacle_distance=8.0, swerve_rate=0.03,
                               swerve_magnitude=0.8),
+    # persistent impairments (module docstring): never sees the obstacles, follows the centre line
+    "obstacle_blind": HumanConfig(reaction_delay=1, steer_noise=0.02,
+                                  expert=ExpertConfig(plan=PlanConfig(avoid_obstacles=False))),
+    # dozes off for seconds, throttle held, the steering drifting
+    "dozing": HumanConfig(reaction_delay=1, steer_noise=0.02, lapse_rate=0.08, lapse_duration=(1.5, 3.5),
+                          lapse_drift=0.25),
+    # enters every bend far too fast
+    "speeding": HumanConfig(reaction_delay=1, steer_noise=0.02, speed_scale=1.6),
 }
+PERSISTENT = ("obstacle_blind", "dozing", "speeding")  # the presets whose impairment outlasts an intervention
 
 
 def preset(name: str, **overrides: Any) -> HumanConfig:
-    """The named preset (``careful``, ``average``, ``novice``, ``distracted``, ``aggressive``) with overrides."""
+    """The named preset (a key of :data:`PRESETS`) with overrides."""
     if name not in PRESETS:
         raise ValueError(f"unknown human preset {name!r}; expected one of {sorted(PRESETS)}")
     return replace(PRESETS[name], **overrides)
@@ -214,6 +233,8 @@ class HumanDriver:
         if self._lapse_left > 0:
             self._lapse_left -= 1
             out = self._last.copy()
+            if cfg.lapse_drift > 0:
+                out[0] += cfg.lapse_drift * np.sqrt(DT) * rng.standard_normal()
         else:
             out = decided.copy()
         if self._swerve_left > 0:

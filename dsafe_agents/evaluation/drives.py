@@ -10,7 +10,11 @@ shared-autonomy controller. A *failure* is the first step at which the car leave
   *prevented*; one the assisted drive makes and the driver alone does not is *introduced*;
 * the takeovers (the replans at which assistance was triggered), the first one's *lead time* before the
   unassisted failure, and the steps the copilot held authority (any phase but ``human``);
-* the progress along the track (the fraction of its tiles visited) alone and assisted.
+* the progress along the track (the fraction of its tiles visited) alone and assisted, and the expert's
+  alone on the same seed over the same steps (the reference a drive that needed help is held to);
+* what happens after a takeover: *stalls* (the car below ``STALL_SPEED`` for ``STALL_TIME`` or more while the
+  copilot holds it), *hand-backs* (authority back to the human) and *re-takes* (a takeover within
+  ``RETAKE_TIME`` of a hand-back).
 
 Until the first takeover an assisted drive is the drive alone, step for step (the same actions on the
 same deterministic simulator), so a takeover on a drive that never needed one is a *false takeover*.
@@ -30,8 +34,13 @@ from dsafe_agents.controller import SharedAutonomyConfig
 from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
 from dsafe_env.kinematics import CONTROL_PERIOD
 
-DRIVERS = ("expert", "human:careful", "human:average", "human:novice", "human:distracted", "human:aggressive")
+DRIVERS = ("expert", "human:careful", "human:average", "human:novice", "human:distracted", "human:aggressive",
+           "human:obstacle_blind", "human:dozing", "human:speeding")
+REFERENCE = "expert"  # the driver whose progress alone a drive that needed help is held to
 LEAD_GOAL = 0.5  # s: a failure counts as announced in time when the first takeover is at least this early
+STALL_SPEED = 1.0  # world units/s: below this the car stands still
+STALL_TIME = 1.0  # s: standing still this long while the copilot holds the car is a stall
+RETAKE_TIME = 1.0  # s: a takeover this soon after a hand-back is a re-take
 
 
 @dataclass
@@ -98,24 +107,45 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
     human = make_driver(driver)
     obs, info = env.reset(seed=seed)
     human.reset(env, seed=seed)
-    failure, takeovers, copilot_steps, speed, steps = None, [], 0, 0.0, 0
+    failure, takeovers, speeds, held = None, [], [], []
     start = time.perf_counter()
     for t in range(config.max_steps):
         obs, _, term, trunc, info = env.step(human.act(obs, info))
-        steps, speed = t + 1, speed + float(info["speed"])
+        speeds.append(float(info["speed"]))
         assist = info.get("assist")
-        if assist is not None:
-            takeovers += [t] if assist["triggered"] else []
-            copilot_steps += assist["phase"] != "human"
+        held.append(assist is not None and assist["phase"] != "human")
+        if assist is not None and assist["triggered"]:
+            takeovers.append(t)
         if failure is None and _failed(info):
             failure = t
         if term or trunc or (stop_at_takeover and takeovers):
             break
     env.close()
+    steps = len(speeds)
     return {"driver": driver, "seed": int(seed), "assisted": models is not None, "steps": steps,
             "failure_step": failure, "progress": float(info["progress"]), "lap_complete": bool(info["lap_complete"]),
-            "mean_speed": speed / max(steps, 1), "takeovers": takeovers, "copilot_steps": int(copilot_steps),
+            "mean_speed": sum(speeds) / max(steps, 1), "takeovers": takeovers,
+            "copilot_steps": int(sum(held)), **after_takeover(np.array(speeds), np.array(held, dtype=bool), takeovers),
             "wall_s": round(time.perf_counter() - start, 2)}
+
+
+def after_takeover(speeds: np.ndarray, held: np.ndarray, takeovers: list[int]) -> dict[str, Any]:
+    """Stalls, hand-backs and re-takes of one drive (module docstring) from its per-step speed (world units/s), whether
+    the copilot held the car at each step, and the steps of its takeovers.
+
+    Returns ``stalls`` (runs of ``STALL_TIME`` or more below ``STALL_SPEED`` with the copilot holding the car),
+    ``stall_steps`` (their steps in all), ``handbacks`` (the steps at which the human got the car back) and
+    ``retakes`` (hand-backs followed by a takeover within ``RETAKE_TIME``).
+    """
+    still = (speeds < STALL_SPEED) & held
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(np.int8), [0]])))
+    runs = edges[1::2] - edges[::2]
+    long_runs = runs[runs * CONTROL_PERIOD >= STALL_TIME - 1e-9]
+    handbacks = [int(t) for t in np.flatnonzero(held[:-1] & ~held[1:]) + 1]
+    window = int(round(RETAKE_TIME / CONTROL_PERIOD))
+    retakes = sum(any(h <= t <= h + window for t in takeovers) for h in handbacks)
+    return {"stalls": int(len(long_runs)), "stall_steps": int(long_runs.sum()), "handbacks": handbacks,
+            "retakes": int(retakes)}
 
 
 def drive_job(job: tuple[str, int, DrivesConfig, bool, bool], models: tuple[Any, Any, Any]) -> dict[str, Any]:
@@ -126,7 +156,8 @@ def drive_job(job: tuple[str, int, DrivesConfig, bool, bool], models: tuple[Any,
 
 def run_drives(config: DrivesConfig, models: tuple[Any, Any, Any], options: SweepOptions | None = None,
                ) -> list[dict[str, Any]]:
-    """Every drive of ``config`` alone and assisted; one record per (driver, seed), the two runs joined.
+    """Every drive of ``config`` alone and assisted; one record per (driver, seed), the two runs joined, with the
+    ``REFERENCE`` driver's progress alone on the same seed (driven for it when it is not among the drivers).
 
     ``options``: how the sweep runs (default: ``config.workers`` processes, no store).
     """
@@ -134,12 +165,19 @@ def run_drives(config: DrivesConfig, models: tuple[Any, Any, Any], options: Swee
     seeds = [config.seed + i for i in range(config.episodes)]
     jobs = [(("alone" if not a else "assisted", d, s), (d, s, config, a, False)) for d in config.drivers
             for s in seeds for a in (False, True)]
+    if REFERENCE not in config.drivers:
+        jobs += [(("alone", REFERENCE, s), (REFERENCE, s, config, False, False)) for s in seeds]
     runs = run_sweep(drive_job, jobs, models, opts, config=config, desc="drives")
-    return [join_runs(runs[("alone", d, s)], runs[("assisted", d, s)]) for d in config.drivers for s in seeds]
+    return [join_runs(runs[("alone", d, s)], runs[("assisted", d, s)], reference=runs[("alone", REFERENCE, s)])
+            for d in config.drivers for s in seeds]
 
 
-def join_runs(alone: dict[str, Any], assisted: dict[str, Any]) -> dict[str, Any]:
-    """One drive's record from its two runs: the outcome against the counterfactual (module docstring)."""
+def join_runs(alone: dict[str, Any], assisted: dict[str, Any], *, reference: dict[str, Any] | None = None,
+              ) -> dict[str, Any]:
+    """One drive's record from its two runs: the outcome against the counterfactual (module docstring).
+
+    ``reference``: the ``REFERENCE`` driver's run alone on the same seed (None: its progress is not recorded).
+    """
     f_alone, f_assisted = alone["failure_step"], assisted["failure_step"]
     first = assisted["takeovers"][0] if assisted["takeovers"] else None
     lead = None
@@ -154,7 +192,10 @@ def join_runs(alone: dict[str, Any], assisted: dict[str, Any]) -> dict[str, Any]
         "false_takeover": f_alone is None and first is not None,
         "copilot_share": assisted["copilot_steps"] / max(assisted["steps"], 1),
         "progress_alone": alone["progress"], "progress_assisted": assisted["progress"],
+        "progress_reference": None if reference is None else reference["progress"],
         "speed_alone": alone["mean_speed"], "speed_assisted": assisted["mean_speed"],
+        "stalls": assisted.get("stalls", 0), "stall_steps": assisted.get("stall_steps", 0),
+        "handbacks": len(assisted.get("handbacks", ())), "retakes": assisted.get("retakes", 0),
         "wall_s_assisted": assisted["wall_s"],
     }
 
@@ -166,18 +207,40 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
     leads = [r["lead_time_s"] for r in needed if r["lead_time_s"] is not None]
     in_time = [r for r in needed if r["lead_time_s"] is not None and r["lead_time_s"] >= LEAD_GOAL - 1e-9]
     ratio = [r["progress_assisted"] / r["progress_alone"] for r in fine if r["progress_alone"] > 0]
+    against_ref = [r["progress_assisted"] / r["progress_reference"] for r in needed
+                   if r.get("progress_reference")]
+    taken = [r["takeovers"] for r in records if r["takeovers"]]
     return {
         "drives": len(records), "needed": len(needed),
         "prevented": sum(r["prevented"] for r in needed), "introduced": sum(r["introduced"] for r in fine),
         "false_takeovers": sum(r["false_takeover"] for r in fine), "fine": len(fine),
-        "copilot_share_fine": float(np.mean([r["copilot_share"] for r in fine])) if fine else None,
+        "copilot_share_fine": _mean([r["copilot_share"] for r in fine]),
         "announced_in_time": len(in_time), "lead_median_s": float(np.median(leads)) if leads else None,
-        "progress_ratio_fine": float(np.mean(ratio)) if ratio else None,
+        "progress_ratio_fine": _mean(ratio),
+        "progress_needed_vs_reference": _mean(against_ref),
+        "copilot_share_needed": _mean([r["copilot_share"] for r in needed]),
+        "stalled_drives": sum(r.get("stalls", 0) > 0 for r in records),
+        "stall_s": CONTROL_PERIOD * sum(r.get("stall_steps", 0) for r in records),
+        "taken_drives": len(taken), "takeovers_per_taken_drive": _mean(taken),
+        "handbacks": sum(r.get("handbacks", 0) for r in records), "retakes": sum(r.get("retakes", 0) for r in records),
     }
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
 
 
 def _pct(n: int, d: int) -> str:
     return f"{n}/{d} ({100 * n / d:.0f} %)" if d else "–"
+
+
+def _fmt(value: float | None, spec: str, scale: float = 1.0, unit: str = "") -> str:
+    return "–" if value is None else f"{scale * value:{spec}}{unit}"
+
+
+def _groups(records: list[dict[str, Any]]) -> list[tuple[str, list[dict[str, Any]]]]:
+    by_driver = [(d, [r for r in records if r["driver"] == d]) for d in dict.fromkeys(r["driver"] for r in records)]
+    return [*by_driver, ("**all**", records)]
 
 
 def drives_table(records: list[dict[str, Any]]) -> str:
@@ -185,27 +248,44 @@ def drives_table(records: list[dict[str, Any]]) -> str:
     lines = ["| Driver | Drives | Fail alone | Prevented ↑ | Introduced ↓ | False takeovers ↓ | Copilot share, "
              "fine drives ↓ | Announced ≥ 0.5 s ↑ | Lead, median (s) | Progress, fine drives ↑ |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    groups = [(d, [r for r in records if r["driver"] == d]) for d in dict.fromkeys(r["driver"] for r in records)]
-    for name, rs in [*groups, ("**all**", records)]:
+    for name, rs in _groups(records):
         s = summarise(rs)
-        share = "–" if s["copilot_share_fine"] is None else f"{100 * s['copilot_share_fine']:.1f} %"
-        lead = "–" if s["lead_median_s"] is None else f"{s['lead_median_s']:.1f}"
-        prog = "–" if s["progress_ratio_fine"] is None else f"{100 * s['progress_ratio_fine']:.0f} %"
         lines.append(f"| {name} | {s['drives']} | {s['needed']} | {_pct(s['prevented'], s['needed'])} | "
-                     f"{_pct(s['introduced'], s['drives'])} | {_pct(s['false_takeovers'], s['fine'])} | {share} | "
-                     f"{_pct(s['announced_in_time'], s['needed'])} | {lead} | {prog} |")
+                     f"{_pct(s['introduced'], s['drives'])} | {_pct(s['false_takeovers'], s['fine'])} | "
+                     f"{_fmt(s['copilot_share_fine'], '.1f', 100, ' %')} | "
+                     f"{_pct(s['announced_in_time'], s['needed'])} | {_fmt(s['lead_median_s'], '.1f')} | "
+                     f"{_fmt(s['progress_ratio_fine'], '.0f', 100, ' %')} |")
+    return "\n".join(lines)
+
+
+def after_takeover_table(records: list[dict[str, Any]]) -> str:
+    """What happens after a takeover, per driver and in all: the progress of the drives that needed help against
+    the expert's on the same seed, the copilot's share of them, stalls, takeovers and re-takes."""
+    lines = [f"| Driver | Needed help | Progress, needed drives, of the {REFERENCE}'s ↑ | "
+             "Copilot share, needed drives ↓ | Drives with a stall ↓ | Stalled (s) ↓ | "
+             "Takeovers per drive taken over | Hand-backs | "
+             f"Re-takes ≤ {RETAKE_TIME:g} s ↓ |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, rs in _groups(records):
+        s = summarise(rs)
+        lines.append(f"| {name} | {s['needed']} | {_fmt(s['progress_needed_vs_reference'], '.0f', 100, ' %')} | "
+                     f"{_fmt(s['copilot_share_needed'], '.1f', 100, ' %')} | "
+                     f"{_pct(s['stalled_drives'], s['drives'])} | "
+                     f"{s['stall_s']:.1f} | {_fmt(s['takeovers_per_taken_drive'], '.1f')} | {s['handbacks']} | "
+                     f"{_pct(s['retakes'], s['handbacks'])} |")
     return "\n".join(lines)
 
 
 def write_drives_report(out: Any, records: list[dict[str, Any]], config: DrivesConfig, wall_s: float) -> str:
-    """Write ``drives.json``, ``drives.csv`` and ``drives.md`` (the primary table) into ``out``; returns the table."""
+    """Write ``drives.json``, ``drives.csv`` and ``drives.md`` (the primary table and the after-takeover table) into
+    ``out``; returns both tables."""
     import csv
     import json
     from pathlib import Path
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    table = drives_table(records)
+    table = (drives_table(records) + "\n\nAfter the takeover:\n\n" + after_takeover_table(records))
     seeds = f"{config.seed}..{config.seed + config.episodes - 1}"
     header = (f"`dsafe benchmark` drives: {config.episodes} track seeds ({seeds}) per driver, {config.max_steps} "
               f"steps (10 Hz) each, every drive against the same driver alone; {wall_s / 60:.1f} min\n\n")
