@@ -73,8 +73,15 @@ itself refuses it after ``terminated``, and ``gym.make``'s
 
 ## Arguments
 See :class:`DSafeCarRacing`. All pass through ``gym.make``; unknown ones, and values outside
-their range, raise ``ValueError`` naming the argument, its value and the range. ``reset`` takes
-no options: a non-empty ``options`` raises ``ValueError`` naming the unknown keys.
+their range, raise ``ValueError`` naming the argument, its value and the range.
+
+## Reset options
+``reset(seed=s, options={"start_pose": [x, y, theta]})`` puts the car at standstill at that pose (world
+units; ``theta`` the heading of the observation's state) instead of on the start line; ``x`` and ``y``
+must lie inside the playfield (``|x|, |y| <= PLAYFIELD``, CarRacing's 333.3), else ``ValueError``
+naming the value. The track and the obstacles are still a function of the seed alone: the car is
+placed after they are built, and a reset without options is the same as before the option existed.
+Any other key raises ``ValueError`` naming it and listing :data:`RESET_OPTIONS`.
 
 ## Rendering
 ``"rgb_array"`` returns the whole track from above (north up) with the car,
@@ -94,7 +101,8 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.envs.box2d.car_dynamics import Car
+from gymnasium.envs.box2d.car_dynamics import SIZE as CAR_SIZE
+from gymnasium.envs.box2d.car_dynamics import WHEELPOS, Car
 from gymnasium.envs.box2d.car_racing import (
     FPS,
     GRASS_DIM,
@@ -111,7 +119,15 @@ from dsafe_env.obstacles import Obstacle, place_obstacles
 from dsafe_env.raster import fill_triangles, quads_to_triangles
 from dsafe_env.rendering import EgoCamera, Overlay, TopDownView, color_map
 from dsafe_env.spaces import action_space, observation_space
-from dsafe_env.validation import Allowed, Flag, Interval, check_action, check_env_kwargs, check_reset_options
+from dsafe_env.validation import (
+    Allowed,
+    Flag,
+    Interval,
+    check_action,
+    check_env_kwargs,
+    check_reset_options,
+    check_start_pose,
+)
 
 SUBSTEPS = round(CONTROL_PERIOD * FPS)  # CarRacing's 50 Hz physics frames per step
 MAX_TRACK_TRIES = 100
@@ -167,7 +183,12 @@ def min_sdf_resolution(sdf_margin: float) -> float:
     return (SDF_SPAN + 2 * sdf_margin) / (math.isqrt(MAX_SDF_CELLS) - 4)
 
 
-RESET_OPTIONS: dict[str, str] = {}  # reset() takes no options: the seed decides the track and the obstacles
+# reset(options=...) keys and what they do; the seed alone decides the track and the obstacles
+RESET_OPTIONS: dict[str, str] = {
+    "start_pose": "[x, y, theta]: start at standstill at this pose (world units, the state's heading) "
+                  "instead of on the start line; x and y inside the playfield",
+}
+HULL_TO_HEADING = np.pi / 2  # the state's heading theta is CarRacing's Box2D hull angle plus this
 
 
 def sdf_cell_bound(sdf_resolution: float, sdf_margin: float) -> int:
@@ -252,7 +273,10 @@ class DSafeCarRacing(TopDownView, CarRacing):
 
     # ------------------------------------------------------------------ reset
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        check_reset_options("DSafeCarRacing", options, RESET_OPTIONS)
+        options = check_reset_options("DSafeCarRacing", options, RESET_OPTIONS)
+        pose = None
+        if "start_pose" in options:  # checked before anything is torn down: a bad pose leaves the env as it was
+            pose = check_start_pose("DSafeCarRacing", options["start_pose"], PLAYFIELD)
         gym.Env.reset(self, seed=seed)
         self.certificate = None  # until this reset succeeds: step() and render() refuse a half-built episode
         self._destroy()
@@ -279,20 +303,37 @@ class DSafeCarRacing(TopDownView, CarRacing):
             raise RuntimeError(f"CarRacing failed to generate a track in {MAX_TRACK_TRIES} tries (seed {seed})")
         track = np.asarray(self.track, dtype=np.float64)
         self.track_centerline = track[:, 2:4].copy()
-        self.track_headings = np.asarray(wrap_angle(track[:, 1] + np.pi / 2))
+        self.track_headings = np.asarray(wrap_angle(track[:, 1] + HULL_TO_HEADING))
         try:
             self._place_obstacles(seed)
             self._build_maps(track)
         except ValueError:
             self._drop_track()
             raise
-        self.car = Car(self.world, *self.track[0][1:4])
+        self._place_car(pose)
         self.overlays = {}
         obs = self._observation()
         info = self._info(collision=self._obstacle_clearance(self._car_xy()) < self.config["collision_margin"])
         if self.render_mode == "human":
             self.render()
         return obs, info
+
+    def _place_car(self, pose: np.ndarray | None) -> None:
+        """The car at standstill on the start line (``None``) or at ``pose = [x, y, theta]``.
+
+        CarRacing's ``Car`` takes the Box2D angle (``theta - pi/2``) but places its wheels unrotated, which
+        the joints then snap into place, turning the car, at any angle far from the start line's. At a
+        ``pose`` the wheels are put where the joints hold them; the start line keeps CarRacing's own car.
+        """
+        if pose is None:
+            self.car = Car(self.world, *self.track[0][1:4])
+            return
+        x, y, theta = (float(v) for v in pose)
+        angle = theta - HULL_TO_HEADING
+        self.car = Car(self.world, angle, x, y)
+        for wheel, (wx, wy) in zip(self.car.wheels, WHEELPOS, strict=True):
+            wheel.position = self.car.hull.GetWorldPoint((wx * CAR_SIZE, wy * CAR_SIZE))
+            wheel.angle = angle
 
     def _place_obstacles(self, seed: int | None) -> None:
         """Exactly ``num_obstacles`` blocks from the episode's generator; ValueError if fewer fit."""
@@ -441,7 +482,7 @@ class DSafeCarRacing(TopDownView, CarRacing):
         hull = self.car.hull
         v = hull.linearVelocity
         return np.array(
-            [hull.position[0], hull.position[1], float(wrap_angle(hull.angle + np.pi / 2)), v[0], v[1]]
+            [hull.position[0], hull.position[1], float(wrap_angle(hull.angle + HULL_TO_HEADING)), v[0], v[1]]
         )
 
     def _obstacle_clearance(self, xy: np.ndarray) -> float:

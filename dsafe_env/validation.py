@@ -152,3 +152,26 @@ def check_reset_options(env_name: str, options: Any, supported: Mapping[str, str
         raise ValueError(f"unknown reset option(s) {unknown} for {env_name}; supported options: {known}")
     return dict(options)
 
+
+def _is_real(v: Any) -> bool:
+    """A real number, not a bool."""
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def check_start_pose(env_name: str, pose: Any, bound: float) -> np.ndarray:
+    """``pose`` as float64 ``[x, y, theta]``.
+
+    ValueError naming the value unless it is a list, tuple or array of three finite real numbers with
+    ``|x|, |y| <= bound`` (the playfield's half size, world units); ``theta`` (radians) may be any finite angle.
+    """
+    expected = (f"expected [x, y, theta]: a list, tuple or array of three finite numbers, x and y inside the "
+                f"playfield [-{_fmt(bound)}, {_fmt(bound)}]")
+    values = list(pose) if isinstance(pose, (list, tuple)) else []
+    if isinstance(pose, np.ndarray) and pose.ndim == 1:
+        values = pose.tolist()
+    if len(values) != 3 or not all(map(_is_real, values)):
+        raise ValueError(f"{env_name}: start_pose={pose!r} is invalid; {expected}")
+    p = np.array(values, dtype=np.float64)
+    if not np.all(np.isfinite(p)) or np.any(np.abs(p[:2]) > bound):
+        raise ValueError(f"{env_name}: start_pose={pose!r} is out of range; {expected}")
+    return p

@@ -260,6 +260,26 @@ def test_only_safe_drops_unsafe_episodes(tmp_path):
     assert not np.any(root["meta/episode_off_road_steps"][:])
 
 
+def test_off_nominal_starts_record_recoveries_from_a_standstill_near_a_hazard(tmp_path):
+    import gymnasium as gym
+
+    from dsafe_agents.data.starts import off_nominal_starts
+
+    path = tmp_path / "recoveries.zarr"
+    s = collect(path, ["expert"], 3, seed=5000, starts="off_nominal", max_steps=12, progress=False)
+    assert s["kept"] == 3 and s["steps"] == 36  # every episode ends after max_steps
+    root = open_store(path)
+    env = gym.make("DSafeCarRacing-v0")
+    for k, (seed, end) in enumerate(zip(root["meta/episode_seeds"][:], root["meta/episode_ends"][:], strict=True)):
+        pose = off_nominal_starts(env, int(seed), 1, kind_offset=k)[0]["pose"]
+        first = root["data/state"][end - 12]
+        np.testing.assert_allclose(first[:2], pose[:2], atol=1e-3)  # the episode starts at the attempt's pose
+        assert np.linalg.norm(first[3:5]) < 1e-6  # at a standstill
+    env.close()
+    with pytest.raises(ValueError, match="starts must be one of"):
+        collect(tmp_path / "x.zarr", ["expert"], 1, starts="anywhere", progress=False)
+
+
 def test_nan_driver_during_collection_leaves_the_store_as_it_was(hand_store):
     from dsafe_agents.drivers import CallableDriver
 

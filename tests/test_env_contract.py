@@ -221,8 +221,9 @@ def test_reset_options_unknown_keys_are_named():
     env = gym.make("DSafeCarRacing-v0")
     env.reset(seed=0, options=None)
     env.reset(seed=0, options={})
-    with pytest.raises(ValueError, match=r"unknown reset option\(s\) \['start_pose'\] for DSafeCarRacing"):
-        env.reset(seed=0, options={"start_pose": (0.0, 0.0, 0.0)})
+    with pytest.raises(ValueError, match=r"unknown reset option\(s\) \['start_speed'\] for DSafeCarRacing; "
+                                         r"supported options: 'start_pose'"):
+        env.reset(seed=0, options={"start_speed": 3.0, "start_pose": (0.0, 0.0, 0.0)})
     with pytest.raises(ValueError, match=r"must be a dict or None, got 'fast'"):
         env.reset(seed=0, options="fast")
     m = gym.make("DSafeMapTrack-v0")

@@ -8,6 +8,9 @@
    (``dsafe_agents/evaluation/report.py``): ``records.json`` / ``records.csv``, ``table_iii.md``,
    ``trigger.md``, ``paper_window.md``, ``config.json`` and, unless ``--no-figures``, ``rho_sweep.png``,
    ``unsafe_vs_rho.png``, ``rho_min_tradeoff.png``, ``command_traces.png`` and ``handover.gif``.
+3. With ``--start-states N``: the copilot alone (``copilot_only``) from N off-nominal standstill starts
+   (``dsafe_agents/evaluation/start_states.py``): drive-offs, failures and stalls, per kind of start.
+   Written as ``start_states.json`` / ``start_states.md``.
 
 The shared-autonomy settings come from ``--config`` and ``--set`` (e.g. ``--set trigger.kind=risk``).
 """
@@ -57,6 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated rho_min values of the trade-off figure ('' to skip)")
     parser.add_argument("--rho-min-episodes", type=int, default=4,
                         help="track seeds per human for each rho_min value of the trade-off figure")
+    parser.add_argument("--start-states", type=int, default=0, metavar="N",
+                        help="after the other parts, the copilot alone from N off-nominal standstill starts "
+                             "(0: skip)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
     from dsafe_agents.evaluation.benchmark import BenchmarkConfig
     from dsafe_agents.evaluation.drives import DrivesConfig
     from dsafe_agents.evaluation.report import FigureOptions
+    from dsafe_agents.evaluation.start_states import StartStatesConfig
     from dsafe_agents.executors.store import StoreMismatchError
 
     assist = resolve_config(args, "benchmark")
@@ -79,11 +86,17 @@ def run(args: argparse.Namespace) -> int:
         ) if humans else None
         figures = FigureOptions(sweep_triggers=args.sweep_triggers, rho_min_values=args.rho_min_values,
                                 rho_min_episodes=args.rho_min_episodes)
+        if args.start_states < 0:
+            raise ValueError(f"--start-states must be an integer >= 0 (0: skip), got {args.start_states}")
+        starts = StartStatesConfig(starts=args.start_states, workers=args.workers,
+                                   assist=assist) if args.start_states else None
     except ValueError as e:
         raise usage_error("benchmark", e) from e
     models = load_models(args, assist)
     try:
         _run(args, drives, cfg, models, figures)
+        if starts is not None:
+            start_states(args, starts, models)
     except StoreMismatchError as e:
         raise usage_error("benchmark", f"{e}; use another --out, or --fresh to start over") from e
     print(f"\nwrote {args.out}")
@@ -126,3 +139,17 @@ def handovers(args: argparse.Namespace, cfg, models, figures) -> None:
     if not args.no_figures:
         for path in write_figures(args.out, cfg, models, result, figures):
             print(f"wrote {path}")
+
+
+def start_states(args: argparse.Namespace, config, models) -> None:
+    """The copilot alone from off-nominal standstill starts: its table, printed and written."""
+    import json
+    import time
+
+    from dsafe_agents.evaluation.start_states import run_start_states, write_start_states_report
+
+    print(f"start states: {json.dumps(config.to_dict(), default=str)}")
+    t0 = time.perf_counter()
+    records = run_start_states(config, models, sweep_options(args, "benchmark", "start_states"))
+    table = write_start_states_report(args.out, records, config, time.perf_counter() - t0)
+    print("\nThe copilot alone from off-nominal standstill starts:\n" + table)

@@ -46,6 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zarr-format", type=int, choices=(2, 3), default=None,
                         help="Zarr format of a new store: 2 for zarr 2 / diffusion_policy, or 3 (default: 3); an "
                         "existing store keeps its own")
+    parser.add_argument("--starts", choices=("start-line", "off-nominal"), default="start-line",
+                        help="where each episode starts: on the start line, or at a standstill off-nominal pose "
+                        "(near an obstacle or the edge, or angled to the road: the recoveries a copilot needs)")
+    parser.add_argument("--max-steps", type=int, default=None, help="end every episode after this many steps")
     add_executor_arguments(parser, workers=1, what="attempts")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -73,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
                                only_safe=args.only_safe, env_id=args.env_id,
                                env_kwargs=parse_env_kwargs(args.env_kwargs), max_attempts=args.max_attempts,
                                zarr_format=args.zarr_format, progress=not args.no_progress,
-                               executor=executor_of(args, "collect"))
+                               executor=executor_of(args, "collect"),
+                               starts=None if args.starts == "start-line" else "off_nominal", max_steps=args.max_steps)
         s = collect_dataset(config)
     except (ValueError, RuntimeError) as e:  # bad arguments, a store that cannot be appended to, no progress
         return usage_error("collect", e).code

@@ -19,10 +19,21 @@ import numpy as np
 from dsafe_agents.data.rollout import Episode, run_episode
 from dsafe_agents.data.store import DemoWriter, check_zarr_format
 
+STARTS = (None, "off_nominal")  # where a collection's episodes start: the start line, or off-nominal poses
+
 
 def _check_int(name: str, value: Any, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
         raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
+def _check_counts(*, episodes: Any, seed: Any, max_attempts: Any, max_steps: Any) -> None:
+    """ValueError naming the first of a collection's counts that is not an integer in its range."""
+    _check_int("episodes", episodes, 1)
+    _check_int("seed", seed, 0)
+    for name, value in (("max_attempts", max_attempts), ("max_steps", max_steps)):
+        if value is not None:
+            _check_int(name, value, 1)
 
 
 def check_out_path(out: str | Path) -> Path:
@@ -72,6 +83,8 @@ def collect(
     on_episode: Any = None,
     zarr_format: int | None = None,
     executor: Any = "local",
+    starts: str | None = None,
+    max_steps: int | None = None,
 ) -> dict:
     """Drive episodes and append them to the store at ``out`` until it holds ``episodes`` of this collection.
 
@@ -82,6 +95,10 @@ def collect(
     Run again with the same arguments, it resumes where it stopped: every
     finished episode is already in the store. ``zarr_format`` (2 or 3) is that
     of a new store (default 3; see :class:`~dsafe_agents.data.store.DemoWriter`).
+
+    ``starts="off_nominal"`` starts attempt ``k`` at a standstill off-nominal pose on its seed
+    (:func:`~dsafe_agents.data.starts.off_nominal_starts`, the kinds in turn) instead of on the start line: the
+    recoveries a copilot needs after a takeover. ``max_steps`` ends every episode after that many steps.
 
     ``executor`` (a backend name or an :class:`~dsafe_agents.executors.Executor`) drives the attempts:
     ``"local"`` one after another in this process, ``processes`` or ``ray`` several at once. They are
@@ -100,11 +117,10 @@ def collect(
 
     from dsafe_agents.drivers import as_driver, driver_name, make_driver
 
-    _check_int("episodes", episodes, 1)
-    _check_int("seed", seed, 0)
-    if max_attempts is not None:
-        _check_int("max_attempts", max_attempts, 1)
+    _check_counts(episodes=episodes, seed=seed, max_attempts=max_attempts, max_steps=max_steps)
     check_zarr_format(zarr_format)
+    if starts not in STARTS:
+        raise ValueError(f"starts must be one of {STARTS}, got {starts!r}")
     out = check_out_path(out)
     if not drivers:
         raise ValueError("at least one driver is needed")
@@ -120,15 +136,19 @@ def collect(
         env.close()
         raise
     driver_ids = [writer.driver_index(driver_name(d), d.params() if hasattr(d, "params") else {}) for d in built]
-    segment = writer.collection_index({"drivers": specs, "seed": int(seed), "only_safe": bool(only_safe)})
+    about = {"drivers": specs, "seed": int(seed), "only_safe": bool(only_safe)}
+    if starts is not None:
+        about.update(starts=starts, max_steps=max_steps)
+    segment = writer.collection_index(about)
     attempts, have = _resume_point(writer, segment, seed)
     kept = dropped = steps = 0
     bar = tqdm(total=episodes, initial=min(have, episodes), disable=not progress, unit="ep", desc=str(out))
     todo = range(attempts, max_attempts) if have < episodes else range(0)
     try:
+        episode = EpisodePlan(starts, max_steps)
         with closing(_driven(built, seed, todo, env=env, env_id=env_id, env_kwargs=env_kwargs,
-                             executor=executor)) as driven:  # closing stops the workers once enough are kept
-            for attempt, ep in driven:
+                             executor=executor, episode=episode)) as driven:  # closing stops the workers once
+            for attempt, ep in driven:  # enough are kept
                 keep = ep.safe or not only_safe
                 if keep:
                     writer.append(ep, driver=driver_ids[attempt % len(built)], segment=segment)
@@ -165,13 +185,32 @@ def _resume_point(writer: DemoWriter, segment: int, seed: int) -> tuple[int, int
     return attempts, writer.segment_episodes(segment)
 
 
-def _drive_attempt(job: tuple[int, int], shared: tuple[list[Any], str, dict | None]) -> Episode:
-    """One attempt on a worker (a job of :func:`~dsafe_agents.executors.run_jobs`): ``job`` is (seed, driver index)."""
-    episode_seed, k = job
-    drivers, env_id, env_kwargs = shared
+@dataclass(frozen=True)
+class EpisodePlan:
+    """How every attempt of a collection starts and ends: ``starts`` (None: the start line; ``"off_nominal"``) and
+    ``max_steps`` (None: when the env ends the episode)."""
+
+    starts: str | None = None
+    max_steps: int | None = None
+
+    def drive(self, env: Any, driver: Any, seed: int, attempt: int) -> Episode:
+        """Attempt ``attempt`` on track seed ``seed``, recorded."""
+        options = None
+        if self.starts == "off_nominal":
+            from dsafe_agents.data.starts import off_nominal_starts
+
+            options = {"start_pose": off_nominal_starts(env, seed, 1, kind_offset=attempt)[0]["pose"]}
+        return run_episode(env, driver, seed, record=True, max_steps=self.max_steps, options=options)
+
+
+def _drive_attempt(job: tuple[int, int, int], shared: tuple[list[Any], str, dict | None, EpisodePlan]) -> Episode:
+    """One attempt on a worker (a job of :func:`~dsafe_agents.executors.run_jobs`): ``job`` is (seed, driver index,
+    attempt)."""
+    episode_seed, k, attempt = job
+    drivers, env_id, env_kwargs, episode = shared
     env = make_env(env_id, env_kwargs)
     try:
-        return run_episode(env, drivers[k], episode_seed, record=True)
+        return episode.drive(env, drivers[k], episode_seed, attempt)
     finally:
         env.close()
 
@@ -192,16 +231,16 @@ def _checked_executor(executor: Any, drivers: list[Any]) -> Any:
 
 
 def _driven(drivers: list[Any], seed: int, attempts: range, *, env: Any, env_id: str, env_kwargs: dict | None,
-            executor: Any) -> Iterator[tuple[int, Episode]]:
+            executor: Any, episode: EpisodePlan) -> Iterator[tuple[int, Episode]]:
     """``(attempt, episode)`` for each attempt in order: in this process on ``env``, or on ``executor``'s workers."""
     from dsafe_agents.executors import run_jobs
 
     if executor.name == "local":
         for a in attempts:
-            yield a, run_episode(env, drivers[a % len(drivers)], seed + a, record=True)
+            yield a, episode.drive(env, drivers[a % len(drivers)], seed + a, a)
         return
-    jobs = [(a, (seed + a, a % len(drivers))) for a in attempts]
-    yield from run_jobs(_drive_attempt, jobs, executor=executor, shared=(drivers, env_id, env_kwargs),
+    jobs = [(a, (seed + a, a % len(drivers), a)) for a in attempts]
+    yield from run_jobs(_drive_attempt, jobs, executor=executor, shared=(drivers, env_id, env_kwargs, episode),
                         ordered=True, fail_fast=True, progress=False)
 
 
@@ -222,6 +261,8 @@ class CollectConfig:
         progress: show a progress bar.
         executor: where the attempts are driven: a backend name (``"local"``, ``"processes"``, ``"ray"``) or an
             :class:`~dsafe_agents.executors.Executor` (e.g. ``make_executor("processes", workers=2)``).
+        starts: where each episode starts: None (the start line) or ``"off_nominal"`` (:func:`collect`).
+        max_steps: steps after which every episode ends (None: when the env ends it).
     """
 
     out: Path
@@ -235,6 +276,8 @@ class CollectConfig:
     zarr_format: int | None = None
     progress: bool = True
     executor: Any = "local"
+    starts: str | None = None
+    max_steps: int | None = None
 
 
 def collect_dataset(config: CollectConfig, *, on_episode: Any = None) -> dict:
@@ -242,4 +285,4 @@ def collect_dataset(config: CollectConfig, *, on_episode: Any = None) -> dict:
     return collect(config.out, list(config.drivers), config.episodes, seed=config.seed, only_safe=config.only_safe,
                    env_id=config.env_id, env_kwargs=config.env_kwargs, max_attempts=config.max_attempts,
                    progress=config.progress, on_episode=on_episode, zarr_format=config.zarr_format,
-                   executor=config.executor)
+                   executor=config.executor, starts=config.starts, max_steps=config.max_steps)

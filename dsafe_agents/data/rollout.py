@@ -69,16 +69,17 @@ def run_episode(
     record: bool = False,
     max_steps: int | None = None,
     stop: Callable[[], bool] | None = None,
+    options: dict | None = None,
 ) -> Episode:
     """Reset ``env`` with ``seed``, drive it with ``driver`` until the episode ends, return the :class:`Episode`.
 
     ``max_steps`` ends it early; so does ``stop()`` returning true (checked after every step,
-    e.g. a person pressing Escape).
+    e.g. a person pressing Escape). ``options`` are the env's reset options (e.g. ``{"start_pose": [x, y, theta]}``).
 
     Raises:
         ValueError: the driver returned a NaN or mis-shaped action (names the driver and the step).
     """
-    obs, info = env.reset(seed=int(seed))
+    obs, info = env.reset(seed=int(seed), options=options)
     driver.reset(env, seed=int(seed))
     ep = Episode(seed=int(seed), driver=driver_name(driver))
     rows: dict[str, list] = {k: [] for k in ("image", "state", "action", "sdf", "on_road", "collision")}
