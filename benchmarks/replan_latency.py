@@ -133,7 +133,7 @@ def main() -> None:
             lambda s=sampler: guided_plan(cp, cw, state, cert, dyn, rho=PARTIAL_RHO, human_plan=human, config=guide,
                                           generator=gen, sampler=s), args.repeats))
         t_cert = report(f"certified, {m} candidates, rho = 1", timed(
-            lambda s=sampler: certified(s, 1.0, None, sel.certificate_margin), args.repeats))
+            lambda s=sampler: certified(s, 1.0, None, defaults.trigger.recovery.margin), args.repeats))
         far = torch.full((ev.config.t_pred, 2), 1.0)  # a plan off the road
         t_worst = report(f"certified, rho {PARTIAL_RHO:g}, all {levels} levels (worst)", timed(
             lambda s=sampler, f=far: certified(s, PARTIAL_RHO, f, UNREACHABLE_MARGIN), args.repeats))

@@ -2,9 +2,13 @@
 
 In the manner of model-predictive shielding (Bastani et al. 2021; Banerjee et al. 2024), a state is
 *recoverable* when some plan of a small family of recovery manoeuvres, rolled out from it through the
-surrogate ``F_hat``, keeps the car at least ``margin`` world units inside the safe set for the whole
-manoeuvre (Eq. 3 with a margin for ``F_hat``'s error). The manoeuvres are open-loop: a constant steering
-command held with a braking or coasting longitudinal command (:func:`recovery_plans`).
+surrogate, keeps the car at least ``margin`` world units inside the safe set for the whole
+manoeuvre (Eq. 3 with a margin for the surrogate's error). The manoeuvres are open-loop: a constant steering
+command held throughout, with a constant longitudinal command or a two-phase one: a gentle brake and then coasting,
+or coasting and then braking (:func:`recovery_plans`). With ``pull_away`` a manoeuvre counts only when it leaves
+the car room to drive on (:func:`room_to_drive_on`): braking to a stop just in front of an obstacle, where the car
+cannot steer round it without reversing, is no recovery. The trigger then fires while the car can still swerve past
+the obstacle or stop far enough before it, and the takeover does not park the car in front of it.
 
 :func:`steps_to_unrecoverable` asks it after the human's hypothesised next steps: holding the current
 command for ``0, 1, .., L`` steps (the human keeps doing what they do, as in a lapse), then the best
@@ -17,18 +21,67 @@ when no copilot plan passes, so that the recovery the trigger counted on is also
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 import torch
 
-from dsafe_agents.risk import error_margin, speed_margin
+from dsafe_agents.risk import error_margin, path_values, speed_margin
+from dsafe_env.kinematics import BicycleParams
+
+FULL_BRAKE = -1.0  # the longitudinal command of full braking
+MOVING_SPEED = 1.0  # world units/s: below this the car stands still (the benchmark's stall speed)
+MIN_PROGRESS = 1.0  # world units a plan must move the car to count as keeping it going
+TURN_RADIUS = BicycleParams().wheelbase / math.tan(BicycleParams().steer_limit)  # CarRacing's at full lock, ~7.7
+PULL_AWAY_CURVATURES = (-1.0, -0.5, 0.0, 0.5, 1.0)  # fractions of the full-lock curvature of the pull-away arcs
+PULL_AWAY_POINTS = 6  # points along each pull-away arc at which V is read
 
 
-def recovery_plans(horizon: int, steers: tuple[float, ...], longitudinals: tuple[float, ...]) -> torch.Tensor:
-    """The manoeuvre family ``(len(steers) * len(longitudinals), horizon, 2)``: every pair held ``horizon`` steps."""
-    pairs = torch.tensor([[s, v] for v in longitudinals for s in steers], dtype=torch.float32)
-    return pairs[:, None, :].expand(-1, int(horizon), 2).contiguous()
+def recovery_plans(horizon: int, steers: tuple[float, ...], longitudinals: tuple[float, ...],
+                   phased: tuple[tuple[float, int, float], ...] = ()) -> torch.Tensor:
+    """The manoeuvre family ``(B, horizon, 2)``: each steering command of ``steers`` held ``horizon`` steps with each
+    command of ``longitudinals`` held throughout, then with each two-phase longitudinal profile ``(first, steps,
+    then)`` of ``phased``: ``first`` for ``steps`` steps, ``then`` after them (a gentle brake and then coasting slows
+    for a bend without stopping; coasting and then braking swerves past a hazard and still has a way to stop).
+    Ordered by longitudinal profile (the phased ones last), then steer."""
+    horizon = int(horizon)
+    profiles = [torch.full((horizon,), float(v)) for v in longitudinals]
+    for first, steps, then in phased:
+        lon = torch.full((horizon,), float(then))
+        lon[:min(int(steps), horizon)] = float(first)
+        profiles.append(lon)
+    plans = [torch.stack([torch.full((horizon,), float(s)), lon], dim=-1) for lon in profiles for s in steers]
+    return torch.stack(plans).float().contiguous()
+
+
+def room_to_drive_on(certificate: Any, poses: torch.Tensor, margin: float, length: float) -> torch.Tensor:
+    """Whether a car at each pose ``(..., 3)`` ``[x, y, theta]`` can pull away: some arc of ``length`` world units
+    ahead of it, from a full turn to either side (CarRacing's turning circle, :data:`TURN_RADIUS`) to straight
+    on (:data:`PULL_AWAY_CURVATURES`), keeps ``V > margin`` at :data:`PULL_AWAY_POINTS` points along it. A car stopped
+    just in front of an obstacle, where it cannot steer round it without reversing, has no such arc: it is stuck."""
+    kappa = torch.tensor(PULL_AWAY_CURVATURES, dtype=poses.dtype) / TURN_RADIUS  # (C,)
+    s = torch.linspace(length / PULL_AWAY_POINTS, length, PULL_AWAY_POINTS, dtype=poses.dtype)  # (S,)
+    x, y, th = (poses[..., i, None, None] for i in range(3))
+    turn = kappa[:, None] * s[None, :]  # (C, S): the heading change along each arc
+    safe_k = torch.where(kappa == 0, torch.ones_like(kappa), kappa)[:, None]
+    straight = (kappa == 0)[:, None]
+    dx = torch.where(straight, s * torch.cos(th), (torch.sin(th + turn) - torch.sin(th)) / safe_k)
+    dy = torch.where(straight, s * torch.sin(th), (torch.cos(th) - torch.cos(th + turn)) / safe_k)
+    v = certificate.value_torch(torch.stack([x + dx, y + dy], dim=-1))  # (..., C, S)
+    return (v > margin).all(dim=-1).any(dim=-1)
+
+
+def moves(start: torch.Tensor, positions: torch.Tensor, start_speed: Any, plans: torch.Tensor) -> torch.Tensor:
+    """Whether each rollout ``(..., T, 2)`` of ``plans`` ``(..., T, 2)`` moves the car at least :data:`MIN_PROGRESS`
+    world units along its path (``start`` ``(..., 1, 2)`` is the position before the first step). A car standing
+    still (``start_speed`` below :data:`MOVING_SPEED`) moves only under throttle: a plan without any does not move it,
+    whatever the surrogate says (the learned surrogate has seen few stand-stills and lets a coasting car roll on)."""
+    path = torch.cat([start.expand(*positions.shape[:-2], 1, 2), positions], dim=-2).diff(dim=-2).norm(dim=-1)
+    moving = path.sum(dim=-1) >= MIN_PROGRESS
+    if float(start_speed) < MOVING_SPEED:
+        moving &= (plans[..., 1] > 0).any(dim=-1)
+    return moving
 
 
 def held_then_recover(actions: Any, recoveries: torch.Tensor, max_held: int) -> torch.Tensor:
@@ -49,6 +102,7 @@ def steps_to_unrecoverable(
     certificate: Any, dynamics: Any, states: Any, actions: Any, recoveries: torch.Tensor, *, max_held: int,
     margin: float, margin_per_unit: float | None = None, prev_actions: Any = None,
     margin_per_speed: float | None = None, margin_speed: float = 0.0, substeps: int = 1,
+    pull_away: float | None = None,
 ) -> np.ndarray:
     """For each of ``R`` situations, the fewest held steps of its command after which no recovery manoeuvre is
     certified; -1 where every number of held steps up to ``max_held`` leaves one.
@@ -59,7 +113,9 @@ def steps_to_unrecoverable(
     ``margin_per_unit`` is set (:func:`~dsafe_agents.risk.error_margin`), up to a cap that grows with the
     situation's speed above ``margin_speed`` when ``margin_per_speed`` is set
     (:func:`~dsafe_agents.risk.speed_margin`). ``substeps`` > 1 reads ``V`` at that many points along each step's
-    path and keeps the lowest (:func:`path_values`). Returns an int array ``(R,)``.
+    path and keeps the lowest (:func:`path_values`).
+    With ``pull_away`` only the manoeuvres that end with room to drive on count (:func:`room_to_drive_on`: an arc of
+that many world units ahead of the end pose clear by ``margin``). Returns an int array ``(R,)``.
     """
     states = torch.as_tensor(states, dtype=torch.float32).reshape(-1, 5)
     r = states.shape[0]
@@ -67,7 +123,8 @@ def steps_to_unrecoverable(
     _, n, b, total, _ = plans.shape
     prev = None if prev_actions is None else torch.as_tensor(prev_actions, dtype=torch.float32).reshape(r, 1, 1, 2)
     with torch.no_grad():
-        pos = dynamics.rollout(states.reshape(r, 1, 1, 5), plans, prev)[..., :2]
+        poses = dynamics.rollout(states.reshape(r, 1, 1, 5), plans, prev)
+        pos = poses[..., :2]
         v = path_values(certificate, states[:, :2].reshape(r, 1, 1, 1, 2), pos, substeps)  # (R, n, B, total)
         cap = speed_margin(margin, states[:, 3:5].norm(dim=-1), margin_per_speed, margin_speed)
         m = error_margin(pos, states[:, :2].reshape(r, 1, 1, 2), cap.reshape(r, 1, 1, 1), margin_per_unit)
@@ -77,20 +134,11 @@ def steps_to_unrecoverable(
     in_held = (steps[None, :] < held)[None, :, None, :]
     in_recovery = ((steps[None, :] >= held) & (steps[None, :] < held + t))[None, :, None, :]
     held_safe = torch.where(in_held, v > 0, torch.ones_like(v, dtype=torch.bool)).all(-1)[..., 0]  # (R, n)
-    recovery_safe = torch.where(in_recovery, v > m, torch.ones_like(v, dtype=torch.bool)).all(-1).any(-1)
+    recovery_safe = torch.where(in_recovery, v > m, torch.ones_like(v, dtype=torch.bool)).all(-1)  # (R, n, B)
+    if pull_away is not None:
+        end = poses[:, torch.arange(n), :, torch.arange(n) + t - 1]  # (n, R, B, 3): each manoeuvre's last pose
+        recovery_safe &= room_to_drive_on(certificate, end, margin, pull_away).permute(1, 0, 2)
+    recovery_safe = recovery_safe.any(-1)
     bad = ~(held_safe & recovery_safe)  # (R, n)
     first = torch.where(bad.any(-1), bad.float().argmax(-1), torch.full((r,), -1))
     return first.numpy().astype(np.int64)
-
-
-def path_values(certificate: Any, start: torch.Tensor, positions: torch.Tensor, substeps: int) -> torch.Tensor:
-    """The lowest ``V`` over each step's path ``(..., T)``: at ``substeps`` points evenly along the segment from the
-    previous position (``start`` ``(..., 1, 2)`` before the first) to each of ``positions`` ``(..., T, 2)``, the last
-    of them the position itself. The env checks collisions at 5 physics substeps per step, so at speed a path that
-    clips an obstacle between two 10 Hz positions is a collision that ``V`` at the positions alone does not see."""
-    if substeps == 1:
-        return certificate.value_torch(positions)
-    prev = torch.cat([start.expand(*positions.shape[:-2], 1, 2), positions[..., :-1, :]], dim=-2)
-    frac = torch.arange(1, substeps + 1, dtype=positions.dtype) / substeps
-    points = prev[..., None, :] + (positions - prev)[..., None, :] * frac[:, None]  # (..., T, S, 2)
-    return certificate.value_torch(points).min(dim=-1).values

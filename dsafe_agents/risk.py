@@ -95,14 +95,23 @@ def speed_margin(margin: float, speed: Any, per_speed: float | None, knee: float
 
 def certificate_clearance(
     certificate: Any, dynamics: Any, state: Any, plans: Any, prev_action: Any = None, *,
-    margin: float | torch.Tensor, per_unit: float | None = None,
+    margin: float | torch.Tensor, per_unit: float | None = None, substeps: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 3 and what it clears: ``(R, R - margin)`` per plan ``(...,)``, with ``R = min_k V(p_{t+k})`` and the
     clearance ``min_k (V(p_{t+k}) - m_k)`` over the :func:`error_margin` ``m_k``; a plan passes when its clearance
-    is positive. With ``per_unit=None`` the clearance is ``R - margin``."""
+    is positive. With ``per_unit=None`` the clearance is ``R - margin``. ``substeps`` > 1 reads ``V`` along each
+    step's path (:func:`path_values`)."""
     pos = rollout_positions(dynamics, state, plans, prev_action)
-    v = certificate.value_torch(pos)
-    m = error_margin(pos, torch.as_tensor(state, dtype=torch.float32)[..., :2], margin, per_unit)
+    return position_clearance(certificate, state, pos, margin=margin, per_unit=per_unit, substeps=substeps)
+
+
+def position_clearance(certificate: Any, state: Any, positions: torch.Tensor, *, margin: float | torch.Tensor,
+                       per_unit: float | None = None, substeps: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`certificate_clearance` of rollouts already made: ``positions`` ``(..., T, 2)`` from ``state``."""
+    start = torch.as_tensor(state, dtype=torch.float32)[..., :2]
+    corner = start.reshape(*start.shape[:-1], *([1] * (positions.dim() - start.dim())), 2)
+    v = path_values(certificate, corner, positions, substeps)
+    m = error_margin(positions, start, margin, per_unit)
     return v.min(dim=-1).values, (v - m).min(dim=-1).values
 
 
@@ -185,3 +194,16 @@ def assess_risk(
             held = float(horizon_certificate(certificate, dynamics, state, held_plans, prev_action)[0])
     score = inaction_override(risk_score(r, margin), held, margin)
     return RiskAssessment(score, plans, r, pos, held)
+
+
+def path_values(certificate: Any, start: torch.Tensor, positions: torch.Tensor, substeps: int) -> torch.Tensor:
+    """The lowest ``V`` over each step's path ``(..., T)``: at ``substeps`` points evenly along the segment from the
+    previous position (``start`` ``(..., 1, 2)`` before the first) to each of ``positions`` ``(..., T, 2)``, the last
+    of them the position itself. The env checks collisions at 5 physics substeps per step, so at speed a path that
+    clips an obstacle between two 10 Hz positions is a collision that ``V`` at the positions alone does not see."""
+    if substeps == 1:
+        return certificate.value_torch(positions)
+    prev = torch.cat([start.expand(*positions.shape[:-2], 1, 2), positions[..., :-1, :]], dim=-2)
+    frac = torch.arange(1, substeps + 1, dtype=positions.dtype) / substeps
+    points = prev[..., None, :] + (positions - prev)[..., None, :] * frac[:, None]  # (..., T, S, 2)
+    return certificate.value_torch(points).min(dim=-1).values

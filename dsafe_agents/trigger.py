@@ -47,6 +47,7 @@ class Situation:
         certificate: the map's safety certificate ``V``.
         dynamics: the surrogate ``F_hat``.
         prev_state: the car's state a step earlier (None at the first step): its yaw rate for a learned surrogate.
+        assisting: whether the copilot holds authority now (any phase but ``human``): the hand-back is being judged.
     """
 
     step: int
@@ -57,6 +58,7 @@ class Situation:
     certificate: Any
     dynamics: Any
     prev_state: np.ndarray | None = None
+    assisting: bool = False
 
 
 @dataclass
@@ -155,6 +157,18 @@ class RecoverySettings:
         horizon: steps of each manoeuvre (1..100).
         steers: the manoeuvres' constant steering commands, each in [-1, 1].
         longitudinals: their constant longitudinal commands, each in [-1, 1] (-1: full brake).
+        phased: two-phase longitudinal profiles ``[first, steps, then]``, each tried with every steering command:
+            ``first`` (in [-1, 1]) for ``steps`` (0..100) steps, ``then`` after them (empty: none). CarRacing's full
+            brake stops a car in a step or two, so slowing for a bend without stopping takes a gentle brake and then
+            coasting, and swerving past a hazard takes coasting and then, to stay certified, braking.
+        pull_away: a manoeuvre counts as a recovery only when it ends with room to drive on: an arc of this many
+            world units ahead of its end pose clear by ``margin`` (0..100;
+            :func:`~dsafe_agents.recovery.room_to_drive_on`).
+            The plan selection likewise keeps a plan that ends moving with room ahead before one that stops the car.
+            None: every certified manoeuvre counts, whether or not the car is stuck at its end.
+        release_lookahead: while the copilot holds the car, its hand-back needs the human's command, held for up
+            to this many steps, to leave a recovery (0..100 steps; never fewer than ``lookahead``): the driver's own
+            command must be safe over a longer horizon than the one that fires.
     """
 
     lookahead: int = shipped_field("trigger.recovery.lookahead")
@@ -167,10 +181,20 @@ class RecoverySettings:
     margin_speed: float = shipped_field("trigger.recovery.margin_speed")
     surrogate: str | None = shipped_field("trigger.recovery.surrogate")
     substeps: int = shipped_field("trigger.recovery.substeps")
+    phased: tuple[tuple[float, int, float], ...] = shipped_field("trigger.recovery.phased")
+    pull_away: float | None = shipped_field("trigger.recovery.pull_away")
+    release_lookahead: int = shipped_field("trigger.recovery.release_lookahead")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "steers", tuple(float(x) for x in self.steers))
         object.__setattr__(self, "longitudinals", tuple(float(x) for x in self.longitudinals))
+        object.__setattr__(self, "phased", tuple(_phase(p) for p in self.phased))
+        if len(self.phased) > MAX_MANOEUVRES:
+            raise ValueError(f"trigger.recovery.phased must hold at most {MAX_MANOEUVRES} profiles, got "
+                             f"{self.phased!r}")
+        if self.pull_away is not None:
+            _check_margin("trigger.recovery.pull_away", self.pull_away)
+        _check_int("trigger.recovery.release_lookahead", self.release_lookahead, 0, MAX_LOOKAHEAD)
         _check_int("trigger.recovery.lookahead", self.lookahead, 0, MAX_LOOKAHEAD)
         _check_int("trigger.recovery.horizon", self.horizon, 1, MAX_LOOKAHEAD)
         _check_margin("trigger.recovery.margin", self.margin)
@@ -188,7 +212,7 @@ class RecoverySettings:
 
     def manoeuvres(self) -> torch.Tensor:
         """The recovery manoeuvres ``(B, horizon, 2)``."""
-        return recovery_plans(self.horizon, self.steers, self.longitudinals)
+        return recovery_plans(self.horizon, self.steers, self.longitudinals, self.phased)
 
     def check_dynamics(self, dynamics: Any, certificate: Any, state: Any, prev_state: Any) -> Any:
         """What the manoeuvres are rolled out through at one situation: ``dynamics`` (``F_hat``), or the learned
@@ -251,6 +275,20 @@ class TriggerConfig:
         return TRIGGERS[self.kind](self)
 
 
+def _phase(profile: Any) -> tuple[float, int, float]:
+    """One ``[first, steps, then]`` profile of ``trigger.recovery.phased``, checked."""
+    ok = isinstance(profile, (list, tuple)) and len(profile) == 3
+    if ok:
+        first, steps, then = profile
+        ok = (all(isinstance(v, (int, float)) and not isinstance(v, bool) and -1 <= v <= 1 for v in (first, then))
+              and isinstance(steps, (int, float, np.integer)) and not isinstance(steps, bool)
+              and float(steps).is_integer() and 0 <= steps <= MAX_LOOKAHEAD)
+    if not ok:
+        raise ValueError(f"trigger.recovery.phased profiles must be [first, steps, then] with first and then in "
+                         f"[-1, 1] and steps in 0..{MAX_LOOKAHEAD}, got {profile!r}")
+    return float(first), int(steps), float(then)
+
+
 def _check_range(name: str, value: Any, hi: float, unit: str) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= hi:
         raise ValueError(f"{name} must be in [0, {hi:g}] {unit}, got {value!r}")
@@ -311,9 +349,10 @@ class RecoverabilityTrigger(RiskTrigger):
 
     The verdict is "unsafe" when holding the human's current command for at most ``recovery.lookahead`` steps
     leaves no recovery manoeuvre certified (:func:`~dsafe_agents.recovery.steps_to_unrecoverable`). Its score is
-    ``1 - l / (lookahead + 1)`` for the first such number of held steps ``l`` (1: unrecoverable now), 0 when
-    every number of held steps within the lookahead is recoverable: the same check that fires decides the
-    hand-back (``authority.release_threshold``). Persistence and warm-up are the risk trigger's.
+    ``1 - l / (H + 1)`` for the first such number of held steps ``l`` (1: unrecoverable now), 0 when every number
+    of held steps within ``H`` is recoverable, with ``H = lookahead`` while the human drives and ``H =
+    release_lookahead`` while the copilot holds the car: the same check that fires decides the hand-back
+    (``authority.release_threshold``), over a longer horizon. Persistence and warm-up are the risk trigger's.
     """
 
     name: ClassVar[str] = "recoverability"
@@ -330,13 +369,15 @@ class RecoverabilityTrigger(RiskTrigger):
     def assess(self, situation: Situation) -> TriggerResult:
         rec = self.config.recovery
         dynamics = rec.check_dynamics(situation.dynamics, situation.certificate, situation.state, situation.prev_state)
+        horizon = max(rec.release_lookahead, rec.lookahead) if situation.assisting else rec.lookahead
         held = int(steps_to_unrecoverable(situation.certificate, dynamics, situation.state,
-                                          situation.human_action, self.manoeuvres, max_held=rec.lookahead,
+                                          situation.human_action, self.manoeuvres, max_held=horizon,
                                           margin=rec.margin, margin_per_unit=rec.margin_per_unit,
                                           prev_actions=situation.prev_action, margin_per_speed=rec.margin_per_speed,
-                                          margin_speed=rec.margin_speed, substeps=rec.substeps)[0])
-        score = recovery_score(held, rec.lookahead)
-        return TriggerResult(score, self._persist(held >= 0, situation.step))
+                                          margin_speed=rec.margin_speed, substeps=rec.substeps,
+                                          pull_away=rec.pull_away)[0])
+        score = recovery_score(held, horizon)
+        return TriggerResult(score, self._persist(0 <= held <= rec.lookahead, situation.step))
 
 
 def recovery_score(held_steps: Any, lookahead: int) -> Any:

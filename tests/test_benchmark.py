@@ -61,7 +61,7 @@ def test_config_file_and_set_flags_set_the_assist_config(tmp_path):
     assert (cfg.selection.candidates, cfg.selection.escalate, cfg.trigger.risk.horizon) == (4, False, None)
     (tmp_path / "bad.json").write_text('{"trigger": {"eta": 1}}')
     for argv in (["--config", str(tmp_path / "bad.json")], ["--set", "selection.candidates=0"],
-                 ["--set", "selection.certificate_margin=-1"], ["--set", "t_exec=0"], ["--set", "nothing"]):
+                 ["--set", "selection.candidates=0"], ["--set", "t_exec=0"], ["--set", "nothing"]):
         with pytest.raises(SystemExit) as e:  # named, before any model is loaded or file written
             main(["benchmark", *argv, "--out", str(tmp_path / "never")])
         assert e.value.code == 2

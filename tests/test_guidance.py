@@ -393,3 +393,22 @@ def test_certified_plan_brakes_unsmoothed_when_no_smooth_plan_is_safe(monkeypatc
     for w in (0.0, 2.0):  # continuity 0 (a hard switch's switch): the smoothness leaves the first action free
         certify(cop, 1.0, guidance=cfg, prev=last, continuity=w)
     assert starts[0] is None and torch.equal(starts[1], last)
+
+
+def test_a_plan_that_keeps_the_car_going_is_kept_before_one_that_only_passes_by_stopping():
+    from dsafe_agents.recovery import recovery_plans
+
+    brake = GaussianCopilot(torch.tensor([[0.0, -1.0]] * 15), s=0.05)  # a copilot that keeps the car standing
+    stopped = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0])
+    family = recovery_plans(15, (0.0,), (-1.0,), phased=((0.6, 6, -1.0),))  # stand still; pull away, then stop
+
+    def plan(**kw):
+        return certified_plan(PlanRequest(brake, None, stopped, straight_road(), BicycleModel(), 1.0, None, PAPER,
+                                          DDPMSampler(), candidates=4, recoveries=family,
+                                          generator=torch.Generator().manual_seed(0), **kw))
+    stays = plan()
+    assert stays.safe and not stays.recovery  # no preference: the copilot's safe stand-still
+    goes = plan(pull_away=8.0)
+    assert goes.safe and goes.recovery and float(goes.plan[0, 1]) == pytest.approx(0.6)  # pulls away
+    stuck = plan(pull_away=500.0)  # no arc that long is clear anywhere: nothing keeps the car going
+    assert stuck.safe and not stuck.recovery  # the copilot's own stop comes before a manoeuvre's

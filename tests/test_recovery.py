@@ -9,8 +9,18 @@ from dsafe_agents.recovery import held_then_recover, recovery_plans, steps_to_un
 from dsafe_agents.risk import error_margin, speed_margin
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.trigger import RecoverabilityTrigger, RecoverySettings, Situation, TriggerConfig, recovery_score
+from dsafe_env.certificate import SafetyCertificate
 
 MANOEUVRES = recovery_plans(15, (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0))
+
+
+def blocked_road(res=0.5):
+    """The straight road of ``straight_road`` with a 6 x 8 block across its middle at x = 22..28."""
+    xs = np.arange(-30, 210 + res, res)
+    ys = np.arange(-30, 30 + res, res)
+    road = (np.abs(ys)[:, None] < 5.0) & (xs[None, :] > -20) & (xs[None, :] < 200)
+    block = (np.abs(ys)[:, None] < 4.0) & (xs[None, :] > 22) & (xs[None, :] < 28)
+    return SafetyCertificate.from_mask(road & ~block, (xs[0], ys[0]), res)
 
 
 def test_the_manoeuvres_and_the_held_plans_are_laid_out_as_documented():
@@ -102,5 +112,72 @@ def test_recovery_settings_are_bounded_by_name():
     for name, value in (("lookahead", -1), ("lookahead", 1000), ("margin", -1.0), ("horizon", 0),
                         ("steers", (2.0,)), ("longitudinals", ()), ("margin_per_speed", -0.1),
                         ("margin_per_speed", True), ("margin_speed", -1.0), ("margin_speed", "fast")):
+        with pytest.raises(ValueError, match=f"trigger.recovery.{name}"):
+            RecoverySettings(**{name: value})
+
+
+def test_the_phased_profiles_hold_one_command_for_a_few_steps_then_another():
+    plans = recovery_plans(6, (-1.0, 1.0), (-1.0, 0.0), phased=((-0.3, 2, 0.0), (0.3, 4, -1.0)))
+    assert plans.shape == (2 * 2 + 2 * 2, 6, 2)  # two held commands and two phased ones, for each steering command
+    torch.testing.assert_close(plans[:4], recovery_plans(6, (-1.0, 1.0), (-1.0, 0.0)))
+    np.testing.assert_allclose(plans[4, :, 1], [-0.3, -0.3, 0.0, 0.0, 0.0, 0.0])  # slow for a bend, then coast
+    np.testing.assert_allclose(plans[7, :, 0], [1.0] * 6)  # the steering is held through both phases
+    np.testing.assert_allclose(plans[7, :, 1], [0.3] * 4 + [-1.0] * 2)  # pull away, then stop
+
+
+def test_a_car_stopped_just_before_an_obstacle_has_no_room_to_drive_on():
+    from dsafe_agents.recovery import TURN_RADIUS, room_to_drive_on
+
+    cert = blocked_road()
+    before = torch.tensor([[20.0, 0.0, 0.0], [8.0, 0.0, 0.0], [20.0, 0.0, 0.5]])  # 2 and 14 units before the block
+    assert room_to_drive_on(cert, before, 0.3, 8.0).tolist() == [False, True, False]
+    assert 7.0 < TURN_RADIUS < 8.5  # CarRacing's full-lock turning circle
+    assert room_to_drive_on(straight_road(), torch.tensor([[0.0, 0.0, 0.0]]), 0.3, 8.0).tolist() == [True]
+
+
+def test_a_plan_moves_the_car_when_it_covers_ground_and_a_stopped_car_only_under_throttle():
+    from dsafe_agents.recovery import moves
+
+    start = torch.zeros(1, 1, 2)
+    rolled = torch.tensor([[[0.5, 0.0], [1.0, 0.0], [1.5, 0.0]]] * 2)
+    coast, gas = torch.zeros(3, 2), torch.tensor([[0.0, 0.3]] * 3)
+    plans = torch.stack([coast, gas])
+    assert moves(start, rolled, 10.0, plans).tolist() == [True, True]
+    assert moves(start, rolled, 0.0, plans).tolist() == [False, True]  # a stopped car does not roll on coasting
+    assert moves(start, torch.zeros(2, 3, 2), 10.0, plans).tolist() == [False, False]
+
+
+def test_a_car_that_could_only_stop_in_front_of_an_obstacle_is_unrecoverable_sooner_when_it_must_drive_on():
+    cert, dyn = blocked_road(), BicycleModel()
+    family = recovery_plans(15, (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0))
+    towards = torch.tensor([-15.0, 0.0, 0.0, 20.0, 0.0])  # 37 units before the block, 20 units/s
+    any_way = steps_to_unrecoverable(cert, dyn, towards, [0.0, 0.5], family, max_held=30, margin=0.3)[0]
+    stuck = steps_to_unrecoverable(cert, dyn, towards, [0.0, 0.5], family, max_held=30, margin=0.3, pull_away=8.0)[0]
+    assert 0 <= stuck < any_way  # stopping right in front of the block no longer counts as a way out
+    middle = steps_to_unrecoverable(straight_road(), dyn, STATE, [0.0, 0.5], family, max_held=10, margin=1.0,
+                                    pull_away=8.0)[0]
+    assert middle == -1  # down an open road the car can always drive on
+
+
+def test_the_hand_back_judges_the_humans_command_over_the_release_lookahead():
+    cert, dyn = straight_road(), BicycleModel()
+    heading_out = np.array([0.0, 0.0, 0.5, 25.0, 0.0], np.float32)
+    held = int(steps_to_unrecoverable(cert, dyn, heading_out, [0.0, 0.5], MANOEUVRES, max_held=10, margin=1.0)[0])
+    steers, longs = (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0)
+    recovery = RecoverySettings(lookahead=held - 1, release_lookahead=held + 2, margin=1.0, horizon=15, steers=steers,
+                                longitudinals=longs, phased=(), pull_away=None)
+    trig = TriggerConfig(kind="recoverability", consecutive=1, warmup=0, auto=True, recovery=recovery).build()
+    human = Situation(0, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn)
+    assisting = Situation(0, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn, assisting=True)
+    assert trig.assess(human).score == 0.0 and not trig.assess(human).fire  # beyond the firing lookahead: calm
+    judged = trig.assess(assisting)
+    assert not judged.fire and judged.score > 0  # over the longer horizon the command is not safe: not calm yet
+    assert judged.score == pytest.approx(recovery_score(held, held + 2))
+
+
+def test_the_new_recovery_settings_are_bounded_by_name():
+    for name, value in (("phased", ((0.3, 101, 0.0),)), ("phased", ((2.0, 3, 0.0),)), ("phased", ((0.3, 3),)),
+                        ("pull_away", -1.0), ("pull_away", "far"), ("release_lookahead", -1),
+                        ("release_lookahead", 101)):
         with pytest.raises(ValueError, match=f"trigger.recovery.{name}"):
             RecoverySettings(**{name: value})

@@ -194,7 +194,7 @@ def test_config_validation_names_the_field_its_value_and_the_range():
                         ("trigger.num_samples", 0), ("trigger.num_samples", 10**7), ("authority.handback", "slow"),
                         ("authority.release_time", 0), ("selection.continuity", -1.0), ("selection.anchor_fade", 0),
                         ("selection.anchor_fade", 2.5), ("sampler.steps", 10**6), ("trigger.risk.horizon", 10**6),
-                        ("selection.certificate_margin", float("inf")), ("seed", -1), ("runtime.jit", "no"),
+                        ("selection.candidates", 0), ("seed", -1), ("runtime.jit", "no"),
                         ("selection.candidates", 0), ("selection.intent_samples", 0), ("trigger.warmup", -1)]:
         with pytest.raises(ValueError, match=re.escape(name) + ".*got"):
             SharedAutonomyConfig().override({name: value})

@@ -7,7 +7,9 @@ trigger's verdict (fire) and its risk score. Phases:
 * ``handover``: the copilot plan partially diffused from the human plan; ρ rises linearly from ``ρ_min``
   to 1 over ``ramp_replans`` replans; ρ = 1 → ``copilot``;
 * ``copilot``: the guided copilot plan (ρ = 1); the risk stayed below ``release_threshold`` for
-  ``release_time`` s → ``handback``;
+  ``release_time`` s → ``handback``; a takeover that comes within ``release_time`` s of the last hand-back (a
+  re-take) multiplies the calm time the next hand-back needs by ``retake_backoff``, so that a driver who takes
+  the car back into the hazard is not handed it again at once (hysteresis in time);
 * ``handback``: partial diffusion with ρ falling from 1 to ``ρ_min``; ρ below ``ρ_min`` → ``human``;
   the trigger fires again → ``handover`` from the current ρ.
 
@@ -34,6 +36,7 @@ HANDBACKS = ("ramp", "instant")
 MAX_RAMP = 1000  # replans
 MAX_RELEASE_TIME = 3600.0  # s
 EPS = 1e-9  # ρ and seconds are compared with this tolerance
+MAX_BACKOFF = 100.0
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,7 @@ class AuthorityConfig:
         release_time: seconds the risk must stay under ``release_threshold`` before handing back
             (0 < t <= 3600); ``None`` never hands back.
         handback: ``"ramp"`` (ρ falls back over ``ramp_replans`` replans) or ``"instant"``.
+        retake_backoff: factor (1..100) on the calm time before the next hand-back after each re-take; 1: none.
     """
 
     rho_min: float = shipped_field("authority.rho_min")
@@ -55,6 +59,7 @@ class AuthorityConfig:
     release_threshold: float = shipped_field("authority.release_threshold")
     release_time: float | None = shipped_field("authority.release_time")
     handback: str = shipped_field("authority.handback")
+    retake_backoff: float = shipped_field("authority.retake_backoff")
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.rho_min <= 1.0:
@@ -67,6 +72,8 @@ class AuthorityConfig:
         if self.release_time is not None and not 0 < self.release_time <= MAX_RELEASE_TIME:
             raise ValueError(f"authority.release_time must be None or in (0, {MAX_RELEASE_TIME:g}] s, got "
                              f"{self.release_time!r}")
+        if isinstance(self.retake_backoff, bool) or not 1.0 <= self.retake_backoff <= MAX_BACKOFF:
+            raise ValueError(f"authority.retake_backoff must be in [1, {MAX_BACKOFF:g}], got {self.retake_backoff!r}")
         if self.handback not in HANDBACKS:
             raise ValueError(f"authority.handback must be one of {HANDBACKS}, got {self.handback!r}")
 
@@ -93,6 +100,8 @@ class AuthoritySchedule:
 
     def reset(self) -> None:
         self.phase, self.rho, self._calm_steps = "human", 0.0, 0
+        self._since_handback: int | None = None  # steps the human has driven since the last hand-back
+        self.hold = 1.0  # the factor on release_time the next hand-back needs
 
     @property
     def _jumps(self) -> bool:
@@ -101,8 +110,14 @@ class AuthoritySchedule:
     def update(self, fire: bool, score: float) -> bool:
         """Advance one replan; returns whether assistance was triggered (the first fire from ``human``)."""
         cfg, up = self.config, self.config.rho_step
+        if self.phase == "human" and self._since_handback is not None:
+            self._since_handback += self.t_exec
         if fire and self.phase in ("human", "handback"):
             first = self.phase == "human"
+            if first:
+                retake = self._since_handback is not None and self._since_handback * CONTROL_PERIOD <= (
+                    cfg.release_time or 0.0) + EPS
+                self.hold = self.hold * cfg.retake_backoff if retake else 1.0
             if self._jumps:
                 self.phase, self.rho = "copilot", 1.0
             else:  # a new handover starts at ρ_min; a hand-back that meets risk again ramps up from its ρ
@@ -114,18 +129,27 @@ class AuthoritySchedule:
             if self.rho >= 1.0 - EPS:
                 self.phase, self.rho = "copilot", 1.0
         elif self.phase == "copilot":
-            self._calm_steps = self._calm_steps + self.t_exec if score < cfg.release_threshold else 0
-            if cfg.release_time is not None and self._calm_steps * CONTROL_PERIOD >= cfg.release_time - EPS:
-                self._calm_steps = 0
-                if self._jumps or cfg.handback == "instant":
-                    self.phase, self.rho = "human", 0.0
-                else:
-                    self.phase, self.rho = "handback", 1.0 - up
+            self._release(score)
         elif self.phase == "handback":
             self.rho -= up
             if self.rho < cfg.rho_min - EPS:
-                self.phase, self.rho = "human", 0.0
+                self._to_human()
         return False
+
+    def _release(self, score: float) -> None:
+        """Count the calm replans and start the hand-back after ``release_time`` (times ``hold``) of them."""
+        cfg = self.config
+        self._calm_steps = self._calm_steps + self.t_exec if score < cfg.release_threshold else 0
+        if cfg.release_time is None or self._calm_steps * CONTROL_PERIOD < cfg.release_time * self.hold - EPS:
+            return
+        self._calm_steps = 0
+        if self._jumps or cfg.handback == "instant":
+            self._to_human()
+        else:
+            self.phase, self.rho = "handback", 1.0 - cfg.rho_step
+
+    def _to_human(self) -> None:
+        self.phase, self.rho, self._since_handback = "human", 0.0, 0
 
     def raise_to(self, rho: float) -> None:
         """Escalation: ρ rises to the level the certificate needed; it never falls back within a handover. A

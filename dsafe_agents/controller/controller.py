@@ -251,25 +251,30 @@ class SharedAutonomyController:
 
     def _assess(self, a_h: np.ndarray, intent: torch.Tensor | None) -> bool:
         """The trigger's verdict on this replan (its score is kept for the hand-back and reported)."""
-        states = self.history.states
         result = self.trigger.assess(Situation(self._t, self.history.state, a_h, self._prev_executed, intent,
-                                               self.certificate, self.dynamics,
-                                               prev_state=states[-2] if len(states) > 1 else None))
+                                               self.certificate, self.dynamics, prev_state=self._prev_state(),
+                                               assisting=self.phase != "human"))
         self.last_assessment = result.assessment
         self._risk = result.score
         return result.fire
 
+    def _prev_state(self) -> np.ndarray | None:
+        states = self.history.states
+        return states[-2] if len(states) > 1 else None
+
     def _copilot_plan(self) -> np.ndarray:
         rho = self.method.plan_rho(self.rho)
         w, _ = self.history.window(self.copilot, with_actions=False)
-        sel = self.selection
+        sel, rec, state = self.selection, self.config.trigger.recovery, self.history.state
         request = PlanRequest(
-            self.copilot, w, self.history.state, self.certificate, self.dynamics, rho,
+            self.copilot, w, state, self.certificate, self.dynamics, rho,
             None if rho >= 1.0 else torch.as_tensor(self._human_plan), self.guidance, self.samplers["copilot"],
-            candidates=sel.candidates, margin=sel.certificate_margin, margin_per_unit=sel.margin_per_unit,
+            candidates=sel.candidates, margin=rec.margin, margin_per_unit=rec.margin_per_unit,
             escalate=sel.escalate,
             continuity=self.method.continuity(sel, switching=self._plan is None), prev_action=self._prev_executed,
             recoveries=self._recoveries, generator=self._generator,
+            check=rec.check_dynamics(self.dynamics, self.certificate, state, self._prev_state()),
+            substeps=rec.substeps, pull_away=rec.pull_away,
         )
         self._kept = certified_plan(request)  # never keeps a non-finite plan (raises when every candidate is one)
         if sel.escalate:

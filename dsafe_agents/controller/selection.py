@@ -6,17 +6,17 @@ to the human's command at this step is the plan handed over (:func:`human_refere
 it is shifted to start at that command, the shift fading over ``anchor_fade`` steps
 (:func:`anchor_plan`): the evaluator predicts this step's action too, but the controller observes it.
 
-**The certified copilot plan** (beyond the paper; :func:`certified_plan`). Each replan draws
-``candidates`` guided plans by partial diffusion (Alg. 1) and checks each with the horizon certificate
-(Eq. 3) through ``F_hat``. Among the plans whose rollout stays ``certificate_margin`` inside the safe set (a
-margin that shrinks, with ``margin_per_unit``, where the rollout covers little ground) it keeps the
-one closest to the human plan (the least intervention that is safe) or, at ρ = 1, to the candidates'
-mean (the copilot's typical plan, not merely its safest, which would brake), plus ``continuity`` times
-the jump from the action executed last (the step Eq. 15 scores). When no candidate at the ramp's ρ is
-safe, ``escalate`` tries ρ halfway to 1, then ρ = 1; with smoothness or pace guidance, an emergency
-level (the last ρ again, without those terms) comes last, so that a smooth or paced plan is never the
-reason the car cannot brake. When no level has a safe plan, the safest plan of all is kept, the recovery
-manoeuvres of :mod:`dsafe_agents.recovery` included when ``recovery`` is on.
+**The certified copilot plan** (beyond the paper; :func:`certified_plan`). Each replan draws ``candidates`` guided
+plans by partial diffusion (Alg. 1) and checks each with the horizon certificate (Eq. 3) through the recoverability
+check's surrogate and margin (``trigger.recovery``: what the trigger certified is what is executed). Among the
+plans whose rollout clears the margin, those that keep the car going (``trigger.recovery.pull_away``) first, it
+keeps the one closest to the human plan (the least intervention that is safe) or, at ρ = 1, to the candidates' mean
+(the copilot's typical plan, not merely its safest, which would brake), plus ``continuity`` times the jump from the
+action executed last (the step Eq. 15 scores). When no candidate at the ramp's ρ is safe, ``escalate`` tries ρ
+halfway to 1, then ρ = 1; with smoothness or pace guidance, an emergency level (the last ρ again, without those
+terms) comes last, so that a smooth or paced plan is never the reason the car cannot brake. When no level has a
+safe plan, the safest plan of all is kept, the recovery manoeuvres of :mod:`dsafe_agents.recovery` included when
+``recovery`` is on.
 """
 
 from __future__ import annotations
@@ -31,12 +31,12 @@ from dsafe_agents.defaults import shipped_field
 from dsafe_agents.diffusion.sampler import Sampler
 from dsafe_agents.guidance import GuidanceConfig, PaceTerm, SmoothnessTerm, make_guidance
 from dsafe_agents.partial_diffusion import fit_horizon, partial_diffusion
-from dsafe_agents.risk import certificate_clearance, check_per_unit
+from dsafe_agents.recovery import moves, room_to_drive_on
+from dsafe_agents.risk import finite_plans, position_clearance
 from dsafe_agents.trigger import MAX_SAMPLES
 
 MAX_CANDIDATES = 256
 EMERGENCY_DROPS = (SmoothnessTerm, PaceTerm)  # the guidance terms the emergency level goes without
-MAX_MARGIN = 100.0  # world units
 MAX_FADE = 1000  # steps
 MAX_LEVELS = 4  # ρ levels a certified plan may sample: the three of escalation and the emergency level
 
@@ -53,11 +53,6 @@ class SelectionConfig:
             plan closest to the command is found among a few.
         escalate: while ρ < 1, raise ρ when no candidate at the ramp's ρ passes the certificate (beyond the
             paper; False: the ramp alone sets ρ).
-        certificate_margin: world units by which a candidate's rollout must stay inside the safe set to pass,
-            0..100: ``F_hat`` drifts by a few units over a 1.5 s plan (``docs/results.md``).
-        margin_per_unit: the margin grows by this much per world unit of path the rollout covers, up to
-            ``certificate_margin`` (:func:`~dsafe_agents.risk.error_margin`; 0..10, None: the constant margin), so
-            that a car stopped near the edge may still move off.
         continuity: weight, in the choice among safe candidates, of the jump from the action executed last
             to a candidate's first action (>= 0 and finite; 0: closeness to the reference plan alone).
         anchor: shift the human plan handed over to start at the human's current command (False: the
@@ -71,8 +66,6 @@ class SelectionConfig:
     candidates: int = shipped_field("selection.candidates")
     intent_samples: int = shipped_field("selection.intent_samples")
     escalate: bool = shipped_field("selection.escalate")
-    certificate_margin: float = shipped_field("selection.certificate_margin")
-    margin_per_unit: float | None = shipped_field("selection.margin_per_unit")
     continuity: float = shipped_field("selection.continuity")
     anchor: bool = shipped_field("selection.anchor")
     anchor_fade: int = shipped_field("selection.anchor_fade")
@@ -85,10 +78,6 @@ class SelectionConfig:
         n = self.intent_samples
         if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_SAMPLES:
             raise ValueError(f"selection.intent_samples must be an integer in 1..{MAX_SAMPLES}, got {n!r}")
-        if not 0 <= self.certificate_margin <= MAX_MARGIN:
-            raise ValueError(f"selection.certificate_margin must be in [0, {MAX_MARGIN:g}] world units, got "
-                             f"{self.certificate_margin!r}")
-        check_per_unit("selection.margin_per_unit", self.margin_per_unit)
         if not 0 <= self.continuity < float("inf"):
             raise ValueError(f"selection.continuity must be a finite number >= 0, got {self.continuity!r}")
         f = self.anchor_fade
@@ -135,6 +124,12 @@ class PlanRequest:
         reference: the plan to stay close to at ρ = 1 (None: the candidates' mean, the copilot's typical plan).
         recoveries: recovery manoeuvres ``(B, T, 2)`` scored when no copilot plan passes (None: none).
         generator: the random generator of the draws.
+        check: the surrogate the certificate check rolls plans out through (None: ``dynamics``, which the guidance
+            always uses): the recoverability trigger's, so that what the trigger certified is what is executed.
+        substeps: points along each step's path at which the check reads ``V`` (:func:`~dsafe_agents.risk.path_values`).
+        pull_away: a plan that passes and keeps the car going (it moves the car, :func:`~dsafe_agents.recovery.moves`,
+            and ends with an arc of this many world units clear ahead, :func:`~dsafe_agents.recovery.room_to_drive_on`)
+            is kept before one that stops the car or leaves it stuck (None: no preference).
     """
 
     copilot: Any
@@ -155,6 +150,32 @@ class PlanRequest:
     reference: torch.Tensor | None = None
     recoveries: torch.Tensor | None = None
     generator: torch.Generator | None = field(default=None, repr=False)
+    check: Any = None
+    substeps: int = 1
+    pull_away: float | None = None
+
+    def check_plans(self, plans: torch.Tensor, *, with_path: bool = False) -> tuple[torch.Tensor, ...]:
+        """Per plan ``(n, T, 2)``: Eq. 3, the clearance over the margin (:func:`certificate_clearance`) and whether it
+        keeps the car going (``pull_away``; all true without it), and with ``with_path`` the path length of its
+        rollout (world units)."""
+        with torch.no_grad():
+            plans = finite_plans(plans)
+            poses = (self.dynamics if self.check is None else self.check).rollout(
+                torch.as_tensor(self.state, dtype=torch.float32), plans,
+                None if self.prev_action is None else torch.as_tensor(self.prev_action, dtype=torch.float32))
+            pos = poses[..., :2]
+            r, clear = position_clearance(self.certificate, self.state, pos, margin=self.margin,
+                                          per_unit=self.margin_per_unit, substeps=self.substeps)
+            state = torch.as_tensor(self.state, dtype=torch.float32)
+            start = state[:2].reshape(1, 1, 2)
+            going = torch.ones_like(clear, dtype=torch.bool)
+            if self.pull_away is not None:
+                going = moves(start, pos, state[3:5].norm(), plans) & room_to_drive_on(
+                    self.certificate, poses[..., -1, :3], self.margin, self.pull_away)
+            if not with_path:
+                return r, clear, going
+            path = torch.cat([start.expand(len(pos), 1, 2), pos], dim=-2).diff(dim=-2).norm(dim=-1).sum(dim=-1)
+        return r, clear, going, path
 
 
 @dataclass
@@ -181,7 +202,9 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
     """Guided partial diffusion whose plan is checked by the horizon certificate (module docstring).
 
     ``candidates = 1`` with ``escalate = False`` is :func:`~dsafe_agents.partial_diffusion.guided_plan`
-    with ``n = 1`` (the same random draws).
+    with ``n = 1`` (the same random draws). With ``pull_away`` a plan passes when it clears the margin and keeps
+    the car going (:meth:`PlanRequest.check_plans`); a plan that only clears the margin by stopping the car is kept
+    when no level and no recovery manoeuvre passes.
 
     Raises:
         FloatingPointError: every candidate of a level is non-finite.
@@ -197,6 +220,7 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
     if len(emergency_guide.terms) < len(guidance.terms):  # neither smoothness nor pace may keep the car from braking
         levels.append((levels[-1][0], True))
     best: tuple[float, torch.Tensor, float, float] | None = None  # (clearance, plan, ρ, certificate), the safest
+    stopping: CertifiedPlan | None = None  # the first plan that passes only by stopping the car
     for i, (level, emergency) in enumerate(levels, start=1):
         if emergency:
             guide = emergency_guide
@@ -208,35 +232,61 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
         finite = torch.isfinite(plans).flatten(1).all(dim=1)
         if not bool(finite.any()):
             raise FloatingPointError("copilot returned a non-finite plan")
-        with torch.no_grad():  # a non-finite candidate is never kept
-            r, clear = certificate_clearance(q.certificate, q.dynamics, q.state,
-                                             torch.where(finite[:, None, None], plans, 0.0), q.prev_action,
-                                             margin=q.margin, per_unit=q.margin_per_unit)
-        r = torch.where(finite, r, torch.full_like(r, -torch.inf))
+        r, clear, going = q.check_plans(torch.where(finite[:, None, None], plans, 0.0))  # a non-finite plan is
+        r = torch.where(finite, r, torch.full_like(r, -torch.inf))  # never kept
         clear = torch.where(finite, clear, torch.full_like(clear, -torch.inf))
         safe = clear > 0
         if bool(safe.any()):
             reference = human if human is not None else q.reference
             if reference is None:
                 reference = plans[finite].mean(dim=0)  # the copilot's typical plan of this replan
-            cost = choice_cost(plans, reference, q.prev_action, q.continuity, t_pred)
-            if cost is None:
-                idx = int(torch.argmax(torch.where(safe, clear, torch.full_like(clear, -torch.inf))))
-            else:
-                idx = int(torch.argmin(torch.where(safe, cost, torch.full_like(cost, torch.inf))))
-            return CertifiedPlan(plans[idx], level, float(r[idx]), True, i)
+            if bool((safe & going).any()):
+                idx = _choose(plans, safe & going, clear, reference, q, t_pred)
+                return CertifiedPlan(plans[idx], level, float(r[idx]), True, i)
+            if stopping is None:
+                idx = _choose(plans, safe, clear, reference, q, t_pred)
+                stopping = CertifiedPlan(plans[idx], level, float(r[idx]), True, i)
         idx = int(torch.argmax(clear))
         if best is None or float(clear[idx]) > best[0]:
             best = (float(clear[idx]), plans[idx], level, float(r[idx]))
-    if q.recoveries is not None:
-        manoeuvres = fit_horizon(q.recoveries, t_pred)
-        with torch.no_grad():
-            r, clear = certificate_clearance(q.certificate, q.dynamics, q.state, manoeuvres, q.prev_action,
-                                             margin=q.margin, per_unit=q.margin_per_unit)
-        idx = int(torch.argmax(clear))
-        if float(clear[idx]) > best[0]:
-            return CertifiedPlan(manoeuvres[idx], 1.0, float(r[idx]), float(clear[idx]) > 0, len(levels), True)
-    return CertifiedPlan(best[1], best[2], best[3], False, len(levels))
+    return _floor(q, t_pred, best, stopping, len(levels))
+
+
+def _choose(plans: torch.Tensor, passing: torch.Tensor, clear: torch.Tensor, reference: torch.Tensor | None,
+            q: PlanRequest, t_pred: int) -> int:
+    """The index of the passing plan closest to ``reference`` (:func:`choice_cost`), or of the largest clearance."""
+    cost = choice_cost(plans, reference, q.prev_action, q.continuity, t_pred)
+    if cost is None:
+        return int(torch.argmax(torch.where(passing, clear, torch.full_like(clear, -torch.inf))))
+    return int(torch.argmin(torch.where(passing, cost, torch.full_like(cost, torch.inf))))
+
+
+def _floor(q: PlanRequest, t_pred: int, best: tuple[float, torch.Tensor, float, float],
+           stopping: CertifiedPlan | None, levels: int) -> CertifiedPlan:
+    """What :func:`certified_plan` keeps when no copilot plan passes: the recovery manoeuvre that passes, keeps the
+    car going and gets farthest, else a copilot plan that passes by stopping, else the manoeuvre of largest clearance
+    that passes, else the safest plan of all."""
+    if stopping is not None:
+        stopping.levels_tried = levels
+    if q.recoveries is None:
+        return stopping or CertifiedPlan(best[1], best[2], best[3], False, levels)
+    manoeuvres = fit_horizon(q.recoveries, t_pred)
+    r, clear, going, path = q.check_plans(manoeuvres, with_path=True)
+    safe = clear > 0
+
+    def best_of(passing: torch.Tensor, score: torch.Tensor, certified: bool) -> CertifiedPlan:
+        idx = int(torch.argmax(torch.where(passing, score, torch.full_like(score, -torch.inf))))
+        return CertifiedPlan(manoeuvres[idx], 1.0, float(r[idx]), certified, levels, True)
+
+    if bool((safe & going).any()):  # the one that gets farthest: keep the car going at the speed the road allows
+        return best_of(safe & going, path, True)
+    if stopping is not None:
+        return stopping
+    if bool(safe.any()):
+        return best_of(safe, clear, True)
+    if float(clear.max()) > best[0]:
+        return best_of(torch.ones_like(safe), clear, False)
+    return CertifiedPlan(best[1], best[2], best[3], False, levels)
 
 
 def choice_cost(
