@@ -12,8 +12,8 @@ from dsafe_agents.cli import main
 
 pytestmark = pytest.mark.slow
 
-STAGES = ["collect D_copilot", "collect D_eval", "train encoder", "fit dynamics", "fit recovery surrogate",
-          "train copilot",
+STAGES = ["collect D_copilot", "collect D_copilot recoveries", "collect D_eval", "train encoder", "fit dynamics",
+          "fit recovery surrogate", "train copilot",
           "train evaluator", "distil evaluator student", "eval evaluator", "eval copilot", "calibrate trigger",
           "drives benchmark", "handover benchmark", "handover benchmark, forced lead"]
 
@@ -24,7 +24,8 @@ def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     manifest = json.loads((out / "manifest.json").read_text())
     assert list(manifest["stages"]) == STAGES
     assert manifest["command"].startswith("dsafe pipeline --out") and "--quick" in manifest["command"]
-    assert manifest["data"]["copilot"]["episodes"] == 6 and manifest["data"]["eval"]["episodes"] == 8
+    assert manifest["data"]["copilot"]["episodes"] == 6 + 2  # the demonstrations and the recoveries
+    assert manifest["data"]["eval"]["episodes"] == 8
     assert set(manifest["metrics"]) == {"evaluator", "copilot", "trigger", "drives", "table_iii",
                                         "table_iii_forced_lead"}
     chosen = manifest["metrics"]["trigger"]["chosen"]
@@ -32,7 +33,7 @@ def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     calibrated = json.loads((out / "trigger" / "config.json").read_text())
     assert calibrated["trigger"]["kind"] == "recoverability" and calibrated["trigger"]["recovery"]["lookahead"] == 2
     assert calibrated["trigger"]["recovery"]["surrogate"] == str(out / "recovery_surrogate.pt")  # the run's own
-    assert "| **all** | 6 |" in manifest["metrics"]["drives"]  # six drivers, one seed each
+    assert "| **all** | 9 |" in manifest["metrics"]["drives"]  # nine drivers, one seed each
     assert manifest["stages"]["train encoder"]["argv"][:2] == ["train", "encoder"]  # each stage's command line
     assert "| diffusion_safe |" in manifest["metrics"]["table_iii"]
     assert manifest["stages"]["distil evaluator student"]["argv"][:2] == ["train", "student"]

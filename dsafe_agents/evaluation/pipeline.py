@@ -4,7 +4,9 @@
 skipped when its output exists and loads, so an interrupted run resumes where it stopped:
 
 1. ``data/copilot.zarr``: D_copilot, styled-expert demonstrations (``expert:styled``: a driving style
-   drawn per episode, ``dsafe_agents/drivers/styled.py``), curated (only safe episodes);
+   drawn per episode, ``dsafe_agents/drivers/styled.py``), curated (only safe episodes), then the same expert's
+   recoveries from off-nominal standstill starts (track seeds 5000+, :mod:`dsafe_agents.data.starts`): near an
+   obstacle or the edge and angled to the road, where a takeover may leave the car;
 2. ``data/eval.zarr``: D_eval, a mix of human presets (``aggressive`` is held out of it, so the
    benchmark measures a human the evaluator never saw);
 3. ``encoder/encoder.pt``: the visual autoencoder on both datasets;
@@ -55,6 +57,7 @@ class PipelineSize:
         drive_eps / drive_steps: track seeds per driver / steps per drive of the primary table.
         surrogate_seeds / surrogate_steps: track seeds per calibration driver / steps per drive of the recovery
             check's learned surrogate (its drives with recovery manoeuvres mixed in).
+        recovery_eps / recovery_steps: D_copilot's recoveries from off-nominal starts / steps of each.
         figures: draw the benchmark's figures (ρ sweeps, traces, GIF).
     """
 
@@ -75,6 +78,8 @@ class PipelineSize:
     drive_steps: int
     surrogate_seeds: int
     surrogate_steps: int
+    recovery_eps: int
+    recovery_steps: int
     figures: bool
 
 
@@ -82,18 +87,20 @@ SIZES = {
     "quick": PipelineSize(copilot_eps=6, eval_eps=8, encoder_steps=80, policy_steps=120, student_steps=20, bench_eps=1,
                           bench_steps=150, max_images=2000, eval_windows=32, calib_eps=1, calib_steps=80,
                           calib_lookaheads=(2,), calib_thresholds=(), drive_eps=1, drive_steps=80, surrogate_seeds=1,
-                          surrogate_steps=120, figures=False),
+                          surrogate_steps=120, recovery_eps=2, recovery_steps=30, figures=False),
     "default": PipelineSize(copilot_eps=150, eval_eps=120, encoder_steps=2000, policy_steps=8000, student_steps=3000,
                             bench_eps=20,
                             bench_steps=600, max_images=20000, eval_windows=200, calib_eps=12, calib_steps=400,
                             calib_lookaheads=(0, 1, 2, 3, 4, 5), calib_thresholds=(0.5, 0.7, 0.9), drive_eps=30,
-                            drive_steps=400, surrogate_seeds=60, surrogate_steps=400, figures=True),
+                            drive_steps=400, surrogate_seeds=60, surrogate_steps=400, recovery_eps=300,
+                            recovery_steps=60, figures=True),
 }
 COPILOT_DRIVER = "expert:styled"  # the expert with a driving style drawn per episode (a broad D_copilot)
 EVAL_HUMANS = ("human:careful", "human:average", "human:novice", "human:distracted")
 BENCH_HUMANS = ("distracted", "aggressive", "novice")
 FORCED_LEAD = 0.4  # s: the handover-under-imminent-danger table hands over this long before the unassisted failure
 COPILOT_SEED, EVAL_SEED = 1000, 2000  # first collection seeds of the datasets (plus the pipeline's seed)
+RECOVERY_SEED = 5000  # first track seed of D_copilot's recoveries from off-nominal starts (plus the pipeline's seed)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -237,15 +244,22 @@ def _data_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
 
     size, s = config.sizes, config.seed
     stages = []
-    for name, path, drivers, episodes, seed, only_safe in (
-        ("collect D_copilot", paths.copilot_data, (COPILOT_DRIVER,), size.copilot_eps, COPILOT_SEED + s, True),
-        ("collect D_eval", paths.eval_data, EVAL_HUMANS, size.eval_eps, EVAL_SEED + s, False),
+    for name, path, drivers, episodes, seed, only_safe, starts, steps in (
+        ("collect D_copilot", paths.copilot_data, (COPILOT_DRIVER,), size.copilot_eps, COPILOT_SEED + s, True, None,
+         None),
+        ("collect D_copilot recoveries", paths.copilot_data, (COPILOT_DRIVER,), size.recovery_eps, RECOVERY_SEED + s,
+         True, "off_nominal", size.recovery_steps),
+        ("collect D_eval", paths.eval_data, EVAL_HUMANS, size.eval_eps, EVAL_SEED + s, False, None, None),
     ):
         cfg = CollectConfig(out=path, drivers=drivers, episodes=episodes, seed=seed, only_safe=only_safe,
-                            progress=config.progress, executor=_sweep(config, None).executor())
+                            progress=config.progress, executor=_sweep(config, None).executor(), starts=starts,
+                            max_steps=steps)
         argv = ["collect", "--driver", *drivers, "--episodes", str(episodes), *(["--only-safe"] if only_safe else []),
                 "--seed", str(seed), "--out", str(path), "--workers", str(config.workers)]
-        stages.append(Stage(name, lambda p=path, n=episodes: loads(p, _has_episodes(n)),
+        if starts is not None:
+            argv += ["--starts", "off-nominal", "--max-steps", str(steps)]
+        total = episodes + (size.copilot_eps if starts is not None else 0)  # the recoveries follow D_copilot's
+        stages.append(Stage(name, lambda p=path, n=total: loads(p, _has_episodes(n)),
                             lambda c=cfg: collect_dataset(c), argv))
     return stages
 
