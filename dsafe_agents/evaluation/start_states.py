@@ -15,7 +15,10 @@ dummy ``[0, 0]``) for ``steps`` steps (10 Hz). Per start the record says:
   failure made the controller fall back) and ``stalled``: the car stood still (< 1 unit/s) for 1 s or more
   after it first moved (``longest_stall_s``: the longest such stand-still).
 
-The goal: at least 95 % of the starts drive off and none fails (:data:`DRIVE_OFF_GOAL`).
+A start is *blocked* when the car cannot pull away from it without reversing, which CarRacing's car cannot do
+(:func:`is_blocked`: no arc of 8 units ahead, up to a full turn either way, stays on the drivable surface): an
+``obstacle`` start right behind a block, or one facing the edge. The goal: at least 95 % of the starts that are not
+blocked drive off, and none fails (:data:`DRIVE_OFF_GOAL`).
 ``dsafe benchmark --start-states N`` runs it after the other parts.
 """
 
@@ -39,7 +42,8 @@ METHOD = "copilot_only"  # the copilot drives from the first step
 HUMAN_ACTION = (0.0, 0.0)  # the dummy human command: the copilot drives alone
 DRIVE_OFF_SPEED = 10.0  # world units/s a start must reach to count as driving off
 DRIVE_OFF_TIME = 3.0  # s within which it must reach it
-DRIVE_OFF_GOAL = 0.95  # fraction of starts that must drive off (and none may fail)
+DRIVE_OFF_GOAL = 0.95  # fraction of the starts that are not blocked that must drive off (and none may fail)
+BLOCK_ROOM = 8.0  # world units of free arc ahead a standing car needs to pull away (is_blocked)
 STEP_RATE = round(1 / CONTROL_PERIOD)  # steps per second (10 Hz)
 
 
@@ -127,6 +131,7 @@ def drive_from(start: dict[str, Any], config: StartStatesConfig, models: tuple[A
     env = gym.make("DSafeCarRacing-v0", max_episode_steps=config.steps, **config.env_kwargs)
     env = SharedAutonomyWrapper(env, *models, config=config.assist)
     _, info = env.reset(seed=start["track_seed"], options={"start_pose": start["pose"]})
+    blocked = is_blocked(env.unwrapped.certificate, start["pose"])
     human = np.array(HUMAN_ACTION)
     speeds, failure, distance, min_sdf = [], None, 0.0, float(info["sdf"])
     state = env.unwrapped.car_state()
@@ -143,9 +148,23 @@ def drive_from(start: dict[str, Any], config: StartStatesConfig, models: tuple[A
             break
     fallbacks = env.fallbacks
     env.close()
-    return {**start, "steps": len(speeds), **speed_outcome(speeds), "failure_step": failure, "min_sdf": min_sdf,
+    return {**start, "blocked": blocked, "steps": len(speeds), **speed_outcome(speeds), "failure_step": failure,
+            "min_sdf": min_sdf,
             "distance": distance, "end_pose": [float(v) for v in state[:3]], "progress": float(info["progress"]),
             "fallbacks": int(fallbacks), "wall_s": round(time.perf_counter() - begin, 2)}
+
+
+def is_blocked(certificate: Any, pose: Any) -> bool:
+    """Whether a car standing at ``pose`` ``[x, y, theta]`` cannot pull away without reversing: no arc of
+    :data:`BLOCK_ROOM` world units ahead of it, from a full turn to either side to straight on, stays on the drivable
+    surface (:func:`~dsafe_agents.recovery.room_to_drive_on` with no margin). CarRacing's car has no reverse gear,
+    so such a start has no drive-off, whatever the copilot does."""
+    import torch
+
+    from dsafe_agents.recovery import room_to_drive_on
+
+    p = torch.as_tensor(np.asarray(pose, dtype=np.float32)).reshape(1, 3)
+    return not bool(room_to_drive_on(certificate, p, 0.0, BLOCK_ROOM)[0])
 
 
 def speed_outcome(speeds: list[float]) -> dict[str, Any]:
@@ -178,14 +197,17 @@ def run_start_states(config: StartStatesConfig, models: tuple[Any, Any, Any], op
 
 # ------------------------------------------------------------------ the table
 def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """The figures over ``records`` (one kind's or all): starts, drive-offs, failures, stalls, goal met."""
+    """The figures over ``records`` (one kind's or all): starts, blocked ones, drive-offs of the others, failures,
+    stalls, goal met."""
     n = len(records)
-    offs = [r for r in records if r["drive_off"]]
+    open_starts = [r for r in records if not r.get("blocked", False)]
+    offs = [r for r in open_starts if r["drive_off"]]
     failures = sum(r["failure_step"] is not None for r in records)
-    return {"starts": n, "drive_offs": len(offs), "failures": failures,
+    return {"starts": n, "blocked": n - len(open_starts), "open": len(open_starts), "drive_offs": len(offs),
+            "failures": failures,
             "drive_off_median_s": float(np.median([r["drive_off_s"] for r in offs])) if offs else None,
-            "stalls": sum(r["stalled"] for r in records),
-            "goal_met": bool(n and len(offs) >= DRIVE_OFF_GOAL * n and failures == 0)}
+            "stalls": sum(r["stalled"] for r in open_starts),
+            "goal_met": bool(open_starts and len(offs) >= DRIVE_OFF_GOAL * len(open_starts) and failures == 0)}
 
 
 def _pct(n: int, d: int) -> str:
@@ -194,14 +216,16 @@ def _pct(n: int, d: int) -> str:
 
 def start_states_table(records: list[dict[str, Any]]) -> str:
     """The summary table, per kind and in all."""
-    lines = ["| Start kind | Starts | Drive off (≥ 10 u/s in 3 s) ↑ | Failures ↓ | Time to drive off, median (s) | "
-             "Stalls (≥ 1 s) ↓ |", "|---|---|---|---|---|---|"]
+    lines = ["| Start kind | Starts | Blocked (no way ahead) | Drive off (≥ 10 u/s in 3 s), not blocked ↑ | "
+             "Failures ↓ | Time to drive off, median (s) | Stalls (≥ 1 s), not blocked ↓ |",
+             "|---|---|---|---|---|---|---|"]
     groups = [(k, [r for r in records if r["kind"] == k]) for k in KINDS]
     for name, rs in [*[(k, rs) for k, rs in groups if rs], ("**all**", records)]:
         s = summarise(rs)
         median = "–" if s["drive_off_median_s"] is None else f"{s['drive_off_median_s']:.1f}"
-        lines.append(f"| {name} | {s['starts']} | {_pct(s['drive_offs'], s['starts'])} | "
-                     f"{_pct(s['failures'], s['starts'])} | {median} | {_pct(s['stalls'], s['starts'])} |")
+        lines.append(f"| {name} | {s['starts']} | {_pct(s['blocked'], s['starts'])} | "
+                     f"{_pct(s['drive_offs'], s['open'])} | {_pct(s['failures'], s['starts'])} | {median} | "
+                     f"{_pct(s['stalls'], s['open'])} |")
     return "\n".join(lines)
 
 
@@ -224,7 +248,7 @@ def write_start_states_report(out: Any, records: list[dict[str, Any]], config: S
     header = (f"`dsafe benchmark --start-states {config.starts}`: the copilot alone (`{METHOD}`) from "
               f"{len(records)} off-nominal standstill starts on {len(seeds)} track seeds ({seeds[0][0]}.."
               f"{seeds[-1][0]}), {config.steps} steps (10 Hz) each; {wall_s / 60:.1f} min. Goal: "
-              f"≥ {100 * DRIVE_OFF_GOAL:.0f} % drive off, no failure: {'met' if total['goal_met'] else 'not met'}.\n\n")
+              f"≥ {100 * DRIVE_OFF_GOAL:.0f} % of the starts not blocked drive off, no failure: {'met' if total['goal_met'] else 'not met'}.\n\n")
     body = {"config": config.to_dict(), "wall_s": round(wall_s, 1),
             "summary": {k: summarise([r for r in records if r["kind"] == k]) for k in KINDS} | {"all": total},
             "records": records}
