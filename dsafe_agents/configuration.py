@@ -251,3 +251,11 @@ def parse_assignment(text: str) -> tuple[str, Any]:
 def parse_assignments(texts: list[str] | tuple[str, ...]) -> dict[str, Any]:
     """Several ``NAME=VALUE`` texts as an overrides mapping (a later one wins)."""
     return dict(parse_assignment(t) for t in texts)
+
+
+def check_counts(config: Any, *names: str) -> None:
+    """ValueError naming the first of the fields ``names`` of ``config`` that is not an integer >= 1."""
+    for name in names:
+        v = getattr(config, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {v!r}")

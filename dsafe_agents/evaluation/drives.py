@@ -76,10 +76,7 @@ class DrivesConfig:
             raise ValueError("at least one driver is needed")
         for d in self.drivers:
             make_driver(d)  # ValueError naming an unknown driver
-        for name in ("episodes", "max_steps", "workers"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        configuration.check_counts(self, "episodes", "max_steps", "workers")
 
     def to_dict(self) -> dict[str, Any]:
         return configuration.to_dict(self)

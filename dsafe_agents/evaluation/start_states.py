@@ -74,10 +74,7 @@ class StartStatesConfig:
         if isinstance(self.assist, dict):
             self.assist = SharedAutonomyConfig.from_dict(self.assist)
         self.assist = self.assist.override({"method": METHOD})
-        for name in ("starts", "track_seeds", "steps", "workers"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        configuration.check_counts(self, "starts", "track_seeds", "steps", "workers")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
 
@@ -248,7 +245,8 @@ def write_start_states_report(out: Any, records: list[dict[str, Any]], config: S
     header = (f"`dsafe benchmark --start-states {config.starts}`: the copilot alone (`{METHOD}`) from "
               f"{len(records)} off-nominal standstill starts on {len(seeds)} track seeds ({seeds[0][0]}.."
               f"{seeds[-1][0]}), {config.steps} steps (10 Hz) each; {wall_s / 60:.1f} min. Goal: "
-              f"≥ {100 * DRIVE_OFF_GOAL:.0f} % of the starts not blocked drive off, no failure: {'met' if total['goal_met'] else 'not met'}.\n\n")
+              f"≥ {100 * DRIVE_OFF_GOAL:.0f} % of the starts not blocked drive off, no failure: "
+              f"{'met' if total['goal_met'] else 'not met'}.\n\n")
     body = {"config": config.to_dict(), "wall_s": round(wall_s, 1),
             "summary": {k: summarise([r for r in records if r["kind"] == k]) for k in KINDS} | {"all": total},
             "records": records}
