@@ -53,7 +53,8 @@ def test_the_recoverability_trigger_fires_within_its_lookahead_and_its_score_dec
     held = int(steps_to_unrecoverable(cert, dyn, heading_out, [0.0, 0.5], MANOEUVRES, max_held=10, margin=1.0)[0])
     steers, longs = (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0)
     for lookahead, fires in ((held - 1, False), (held, True)):
-        recovery = RecoverySettings(lookahead=lookahead, margin=1.0, horizon=15, steers=steers, longitudinals=longs)
+        recovery = RecoverySettings(lookahead=lookahead, margin=1.0, horizon=15, steers=steers, longitudinals=longs,
+                                    phased=(), pull_away=None)
         trig = TriggerConfig(kind="recoverability", consecutive=1, warmup=0, auto=True, recovery=recovery).build()
         assert isinstance(trig, RecoverabilityTrigger) and not trig.needs_intent
         res = trig.assess(Situation(0, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn))
