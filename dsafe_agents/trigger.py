@@ -158,9 +158,9 @@ class RecoverySettings:
         steers: the manoeuvres' constant steering commands, each in [-1, 1].
         longitudinals: their constant longitudinal commands, each in [-1, 1] (-1: full brake).
         phased: two-phase longitudinal profiles ``[first, steps, then]``, each tried with every steering command:
-            ``first`` (in [-1, 1]) for ``steps`` (0..100) steps, ``then`` after them (empty: none). CarRacing's full
-            brake stops a car in a step or two, so slowing for a bend without stopping takes a gentle brake and then
-            coasting, and swerving past a hazard takes coasting and then, to stay certified, braking.
+            ``first`` (in [-1, 1]) for ``steps`` (0..100) steps, ``then`` after them (empty: none). Throttle for a
+            few steps and then braking pulls a stopped car away and still ends certified; CarRacing's full brake stops
+            a car in a step or two and coasting keeps its speed, so no held command does that.
         pull_away: a manoeuvre counts as a recovery only when it ends with room to drive on: an arc of this many
             world units ahead of its end pose clear by ``margin`` (0..100;
             :func:`~dsafe_agents.recovery.room_to_drive_on`).
