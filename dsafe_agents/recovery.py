@@ -1,14 +1,14 @@
 """Recovery: whether a certified way out still exists after the human's next steps (beyond the paper).
 
-In the manner of model-predictive shielding (Bastani et al. 2021; Banerjee et al. 2024), a state is
-*recoverable* when some plan of a small family of recovery manoeuvres, rolled out from it through the
-surrogate, keeps the car at least ``margin`` world units inside the safe set for the whole
-manoeuvre (Eq. 3 with a margin for the surrogate's error). The manoeuvres are open-loop: a constant steering
-command held throughout, with a constant longitudinal command or a two-phase one: a gentle brake and then coasting,
-or coasting and then braking (:func:`recovery_plans`). With ``pull_away`` a manoeuvre counts only when it leaves
-the car room to drive on (:func:`room_to_drive_on`): braking to a stop just in front of an obstacle, where the car
-cannot steer round it without reversing, is no recovery. The trigger then fires while the car can still swerve past
-the obstacle or stop far enough before it, and the takeover does not park the car in front of it.
+In the manner of model-predictive shielding (Bastani et al. 2021; Banerjee et al. 2024), a state is *recoverable*
+when some plan of a small family of recovery manoeuvres, rolled out from it through the surrogate, keeps the car at
+least ``margin`` world units inside the safe set for the whole manoeuvre (Eq. 3 with a margin for the surrogate's
+error). The manoeuvres are open-loop: a constant steering command held throughout, with a constant longitudinal
+command or a two-phase one, e.g. throttle for a few steps and then braking, which pulls a stopped car away
+(:func:`recovery_plans`). With ``pull_away`` a manoeuvre counts only when it leaves the car room to drive on
+(:func:`room_to_drive_on`): braking to a stop just in front of an obstacle, where the car cannot steer round it
+without reversing, is no recovery. The trigger then fires while the car can still swerve past the obstacle or stop
+far enough before it, and the takeover does not park the car in front of it.
 
 :func:`steps_to_unrecoverable` asks it after the human's hypothesised next steps: holding the current
 command for ``0, 1, .., L`` steps (the human keeps doing what they do, as in a lapse), then the best
@@ -30,7 +30,6 @@ import torch
 from dsafe_agents.risk import error_margin, path_values, speed_margin
 from dsafe_env.kinematics import BicycleParams
 
-FULL_BRAKE = -1.0  # the longitudinal command of full braking
 MOVING_SPEED = 1.0  # world units/s: below this the car stands still (the benchmark's stall speed)
 MIN_PROGRESS = 1.0  # world units a plan must move the car to count as keeping it going
 TURN_RADIUS = BicycleParams().wheelbase / math.tan(BicycleParams().steer_limit)  # CarRacing's at full lock, ~7.7
@@ -42,9 +41,8 @@ def recovery_plans(horizon: int, steers: tuple[float, ...], longitudinals: tuple
                    phased: tuple[tuple[float, int, float], ...] = ()) -> torch.Tensor:
     """The manoeuvre family ``(B, horizon, 2)``: each steering command of ``steers`` held ``horizon`` steps with each
     command of ``longitudinals`` held throughout, then with each two-phase longitudinal profile ``(first, steps,
-    then)`` of ``phased``: ``first`` for ``steps`` steps, ``then`` after them (a gentle brake and then coasting slows
-    for a bend without stopping; coasting and then braking swerves past a hazard and still has a way to stop).
-    Ordered by longitudinal profile (the phased ones last), then steer."""
+    then)`` of ``phased``: ``first`` for ``steps`` steps, ``then`` after them (throttle and then braking pulls a
+    stopped car away and still ends certified). Ordered by longitudinal profile (the phased ones last), then steer."""
     horizon = int(horizon)
     profiles = [torch.full((horizon,), float(v)) for v in longitudinals]
     for first, steps, then in phased:
@@ -72,13 +70,12 @@ def room_to_drive_on(certificate: Any, poses: torch.Tensor, margin: float, lengt
     return (v > margin).all(dim=-1).any(dim=-1)
 
 
-def moves(start: torch.Tensor, positions: torch.Tensor, start_speed: Any, plans: torch.Tensor) -> torch.Tensor:
-    """Whether each rollout ``(..., T, 2)`` of ``plans`` ``(..., T, 2)`` moves the car at least :data:`MIN_PROGRESS`
-    world units along its path (``start`` ``(..., 1, 2)`` is the position before the first step). A car standing
-    still (``start_speed`` below :data:`MOVING_SPEED`) moves only under throttle: a plan without any does not move it,
-    whatever the surrogate says (the learned surrogate has seen few stand-stills and lets a coasting car roll on)."""
-    path = torch.cat([start.expand(*positions.shape[:-2], 1, 2), positions], dim=-2).diff(dim=-2).norm(dim=-1)
-    moving = path.sum(dim=-1) >= MIN_PROGRESS
+def moves(path: torch.Tensor, start_speed: Any, plans: torch.Tensor) -> torch.Tensor:
+    """Whether each rollout of ``plans`` ``(..., T, 2)`` moves the car: its ``path`` (``(...,)`` world units,
+    :func:`~dsafe_agents.risk.path_length`) is at least :data:`MIN_PROGRESS`. A car standing still (``start_speed``
+    below :data:`MOVING_SPEED`) moves only under throttle: a plan without any does not move it, whatever the
+    surrogate says (the learned surrogate has seen few stand-stills and lets a coasting car roll on)."""
+    moving = path >= MIN_PROGRESS
     if float(start_speed) < MOVING_SPEED:
         moving &= (plans[..., 1] > 0).any(dim=-1)
     return moving
@@ -113,9 +110,9 @@ def steps_to_unrecoverable(
     ``margin_per_unit`` is set (:func:`~dsafe_agents.risk.error_margin`), up to a cap that grows with the
     situation's speed above ``margin_speed`` when ``margin_per_speed`` is set
     (:func:`~dsafe_agents.risk.speed_margin`). ``substeps`` > 1 reads ``V`` at that many points along each step's
-    path and keeps the lowest (:func:`path_values`).
-    With ``pull_away`` only the manoeuvres that end with room to drive on count (:func:`room_to_drive_on`: an arc of
-that many world units ahead of the end pose clear by ``margin``). Returns an int array ``(R,)``.
+    path and keeps the lowest (:func:`path_values`). With ``pull_away`` only the manoeuvres that end with room to
+    drive on count (:func:`room_to_drive_on`: an arc of that many world units ahead of the end pose clear by
+    ``margin``). Returns an int array ``(R,)``.
     """
     states = torch.as_tensor(states, dtype=torch.float32).reshape(-1, 5)
     r = states.shape[0]

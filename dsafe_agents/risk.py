@@ -34,12 +34,24 @@ def finite_plans(plans: Any) -> torch.Tensor:
     return plans
 
 
-def rollout_positions(dynamics: Any, state: Any, plans: Any, prev_action: Any = None) -> torch.Tensor:
-    """Positions ``(..., T, 2)`` reached by each plan ``(..., T, 2)`` through ``F_hat`` from ``state``."""
+def rollout_poses(dynamics: Any, state: Any, plans: Any, prev_action: Any = None) -> torch.Tensor:
+    """Poses ``(..., T, 3)`` ``[x, y, theta]`` reached by each plan ``(..., T, 2)`` through the surrogate from
+    ``state``."""
     plans = finite_plans(plans)
     state = torch.as_tensor(state, dtype=torch.float32)
     prev = None if prev_action is None else torch.as_tensor(prev_action, dtype=torch.float32)
-    return dynamics.rollout(state, plans, prev)[..., :2]
+    return dynamics.rollout(state, plans, prev)[..., :3]
+
+
+def rollout_positions(dynamics: Any, state: Any, plans: Any, prev_action: Any = None) -> torch.Tensor:
+    """Positions ``(..., T, 2)`` reached by each plan ``(..., T, 2)`` through ``F_hat`` from ``state``."""
+    return rollout_poses(dynamics, state, plans, prev_action)[..., :2]
+
+
+def path_length(positions: torch.Tensor, start: Any) -> torch.Tensor:
+    """World units covered by each rollout ``(..., T, 2)`` from ``start`` ``(..., 2)`` (``(...,)``)."""
+    start = torch.as_tensor(start, dtype=positions.dtype)[..., None, :2].expand_as(positions[..., :1, :])
+    return torch.cat([start, positions], dim=-2).diff(dim=-2).norm(dim=-1).sum(dim=-1)
 
 
 def _check_rate(name: str, value: Any, limit: float, unit: str) -> None:
@@ -73,8 +85,7 @@ def error_margin(positions: torch.Tensor, start: Any, margin: float | torch.Tens
     cap = torch.as_tensor(margin, dtype=positions.dtype)
     if per_unit is None:
         return torch.zeros(positions.shape[:-1], dtype=positions.dtype) + cap
-    start = torch.as_tensor(start, dtype=positions.dtype)[..., None, :2].expand_as(positions[..., :1, :])
-    path = torch.cat([start, positions], dim=-2).diff(dim=-2).norm(dim=-1).sum(dim=-1, keepdim=True)
+    path = path_length(positions, start)[..., None]
     return torch.minimum(per_unit * path, cap).expand(positions.shape[:-1])
 
 

@@ -138,14 +138,16 @@ def test_a_car_stopped_just_before_an_obstacle_has_no_room_to_drive_on():
 
 def test_a_plan_moves_the_car_when_it_covers_ground_and_a_stopped_car_only_under_throttle():
     from dsafe_agents.recovery import moves
+    from dsafe_agents.risk import path_length
 
     start = torch.zeros(1, 1, 2)
     rolled = torch.tensor([[[0.5, 0.0], [1.0, 0.0], [1.5, 0.0]]] * 2)
     coast, gas = torch.zeros(3, 2), torch.tensor([[0.0, 0.3]] * 3)
     plans = torch.stack([coast, gas])
-    assert moves(start, rolled, 10.0, plans).tolist() == [True, True]
-    assert moves(start, rolled, 0.0, plans).tolist() == [False, True]  # a stopped car does not roll on coasting
-    assert moves(start, torch.zeros(2, 3, 2), 10.0, plans).tolist() == [False, False]
+    rolled_path, still_path = path_length(rolled, start[:, 0]), path_length(torch.zeros(2, 3, 2), start[:, 0])
+    assert moves(rolled_path, 10.0, plans).tolist() == [True, True]
+    assert moves(rolled_path, 0.0, plans).tolist() == [False, True]  # a stopped car does not roll on coasting
+    assert moves(still_path, 10.0, plans).tolist() == [False, False]
 
 
 def test_a_car_that_could_only_stop_in_front_of_an_obstacle_is_unrecoverable_sooner_when_it_must_drive_on():

@@ -32,7 +32,7 @@ from dsafe_agents.diffusion.sampler import Sampler
 from dsafe_agents.guidance import GuidanceConfig, PaceTerm, SmoothnessTerm, make_guidance
 from dsafe_agents.partial_diffusion import fit_horizon, partial_diffusion
 from dsafe_agents.recovery import moves, room_to_drive_on
-from dsafe_agents.risk import finite_plans, position_clearance
+from dsafe_agents.risk import path_length, position_clearance, rollout_poses
 from dsafe_agents.trigger import MAX_SAMPLES
 
 MAX_CANDIDATES = 256
@@ -159,23 +159,18 @@ class PlanRequest:
         keeps the car going (``pull_away``; all true without it), and with ``with_path`` the path length of its
         rollout (world units)."""
         with torch.no_grad():
-            plans = finite_plans(plans)
-            poses = (self.dynamics if self.check is None else self.check).rollout(
-                torch.as_tensor(self.state, dtype=torch.float32), plans,
-                None if self.prev_action is None else torch.as_tensor(self.prev_action, dtype=torch.float32))
+            poses = rollout_poses(self.dynamics if self.check is None else self.check, self.state, plans,
+                                  self.prev_action)
             pos = poses[..., :2]
             r, clear = position_clearance(self.certificate, self.state, pos, margin=self.margin,
                                           per_unit=self.margin_per_unit, substeps=self.substeps)
             state = torch.as_tensor(self.state, dtype=torch.float32)
-            start = state[:2].reshape(1, 1, 2)
+            path = path_length(pos, state)
             going = torch.ones_like(clear, dtype=torch.bool)
             if self.pull_away is not None:
-                going = moves(start, pos, state[3:5].norm(), plans) & room_to_drive_on(
-                    self.certificate, poses[..., -1, :3], self.margin, self.pull_away)
-            if not with_path:
-                return r, clear, going
-            path = torch.cat([start.expand(len(pos), 1, 2), pos], dim=-2).diff(dim=-2).norm(dim=-1).sum(dim=-1)
-        return r, clear, going, path
+                going = moves(path, state[3:5].norm(), plans) & room_to_drive_on(
+                    self.certificate, poses[..., -1, :], self.margin, self.pull_away)
+        return (r, clear, going, path) if with_path else (r, clear, going)
 
 
 @dataclass
