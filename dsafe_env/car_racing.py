@@ -80,7 +80,7 @@ their range, raise ``ValueError`` naming the argument, its value and the range.
 units; ``theta`` the heading of the observation's state) instead of on the start line; ``x`` and ``y``
 must lie inside the playfield (``|x|, |y| <= PLAYFIELD``, CarRacing's 333.3), else ``ValueError``
 naming the value. The track and the obstacles are still a function of the seed alone: the car is
-placed after they are built, and a reset without options is the same as before the option existed.
+placed after they are built, and a reset without options starts the car on the start line.
 Any other key raises ``ValueError`` naming it and listing :data:`RESET_OPTIONS`.
 
 ## Rendering

@@ -7,7 +7,7 @@ import pytest
 import dsafe_env  # noqa: F401
 from dsafe_env.car_racing import wrap_angle
 
-# reset(seed=0) before the option existed: the car's state, the first obstacle [x, y, heading] and the
+# reset(seed=0) without options, on the start line: the car's state, the first obstacle [x, y, heading] and the
 # sum of the observation's pixels
 SEED0_STATE = [220.3853759765625, -52.1635627746582, 1.4817755222320557, 0.0, 0.0]
 SEED0_OBSTACLE = [161.1795, 18.004, 3.0674]
