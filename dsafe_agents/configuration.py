@@ -4,10 +4,10 @@ Every configuration of the project is a tree of dataclasses. One field is named 
 from the root, the same name in Python and on the command line:
 
 ```python
-cfg = with_overrides(SharedAutonomyConfig(), {"trigger.risk.threshold": 0.5, "sampler.kind": "ddpm"})
+cfg = with_overrides(SharedAutonomyConfig(), {"authority.rho_min": 0.2, "sampler.kind": "ddpm"})
 ```
 ```bash
-dsafe benchmark --set trigger.risk.threshold=0.5 --set sampler.kind=ddpm
+dsafe benchmark --set authority.rho_min=0.2 --set sampler.kind=ddpm
 ```
 
 Values given as text (``--set``) are parsed as JSON when they parse (``0.5``, ``true``, ``null``,
@@ -240,7 +240,7 @@ def parse_assignment(text: str) -> tuple[str, Any]:
     name, sep, raw = text.partition("=")
     name = name.strip()
     if not sep or not name:
-        raise ValueError(f"expected NAME=VALUE (e.g. trigger.risk.threshold=0.5), got {text!r}")
+        raise ValueError(f"expected NAME=VALUE (e.g. authority.rho_min=0.2), got {text!r}")
     try:
         value = json.loads(raw)
     except ValueError:

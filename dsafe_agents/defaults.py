@@ -42,7 +42,7 @@ def shipped_config() -> dict[str, Any]:
 
 
 def shipped(name: str) -> Any:
-    """The shipped value of the dotted field ``name`` (e.g. ``"trigger.risk.threshold"``)."""
+    """The shipped value of the dotted field ``name`` (e.g. ``"authority.rho_min"``)."""
     node: Any = shipped_config()
     for part in name.split("."):
         if not isinstance(node, dict) or part not in node:

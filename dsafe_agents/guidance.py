@@ -50,7 +50,6 @@ from dsafe_agents.risk import rollout_positions
 SMOOTHNESS_STABILITY = 2.0  # μ times S's largest curvature must stay under this for a stable descent step
 SMOOTHNESS_CURVATURE = 10.0  # a bound on S's largest curvature in normalised units (Gershgorin, with margin)
 RMS_FLOOR = 1e-8  # the RMS is clamped to this before dividing by it
-MAX_HINGE = 100.0  # world units
 LONGITUDINAL = 1  # the action channel of the longitudinal command [steer, longitudinal]
 FLAT_RMS = 1e-7  # a plan whose gradient RMS is below this has a flat cost: it gets no push
 
@@ -64,10 +63,6 @@ class GuidanceConfig:
             It is applied at every reverse step, so its total push grows with the chain's steps: 0.2 on the
             shipped 10-step chain (``Σ k/K = 5.5``) is about 0.44 on a 4-step one (``Σ k/K = 2.5``).
         normalize: divide each plan's safety gradient by its RMS (module docstring); off is Eq. 12 as written.
-        hinge: ``None`` is Eq. 5, ``J_safe = Σ_i V(p_{t+i})``, which also pushes safe plans towards the road's
-            centre and, where the road narrows or bends ahead, towards braking. A distance ``h`` (world units,
-            0..100) makes it ``Σ_i min(V(p_{t+i}) - h, 0)`` (beyond the paper): a plan whose rollout stays ``h``
-            inside the safe set is left as the copilot drew it.
         smoothness: μ in ``[0, 0.2)``, beyond the paper: every reverse step also moves the plan by ``-μ ∇S``,
             ``S = Σ_i ||a_{i+1} - a_i||² (+ ||a_0 - a_prev||²`` when the plan continues an executed action``)``
             in real action units. Not scaled by ``k / K``: the last reverse steps are the ones that would
@@ -81,7 +76,6 @@ class GuidanceConfig:
 
     scale: float = shipped_field("guidance.scale")
     normalize: bool = shipped_field("guidance.normalize")
-    hinge: float | None = shipped_field("guidance.hinge")
     smoothness: float = shipped_field("guidance.smoothness")
     pace: float = shipped_field("guidance.pace")
     pace_speed: float = shipped_field("guidance.pace_speed")
@@ -91,8 +85,6 @@ class GuidanceConfig:
             raise ValueError(f"guidance.scale (lambda0) must be a finite number >= 0, got {self.scale!r}")
         if not isinstance(self.normalize, bool):
             raise ValueError(f"guidance.normalize must be true or false, got {self.normalize!r}")
-        if self.hinge is not None and not 0 <= self.hinge <= MAX_HINGE:
-            raise ValueError(f"guidance.hinge must be None or in [0, {MAX_HINGE:g}] world units, got {self.hinge!r}")
         if not 0 <= self.pace < float("inf"):
             raise ValueError(f"guidance.pace must be a finite number >= 0, got {self.pace!r}")
         if not 0 < self.pace_speed < float("inf"):
@@ -105,12 +97,12 @@ class GuidanceConfig:
     @classmethod
     def paper(cls) -> GuidanceConfig:
         """The paper's guidance: λ0 = 0.2 on the normalised gradient, no smoothness term."""
-        return cls(scale=0.2, normalize=True, hinge=None, smoothness=0.0, pace=0.0)
+        return cls(scale=0.2, normalize=True, smoothness=0.0, pace=0.0)
 
     @classmethod
     def off(cls) -> GuidanceConfig:
         """No guidance at all: the copilot's prior alone (the "w/o guide" row of Table III)."""
-        return cls(scale=0.0, normalize=True, hinge=None, smoothness=0.0, pace=0.0)
+        return cls(scale=0.0, normalize=True, smoothness=0.0, pace=0.0)
 
 
 def guidance_weight(k: int, num_steps: int, scale: float) -> float:
@@ -122,7 +114,7 @@ def safety_cost(certificate: Any, dynamics: Any, state: Any, plans: torch.Tensor
                 hinge: float | None = None) -> torch.Tensor:
     """Eq. 5: ``J_safe(A) = Σ_{i=1}^{t_pred} V(p_{t+i})`` per plan ``(...,)``, differentiable in ``plans``.
 
-    With ``hinge`` = h: ``Σ_i min(V(p_{t+i}) - h, 0)`` (:class:`GuidanceConfig`).
+    With ``hinge`` = h: ``Σ_i min(V(p_{t+i}) - h, 0)`` (``margin.hinge``, :class:`~dsafe_agents.risk.MarginConfig`).
     """
     v = certificate.value_torch(rollout_positions(dynamics, state, plans, prev_action))
     if hinge is not None:
@@ -293,7 +285,7 @@ class Guidance:
 
 def make_guidance(
     config: GuidanceConfig, certificate: Any, dynamics: Any, state: Any, unnormalize: Callable, num_steps: int,
-    *, prev_action: Any = None, continue_from: Any = None,
+    *, prev_action: Any = None, continue_from: Any = None, hinge: float | None = None,
 ) -> Guidance:
     """The guidance of ``config`` for one replan from ``state``.
 
@@ -307,6 +299,7 @@ def make_guidance(
         prev_action: the action applied before the plan starts (initial wheel angle of the rollout).
         continue_from: the executed action the plan continues, for the smoothness term's first step
             (None: the plan's first action is free, e.g. at a hard switch).
+        hinge: the safety term's hinge ``h`` (``margin.hinge``; None: Eq. 5 as written, :func:`safety_cost`).
     """
     st = torch.as_tensor(state, dtype=torch.float32)
     if st.shape != (5,) or not torch.isfinite(st).all():
@@ -315,7 +308,7 @@ def make_guidance(
     terms: list = []
     if config.scale > 0:
         terms.append(SafetyTerm(certificate, dynamics, st, unnormalize, num_steps, scale=config.scale,
-                                normalize=config.normalize, prev_action=prev, hinge=config.hinge))
+                                normalize=config.normalize, prev_action=prev, hinge=hinge))
     if config.smoothness > 0:
         cont = None if continue_from is None else torch.as_tensor(continue_from, dtype=torch.float32)
         terms.append(SmoothnessTerm(unnormalize, weight=config.smoothness, continue_from=cont))

@@ -395,11 +395,11 @@ class DiffusionPolicy(nn.Module):
         overhead of the module calls goes; ``benchmarks/model_latency.py --trace``). The trace shares the
         U-Net's parameters (not frozen), so it follows weight updates and loaded state dicts, and it runs the
         same kernels as eager mode: the same numbers. Training and anything that needs gradients stay eager.
-        ``SharedAutonomyWrapper`` turns it on for its models (``runtime.jit`` of ``SharedAutonomyConfig``).
+        ``SharedAutonomyWrapper`` turns it on for its models (``runtime.backend`` of ``SharedAutonomyConfig``).
 
         With ``onnx`` the U-Net is exported to onnxruntime instead, one session for every batch size
-        (:func:`~dsafe_agents.diffusion.unet_onnx.onnx_unet`, ``runtime.onnx``): 2-3× faster than the trace here,
-        numbers within about 1e-6 of eager mode, and a copy of the weights, so the cache is rebuilt at every call
+        (:func:`~dsafe_agents.diffusion.unet_onnx.onnx_unet`, ``runtime.backend=onnx``): 2-3× faster than the trace
+        here, numbers within about 1e-6 of eager mode, and a copy of the weights, so the cache is rebuilt at every call
         of this method. Only calls on the CPU use it: networks placed on another device run the trace there.
         """
         if onnx:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dsafe_agents.risk import error_margin, path_values, speed_margin
+from dsafe_agents.risk import MarginConfig, path_values
 from dsafe_env.kinematics import BicycleParams
 
 MOVING_SPEED = 1.0  # world units/s: below this the car stands still (the benchmark's stall speed)
@@ -97,22 +97,18 @@ def held_then_recover(actions: Any, recoveries: torch.Tensor, max_held: int) -> 
 
 def steps_to_unrecoverable(
     certificate: Any, dynamics: Any, states: Any, actions: Any, recoveries: torch.Tensor, *, max_held: int,
-    margin: float, margin_per_unit: float | None = None, prev_actions: Any = None,
-    margin_per_speed: float | None = None, margin_speed: float = 0.0, substeps: int = 1,
-    pull_away: float | None = None,
+    margin: MarginConfig, prev_actions: Any = None, substeps: int = 1, pull_away: float | None = None,
 ) -> np.ndarray:
     """For each of ``R`` situations, the fewest held steps of its command after which no recovery manoeuvre is
     certified; -1 where every number of held steps up to ``max_held`` leaves one.
 
-    ``states`` ``(R, 5)``, ``actions`` and ``prev_actions`` ``(R, 2)`` (or a single situation without the R
-    axis). 0 means the state is already unrecoverable. Held steps must keep ``V > 0``; a manoeuvre must keep
-    ``V > margin`` over its whole horizon, a margin that grows with the path covered from the start when
-    ``margin_per_unit`` is set (:func:`~dsafe_agents.risk.error_margin`), up to a cap that grows with the
-    situation's speed above ``margin_speed`` when ``margin_per_speed`` is set
-    (:func:`~dsafe_agents.risk.speed_margin`). ``substeps`` > 1 reads ``V`` at that many points along each step's
+    ``states`` ``(R, 5)``, ``actions`` and ``prev_actions`` ``(R, 2)`` (or a single situation without the R axis). 0
+    means the state is already unrecoverable. Held steps must keep ``V > 0``; a manoeuvre must keep ``V`` above the
+    ``margin`` section's margin over its whole horizon (:meth:`MarginConfig.along`: it grows with the path covered
+    from the start up to ``margin.clearance``). ``substeps`` > 1 reads ``V`` at that many points along each step's
     path and keeps the lowest (:func:`path_values`). With ``pull_away`` only the manoeuvres that end with room to
     drive on count (:func:`room_to_drive_on`: an arc of that many world units ahead of the end pose clear by
-    ``margin``). Returns an int array ``(R,)``.
+    ``margin.clearance``). Returns an int array ``(R,)``.
     """
     states = torch.as_tensor(states, dtype=torch.float32).reshape(-1, 5)
     r = states.shape[0]
@@ -123,8 +119,7 @@ def steps_to_unrecoverable(
         poses = dynamics.rollout(states.reshape(r, 1, 1, 5), plans, prev)
         pos = poses[..., :2]
         v = path_values(certificate, states[:, :2].reshape(r, 1, 1, 1, 2), pos, substeps)  # (R, n, B, total)
-        cap = speed_margin(margin, states[:, 3:5].norm(dim=-1), margin_per_speed, margin_speed)
-        m = error_margin(pos, states[:, :2].reshape(r, 1, 1, 2), cap.reshape(r, 1, 1, 1), margin_per_unit)
+        m = margin.along(pos, states[:, :2].reshape(r, 1, 1, 2))
     t = recoveries.shape[1]
     steps = torch.arange(total)
     held = torch.arange(n)[:, None]
@@ -134,7 +129,7 @@ def steps_to_unrecoverable(
     recovery_safe = torch.where(in_recovery, v > m, torch.ones_like(v, dtype=torch.bool)).all(-1)  # (R, n, B)
     if pull_away is not None:
         end = poses[:, torch.arange(n), :, torch.arange(n) + t - 1]  # (n, R, B, 3): each manoeuvre's last pose
-        recovery_safe &= room_to_drive_on(certificate, end, margin, pull_away).permute(1, 0, 2)
+        recovery_safe &= room_to_drive_on(certificate, end, margin.clearance, pull_away).permute(1, 0, 2)
     recovery_safe = recovery_safe.any(-1)
     bad = ~(held_safe & recovery_safe)  # (R, n)
     first = torch.where(bad.any(-1), bad.float().argmax(-1), torch.full((r,), -1))

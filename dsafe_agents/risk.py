@@ -21,9 +21,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from dsafe_agents.defaults import shipped_field
+
 MAX_PER_UNIT = 10.0  # world units of margin per world unit of path (error_margin)
-MAX_PER_SPEED = 10.0  # world units of margin per world unit / s of speed (speed_margin)
-MAX_SPEED = 1000.0  # world units / s; the cars here reach about 70
+MAX_MARGIN = 100.0  # world units; the tracks are about 13 units wide
 
 
 def finite_plans(plans: Any) -> torch.Tensor:
@@ -67,9 +68,48 @@ def check_per_unit(name: str, value: Any) -> None:
     _check_rate(name, value, MAX_PER_UNIT, "margin per world unit of path")
 
 
-def check_per_speed(name: str, value: Any) -> None:
-    """ValueError unless ``value`` is None or a number in [0, MAX_PER_SPEED] (world units of margin per unit/s)."""
-    _check_rate(name, value, MAX_PER_SPEED, "margin per world unit/s of speed")
+@dataclass(frozen=True)
+class MarginConfig:
+    """The ``margin`` section: how far inside the safe set ``V > 0`` each check stays, in world units.
+
+    One section for every reader: the recoverability trigger's check (:mod:`dsafe_agents.trigger`), the plan
+    selection (:mod:`dsafe_agents.controller.selection`), the room-to-drive-on test
+    (:func:`~dsafe_agents.recovery.room_to_drive_on`), the guidance's hinge (:mod:`dsafe_agents.guidance`) and the
+    risk trigger (Eq. 3-4).
+
+    Attributes:
+        clearance: a checked rollout must stay this far inside the safe set (0..100): a margin for the surrogate's
+            error, the cap of :func:`error_margin`.
+        per_unit: the margin grows by this much per world unit of path the rollout covers, up to ``clearance``
+            (0..10; None: ``clearance`` whatever the path): a car pulling away from a standstill near the edge is not
+            judged by a margin meant for a car at speed.
+        hinge: ``None`` is Eq. 5 as written, ``J_safe = Σ_i V(p_{t+i})``; a distance ``h`` (0..100) makes the
+            guidance's safety term ``Σ_i min(V(p_{t+i}) - h, 0)`` (beyond the paper): a plan whose rollout stays ``h``
+            inside the safe set is left as the copilot drew it.
+        risk: the risk trigger counts a human-intent plan as unsafe when its horizon certificate (Eq. 3) is at most
+            this (0..100; the paper 0).
+    """
+
+    clearance: float = shipped_field("margin.clearance")
+    per_unit: float | None = shipped_field("margin.per_unit")
+    hinge: float | None = shipped_field("margin.hinge")
+    risk: float = shipped_field("margin.risk")
+
+    def __post_init__(self) -> None:
+        for name in ("clearance", "risk"):
+            _check_distance(f"margin.{name}", getattr(self, name))
+        if self.hinge is not None:
+            _check_distance("margin.hinge", self.hinge)
+        check_per_unit("margin.per_unit", self.per_unit)
+
+    def along(self, positions: torch.Tensor, start: Any) -> torch.Tensor:
+        """The margin at each step of rollouts ``(..., T, 2)`` from ``start``: :func:`error_margin`."""
+        return error_margin(positions, start, self.clearance, self.per_unit)
+
+
+def _check_distance(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_MARGIN:
+        raise ValueError(f"{name} must be in [0, {MAX_MARGIN:g}] world units, got {value!r}")
 
 
 def error_margin(positions: torch.Tensor, start: Any, margin: float | torch.Tensor,
@@ -80,28 +120,13 @@ def error_margin(positions: torch.Tensor, start: Any, margin: float | torch.Tens
     ``(..., 2)``: the surrogate's position error grows with the distance it predicts over (``docs/guidance.md``),
     so a plan that barely moves, such as pulling away from a standstill, needs little margin, while a plan at
     speed gets the whole ``margin``. ``per_unit=None`` is ``margin`` whatever the path. ``margin`` is a number or
-    a tensor that broadcasts against ``(..., 1)`` (one per rollout, e.g. :func:`speed_margin`).
+    a tensor that broadcasts against ``(..., 1)`` (one per rollout).
     """
     cap = torch.as_tensor(margin, dtype=positions.dtype)
     if per_unit is None:
         return torch.zeros(positions.shape[:-1], dtype=positions.dtype) + cap
     path = path_length(positions, start)[..., None]
     return torch.minimum(per_unit * path, cap).expand(positions.shape[:-1])
-
-
-def speed_margin(margin: float, speed: Any, per_speed: float | None, knee: float) -> torch.Tensor:
-    """The largest margin for ``F_hat``'s error at the car's ``speed`` (world units/s, any shape), the cap of
-    :func:`error_margin`: ``margin + per_speed * max(speed - knee, 0)``; ``margin`` at every speed with
-    ``per_speed=None``.
-
-    Braking hard into a bend above about 50 units/s, the simulated car ends 1-3 units closer to the edge than
-    ``F_hat`` predicts (the kinematic bicycle steers as well while braking as while rolling), while below
-    ``knee`` the constant margin holds (``docs/results.md``, what stands in the way).
-    """
-    speed = torch.as_tensor(speed, dtype=torch.float32)
-    if per_speed is None:
-        return torch.full(speed.shape, float(margin))
-    return float(margin) + per_speed * (speed - knee).clamp(min=0.0)
 
 
 def certificate_clearance(

@@ -275,16 +275,15 @@ def shipped_replan():
 @pytest.mark.parametrize("prev", [None, [0.2, 0.4]])
 def test_the_shipped_guidance_equals_its_autograd_reference(shipped_replan, monkeypatch, prev):
     state, cert, copilot, dyn = shipped_replan
-    config = SharedAutonomyConfig().guidance
-    assert config.scale > 0 and config.smoothness > 0
+    config, hinge = SharedAutonomyConfig().guidance, SharedAutonomyConfig().margin.hinge
+    assert config.scale > 0 and config.smoothness > 0 and hinge is not None
     x = torch.rand(8, copilot.config.t_pred, 2, generator=torch.Generator().manual_seed(7)) * 2.4 - 1.2
     guidance = make_guidance(config, cert, dyn, state, copilot.unnormalize_actions, copilot.schedule.K,
-                             prev_action=prev, continue_from=prev)
+                             prev_action=prev, continue_from=prev, hinge=hinge)
     k = copilot.schedule.K // 2
     out = guidance(x, x, k)
-    safety = make_guidance(GuidanceConfig(scale=config.scale, normalize=False, hinge=config.hinge, smoothness=0.0,
-                                          pace=0.0), cert, dyn, state, copilot.unnormalize_actions, copilot.schedule.K,
-                           prev_action=prev)
+    safety = make_guidance(GuidanceConfig(scale=config.scale, normalize=False, smoothness=0.0, pace=0.0), cert, dyn,
+                           state, copilot.unnormalize_actions, copilot.schedule.K, prev_action=prev, hinge=hinge)
     assert float(safety(x, x, k).abs().max()) > 0  # the safety term pushes some plan
     monkeypatch.setattr(SafetyTerm, "gradient", autograd_safety_gradient)
     monkeypatch.setattr(SmoothnessTerm, "gradient", autograd_smoothness_gradient)

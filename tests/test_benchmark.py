@@ -50,12 +50,12 @@ def test_config_file_and_set_flags_set_the_assist_config(tmp_path):
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     calibrated = tmp_path / "config.json"  # what `dsafe calibrate-trigger` writes
-    calibrated.write_text(json.dumps({"trigger": {"consecutive": 2, "warmup": 20,
-                                                  "risk": {"horizon": 10, "threshold": 0.7}}}))
+    calibrated.write_text(json.dumps({"trigger": {"kind": "risk", "risk": {"horizon": 10, "threshold": 0.7}},
+                                      "margin": {"risk": 0.5}}))
     argv = ["--config", str(calibrated), "--set", "trigger.risk.threshold=0.6"]
     cfg = resolve_config(parser.parse_args(argv), "benchmark")
     t = cfg.trigger
-    assert (t.risk.horizon, t.risk.threshold, t.consecutive, t.warmup) == (10, 0.6, 2, 20)
+    assert (t.kind, t.risk.horizon, t.risk.threshold, cfg.margin.risk) == ("risk", 10, 0.6, 0.5)
     cfg = resolve_config(parser.parse_args(["--set", "selection.candidates=4", "--set", "selection.escalate=false",
                                             "--set", "trigger.risk.horizon=null"]), "benchmark")
     assert (cfg.selection.candidates, cfg.selection.escalate, cfg.trigger.risk.horizon) == (4, False, None)

@@ -75,7 +75,7 @@ def test_ship_from_a_pipeline_run_folder(tmp_path, usage_error):
         run / "copilot" / "copilot.pt")
     BicycleModel().save(run / "bicycle.json")
     LearnedSurrogate(8).save(run / "recovery_surrogate.pt")
-    setting = {"kind": "recoverability", "consecutive": 2, "warmup": 20, "recovery": {"lookahead": 3}}
+    setting = {"kind": "recoverability", "auto": False, "recovery": {"lookahead": 3}}
     (run / "trigger" / "config.json").write_text(json.dumps({"trigger": setting}))  # what calibrate-trigger writes
     (run / "manifest.json").write_text(json.dumps({"command": "dsafe pipeline --out run", "seed": 0}))
     out = tmp_path / "defaults"
@@ -95,7 +95,7 @@ def test_ship_from_a_pipeline_run_folder(tmp_path, usage_error):
         out / "evaluator_student.pt").config.distilled_steps == 2
     config = json.loads((out / "config.json").read_text())
     trigger = config["trigger"]
-    assert (trigger["kind"], trigger["consecutive"], trigger["recovery"]["lookahead"]) == ("recoverability", 2, 3)
+    assert (trigger["kind"], trigger["auto"], trigger["recovery"]["lookahead"]) == ("recoverability", False, 3)
     assert config["authority"]["rho_min"] == 0.2
     assert SharedAutonomyConfig.from_dict(config).selection == SharedAutonomyConfig().selection  # the rest as shipped
     assert config["models"]["evaluator"] == "evaluator_student.pt"

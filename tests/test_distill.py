@@ -117,7 +117,7 @@ def test_the_controller_samples_a_student_with_its_own_chain(teacher):
 
     evaluator = Evaluator(EvaluatorConfig(t_obs=3, t_pred=6, use_vision=False, cond_dim=16, obs_hidden=32,
                                           unet=SMALL_UNET))
-    cfg = SharedAutonomyConfig().override({"runtime.onnx": False, "runtime.jit": False})
+    cfg = SharedAutonomyConfig().override({"runtime.backend": "eager"})
     student = make_student(evaluator, 2)
     ctrl = SharedAutonomyController(student, teacher, BicycleModel.default(), config=cfg)
     assert ctrl.samplers["evaluator"].steps == 2 and ctrl.samplers["copilot"] is ctrl.sampler

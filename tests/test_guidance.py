@@ -9,13 +9,19 @@ import pytest
 import torch
 from fakes import GaussianCopilot
 
-from dsafe_agents.controller.selection import PlanRequest, certified_plan, choice_cost, escalation_levels
+from dsafe_agents.controller.selection import (
+    PlanRequest,
+    SelectionConfig,
+    certified_plan,
+    choice_cost,
+    escalation_levels,
+)
 from dsafe_agents.diffusion.sampler import DDIMSampler, DDPMSampler, strided_steps
 from dsafe_agents.guidance import GuidanceConfig, SmoothnessTerm, guidance_weight, make_guidance, safety_cost
 from dsafe_agents.partial_diffusion import diffusion_step_of_ratio, guided_plan, partial_diffusion
-from dsafe_agents.risk import assess_risk, certificate_clearance, horizon_certificate, risk_score
+from dsafe_agents.risk import MarginConfig, assess_risk, certificate_clearance, horizon_certificate, risk_score
 from dsafe_agents.surrogate import BicycleModel
-from dsafe_agents.trigger import RiskSettings, RiskTrigger, Situation, TriggerConfig, persistent_fire
+from dsafe_agents.trigger import RiskSettings, Situation, TriggerConfig
 from dsafe_env.certificate import SafetyCertificate
 
 PAPER = GuidanceConfig.paper()
@@ -35,11 +41,18 @@ RIGHT = torch.tensor([[0.6, 0.0]] * 15)
 STRAIGHT = torch.tensor([[0.0, 0.0]] * 15)
 
 
+def request(copilot, state, rho, human, guidance, *, candidates=8, escalate=True, margin=0.0, sampler=None, **kw):
+    """A :class:`PlanRequest` on the straight road through the bicycle model: no margin, no hinge, the full DDPM chain
+    and 8 candidates unless told otherwise."""
+    return PlanRequest(copilot, None, state, straight_road(), BicycleModel(), rho, human, guidance,
+                       sampler or DDPMSampler(), SelectionConfig(candidates=candidates, escalate=escalate),
+                       MarginConfig(clearance=margin, per_unit=None, hinge=None, risk=0.0), **kw)
+
+
 def certify(copilot, rho, human=None, guidance=PAPER, prev=None, seed=0, **kw):
-    """:func:`certified_plan` on the straight road, the full DDPM chain, 8 candidates unless told otherwise."""
-    return certified_plan(PlanRequest(copilot, None, STATE, straight_road(), BicycleModel(), rho, human, guidance,
-                                      kw.pop("sampler", DDPMSampler()), prev_action=prev,
-                                      generator=torch.Generator().manual_seed(seed), **kw))
+    """:func:`certified_plan` of :func:`request` from ``STATE``."""
+    return certified_plan(request(copilot, STATE, rho, human, guidance, prev_action=prev,
+                                  generator=torch.Generator().manual_seed(seed), **kw))
 
 
 def test_the_clearance_of_a_plan_is_eq3_less_a_margin_that_grows_with_the_path():
@@ -67,7 +80,7 @@ def test_horizon_certificate_and_risk_score_on_hand_made_samples():
     assert a.score == pytest.approx(1 / 3) and a.positions.shape == (15, 15, 2)
     situation = Situation(0, STATE.numpy(), np.zeros(2), None, plans, cert, dyn)
     for eta, fires in ((0.5, False), (0.3, True)):
-        res = RiskTrigger(TriggerConfig.paper(threshold=eta)).assess(situation)
+        res = TriggerConfig.paper(threshold=eta).build(MarginConfig(risk=0.0)).assess(situation)
         assert res.fire == fires and res.score == pytest.approx(1 / 3)
 
 
@@ -154,8 +167,8 @@ def test_bad_input():
         partial_diffusion(cop, None, 0.5)
     with pytest.raises(ValueError, match="NaN"):
         partial_diffusion(cop, None, 0.5, human_plan=STRAIGHT * float("nan"))
-    with pytest.raises(ValueError, match="num_samples"):
-        TriggerConfig(num_samples=0)
+    with pytest.raises(ValueError, match="trigger.risk.samples"):
+        RiskSettings(samples=0)
     for eta in (0.0, 1.0, 1.5):
         with pytest.raises(ValueError, match="eta"):
             RiskSettings(threshold=eta)
@@ -245,54 +258,15 @@ def test_certified_plan_escalates_rho_only_when_the_human_plan_is_unsafe():
     assert escalation_levels(0.3, True) == [0.3, 0.65, 1.0] and escalation_levels(1.0, True) == [1.0]
 
 
-def test_certified_plan_continuity_prefers_the_candidate_that_continues_the_last_action():
-    cop = GaussianCopilot(STRAIGHT, s=0.3)
-    last = torch.tensor([0.2, 0.0])
-    jumps = []
-    for w in (0.0, 5.0):
-        kept = [certify(cop, 1.0, guidance=NONE, prev=last, seed=i, continuity=w) for i in range(12)]
-        assert all(k.safe for k in kept)
-        jumps.append(float(torch.stack([(k.plan[0] - last).norm() for k in kept]).mean()))
-    assert jumps[1] < 0.6 * jumps[0]
-
-
-def test_choice_cost_is_the_mean_distance_plus_the_weighted_first_jump():
+def test_choice_cost_is_the_mean_distance_to_the_reference():
     ref = torch.zeros(15, 2)
     off_first = torch.zeros(15, 2)
     off_first[:3, 0] = 0.5  # off the reference in the first 3 steps only: mean distance 0.1
     off_later = torch.zeros(15, 2)
     off_later[3:, 0] = 0.2  # on it in the first 3 steps, a little off after them: mean distance 0.16
     plans = torch.stack([off_first, off_later])
-    torch.testing.assert_close(choice_cost(plans, ref, None, 0.0, 15), torch.tensor([0.1, 0.16]))
-    with_jump = choice_cost(plans, None, torch.tensor([0.5, 0.0]), 1.0, 15)  # continuity alone: the first action
-    torch.testing.assert_close(with_jump, torch.tensor([0.0, 0.5]))
-    assert choice_cost(plans, None, None, 1.0, 15) is None
-
-
-def test_persistence_and_warm_up_fire_as_one_rule_replan_by_replan_and_over_a_drive():
-    steps = np.arange(0, 20, 2)
-    unsafe = np.array([0.9, 0.1, 0.9, 0.9, 0.2, 0.9, 0.9, 0.9, 0.0, 0.0]) > 0.5
-    for consecutive, warmup, expect in ((1, 0, 0), (2, 0, 6), (3, 0, 14), (1, 9, 10)):
-        whole = persistent_fire(unsafe, steps, consecutive, warmup)
-        assert steps[np.argmax(whole)] == expect
-        trig = RiskTrigger(TriggerConfig(kind="risk", consecutive=consecutive, warmup=warmup, auto=True))
-        online = [trig._persist(bool(u), int(t)) for u, t in zip(unsafe, steps, strict=True)]
-        assert online == whole.tolist()  # the controller's replan-by-replan verdicts are the same rule
-    assert not persistent_fire(np.zeros(10, bool), steps, 1, 0).any()
-
-def test_risk_margin_and_the_inaction_hypothesis():
-    cert, dyn = straight_road(), BicycleModel()
-    plans = STRAIGHT.expand(15, 15, 2)  # every sample stays 5 units inside the road
-    assert assess_risk(plans, cert, dyn, STATE).score == 0.0
-    assert assess_risk(plans, cert, dyn, STATE, margin=6.0).score == 1.0
-    held_right = assess_risk(plans, cert, dyn, STATE, inaction=True, held_action=[0.6, 0.0])
-    assert held_right.score == 1.0 and held_right.held_certificate <= 0
-    held_straight = assess_risk(plans, cert, dyn, STATE, inaction=True, held_action=[0.0, 0.0])
-    assert held_straight.score == 0.0 and held_straight.held_certificate == pytest.approx(5.0, abs=0.5)
-    with pytest.raises(ValueError, match="held_action"):
-        assess_risk(plans, cert, dyn, STATE, inaction=True)
-    with pytest.raises(ValueError, match="margin"):
-        RiskSettings(margin=-0.5)
+    torch.testing.assert_close(choice_cost(plans, ref, 15), torch.tensor([0.1, 0.16]))
+    assert choice_cost(plans, None, 15) is None
 
 
 def _steps(plans: torch.Tensor, prev: torch.Tensor | None = None) -> torch.Tensor:
@@ -301,7 +275,7 @@ def _steps(plans: torch.Tensor, prev: torch.Tensor | None = None) -> torch.Tenso
     return (a[:, 1:] - a[:, :-1]).norm(dim=-1).mean(dim=-1)
 
 
-def test_smoothness_guidance_smooths_plans_and_continues_the_executed_action():
+def test_smoothness_guidance_smooths_plans_and_can_continue_the_executed_action():
     cert, dyn = straight_road(), BicycleModel()
     cop = GaussianCopilot(STRAIGHT, s=0.3)  # white plans: every step a jump of about 0.3 per axis
     last = torch.tensor([0.3, 0.5])
@@ -309,11 +283,9 @@ def test_smoothness_guidance_smooths_plans_and_continues_the_executed_action():
     for mu, out in ((0.0, rough), (0.15, smooth)):
         cfg = GuidanceConfig(scale=0.0, smoothness=mu)
         for i in range(6):
-            out.append(certify(cop, 1.0, guidance=cfg, prev=last, seed=i, candidates=4, continuity=1.0).plan)
+            out.append(certify(cop, 1.0, guidance=cfg, prev=last, seed=i, candidates=4).plan)
     rough, smooth = torch.stack(rough), torch.stack(smooth)
     assert float(_steps(smooth).mean()) < 0.5 * float(_steps(rough).mean())
-    first_jump = lambda p: float((p[:, 0] - last).norm(dim=-1).mean())  # noqa: E731
-    assert first_jump(smooth) < first_jump(rough)
     g = make_guidance(GuidanceConfig(scale=0.0, smoothness=0.1), cert, dyn, STATE, cop.unnormalize_actions, 50,
                       continue_from=last)
     x = torch.randn(3, 15, 2, generator=torch.Generator().manual_seed(0))
@@ -337,8 +309,8 @@ def test_the_pace_term_pushes_a_slow_copilot_to_more_gas_and_leaves_a_human_plan
     assert not torch.any(make_guidance(paced, cert, dyn, STATE * 2, cop.unnormalize_actions, 50)(x, x, 25))  # fast
 
     def plan(rho, guidance, human=None):
-        return certified_plan(PlanRequest(cop, None, slow, cert, dyn, rho, human, guidance, DDPMSampler(),
-                                          candidates=4, generator=torch.Generator().manual_seed(0)))
+        return certified_plan(request(cop, slow, rho, human, guidance, candidates=4,
+                                      generator=torch.Generator().manual_seed(0)))
     off = GuidanceConfig(scale=0.0, smoothness=0.0, pace=0.0)
     assert float(plan(1.0, paced).plan[:, 1].mean()) > float(plan(1.0, off).plan[:, 1].mean()) + 0.1
     torch.testing.assert_close(plan(0.5, paced, STRAIGHT).plan, plan(0.5, off, STRAIGHT).plan)
@@ -385,14 +357,6 @@ def test_certified_plan_brakes_unsmoothed_when_no_smooth_plan_is_safe(monkeypatc
     seen.clear()
     certify(cop, 0.3, RIGHT, guidance=cfg, margin=100.0, escalate=False)  # the emergency level keeps the ramp's ρ
     assert seen == [(0.3, True), (0.3, False)]
-    starts = []
-    monkeypatch.setattr(selection, "partial_diffusion", lambda c, cond, level, **kw: starts.append(
-        [t.continue_from for t in kw["guidance"].terms if isinstance(t, SmoothnessTerm)][0]) or real(c, cond, level,
-                                                                                                      **kw))
-    last = torch.tensor([0.1, 0.2])
-    for w in (0.0, 2.0):  # continuity 0 (a hard switch's switch): the smoothness leaves the first action free
-        certify(cop, 1.0, guidance=cfg, prev=last, continuity=w)
-    assert starts[0] is None and torch.equal(starts[1], last)
 
 
 def test_a_plan_that_keeps_the_car_going_is_kept_before_one_that_only_passes_by_stopping():
@@ -403,9 +367,8 @@ def test_a_plan_that_keeps_the_car_going_is_kept_before_one_that_only_passes_by_
     family = recovery_plans(15, (0.0,), (-1.0,), phased=((0.6, 6, -1.0),))  # stand still; pull away, then stop
 
     def plan(**kw):
-        return certified_plan(PlanRequest(brake, None, stopped, straight_road(), BicycleModel(), 1.0, None, PAPER,
-                                          DDPMSampler(), candidates=4, recoveries=family,
-                                          generator=torch.Generator().manual_seed(0), **kw))
+        return certified_plan(request(brake, stopped, 1.0, None, PAPER, candidates=4, recoveries=family,
+                                      generator=torch.Generator().manual_seed(0), **kw))
     stays = plan()
     assert stays.safe and not stays.recovery  # no preference: the copilot's safe stand-still
     goes = plan(pull_away=8.0)

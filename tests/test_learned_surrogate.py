@@ -15,6 +15,7 @@ from dsafe_agents.learned_surrogate import (
     yaw_rate,
 )
 from dsafe_agents.recovery import steps_to_unrecoverable
+from dsafe_agents.risk import MarginConfig
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.trigger import RecoverySettings, Situation, TriggerConfig
 from dsafe_env.kinematics import BicycleParams, bicycle_rollout
@@ -100,13 +101,13 @@ def test_the_check_rolls_its_manoeuvres_through_the_named_surrogate(tmp_path):
     LearnedSurrogate(16).save(tmp_path / "s.pt")
     cert, dyn = straight_road(), BicycleModel()
     state, prev = np.array([0.0, 2.0, 0.3, 20.0, 0.0]), np.array([0.0, 2.0, 0.29, 20.0, 0.0])
-    rec = RecoverySettings(lookahead=3, margin=0.5, margin_per_speed=None, surrogate=str(tmp_path / "s.pt"),
-                           steers=STEERS, longitudinals=LONGS)
-    trig = TriggerConfig(kind="recoverability", consecutive=1, warmup=0, auto=True, recovery=rec).build()
+    rec = RecoverySettings(lookahead=3, surrogate=str(tmp_path / "s.pt"), steers=STEERS, longitudinals=LONGS)
+    margin = MarginConfig(clearance=0.5)
+    trig = TriggerConfig(kind="recoverability", auto=True, recovery=rec).build(margin)
     result = trig.assess(Situation(0, state, np.array([0.0, 0.5]), None, None, cert, dyn, prev_state=prev))
     bound = LearnedSurrogate.named(rec.surrogate).bind(cert, yaw_rate(prev, state))
-    held = steps_to_unrecoverable(cert, bound, state, [0.0, 0.5], rec.manoeuvres(), max_held=3, margin=0.5,
-                                  margin_per_unit=rec.margin_per_unit)[0]
+    held = steps_to_unrecoverable(cert, bound, state, [0.0, 0.5], rec.manoeuvres(), max_held=3, margin=margin,
+                                  substeps=rec.substeps, pull_away=rec.pull_away)[0]
     assert result.fire == (held >= 0)
     assert rec.check_dynamics(dyn, cert, state, prev).model is bound.model
     assert RecoverySettings(surrogate=None).check_dynamics(dyn, cert, state, prev) is dyn

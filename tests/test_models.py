@@ -295,10 +295,10 @@ def test_onnx_inference_is_close_to_eager_and_rebuilt_when_enabled_again(copilot
         assert torch.equal(copilot.predict_noise(cond, x, 3), copilot.unet(x, 3, cond.repeat_interleave(3, 0)))
     copilot.enable_jit(False)
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # as if it were not installed
-    with pytest.raises(ImportError, match="runtime.onnx=false"):
+    with pytest.raises(ImportError, match="runtime.backend=jit"):
         copilot.enable_jit(onnx=True)
-    with pytest.raises(ValueError, match="runtime.onnx"):
-        RuntimeConfig(onnx="yes")
+    with pytest.raises(ValueError, match="runtime.backend must be one of"):
+        RuntimeConfig(backend="yes")
 
 
 def test_onnx_sessions_are_shared_only_by_the_same_weights_and_plan_shape():

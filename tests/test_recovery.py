@@ -6,12 +6,17 @@ import torch
 from test_guidance import STATE, straight_road
 
 from dsafe_agents.recovery import held_then_recover, recovery_plans, steps_to_unrecoverable
-from dsafe_agents.risk import error_margin, speed_margin
+from dsafe_agents.risk import MarginConfig, error_margin
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.trigger import RecoverabilityTrigger, RecoverySettings, Situation, TriggerConfig, recovery_score
 from dsafe_env.certificate import SafetyCertificate
 
 MANOEUVRES = recovery_plans(15, (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0))
+
+
+def margin(clearance: float = 1.0, per_unit: float | None = None) -> MarginConfig:
+    """A ``margin`` section of ``clearance`` world units (growing by ``per_unit`` per unit of path)."""
+    return MarginConfig(clearance=clearance, per_unit=per_unit, hinge=None, risk=0.0)
 
 
 def blocked_road(res=0.5):
@@ -37,25 +42,25 @@ def test_the_manoeuvres_and_the_held_plans_are_laid_out_as_documented():
 def test_a_car_heading_off_the_road_becomes_unrecoverable_after_a_few_held_steps():
     cert, dyn = straight_road(), BicycleModel()
     states = torch.stack([STATE, torch.tensor([0.0, 0.0, 0.5, 25.0, 0.0]), torch.tensor([0.0, 4.0, 1.2, 25.0, 0.0])])
-    held = steps_to_unrecoverable(cert, dyn, states, [[0.0, 0.5]] * 3, MANOEUVRES, max_held=10, margin=1.0)
+    held = steps_to_unrecoverable(cert, dyn, states, [[0.0, 0.5]] * 3, MANOEUVRES, max_held=10, margin=margin())
     assert held[0] == -1  # straight down the middle: always recoverable
     assert 1 <= held[1] <= 10  # heading out at 0.5 rad: a few held steps leave no way back
     assert held[2] == 0  # at the edge, pointing out: unrecoverable now
-    single = steps_to_unrecoverable(cert, dyn, states[1], [0.0, 0.5], MANOEUVRES, max_held=10, margin=1.0)
+    single = steps_to_unrecoverable(cert, dyn, states[1], [0.0, 0.5], MANOEUVRES, max_held=10, margin=margin())
     assert single.tolist() == [held[1]]  # one situation without the batch axis: the same rule
     braking = recovery_plans(15, (0.0,), (-1.0,))  # only "brake straight": fewer ways out, unrecoverable sooner
-    assert steps_to_unrecoverable(cert, dyn, states[1], [0.0, 0.5], braking, max_held=10, margin=1.0)[0] <= held[1]
+    assert steps_to_unrecoverable(cert, dyn, states[1], [0.0, 0.5], braking, max_held=10, margin=margin())[0] <= held[1]
 
 
 def test_the_recoverability_trigger_fires_within_its_lookahead_and_its_score_decides_the_handback():
     cert, dyn = straight_road(), BicycleModel()
     heading_out = np.array([0.0, 0.0, 0.5, 25.0, 0.0], np.float32)
-    held = int(steps_to_unrecoverable(cert, dyn, heading_out, [0.0, 0.5], MANOEUVRES, max_held=10, margin=1.0)[0])
+    held = int(steps_to_unrecoverable(cert, dyn, heading_out, [0.0, 0.5], MANOEUVRES, max_held=10, margin=margin())[0])
     steers, longs = (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0)
     for lookahead, fires in ((held - 1, False), (held, True)):
-        recovery = RecoverySettings(lookahead=lookahead, margin=1.0, horizon=15, steers=steers, longitudinals=longs,
+        recovery = RecoverySettings(lookahead=lookahead, horizon=15, steers=steers, longitudinals=longs,
                                     phased=(), pull_away=None)
-        trig = TriggerConfig(kind="recoverability", consecutive=1, warmup=0, auto=True, recovery=recovery).build()
+        trig = TriggerConfig(kind="recoverability", auto=True, recovery=recovery).build(margin())
         assert isinstance(trig, RecoverabilityTrigger) and not trig.needs_intent
         res = trig.assess(Situation(0, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn))
         assert res.fire == fires and res.score == pytest.approx(recovery_score(held, lookahead))
@@ -69,34 +74,13 @@ def test_a_margin_that_grows_with_the_path_lets_a_stopped_car_leave_the_edge_and
     cert, dyn = straight_road(), BicycleModel()
     stopped = torch.tensor([0.0, 3.5, 0.6, 0.0, 0.0])  # 1.5 units from the edge, facing it, at a standstill
     go = [0.0, 0.65]  # the driver pulls away
-    constant = steps_to_unrecoverable(cert, dyn, stopped, go, MANOEUVRES, max_held=2, margin=1.0)[0]
-    scaled = steps_to_unrecoverable(cert, dyn, stopped, go, MANOEUVRES, max_held=2, margin=1.0, margin_per_unit=0.17)
+    constant = steps_to_unrecoverable(cert, dyn, stopped, go, MANOEUVRES, max_held=2, margin=margin())[0]
+    scaled = steps_to_unrecoverable(cert, dyn, stopped, go, MANOEUVRES, max_held=2, margin=margin(1.0, 0.17))
     assert constant == 2 and scaled[0] == -1  # the constant margin would keep the car braking there for good
     fast = torch.tensor([0.0, 0.0, 0.5, 25.0, 0.0])
-    verdicts = [steps_to_unrecoverable(cert, dyn, fast, [0.0, 0.5], MANOEUVRES, max_held=10, margin=1.0,
-                                       margin_per_unit=p)[0] for p in (None, 0.17)]
+    verdicts = [steps_to_unrecoverable(cert, dyn, fast, [0.0, 0.5], MANOEUVRES, max_held=10,
+                                       margin=margin(1.0, p))[0] for p in (None, 0.17)]
     assert verdicts[0] == verdicts[1] >= 1  # at speed the rollout covers enough ground for the whole margin
-
-
-def test_a_margin_that_grows_with_speed_fires_earlier_at_speed_and_changes_nothing_below_its_knee():
-    np.testing.assert_allclose(speed_margin(1.0, torch.tensor([0.0, 40.0, 50.0, 60.0]), 0.1, 40.0),
-                               [1.0, 1.0, 2.0, 3.0])
-    np.testing.assert_allclose(speed_margin(1.0, torch.tensor([60.0]), None, 40.0), [1.0])
-    line = torch.stack([torch.arange(1, 11, dtype=torch.float32), torch.zeros(10)], dim=-1)
-    caps = torch.tensor([[1.0], [3.0]])  # one cap per rollout
-    np.testing.assert_allclose(error_margin(torch.stack([line, line]), torch.zeros(2, 2), caps, 0.2),
-                               [[1.0] * 10, [2.0] * 10])  # 10 units of path: min(0.2 * 10, cap)
-    cert, dyn = straight_road(), BicycleModel()
-    states = torch.tensor([[0.0, 0.0, 0.5, 25.0, 0.0], [0.0, 0.0, 0.5, 50.0, 0.0]])  # heading out, slow and fast
-    command = [[0.0, 0.5]] * 2
-
-    def held(**speed):
-        return steps_to_unrecoverable(cert, dyn, states, command, MANOEUVRES, max_held=10, margin=1.0,
-                                      margin_per_unit=0.17, **speed)
-
-    plain, grown = held(), held(margin_per_speed=0.1, margin_speed=40.0)
-    assert grown[0] == plain[0]  # below the knee: the same verdict
-    assert 0 <= grown[1] < plain[1]  # at 50 units/s the larger margin runs out of held steps sooner
 
 
 def test_the_error_margin_grows_with_the_path_covered_up_to_the_margin():
@@ -105,16 +89,20 @@ def test_the_error_margin_grows_with_the_path_covered_up_to_the_margin():
     np.testing.assert_allclose(m, [[1.0] * 10, [0.2] * 10], rtol=1e-6)  # 10 units of path, then 2
     np.testing.assert_allclose(error_margin(line, torch.zeros(2), 0.5, 0.1), np.full(10, 0.5))  # capped
     np.testing.assert_allclose(error_margin(line, torch.zeros(2), 1.5, None), np.full(10, 1.5))
-    with pytest.raises(ValueError, match="trigger.recovery.margin_per_unit"):
-        RecoverySettings(margin_per_unit=-0.1)
+    with pytest.raises(ValueError, match="margin.per_unit"):
+        MarginConfig(per_unit=-0.1)
+    np.testing.assert_allclose(margin(1.5, 0.1).along(line, torch.zeros(2)), error_margin(line, torch.zeros(2), 1.5,
+                                                                                          0.1))
 
 
 def test_recovery_settings_are_bounded_by_name():
-    for name, value in (("lookahead", -1), ("lookahead", 1000), ("margin", -1.0), ("horizon", 0),
-                        ("steers", (2.0,)), ("longitudinals", ()), ("margin_per_speed", -0.1),
-                        ("margin_per_speed", True), ("margin_speed", -1.0), ("margin_speed", "fast")):
+    for name, value in (("lookahead", -1), ("lookahead", 1000), ("horizon", 0), ("steers", (2.0,)),
+                        ("longitudinals", ()), ("pull_away", -1.0), ("substeps", 0)):
         with pytest.raises(ValueError, match=f"trigger.recovery.{name}"):
             RecoverySettings(**{name: value})
+    for name, value in (("clearance", -1.0), ("clearance", True), ("hinge", 1000.0), ("risk", "far")):
+        with pytest.raises(ValueError, match=f"margin.{name}"):
+            MarginConfig(**{name: value})
 
 
 def test_the_phased_profiles_hold_one_command_for_a_few_steps_then_another():
@@ -154,10 +142,11 @@ def test_a_car_that_could_only_stop_in_front_of_an_obstacle_is_unrecoverable_soo
     cert, dyn = blocked_road(), BicycleModel()
     family = recovery_plans(15, (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0))
     towards = torch.tensor([-15.0, 0.0, 0.0, 20.0, 0.0])  # 37 units before the block, 20 units/s
-    any_way = steps_to_unrecoverable(cert, dyn, towards, [0.0, 0.5], family, max_held=30, margin=0.3)[0]
-    stuck = steps_to_unrecoverable(cert, dyn, towards, [0.0, 0.5], family, max_held=30, margin=0.3, pull_away=8.0)[0]
+    any_way = steps_to_unrecoverable(cert, dyn, towards, [0.0, 0.5], family, max_held=30, margin=margin(0.3))[0]
+    stuck = steps_to_unrecoverable(cert, dyn, towards, [0.0, 0.5], family, max_held=30, margin=margin(0.3),
+                                   pull_away=8.0)[0]
     assert 0 <= stuck < any_way  # stopping right in front of the block no longer counts as a way out
-    middle = steps_to_unrecoverable(straight_road(), dyn, STATE, [0.0, 0.5], family, max_held=10, margin=1.0,
+    middle = steps_to_unrecoverable(straight_road(), dyn, STATE, [0.0, 0.5], family, max_held=10, margin=margin(),
                                     pull_away=8.0)[0]
     assert middle == -1  # down an open road the car can always drive on
 
@@ -165,11 +154,11 @@ def test_a_car_that_could_only_stop_in_front_of_an_obstacle_is_unrecoverable_soo
 def test_the_hand_back_judges_the_humans_command_over_the_release_lookahead():
     cert, dyn = straight_road(), BicycleModel()
     heading_out = np.array([0.0, 0.0, 0.5, 25.0, 0.0], np.float32)
-    held = int(steps_to_unrecoverable(cert, dyn, heading_out, [0.0, 0.5], MANOEUVRES, max_held=10, margin=1.0)[0])
+    held = int(steps_to_unrecoverable(cert, dyn, heading_out, [0.0, 0.5], MANOEUVRES, max_held=10, margin=margin())[0])
     steers, longs = (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0)
-    recovery = RecoverySettings(lookahead=held - 1, release_lookahead=held + 2, margin=1.0, horizon=15, steers=steers,
+    recovery = RecoverySettings(lookahead=held - 1, release_lookahead=held + 2, horizon=15, steers=steers,
                                 longitudinals=longs, phased=(), pull_away=None)
-    trig = TriggerConfig(kind="recoverability", consecutive=1, warmup=0, auto=True, recovery=recovery).build()
+    trig = TriggerConfig(kind="recoverability", auto=True, recovery=recovery).build(margin())
     human = Situation(0, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn)
     assisting = Situation(0, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn, assisting=True)
     assert trig.assess(human).score == 0.0 and not trig.assess(human).fire  # beyond the firing lookahead: calm

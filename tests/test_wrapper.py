@@ -20,14 +20,12 @@ STRAIGHT_PLAN = torch.tensor([[0.0, 0.2]] * 15)
 
 PINNED = {
     "authority.release_time": 1.0,
-    "trigger.consecutive": 1,  # the scripted plans are risky at once: trigger on the first replan
-    "trigger.warmup": 0,
     # the scripted plans leave the road within 15 steps, and the held-command check would see the scripted
     # human's own command: these tests pin the trigger they are built on (the paper's risk trigger)
     "trigger.kind": "risk",
     "selection.recovery": False,
     "trigger.risk.horizon": 15,
-    "trigger.risk.margin": 0.0,
+    "margin.risk": 0.0,
     "trigger.risk.inaction": False,
     "t_exec": 2,  # the step indices below assume a replan every 2 steps over a 4-replan ramp
     "authority.ramp_replans": 4,
@@ -36,7 +34,7 @@ PINNED = {
 
 
 def wrapped(method="diffusion_safe", evaluator=None, copilot=None, **overrides):
-    """A wrapper around the fakes; ``overrides`` by dotted name with ``__`` for the dot (``trigger__warmup=5``)."""
+    """A wrapper around the fakes; ``overrides`` by dotted name, ``__`` for the dot (``trigger__risk__samples=5``)."""
     dotted = {k.replace("__", "."): v for k, v in overrides.items()}
     config = SharedAutonomyConfig().override({**PINNED, "method": method, **dotted})
     return SharedAutonomyWrapper(
@@ -182,7 +180,7 @@ def test_the_human_plan_comes_from_intent_samples_unless_the_trigger_draws_its_o
     drawn = []
     sample = ev.sample
     ev.sample = lambda *a, n=15, **kw: drawn.append(n) or sample(*a, n=n, **kw)
-    env = wrapped(evaluator=ev, trigger__kind=kind, trigger__num_samples=9, selection__intent_samples=3)
+    env = wrapped(evaluator=ev, trigger__kind=kind, trigger__risk__samples=9, selection__intent_samples=3)
     trace = run(env, 12, on_step=lambda t, e: e.request_takeover() if t == 0 else None)
     handing_over = [i for i in trace if i["assist"]["phase"] == "handover"]
     assert handing_over and all(i["assist"]["human_plan"] is not None for i in handing_over)
@@ -191,11 +189,11 @@ def test_the_human_plan_comes_from_intent_samples_unless_the_trigger_draws_its_o
 
 def test_config_validation_names_the_field_its_value_and_the_range():
     for name, value in [("method", "blend"), ("authority.rho_min", 1.5), ("t_exec", 0), ("trigger.risk.threshold", 1.0),
-                        ("trigger.num_samples", 0), ("trigger.num_samples", 10**7), ("authority.handback", "slow"),
-                        ("authority.release_time", 0), ("selection.continuity", -1.0), ("selection.anchor_fade", 0),
+                        ("trigger.risk.samples", 0), ("trigger.risk.samples", 10**7), ("authority.handback", "slow"),
+                        ("authority.release_time", 0), ("margin.clearance", -1.0), ("selection.anchor_fade", 0),
                         ("selection.anchor_fade", 2.5), ("sampler.steps", 10**6), ("trigger.risk.horizon", 10**6),
-                        ("selection.candidates", 0), ("seed", -1), ("runtime.jit", "no"),
-                        ("selection.candidates", 0), ("selection.intent_samples", 0), ("trigger.warmup", -1)]:
+                        ("selection.candidates", 0), ("seed", -1), ("runtime.backend", "no"),
+                        ("selection.candidates", 0), ("selection.intent_samples", 0), ("margin.per_unit", -1)]:
         with pytest.raises(ValueError, match=re.escape(name) + ".*got"):
             SharedAutonomyConfig().override({name: value})
 
@@ -214,7 +212,7 @@ def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to(tiny_
     ev, cp = tiny_models(8, 6, steps=4)
     settings = {"trigger.risk.threshold": 0.01, "trigger.risk.horizon": None}
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
-                                config=SharedAutonomyConfig().override({**settings, "runtime.onnx": False}))
+                                config=SharedAutonomyConfig().override({**settings, "runtime.backend": "jit"}))
     # traced at construction for the shapes the replans use: the evaluator's samples for the human plan (the shipped
     # trigger draws none itself), the copilot's candidates
     intents = SharedAutonomyConfig().selection.intent_samples
@@ -223,15 +221,15 @@ def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to(tiny_
     traced = run(env, 6, seed=3, on_step=takeover)
     assert len(ev._jit) == 1 and len(cp._jit) == 1  # the replans used those traces, no other shape
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
-                                config=SharedAutonomyConfig().override({**settings, "runtime.jit": False,
-                                                                        "runtime.onnx": False}))
+                                config=SharedAutonomyConfig().override({**settings, "runtime.backend": "eager"}))
     assert ev._jit is None and cp._jit is None
     eager = run(env, 6, seed=3, on_step=takeover)
     assert [i["executed_action"].tolist() for i in traced] == [i["executed_action"].tolist() for i in eager]
     # the shipped runtime: one onnxruntime session per model, for every batch size
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
                                 config=SharedAutonomyConfig().override(settings))
-    assert SharedAutonomyConfig().runtime.onnx and list(ev._jit) == list(cp._jit) == [("onnx", torch.float32)]
+    assert SharedAutonomyConfig().runtime.backend == "onnx"
+    assert list(ev._jit) == list(cp._jit) == [("onnx", torch.float32)]
     shipped = run(env, 6, seed=3, on_step=takeover)
     assert [i["assist"]["active"] for i in shipped] == [i["assist"]["active"] for i in eager]
     assert list(ev._jit) == list(cp._jit) == [("onnx", torch.float32)]
@@ -289,12 +287,11 @@ def test_sb3_agent_learns_under_assist(tmp_path, capsys, tiny_models):
     assert out.exists() and "copilot active" in capsys.readouterr().out
 
 
-def test_trigger_debounce_and_warmup():
+def test_the_trigger_fires_at_the_first_risky_replan_unless_auto_is_off():
     brake = GaussianCopilot(torch.tensor([[0.0, -1.0]] * 15), s=0.05, K=10)
-    first = lambda trace: next(t for t, i in enumerate(trace) if i["assist"]["triggered"])  # noqa: E731
-    assert first(run(wrapped(copilot=brake), 8)) == 0
-    assert first(run(wrapped(copilot=brake, trigger__consecutive=2), 8)) == 2  # the second risky replan in a row
-    assert first(run(wrapped(copilot=brake, trigger__warmup=5), 10)) == 6  # the first replan after the warm-up
+    fired = lambda trace: [t for t, i in enumerate(trace) if i["assist"]["triggered"]]  # noqa: E731
+    assert fired(run(wrapped(copilot=brake), 8))[0] == 0
+    assert fired(run(wrapped(copilot=brake, trigger__auto=False), 8)) == []
 
 
 def test_human_plan_is_anchored_on_the_human_command():
@@ -352,24 +349,6 @@ def test_a_plan_escalated_to_full_authority_does_not_undo_a_hand_back(monkeypatc
     phases = [i["assist"]["phase"] for i in run(env, 40, on_step=lambda t, e: t == 0 and e.request_takeover())]
     assert "copilot" in phases and "handback" in phases
     assert phases[-1] == "human" and phases.index("human", phases.index("handback")) > phases.index("handback")
-
-
-def test_a_hard_switch_chooses_its_first_plan_without_the_humans_last_action(monkeypatch):
-    import dsafe_agents.controller.controller as controller_module
-
-    seen = []
-    real = controller_module.certified_plan
-
-    def spy(request):
-        seen.append(request.continuity)  # the weight of the jump from the last action in the choice
-        return real(request)
-
-    monkeypatch.setattr(controller_module, "certified_plan", spy)
-    run(wrapped("hard_switch", selection__continuity=2.5, t_exec=1), 3)
-    assert seen == [0.0, 2.5, 2.5]  # the switch ignores the human; the copilot's own plans stay continuous
-    seen.clear()
-    run(wrapped("diffusion_safe", selection__continuity=2.5, t_exec=1), 3)
-    assert seen == [2.5, 2.5, 2.5]
 
 
 def test_each_method_plans_with_its_own_guidance_and_selection():

@@ -3,20 +3,21 @@
 ```python
 from dsafe_agents import SharedAutonomyConfig
 cfg = SharedAutonomyConfig()                                   # the shipped behaviour
-cfg = cfg.override({"trigger.risk.threshold": 0.5, "authority.rho_min": 0.2})
+cfg = cfg.override({"authority.rho_min": 0.2, "margin.clearance": 0.4})
 cfg.to_dict()                                                  # what a run writes as config.json
 ```
 
-The same dotted names work on the command line (``--set trigger.risk.threshold=0.5``). Every default is read
+The same dotted names work on the command line (``--set authority.rho_min=0.2``). Every default is read
 from ``dsafe_agents/defaults/config.json``, which ``dsafe ship`` writes with the models it ships;
 ``dsafe config`` prints the resolved tree.
 
-Sections: ``trigger`` (when assistance starts, :mod:`dsafe_agents.trigger`), ``authority`` (the ρ ramp
-and hand-back, :mod:`~dsafe_agents.controller.authority`), ``guidance`` (the copilot's guidance terms,
-:mod:`dsafe_agents.guidance`), ``selection`` (the human plan and the certified copilot plan,
-:mod:`~dsafe_agents.controller.selection`), ``sampler`` (the reverse chain,
-:mod:`dsafe_agents.diffusion.sampler`), ``runtime`` (how the decision is computed, not what it is) and ``models``
-(which shipped checkpoints a loop without models of its own loads).
+Sections: ``trigger`` (when assistance starts, :mod:`dsafe_agents.trigger`), ``margin`` (how far inside the safe set
+the trigger's check, the plan selection and the guidance stay, :class:`~dsafe_agents.risk.MarginConfig`),
+``authority`` (the ρ ramp and hand-back, :mod:`~dsafe_agents.controller.authority`), ``guidance`` (the copilot's
+guidance terms, :mod:`dsafe_agents.guidance`), ``selection`` (the human plan and the certified copilot plan,
+:mod:`~dsafe_agents.controller.selection`), ``sampler`` (the reverse chain, :mod:`dsafe_agents.diffusion.sampler`),
+``runtime`` (how the decision is computed, not what it is) and ``models`` (which shipped checkpoints a loop without
+models of its own loads).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from dsafe_agents.devices import check_device
 from dsafe_agents.diffusion.sampler import SamplerConfig
 from dsafe_agents.guidance import GuidanceConfig
 from dsafe_agents.policies import SHIPPED_CHECKPOINTS, check_shipped_name, load_default_models
+from dsafe_agents.risk import MarginConfig
 from dsafe_agents.trigger import TriggerConfig
 
 MAX_T_EXEC = 100  # steps; the copilot's own plan horizon bounds it further
@@ -41,6 +43,7 @@ MAX_SEED = 2**63 - 1
 
 
 MAX_THREADS = 256
+BACKENDS = ("eager", "jit", "onnx")  # how the U-Nets run at inference (RuntimeConfig.backend)
 
 
 @dataclass(frozen=True)
@@ -74,30 +77,27 @@ class RuntimeConfig:
     """The ``runtime`` section: how a decision is computed (the same decision either way).
 
     Attributes:
-        jit: run the evaluator's and the copilot's U-Nets through :mod:`torch.jit` traces at inference
-            (``DiffusionPolicy.enable_jit``): the same numbers as eager mode, less Python overhead per call.
+        backend: how the evaluator's and the copilot's U-Nets run at inference (``DiffusionPolicy.enable_jit``):
+            ``eager`` (torch modules), ``jit`` (:mod:`torch.jit` traces: the same numbers as eager mode, less Python
+            overhead per call) or ``onnx`` (onnxruntime on the CPU, the shipped setting, 2-3× faster than the traces
+            here; outputs agree with torch's to about 1e-6, not to the bit; ``dsafe_agents/diffusion/unet_onnx.py``).
+            Networks placed on another device than the CPU run the traces there under ``onnx``.
         threads: torch threads a decision runs on, 1..256 (torch's process-wide setting is restored after it);
             ``None`` leaves torch's setting alone. One thread is the fastest for these small networks, and
             several threads slow a decision down badly when the machine has other work (``docs/performance.md``).
-        onnx: run those inference-time U-Net calls through onnxruntime instead of the traces, on the CPU (the
-            shipped setting, 2-3× faster than the traces here; the outputs agree with torch's to about 1e-6, not
-            to the bit; ``dsafe_agents/diffusion/unet_onnx.py``). Used whether or not ``jit`` is on; networks
-            placed on another device run the traces there. False: the torch path alone.
         device: where the networks of a decision run: ``cpu``, ``auto`` (the GPU where torch sees one),
             ``cuda`` or ``cuda:N`` (``DiffusionPolicy.place_networks``). Everything else of a decision stays on
             the CPU.
     """
 
-    jit: bool = shipped_field("runtime.jit")
+    backend: str = shipped_field("runtime.backend")
     threads: int | None = shipped_field("runtime.threads")
-    onnx: bool = shipped_field("runtime.onnx")
     device: str = shipped_field("runtime.device")
 
     def __post_init__(self) -> None:
         check_device(self.device, "runtime.device")
-        for name in ("jit", "onnx"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"runtime.{name} must be true or false, got {getattr(self, name)!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"runtime.backend must be one of {BACKENDS}, got {self.backend!r}")
         t = self.threads
         if t is not None and (isinstance(t, bool) or not isinstance(t, int) or not 1 <= t <= MAX_THREADS):
             raise ValueError(f"runtime.threads must be an integer in 1..{MAX_THREADS} or null, got {t!r}")
@@ -111,13 +111,14 @@ class SharedAutonomyConfig:
         method: a name of :data:`~dsafe_agents.controller.methods.METHODS` (``diffusion_safe`` is the paper's).
         t_exec: steps executed between two replanning instants, 1..100 and at most the copilot's t_pred.
         seed: seed of the decision's random draws when ``reset`` gets no seed (0 .. 2**63 - 1).
-        trigger, authority, guidance, selection, sampler, runtime, models: the sections.
+        trigger, margin, authority, guidance, selection, sampler, runtime, models: the sections.
     """
 
     method: str = shipped_field("method")
     t_exec: int = shipped_field("t_exec")
     seed: int = shipped_field("seed")
     trigger: TriggerConfig = field(default_factory=TriggerConfig)
+    margin: MarginConfig = field(default_factory=MarginConfig)
     authority: AuthorityConfig = field(default_factory=AuthorityConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
@@ -134,14 +135,15 @@ class SharedAutonomyConfig:
         s = self.seed
         if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= MAX_SEED:
             raise ValueError(f"seed must be an integer in 0..2**63-1, got {s!r}")
-        for name, cls in (("trigger", TriggerConfig), ("authority", AuthorityConfig), ("guidance", GuidanceConfig),
+        for name, cls in (("trigger", TriggerConfig), ("margin", MarginConfig), ("authority", AuthorityConfig),
+                          ("guidance", GuidanceConfig),
                           ("selection", SelectionConfig), ("sampler", SamplerConfig), ("runtime", RuntimeConfig),
                           ("models", ModelsConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ValueError(f"{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
 
     def override(self, overrides: Mapping[str, Any]) -> SharedAutonomyConfig:
-        """A copy with the dotted fields of ``overrides`` replaced, e.g. ``{"trigger.risk.threshold": 0.5}``."""
+        """A copy with the dotted fields of ``overrides`` replaced, e.g. ``{"authority.rho_min": 0.2}``."""
         return configuration.with_overrides(self, overrides)
 
     def to_dict(self) -> dict[str, Any]:

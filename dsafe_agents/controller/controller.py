@@ -82,7 +82,7 @@ class SharedAutonomyController:
         if cfg.t_exec > int(copilot.config.t_pred):
             raise ValueError(f"t_exec={cfg.t_exec} exceeds the copilot's plan horizon t_pred={copilot.config.t_pred}")
         self.method = make_method(cfg.method)
-        self.trigger = cfg.trigger.build()
+        self.trigger = cfg.trigger.build(cfg.margin)
         self.trigger.check_models(evaluator)
         self.authority = self.method.schedule(cfg.authority, cfg.t_exec)
         self.guidance = self.method.guidance(cfg.guidance)
@@ -95,7 +95,7 @@ class SharedAutonomyController:
         self._generator = torch.Generator()
         self.fallbacks = 0
         self.place_networks(cfg.runtime.device)
-        self.set_jit(cfg.runtime.jit or cfg.runtime.onnx, onnx=cfg.runtime.onnx)
+        self.set_backend(cfg.runtime.backend)
         warm_up_rollout()  # the compiled F_hat and certificate loops, before the first decision
         warm_up_certificate()
         self.certificate: Any = None
@@ -119,20 +119,20 @@ class SharedAutonomyController:
             if hasattr(model, "place_networks"):
                 model.place_networks(target)
 
-    def set_jit(self, enabled: bool, *, onnx: bool = False) -> None:
-        """Run the models' U-Nets through jit traces, or onnxruntime with ``onnx`` (``DiffusionPolicy.enable_jit``),
-        or eagerly.
+    def set_backend(self, backend: str) -> None:
+        """Run the models' U-Nets eagerly, through jit traces or through onnxruntime (``runtime.backend``,
+        ``DiffusionPolicy.enable_jit``).
 
-        When enabled, the shapes the replans use (the evaluator's samples: the trigger's N, or
+        Past ``eager``, the shapes the replans use (the evaluator's samples: the trigger's N, or
         ``selection.intent_samples`` when the trigger draws none; the copilot's candidates) are traced
         now: the first handover is when a traced call's start-up cost would hurt. Models without jit support
         are left alone.
         """
         with torch_threads(self.config.runtime.threads):  # an onnxruntime session takes the decision's threads
-            intents = self.config.trigger.num_samples if self.trigger.needs_intent else self.selection.intent_samples
+            intents = self.config.trigger.samples or self.selection.intent_samples
             for model, batch in ((self.evaluator, intents), (self.copilot, self.selection.candidates)):
                 if hasattr(model, "enable_jit"):
-                    model.enable_jit(enabled, onnx=onnx)
+                    model.enable_jit(backend != "eager", onnx=backend == "onnx")
                 if hasattr(model, "warm_up_jit"):
                     model.warm_up_jit(batch)
 
@@ -216,7 +216,7 @@ class SharedAutonomyController:
         fallback, intent = None, None
         try:
             if self.trigger.needs_intent:
-                intent = self._sample_intent(a_h, self.config.trigger.num_samples)
+                intent = self._sample_intent(a_h, self.config.trigger.samples)
             fire = self._assess(a_h, intent)
         except Exception as e:  # a model failure must never stop the car safely being driven
             fallback = f"evaluator: {type(e).__name__}: {e}"
@@ -269,10 +269,8 @@ class SharedAutonomyController:
         request = PlanRequest(
             self.copilot, w, state, self.certificate, self.dynamics, rho,
             None if rho >= 1.0 else torch.as_tensor(self._human_plan), self.guidance, self.samplers["copilot"],
-            candidates=sel.candidates, margin=rec.margin, margin_per_unit=rec.margin_per_unit,
-            escalate=sel.escalate,
-            continuity=self.method.continuity(sel, switching=self._plan is None), prev_action=self._prev_executed,
-            recoveries=self._recoveries, generator=self._generator,
+            sel, self.config.margin, prev_action=self._prev_executed, recoveries=self._recoveries,
+            generator=self._generator,
             check=rec.check_dynamics(self.dynamics, self.certificate, state, self._prev_state()),
             substeps=rec.substeps, pull_away=rec.pull_away,
         )

@@ -3,8 +3,7 @@
 * ``diffusion_safe``: guided copilot + partial diffusion with the ρ ramp (the paper's method);
 * ``no_guidance``: the same with the copilot's prior alone (λ0 = 0, no smoothness; one candidate, no
   certificate);
-* ``hard_switch``: ρ jumps 0 → 1 at the trigger and back at the release; its first plan is chosen without
-  the jump from the human's last action, later ones continue its own;
+* ``hard_switch``: ρ jumps 0 → 1 at the trigger and back at the release;
 * ``simple_blend``: ``a = k a^H + (1 - k) a^C``, the guided copilot's action at ρ = 1, ``k = 1 - ρ``
   falling over the ramp;
 * ``human_only``: the human drives; the trigger still scores and reports when assistance would have come;
@@ -58,13 +57,6 @@ class Method:
         """The plan selection this method uses."""
         return config if self.escalates else replace(config, escalate=False)
 
-    def continuity(self, config: SelectionConfig, *, switching: bool) -> float:
-        """Weight of the jump from the last executed action in the plan choice.
-
-        ``switching``: no copilot plan is being executed, so the last executed action was the human's.
-        """
-        return config.continuity
-
     def execute(self, human: np.ndarray, copilot: np.ndarray, rho: float) -> np.ndarray:
         """The executed action from the human's command and the copilot plan's action (never a mix here)."""
         return copilot
@@ -95,9 +87,6 @@ class HardSwitch(Method):
     name = "hard_switch"
     schedule_class = InstantSchedule
     partial = False
-
-    def continuity(self, config: SelectionConfig, *, switching: bool) -> float:
-        return 0.0 if switching else config.continuity  # the human's last action is what a hard switch ignores
 
 
 class SimpleBlend(Method):

@@ -8,14 +8,13 @@ it is shifted to start at that command, the shift fading over ``anchor_fade`` st
 
 **The certified copilot plan** (beyond the paper; :func:`certified_plan`). Each replan draws ``candidates`` guided
 plans by partial diffusion (Alg. 1) and checks each with the horizon certificate (Eq. 3) through the recoverability
-check's surrogate and margin (``trigger.recovery``: what the trigger certified is what is executed). Among the
-plans whose rollout clears the margin, those that keep the car going (``trigger.recovery.pull_away``) first, it
-keeps the one closest to the human plan (the least intervention that is safe) or, at ρ = 1, to the candidates' mean
-(the copilot's typical plan, not merely its safest, which would brake), plus ``continuity`` times the jump from the
-action executed last (the step Eq. 15 scores). When no candidate at the ramp's ρ is safe, ``escalate`` tries ρ
-halfway to 1, then ρ = 1; with smoothness or pace guidance, an emergency level (the last ρ again, without those
-terms) comes last, so that a smooth or paced plan is never the reason the car cannot brake. When no level has a
-safe plan, the safest plan of all is kept, the recovery manoeuvres of :mod:`dsafe_agents.recovery` included when
+check's surrogate and the ``margin`` section (what the trigger certified is what is executed). Among the plans whose
+rollout clears the margin, those that keep the car going (``trigger.recovery.pull_away``) first, it keeps the one
+closest to the human plan (the least intervention that is safe) or, at ρ = 1, to the candidates' mean (the copilot's
+typical plan, not merely its safest, which would brake). When no candidate at the ramp's ρ is safe, ``escalate`` tries
+ρ halfway to 1, then ρ = 1; with smoothness or pace guidance, an emergency level (the last ρ again, without those
+terms) comes last, so that a smooth or paced plan is never the reason the car cannot brake. When no level has a safe
+plan, the safest plan of all is kept, the recovery manoeuvres of :mod:`dsafe_agents.recovery` included when
 ``recovery`` is on.
 """
 
@@ -32,7 +31,7 @@ from dsafe_agents.diffusion.sampler import Sampler
 from dsafe_agents.guidance import GuidanceConfig, PaceTerm, SmoothnessTerm, make_guidance
 from dsafe_agents.partial_diffusion import fit_horizon, partial_diffusion
 from dsafe_agents.recovery import moves, room_to_drive_on
-from dsafe_agents.risk import path_length, position_clearance, rollout_poses
+from dsafe_agents.risk import MarginConfig, path_length, position_clearance, rollout_poses
 from dsafe_agents.trigger import MAX_SAMPLES
 
 MAX_CANDIDATES = 256
@@ -49,12 +48,10 @@ class SelectionConfig:
         candidates: guided copilot plans drawn per replan, 1..256 (1 is the paper's single sample).
         intent_samples: evaluator samples drawn per replan for the human plan handed over while ρ < 1, when the
             trigger draws none itself (the recoverability trigger), 1..1024; the risk trigger's
-            ``trigger.num_samples`` serve both. Fewer samples, the same handovers (``docs/results.md``): the
+            ``trigger.risk.samples`` serve both. Fewer samples, the same handovers (``docs/results.md``): the
             plan closest to the command is found among a few.
         escalate: while ρ < 1, raise ρ when no candidate at the ramp's ρ passes the certificate (beyond the
             paper; False: the ramp alone sets ρ).
-        continuity: weight, in the choice among safe candidates, of the jump from the action executed last
-            to a candidate's first action (>= 0 and finite; 0: closeness to the reference plan alone).
         anchor: shift the human plan handed over to start at the human's current command (False: the
             evaluator's sample as is, the paper).
         anchor_fade: steps over which the anchoring shift fades, 1..1000.
@@ -66,7 +63,6 @@ class SelectionConfig:
     candidates: int = shipped_field("selection.candidates")
     intent_samples: int = shipped_field("selection.intent_samples")
     escalate: bool = shipped_field("selection.escalate")
-    continuity: float = shipped_field("selection.continuity")
     anchor: bool = shipped_field("selection.anchor")
     anchor_fade: int = shipped_field("selection.anchor_fade")
     recovery: bool = shipped_field("selection.recovery")
@@ -78,8 +74,6 @@ class SelectionConfig:
         n = self.intent_samples
         if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_SAMPLES:
             raise ValueError(f"selection.intent_samples must be an integer in 1..{MAX_SAMPLES}, got {n!r}")
-        if not 0 <= self.continuity < float("inf"):
-            raise ValueError(f"selection.continuity must be a finite number >= 0, got {self.continuity!r}")
         f = self.anchor_fade
         if isinstance(f, bool) or not isinstance(f, int) or not 1 <= f <= MAX_FADE:
             raise ValueError(f"selection.anchor_fade must be an integer in 1..{MAX_FADE}, got {f!r}")
@@ -115,11 +109,9 @@ class PlanRequest:
         human_plan: the human plan ``(T, 2)`` to partially diffuse (needed when ρ < 1).
         guidance: the guidance section.
         sampler: the reverse chain.
-        candidates: plans drawn per level.
-        margin: world units a kept plan's rollout must stay inside the safe set.
-        margin_per_unit: the margin's growth per world unit of path (None: constant).
-        escalate: try higher ρ when no candidate passes.
-        continuity: weight of the jump from ``prev_action`` in the choice.
+        selection: the selection section (``candidates`` plans per level, ``escalate``).
+        margin: the margin section: a kept plan's rollout stays inside the safe set by it, and ``margin.hinge`` is
+            the guidance's hinge.
         prev_action: the action executed last (None at the start).
         reference: the plan to stay close to at ρ = 1 (None: the candidates' mean, the copilot's typical plan).
         recoveries: recovery manoeuvres ``(B, T, 2)`` scored when no copilot plan passes (None: none).
@@ -141,11 +133,8 @@ class PlanRequest:
     human_plan: torch.Tensor | None
     guidance: GuidanceConfig
     sampler: Sampler
-    candidates: int = 8
-    margin: float = 0.0
-    margin_per_unit: float | None = None
-    escalate: bool = True
-    continuity: float = 0.0
+    selection: SelectionConfig
+    margin: MarginConfig
     prev_action: Any = None
     reference: torch.Tensor | None = None
     recoveries: torch.Tensor | None = None
@@ -162,14 +151,14 @@ class PlanRequest:
             poses = rollout_poses(self.dynamics if self.check is None else self.check, self.state, plans,
                                   self.prev_action)
             pos = poses[..., :2]
-            r, clear = position_clearance(self.certificate, self.state, pos, margin=self.margin,
-                                          per_unit=self.margin_per_unit, substeps=self.substeps)
+            r, clear = position_clearance(self.certificate, self.state, pos, margin=self.margin.clearance,
+                                          per_unit=self.margin.per_unit, substeps=self.substeps)
             state = torch.as_tensor(self.state, dtype=torch.float32)
             path = path_length(pos, state)
             going = torch.ones_like(clear, dtype=torch.bool)
             if self.pull_away is not None:
                 going = moves(path, state[3:5].norm(), plans) & room_to_drive_on(
-                    self.certificate, poses[..., -1, :], self.margin, self.pull_away)
+                    self.certificate, poses[..., -1, :], self.margin.clearance, self.pull_away)
         return (r, clear, going, path) if with_path else (r, clear, going)
 
 
@@ -208,9 +197,8 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
     t_pred = int(q.copilot.config.t_pred)
     cond = q.copilot.encode_condition(q.obs_window)
     guidance = make_guidance(q.guidance, q.certificate, q.dynamics, q.state, q.copilot.unnormalize_actions,
-                             q.copilot.schedule.K, prev_action=q.prev_action,
-                             continue_from=q.prev_action if q.continuity > 0 else None)
-    levels = [(level, False) for level in escalation_levels(q.rho, q.escalate)]
+                             q.copilot.schedule.K, prev_action=q.prev_action, hinge=q.margin.hinge)
+    levels = [(level, False) for level in escalation_levels(q.rho, q.selection.escalate)]
     emergency_guide = guidance.without(EMERGENCY_DROPS)
     if len(emergency_guide.terms) < len(guidance.terms):  # neither smoothness nor pace may keep the car from braking
         levels.append((levels[-1][0], True))
@@ -223,7 +211,7 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
             guide = guidance if level >= 1.0 else guidance.without(PaceTerm)
         human = q.human_plan if level < 1.0 else None
         plans = partial_diffusion(q.copilot, cond, level, human_plan=human, guidance=guide,
-                                  generator=q.generator, n=q.candidates, sampler=q.sampler).detach()
+                                  generator=q.generator, n=q.selection.candidates, sampler=q.sampler).detach()
         finite = torch.isfinite(plans).flatten(1).all(dim=1)
         if not bool(finite.any()):
             raise FloatingPointError("copilot returned a non-finite plan")
@@ -250,7 +238,7 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
 def _choose(plans: torch.Tensor, passing: torch.Tensor, clear: torch.Tensor, reference: torch.Tensor | None,
             q: PlanRequest, t_pred: int) -> int:
     """The index of the passing plan closest to ``reference`` (:func:`choice_cost`), or of the largest clearance."""
-    cost = choice_cost(plans, reference, q.prev_action, q.continuity, t_pred)
+    cost = choice_cost(plans, reference, t_pred)
     if cost is None:
         return int(torch.argmax(torch.where(passing, clear, torch.full_like(clear, -torch.inf))))
     return int(torch.argmin(torch.where(passing, cost, torch.full_like(cost, torch.inf))))
@@ -284,20 +272,11 @@ def _floor(q: PlanRequest, t_pred: int, best: tuple[float, torch.Tensor, float, 
     return CertifiedPlan(best[1], best[2], best[3], False, levels)
 
 
-def choice_cost(
-    plans: torch.Tensor, reference: torch.Tensor | None, prev_action: Any, continuity: float, t_pred: int,
-) -> torch.Tensor | None:
-    """Cost of each candidate ``(n,)`` in :func:`certified_plan`'s choice; ``None``: nothing to compare with.
-
-    The mean action distance to ``reference`` over the plan, plus ``continuity`` times the jump from
-    ``prev_action`` to the plan's first action.
-    """
-    cost = None
-    if reference is not None:
-        ref = fit_horizon(torch.as_tensor(reference, dtype=torch.float32), t_pred)
-        w = torch.ones(t_pred, dtype=plans.dtype)
-        cost = ((plans - ref).norm(dim=-1) * (w / w.sum())).sum(dim=-1)
-    if continuity > 0 and prev_action is not None:
-        jump = (plans[:, 0] - torch.as_tensor(prev_action, dtype=torch.float32).reshape(1, 2)).norm(dim=-1)
-        cost = continuity * jump if cost is None else cost + continuity * jump
-    return cost
+def choice_cost(plans: torch.Tensor, reference: torch.Tensor | None, t_pred: int) -> torch.Tensor | None:
+    """Cost of each candidate ``(n,)`` in :func:`certified_plan`'s choice: the mean action distance to ``reference``
+    over the plan; ``None``: nothing to compare with."""
+    if reference is None:
+        return None
+    ref = fit_horizon(torch.as_tensor(reference, dtype=torch.float32), t_pred)
+    w = torch.ones(t_pred, dtype=plans.dtype)
+    return ((plans - ref).norm(dim=-1) * (w / w.sum())).sum(dim=-1)

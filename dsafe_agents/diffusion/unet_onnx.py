@@ -1,4 +1,4 @@
-"""The ε U-Net's inference-time forward through onnxruntime (``runtime.onnx``, the shipped setting).
+"""The ε U-Net's inference-time forward through onnxruntime (``runtime.backend=onnx``, the shipped setting).
 
 :func:`onnx_unet` exports a :class:`~dsafe_agents.diffusion.unet.ConditionalUnet1D` to ONNX with a free batch
 axis and runs it with onnxruntime on a fixed number of threads. On the shipped models' small tensors it is
@@ -31,7 +31,7 @@ def require_onnxruntime() -> Any:
     try:
         import onnxruntime
     except ImportError as e:
-        raise ImportError(f"runtime.onnx needs onnxruntime: {INSTALL_HINT}, or set runtime.onnx=false") from e
+        raise ImportError(f"runtime.backend=onnx needs onnxruntime: {INSTALL_HINT}, or set runtime.backend=jit") from e
     return onnxruntime
 
 

@@ -34,8 +34,8 @@ from dsafe_agents.evaluation.drives import LEAD_GOAL, DrivesConfig, drive_job, j
 from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
 
 CALIBRATION_DRIVERS = ("expert", "human:careful", "human:average", "human:novice", "human:distracted")
-PAPER_TRIGGER = {"trigger.kind": "risk", "trigger.num_samples": 15, "trigger.consecutive": 1, "trigger.warmup": 0,
-                 "trigger.risk.horizon": None, "trigger.risk.margin": 0.0, "trigger.risk.inaction": False}
+PAPER_TRIGGER = {"trigger.kind": "risk", "trigger.risk.samples": 15, "trigger.risk.horizon": None,
+                 "margin.risk": 0.0, "trigger.risk.inaction": False}
 
 
 @dataclass(frozen=True)
