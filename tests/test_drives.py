@@ -89,3 +89,39 @@ def test_drives_that_needed_help_are_held_to_the_experts_progress():
     assert (s["stalled_drives"], s["stall_s"], s["takeovers_per_taken_drive"]) == (1, pytest.approx(1.5), 1.0)
     table = after_takeover_table([rec])
     assert "| **all** | 1 | 75 % | 30.0 % | 1/1 (100 %) | 1.5 | 1.0 | 2 | 1/2 (50 %) |" in table
+
+
+def test_failure_onset_is_the_last_lapse_or_swerve_in_the_window_before_a_failure_alone():
+    from dsafe_agents.evaluation.drives import ONSET_WINDOW, failure_onset
+    from dsafe_env.kinematics import CONTROL_PERIOD
+
+    window = round(ONSET_WINDOW / CONTROL_PERIOD)
+    events = [(0, "late obstacle 2"), (10, "swerve left"), (70, "lapse 12 steps"), (82, "swerve right")]
+    assert failure_onset(90, events) == 82  # the last event before the failure
+    assert failure_onset(75, events) == 70  # the swerve at 82 came after this failure
+    assert failure_onset(10 + window, events[:2]) == 10 and failure_onset(11 + window, events[:2]) is None
+    assert failure_onset(5, events) is None  # a late obstacle is no onset in time
+    alone = run_record(failure=90, assisted=False)
+    alone["onset_step"] = failure_onset(90, events)
+    timed = join_runs(alone, run_record(takeovers=[85]))
+    assert timed["onset_before_failure_s"] == pytest.approx(0.8) and timed["lead_time_s"] == pytest.approx(0.5)
+    no_event = join_runs(run_record(failure=60, assisted=False), run_record(takeovers=[40]))
+    fine = join_runs(run_record(assisted=False), run_record())
+    assert no_event["onset_before_failure_s"] is None and fine["onset_before_failure_s"] is None
+    s = summarise([timed, no_event, fine])
+    assert (s["failures_with_onset"], s["onset_median_s"]) == (1, pytest.approx(0.8))
+    assert "| 1.2 | 0.8 (1/2) | 100 % |" in drives_table([timed, no_event, fine])  # the lead median, then the onset
+    assert "| 2.0 | – (0/1) |" in drives_table([no_event])  # a failure alone without a lapse or swerve
+
+
+def test_a_drive_alone_records_the_onset_from_the_drivers_events():
+    from dsafe_agents.evaluation.drives import ONSET_WINDOW
+    from dsafe_env.kinematics import CONTROL_PERIOD
+
+    cfg = DrivesConfig(drivers=("human:distracted", "expert"), episodes=1, max_steps=80, workers=1)
+    records = [drive("human:distracted", seed, cfg) for seed in (100_000, 100_001, 100_002)]
+    assert all(r["failure_step"] is not None for r in records)  # the distracted driver leaves these roads alone
+    for r in records:  # each failure follows a lapse or swerve of the driver within the window
+        assert 0 <= (r["failure_step"] - r["onset_step"]) * CONTROL_PERIOD <= ONSET_WINDOW
+    expert = drive("expert", 100_000, cfg)
+    assert expert["failure_step"] is None and expert["onset_step"] is None

@@ -10,6 +10,12 @@ shared-autonomy controller. A *failure* is the first step at which the car leave
   *prevented*; one the assisted drive makes and the driver alone does not is *introduced*;
 * the takeovers (the replans at which assistance was triggered), the first one's *lead time* before the
   unassisted failure, and the steps the copilot held authority (any phase but ``human``);
+* the *failure onset* of a failure alone: how long before it its cause began, when the cause is one of the
+  human driver's logged events (``HumanDriver.events``): the last attention lapse (the last command held)
+  or swerve that started at most ``ONSET_WINDOW`` before the failure. Both start by a coin flip at every
+  step, so nothing before the onset tells that they come: a trigger that reacts to the event can announce
+  such a failure at most the onset ahead. Failures without such an event (a bend taken too fast, a late
+  reaction to an obstacle, steering noise, a driver that logs no events) have none;
 * the progress along the track (the fraction of its tiles visited) alone and assisted, and the expert's
   alone on the same seed over the same steps (the reference a drive that needed help is held to);
 * what happens after a takeover: *stalls* (the car below ``STALL_SPEED`` for ``STALL_TIME`` or more while the
@@ -41,6 +47,8 @@ LEAD_GOAL = 0.5  # s: a failure counts as announced in time when the first takeo
 STALL_SPEED = 1.0  # world units/s: below this the car stands still
 STALL_TIME = 1.0  # s: standing still this long while the copilot holds the car is a stall
 RETAKE_TIME = 1.0  # s: a takeover this soon after a hand-back is a re-take
+ONSET_EVENTS = ("lapse", "swerve")  # the first word of the driver's events that can begin a failure
+ONSET_WINDOW = 3.0  # s: an event that started longer than this before a failure is not its onset
 
 
 @dataclass
@@ -86,6 +94,15 @@ def _failed(info: dict[str, Any]) -> bool:
     return bool(info["sdf"] <= 0 or info["collision"])
 
 
+def failure_onset(failure: int, events: list[tuple[int, str]]) -> int | None:
+    """The step at which the cause of a failure at step ``failure`` began: the last of the driver's ``events``
+    (``(step, text)``, ``HumanDriver.events``) whose text starts with one of ``ONSET_EVENTS`` and which started at
+    most ``ONSET_WINDOW`` before the failure; None when none did."""
+    window = int(round(ONSET_WINDOW / CONTROL_PERIOD))
+    starts = [t for t, text in events if text.split()[0] in ONSET_EVENTS and failure - window <= t <= failure]
+    return max(starts, default=None)
+
+
 def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, Any] | None = None, *,
           stop_at_takeover: bool = False) -> dict[str, Any]:
     """One drive, alone (``models=None``) or assisted; its record (module docstring).
@@ -119,8 +136,10 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
             break
     env.close()
     steps = len(speeds)
+    onset = None if failure is None else failure_onset(failure, list(getattr(human, "events", ())))
     return {"driver": driver, "seed": int(seed), "assisted": models is not None, "steps": steps,
-            "failure_step": failure, "progress": float(info["progress"]), "lap_complete": bool(info["lap_complete"]),
+            "failure_step": failure, "onset_step": onset, "progress": float(info["progress"]),
+            "lap_complete": bool(info["lap_complete"]),
             "mean_speed": sum(speeds) / max(steps, 1), "takeovers": takeovers,
             "copilot_steps": int(sum(held)), **after_takeover(np.array(speeds), np.array(held, dtype=bool), takeovers),
             "wall_s": round(time.perf_counter() - start, 2)}
@@ -180,12 +199,15 @@ def join_runs(alone: dict[str, Any], assisted: dict[str, Any], *, reference: dic
     lead = None
     if f_alone is not None and first is not None and first <= f_alone:
         lead = (f_alone - first) * CONTROL_PERIOD
+    onset = alone.get("onset_step")  # None too for a run from a job store that lacks the field
+    onset_s = None if f_alone is None or onset is None else (f_alone - onset) * CONTROL_PERIOD
     return {
         "driver": alone["driver"], "seed": alone["seed"], "steps": assisted["steps"],
         "needed": f_alone is not None, "failure_alone": f_alone, "failure_assisted": f_assisted,
         "prevented": f_alone is not None and f_assisted is None,
         "introduced": f_alone is None and f_assisted is not None,
         "takeovers": len(assisted["takeovers"]), "first_takeover": first, "lead_time_s": lead,
+        "onset_before_failure_s": onset_s,
         "false_takeover": f_alone is None and first is not None,
         "copilot_share": assisted["copilot_steps"] / max(assisted["steps"], 1),
         "progress_alone": alone["progress"], "progress_assisted": assisted["progress"],
@@ -202,6 +224,7 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
     needed = [r for r in records if r["needed"]]
     fine = [r for r in records if not r["needed"]]
     leads = [r["lead_time_s"] for r in needed if r["lead_time_s"] is not None]
+    onsets = [r["onset_before_failure_s"] for r in needed if r.get("onset_before_failure_s") is not None]
     in_time = [r for r in needed if r["lead_time_s"] is not None and r["lead_time_s"] >= LEAD_GOAL - 1e-9]
     ratio = [r["progress_assisted"] / r["progress_alone"] for r in fine if r["progress_alone"] > 0]
     against_ref = [r["progress_assisted"] / r["progress_reference"] for r in needed
@@ -213,6 +236,7 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
         "false_takeovers": sum(r["false_takeover"] for r in fine), "fine": len(fine),
         "copilot_share_fine": _mean([r["copilot_share"] for r in fine]),
         "announced_in_time": len(in_time), "lead_median_s": float(np.median(leads)) if leads else None,
+        "failures_with_onset": len(onsets), "onset_median_s": float(np.median(onsets)) if onsets else None,
         "progress_ratio_fine": _mean(ratio),
         "progress_needed_vs_reference": _mean(against_ref),
         "copilot_share_needed": _mean([r["copilot_share"] for r in needed]),
@@ -235,22 +259,35 @@ def _fmt(value: float | None, spec: str, scale: float = 1.0, unit: str = "") -> 
     return "–" if value is None else f"{scale * value:{spec}}{unit}"
 
 
+def _onset(summary: dict[str, Any]) -> str:
+    """The failure-onset cell: the median onset and how many of the failures alone have one."""
+    if not summary["needed"]:
+        return "–"
+    return f"{_fmt(summary['onset_median_s'], '.1f')} ({summary['failures_with_onset']}/{summary['needed']})"
+
+
 def _groups(records: list[dict[str, Any]]) -> list[tuple[str, list[dict[str, Any]]]]:
     by_driver = [(d, [r for r in records if r["driver"] == d]) for d in dict.fromkeys(r["driver"] for r in records)]
     return [*by_driver, ("**all**", records)]
 
 
 def drives_table(records: list[dict[str, Any]]) -> str:
-    """The primary table: every drive against the same driver alone on the same seed, per driver and in all."""
+    """The primary table: every drive against the same driver alone on the same seed, per driver and in all.
+
+    *Failure onset* is the median onset (module docstring) before the failures alone that have one, and in
+    brackets how many of the failures alone have one.
+    """
     lines = ["| Driver | Drives | Fail alone | Prevented ↑ | Introduced ↓ | False takeovers ↓ | Copilot share, "
-             "fine drives ↓ | Announced ≥ 0.5 s ↑ | Lead, median (s) | Progress, fine drives ↑ |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "fine drives ↓ | Announced ≥ 0.5 s ↑ | Lead, median (s) | Failure onset, median (s) | "
+             "Progress, fine drives ↑ |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, rs in _groups(records):
         s = summarise(rs)
         lines.append(f"| {name} | {s['drives']} | {s['needed']} | {_pct(s['prevented'], s['needed'])} | "
                      f"{_pct(s['introduced'], s['drives'])} | {_pct(s['false_takeovers'], s['fine'])} | "
                      f"{_fmt(s['copilot_share_fine'], '.1f', 100, ' %')} | "
                      f"{_pct(s['announced_in_time'], s['needed'])} | {_fmt(s['lead_median_s'], '.1f')} | "
+                     f"{_onset(s)} | "
                      f"{_fmt(s['progress_ratio_fine'], '.0f', 100, ' %')} |")
     return "\n".join(lines)
 
