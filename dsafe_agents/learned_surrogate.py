@@ -1,14 +1,14 @@
 """A learned surrogate of the car for the recoverability check (beyond the paper).
 
-The kinematic bicycle ``F_hat`` (:mod:`dsafe_agents.surrogate`) moves the car along its heading. CarRacing's
-car slides: its velocity leaves its heading in a bend, under hard braking and on the grass, and near the
-edge ``F_hat`` is optimistic by more than a unit in a tenth of the recovery manoeuvres at 10-30 units/s
-(``benchmarks/surrogate_on_manoeuvres.py``). The check needs a margin for that error, and that margin is
-what takes over drivers who pass the edge closely (``docs/results.md``). This model learns one step of the
-car's motion in its own frame from drives with recovery manoeuvres mixed in
+The kinematic bicycle ``F_hat`` (:mod:`dsafe_agents.surrogate`) moves the car along its heading. CarRacing's car
+slides: its velocity leaves its heading in a bend, under hard braking and on the grass, and near the edge ``F_hat``
+is optimistic by more than a unit in a tenth of the recovery manoeuvres at 10-30 units/s
+(:func:`compare_on_manoeuvres`, printed by ``dsafe fit-recovery-surrogate``). The check needs a margin for that
+error, and that margin is what takes over drivers who pass the edge closely (``docs/results.md``). This model
+learns one step of the car's motion in its own frame from drives with recovery manoeuvres mixed in
 (:mod:`dsafe_agents.data.manoeuvres`), and the check rolls its manoeuvres through it when
-``trigger.recovery.surrogate`` names it. ``F_hat`` stays the model of the copilot's guidance, whose gradient
-it gives in closed form.
+``trigger.recovery.surrogate`` names it. ``F_hat`` stays the model of the copilot's guidance, whose gradient it
+gives in closed form.
 
 One step ``t -> t + 1`` (``dt`` = 0.1 s): from the body-frame velocity ``(u, w)`` (forward, left; units/s), the
 yaw rate ``omega`` (rad/s, the heading's change over the last step), the action and the previous action,

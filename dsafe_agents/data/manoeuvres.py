@@ -5,7 +5,8 @@ trigger's family (a constant steering command held with braking or coasting for 
 in ``SPRINT_SHARE`` of the cases after a sprint at full throttle with the driver's steering
 (``SPRINT_STEPS``), so that fast states and hard braking from them are covered too, and the driver then
 drives on. Every step is recorded: the data of the learned surrogate of the check
-(:mod:`dsafe_agents.learned_surrogate`) and of ``benchmarks/surrogate_on_manoeuvres.py``.
+(:mod:`dsafe_agents.learned_surrogate`) and of its comparison with ``F_hat`` on the manoeuvres
+(:func:`~dsafe_agents.learned_surrogate.compare_on_manoeuvres`).
 """
 
 from __future__ import annotations
