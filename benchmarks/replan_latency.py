@@ -1,6 +1,6 @@
 """Wall time of one shared-autonomy decision: N evaluator samples, the risk score and the guided copilot plan.
 
-Prints median and p95 (ms) of each part with ``torch.set_num_threads(2)``, for the full K-step DDPM
+Prints median and p95 (ms) of each part with ``torch.set_num_threads(1)`` (``--threads``), for the full K-step DDPM
 chain (the paper, ``DDPMSampler``) and for the strided DDIM faster path (``DDIMSampler``): one guided
 plan (the paper) and the controller's default certificate-checked plan (``selection.candidates``
 candidates; worst case: every ρ level of the escalation tried, the emergency level included when the
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -33,14 +34,12 @@ from dsafe_agents.diffusion.sampler import DDIMSampler, DDPMSampler  # noqa: E40
 from dsafe_agents.evaluator import Evaluator  # noqa: E402
 from dsafe_agents.guidance import make_guidance  # noqa: E402
 from dsafe_agents.models.encoder import VisualAutoencoder  # noqa: E402
-from dsafe_agents.partial_diffusion import guided_plan  # noqa: E402
-from dsafe_agents.risk import assess_risk  # noqa: E402
+from dsafe_agents.risk import MAX_MARGIN, ReplanContext, assess_risk  # noqa: E402
 from dsafe_agents.surrogate import BicycleModel  # noqa: E402
 
 WARM_UP_STEPS = 30  # env steps driven before the timed state, so that the car moves
 WARM_UP_ACTION = np.array([0.0, 0.5], np.float32)  # straight, half throttle
-PARTIAL_RHO = 0.3  # the ramp's first ρ (authority.rho_min)
-UNREACHABLE_MARGIN = 1e9  # world units: no candidate passes, so every level is sampled
+PARTIAL_RHO = SharedAutonomyConfig().authority.rho_min  # the ramp's first ρ
 
 
 def timed(fn, repeats: int) -> np.ndarray:
@@ -68,11 +67,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--evaluator", type=Path, default=None, help="evaluator checkpoint (default: fresh model)")
     parser.add_argument("--copilot", type=Path, default=None, help="copilot checkpoint (default: fresh model)")
-    parser.add_argument("--repeats", type=int, default=30)
-    parser.add_argument("--samples", type=int, default=defaults.trigger.num_samples, help="N evaluator samples")
+    parser.add_argument("--repeats", type=int, default=30, help="timed calls of each part")
+    parser.add_argument("--samples", type=int, default=defaults.trigger.risk.samples,
+                        help="N evaluator samples (trigger.risk.samples)")
     parser.add_argument("--fast-steps", type=int, default=defaults.sampler.steps,
                         help="strided reverse steps of the faster path")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
     args = parser.parse_args()
     for name in ("repeats", "samples", "fast_steps", "threads"):
         if getattr(args, name) < 1:
@@ -102,13 +102,18 @@ def main() -> None:
         print(f"  {label:40s} median {np.median(ms):7.1f} ms   p95 {np.percentile(ms, 95):7.1f} ms")
         return float(np.median(ms))
 
-    def certified(sampler, rho: float, plan: torch.Tensor | None, margin: float):
-        return certified_plan(PlanRequest(cp, cw, state, cert, dyn, rho, plan, guide, sampler, candidates=m,
-                                          margin=margin, escalate=sel.escalate, continuity=sel.continuity,
-                                          generator=gen))
+    context = ReplanContext(state, cert, dyn)
+
+    def request(sampler, rho: float, plan: torch.Tensor | None, clearance: float, candidates: int) -> PlanRequest:
+        return PlanRequest(cp, cw, context, rho, plan, guide, sampler, replace(sel, candidates=candidates),
+                           replace(defaults.margin, clearance=clearance), generator=gen)
+
+    def certified(sampler, rho: float, plan: torch.Tensor | None, clearance: float):
+        return certified_plan(request(sampler, rho, plan, clearance, m))
 
     img = obs["image"][None]
-    guidance = make_guidance(guide, cert, dyn, state, cp.unnormalize_actions, cp.schedule.K)
+    guidance = make_guidance(guide, cert, dyn, state, cp.unnormalize_actions, cp.schedule.K,
+                             hinge=defaults.margin.hinge)
     x = torch.rand(m, cp.config.t_pred, 2, generator=gen) * 2 - 1
     k = cp.schedule.K // 2
     print("per reverse step:")
@@ -124,19 +129,17 @@ def main() -> None:
         t_ev = report(f"evaluator, N={args.samples} samples", timed(
             lambda s=sampler: ev.sample(ew, None, n=args.samples, generator=gen, sampler=s), args.repeats))
         t_risk = report("risk score (Eq. 3-4)", timed(
-            lambda p=plans: assess_risk(p, cert, dyn, state, horizon=trig.horizon, margin=trig.margin,
+            lambda p=plans: assess_risk(p, cert, dyn, state, horizon=trig.horizon, margin=defaults.margin.risk,
                                         inaction=trig.inaction, held_action=WARM_UP_ACTION), args.repeats))
         t_cp = report("guided copilot, rho = 1", timed(
-            lambda s=sampler: guided_plan(cp, cw, state, cert, dyn, rho=1.0, config=guide, generator=gen,
-                                          sampler=s), args.repeats))
+            lambda s=sampler: request(s, 1.0, None, defaults.margin.clearance, 1).draws(), args.repeats))
         report(f"guided copilot, rho = {PARTIAL_RHO:g}", timed(
-            lambda s=sampler: guided_plan(cp, cw, state, cert, dyn, rho=PARTIAL_RHO, human_plan=human, config=guide,
-                                          generator=gen, sampler=s), args.repeats))
+            lambda s=sampler: request(s, PARTIAL_RHO, human, defaults.margin.clearance, 1).draws(), args.repeats))
         t_cert = report(f"certified, {m} candidates, rho = 1", timed(
-            lambda s=sampler: certified(s, 1.0, None, defaults.trigger.recovery.margin), args.repeats))
+            lambda s=sampler: certified(s, 1.0, None, defaults.margin.clearance), args.repeats))
         far = torch.full((ev.config.t_pred, 2), 1.0)  # a plan off the road
         t_worst = report(f"certified, rho {PARTIAL_RHO:g}, all {levels} levels (worst)", timed(
-            lambda s=sampler, f=far: certified(s, PARTIAL_RHO, f, UNREACHABLE_MARGIN), args.repeats))
+            lambda s=sampler, f=far: certified(s, PARTIAL_RHO, f, MAX_MARGIN), args.repeats))
         total = t_ev + t_risk + t_cp
         print(f"  {'sum (evaluator + risk + rho=1)':40s} median {total:7.1f} ms   (goal < 100 ms)")
         print(f"  {'sum with the certified plan':40s} median {t_ev + t_risk + t_cert:7.1f} ms, worst case "

@@ -1,7 +1,7 @@
 """The shipped U-Nets' ε forward through onnxruntime against the traced torch path, side by side.
 
 Exports each model's U-Net to ONNX (in memory), runs it with onnxruntime on one thread, and times it
-against the ``torch.jit`` trace the controller uses (``runtime.jit``) and eager mode, interleaved, at the
+against the ``torch.jit`` trace (``runtime.backend=jit``) and eager mode, interleaved, at the
 batch sizes of a replan (8 copilot candidates, 15 evaluator samples). Prints the medians, the ratio and
 the largest difference between the two outputs. Needs ``pip install onnx onnxruntime`` (not a
 dependency of the package).

@@ -13,14 +13,14 @@ shipped config with the variant's overrides, then ``--set``):
   samples of the evaluator's 2-step student, ``models.evaluator=evaluator_student.pt``; the guidance's
   rollout, adjoint and certificate as compiled loops);
 * ``teachers``: the teachers' 10-step path: the evaluator teacher on its 10-step chain, 15 samples for the
-  human plan, the U-Nets on torch jit traces (``models.evaluator=evaluator.pt``, ``runtime.onnx=false``,
+  human plan, the U-Nets on torch jit traces (``models.evaluator=evaluator.pt``, ``runtime.backend=jit``,
   ``selection.intent_samples=15``);
-* ``torch_jit``: the shipped configuration with the U-Nets on their torch jit traces (``runtime.onnx=false``);
+* ``torch_jit``: the shipped configuration with the U-Nets on their torch jit traces (``runtime.backend=jit``);
 * ``risk_trigger``: the paper's risk trigger on the shipped models (``trigger.kind=risk``: 15 evaluator
   samples at every replan);
-* ``eager``: the U-Nets run eagerly by torch (``runtime.jit=false``, ``runtime.onnx=false``);
+* ``eager``: the U-Nets run eagerly by torch (``runtime.backend=eager``);
 * ``paper_chain``: the teachers, the risk trigger with the paper's full K-step DDPM chain (``sampler.kind=ddpm``)
-  and the paper's guidance (``GuidanceConfig.paper()``).
+  and the paper's guidance (``GuidanceConfig.paper()``, no hinge: ``margin.hinge=null``).
 
 Printed per variant and phase: steps, median, p95 and max decision time and the share of steps over the
 control period; then each variant's median and p95 over the shipped one's.
@@ -55,14 +55,15 @@ TORCH_THREADS = 1  # the fastest setting on the project's 2-core machines
 WARM_UP_SEED = 10_000  # a track outside the timed seeds 0 .. episodes - 1
 WARM_UP_STEPS, WARM_UP_TAKEOVER = 10, 2
 SHIPPED = "shipped"
-PAPER_GUIDANCE = {f"guidance.{name}": value for name, value in asdict(GuidanceConfig.paper()).items()}
+PAPER_GUIDANCE = {**{f"guidance.{name}": value for name, value in asdict(GuidanceConfig.paper()).items()},
+                  "margin.hinge": None}
 TEACHERS = {"models.evaluator": "evaluator.pt", "models.copilot": "copilot.pt"}
 VARIANTS: dict[str, dict[str, object]] = {
     SHIPPED: {},
-    "teachers": {**TEACHERS, "runtime.onnx": False, "selection.intent_samples": 15},
-    "torch_jit": {"runtime.onnx": False},
+    "teachers": {**TEACHERS, "runtime.backend": "jit", "selection.intent_samples": 15},
+    "torch_jit": {"runtime.backend": "jit"},
     "risk_trigger": {"trigger.kind": "risk"},
-    "eager": {"runtime.jit": False, "runtime.onnx": False},
+    "eager": {"runtime.backend": "eager"},
     "paper_chain": {**TEACHERS, "trigger.kind": "risk", "sampler.kind": "ddpm", **PAPER_GUIDANCE},
 }
 PHASES = ((False, "human drives"), (True, "assisting"))

@@ -23,7 +23,7 @@ import torch
 
 from dsafe_agents.diffusion.sampler import Sampler
 from dsafe_agents.diffusion.sampling import q_sample
-from dsafe_agents.guidance import Guidance, GuidanceConfig, make_guidance
+from dsafe_agents.guidance import Guidance, PaceTerm
 
 
 def diffusion_step_of_ratio(rho: float, num_steps: int) -> int:
@@ -85,28 +85,24 @@ def partial_diffusion(
 
 def guided_plan(
     copilot: Any,
-    obs_window: Any,
-    state: Any,
-    certificate: Any,
-    dynamics: Any,
-    *,
+    condition: Any,
+    guidance: Guidance | None,
     rho: float = 1.0,
+    *,
     human_plan: torch.Tensor | None = None,
-    config: GuidanceConfig | None = None,
-    prev_action: Any = None,
     generator: torch.Generator | None = None,
     n: int = 1,
     sampler: Sampler | None = None,
-) -> tuple[torch.Tensor, Guidance]:
-    """The safety-guided copilot plan ``p^guide(· | O_t; ρ)`` (Eq. 6, Alg. 1), and its guidance.
+) -> torch.Tensor:
+    """``n`` draws of the safety-guided copilot plan ``p^guide(· | O_t; ρ)`` (Eq. 6, Alg. 1), ``(n, t_pred, 2)``.
 
-    Encodes the observation window once, builds the guidance of ``config`` (default: the shipped one)
-    for the current state, and runs :func:`partial_diffusion`. ``GuidanceConfig.off()`` is the unguided
-    copilot.
+    :func:`partial_diffusion` of ``human_plan`` at ``ρ`` under ``guidance`` (built for this replan by
+    :func:`~dsafe_agents.guidance.make_guidance`; None or ``GuidanceConfig.off()``'s: the copilot's prior alone).
+    Below ``ρ = 1`` the guidance's pace term is dropped: the pace is the copilot's own, and a human plan being handed
+    over is not sped up. :func:`~dsafe_agents.controller.selection.certified_plan`, the copilot's plan, draws its
+    candidates here.
     """
-    cond = copilot.encode_condition(obs_window)
-    guidance = make_guidance(config or GuidanceConfig(), certificate, dynamics, state, copilot.unnormalize_actions,
-                             copilot.schedule.K, prev_action=prev_action)
-    plan = partial_diffusion(copilot, cond, rho, human_plan=human_plan, guidance=guidance, generator=generator,
-                             n=n, sampler=sampler)
-    return plan, guidance
+    if guidance is not None and rho < 1.0:
+        guidance = guidance.without(PaceTerm)
+    return partial_diffusion(copilot, condition, rho, human_plan=human_plan if rho < 1.0 else None,
+                             guidance=guidance, generator=generator, n=n, sampler=sampler)

@@ -392,7 +392,7 @@ class DiffusionPolicy(nn.Module):
     def enable_jit(self, enabled: bool = True, *, onnx: bool = False) -> None:
         """Run inference-time ε_θ calls (under ``no_grad``) through the U-Net traced with :mod:`torch.jit`, one
         trace per input shape, kept while enabled: about 1.4× faster small-batch forwards on CPU (the Python
-        overhead of the module calls goes; ``benchmarks/model_latency.py --trace``). The trace shares the
+        overhead of the module calls goes; ``benchmarks/model_latency.py --runtimes eager,jit``). The trace shares the
         U-Net's parameters (not frozen), so it follows weight updates and loaded state dicts, and it runs the
         same kernels as eager mode: the same numbers. Training and anything that needs gradients stay eager.
         ``SharedAutonomyWrapper`` turns it on for its models (``runtime.backend`` of ``SharedAutonomyConfig``).

@@ -69,6 +69,34 @@ def check_per_unit(name: str, value: Any) -> None:
 
 
 @dataclass(frozen=True)
+class ReplanContext:
+    """The car's situation at one replanning instant, as every check and plan of that replan reads it.
+
+    The trigger (:class:`~dsafe_agents.trigger.Situation`) and the copilot's plan
+    (:class:`~dsafe_agents.controller.selection.PlanRequest`) are both given this one object.
+
+    Attributes:
+        state: the car's state ``[x, y, theta, vx, vy]`` (world units, rad, units/s).
+        certificate: the map's safety certificate ``V`` (Eq. 2).
+        dynamics: the fitted surrogate ``F_hat`` the guidance differentiates through (Eq. 5).
+        prev_action: the action executed at the previous step (None at the first step).
+        check: the surrogate the recoverability check and the plan selection roll plans out through (None:
+            ``dynamics``); :meth:`~dsafe_agents.trigger.RecoverySettings.check_dynamics` builds it.
+    """
+
+    state: Any
+    certificate: Any
+    dynamics: Any
+    prev_action: Any = None
+    check: Any = None
+
+    @property
+    def checker(self) -> Any:
+        """The surrogate the certificate checks roll out through: ``check``, else ``dynamics``."""
+        return self.dynamics if self.check is None else self.check
+
+
+@dataclass(frozen=True)
 class MarginConfig:
     """The ``margin`` section: how far inside the safe set ``V > 0`` each check stays, in world units.
 
@@ -101,6 +129,11 @@ class MarginConfig:
         if self.hinge is not None:
             _check_distance("margin.hinge", self.hinge)
         check_per_unit("margin.per_unit", self.per_unit)
+
+    @classmethod
+    def paper(cls) -> MarginConfig:
+        """Eq. 3-5 as written: no margin, no hinge (``V > 0`` is safe)."""
+        return cls(clearance=0.0, per_unit=None, hinge=None, risk=0.0)
 
     def along(self, positions: torch.Tensor, start: Any) -> torch.Tensor:
         """The margin at each step of rollouts ``(..., T, 2)`` from ``start``: :func:`error_margin`."""

@@ -24,7 +24,7 @@ import torch
 
 from dsafe_agents.defaults import shipped_field
 from dsafe_agents.recovery import recovery_plans, steps_to_unrecoverable
-from dsafe_agents.risk import MarginConfig, RiskAssessment, assess_risk
+from dsafe_agents.risk import MarginConfig, ReplanContext, RiskAssessment, assess_risk
 
 MAX_SAMPLES = 1024  # evaluator samples per replan (memory: samples × t_pred × 2 floats, plus rollouts)
 MAX_DISTANCE = 100.0  # world units; the tracks are about 13 units wide
@@ -39,24 +39,16 @@ class Situation:
 
     Attributes:
         step: step index in the episode (10 Hz).
-        state: the car's state ``[x, y, theta, vx, vy]``.
+        context: the replan's state, certificate, surrogates and previous action (:class:`ReplanContext`).
         human_action: the human's command at this step.
-        prev_action: the action executed at the previous step (None at the first step).
         intent: ``(N, T, 2)`` human-intent samples of the evaluator (Eq. 1), or None if not drawn.
-        certificate: the map's safety certificate ``V``.
-        dynamics: the surrogate ``F_hat``.
-        prev_state: the car's state a step earlier (None at the first step): its yaw rate for a learned surrogate.
         assisting: whether the copilot holds authority now (any phase but ``human``): the hand-back is being judged.
     """
 
     step: int
-    state: np.ndarray
+    context: ReplanContext
     human_action: np.ndarray
-    prev_action: np.ndarray | None
-    intent: torch.Tensor | None
-    certificate: Any
-    dynamics: Any
-    prev_state: np.ndarray | None = None
+    intent: torch.Tensor | None = None
     assisting: bool = False
 
 
@@ -288,9 +280,10 @@ class RiskTrigger:
         risk = self.config.risk
         if situation.intent is None:
             raise ValueError("the risk trigger needs the evaluator's human-intent samples (Situation.intent)")
-        a = assess_risk(situation.intent, situation.certificate, situation.dynamics, situation.state,
-                        horizon=risk.horizon, margin=self.margin.risk, inaction=risk.inaction,
-                        prev_action=situation.prev_action, held_action=situation.human_action)
+        c = situation.context
+        a = assess_risk(situation.intent, c.certificate, c.dynamics, c.state, horizon=risk.horizon,
+                        margin=self.margin.risk, inaction=risk.inaction, prev_action=c.prev_action,
+                        held_action=situation.human_action)
         return TriggerResult(a.score, self.config.auto and a.score > risk.threshold, a)
 
 
@@ -317,12 +310,10 @@ class RecoverabilityTrigger(RiskTrigger):
             LearnedSurrogate.named(config.recovery.surrogate)
 
     def assess(self, situation: Situation) -> TriggerResult:
-        rec = self.config.recovery
-        dynamics = rec.check_dynamics(situation.dynamics, situation.certificate, situation.state, situation.prev_state)
+        rec, c = self.config.recovery, situation.context
         horizon = max(rec.release_lookahead, rec.lookahead) if situation.assisting else rec.lookahead
-        held = int(steps_to_unrecoverable(situation.certificate, dynamics, situation.state,
-                                          situation.human_action, self.manoeuvres, max_held=horizon,
-                                          margin=self.margin, prev_actions=situation.prev_action,
+        held = int(steps_to_unrecoverable(c.certificate, c.checker, c.state, situation.human_action, self.manoeuvres,
+                                          max_held=horizon, margin=self.margin, prev_actions=c.prev_action,
                                           substeps=rec.substeps, pull_away=rec.pull_away)[0])
         score = recovery_score(held, horizon)
         return TriggerResult(score, self.config.auto and 0 <= held <= rec.lookahead)

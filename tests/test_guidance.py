@@ -19,7 +19,14 @@ from dsafe_agents.controller.selection import (
 from dsafe_agents.diffusion.sampler import DDIMSampler, DDPMSampler, strided_steps
 from dsafe_agents.guidance import GuidanceConfig, SmoothnessTerm, guidance_weight, make_guidance, safety_cost
 from dsafe_agents.partial_diffusion import diffusion_step_of_ratio, guided_plan, partial_diffusion
-from dsafe_agents.risk import MarginConfig, assess_risk, certificate_clearance, horizon_certificate, risk_score
+from dsafe_agents.risk import (
+    MarginConfig,
+    ReplanContext,
+    assess_risk,
+    certificate_clearance,
+    horizon_certificate,
+    risk_score,
+)
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.trigger import RiskSettings, Situation, TriggerConfig
 from dsafe_env.certificate import SafetyCertificate
@@ -41,12 +48,20 @@ RIGHT = torch.tensor([[0.6, 0.0]] * 15)
 STRAIGHT = torch.tensor([[0.0, 0.0]] * 15)
 
 
-def request(copilot, state, rho, human, guidance, *, candidates=8, escalate=True, margin=0.0, sampler=None, **kw):
+def request(copilot, state, rho, human, guidance, *, candidates=8, escalate=True, margin=0.0, sampler=None,
+            prev_action=None, **kw):
     """A :class:`PlanRequest` on the straight road through the bicycle model: no margin, no hinge, the full DDPM chain
     and 8 candidates unless told otherwise."""
-    return PlanRequest(copilot, None, state, straight_road(), BicycleModel(), rho, human, guidance,
-                       sampler or DDPMSampler(), SelectionConfig(candidates=candidates, escalate=escalate),
+    context = ReplanContext(state, straight_road(), BicycleModel(), prev_action)
+    return PlanRequest(copilot, None, context, rho, human, guidance, sampler or DDPMSampler(),
+                       SelectionConfig(candidates=candidates, escalate=escalate),
                        MarginConfig(clearance=margin, per_unit=None, hinge=None, risk=0.0), **kw)
+
+
+def draws(copilot, rho=1.0, human=None, guidance=PAPER, *, n=1, seed=0, sampler=None):
+    """``n`` guided draws from ``STATE`` (Eq. 6, :meth:`PlanRequest.draws`)."""
+    return request(copilot, STATE, rho, human, guidance, candidates=n, sampler=sampler,
+                   generator=torch.Generator().manual_seed(seed)).draws()
 
 
 def certify(copilot, rho, human=None, guidance=PAPER, prev=None, seed=0, **kw):
@@ -78,7 +93,7 @@ def test_horizon_certificate_and_risk_score_on_hand_made_samples():
     np.testing.assert_allclose(risk_score(torch.stack([r, -r])), [5 / 15, 10 / 15])  # several replans at once
     a = assess_risk(plans, cert, dyn, STATE)
     assert a.score == pytest.approx(1 / 3) and a.positions.shape == (15, 15, 2)
-    situation = Situation(0, STATE.numpy(), np.zeros(2), None, plans, cert, dyn)
+    situation = Situation(0, ReplanContext(STATE.numpy(), cert, dyn), np.zeros(2), plans)
     for eta, fires in ((0.5, False), (0.3, True)):
         res = TriggerConfig.paper(threshold=eta).build(MarginConfig(risk=0.0)).assess(situation)
         assert res.fire == fires and res.score == pytest.approx(1 / 3)
@@ -95,10 +110,7 @@ def test_guidance_raises_safety_of_a_plan_that_leaves_the_road():
     cop = GaussianCopilot(RIGHT, s=0.2)
     res = {}
     for scale in (0.0, 0.2):
-        plan, g = guided_plan(
-            cop, None, STATE, cert, dyn, rho=1.0, config=GuidanceConfig(scale=scale, normalize=False, smoothness=0.0),
-            generator=torch.Generator().manual_seed(0), n=8,
-        )
+        plan = draws(cop, guidance=GuidanceConfig(scale=scale, normalize=False, smoothness=0.0), n=8)
         res[scale] = (safety_cost(cert, dyn, STATE, plan), horizon_certificate(cert, dyn, STATE, plan))
     j0, r0 = res[0.0]
     j1, r1 = res[0.2]
@@ -197,10 +209,7 @@ def test_strided_steps_and_sampler_match_the_target_distribution():
 def test_strided_guided_plan_stays_on_the_road():
     cert, dyn = straight_road(), BicycleModel()
     for steps, expect_safe in ((10, True),):
-        plan, _ = guided_plan(
-            GaussianCopilot(RIGHT, s=0.2), None, STATE, cert, dyn, rho=1.0, config=PAPER,
-            generator=torch.Generator().manual_seed(0), n=8, sampler=DDIMSampler(steps),
-        )
+        plan = draws(GaussianCopilot(RIGHT, s=0.2), n=8, sampler=DDIMSampler(steps))
         assert bool(torch.all(horizon_certificate(cert, dyn, STATE, plan) > 0)) == expect_safe
 
 
@@ -225,8 +234,10 @@ def test_risk_horizon_scores_only_the_first_steps():
 
 def test_certified_plan_with_one_candidate_is_the_guided_plan():
     cert, dyn, cop = straight_road(), BicycleModel(), GaussianCopilot(RIGHT, s=0.2)
-    ref, _ = guided_plan(cop, None, STATE, cert, dyn, rho=0.5, human_plan=STRAIGHT, config=PAPER,
-                         generator=torch.Generator().manual_seed(4))
+    condition = cop.encode_condition(None)
+    guidance = make_guidance(PAPER, cert, dyn, STATE, cop.unnormalize_actions, cop.schedule.K, hinge=None)
+    ref = guided_plan(cop, condition, guidance, 0.5, human_plan=STRAIGHT, generator=torch.Generator().manual_seed(4),
+                      sampler=DDPMSampler())
     out = certify(cop, 0.5, STRAIGHT, seed=4, candidates=1, escalate=False)
     torch.testing.assert_close(out.plan, ref[0])
     assert out.rho == 0.5 and out.levels_tried == 1
@@ -236,7 +247,7 @@ def test_certified_plan_keeps_a_safe_candidate_the_single_sample_misses():
     cert, dyn = straight_road(), BicycleModel()
     cop = GaussianCopilot(torch.tensor([[0.15, 0.0]] * 15), s=0.2)  # about half of its plans leave the road
     singles = torch.stack([
-        guided_plan(cop, None, STATE, cert, dyn, config=NONE, generator=torch.Generator().manual_seed(i))[0][0]
+        draws(cop, guidance=NONE, seed=i)[0]
         for i in range(20)])
     single_unsafe = float((horizon_certificate(cert, dyn, STATE, singles) <= 0).float().mean())
     kept = [certify(cop, 1.0, guidance=NONE, seed=i) for i in range(20)]
@@ -340,13 +351,13 @@ def test_certified_plan_brakes_unsmoothed_when_no_smooth_plan_is_safe(monkeypatc
 
     cop = GaussianCopilot(STRAIGHT, s=0.3)
     seen = []
-    real = selection.partial_diffusion
+    real = selection.guided_plan
 
-    def spy(copilot, cond, level, **kw):
-        seen.append((level, any(isinstance(t, SmoothnessTerm) for t in kw["guidance"].terms)))
-        return real(copilot, cond, level, **kw)
+    def spy(copilot, cond, guidance, level, **kw):
+        seen.append((level, any(isinstance(t, SmoothnessTerm) for t in guidance.terms)))
+        return real(copilot, cond, guidance, level, **kw)
 
-    monkeypatch.setattr(selection, "partial_diffusion", spy)
+    monkeypatch.setattr(selection, "guided_plan", spy)
     cfg = GuidanceConfig(scale=0.0, smoothness=0.1)
     kept = certify(cop, 0.3, STRAIGHT, guidance=cfg)
     assert kept.safe and seen == [(0.3, True)]  # a safe smooth plan: no other level is sampled

@@ -15,7 +15,7 @@ from dsafe_agents.learned_surrogate import (
     yaw_rate,
 )
 from dsafe_agents.recovery import steps_to_unrecoverable
-from dsafe_agents.risk import MarginConfig
+from dsafe_agents.risk import MarginConfig, ReplanContext
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.trigger import RecoverySettings, Situation, TriggerConfig
 from dsafe_env.kinematics import BicycleParams, bicycle_rollout
@@ -104,7 +104,8 @@ def test_the_check_rolls_its_manoeuvres_through_the_named_surrogate(tmp_path):
     rec = RecoverySettings(lookahead=3, surrogate=str(tmp_path / "s.pt"), steers=STEERS, longitudinals=LONGS)
     margin = MarginConfig(clearance=0.5)
     trig = TriggerConfig(kind="recoverability", auto=True, recovery=rec).build(margin)
-    result = trig.assess(Situation(0, state, np.array([0.0, 0.5]), None, None, cert, dyn, prev_state=prev))
+    context = ReplanContext(state, cert, dyn, check=rec.check_dynamics(dyn, cert, state, prev))
+    result = trig.assess(Situation(0, context, np.array([0.0, 0.5])))
     bound = LearnedSurrogate.named(rec.surrogate).bind(cert, yaw_rate(prev, state))
     held = steps_to_unrecoverable(cert, bound, state, [0.0, 0.5], rec.manoeuvres(), max_held=3, margin=margin,
                                   substeps=rec.substeps, pull_away=rec.pull_away)[0]

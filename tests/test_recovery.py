@@ -6,7 +6,7 @@ import torch
 from test_guidance import STATE, straight_road
 
 from dsafe_agents.recovery import held_then_recover, recovery_plans, steps_to_unrecoverable
-from dsafe_agents.risk import MarginConfig, error_margin
+from dsafe_agents.risk import MarginConfig, ReplanContext, error_margin
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_agents.trigger import RecoverabilityTrigger, RecoverySettings, Situation, TriggerConfig, recovery_score
 from dsafe_env.certificate import SafetyCertificate
@@ -62,9 +62,9 @@ def test_the_recoverability_trigger_fires_within_its_lookahead_and_its_score_dec
                                     phased=(), pull_away=None)
         trig = TriggerConfig(kind="recoverability", auto=True, recovery=recovery).build(margin())
         assert isinstance(trig, RecoverabilityTrigger) and not trig.needs_intent
-        res = trig.assess(Situation(0, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn))
+        res = trig.assess(Situation(0, ReplanContext(heading_out, cert, dyn), np.array([0.0, 0.5])))
         assert res.fire == fires and res.score == pytest.approx(recovery_score(held, lookahead))
-        safe = trig.assess(Situation(1, STATE.numpy(), np.array([0.0, 0.5]), None, None, cert, dyn))
+        safe = trig.assess(Situation(1, ReplanContext(STATE.numpy(), cert, dyn), np.array([0.0, 0.5])))
         assert not safe.fire and safe.score == 0.0  # the hand-back reads the same check: recoverable, score 0
     assert recovery_score(-1, 5) == 0.0 and recovery_score(0, 5) == 1.0 and recovery_score(6, 5) == 0.0
     np.testing.assert_allclose(recovery_score(np.array([-1, 0, 3]), 5), [0.0, 1.0, 0.5])
@@ -159,8 +159,8 @@ def test_the_hand_back_judges_the_humans_command_over_the_release_lookahead():
     recovery = RecoverySettings(lookahead=held - 1, release_lookahead=held + 2, horizon=15, steers=steers,
                                 longitudinals=longs, phased=(), pull_away=None)
     trig = TriggerConfig(kind="recoverability", auto=True, recovery=recovery).build(margin())
-    human = Situation(0, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn)
-    assisting = Situation(0, heading_out, np.array([0.0, 0.5]), None, None, cert, dyn, assisting=True)
+    human = Situation(0, ReplanContext(heading_out, cert, dyn), np.array([0.0, 0.5]))
+    assisting = Situation(0, ReplanContext(heading_out, cert, dyn), np.array([0.0, 0.5]), assisting=True)
     assert trig.assess(human).score == 0.0 and not trig.assess(human).fire  # beyond the firing lookahead: calm
     judged = trig.assess(assisting)
     assert not judged.fire and judged.score > 0  # over the longer horizon the command is not safe: not calm yet

@@ -42,7 +42,7 @@ from dsafe_agents.controller.methods import make_method
 from dsafe_agents.controller.selection import CertifiedPlan, PlanRequest, certified_plan, human_reference
 from dsafe_agents.devices import resolve_device
 from dsafe_agents.policy import own_chain
-from dsafe_agents.risk import RiskAssessment
+from dsafe_agents.risk import ReplanContext, RiskAssessment
 from dsafe_agents.trigger import Situation
 from dsafe_env.certificate import warm_up_kernels as warm_up_certificate
 from dsafe_env.kinematics import warm_up_kernels as warm_up_rollout
@@ -213,11 +213,12 @@ class SharedAutonomyController:
     # -------------------------------------------------------------- the loop
     def _replan(self, a_h: np.ndarray) -> tuple[bool, str | None]:
         """Trigger verdict, authority update and, while active, a new copilot plan."""
-        fallback, intent = None, None
+        fallback, intent, context = None, None, None
         try:
+            context = self._context()
             if self.trigger.needs_intent:
                 intent = self._sample_intent(a_h, self.config.trigger.samples)
-            fire = self._assess(a_h, intent)
+            fire = self._assess(context, a_h, intent)
         except Exception as e:  # a model failure must never stop the car safely being driven
             fallback = f"evaluator: {type(e).__name__}: {e}"
             fire = self.phase != "human"  # keep the current phase; do not trigger on a failure
@@ -230,7 +231,7 @@ class SharedAutonomyController:
         try:
             if intent is None and self.method.plan_rho(self.rho) < 1.0:
                 self._sample_intent(a_h, self.selection.intent_samples)  # the human plan to partially diffuse
-            self._plan = self._copilot_plan()
+            self._plan = self._copilot_plan(context or self._context())
             self._plan_step = 0
             self._last_safe_plan = self._plan
         except Exception as e:
@@ -249,30 +250,28 @@ class SharedAutonomyController:
         self._human_plan = human_reference(plans, a_h, self.config.selection)
         return plans
 
-    def _assess(self, a_h: np.ndarray, intent: torch.Tensor | None) -> bool:
+    def _assess(self, context: ReplanContext, a_h: np.ndarray, intent: torch.Tensor | None) -> bool:
         """The trigger's verdict on this replan (its score is kept for the hand-back and reported)."""
-        result = self.trigger.assess(Situation(self._t, self.history.state, a_h, self._prev_executed, intent,
-                                               self.certificate, self.dynamics, prev_state=self._prev_state(),
-                                               assisting=self.phase != "human"))
+        result = self.trigger.assess(Situation(self._t, context, a_h, intent, assisting=self.phase != "human"))
         self.last_assessment = result.assessment
         self._risk = result.score
         return result.fire
 
-    def _prev_state(self) -> np.ndarray | None:
-        states = self.history.states
-        return states[-2] if len(states) > 1 else None
+    def _context(self) -> ReplanContext:
+        """This replan's :class:`ReplanContext`: what the trigger's check and the copilot's plan both read."""
+        states, rec = self.history.states, self.config.trigger.recovery
+        state, prev_state = self.history.state, (states[-2] if len(states) > 1 else None)
+        check = rec.check_dynamics(self.dynamics, self.certificate, state, prev_state)
+        return ReplanContext(state, self.certificate, self.dynamics, self._prev_executed, check)
 
-    def _copilot_plan(self) -> np.ndarray:
+    def _copilot_plan(self, context: ReplanContext) -> np.ndarray:
         rho = self.method.plan_rho(self.rho)
         w, _ = self.history.window(self.copilot, with_actions=False)
-        sel, rec, state = self.selection, self.config.trigger.recovery, self.history.state
+        sel, rec = self.selection, self.config.trigger.recovery
         request = PlanRequest(
-            self.copilot, w, state, self.certificate, self.dynamics, rho,
-            None if rho >= 1.0 else torch.as_tensor(self._human_plan), self.guidance, self.samplers["copilot"],
-            sel, self.config.margin, prev_action=self._prev_executed, recoveries=self._recoveries,
-            generator=self._generator,
-            check=rec.check_dynamics(self.dynamics, self.certificate, state, self._prev_state()),
-            substeps=rec.substeps, pull_away=rec.pull_away,
+            self.copilot, w, context, rho, None if rho >= 1.0 else torch.as_tensor(self._human_plan),
+            self.guidance, self.samplers["copilot"], sel, self.config.margin, recoveries=self._recoveries,
+            generator=self._generator, substeps=rec.substeps, pull_away=rec.pull_away,
         )
         self._kept = certified_plan(request)  # never keeps a non-finite plan (raises when every candidate is one)
         if sel.escalate:

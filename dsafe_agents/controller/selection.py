@@ -28,10 +28,10 @@ import torch
 
 from dsafe_agents.defaults import shipped_field
 from dsafe_agents.diffusion.sampler import Sampler
-from dsafe_agents.guidance import GuidanceConfig, PaceTerm, SmoothnessTerm, make_guidance
-from dsafe_agents.partial_diffusion import fit_horizon, partial_diffusion
+from dsafe_agents.guidance import Guidance, GuidanceConfig, PaceTerm, SmoothnessTerm, make_guidance
+from dsafe_agents.partial_diffusion import fit_horizon, guided_plan
 from dsafe_agents.recovery import moves, room_to_drive_on
-from dsafe_agents.risk import MarginConfig, path_length, position_clearance, rollout_poses
+from dsafe_agents.risk import MarginConfig, ReplanContext, path_length, position_clearance, rollout_poses
 from dsafe_agents.trigger import MAX_SAMPLES
 
 MAX_CANDIDATES = 256
@@ -97,27 +97,24 @@ def human_reference(samples: torch.Tensor, human_action: np.ndarray, config: Sel
 
 @dataclass
 class PlanRequest:
-    """Everything one certified copilot plan depends on (:func:`certified_plan`).
+    """Everything one copilot plan depends on (:func:`certified_plan`, :meth:`draws`).
 
     Attributes:
         copilot: the diffusion copilot (``encode_condition``, ``denoise``, ``schedule``, ...).
         obs_window: the copilot's observation window.
-        state: the car's state ``[x, y, theta, vx, vy]``.
-        certificate: the map's safety certificate.
-        dynamics: the surrogate ``F_hat``.
+        context: the replan's state, certificate, surrogates and previous action (:class:`ReplanContext`); the
+            certificate check rolls plans out through ``context.checker``, the trigger's surrogate, so that what
+            the trigger certified is what is executed.
         rho: the forward-diffusion ratio of the ramp, in [0, 1].
         human_plan: the human plan ``(T, 2)`` to partially diffuse (needed when ρ < 1).
         guidance: the guidance section.
-        sampler: the reverse chain.
+        sampler: the reverse chain (None: the copilot's own).
         selection: the selection section (``candidates`` plans per level, ``escalate``).
         margin: the margin section: a kept plan's rollout stays inside the safe set by it, and ``margin.hinge`` is
             the guidance's hinge.
-        prev_action: the action executed last (None at the start).
         reference: the plan to stay close to at ρ = 1 (None: the candidates' mean, the copilot's typical plan).
         recoveries: recovery manoeuvres ``(B, T, 2)`` scored when no copilot plan passes (None: none).
         generator: the random generator of the draws.
-        check: the surrogate the certificate check rolls plans out through (None: ``dynamics``, which the guidance
-            always uses): the recoverability trigger's, so that what the trigger certified is what is executed.
         substeps: points along each step's path at which the check reads ``V`` (:func:`~dsafe_agents.risk.path_values`).
         pull_away: a plan that passes and keeps the car going (it moves the car, :func:`~dsafe_agents.recovery.moves`,
             and ends with an arc of this many world units clear ahead, :func:`~dsafe_agents.recovery.room_to_drive_on`)
@@ -126,39 +123,49 @@ class PlanRequest:
 
     copilot: Any
     obs_window: Any
-    state: Any
-    certificate: Any
-    dynamics: Any
+    context: ReplanContext
     rho: float
     human_plan: torch.Tensor | None
     guidance: GuidanceConfig
-    sampler: Sampler
+    sampler: Sampler | None
     selection: SelectionConfig
     margin: MarginConfig
-    prev_action: Any = None
     reference: torch.Tensor | None = None
     recoveries: torch.Tensor | None = None
     generator: torch.Generator | None = field(default=None, repr=False)
-    check: Any = None
     substeps: int = 1
     pull_away: float | None = None
+
+    def condition_and_guidance(self) -> tuple[Any, Guidance]:
+        """The copilot's encoded observation window and the guidance of this replan (Eq. 5, 12)."""
+        c = self.context
+        guidance = make_guidance(self.guidance, c.certificate, c.dynamics, c.state, self.copilot.unnormalize_actions,
+                                 self.copilot.schedule.K, prev_action=c.prev_action, hinge=self.margin.hinge)
+        return self.copilot.encode_condition(self.obs_window), guidance
+
+    def draws(self) -> torch.Tensor:
+        """The ``selection.candidates`` guided plans ``(n, t_pred, 2)`` at ``rho`` that :func:`certified_plan`
+        chooses from at its first level (Eq. 6, :func:`~dsafe_agents.partial_diffusion.guided_plan`)."""
+        condition, guidance = self.condition_and_guidance()
+        return guided_plan(self.copilot, condition, guidance, self.rho, human_plan=self.human_plan,
+                           generator=self.generator, n=self.selection.candidates, sampler=self.sampler).detach()
 
     def check_plans(self, plans: torch.Tensor, *, with_path: bool = False) -> tuple[torch.Tensor, ...]:
         """Per plan ``(n, T, 2)``: Eq. 3, the clearance over the margin (:func:`certificate_clearance`) and whether it
         keeps the car going (``pull_away``; all true without it), and with ``with_path`` the path length of its
         rollout (world units)."""
+        c = self.context
         with torch.no_grad():
-            poses = rollout_poses(self.dynamics if self.check is None else self.check, self.state, plans,
-                                  self.prev_action)
+            poses = rollout_poses(c.checker, c.state, plans, c.prev_action)
             pos = poses[..., :2]
-            r, clear = position_clearance(self.certificate, self.state, pos, margin=self.margin.clearance,
+            r, clear = position_clearance(c.certificate, c.state, pos, margin=self.margin.clearance,
                                           per_unit=self.margin.per_unit, substeps=self.substeps)
-            state = torch.as_tensor(self.state, dtype=torch.float32)
+            state = torch.as_tensor(c.state, dtype=torch.float32)
             path = path_length(pos, state)
             going = torch.ones_like(clear, dtype=torch.bool)
             if self.pull_away is not None:
                 going = moves(path, state[3:5].norm(), plans) & room_to_drive_on(
-                    self.certificate, poses[..., -1, :], self.margin.clearance, self.pull_away)
+                    c.certificate, poses[..., -1, :], self.margin.clearance, self.pull_away)
         return (r, clear, going, path) if with_path else (r, clear, going)
 
 
@@ -185,19 +192,17 @@ def escalation_levels(rho: float, escalate: bool) -> list[float]:
 def certified_plan(request: PlanRequest) -> CertifiedPlan:
     """Guided partial diffusion whose plan is checked by the horizon certificate (module docstring).
 
-    ``candidates = 1`` with ``escalate = False`` is :func:`~dsafe_agents.partial_diffusion.guided_plan`
-    with ``n = 1`` (the same random draws). With ``pull_away`` a plan passes when it clears the margin and keeps
-    the car going (:meth:`PlanRequest.check_plans`); a plan that only clears the margin by stopping the car is kept
-    when no level and no recovery manoeuvre passes.
+    ``candidates = 1`` with ``escalate = False``, no ``recoveries`` and a guidance without smoothness or pace is
+    one draw of :func:`~dsafe_agents.partial_diffusion.guided_plan` (Eq. 6, the same random draws). With
+    ``pull_away`` a plan passes when it clears the margin and keeps the car going (:meth:`PlanRequest.check_plans`);
+    a plan that only clears the margin by stopping the car is kept when no level and no recovery manoeuvre passes.
 
     Raises:
         FloatingPointError: every candidate of a level is non-finite.
     """
     q = request
     t_pred = int(q.copilot.config.t_pred)
-    cond = q.copilot.encode_condition(q.obs_window)
-    guidance = make_guidance(q.guidance, q.certificate, q.dynamics, q.state, q.copilot.unnormalize_actions,
-                             q.copilot.schedule.K, prev_action=q.prev_action, hinge=q.margin.hinge)
+    cond, guidance = q.condition_and_guidance()
     levels = [(level, False) for level in escalation_levels(q.rho, q.selection.escalate)]
     emergency_guide = guidance.without(EMERGENCY_DROPS)
     if len(emergency_guide.terms) < len(guidance.terms):  # neither smoothness nor pace may keep the car from braking
@@ -205,13 +210,9 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
     best: tuple[float, torch.Tensor, float, float] | None = None  # (clearance, plan, ρ, certificate), the safest
     stopping: CertifiedPlan | None = None  # the first plan that passes only by stopping the car
     for i, (level, emergency) in enumerate(levels, start=1):
-        if emergency:
-            guide = emergency_guide
-        else:  # the pace is the copilot's own: a human plan being handed over is not sped up
-            guide = guidance if level >= 1.0 else guidance.without(PaceTerm)
         human = q.human_plan if level < 1.0 else None
-        plans = partial_diffusion(q.copilot, cond, level, human_plan=human, guidance=guide,
-                                  generator=q.generator, n=q.selection.candidates, sampler=q.sampler).detach()
+        plans = guided_plan(q.copilot, cond, emergency_guide if emergency else guidance, level, human_plan=human,
+                            generator=q.generator, n=q.selection.candidates, sampler=q.sampler).detach()
         finite = torch.isfinite(plans).flatten(1).all(dim=1)
         if not bool(finite.any()):
             raise FloatingPointError("copilot returned a non-finite plan")

@@ -323,9 +323,9 @@ def copilot_trials(
 ) -> dict[str, Any]:
     """The copilot's F1 of unsafe-plan detection, collision and off-road rates, plan time (module docstring).
 
-    ``guided=True`` (diffusion copilots only) draws the safety-guided plan of
-    :func:`dsafe_agents.partial_diffusion.guided_plan` at ρ = 1 with ``guidance`` (a ``GuidanceConfig``);
-    otherwise ``policy.sample``.
+    ``guided=True`` (diffusion copilots only) draws the copilot's plan as the controller does
+    (:func:`~dsafe_agents.controller.selection.certified_plan`) at ρ = 1 with ``guidance`` (a ``GuidanceConfig``)
+    and one candidate, the paper's single safety-guided sample (Eq. 6); otherwise ``policy.sample``.
     """
     import gymnasium as gym
     from tqdm import tqdm
@@ -389,13 +389,16 @@ def copilot_trials(
 
 def _trial_plan(policy: Any, win: dict, state: Any, prev: Any, certificate: Any, dyn: Any,
                 generator: torch.Generator, *, guided: bool, guidance: Any) -> torch.Tensor:
-    """One plan of a trial: the guided plan at ρ = 1 with ``guidance`` when ``guided``, else ``policy.sample``."""
+    """One plan of a trial: the copilot's plan (:func:`~dsafe_agents.controller.selection.certified_plan`) at ρ = 1
+    with ``guidance``, one candidate and no margin, when ``guided``; else ``policy.sample``."""
     if guided:
-        from dsafe_agents.partial_diffusion import guided_plan
+        from dsafe_agents.controller.selection import PlanRequest, SelectionConfig, certified_plan
+        from dsafe_agents.risk import MarginConfig, ReplanContext
 
-        plan, _ = guided_plan(policy, win, state, certificate, dyn, config=guidance, prev_action=prev,
-                              generator=generator, n=1)
-        return plan[0].detach()
+        single = SelectionConfig(candidates=1, escalate=False, recovery=False)  # the paper's one guided sample
+        request = PlanRequest(policy, win, ReplanContext(state, certificate, dyn, prev), 1.0, None, guidance, None,
+                              single, MarginConfig.paper(), generator=generator)
+        return certified_plan(request).plan
     return policy.sample(win, n=1, generator=generator)[0]
 
 

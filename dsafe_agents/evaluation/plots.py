@@ -38,7 +38,7 @@ def rho_sweep(
     contexts: list[dict[str, Any]],
     models: tuple[Any, Any, Any],
     rhos: np.ndarray,
-    guidance: Any,
+    config: Any,
     samples: int = 8,
     sampler: Any = None,
     seed: int = 0,
@@ -46,18 +46,25 @@ def rho_sweep(
 ) -> dict[str, np.ndarray]:
     """Deviation from the human / copilot plan and unsafe rate against ρ, with and without guidance.
 
-    "Without guidance" is the copilot's prior alone (λ0 = 0 and no smoothness term), as ``no_guidance``.
+    The plans are the ``samples`` guided draws the controller's selection chooses from
+    (:meth:`~dsafe_agents.controller.selection.PlanRequest.draws`) under ``config``'s (a ``SharedAutonomyConfig``)
+    guidance and margin sections. "Without guidance" is the copilot's prior alone (λ0 = 0 and no smoothness term),
+    as ``no_guidance``.
     """
+    import dataclasses
+
     import gymnasium as gym
     import torch
 
     import dsafe_env  # noqa: F401
+    from dsafe_agents.controller.selection import PlanRequest
     from dsafe_agents.guidance import GuidanceConfig
-    from dsafe_agents.partial_diffusion import fit_horizon, guided_plan
-    from dsafe_agents.risk import horizon_certificate
+    from dsafe_agents.partial_diffusion import fit_horizon
+    from dsafe_agents.risk import ReplanContext, horizon_certificate
 
     _, cp, dyn = models
     off = GuidanceConfig.off()  # the copilot's prior alone, as no_guidance
+    selection = dataclasses.replace(config.selection, candidates=samples)
     env = gym.make("DSafeCarRacing-v0", **(env_kwargs or {}))
     gen = torch.Generator().manual_seed(seed)
     keys = ("ade_human", "ade_copilot", "unsafe_guided", "unsafe_plain")
@@ -66,13 +73,16 @@ def rho_sweep(
         env.reset(seed=c["seed"])
         cert = env.unwrapped.certificate
         human = fit_horizon(torch.as_tensor(c["human_plan"], dtype=torch.float32), cp.config.t_pred)
-        args = (cp, c["copilot_window"], c["state"], cert, dyn)
-        kw = {"prev_action": c["prev_action"], "generator": gen, "n": samples, "sampler": sampler}
-        ref, _ = guided_plan(*args, config=guidance, **kw)
-        ref = ref.mean(0)
+        context = ReplanContext(c["state"], cert, dyn, c["prev_action"])
+
+        def draws(rho: float, guidance: Any, c: dict = c, context: Any = context, human: Any = human) -> torch.Tensor:
+            return PlanRequest(cp, c["copilot_window"], context, rho, human if rho < 1.0 else None, guidance,
+                               sampler, selection, config.margin, generator=gen).draws()
+
+        ref = draws(1.0, config.guidance).mean(0)
         for j, rho in enumerate(rhos):
-            for key, cfg in (("unsafe_guided", guidance), ("unsafe_plain", off)):
-                plans, _ = guided_plan(*args, rho=float(rho), human_plan=human, config=cfg, **kw)
+            for key, cfg in (("unsafe_guided", config.guidance), ("unsafe_plain", off)):
+                plans = draws(float(rho), cfg)
                 r = horizon_certificate(cert, dyn, c["state"], plans, c["prev_action"]).detach()
                 out[key][i, j] = float((r <= 0).float().mean())
                 if key == "unsafe_guided":

@@ -89,7 +89,7 @@ def write_figures(out: Path, config: BenchmarkConfig, models: tuple[Any, Any, An
     ctx = [c for c in contexts if c["method"] == "diffusion_safe"][: opts.sweep_triggers]
     if ctx:
         rhos = np.linspace(0.0, 1.0, 6)
-        sweep = plots.rho_sweep(ctx, models, rhos, config.assist.guidance, samples=opts.sweep_samples,
+        sweep = plots.rho_sweep(ctx, models, rhos, config.assist, samples=opts.sweep_samples,
                                 sampler=own_chain(models[1]) or config.assist.sampler.build(),
                                 env_kwargs=config.env_kwargs)
         written += plots.plot_rho_sweep(rhos, sweep, out)

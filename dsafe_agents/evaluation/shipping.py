@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -67,15 +68,16 @@ def quick_check(evaluator: Any, copilot: Any, dynamics: Any, config: SharedAuton
 
     For each seed, the expert drives ``CHECK_WARMUP`` steps through the wrapper in ``human_only``
     mode with ``config``'s risk trigger (Eq. 3-4); from the recorded windows the evaluator's risk score and the guided
-    copilot plan's horizon certificate (Eq. 3) and first action are measured, with the paper's guidance
-    (:meth:`GuidanceConfig.paper`: a check of the models, not of the shipped settings).
+    copilot plans' (the draws the selection chooses from, :meth:`PlanRequest.draws`) horizon certificate (Eq. 3) and
+    first action are measured, with the paper's guidance and no margin (:meth:`GuidanceConfig.paper`,
+    :meth:`MarginConfig.paper`: a check of the models, not of the shipped settings).
     """
     import gymnasium as gym
 
     import dsafe_env  # noqa: F401
+    from dsafe_agents.controller.selection import PlanRequest
     from dsafe_agents.drivers import make_driver
-    from dsafe_agents.partial_diffusion import guided_plan
-    from dsafe_agents.risk import horizon_certificate
+    from dsafe_agents.risk import MarginConfig, ReplanContext, horizon_certificate
     from dsafe_agents.wrapper import SharedAutonomyWrapper
 
     cfg = (config or SharedAutonomyConfig()).override({"method": "human_only", "trigger.kind": "risk", **CHECK_SAMPLER})
@@ -90,10 +92,10 @@ def quick_check(evaluator: Any, copilot: Any, dynamics: Any, config: SharedAuton
         risk.append(info["assist"]["risk"])
         ctx = env.decision_context()
         cert = env.unwrapped.certificate
-        plan, _ = guided_plan(copilot, ctx["copilot_window"], ctx["state"], cert, dynamics,
-                              config=GuidanceConfig.paper(), prev_action=ctx["prev_action"],
-                              generator=torch.Generator().manual_seed(seed), n=CHECK_PLANS,
-                              sampler=cfg.sampler.build())
+        context = ReplanContext(ctx["state"], cert, dynamics, ctx["prev_action"])
+        plan = PlanRequest(copilot, ctx["copilot_window"], context, 1.0, None, GuidanceConfig.paper(),
+                           cfg.sampler.build(), replace(cfg.selection, candidates=CHECK_PLANS), MarginConfig.paper(),
+                           generator=torch.Generator().manual_seed(seed)).draws()
         cert_min.append(float(horizon_certificate(cert, dynamics, ctx["state"], plan, ctx["prev_action"]).mean()))
         steer.append(float(plan[:, 0, 0].mean()))
         env.close()
