@@ -99,7 +99,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.controller.observe(obs)
         self._obs = obs
         info = dict(info)
-        info["assist"] = self.controller.assist_info()
+        info["assist"] = self.controller.assist_info().to_dict()
         return obs, info
 
     def step(self, human_action: Any):
@@ -112,7 +112,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info = dict(info)
         info["human_action"] = decision.human_action
         info["executed_action"] = decision.action
-        info["assist"] = decision.assist
+        info["assist"] = decision.assist.to_dict()
         return obs, reward, terminated, truncated, info
 
     def draw_plans(self, assist: dict[str, Any] | None = None) -> None:
@@ -122,7 +122,7 @@ class SharedAutonomyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         active. Pass ``info["assist"]`` of the last step (default: the controller's current plans).
         """
         u = self.env.unwrapped
-        a = assist if assist is not None else self.controller.assist_info()
+        a = assist if assist is not None else self.controller.assist_info().to_dict()
         state = torch.as_tensor(u.car_state(), dtype=torch.float32)
         for name, key in (("copilot plan", "plan"), ("human plan", "human_plan")):
             plan = a[key]

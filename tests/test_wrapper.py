@@ -383,7 +383,8 @@ def test_the_controller_runs_without_gym():
         d = ctrl.step(obs, [0.0, 0.3])
         decisions.append(d)
         obs, *_ = env.step(d.action)
-    assert decisions[0].assist["triggered"] and decisions[0].assist["phase"] == "handover"
+    assert decisions[0].assist.triggered and decisions[0].assist.phase == "handover"
+    assert decisions[0].assist.to_dict()["phase"] == "handover"
     wrapped_trace = run(wrapped(), 4, seed=2)
     for d, info in zip(decisions, wrapped_trace, strict=True):  # the wrapper is the same loop
         np.testing.assert_array_equal(d.action, info["executed_action"])

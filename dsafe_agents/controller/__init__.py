@@ -9,8 +9,8 @@
 """
 
 from dsafe_agents.controller.config import RuntimeConfig, SharedAutonomyConfig
-from dsafe_agents.controller.controller import Decision, SharedAutonomyController
+from dsafe_agents.controller.controller import AssistInfo, Decision, SharedAutonomyController
 from dsafe_agents.controller.methods import HANDOVER_METHODS, METHODS
 
-__all__ = ["HANDOVER_METHODS", "METHODS", "Decision", "RuntimeConfig", "SharedAutonomyConfig",
+__all__ = ["HANDOVER_METHODS", "METHODS", "AssistInfo", "Decision", "RuntimeConfig", "SharedAutonomyConfig",
            "SharedAutonomyController"]

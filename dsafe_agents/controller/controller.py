@@ -5,7 +5,7 @@ ctrl = SharedAutonomyController(evaluator, copilot, dynamics)     # or SharedAut
 ctrl.reset(certificate=V, seed=0)                                 # at the start of a drive
 while driving:
     decision = ctrl.step(observation, human_action)               # {"image", "state"}, [steer, longitudinal]
-    robot.apply(decision.action)                                  # decision.assist: phase, ρ, risk, plans
+    robot.apply(decision.action)                                  # decision.assist.phase, .rho, .risk, .plan
 ```
 
 Every ``t_exec`` steps (a replanning instant) the controller
@@ -23,14 +23,14 @@ decides the schedule, the ρ of the copilot's plans and how the executed action 
 
 A model failure (an exception or a non-finite plan) never reaches the actuators: the controller
 continues the last finite copilot plan, or brakes straight when there is none, and says so in
-``decision.assist["fallback"]``. Every action is clipped into ``[-1, 1]²``.
+``decision.assist.fallback``. Every action is clipped into ``[-1, 1]²``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -52,17 +52,47 @@ BRAKE_STRAIGHT = np.array([0.0, -1.0], dtype=np.float32)
 SEED_STRIDE = 7919  # a prime: episode seed s and config seed c give the generator seed s + 7919 (c + 1)
 
 
+@dataclass(frozen=True)
+class AssistInfo:
+    """What the shared-autonomy loop is doing at one step: ``Decision.assist``; ``info["assist"]`` is
+    :meth:`to_dict`.
+
+    Attributes:
+        active: the copilot holds some authority (any phase but ``human``).
+        phase: the authority schedule's phase (:mod:`~dsafe_agents.controller.authority`).
+        rho: the forward-diffusion ratio of the ramp, in [0, 1].
+        risk: the trigger's last score, in [0, 1].
+        triggered: assistance started at this step.
+        plan: the copilot plan ``(t_pred, 2)`` being executed (None while the human drives).
+        human_plan: the human plan handed over (None when none was drawn).
+        plan_certificate: the kept plan's horizon certificate (Eq. 3, world units; None: no plan).
+        plan_rho: the ρ the kept plan was partially diffused from (None: no plan).
+        fallback: why a model failure was bypassed at this step (None: no failure).
+    """
+
+    active: bool
+    phase: str
+    rho: float
+    risk: float
+    triggered: bool
+    plan: np.ndarray | None
+    human_plan: np.ndarray | None
+    plan_certificate: float | None
+    plan_rho: float | None
+    fallback: str | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields by name, as ``info["assist"]`` holds them."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
 @dataclass
 class Decision:
-    """One step's decision: the action to execute and what the shared-autonomy loop did.
-
-    ``assist`` holds ``active``, ``phase``, ``rho``, ``risk``, ``triggered``, ``plan`` (the copilot plan
-    being executed), ``human_plan``, ``plan_certificate``, ``plan_rho`` and ``fallback``.
-    """
+    """One step's decision: the action to execute and what the shared-autonomy loop did (:class:`AssistInfo`)."""
 
     action: np.ndarray
     human_action: np.ndarray
-    assist: dict[str, Any]
+    assist: AssistInfo
 
 
 class SharedAutonomyController:
@@ -291,20 +321,20 @@ class SharedAutonomyController:
             self.fallbacks += 1
         return self.method.execute(a_h, plan[step], self.rho), fallback
 
-    def assist_info(self, triggered: bool = False, fallback: str | None = None) -> dict[str, Any]:
+    def assist_info(self, triggered: bool = False, fallback: str | None = None) -> AssistInfo:
         """What the loop is doing now (``Decision.assist``)."""
-        return {
-            "active": self.phase != "human",
-            "phase": self.phase,
-            "rho": float(self.rho),
-            "risk": float(self._risk),
-            "triggered": bool(triggered),
-            "plan": None if self._plan is None else self._plan.copy(),
-            "human_plan": None if self._human_plan is None else self._human_plan.copy(),
-            "plan_certificate": None if self._kept is None else self._kept.certificate,
-            "plan_rho": None if self._kept is None else self._kept.rho,
-            "fallback": fallback,
-        }
+        return AssistInfo(
+            active=self.phase != "human",
+            phase=self.phase,
+            rho=float(self.rho),
+            risk=float(self._risk),
+            triggered=bool(triggered),
+            plan=None if self._plan is None else self._plan.copy(),
+            human_plan=None if self._human_plan is None else self._human_plan.copy(),
+            plan_certificate=None if self._kept is None else self._kept.certificate,
+            plan_rho=None if self._kept is None else self._kept.rho,
+            fallback=fallback,
+        )
 
     def context(self) -> dict[str, Any]:
         """What the next replan would see: state, the models' windows, the last human plan, the last action.
