@@ -147,3 +147,29 @@ def test_code_revision_names_the_commit_and_flags_uncommitted_package_code(tmp_p
     assert code_revision(tmp_path) == head
     (tmp_path / "dsafe_agents" / "styled.py").write_text("y = 2\n")  # a new, uncommitted module
     assert code_revision(tmp_path) == head + "+dirty"
+
+
+def test_every_field_of_the_shared_autonomy_tree_defaults_to_the_shipped_file():
+    """No default of the tree is repeated in code: each leaf field's default is read from defaults/config.json by
+    its own dotted name, and a section's default is the section built from the file."""
+    import dataclasses
+    import functools
+
+    from dsafe_agents.controller import SharedAutonomyConfig
+    from dsafe_agents.defaults import shipped
+
+    def leaves(cls, prefix=""):
+        for f in dataclasses.fields(cls):
+            name = prefix + f.name
+            if dataclasses.is_dataclass(f.type if isinstance(f.type, type) else None) or (
+                    f.default_factory is not dataclasses.MISSING and isinstance(f.default_factory, type)):
+                yield from leaves(f.default_factory, name + ".")
+            else:
+                yield name, f
+
+    seen = list(leaves(SharedAutonomyConfig))
+    assert len(seen) > 40
+    for name, f in seen:
+        factory = f.default_factory
+        assert isinstance(factory, functools.partial) and factory.func is shipped, f"{name}: not a shipped field"
+        assert factory.args == (name,), f"{name} reads the shipped value of {factory.args}"

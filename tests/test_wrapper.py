@@ -512,3 +512,13 @@ def test_the_history_encodes_each_image_once_per_distinct_encoder(monkeypatch):
     enc.train()
     enc.encode(obs["image"][None])
     assert enc.training  # encode leaves a module in training mode as it found it
+
+
+def test_the_config_names_the_overrides_its_loop_never_reads():
+    recoverability = SharedAutonomyConfig().override({"trigger.kind": "recoverability"})
+    unread = recoverability.unread(["trigger.risk.threshold", "margin.risk", "margin.clearance",
+                                    "selection.intent_samples"])
+    assert set(unread) == {"trigger.risk.threshold", "margin.risk"} and "recoverability" in unread["margin.risk"]
+    risk = SharedAutonomyConfig().override({"trigger.kind": "risk"})
+    assert set(risk.unread(["trigger.risk.threshold", "trigger.recovery.lookahead", "selection.intent_samples",
+                            "trigger.recovery.steers"])) == {"trigger.recovery.lookahead", "selection.intent_samples"}

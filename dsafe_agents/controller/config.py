@@ -22,7 +22,7 @@ models of its own loads).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -141,6 +141,23 @@ class SharedAutonomyConfig:
                           ("models", ModelsConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ValueError(f"{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
+
+    def unread(self, names: Iterable[str]) -> dict[str, str]:
+        """Of the dotted field ``names`` (e.g. a command's ``--set`` overrides), those this configuration's loop
+        never reads, each with why: a setting of the other trigger's."""
+        risk_only = ("trigger.risk.", "margin.risk")
+        recoverability_only = ("trigger.recovery.lookahead", "trigger.recovery.release_lookahead")
+        drawn_by_trigger = ("selection.intent_samples",)
+        kind = self.trigger.kind
+        out = {}
+        for name in names:
+            if kind != "risk" and name.startswith(risk_only):
+                out[name] = f"only the risk trigger reads it, and trigger.kind is {kind!r}"
+            elif kind == "risk" and name.startswith(recoverability_only):
+                out[name] = "only the recoverability trigger reads it, and trigger.kind is 'risk'"
+            elif self.trigger.needs_intent and name in drawn_by_trigger:
+                out[name] = f"the {kind} trigger's own samples (trigger.risk.samples) serve the handover"
+        return out
 
     def override(self, overrides: Mapping[str, Any]) -> SharedAutonomyConfig:
         """A copy with the dotted fields of ``overrides`` replaced, e.g. ``{"authority.rho_min": 0.2}``."""

@@ -135,9 +135,10 @@ def ddim_jump(
 
 @dataclass(frozen=True)
 class DDIMSampler:
-    """Strided DDIM in ``steps`` network calls (``eta`` in [0, 1]: 0 deterministic, 1 DDPM's variance)."""
+    """Strided DDIM in ``steps`` network calls (``sampler.steps``; ``eta`` in [0, 1]: 0 deterministic, 1 DDPM's
+    variance)."""
 
-    steps: int = 10
+    steps: int
     eta: float = 0.0
     name: ClassVar[str] = "ddim"
 
