@@ -141,38 +141,56 @@ def collect(
         about.update(starts=starts, max_steps=max_steps)
     segment = writer.collection_index(about)
     attempts, have = _resume_point(writer, segment, seed)
-    kept = dropped = steps = 0
     bar = tqdm(total=episodes, initial=min(have, episodes), disable=not progress, unit="ep", desc=str(out))
     todo = range(attempts, max_attempts) if have < episodes else range(0)
+    tally = _Tally(attempts=attempts, have=have)
     try:
         episode = EpisodePlan(starts, max_steps)
         with closing(_driven(built, seed, todo, env=env, env_id=env_id, env_kwargs=env_kwargs,
                              executor=executor, episode=episode)) as driven:  # closing stops the workers once
-            for attempt, ep in driven:  # enough are kept
-                keep = ep.safe or not only_safe
-                if keep:
-                    writer.append(ep, driver=driver_ids[attempt % len(built)], segment=segment)
-                    have += 1
-                    kept += 1
-                    steps += ep.steps
-                    bar.update(1)
-                else:
-                    dropped += 1
-                attempts = attempt + 1
-                writer.set_attempts(segment, attempts)
-                bar.set_postfix(dropped=dropped, steps=writer.n_steps)
-                if on_episode is not None:
-                    on_episode(ep, keep)
-                if have >= episodes:
-                    break
-        if have < episodes:
-            raise RuntimeError(f"gave up after {attempts} attempts with {have}/{episodes} episodes kept "
+            _write_kept(driven, writer, tally, segment=segment, driver_ids=driver_ids, only_safe=only_safe,
+                        episodes=episodes, bar=bar, on_episode=on_episode)  # enough are kept
+        if tally.have < episodes:
+            raise RuntimeError(f"gave up after {tally.attempts} attempts with {tally.have}/{episodes} episodes kept "
                                f"(--only-safe={only_safe}); raise --max-attempts or use a safer driver")
     finally:
         bar.close()
         env.close()
-    return {"kept": kept, "dropped": dropped, "attempts": attempts, "episodes": have, "steps": steps,
-            "store_episodes": writer.n_episodes, "store_steps": writer.n_steps}
+    return {"kept": tally.kept, "dropped": tally.dropped, "attempts": tally.attempts, "episodes": tally.have,
+            "steps": tally.steps, "store_episodes": writer.n_episodes, "store_steps": writer.n_steps}
+
+
+@dataclass
+class _Tally:
+    """What a collection has done so far: attempts driven, episodes in its segment, kept and dropped now."""
+
+    attempts: int
+    have: int
+    kept: int = 0
+    dropped: int = 0
+    steps: int = 0
+
+
+def _write_kept(driven: Any, writer: DemoWriter, tally: _Tally, *, segment: int, driver_ids: list[int],
+                only_safe: bool, episodes: int, bar: Any, on_episode: Any) -> None:
+    """Append each driven episode that is kept, recording the attempts made after each, until ``episodes``."""
+    for attempt, ep in driven:
+        keep = ep.safe or not only_safe
+        if keep:
+            writer.append(ep, driver=driver_ids[attempt % len(driver_ids)], segment=segment)
+            tally.have += 1
+            tally.kept += 1
+            tally.steps += ep.steps
+            bar.update(1)
+        else:
+            tally.dropped += 1
+        tally.attempts = attempt + 1
+        writer.set_attempts(segment, tally.attempts)
+        bar.set_postfix(dropped=tally.dropped, steps=writer.n_steps)
+        if on_episode is not None:
+            on_episode(ep, keep)
+        if tally.have >= episodes:
+            break
 
 
 def _resume_point(writer: DemoWriter, segment: int, seed: int) -> tuple[int, int]:

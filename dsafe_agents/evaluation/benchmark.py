@@ -162,17 +162,7 @@ def assisted_episode(
         a = info["assist"]
         if a["triggered"] and context is None:
             context = {**before, "human_plan": a["human_plan"], "step": t}  # what the trigger's replan saw
-        for k, v in (("triggered", a["triggered"]), ("rho", a["rho"]), ("sdf", info["sdf"]),
-                     ("collision", info["collision"]), ("off_road", info["off_road"])):
-            trace[k].append(v)
-        trace["executed"].append(info["executed_action"])
-        trace["human"].append(info["human_action"])
-        trace["phase"].append(a["phase"])
-        trace["risk"].append(a["risk"])
-        trace["xy"].append(obs["state"][:2].copy())
-        trace["plan"].append(a["plan"])
-        trace["plan_rho"].append(a["plan_rho"])
-        trace["plan_certificate"].append(a["plan_certificate"])
+        _record_step(trace, obs, info)
         if render:
             frames.append(_frame(env, info))
         if stop_at is None and context is not None and a["rho"] >= 1.0 - 1e-9:
@@ -189,18 +179,36 @@ def assisted_episode(
         "episode_unsafe": bool(np.any(np.array(trace["sdf"]) <= 0)),
     }
     if out is not None:
-        record.update(trigger_step=out.start, window_end=out.end, window_steps=out.length, success=out.success,
-                      failure=out.failure, jerk=out.jerk, fidelity=out.fidelity)
-        # Eq. 15-16 over the paper's window as written: trigger to the first ρ = 1, not stretched (a hard
-        # switch's window is its switch step alone)
-        lit = handover_outcome(*arrays, min_length=1)
-        record.update(paper_window_steps=lit.length, paper_window_jerk=lit.jerk, paper_window_fidelity=lit.fidelity)
-        # what the certificate check saw over the window: the kept plans' lowest Eq. 3 value and highest ρ
-        certs = [c for c in trace["plan_certificate"][out.start: out.end + 1] if c is not None]
-        rhos = [r for r in trace["plan_rho"][out.start: out.end + 1] if r is not None]
-        record.update(min_plan_certificate=min(certs) if certs else None, max_plan_rho=max(rhos) if rhos else None)
+        record.update(_handover_record(out, arrays, trace))
     env.close()
     return {"record": record, "trace": trace, "context": context, "frames": frames}
+
+
+def _record_step(trace: dict[str, list], obs: dict[str, np.ndarray], info: dict[str, Any]) -> None:
+    """Append one step of the wrapper's ``info`` (and the car's position) to ``trace``."""
+    a = info["assist"]
+    for k, v in (("triggered", a["triggered"]), ("rho", a["rho"]), ("sdf", info["sdf"]),
+                 ("collision", info["collision"]), ("off_road", info["off_road"]),
+                 ("executed", info["executed_action"]), ("human", info["human_action"]), ("phase", a["phase"]),
+                 ("risk", a["risk"]), ("xy", obs["state"][:2].copy()), ("plan", a["plan"]), ("plan_rho", a["plan_rho"]),
+                 ("plan_certificate", a["plan_certificate"])):
+        trace[k].append(v)
+
+
+def _handover_record(out: Any, arrays: list[np.ndarray], trace: dict[str, list]) -> dict[str, Any]:
+    """The handover's figures of a record: Eq. 14-16 over the window, over the paper's window and what the
+    certificate check saw."""
+    rec = dict(trigger_step=out.start, window_end=out.end, window_steps=out.length, success=out.success,
+               failure=out.failure, jerk=out.jerk, fidelity=out.fidelity)
+    # Eq. 15-16 over the paper's window as written: trigger to the first ρ = 1, not stretched (a hard
+    # switch's window is its switch step alone)
+    lit = handover_outcome(*arrays, min_length=1)
+    rec.update(paper_window_steps=lit.length, paper_window_jerk=lit.jerk, paper_window_fidelity=lit.fidelity)
+    # what the certificate check saw over the window: the kept plans' lowest Eq. 3 value and highest ρ
+    certs = [c for c in trace["plan_certificate"][out.start: out.end + 1] if c is not None]
+    rhos = [r for r in trace["plan_rho"][out.start: out.end + 1] if r is not None]
+    rec.update(min_plan_certificate=min(certs) if certs else None, max_plan_rho=max(rhos) if rhos else None)
+    return rec
 
 
 def _frame(env: Any, info: dict[str, Any]) -> np.ndarray:
