@@ -4,7 +4,7 @@ The kinematic bicycle ``F_hat`` (:mod:`dsafe_agents.surrogate`) moves the car al
 slides: its velocity leaves its heading in a bend, under hard braking and on the grass, and near the edge ``F_hat``
 is optimistic by more than a unit in a tenth of the recovery manoeuvres at 10-30 units/s
 (:func:`compare_on_manoeuvres`, printed by ``dsafe fit-recovery-surrogate``). The check needs a margin for that
-error, and that margin is what takes over drivers who pass the edge closely (``docs/results.md``). This model
+error, and that margin is what takes over drivers who pass the edge closely. This model
 learns one step of the car's motion in its own frame from drives with recovery manoeuvres mixed in
 (:mod:`dsafe_agents.data.manoeuvres`), and the check rolls its manoeuvres through it when
 ``trigger.recovery.surrogate`` names it. ``F_hat`` stays the model of the copilot's guidance, whose gradient it

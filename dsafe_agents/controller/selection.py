@@ -48,8 +48,7 @@ class SelectionConfig:
         candidates: guided copilot plans drawn per replan, 1..256 (1 is the paper's single sample).
         intent_samples: evaluator samples drawn per replan for the human plan handed over while ρ < 1, when the
             trigger draws none itself (the recoverability trigger), 1..1024; the risk trigger's
-            ``trigger.risk.samples`` serve both. Fewer samples, the same handovers (``docs/results.md``): the
-            plan closest to the command is found among a few.
+            ``trigger.risk.samples`` serve both. The plan closest to the command is found among a few.
         escalate: while ρ < 1, raise ρ when no candidate at the ramp's ρ passes the certificate (beyond the
             paper; False: the ramp alone sets ρ).
         anchor: shift the human plan handed over to start at the human's current command (False: the

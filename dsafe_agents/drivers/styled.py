@@ -3,9 +3,8 @@
 Partial diffusion (Alg. 1) keeps the part of the human's plan that the copilot's
 learned distribution can explain. A copilot trained on one deterministic expert
 has a distribution that is nearly a point for each observation, so from ρ = 0.3
-its reverse chain returns the expert's action whatever the human commanded
-(``docs/results.md``, the ideas measured and not adopted), and partial diffusion is no closer to
-the human than a hard switch. The paper's D_copilot is many safe human
+its reverse chain returns the expert's action whatever the human commanded,
+and partial diffusion is no closer to the human than a hard switch. The paper's D_copilot is many safe human
 demonstrations; this driver stands in for them: every episode draws a style
 (how fast relative to the expert's profile, how far it looks ahead, how hard it
 brakes, how much it wanders in its lane) and the target speed changes every few
