@@ -12,8 +12,47 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 from typing import Any
+
+ONE_WORKER = 1  # the commands whose jobs run in this process unless asked otherwise
+HUMAN = "human:"  # the prefix of a human preset's driver spec
+THREADS = 1  # torch threads of a command that trains or samples: one is the fastest for these small models
+_ROLE = re.compile(r":(?:mod|class|func|data|meth|attr|exc|obj):`(~?)([^`<]*?)\s*(?:<([^`>]+)>)?`")
+_LITERAL = re.compile(r"``(.+?)``", re.DOTALL)
+
+
+def plain(text: str) -> str:
+    """``text`` (a docstring or a help) without its reST markup: ``:class:`~a.B``` is ``B``, a double-backquoted
+    literal loses its backquotes and a ``::`` that opens a literal block is a colon."""
+    def role(m: re.Match[str]) -> str:
+        tilde, name, target = m.groups()
+        if target:
+            return name
+        return name.rsplit(".", 1)[-1] if tilde else name
+
+    text = _LITERAL.sub(r"\1", _ROLE.sub(role, text))
+    return re.sub(r"(\S)::$", r"\1:", text, flags=re.MULTILINE)
+
+
+def driver_list(text: str) -> tuple[str, ...]:
+    """The driver specs of a comma-separated ``--drivers`` value (an argparse type; '' is none).
+
+    Every name is checked as :func:`~dsafe_agents.drivers.make_driver` spells it; a bare human preset is refused with
+    its ``human:<preset>`` spelling."""
+    from dsafe_agents.drivers.human import PRESETS
+    from dsafe_agents.drivers.registry import driver_specs
+
+    specs = tuple(s.strip() for s in text.split(",") if s.strip())
+    known = driver_specs()
+    for s in specs:
+        if s in PRESETS:
+            raise argparse.ArgumentTypeError(f"{s!r} is a human preset: spell it human:{s}")
+        if s not in known and not (s.startswith("sb3:") and len(s) > len("sb3:")):
+            raise argparse.ArgumentTypeError(
+                f"unknown driver {s!r}; expected comma-separated names of {', '.join(known)} or sb3:PATH.zip")
+    return specs
 
 
 def usage_error(command: str, message: Any) -> SystemExit:
@@ -22,6 +61,42 @@ def usage_error(command: str, message: Any) -> SystemExit:
 
     print(f"dsafe {command}: error: {message}", file=sys.stderr)
     return SystemExit(2)
+
+
+def human_specs(presets: tuple[str, ...]) -> tuple[str, ...]:
+    """The driver specs of human presets: ``human:<preset>``."""
+    return tuple(f"{HUMAN}{p}" for p in presets)
+
+
+def human_presets(specs: tuple[str, ...], flag: str) -> tuple[str, ...]:
+    """The presets of ``human:<preset>`` driver specs (ValueError naming ``flag`` and any other driver)."""
+    from dsafe_agents.drivers.human import PRESETS
+
+    other = [s for s in specs if not s.startswith(HUMAN)]
+    if other:
+        raise ValueError(f"{flag} takes human presets only ({', '.join(human_specs(tuple(PRESETS)))}), "
+                         f"got {other[0]!r}")
+    return tuple(s.removeprefix(HUMAN) for s in specs)
+
+
+def add_subcommand(sub: Any, parent: argparse.ArgumentParser, name: str, summary: str,
+                   description: str) -> argparse.ArgumentParser:
+    """A nested subcommand (``dsafe train encoder``) with its one-line ``summary`` and a ``description``."""
+    return sub.add_parser(name, help=summary, description=f"{summary[0].upper()}{summary[1:]}.\n\n{description}",
+                          formatter_class=parent.formatter_class)
+
+
+def add_threads_argument(parser: argparse.ArgumentParser) -> None:
+    """``--threads N``: torch threads of this process."""
+    parser.add_argument("--threads", type=int, default=THREADS,
+                        help="torch threads (one is the fastest for these small models)")
+
+
+def threads_of(args: argparse.Namespace, command: str) -> int:
+    """``--threads``, or a usage error naming a count below one."""
+    if args.threads < 1:
+        raise usage_error(command, f"--threads must be >= 1, got {args.threads}")
+    return args.threads
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
@@ -96,35 +171,58 @@ def write_config(out: Path, config: Any, name: str = "config.json") -> Path:
     return path
 
 
-def add_executor_arguments(parser: argparse.ArgumentParser, workers: int = 2, what: str = "episodes") -> None:
-    """``--backend``, ``--address`` and ``--workers``: where the command's independent jobs run."""
+def add_executor_arguments(parser: argparse.ArgumentParser, *, workers: int, what: str = "episodes") -> None:
+    """``--backend``, ``--address`` and ``--workers``: where the command's independent jobs run.
+
+    ``--workers`` left out is ``workers``, or one with ``--backend local`` (:func:`workers_of`)."""
     from dsafe_agents.executors import EXECUTORS
 
     parser.add_argument("--backend", choices=list(EXECUTORS), default=None,
                         help=f"where the {what} run (default: this process for one worker, else processes)")
     parser.add_argument("--address", default=None,
                         help="--backend ray: 'auto' or 'ray://host:port' of a running cluster (default: a local one)")
-    parser.add_argument("--workers", type=int, default=workers, help="worker processes (ray: workers of the cluster)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help=f"worker processes (ray: workers of the cluster; default: {workers}, "
+                             f"{ONE_WORKER} with --backend local)")
+    parser.set_defaults(default_workers=workers)
+
+
+def workers_of(args: argparse.Namespace) -> int:
+    """``--workers`` as given; left out, one for ``--backend local`` and the command's default otherwise."""
+    if args.workers is not None:
+        return args.workers
+    return ONE_WORKER if args.backend == "local" else args.default_workers
 
 
 def backend_of(args: argparse.Namespace) -> str:
     """``--backend``, or this process for one worker and a process pool for more."""
-    return args.backend or ("local" if args.workers == 1 else "processes")
+    return args.backend or ("local" if workers_of(args) == ONE_WORKER else "processes")
 
 
-def executor_of(args: argparse.Namespace, command: str) -> Any:
-    """The executor of ``--backend/--address/--workers`` (a usage error naming a bad option)."""
+def _options(args: argparse.Namespace, command: str, **kw: Any) -> tuple[Any, Any]:
+    """The sweep options of ``--backend/--address/--workers`` and their executor (a usage error naming a bad
+    option, before anything runs)."""
     from dsafe_agents.evaluation.sweeps import SweepOptions
 
+    workers = workers_of(args)
+    if args.backend == "local" and workers != ONE_WORKER:
+        raise usage_error(command, f"--backend local runs the jobs in this process, one at a time: --workers must "
+                                   f"be {ONE_WORKER} (or left out), got {workers}")
     try:
-        return SweepOptions(backend=backend_of(args), workers=args.workers, address=args.address).executor()
+        opts = SweepOptions(backend=backend_of(args), workers=workers, address=args.address, **kw)
+        return opts, opts.executor()
     except ValueError as e:
         raise usage_error(command, e) from e
 
 
-def add_sweep_arguments(parser: argparse.ArgumentParser, workers: int = 2) -> None:
+def executor_of(args: argparse.Namespace, command: str) -> Any:
+    """The executor of ``--backend/--address/--workers`` (a usage error naming a bad option)."""
+    return _options(args, command)[1]
+
+
+def add_sweep_arguments(parser: argparse.ArgumentParser, *, workers: int) -> None:
     """:func:`add_executor_arguments`, ``--fresh`` and ``--no-progress``: how a sweep of episodes runs and resumes."""
-    add_executor_arguments(parser, workers)
+    add_executor_arguments(parser, workers=workers)
     parser.add_argument("--fresh", action="store_true",
                         help="discard the finished episodes kept in --out/jobs instead of resuming from them")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -134,15 +232,7 @@ def sweep_options(args: argparse.Namespace, command: str, part: str = "") -> Any
     """The sweep options of the flags; finished episodes are kept in ``--out/jobs`` (resumed unless ``--fresh``)."""
     import shutil
 
-    from dsafe_agents.evaluation.sweeps import SweepOptions
-
     store = Path(args.out) / "jobs" / part if part else Path(args.out) / "jobs"
     if getattr(args, "fresh", False) and store.exists():
         shutil.rmtree(store)
-    try:
-        opts = SweepOptions(backend=backend_of(args), workers=args.workers, address=args.address, store=store,
-                            progress=not args.no_progress)
-        opts.executor()  # a bad backend option is named before anything runs
-    except ValueError as e:
-        raise usage_error(command, e) from e
-    return opts
+    return _options(args, command, store=store, progress=not args.no_progress)[0]

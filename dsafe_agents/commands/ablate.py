@@ -21,17 +21,17 @@ import argparse
 import sys
 from pathlib import Path
 
-from dsafe_agents.commands._common import add_executor_arguments, executor_of, usage_error
+from dsafe_agents.commands._common import ONE_WORKER, add_executor_arguments, executor_of, usage_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dsafe_agents.evaluation.ablation import BUDGETS, OVERRIDES, TABLES, AblationConfig
+    from dsafe_agents.evaluation.ablation import BUDGETS, OVERRIDES, TABLES, AblationConfig, override_flag
 
     parser.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, records, tables.md)")
     parser.add_argument("--budget", choices=sorted(BUDGETS), default=AblationConfig.budget,
                         help="training/evaluation budget")
     for name, what in OVERRIDES.items():
-        parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=None,
+        parser.add_argument(override_flag(name), dest=name, type=int, default=None,
                             help=f"override the budget's {what}")
     parser.add_argument("--eval-data", type=Path, default=AblationConfig.eval_data, help="human store (evaluator)")
     parser.add_argument("--copilot-data", type=Path, default=AblationConfig.copilot_data,
@@ -48,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "--dynamics")
     parser.add_argument("--seed", type=int, default=AblationConfig.seed,
                         help="seed of splits, initialisations and sampling")
-    add_executor_arguments(parser, workers=1, what="trainings")
+    add_executor_arguments(parser, workers=ONE_WORKER, what="trainings")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

@@ -16,10 +16,12 @@ from dsafe_agents.commands._common import (
     add_config_arguments,
     add_model_arguments,
     add_sweep_arguments,
+    driver_list,
     load_models,
     resolve_config,
     sweep_options,
     usage_error,
+    workers_of,
 )
 
 
@@ -33,23 +35,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = CalibrationConfig
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     add_model_arguments(parser)
-    parser.add_argument("--drivers", default=",".join(d.drivers), help="comma-separated driver specs")
+    parser.add_argument("--drivers", type=driver_list, default=d.drivers, metavar="SPEC[,SPEC...]",
+                        help="comma-separated drivers of the validation drives")
     parser.add_argument("--episodes", type=int, default=d.episodes, help="track seeds per driver")
     parser.add_argument("--seed", type=int, default=d.seed, help="first validation track seed")
-    parser.add_argument("--max-steps", type=int, default=d.max_steps, help="steps of a drive")
+    parser.add_argument("--max-steps", type=int, default=d.max_steps, help="steps of a drive (10 Hz)")
     parser.add_argument("--lookaheads", type=_values(int), default=RECOVERABILITY.values,
                         help="lookaheads (steps) of the recoverability trigger's curve, the calibrated one")
     parser.add_argument("--thresholds", type=_values(float), default=PAPER.values,
                         help="eta values of the paper's risk trigger's curve ('' to skip it)")
-    parser.add_argument("--budget", type=float, default=d.false_takeover_budget,
+    parser.add_argument("--false-takeover-budget", type=float, default=d.false_takeover_budget,
                         help="the largest false-takeover rate the chosen point may have")
     add_config_arguments(parser)
     add_sweep_arguments(parser, workers=d.workers)
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
     from dsafe_agents.commands._common import write_config
     from dsafe_agents.evaluation import plots
     from dsafe_agents.evaluation.trigger_calibration import (
@@ -65,15 +66,18 @@ def run(args: argparse.Namespace) -> int:
     if args.thresholds:
         curves.append(replace_values(PAPER, args.thresholds))
     try:
-        cfg = CalibrationConfig(drivers=tuple(s for s in args.drivers.split(",") if s), episodes=args.episodes,
+        cfg = CalibrationConfig(drivers=args.drivers, episodes=args.episodes,
                                 seed=args.seed, max_steps=args.max_steps, curves=tuple(curves),
-                                false_takeover_budget=args.budget, workers=args.workers, assist=assist)
+                                false_takeover_budget=args.false_takeover_budget, workers=workers_of(args),
+                                assist=assist)
     except ValueError as e:
         raise usage_error("calibrate-trigger", e) from e
     models = load_models(args, assist)
-    write_config(args.out, cfg, "calibration_config.json")
-    print(f"config: {json.dumps(cfg.to_dict(), default=str)}")
-    doc = calibrate(cfg, models, args.out, sweep_options(args, "calibrate-trigger"))
+    options = sweep_options(args, "calibrate-trigger")
+    path = write_config(args.out, cfg, "calibration_config.json")
+    print(f"calibrating on {', '.join(cfg.drivers)}, track seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1}, "
+          f"{cfg.max_steps} steps each, {cfg.workers} worker(s); the configuration: {path}")
+    doc = calibrate(cfg, models, args.out, options)
     print("| trigger | threshold | value | false takeovers | prevented | announced >= 0.5 s | lead, median (s) |")
     print("|---|---|---|---|---|---|---|")
     for r in doc["rows"]:

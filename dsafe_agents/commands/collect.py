@@ -2,8 +2,8 @@
 
 Examples::
 
-    dsafe collect --driver expert --episodes 200 --only-safe --out data/copilot.zarr
-    dsafe collect --driver human:careful human:average human:novice human:distracted human:aggressive \\
+    dsafe collect --drivers expert --episodes 200 --only-safe --out data/copilot.zarr
+    dsafe collect --drivers human:careful,human:average,human:novice,human:distracted,human:aggressive \\
         --episodes 200 --out data/eval.zarr
 
 Attempt k drives seed SEED+k with the k-th driver (round robin). Episodes are
@@ -15,6 +15,10 @@ exits with code 2 and leaves the disk as it was. --zarr-format 2 writes a
 store that zarr 2 and diffusion_policy's ReplayBuffer open (docs/datasets.md).
 --workers N (--backend processes|ray) drives N attempts at once; they are
 written in attempt order, so the store is the same as with one worker.
+keyboard and joystick are driven by a person, who needs a window
+(--env-kwargs '{"render_mode": "human"}') and, for joystick, a connected
+gamepad; without them the command stops before anything is written
+(examples/play.py records hand drives too).
 """
 
 from __future__ import annotations
@@ -23,16 +27,18 @@ import argparse
 import json
 from pathlib import Path
 
-from dsafe_agents.commands._common import add_executor_arguments, executor_of, usage_error
+from dsafe_agents.commands._common import ONE_WORKER, add_executor_arguments, driver_list, executor_of, usage_error
+
+MANUAL_DRIVERS = ("keyboard", "joystick")  # the drivers a person drives, in a window
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from dsafe_agents.data.collect import CollectConfig
     from dsafe_agents.drivers.registry import driver_specs
 
-    parser.add_argument("--driver", nargs="+", default=list(CollectConfig.drivers), metavar="SPEC",
-                        help=f"driver(s): {', '.join(driver_specs())} or sb3:PATH.zip; several make a mixed "
-                        "dataset (round robin)")
+    parser.add_argument("--drivers", type=driver_list, default=CollectConfig.drivers, metavar="SPEC[,SPEC...]",
+                        help=f"comma-separated drivers: {', '.join(driver_specs())} or sb3:PATH.zip; several make a "
+                        "mixed dataset (round robin)")
     parser.add_argument("--episodes", type=int, default=CollectConfig.episodes,
                         help="episodes this collection keeps in the store")
     parser.add_argument("--out", type=Path, required=True, help="the .zarr store (created or appended to)")
@@ -50,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where each episode starts: on the start line, or at a standstill off-nominal pose "
                         "(near an obstacle or the edge, or angled to the road: the recoveries a copilot needs)")
     parser.add_argument("--max-steps", type=int, default=None, help="end every episode after this many steps")
-    add_executor_arguments(parser, workers=1, what="attempts")
+    add_executor_arguments(parser, workers=ONE_WORKER, what="attempts")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -65,6 +71,25 @@ def parse_env_kwargs(text: str) -> dict:
     return value
 
 
+def check_manual_drivers(drivers: tuple[str, ...], env_kwargs: dict) -> None:
+    """Refuse (ValueError naming the driver) a keyboard or joystick driver that no person could drive: no window
+    is opened (``render_mode`` is not ``"human"``), or no gamepad is connected."""
+    manual = [d for d in drivers if d in MANUAL_DRIVERS]
+    if not manual:
+        return
+    if env_kwargs.get("render_mode") != "human":
+        raise ValueError(f"--drivers {manual[0]}: a person drives it in a window, and this collection opens none; "
+                         "pass --env-kwargs '{\"render_mode\": \"human\"}' or record with examples/play.py --input "
+                         f"{manual[0]} --out STORE")
+    if "joystick" in manual:
+        from dsafe_agents.drivers.manual import JoystickDriver
+
+        try:
+            JoystickDriver(require_device=True).reset()
+        except RuntimeError as e:
+            raise ValueError(f"--drivers joystick: {e}; connect a gamepad") from e
+
+
 def run(args: argparse.Namespace) -> int:
     import sys
     import time
@@ -73,9 +98,11 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     try:
-        config = CollectConfig(out=args.out, drivers=tuple(args.driver), episodes=args.episodes, seed=args.seed,
+        env_kwargs = parse_env_kwargs(args.env_kwargs)
+        check_manual_drivers(args.drivers, env_kwargs)
+        config = CollectConfig(out=args.out, drivers=args.drivers, episodes=args.episodes, seed=args.seed,
                                only_safe=args.only_safe, env_id=args.env_id,
-                               env_kwargs=parse_env_kwargs(args.env_kwargs), max_attempts=args.max_attempts,
+                               env_kwargs=env_kwargs, max_attempts=args.max_attempts,
                                zarr_format=args.zarr_format, progress=not args.no_progress,
                                executor=executor_of(args, "collect"),
                                starts=None if args.starts == "start-line" else "off_nominal", max_steps=args.max_steps)

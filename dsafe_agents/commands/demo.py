@@ -1,12 +1,13 @@
 """The main job, headless: the handover benchmark with the shipped models, plus a picture of the track and SDF.
 
-1. Drives one episode with a centreline-following controller and writes
-   ``OUT/demo_track.png``: the safety certificate V (signed distance, world
+1. Drives one episode (at most ``--picture-max-steps`` steps) with a centreline-following controller and
+   writes ``OUT/demo_track.png``: the safety certificate V (signed distance, world
    units) with the driven path, and the top-down render.
 2. With the shipped default models and configuration (``dsafe_agents/defaults``), drives
-   every driver on a fixed set of unseen track seeds alone and assisted and prints the primary
-   table (failures prevented and introduced, false takeovers, the copilot's share, lead time,
-   progress), then the Table III-style handover comparison, the rho sweeps, the command traces
+   every driver on a fixed set of unseen track seeds alone and assisted for ``--max-steps`` steps and
+   prints the primary table (failures prevented and introduced, false takeovers, the copilot's share,
+   lead time, progress), then the Table III-style handover comparison of ``--handover-drivers`` (episodes
+   of at most ``--handover-max-steps`` steps), the rho sweeps, the command traces
    and a handover GIF, all into ``OUT/handover`` (``--env-only`` skips it);
 3. runs it again handing over ``--forced-lead`` seconds before each unassisted
    failure (the handovers under imminent danger) into ``OUT/handover_forced``.
@@ -17,35 +18,66 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dsafe_agents.commands._common import add_config_arguments, resolve_config, usage_error
+from dsafe_agents.commands._common import (
+    add_config_arguments,
+    driver_list,
+    human_presets,
+    human_specs,
+    resolve_config,
+    usage_error,
+)
+
+ENV_ID = "DSafeCarRacing-v0"
+
+
+EPISODES = 3  # benchmark track seeds per driver and human preset: the demo's few minutes
+HANDOVER_MAX_STEPS = 500  # step limit of a demo handover episode
+PICTURE_SEED = 0  # track / episode seed of the track picture
+# the demo's figures: fewer situations and values than `dsafe benchmark`'s, for its few minutes
+DEMO_FIGURES = {"sweep_triggers": 8, "rho_min_values": (0.1, 0.3, 0.6, 1.0), "rho_min_episodes": 1}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401  (registers the env)
+    from dsafe_agents.evaluation.benchmark import BenchmarkConfig as Handovers
+    from dsafe_agents.evaluation.drives import DrivesConfig as Drives
+    from dsafe_agents.evaluation.pipeline import FORCED_LEAD
+
     parser.add_argument("--out", type=Path, default=Path("outputs"), help="output folder")
-    parser.add_argument("--seed", type=int, default=0, help="track / episode seed of the track picture")
-    parser.add_argument("--max-steps", type=int, default=1000, help="step limit of the track picture's episode")
+    parser.add_argument("--seed", type=int, default=PICTURE_SEED, help="track / episode seed of the track picture")
+    parser.add_argument("--picture-max-steps", type=int, default=gym.spec(ENV_ID).max_episode_steps,
+                        help="step limit of the track picture's episode")
     parser.add_argument("--env-only", action="store_true", help="only the track picture, no benchmark")
-    parser.add_argument("--episodes", type=int, default=3, help="benchmark track seeds per driver and human preset")
-    parser.add_argument("--drive-steps", type=int, default=400, help="steps of a drive of the primary table")
-    parser.add_argument("--humans", default="distracted,aggressive,novice", help="Table III's human presets")
-    parser.add_argument("--workers", type=int, default=2, help="benchmark worker processes")
-    parser.add_argument("--bench-steps", type=int, default=500, help="step limit of a benchmark episode")
-    parser.add_argument("--forced-lead", type=float, default=0.4,
+    parser.add_argument("--episodes", type=int, default=EPISODES,
+                        help="benchmark track seeds per driver and human preset")
+    parser.add_argument("--max-steps", type=int, default=Drives.max_steps,
+                        help="steps of a drive of the primary table (10 Hz)")
+    parser.add_argument("--handover-drivers", type=driver_list, default=human_specs(Handovers.humans),
+                        metavar="human:PRESET[,...]", help="comma-separated human presets of Table III")
+    parser.add_argument("--handover-max-steps", type=int, default=HANDOVER_MAX_STEPS,
+                        help="step limit of an episode of Table III (10 Hz)")
+    parser.add_argument("--workers", type=int, default=Drives.workers, help="benchmark worker processes")
+    parser.add_argument("--forced-lead", type=float, default=FORCED_LEAD,
                         help="seconds before the unassisted failure of the forced-handover table (0: skip it)")
     add_config_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    try:  # a bad flag is named before anything is written
+        humans = human_presets(args.handover_drivers, "--handover-drivers")
+    except ValueError as e:
+        raise usage_error("demo", e) from e
+    assist = resolve_config(args, "demo")
     track_picture(args)
     if args.env_only:
         return 0
-    assist = resolve_config(args, "demo")
     try:
         models = assist.models.load()
     except FileNotFoundError as e:
         print(f"skipping the handover benchmark: {e}")
         return 0
-    humans = tuple(h for h in args.humans.split(",") if h)
     drives(args.out / "handover", models, assist, args)
     handover(args.out / "handover", models, assist, humans, args, forced_lead=None)
     if args.forced_lead:
@@ -61,7 +93,7 @@ def drives(out: Path, models, assist, args: argparse.Namespace) -> None:
     from dsafe_agents.evaluation.sweeps import SweepOptions
 
     try:
-        cfg = DrivesConfig(episodes=args.episodes, max_steps=args.drive_steps, workers=args.workers, assist=assist)
+        cfg = DrivesConfig(episodes=args.episodes, max_steps=args.max_steps, workers=args.workers, assist=assist)
     except ValueError as e:
         raise usage_error("demo", e) from e
     t0 = time.perf_counter()
@@ -80,7 +112,7 @@ def handover(out: Path, models, assist, humans, args: argparse.Namespace, *, for
 
     try:
         cfg = BenchmarkConfig(episodes=args.episodes, humans=humans, methods=HANDOVER_METHODS,
-                              max_steps=args.bench_steps, workers=args.workers, assist=assist,
+                              max_steps=args.handover_max_steps, workers=args.workers, assist=assist,
                               forced_lead=forced_lead)
     except ValueError as e:
         raise usage_error("demo", e) from e
@@ -93,7 +125,7 @@ def handover(out: Path, models, assist, humans, args: argparse.Namespace, *, for
     print(f"\nTrigger against the unassisted counterfactual:\n{tables['trigger']}")
     print(f"\nJerk and fidelity over the paper's window as written:\n{tables['paper_window']}")
     if forced_lead is None:
-        opts = FigureOptions(sweep_triggers=8, rho_min_values=(0.1, 0.3, 0.6, 1.0), rho_min_episodes=1)
+        opts = FigureOptions(**DEMO_FIGURES)
         for path in write_figures(out, cfg, models, result, opts):
             print(f"wrote {path}")
     print(f"wrote {out} in {wall / 60:.1f} min of episodes")
@@ -111,9 +143,9 @@ def track_picture(args: argparse.Namespace) -> None:
     import dsafe_env  # noqa: F401  (registers the env)
     from dsafe_agents.drivers import CenterlineDriver
 
-    if args.max_steps < 1:
-        raise SystemExit(f"--max-steps must be >= 1, got {args.max_steps}")
-    env = gym.make("DSafeCarRacing-v0", render_mode="rgb_array", max_episode_steps=args.max_steps)
+    if args.picture_max_steps < 1:
+        raise usage_error("demo", f"--picture-max-steps must be >= 1, got {args.picture_max_steps}")
+    env = gym.make(ENV_ID, render_mode="rgb_array", max_episode_steps=args.picture_max_steps)
     driver = CenterlineDriver()
     obs, info = env.reset(seed=args.seed)
     driver.reset(env, seed=args.seed)
@@ -150,7 +182,7 @@ def track_picture(args: argparse.Namespace) -> None:
     axes[1].imshow(frame)
     axes[1].set_title("top-down render")
     axes[1].axis("off")
-    fig.suptitle(f"DSafeCarRacing-v0, seed {args.seed}: {steps} steps, progress {info['progress']:.0%}")
+    fig.suptitle(f"{ENV_ID}, seed {args.seed}: {steps} steps, progress {info['progress']:.0%}")
     fig.tight_layout()
     out = args.out / "demo_track.png"
     fig.savefig(out, dpi=90)

@@ -15,7 +15,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dsafe_agents.commands._common import usage_error
+from dsafe_agents.commands._common import add_subcommand, add_threads_argument, threads_of, usage_error
+
+DESCRIPTIONS = {
+    "evaluator": "Samples K intent plans per test window of --data's held-out episodes, rolls them out through the "
+                 "kinematic surrogate and prints minADE-K (world units) and minAOE-K (rad) against the recorded "
+                 "future poses, with the sampling time.",
+    "copilot": "Samples copilot plans on the test windows of --data's held-out episodes, rolls them out on each "
+               "episode's own track and prints the collision and off-road rates of Eq. 14; --f1-tracks adds the "
+               "F1 trials of unsafe-plan detection in the simulator.",
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     sub = parser.add_subparsers(dest="model", metavar="MODEL", required=True)
     for kind in ("evaluator", "copilot"):
-        p = sub.add_parser(kind, help=f"metrics of a trained {kind}", formatter_class=parser.formatter_class)
+        p = add_subcommand(sub, parser, kind, f"metrics of a trained {kind}", DESCRIPTIONS[kind])
         p.add_argument("--checkpoint", type=Path, required=True, help=f"{kind}.pt from `dsafe train {kind}`")
         p.add_argument("--data", type=Path, required=True, help="demonstration store with the test episodes")
         p.add_argument("--episodes", default=Job.episodes,
@@ -32,10 +41,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--samples", type=int, default=SAMPLES[kind], help="samples per window (K)")
         p.add_argument("--windows", type=int, default=Job.windows,
                        help="test windows (evenly spaced over the episodes)")
-        p.add_argument("--batch", type=int, default=Job.batch, help="windows sampled together")
+        p.add_argument("--batch-size", type=int, default=Job.batch, help="windows sampled together")
         p.add_argument("--dynamics", type=Path, default=None, help="bicycle-model JSON (default: the shipped one)")
         p.add_argument("--seed", type=int, default=Job.seed, help="sampling seed")
-        p.add_argument("--threads", type=int, default=1, help="torch threads")
+        add_threads_argument(p)
         p.add_argument("--latent-cache", type=Path, default=Job.latent_cache, help="latent cache folder")
         p.add_argument("--out", type=Path, default=None,
                        help="write eval_<role>.json and a figure of sampled plans here")
@@ -85,15 +94,13 @@ def run(args: argparse.Namespace) -> int:
 
     from dsafe_agents.evaluation.component_eval import ComponentEvalJob, evaluate_component
 
-    if args.threads < 1:
-        raise usage_error("eval", f"--threads must be >= 1, got {args.threads}")
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(threads_of(args, "eval"))
     f1 = {"f1_tracks": args.f1_tracks, "f1_trials": args.f1_trials, "f1_data": args.f1_data, "guided": args.guided} \
         if args.model == "copilot" else {}
     try:
         job = ComponentEvalJob(role=args.model, checkpoint=args.checkpoint, data=args.data, episodes=args.episodes,
-                               samples=args.samples, windows=args.windows, batch=args.batch, dynamics=args.dynamics,
-                               seed=args.seed, latent_cache=args.latent_cache, out=args.out,
+                               samples=args.samples, windows=args.windows, batch=args.batch_size,
+                               dynamics=args.dynamics, seed=args.seed, latent_cache=args.latent_cache, out=args.out,
                                progress=not args.no_progress, **f1)
         m = evaluate_component(job)
     except (ValueError, FileNotFoundError) as e:

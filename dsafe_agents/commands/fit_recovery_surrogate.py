@@ -11,7 +11,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dsafe_agents.commands._common import usage_error
+from dsafe_agents.commands._common import driver_list, usage_error
+
+EPISODES = 12  # track seeds per driver of a fit (the pipeline's default size drives more)
+MAX_STEPS = 400  # steps of a drive (10 Hz)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,10 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     d = LearnedSurrogateFit()
     parser.add_argument("--out", type=Path, required=True, help="output file of the fitted model (.pt)")
-    parser.add_argument("--drivers", default=",".join(CALIBRATION_DRIVERS), help="comma-separated driver specs")
-    parser.add_argument("--seeds", type=int, default=12, help="track seeds per driver")
+    parser.add_argument("--drivers", type=driver_list, default=CALIBRATION_DRIVERS, metavar="SPEC[,SPEC...]",
+                        help="comma-separated drivers of the drives")
+    parser.add_argument("--episodes", type=int, default=EPISODES, help="track seeds per driver")
     parser.add_argument("--seed", type=int, default=FIRST_SEED, help="first track seed")
-    parser.add_argument("--steps", type=int, default=400, help="steps per drive (10 Hz)")
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS, help="steps of a drive (10 Hz)")
     parser.add_argument("--hidden", type=int, default=d.hidden, help="units of each hidden layer")
     parser.add_argument("--iterations", type=int, default=d.iterations, help="Adam steps")
     parser.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
@@ -42,15 +46,18 @@ def run(args: argparse.Namespace) -> int:
         manoeuvre_errors_table,
     )
 
-    drivers = [d for d in args.drivers.split(",") if d]
+    drivers = list(args.drivers)
     try:
-        if args.seeds < 1:
-            raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+        if not drivers:
+            raise ValueError("--drivers names no driver")
+        for flag, value in (("--episodes", args.episodes), ("--max-steps", args.max_steps)):
+            if value < 1:
+                raise ValueError(f"{flag} must be >= 1, got {value}")
         fit = LearnedSurrogateFit(hidden=args.hidden, iterations=args.iterations, lr=args.lr,
                                   val_fraction=args.val_fraction, seed=args.fit_seed)
         family = SharedAutonomyConfig().trigger.recovery.manoeuvres().numpy()
         model, report, drives = fit_recovery_surrogate_job(
-            args.out, drivers=drivers, seeds=range(args.seed, args.seed + args.seeds), steps=args.steps,
+            args.out, drivers=drivers, seeds=range(args.seed, args.seed + args.episodes), steps=args.max_steps,
             family=family, fit=fit, progress=not args.no_progress)
     except ValueError as e:
         raise usage_error("fit-recovery-surrogate", e) from e

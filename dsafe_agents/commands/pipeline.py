@@ -20,7 +20,7 @@ resumes where it stopped; ``dsafe_agents/evaluation/pipeline.py``):
 10. ``handover_forced/``: the same episodes handed over 0.4 s before the unassisted human fails
    (as ``dsafe benchmark --forced-lead``): the handover mechanisms under imminent danger.
 
-``--quick`` shrinks every stage (a smoke test, minutes); the default size is
+``--budget quick`` shrinks every stage (a smoke test, minutes); ``--budget default`` is
 what the shipped models were built with. ``manifest.json`` records the
 command, sizes, seeds, code revision, wall times and the measured metrics.
 """
@@ -35,10 +35,11 @@ from dsafe_agents.commands._common import usage_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dsafe_agents.evaluation.pipeline import PipelineConfig
+    from dsafe_agents.evaluation.pipeline import SIZES, PipelineConfig
 
     parser.add_argument("--out", type=Path, required=True, help="run folder (created; resumed if it exists)")
-    parser.add_argument("--quick", action="store_true", help="the small smoke-test size")
+    parser.add_argument("--budget", choices=sorted(SIZES), default=PipelineConfig.size,
+                        help="the size of every stage: quick (a smoke test) or default (the shipped models')")
     parser.add_argument("--seed", type=int, default=PipelineConfig.seed, help="base seed of collection and training")
     parser.add_argument("--workers", type=int, default=PipelineConfig.workers,
                         help="worker processes of the collections, the calibration and the benchmark")
@@ -51,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     from dsafe_agents.evaluation.pipeline import PipelineConfig, StageError, run_pipeline
 
     try:
-        config = PipelineConfig(out=args.out, size="quick" if args.quick else "default", seed=args.seed,
+        config = PipelineConfig(out=args.out, size=args.budget, seed=args.seed,
                                 workers=args.workers, skip_benchmark=args.skip_benchmark, device=args.device)
     except ValueError as e:
         raise usage_error("pipeline", e) from e

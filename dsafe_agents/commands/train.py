@@ -13,7 +13,7 @@ normalisation, the embedded encoder) with ``metrics.json`` and ``loss.png``. ``d
 trained evaluator or copilot into a chain of ``--student-steps`` DDIM jumps that lands where its
 ``--teacher-steps`` chain does (``dsafe_agents/training/distill.py``) and saves ``student.pt``.
 
-Training resumes: every ``--checkpoint-every`` steps, and when interrupted (Ctrl-C, SIGTERM),
+Training resumes: every ``--checkpoint-every`` optimiser steps, and when interrupted (Ctrl-C, SIGTERM),
 the full training state goes to ``--out/train_state.pt`` (atomic). The same command run again
 into the same ``--out`` continues from it and ends on the same weights as a run never stopped;
 a different data, model or optimisation setting is refused, naming the field (``--restart``
@@ -28,7 +28,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dsafe_agents.commands._common import usage_error
+from dsafe_agents.commands._common import add_subcommand, add_threads_argument, threads_of, usage_error
 
 
 def _default(job: type, name: str) -> Any:
@@ -41,23 +41,26 @@ def _common(p: argparse.ArgumentParser, training: dict[str, Any]) -> None:
     from dsafe_agents.training.jobs import TrainingJob
 
     p.add_argument("--out", type=Path, required=True, help="run folder (created)")
-    p.add_argument("--steps", type=int, default=training["steps"], help="optimiser steps")
+    p.add_argument("--train-steps", type=int, default=training["steps"], help="optimiser steps")
     p.add_argument("--batch-size", type=int, default=training["batch_size"], help="batch size")
     p.add_argument("--lr", type=float, default=training["lr"], help="peak AdamW learning rate")
-    p.add_argument("--warmup-steps", type=int, default=100, help="linear warm-up steps")
+    p.add_argument("--warmup-steps", type=int, default=_default(TrainConfig, "warmup_steps"),
+                   help="linear warm-up steps")
     p.add_argument("--val-fraction", type=float, default=_default(TrainingJob, "val_fraction"),
                    help="fraction of episodes held out")
-    p.add_argument("--val-every", type=int, default=500, help="steps between validations")
+    p.add_argument("--val-every", type=int, default=_default(TrainConfig, "val_every"),
+                   help="optimiser steps between validations")
     p.add_argument("--keep-best", action="store_true",
                    help="(policies) save the EMA weights of the best validation loss, not the last ones")
-    p.add_argument("--seed", type=int, default=0, help="seed of the split, the initialisation and the noise")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small models)")
+    p.add_argument("--seed", type=int, default=_default(TrainConfig, "seed"),
+                   help="seed of the split, the initialisation and the noise")
+    add_threads_argument(p)
     p.add_argument("--device", default=_default(TrainConfig, "device"), metavar="{auto,cpu,cuda,cuda:N}",
                    help="where the model trains (auto: the GPU where torch sees one, else the CPU)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--checkpoint-every", type=int, default=_default(TrainingJob, "checkpoint_every"),
-                   help="steps between saves of the training state into --out/train_state.pt (0: only at an "
-                        "interrupt and after the last step)")
+                   help="optimiser steps between saves of the training state into --out/train_state.pt (0: only at "
+                        "an interrupt and after the last step)")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--resume", action="store_true",
                        help="continue from --out/train_state.pt, and fail if there is none (without --resume or "
@@ -66,8 +69,21 @@ def _common(p: argparse.ArgumentParser, training: dict[str, Any]) -> None:
                        help="start over, replacing a saved training state in --out")
 
 
+def add_backbone_arguments(p: argparse.ArgumentParser) -> None:
+    """``--model`` (stored as ``args.backbone``) and the baselines' mode counts."""
+    from dsafe_agents.baselines import BETConfig, LSTMGMMConfig
+    from dsafe_agents.training.jobs import BACKBONES, PolicyJob
+
+    p.add_argument("--model", dest="backbone", choices=BACKBONES, default=_default(PolicyJob, "backbone"),
+                   help="backbone: the diffusion policy or a Sec. IV-B baseline (LSTM-GMM, Behavior Transformer)")
+    p.add_argument("--num-modes", type=int, default=_default(LSTMGMMConfig, "num_modes"),
+                   help="LSTM-GMM: mixture components")
+    p.add_argument("--num-bins", type=int, default=_default(BETConfig, "num_bins"), help="BET: k-means action bins")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dsafe_agents.baselines.cli import add_model_arguments
+    from dsafe_agents.copilot import CopilotConfig
+    from dsafe_agents.evaluator import EvaluatorConfig
     from dsafe_agents.training.jobs import (
         ENCODER_TRAINING,
         POLICY_TRAINING,
@@ -78,8 +94,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
     sub = parser.add_subparsers(dest="model", metavar="MODEL", required=True)
-    enc = sub.add_parser("encoder", help="the visual autoencoder (MSE reconstruction)",
-                         formatter_class=parser.formatter_class)
+    enc = add_subcommand(sub, parser, "encoder", "the visual autoencoder (MSE reconstruction)",
+                         "Trains the visual autoencoder on the camera images of --data, reports the held-out "
+                         "reconstruction MSE and writes encoder.pt and reconstructions.png into --out.")
     enc.add_argument("--data", type=Path, nargs="+", required=True, help="demonstration store(s)")
     enc.add_argument("--max-images", type=int, default=_default(EncoderJob, "max_images"),
                      help="training images (evenly spaced rows)")
@@ -87,24 +104,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     enc.add_argument("--obstacle-weight", type=float, default=_default(EncoderJob, "obstacle_weight"),
                      help="weight of obstacle pixels in the MSE (1: plain MSE); keeps the small obstacles in z")
     _common(enc, ENCODER_TRAINING)
-    for kind in ("evaluator", "copilot"):
-        p = sub.add_parser(kind, help=f"the {kind} diffusion policy", formatter_class=parser.formatter_class)
+    for kind, ccls in (("evaluator", EvaluatorConfig), ("copilot", CopilotConfig)):
+        p = add_subcommand(sub, parser, kind, f"the {kind} diffusion policy",
+                           f"Trains the {kind} on --data (the visual latents of --encoder precomputed once, under "
+                           f"--latent-cache) and writes {kind}.pt, metrics.json and loss.png into --out; --model "
+                           "trains a Sec. IV-B baseline in its place.")
         p.add_argument("--data", type=Path, required=True, help="demonstration store")
         p.add_argument("--encoder", type=Path, default=None, help="encoder.pt (required unless --no-vision)")
-        p.add_argument("--t-obs", type=int, default=20 if kind == "evaluator" else 10, help="observation window")
-        p.add_argument("--t-pred", type=int, default=30 if kind == "evaluator" else 15, help="plan horizon")
+        p.add_argument("--t-obs", type=int, default=_default(ccls, "t_obs"), help="observation window (steps)")
+        p.add_argument("--t-pred", type=int, default=_default(ccls, "t_pred"), help="plan horizon (steps)")
         p.add_argument("--no-position", action="store_true", help="ablation: drop the position p from the state")
         p.add_argument("--no-vision", action="store_true", help="ablation: no visual latent z")
         if kind == "evaluator":
             p.add_argument("--no-action-history", action="store_true", help="ablation: no past human actions")
         p.add_argument("--channels", type=int, nargs="+", default=list(_default(PolicyJob, "channels")),
                        help="U-Net channels per level")
-        add_model_arguments(p)  # --model diffusion|lstm_gmm|bet
+        add_backbone_arguments(p)  # --model diffusion|lstm_gmm|bet
         p.add_argument("--latent-cache", type=Path, default=_default(PolicyJob, "latent_cache"),
                        help="folder for the precomputed latents of a store")
         _common(p, POLICY_TRAINING)
-    stu = sub.add_parser("student", help="a few-step student distilled from a trained evaluator or copilot",
-                         formatter_class=parser.formatter_class)
+    stu = add_subcommand(sub, parser, "student", "a few-step student distilled from a trained evaluator or copilot",
+                         "Distils --teacher into a chain of --student-steps DDIM jumps that lands where its "
+                         "--teacher-steps chain does and writes student.pt into --out.")
     stu.add_argument("--teacher", type=Path, required=True, help="the teacher's checkpoint (evaluator.pt, copilot.pt)")
     stu.add_argument("--data", type=Path, required=True, help="demonstration store (the teacher's own)")
     stu.add_argument("--student-steps", type=int, default=_default(StudentJob, "student_steps"),
@@ -121,7 +142,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _train_config(args: argparse.Namespace) -> Any:
     from dsafe_agents.training import TrainConfig
 
-    return TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
+    return TrainConfig(steps=args.train_steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                        val_every=args.val_every, seed=args.seed, progress=not args.no_progress,
                        keep_best=args.keep_best, device=args.device)
 
@@ -209,9 +230,7 @@ def _train(fn: Any, job: Any) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    if args.threads < 1:
-        raise usage_error("train", f"--threads must be >= 1, got {args.threads}")
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(threads_of(args, "train"))
     from dsafe_agents.training import TrainingInterrupted
 
     try:

@@ -76,6 +76,14 @@ BUDGETS = {
 OVERRIDES = {"steps": "optimiser steps", "batch_size": "batch size", "encoder_steps": "encoder steps",
              "encoder_images": "encoder images", "eval_windows": "evaluator test windows",
              "tracks": "copilot tracks", "trials": "trials per track"}
+TRAIN_STEPS_FLAG = "--train-steps"  # the command's flag of the override "steps" (optimiser steps)
+
+
+def override_flag(name: str) -> str:
+    """The ``dsafe ablate`` flag of the budget field ``name`` of :data:`OVERRIDES`."""
+    return TRAIN_STEPS_FLAG if name == "steps" else f"--{name.replace('_', '-')}"
+
+
 ENCODER_MAX_BATCH = 32  # the encoder trains on at most this many images per step
 # The guided copilot rows use the paper's guidance (Eq. 12 alone). The shipped pace and smoothness terms are
 # for the closed loop, which replans every step: held open-loop for the whole plan, the pace term's speed
@@ -173,7 +181,7 @@ class AblationConfig:
         argv = ["--out", str(self.out), "--budget", self.budget]
         for k in OVERRIDES:
             if k in self.overrides:
-                argv += [f"--{k.replace('_', '-')}", str(self.overrides[k])]
+                argv += [override_flag(k), str(self.overrides[k])]
         argv += ["--eval-data", str(self.eval_data), "--copilot-data", str(self.copilot_data), "--tables",
                  *self.tables, "--seed", str(self.seed)]
         if self.fit_dynamics:

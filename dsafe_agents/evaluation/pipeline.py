@@ -145,8 +145,7 @@ class PipelineConfig:
 
     def command(self) -> str:
         """The ``dsafe pipeline`` command line of this run (the manifest's ``command``)."""
-        quick = " --quick" if self.size == "quick" else ""
-        return f"dsafe pipeline --out {self.out}{quick} --seed {self.seed}"
+        return f"dsafe pipeline --out {self.out} --budget {self.size} --seed {self.seed}"
 
 
 class StageError(RuntimeError):
@@ -254,7 +253,8 @@ def _data_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
         cfg = CollectConfig(out=path, drivers=drivers, episodes=episodes, seed=seed, only_safe=only_safe,
                             progress=config.progress, executor=_sweep(config, None).executor(), starts=starts,
                             max_steps=steps)
-        argv = ["collect", "--driver", *drivers, "--episodes", str(episodes), *(["--only-safe"] if only_safe else []),
+        argv = ["collect", "--drivers", ",".join(drivers), "--episodes", str(episodes),
+                *(["--only-safe"] if only_safe else []),
                 "--seed", str(seed), "--out", str(path), "--workers", str(config.workers)]
         if starts is not None:
             argv += ["--starts", "off-nominal", "--max-steps", str(steps)]
@@ -287,7 +287,7 @@ def _model_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
                                               "progress": False, "device": config.device}))
     stages = [
         Stage("train encoder", lambda: loads(enc, VisualAutoencoder.load), lambda: train_encoder_job(enc_job),
-              ["train", "encoder", "--data", str(cop), str(evd), "--out", str(enc.parent), "--steps",
+              ["train", "encoder", "--data", str(cop), str(evd), "--out", str(enc.parent), "--train-steps",
                str(size.encoder_steps), "--max-images", str(size.max_images), "--seed", str(s), "--device",
                config.device, "--no-progress"]),
         Stage("fit dynamics", lambda: loads(dyn, BicycleModel.load),
@@ -303,7 +303,7 @@ def _model_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
         stages.append(Stage(f"train {role}", lambda c=ckpt, ld=loader: loads(c, ld),
                             lambda j=job: train_policy_job(j),
                             ["train", role, "--data", str(data), "--encoder", str(enc), "--out", str(ckpt.parent),
-                             "--steps", str(size.policy_steps), "--seed", str(s), "--latent-cache", str(cache),
+                             "--train-steps", str(size.policy_steps), "--seed", str(s), "--latent-cache", str(cache),
                              "--device", config.device, "--no-progress"]))
     stages.append(_student_stage(config, paths, "evaluator", Evaluator.load))
     return stages
@@ -325,8 +325,8 @@ def _recovery_surrogate_stage(config: PipelineConfig, paths: RunPaths) -> Stage:
                                    family=family, fit=LearnedSurrogateFit(seed=config.seed))
 
     return Stage("fit recovery surrogate", lambda: loads(out, LearnedSurrogate.load), fit,
-                 ["fit-recovery-surrogate", "--out", str(out), "--seeds", str(size.surrogate_seeds), "--steps",
-                  str(size.surrogate_steps), "--fit-seed", str(config.seed), "--no-progress"])
+                 ["fit-recovery-surrogate", "--out", str(out), "--episodes", str(size.surrogate_seeds),
+                  "--max-steps", str(size.surrogate_steps), "--fit-seed", str(config.seed), "--no-progress"])
 
 
 def with_run_surrogate(assist: Any, paths: RunPaths) -> Any:
@@ -348,7 +348,8 @@ def _student_stage(config: PipelineConfig, paths: RunPaths, role: str, loader: C
                                           "progress": False, "device": config.device}))
     return Stage(f"distil {role} student", lambda: loads(student, loader), lambda: distill_student_job(job),
                  ["train", "student", "--teacher", str(teacher), "--data", str(data), "--out", str(student.parent),
-                  "--steps", str(size.student_steps), "--seed", str(s), "--latent-cache", str(paths.latent_cache),
+                  "--train-steps", str(size.student_steps), "--seed", str(s), "--latent-cache",
+                  str(paths.latent_cache),
                   "--device", config.device, "--no-progress"])
 
 
@@ -485,10 +486,11 @@ def _benchmark_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
               "--copilot", str(paths.model("copilot", shipped.copilot)),
               "--dynamics", str(paths.dynamics), "--workers", str(config.workers)]
     calibrated = ["--config", str(paths.trigger.parent / "config.json")]
-    drives = ["benchmark", "--episodes", str(size.drive_eps), "--drive-steps", str(size.drive_steps), "--humans", "",
-              *models, *calibrated]
-    handovers = ["benchmark", "--drivers", "", "--episodes", str(size.bench_eps), "--humans", ",".join(BENCH_HUMANS),
-                 "--methods", "all", "--max-steps", str(size.bench_steps), *models]
+    drives = ["benchmark", "--episodes", str(size.drive_eps), "--max-steps", str(size.drive_steps),
+              "--handover-drivers", "", *models, *calibrated]
+    handovers = ["benchmark", "--drivers", "", "--episodes", str(size.bench_eps), "--handover-drivers",
+                 ",".join(f"human:{h}" for h in BENCH_HUMANS), "--methods", "all", "--handover-max-steps",
+                 str(size.bench_steps), *models]
     stages = []
     for name, folder, table_name, key, argv, make in (
         ("drives benchmark", "drives", "drives.md", "drives", [*drives, "--no-figures"],

@@ -50,7 +50,8 @@ def write_report(out: Path, result: dict[str, Any], config: BenchmarkConfig, wal
     tmp.replace(out / "records.csv")
     machine = f"{platform.machine()}, {config.workers} worker process(es) with 1 torch thread each"
     forced = f" --forced-lead {config.forced_lead}" if config.forced_lead is not None else ""
-    header = (f"`dsafe benchmark --episodes {config.episodes} --humans {','.join(config.humans)} --methods "
+    humans = ",".join(f"human:{h}" for h in config.humans)
+    header = (f"`dsafe benchmark --episodes {config.episodes} --handover-drivers {humans} --methods "
               f"{','.join(config.methods)}{forced}` — seeds {config.seed}..{config.seed + config.episodes - 1}, "
               f"{machine}, {wall_s / 60:.1f} min\n\n")
     tables = {"table_iii": table_iii(records, config.methods), "trigger": trigger_table(records, config.methods),
