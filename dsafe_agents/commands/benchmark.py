@@ -7,7 +7,8 @@
 2. Table III: each handover method on the episodes of the human presets of ``--handover-drivers`` whose
    trigger fired, each episode at most ``--handover-max-steps`` steps (``dsafe_agents/evaluation/report.py``):
    ``records.json`` / ``records.csv``, ``table_iii.md``, ``trigger.md``, ``paper_window.md``, ``config.json``
-   and, unless ``--no-figures``, ``rho_sweep.png``, ``unsafe_vs_rho.png``, ``rho_min_tradeoff.png``, ``command_traces.png`` and ``handover.gif``.
+   and, unless ``--no-figures``, ``rho_sweep.png``, ``unsafe_vs_rho.png``, ``rho_min_tradeoff.png``,
+   ``command_traces.png`` and ``handover.gif``.
 3. With ``--start-states N``: the copilot alone (``copilot_only``) from N off-nominal standstill starts
    (``dsafe_agents/evaluation/start_states.py``): drive-offs, failures and stalls, per kind of start.
    Written as ``start_states.json`` / ``start_states.md``.
