@@ -17,14 +17,19 @@ import sys
 
 import dsafe_agents.commands as _commands
 from dsafe_agents import __version__
+from dsafe_agents.commands._common import plain
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
-    """Keeps the description's lines (a command's docstring) and appends ``(default: ...)`` to a flag's help, once:
-    not when the help already names its default, and not for a required flag, a switch or a default of ``None``."""
+    """Keeps the description's lines (a command's docstring, its reST markup stripped by :func:`plain`) and appends
+    ``(default: ...)`` to a flag's help, once: not when the help already names its default, and not for a required
+    flag, a switch or a default of ``None``."""
+
+    def _format_text(self, text: str) -> str:
+        return super()._format_text(plain(text))
 
     def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
+        text = plain(action.help or "")
         d = action.default
         if "default" in text.lower() or action.required or d is None or d is False or d is argparse.SUPPRESS \
                 or (isinstance(d, (str, list, tuple)) and not d):
@@ -66,8 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
         doc = (mod.__doc__ or "").strip().splitlines()
         p = sub.add_parser(
             name,
-            help=doc[0] if doc else name,
-            description=(mod.__doc__ or "").strip(),
+            help=plain(doc[0]) if doc else name,
+            description=plain((mod.__doc__ or "").strip()),
             formatter_class=HelpFormatter,
         )
         mod.add_arguments(p)
