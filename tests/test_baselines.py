@@ -15,10 +15,9 @@ from dsafe_agents.baselines import (
     LSTMGMMConfig,
     focal_loss,
     kmeans,
-    train_baseline,
 )
 from dsafe_agents.policies import load_baseline
-from dsafe_agents.training import TrainConfig, WindowTensors
+from dsafe_agents.training import TrainConfig, WindowTensors, train_baseline
 
 T_OBS, T_PRED = 3, 4
 

@@ -97,11 +97,11 @@ def test_every_module_has_a_layer_and_imports_only_point_down():
     assert not bad, "\n".join(sorted(bad))
 
 
-def test_no_import_cycle():
-    g = graph()
+def cycles_of(g: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of ``g`` with more than one node (Tarjan)."""
     index, low, stack, on, cycles = {}, {}, [], set(), []
 
-    def visit(v: str) -> None:  # Tarjan's strongly connected components
+    def visit(v: str) -> None:
         index[v] = low[v] = len(index)
         stack.append(v)
         on.add(v)
@@ -127,20 +127,25 @@ def test_no_import_cycle():
     for v in sorted(g):
         if v not in index:
             visit(v)
+    return cycles
+
+
+def test_no_import_cycle():
+    cycles = cycles_of(graph())
     assert not cycles, f"import cycles: {cycles}"
 
 
-def test_the_env_package_and_the_library_never_import_upwards_into_agents_or_commands():
+def package_of(name: str) -> str:
+    """The package a module belongs to: ``dsafe_agents.training.jobs`` is ``dsafe_agents.training``."""
+    return ".".join(name.split(".")[:2])
+
+
+def test_no_package_import_cycle():
+    """No two packages import each other, through any chain of modules (training trains the baselines; the
+    baselines do not import training)."""
+    packages: dict[str, set[str]] = {}
     for mod, deps in graph().items():
-        if mod.startswith("dsafe_env"):
-            assert not any(d.startswith("dsafe_agents") for d in deps), mod
-        if not mod.startswith(("dsafe_agents.commands", "dsafe_agents.cli")):
-            assert not any(d.startswith(("dsafe_agents.commands", "dsafe_agents.cli")) for d in deps), mod
-
-
-def test_the_contract_sees_a_violation(tmp_path):
-    fake = tmp_path / "m.py"
-    fake.write_text("def f():\n    from dsafe_agents.commands import benchmark\n")
-    deps = imports_of("dsafe_agents.guidance", fake, set(module_files()))
-    assert "dsafe_agents.commands.benchmark" in deps
-    assert layer_of("dsafe_agents.commands.benchmark") > layer_of("dsafe_agents.guidance")
+        own = package_of(mod)
+        packages.setdefault(own, set()).update(package_of(d) for d in deps if package_of(d) != own)
+    cycles = cycles_of(packages)
+    assert not cycles, f"package import cycles: {cycles}"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from dsafe_agents.baselines import BehaviorTransformer, BETConfig, train_baseline
+from dsafe_agents.baselines import BehaviorTransformer, BETConfig
 from dsafe_agents.copilot import Copilot, CopilotConfig
 from dsafe_agents.diffusion import UNetConfig
 from dsafe_agents.models import EncoderConfig, VisualAutoencoder
@@ -21,6 +21,7 @@ from dsafe_agents.training import (
     TrainConfig,
     TrainingInterrupted,
     WindowTensors,
+    train_baseline,
     train_encoder,
     train_policy,
 )

@@ -14,7 +14,6 @@ from dsafe_agents.baselines.base import (
 )
 from dsafe_agents.baselines.bet import BehaviorTransformer, BETConfig, focal_loss, kmeans
 from dsafe_agents.baselines.lstm_gmm import LSTMGMM, LSTMGMMConfig
-from dsafe_agents.baselines.training import train_baseline
 
 BASELINES = {"lstm_gmm": (LSTMGMM, LSTMGMMConfig), "bet": (BehaviorTransformer, BETConfig)}
 
@@ -45,5 +44,4 @@ __all__ = [
     "focal_loss",
     "is_baseline_checkpoint",
     "kmeans",
-    "train_baseline",
 ]

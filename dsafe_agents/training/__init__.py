@@ -1,5 +1,6 @@
-"""Training of the visual encoder and the two diffusion policies (resumable, :mod:`.resume`)."""
+"""Training of the visual encoder, the two diffusion policies and the baselines (resumable, :mod:`.resume`)."""
 
+from dsafe_agents.training.baselines import train_baseline
 from dsafe_agents.training.data import WindowTensors, cached_latents, encode_images
 from dsafe_agents.training.loop import (
     TrainConfig,
@@ -25,6 +26,7 @@ __all__ = [
     "fit_stats",
     "policy_val_loss",
     "reconstruction_mse",
+    "train_baseline",
     "train_encoder",
     "train_policy",
 ]

@@ -286,7 +286,8 @@ def _untrained_policy(job: PolicyJob, pcfg: Any, encoder: Any) -> tuple[Any, Any
 
     if job.backbone == "diffusion":
         return _roles()[job.role][0](pcfg, encoder=encoder), train_policy
-    from dsafe_agents.baselines import baseline_from_policy_config, train_baseline
+    from dsafe_agents.baselines import baseline_from_policy_config
+    from dsafe_agents.training.baselines import train_baseline
 
     return baseline_from_policy_config(job.backbone, job.role, pcfg, encoder, job), train_baseline
 

@@ -178,7 +178,7 @@ def train_policy(
 
     ``params`` are the trained parameters (default: the observation encoder and the U-Net),
     ``generator`` the batch sampler's generator (default: seeded with ``config.seed``), ``desc``
-    the progress bar's label; the baselines pass their own (:mod:`dsafe_agents.baselines.training`). ``loss``
+    the progress bar's label; the baselines pass their own (:mod:`dsafe_agents.training.baselines`). ``loss``
     is the training and validation loss (default the policy's own; the few-step students pass
     :func:`~dsafe_agents.training.distill.distillation_loss`).
     ``checkpoint`` saves the full training state periodically and continues from a saved one

@@ -1,4 +1,5 @@
-"""Training loop of the baselines: the diffusion policies' optimiser recipe with the baselines' own losses.
+"""Training loop of the baselines (:mod:`dsafe_agents.baselines`): the diffusion policies' optimiser recipe with
+the baselines' own losses.
 
 The diffusion policies' own loop (:func:`~dsafe_agents.training.loop.train_policy`: the same
 :class:`~dsafe_agents.training.TrainConfig`, AdamW, cosine LR with warm-up, EMA, gradient clipping,
@@ -15,8 +16,8 @@ from typing import Any
 import torch
 
 from dsafe_agents.baselines.base import BaselinePolicy
-from dsafe_agents.training import TrainConfig, WindowTensors, fit_stats
-from dsafe_agents.training.loop import train_policy
+from dsafe_agents.training.data import WindowTensors
+from dsafe_agents.training.loop import TrainConfig, fit_stats, train_policy
 from dsafe_agents.training.resume import TrainCheckpoint
 
 
