@@ -13,7 +13,7 @@ store format as ``dsafe collect``) before the next starts.
 
 With --assist the env is wrapped in SharedAutonomyWrapper (shipped models, or
 --evaluator/--copilot checkpoints; the shipped SharedAutonomyConfig with any
---set NAME=VALUE overrides, e.g. --set trigger.risk.threshold=0.5): the window draws
+--set NAME=VALUE overrides, e.g. --set trigger.recovery.lookahead=8): the window draws
 the predicted human plan and its shadow car (orange) and the copilot plan
 (blue) while assistance is active, and its title shows the phase, the risk
 score and rho. --scripted-keys presses the arrow keys from a script instead of a
@@ -27,7 +27,6 @@ steps and the frame rate achieved.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from typing import TYPE_CHECKING
@@ -42,9 +41,10 @@ def main(argv: list[str] | None = None) -> int:
     import gymnasium as gym
 
     import dsafe_env  # noqa: F401
+    from dsafe_agents.commands.collect import parse_env_kwargs
+    from dsafe_agents.controller.methods import METHODS
     from dsafe_agents.data.rollout import run_episode
     from dsafe_agents.data.store import DemoWriter
-    from dsafe_agents.drivers.manual import JoystickDriver, KeyboardDriver
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--input", choices=["keyboard", "joystick"], default="keyboard", help="the human's device")
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--keep-partial", action="store_true", help="also record an episode ended with Escape")
     p.add_argument("--max-steps", type=int, default=None, help="end each episode after this many steps")
     p.add_argument("--assist", action="store_true", help="drive under the SharedAutonomyWrapper")
-    p.add_argument("--method", default="diffusion_safe", help="handover method with --assist")
+    p.add_argument("--method", choices=list(METHODS), default="diffusion_safe", help="handover method with --assist")
     p.add_argument("--evaluator", default=None, help="evaluator checkpoint for --assist (default: shipped)")
     p.add_argument("--copilot", default=None, help="copilot checkpoint for --assist (default: shipped)")
     p.add_argument("--scripted-keys", action="store_true",
@@ -67,6 +67,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
                    help="with --assist: override a SharedAutonomyConfig field by its dotted name (repeatable)")
     args = p.parse_args(argv)
+    for flag, value in (("--episodes", args.episodes), ("--max-steps", args.max_steps)):
+        if value is not None and value < 1:
+            p.error(f"{flag} must be >= 1, got {value}")
+    try:
+        env_kwargs = parse_env_kwargs(args.env_kwargs)
+        driver = human_device(args.input)
+    except ValueError as e:
+        p.error(str(e))
     if args.overrides and not args.assist:
         p.error("--set configures the shared autonomy of --assist")
     if args.script_max_speed < 0:
@@ -87,9 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             config = SharedAutonomyConfig().override(parse_assignments(args.overrides))
         except ValueError as e:
             p.error(str(e))
-        return play_assisted(args, json.loads(args.env_kwargs), config, script)
-    env_kwargs = json.loads(args.env_kwargs)
-    driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
+        return play_assisted(args, env_kwargs, config, driver, script)
     if script is not None:
         driver = KeyedDriver(driver, script)
     env = gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs)
@@ -112,6 +118,20 @@ def main(argv: list[str] | None = None) -> int:
             break
     env.close()
     return 0
+
+
+def human_device(kind: str):
+    """The keyboard or the gamepad driver of ``--input``; ValueError when ``joystick`` finds no connected pad."""
+    from dsafe_agents.drivers.manual import JoystickDriver, KeyboardDriver
+
+    if kind == "keyboard":
+        return KeyboardDriver()
+    driver = JoystickDriver(require_device=True)
+    try:
+        driver.reset()
+    except RuntimeError as e:
+        raise ValueError(f"--input joystick: {e}; connect a gamepad or drive with --input keyboard") from e
+    return driver
 
 
 KEY_DEADBAND = 0.15  # |command| below which the script holds no key for that axis
@@ -183,10 +203,10 @@ class KeyedDriver:
         return self.driver.act(obs, info)
 
 
-def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAutonomyConfig,
+def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAutonomyConfig, driver,
                   script: ScriptedKeys | None = None) -> int:
-    """Drive by hand under the shared-autonomy wrapper, with its plans drawn and its state in the title; ``script``
-    presses the keyboard's keys (``--scripted-keys``)."""
+    """Drive by hand (``driver``: the keyboard or the pad) under the shared-autonomy wrapper, with its plans drawn
+    and its state in the title; ``script`` presses the keyboard's keys (``--scripted-keys``)."""
     import time
 
     import gymnasium as gym
@@ -195,10 +215,8 @@ def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAuto
     import dsafe_env  # noqa: F401
     from dsafe_agents import SharedAutonomyWrapper
     from dsafe_agents.copilot import Copilot
-    from dsafe_agents.drivers.manual import JoystickDriver, KeyboardDriver
     from dsafe_agents.evaluator import Evaluator
 
-    driver = KeyboardDriver() if args.input == "keyboard" else JoystickDriver(require_device=True)
     if script is not None:
         driver = KeyedDriver(driver, script)
     ev = Evaluator.load(args.evaluator) if args.evaluator else None

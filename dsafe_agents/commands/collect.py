@@ -27,7 +27,14 @@ import argparse
 import json
 from pathlib import Path
 
-from dsafe_agents.commands._common import ONE_WORKER, add_executor_arguments, driver_list, executor_of, usage_error
+from dsafe_agents.commands._common import (
+    ONE_WORKER,
+    add_executor_arguments,
+    backend_of,
+    driver_list,
+    executor_of,
+    usage_error,
+)
 
 MANUAL_DRIVERS = ("keyboard", "joystick")  # the drivers a person drives, in a window
 
@@ -71,12 +78,16 @@ def parse_env_kwargs(text: str) -> dict:
     return value
 
 
-def check_manual_drivers(drivers: tuple[str, ...], env_kwargs: dict) -> None:
+def check_manual_drivers(drivers: tuple[str, ...], env_kwargs: dict, backend: str) -> None:
     """Refuse (ValueError naming the driver) a keyboard or joystick driver that no person could drive: no window
-    is opened (``render_mode`` is not ``"human"``), or no gamepad is connected."""
+    is opened (``render_mode`` is not ``"human"``), the episodes run in other processes than this one's window
+    (``backend`` is not ``local``), or no gamepad is connected."""
     manual = [d for d in drivers if d in MANUAL_DRIVERS]
     if not manual:
         return
+    if backend != "local":
+        raise ValueError(f"--drivers {manual[0]}: a person drives it in this process's window; collect it with "
+                         f"--backend local (one worker), not {backend}")
     if env_kwargs.get("render_mode") != "human":
         raise ValueError(f"--drivers {manual[0]}: a person drives it in a window, and this collection opens none; "
                          "pass --env-kwargs '{\"render_mode\": \"human\"}' or record with examples/play.py --input "
@@ -99,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         env_kwargs = parse_env_kwargs(args.env_kwargs)
-        check_manual_drivers(args.drivers, env_kwargs)
+        check_manual_drivers(args.drivers, env_kwargs, backend_of(args))
         config = CollectConfig(out=args.out, drivers=args.drivers, episodes=args.episodes, seed=args.seed,
                                only_safe=args.only_safe, env_id=args.env_id,
                                env_kwargs=env_kwargs, max_attempts=args.max_attempts,
