@@ -2,7 +2,8 @@
 
 Every module in :mod:`dsafe_agents.commands` is one subcommand (``fit_dynamics.py``
 is ``dsafe fit-dynamics``). A command module defines ``add_arguments(parser)``
-and ``run(args) -> int``, and its docstring's first line is the help text.
+and ``run(args) -> int``, and its docstring's first line is the help text. A flag is taken only as spelled in full
+(no abbreviations), so every spelling of an option is the one its help shows.
 Command modules import their heavy dependencies (torch, zarr, ...) inside
 ``run`` so that ``dsafe --help`` stays fast. Every flag's help shows its default once
 (:class:`HelpFormatter`); ``dsafe --version`` prints the package version.
@@ -74,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
             help=plain(doc[0]) if doc else name,
             description=plain((mod.__doc__ or "").strip()),
             formatter_class=HelpFormatter,
+            allow_abbrev=False,
         )
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)

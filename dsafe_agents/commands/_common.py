@@ -83,7 +83,7 @@ def add_subcommand(sub: Any, parent: argparse.ArgumentParser, name: str, summary
                    description: str) -> argparse.ArgumentParser:
     """A nested subcommand (``dsafe train encoder``) with its one-line ``summary`` and a ``description``."""
     return sub.add_parser(name, help=summary, description=f"{summary[0].upper()}{summary[1:]}.\n\n{description}",
-                          formatter_class=parent.formatter_class)
+                          formatter_class=parent.formatter_class, allow_abbrev=False)
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
@@ -105,7 +105,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a (partial) shared-autonomy configuration tree in JSON; omitted fields are shipped")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
                         help="override one configuration field by its dotted name, e.g. "
-                             "--set trigger.risk.threshold=0.5 (repeatable; `dsafe config --fields` lists them)")
+                             "--set trigger.recovery.lookahead=4 (repeatable; `dsafe config --fields` lists them)")
     parser.add_argument("--device", default=None, metavar="{auto,cpu,cuda,cuda:N}",
                         help="where the networks of a decision run: --set runtime.device=DEVICE (default: shipped)")
 
