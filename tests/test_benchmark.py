@@ -11,13 +11,17 @@ def test_benchmark_command_writes_tables_records_and_figures(tmp_path, capsys, t
     for model, path in zip(tiny_models(), (ev, cp), strict=True):
         model.save(path)
     out = tmp_path / "bench"
-    rc = main(["benchmark", "--episodes", "1", "--humans", "aggressive", "--methods", "diffusion_safe,simple_blend",
-               "--drivers", "expert,human:aggressive", "--drive-steps", "40",
-               "--evaluator", str(ev), "--copilot", str(cp), "--workers", "1", "--max-steps", "120",
+    rc = main(["benchmark", "--episodes", "1", "--handover-drivers", "human:aggressive", "--methods",
+               "diffusion_safe,simple_blend", "--drivers", "expert,human:aggressive", "--max-steps", "40",
+               "--evaluator", str(ev), "--copilot", str(cp), "--workers", "1", "--handover-max-steps", "120",
                "--out", str(out), "--sweep-triggers", "1", "--rho-min-values", "0.3"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "Table III" in text and "| diffusion_safe |" in text and "| **all** | 2 |" in text
+    # the resolved configuration of each part it ran, named at the end
+    assert f"the resolved configuration of each part: {out / 'drives_config.json'}, {out / 'config.json'}" in text
+    assert json.loads((out / "config.json").read_text())["max_steps"] == 120
+    assert json.loads((out / "drives_config.json").read_text())["max_steps"] == 40
     assert len(json.loads((out / "drives.json").read_text())) == 2
     records = json.loads((out / "records.json").read_text())
     assert {r["method"] for r in records} == {"diffusion_safe", "simple_blend"}
@@ -117,8 +121,8 @@ def test_an_interrupted_benchmark_resumes_without_repeating_finished_episodes(tm
     ev, cp = tmp_path / "ev.pt", tmp_path / "cp.pt"
     for model, path in zip(tiny_models(), (ev, cp), strict=True):
         model.save(path)
-    argv = ["benchmark", "--episodes", "2", "--drivers", "expert,human:novice", "--drive-steps", "30", "--humans", "",
-            "--evaluator", str(ev), "--copilot", str(cp), "--workers", "1", "--out", str(tmp_path / "b"),
+    argv = ["benchmark", "--episodes", "2", "--drivers", "expert,human:novice", "--max-steps", "30",
+            "--handover-drivers", "", "--evaluator", str(ev), "--copilot", str(cp), "--workers", "1", "--out", str(tmp_path / "b"),
             "--no-progress", "--set", "sampler.steps=2"]
     real, calls = drives_module.drive, []
 

@@ -3,7 +3,7 @@
 1. Every driver of ``--drivers`` drives ``--episodes`` track seeds for ``--max-steps`` steps, alone and
    assisted (``dsafe_agents/evaluation/drives.py``): failures prevented and introduced, false takeovers,
    the copilot's share of the drives that never needed it, lead time, progress. Written to ``--out`` as
-   ``drives.json`` / ``drives.csv`` / ``drives.md``.
+   ``drives.json`` / ``drives.csv`` / ``drives.md`` and the resolved ``drives_config.json``.
 2. Table III: each handover method on the episodes of the human presets of ``--handover-drivers`` whose
    trigger fired, each episode at most ``--handover-max-steps`` steps (``dsafe_agents/evaluation/report.py``):
    ``records.json`` / ``records.csv``, ``table_iii.md``, ``trigger.md``, ``paper_window.md``, ``config.json``
@@ -11,7 +11,7 @@
    ``command_traces.png`` and ``handover.gif``.
 3. With ``--start-states N``: the copilot alone (``copilot_only``) from N off-nominal standstill starts
    (``dsafe_agents/evaluation/start_states.py``): drive-offs, failures and stalls, per kind of start.
-   Written as ``start_states.json`` / ``start_states.md``.
+   Written as ``start_states.json`` / ``start_states.md`` and ``start_states_config.json``.
 
 The shared-autonomy settings come from ``--config`` and ``--set`` (e.g. ``--set trigger.kind=risk``).
 """
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from dsafe_agents.commands._common import (
     add_config_arguments,
@@ -33,6 +34,7 @@ from dsafe_agents.commands._common import (
     sweep_options,
     usage_error,
     workers_of,
+    write_config,
 )
 
 
@@ -110,9 +112,17 @@ def run(args: argparse.Namespace) -> int:
             start_states(args, starts, models)
     except StoreMismatchError as e:
         raise usage_error("benchmark", f"{e}; use another --out, or --fresh to start over") from e
-    configs = [args.out / "config.json"] if cfg is not None else []
-    print(f"\nwrote {args.out}" + "".join(f"; the configuration: {p}" for p in configs))
+    configs = write_configs(args.out, drives, cfg, starts)
+    print(f"\nwrote {args.out}; the resolved configuration of each part: {', '.join(map(str, configs))}")
     return 0
+
+
+def write_configs(out: Path, drives: Any, handovers: Any, starts: Any) -> list[Path]:
+    """Write the resolved configuration of each part that ran (``drives_config.json``, ``start_states_config.json``;
+    Table III's report has written its ``config.json``) and return the paths of all three."""
+    paths = [write_config(out, drives, "drives_config.json")] if drives is not None else []
+    paths += [out / "config.json"] if handovers is not None else []
+    return paths + ([write_config(out, starts, "start_states_config.json")] if starts is not None else [])
 
 
 def _seeds(seed: int, episodes: int) -> str:
