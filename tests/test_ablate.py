@@ -65,7 +65,7 @@ def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys, usage_error):
 
     out = tmp_path / "abl"
     argv = ["ablate", "--out", str(out), "--eval-data", str(tiny_store), "--copilot-data", str(tiny_store),
-            "--steps", "2", "--batch-size", "8", "--encoder-steps", "2", "--encoder-images", "40",
+            "--train-steps", "2", "--batch-size", "8", "--encoder-steps", "2", "--encoder-images", "40",
             "--eval-windows", "4", "--tracks", "2", "--trials", "2", "--tables", "4", "5", "--no-progress"]
     assert main(argv) == 0
     text = capsys.readouterr().out
@@ -119,7 +119,7 @@ def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys, usage_error):
         assert e.value.code == 2 and "dsafe eval: error: " in (err := capsys.readouterr().err) and message in err
     bad = str(tmp_path / "bad")
     assert "budget steps must be an integer >= 1, got 0" in usage_error(
-        ["ablate", "--out", bad, "--eval-data", str(tiny_store), "--copilot-data", str(tiny_store), "--steps", "0"])
+        ["ablate", "--out", bad, "--eval-data", str(tiny_store), "--copilot-data", str(tiny_store), "--train-steps", "0"])
     assert "store not found" in usage_error(["ablate", "--out", bad, "--eval-data", str(tmp_path / "no.zarr"),
                                              "--copilot-data", str(tiny_store)])
     assert not (tmp_path / "bad").exists()

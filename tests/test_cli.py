@@ -92,7 +92,7 @@ def test_help_lists_every_driver_name():
     (["config", "--set", "trigger.no_such_field=1"], "no_such_field"),
     (["pipeline", "--out", "{tmp}/o", "--workers", "0"], "workers must be an integer >= 1, got 0"),
     (["ablate", "--out", "{tmp}/o", "--eval-data", "{tmp}/none.zarr"], "store not found: .*none.zarr"),
-    (["benchmark", "--drivers", "", "--humans", "", "--start-states", "-1", "--out", "{tmp}/o"],
+    (["benchmark", "--drivers", "", "--handover-drivers", "", "--start-states", "-1", "--out", "{tmp}/o"],
      "--start-states must be an integer >= 0"),
     (["train", "encoder", "--out", "{tmp}/o"], "the following arguments are required: --data"),  # argparse's own
 ])

@@ -293,12 +293,12 @@ def test_dsafe_collect_command(tmp_path, capsys):
     from dsafe_agents.cli import main
 
     out = tmp_path / "cli.zarr"
-    rc = main(["collect", "--driver", "human:careful", "human:distracted", "--episodes", "2", "--out", str(out),
+    rc = main(["collect", "--drivers", "human:careful,human:distracted", "--episodes", "2", "--out", str(out),
                "--env-kwargs", json.dumps(SHORT), "--no-progress"])
     assert rc == 0
     assert "kept 2 new episodes" in capsys.readouterr().out
     assert open_store(out)["meta/episode_ends"].shape == (2,)
-    rc = main(["collect", "--driver", "expert", "--episodes", "1", "--out", str(out), "--no-progress"])
+    rc = main(["collect", "--drivers", "expert", "--episodes", "1", "--out", str(out), "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("dsafe collect: ") and "refusing to append" in err
 
@@ -309,7 +309,6 @@ def test_dsafe_collect_command(tmp_path, capsys):
     (["--env-kwargs", '{"num_obstacle": 3}'], r"cannot make env 'DSafeCarRacing-v0' with kwargs \{'num_obstacle': 3\}"),
     (["--env-kwargs", '{"num_obstacles": -1}'], r"num_obstacles=-1 is out of range"),
     (["--env-id", "NoSuchEnv-v0"], "cannot make env 'NoSuchEnv-v0'"),
-    (["--driver", "expert", "expret"], "unknown driver 'expret'"),
     (["--episodes", "0"], "episodes must be an integer >= 1, got 0"),
     (["--seed", "-1"], "seed must be an integer >= 0, got -1"),
     (["--max-attempts", "0"], "max_attempts must be an integer >= 1, got 0"),

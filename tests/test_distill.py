@@ -130,11 +130,11 @@ def test_train_student_command(tiny_store, tmp_path, capsys, usage_error):
     out, cache = tmp_path / "runs", str(tmp_path / "cache")
     common = ["--val-fraction", "0.34", "--no-progress", "--latent-cache", cache]
     assert main(["train", "copilot", "--data", str(tiny_store), "--out", str(out / "cop"), "--no-vision",
-                 "--channels", "16", "32", "--t-obs", "4", "--t-pred", "6", "--steps", "10", *common]) == 0
+                 "--channels", "16", "32", "--t-obs", "4", "--t-pred", "6", "--train-steps", "10", *common]) == 0
     teacher = str(out / "cop" / "copilot.pt")
     capsys.readouterr()
     assert main(["train", "student", "--teacher", teacher, "--data", str(tiny_store), "--out", str(out / "stu"),
-                 "--steps", "6", "--val-every", "3", "--draws", "2", *common]) == 0
+                 "--train-steps", "6", "--val-every", "3", "--draws", "2", *common]) == 0
     assert "mean action distance from the teacher's plans: student" in capsys.readouterr().out
     student = DiffusionPolicy.load(out / "stu" / "student.pt")
     assert student.KIND == "copilot" and student.config.distilled_steps == 2
@@ -155,9 +155,9 @@ def test_an_interrupted_student_resumes_to_the_weights_of_an_uninterrupted_run(t
 
     common = ["--val-fraction", "0.34", "--no-progress", "--latent-cache", str(tmp_path / "cache")]
     assert main(["train", "copilot", "--data", str(tiny_store), "--out", str(tmp_path / "cop"), "--no-vision",
-                 "--channels", "16", "32", "--t-obs", "4", "--t-pred", "6", "--steps", "4", *common]) == 0
+                 "--channels", "16", "32", "--t-obs", "4", "--t-pred", "6", "--train-steps", "4", *common]) == 0
     args = ["train", "student", "--teacher", str(tmp_path / "cop" / "copilot.pt"), "--data", str(tiny_store),
-            "--steps", "8", "--batch-size", "16", "--val-every", "4", "--checkpoint-every", "2", *common]
+            "--train-steps", "8", "--batch-size", "16", "--val-every", "4", "--checkpoint-every", "2", *common]
     assert main([*args, "--out", str(tmp_path / "whole")]) == 0
     sigint_at_update(5)  # Ctrl-C inside step 5
     assert main([*args, "--out", str(tmp_path / "cut")]) == 130

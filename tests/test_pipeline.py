@@ -1,4 +1,4 @@
-"""``dsafe pipeline --quick`` end to end: every stage, the manifest, and a resumed run that redoes nothing.
+"""``dsafe pipeline --budget quick`` end to end: every stage, the manifest, and a resumed run that redoes nothing.
 
 The one slow test of the suite (minutes): it is the CI smoke test of the command that rebuilds the
 shipped models.
@@ -20,10 +20,10 @@ STAGES = ["collect D_copilot", "collect D_copilot recoveries", "collect D_eval",
 
 def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["pipeline", "--out", str(out), "--quick", "--workers", "2"]) == 0
+    assert main(["pipeline", "--out", str(out), "--budget", "quick", "--workers", "2"]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert list(manifest["stages"]) == STAGES
-    assert manifest["command"].startswith("dsafe pipeline --out") and "--quick" in manifest["command"]
+    assert manifest["command"].startswith("dsafe pipeline --out") and "--budget quick" in manifest["command"]
     assert manifest["data"]["copilot"]["episodes"] == 6 + 2  # the demonstrations and the recoveries
     assert manifest["data"]["eval"]["episodes"] == 8
     assert set(manifest["metrics"]) == {"evaluator", "copilot", "trigger", "drives", "table_iii",
@@ -49,6 +49,6 @@ def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     for r in json.loads((out / "handover_forced" / "records.json").read_text()):
         assert r["unassisted_failure_step"] is not None and r["triggered"]
     capsys.readouterr()
-    assert main(["pipeline", "--out", str(out), "--quick", "--workers", "2"]) == 0
+    assert main(["pipeline", "--out", str(out), "--budget", "quick", "--workers", "2"]) == 0
     text = capsys.readouterr().out
     assert text.count("output exists, skipped") == len(STAGES)

@@ -195,7 +195,7 @@ def test_train_and_eval_commands_on_a_tiny_store(tiny_store, tmp_path, capsys, u
     from dsafe_agents.cli import main
 
     out, cache = tmp_path / "runs", str(tmp_path / "cache")
-    common = ["--steps", "12", "--val-every", "6", "--val-fraction", "0.34", "--no-progress"]
+    common = ["--train-steps", "12", "--val-every", "6", "--val-fraction", "0.34", "--no-progress"]
     assert main(["train", "encoder", "--data", str(tiny_store), "--out", str(out / "enc"), "--batch-size", "8",
                  *common]) == 0
     assert (out / "enc" / "reconstructions.png").stat().st_size > 0
@@ -245,7 +245,7 @@ sys.exit(main(sys.argv[3:]))
 
 def _resume_args(store):
     return ["train", "copilot", "--data", str(store), "--no-vision", "--channels", "16", "32", "--t-obs", "4",
-            "--t-pred", "6", "--steps", "20", "--batch-size", "16", "--val-every", "5", "--val-fraction", "0.34",
+            "--t-pred", "6", "--train-steps", "20", "--batch-size", "16", "--val-every", "5", "--val-fraction", "0.34",
             "--checkpoint-every", "5", "--no-progress"]
 
 

@@ -40,7 +40,7 @@ def assert_same_arrays(a: dict, b: dict) -> None:
 @pytest.fixture(scope="module")
 def v2_store(tmp_path_factory):
     out = tmp_path_factory.mktemp("v2") / "v2.zarr"
-    rc = main(["collect", "--driver", "expert", "human:novice", "--episodes", "2", "--out", str(out),
+    rc = main(["collect", "--drivers", "expert,human:novice", "--episodes", "2", "--out", str(out),
                "--env-kwargs", json.dumps(SHORT), "--zarr-format", "2", "--no-progress"])
     assert rc == 0
     return out
@@ -84,7 +84,7 @@ def test_v2_stores_are_checked_and_resumed_like_v3(v2_store, tmp_path, capsys):
     for f, data in files(v2_store).items():
         (p / f).parent.mkdir(parents=True, exist_ok=True)
         (p / f).write_bytes(data)
-    base = ["collect", "--driver", "expert", "human:novice", "--out", str(p), "--env-kwargs", json.dumps(SHORT),
+    base = ["collect", "--drivers", "expert,human:novice", "--out", str(p), "--env-kwargs", json.dumps(SHORT),
             "--no-progress"]
     assert main([*base, "--episodes", "3", "--zarr-format", "3"]) == 2  # no silent format switch
     assert "is a Zarr v2 store; refusing" in capsys.readouterr().err
