@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rollout length of the fitting loss (steps)")
     parser.add_argument("--val-fraction", type=float, default=SurrogateJob.val_fraction,
                         help="fraction of episodes held out, in (0, 1)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the split and of the fit's windows")
+    parser.add_argument("--seed", type=int, default=FitConfig.seed, help="seed of the split and of the fit's windows")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -13,22 +13,22 @@ from pathlib import Path
 
 from dsafe_agents.commands._common import driver_list, usage_error
 
-EPISODES = 12  # track seeds per driver of a fit (the pipeline's default size drives more)
-MAX_STEPS = 400  # steps of a drive (10 Hz)
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from dsafe_agents.data.manoeuvres import FIRST_SEED
+    from dsafe_agents.evaluation.pipeline import SIZES
     from dsafe_agents.evaluation.trigger_calibration import CALIBRATION_DRIVERS
     from dsafe_agents.learned_surrogate import LearnedSurrogateFit
 
-    d = LearnedSurrogateFit()
+    d, shipped = LearnedSurrogateFit(), SIZES["default"]  # the drives of the shipped surrogate's fit
     parser.add_argument("--out", type=Path, required=True, help="output file of the fitted model (.pt)")
     parser.add_argument("--drivers", type=driver_list, default=CALIBRATION_DRIVERS, metavar="SPEC[,SPEC...]",
                         help="comma-separated drivers of the drives")
-    parser.add_argument("--episodes", type=int, default=EPISODES, help="track seeds per driver")
+    parser.add_argument("--episodes", type=int, default=shipped.surrogate_seeds,
+                        help="track seeds per driver (the shipped surrogate's)")
     parser.add_argument("--seed", type=int, default=FIRST_SEED, help="first track seed")
-    parser.add_argument("--max-steps", type=int, default=MAX_STEPS, help="steps of a drive (10 Hz)")
+    parser.add_argument("--max-steps", type=int, default=shipped.surrogate_steps,
+                        help="steps of a drive (10 Hz; the shipped surrogate's)")
     parser.add_argument("--hidden", type=int, default=d.hidden, help="units of each hidden layer")
     parser.add_argument("--iterations", type=int, default=d.iterations, help="Adam steps")
     parser.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")

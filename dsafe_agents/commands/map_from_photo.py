@@ -25,7 +25,10 @@ def _rgb(text: str) -> tuple[int, int, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    import inspect
+
     from dsafe_env.real.track_map import SegmentationConfig as Seg
+    from dsafe_env.real.track_map import TrackMap
 
     def rgb(c: tuple[float, ...]) -> str:
         return ",".join(f"{x:g}" for x in c)
@@ -44,7 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"R,G,B of the obstacle blocks (default: {rgb(Seg.obstacle_color)})")
     parser.add_argument("--obstacle-tolerance", type=float, default=None,
                         help=f"RGB distance counted as obstacle (default: {Seg.obstacle_tolerance:g})")
-    parser.add_argument("--direction", choices=["ccw", "cw"], default="ccw", help="driving direction")
+    parser.add_argument("--direction", choices=["ccw", "cw"],
+                        default=inspect.signature(TrackMap.from_image).parameters["direction"].default,
+                        help="driving direction")
 
 
 def run(args: argparse.Namespace) -> int:
