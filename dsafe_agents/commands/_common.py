@@ -187,16 +187,25 @@ def add_executor_arguments(parser: argparse.ArgumentParser, *, workers: int, wha
     parser.set_defaults(default_workers=workers)
 
 
-def workers_of(args: argparse.Namespace) -> int:
-    """``--workers`` as given; left out, one for ``--backend local`` and the command's default otherwise."""
+def _workers(args: argparse.Namespace) -> int:
     if args.workers is not None:
         return args.workers
     return ONE_WORKER if args.backend == "local" else args.default_workers
 
 
+def workers_of(args: argparse.Namespace, command: str) -> int:
+    """``--workers`` as given; left out, one for ``--backend local`` and the command's default otherwise (a usage
+    error for ``--backend local`` with more than one)."""
+    workers = _workers(args)
+    if args.backend == "local" and workers != ONE_WORKER:
+        raise usage_error(command, f"--backend local runs the jobs in this process, one at a time: --workers must "
+                                   f"be {ONE_WORKER} (or left out), got {workers}")
+    return workers
+
+
 def backend_of(args: argparse.Namespace) -> str:
     """``--backend``, or this process for one worker and a process pool for more."""
-    return args.backend or ("local" if workers_of(args) == ONE_WORKER else "processes")
+    return args.backend or ("local" if _workers(args) == ONE_WORKER else "processes")
 
 
 def _options(args: argparse.Namespace, command: str, **kw: Any) -> tuple[Any, Any]:
@@ -204,10 +213,7 @@ def _options(args: argparse.Namespace, command: str, **kw: Any) -> tuple[Any, An
     option, before anything runs)."""
     from dsafe_agents.evaluation.sweeps import SweepOptions
 
-    workers = workers_of(args)
-    if args.backend == "local" and workers != ONE_WORKER:
-        raise usage_error(command, f"--backend local runs the jobs in this process, one at a time: --workers must "
-                                   f"be {ONE_WORKER} (or left out), got {workers}")
+    workers = workers_of(args, command)
     try:
         opts = SweepOptions(backend=backend_of(args), workers=workers, address=args.address, **kw)
         return opts, opts.executor()
@@ -233,6 +239,7 @@ def sweep_options(args: argparse.Namespace, command: str, part: str = "") -> Any
     import shutil
 
     store = Path(args.out) / "jobs" / part if part else Path(args.out) / "jobs"
+    opts = _options(args, command, store=store, progress=not args.no_progress)[0]  # a bad option deletes nothing
     if getattr(args, "fresh", False) and store.exists():
         shutil.rmtree(store)
-    return _options(args, command, store=store, progress=not args.no_progress)[0]
+    return opts

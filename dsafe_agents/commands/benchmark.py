@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
 
     assist = resolve_config(args, "benchmark")
     methods = HANDOVER_METHODS if args.methods == "all" else tuple(m for m in args.methods.split(",") if m)
-    workers = workers_of(args)
+    workers = workers_of(args, "benchmark")
     try:  # a bad flag is reported by name before anything runs or is written
         humans = human_presets(args.handover_drivers, "--handover-drivers")
         drives = DrivesConfig(drivers=args.drivers, episodes=args.episodes, seed=args.seed, max_steps=args.max_steps,

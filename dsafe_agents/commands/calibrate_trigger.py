@@ -66,10 +66,10 @@ def run(args: argparse.Namespace) -> int:
     if args.thresholds:
         curves.append(replace_values(PAPER, args.thresholds))
     try:
-        cfg = CalibrationConfig(drivers=args.drivers, episodes=args.episodes,
-                                seed=args.seed, max_steps=args.max_steps, curves=tuple(curves),
-                                false_takeover_budget=args.false_takeover_budget, workers=workers_of(args),
-                                assist=assist)
+        cfg = CalibrationConfig(drivers=args.drivers, episodes=args.episodes, seed=args.seed,
+                                max_steps=args.max_steps, curves=tuple(curves),
+                                false_takeover_budget=args.false_takeover_budget,
+                                workers=workers_of(args, "calibrate-trigger"), assist=assist)
     except ValueError as e:
         raise usage_error("calibrate-trigger", e) from e
     models = load_models(args, assist)
