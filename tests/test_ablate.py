@@ -119,7 +119,8 @@ def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys, usage_error):
         assert e.value.code == 2 and "dsafe eval: error: " in (err := capsys.readouterr().err) and message in err
     bad = str(tmp_path / "bad")
     assert "budget steps must be an integer >= 1, got 0" in usage_error(
-        ["ablate", "--out", bad, "--eval-data", str(tiny_store), "--copilot-data", str(tiny_store), "--train-steps", "0"])
+        ["ablate", "--out", bad, "--eval-data", str(tiny_store), "--copilot-data", str(tiny_store),
+         "--train-steps", "0"])
     assert "store not found" in usage_error(["ablate", "--out", bad, "--eval-data", str(tmp_path / "no.zarr"),
                                              "--copilot-data", str(tiny_store)])
     assert not (tmp_path / "bad").exists()

@@ -122,8 +122,8 @@ def test_an_interrupted_benchmark_resumes_without_repeating_finished_episodes(tm
     for model, path in zip(tiny_models(), (ev, cp), strict=True):
         model.save(path)
     argv = ["benchmark", "--episodes", "2", "--drivers", "expert,human:novice", "--max-steps", "30",
-            "--handover-drivers", "", "--evaluator", str(ev), "--copilot", str(cp), "--workers", "1", "--out", str(tmp_path / "b"),
-            "--no-progress", "--set", "sampler.steps=2"]
+            "--handover-drivers", "", "--evaluator", str(ev), "--copilot", str(cp), "--workers", "1",
+            "--out", str(tmp_path / "b"), "--no-progress", "--set", "sampler.steps=2"]
     real, calls = drives_module.drive, []
 
     def run_of(args):
