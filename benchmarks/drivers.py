@@ -1,8 +1,8 @@
 """Profile the expert and every human preset over many seeds: clean laps, collisions, off-road episodes, lap time.
 
     .venv/bin/python benchmarks/drivers.py              # 50 seeds (0..49), every driver
-    .venv/bin/python benchmarks/drivers.py --seeds 10 --drivers expert human:distracted
-    .venv/bin/python benchmarks/drivers.py --seeds 3 --max-steps 300 --action-steps --drivers expert expert:styled
+    .venv/bin/python benchmarks/drivers.py --episodes 10 --drivers expert,human:distracted
+    .venv/bin/python benchmarks/drivers.py --episodes 3 --max-steps 300 --action-steps --drivers expert,expert:styled
 
 A *clean lap* is a completed lap with no collision step and no off-road step;
 *collision ep* / *off-road ep* the share of episodes with at least one such
@@ -31,21 +31,24 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     import dsafe_env  # noqa: F401
+    from dsafe_agents.commands._common import driver_list
     from dsafe_agents.data.rollout import run_episode
     from dsafe_agents.drivers import PRESETS, make_driver
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seeds", type=int, default=50, help="number of seeds")
-    p.add_argument("--first-seed", type=int, default=0)
-    p.add_argument("--drivers", nargs="+", default=["expert"] + [f"human:{k}" for k in PRESETS])
+    p.add_argument("--episodes", type=int, default=50, help="track seeds per driver")
+    p.add_argument("--seed", type=int, default=0, help="first track seed")
+    p.add_argument("--drivers", type=driver_list, default=("expert", *(f"human:{k}" for k in PRESETS)),
+                   metavar="SPEC[,SPEC...]", help="comma-separated drivers")
     p.add_argument("--max-steps", type=int, default=None, help="end each episode after this many steps")
     p.add_argument("--action-steps", action="store_true", help="also the mean |step| of steering and longitudinal")
     args = p.parse_args(argv)
     if args.max_steps is not None and args.max_steps < 2:
         p.error(f"--max-steps must be >= 2, got {args.max_steps}")
-    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    seeds = range(args.seed, args.seed + args.episodes)
     env = gym.make("DSafeCarRacing-v0")
-    print(f"DSafeCarRacing-v0 default kwargs, seeds {seeds.start}..{seeds.stop - 1} ({args.seeds} episodes per driver)")
+    print(f"DSafeCarRacing-v0 default kwargs, seeds {seeds.start}..{seeds.stop - 1} "
+          f"({args.episodes} episodes per driver)")
     header = (f"{'driver':<28} {'clean lap':>9} {'lap done':>8} {'collision ep':>12} {'off-road ep':>11} "
               f"{'lap time s':>10} {'mean speed':>10} {'min V':>6} {'steps/s':>8}"
               + (f" {'|d steer|':>9} {'|d long|':>8}" if args.action_steps else ""))

@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/executors.py --episodes 6 --backends local processes --workers 1 2
     .venv/bin/python benchmarks/executors.py --backends ray --address auto --workers 4 8   # on a running cluster
 
-An episode is ``--steps`` steps of DSafeCarRacing-v0 driven by the ``expert`` driver from its own seed,
+An episode is ``--max-steps`` steps of DSafeCarRacing-v0 driven by the ``expert`` driver from its own seed,
 in a new env, as the benchmark's episodes are. *wall s* runs from the call to the last result and so
 includes starting the workers (spawning processes, starting Ray and its actors); *first s* is the time
 to the first result, most of it that start-up; *ep/min* is episodes over *wall s*; *ep/min warm* is
@@ -60,20 +60,20 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=12, help="episodes per backend and worker count")
-    p.add_argument("--steps", type=int, default=200, help="steps per episode")
-    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=200, help="steps per episode")
+    p.add_argument("--seed", type=int, default=0, help="first track seed")
     p.add_argument("--backends", nargs="+", default=list(EXECUTORS), choices=list(EXECUTORS))
     p.add_argument("--workers", nargs="+", type=int, default=[1, 2])
     p.add_argument("--address", default=None, help="the ray backend's address (default: a local instance); "
                    "give it with --backends ray")
     args = p.parse_args(argv)
-    for name in ("episodes", "steps"):
+    for name in ("episodes", "max_steps"):
         if getattr(args, name) < 1:
-            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if any(w < 1 for w in args.workers):
         p.error(f"--workers must all be >= 1, got {args.workers}")
-    jobs = {i: {"seed": args.first_seed + i, "steps": args.steps} for i in range(args.episodes)}
-    print(f"{args.episodes} episodes of {args.steps} steps (expert, DSafeCarRacing-v0), {os.cpu_count()} CPUs")
+    jobs = {i: {"seed": args.seed + i, "steps": args.max_steps} for i in range(args.episodes)}
+    print(f"{args.episodes} episodes of {args.max_steps} steps (expert, DSafeCarRacing-v0), {os.cpu_count()} CPUs")
     print(f"{'backend':<10} {'workers':>7} {'wall s':>7} {'first s':>7} {'ep/min':>7} {'ep/min warm':>11} "
           f"{'same':>5}", flush=True)
     reference = None

@@ -56,8 +56,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=50, help="repeats of each forward-pass timing")
     ap.add_argument("--plan-repeats", type=int, default=10, help="repeats of each full-plan timing")
-    ap.add_argument("--samples", type=int, default=defaults.trigger.num_samples,
-                    help="N evaluator samples per decision (trigger.num_samples)")
+    ap.add_argument("--samples", type=int, default=defaults.trigger.risk.samples,
+                    help="N evaluator samples per decision (trigger.risk.samples)")
     ap.add_argument("--candidates", type=int, default=defaults.selection.candidates,
                     help="copilot candidates per replan (selection.candidates)")
     ap.add_argument("--evaluator", type=Path, default=None)

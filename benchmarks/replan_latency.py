@@ -69,7 +69,7 @@ def main() -> None:
     parser.add_argument("--evaluator", type=Path, default=None, help="evaluator checkpoint (default: fresh model)")
     parser.add_argument("--copilot", type=Path, default=None, help="copilot checkpoint (default: fresh model)")
     parser.add_argument("--repeats", type=int, default=30)
-    parser.add_argument("--samples", type=int, default=defaults.trigger.num_samples, help="N evaluator samples")
+    parser.add_argument("--samples", type=int, default=defaults.trigger.risk.samples, help="N evaluator samples")
     parser.add_argument("--fast-steps", type=int, default=defaults.sampler.steps,
                         help="strided reverse steps of the faster path")
     parser.add_argument("--threads", type=int, default=2)

@@ -7,7 +7,7 @@ ValueError before anything is applied (counted as refused); anything else must s
 actions that are non-finite or outside the action space, and exceptions that were not the refusal of a bad
 input. The resident memory (RSS) is printed at the start and at the end.
 
-Usage: ``python benchmarks/soak.py [--steps 4000] [--episode-steps 300] [--seed 0] [--set NAME=VALUE ...]``
+Usage: ``python benchmarks/soak.py [--total-steps 4000] [--max-steps 300] [--seed 0] [--set NAME=VALUE ...]``
 """
 
 from __future__ import annotations
@@ -64,17 +64,17 @@ def human_action(kind: str, rng: np.random.Generator, obs: dict, env, held: list
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--steps", type=int, default=4000, help="wrapper steps in all")
-    p.add_argument("--episode-steps", type=int, default=300, help="steps of an episode before the next reset")
+    p.add_argument("--total-steps", type=int, default=4000, help="wrapper steps in all")
+    p.add_argument("--max-steps", type=int, default=300, help="steps of an episode before the next reset")
     p.add_argument("--seed", type=int, default=0, help="seed of the fuzzing and the tracks")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
                    help="shared-autonomy configuration overrides")
     args = p.parse_args(argv)
-    if args.steps < 1 or args.episode_steps < 1:
-        raise SystemExit("--steps and --episode-steps must be >= 1")
+    if args.total_steps < 1 or args.max_steps < 1:
+        p.error(f"--total-steps and --max-steps must be >= 1, got {args.total_steps} and {args.max_steps}")
     torch.set_num_threads(1)
     cfg = SharedAutonomyConfig().override(parse_assignments(args.overrides))
-    env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0", max_episode_steps=args.episode_steps), config=cfg)
+    env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0", max_episode_steps=args.max_steps), config=cfg)
     space = env.action_space
     rng = np.random.default_rng(args.seed)
     kinds = ("random", "adversary", "holder")
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     counts = dict(steps=0, refused=0, clipped=0, bad_actions=0, unexpected=0, episodes=0, takeovers=0, fallbacks=0)
     obs, info = env.reset(seed=args.seed)
     kind, held = kinds[0], []
-    while counts["steps"] < args.steps:
+    while counts["steps"] < args.total_steps:
         action = human_action(kind, rng, obs, env, held)
         if rng.random() < INJECT_RATE:
             bad = BAD_INPUTS[int(rng.integers(len(BAD_INPUTS)))]

@@ -25,7 +25,7 @@ shipped config with the variant's overrides, then ``--set``):
 Printed per variant and phase: steps, median, p95 and max decision time and the share of steps over the
 control period; then each variant's median and p95 over the shipped one's.
 
-Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--steps 80] [--takeover-at 20]
+Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--max-steps 80] [--takeover-at 20]
 [--variants shipped,teachers,torch_jit,risk_trigger,eager,paper_chain] [--set selection.candidates=4]``
 """
 
@@ -126,7 +126,7 @@ def summarise(times: dict[str, dict[bool, list[float]]]) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=3, help="track seeds (from 0) per variant")
-    parser.add_argument("--steps", type=int, default=80, help="steps per episode")
+    parser.add_argument("--max-steps", type=int, default=80, help="steps per episode")
     parser.add_argument("--takeover-at", type=int, default=20, help="step at which a takeover is requested")
     parser.add_argument("--variants", default=",".join(VARIANTS),
                         help=f"comma-separated variants timed beside each other, of {', '.join(VARIANTS)}")
@@ -134,11 +134,12 @@ def main() -> None:
                         help="override a SharedAutonomyConfig field of every variant by its dotted name, e.g. "
                              "--set selection.candidates=4 (repeatable)")
     args = parser.parse_args()
-    for name in ("episodes", "steps"):
+    for name in ("episodes", "max_steps"):
         if getattr(args, name) < 1:
-            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
-    if not 0 <= args.takeover_at < args.steps:
-        parser.error(f"--takeover-at must be in [0, --steps), got {args.takeover_at} with --steps {args.steps}")
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not 0 <= args.takeover_at < args.max_steps:
+        parser.error(f"--takeover-at must be in [0, --max-steps), got {args.takeover_at} with --max-steps "
+                     f"{args.max_steps}")
     names = [v for v in args.variants.split(",") if v]
     unknown = [v for v in names if v not in VARIANTS]
     if unknown or not names:
@@ -150,7 +151,7 @@ def main() -> None:
         parser.error(str(e))
     torch.set_num_threads(TORCH_THREADS)
     # each variant its own copy of the models: jit traces are state of a model object
-    envs = {v: SharedAutonomyWrapper(TimedEnv(gym.make("DSafeCarRacing-v0", max_episode_steps=args.steps + 1)),
+    envs = {v: SharedAutonomyWrapper(TimedEnv(gym.make("DSafeCarRacing-v0", max_episode_steps=args.max_steps + 1)),
                                      *c.models.load(), config=c) for v, c in configs.items()}
     print(f"config: {vars(args)}, torch threads {TORCH_THREADS}")
     times: dict[str, dict[bool, list[float]]] = {v: {False: [], True: []} for v in names}
@@ -158,7 +159,7 @@ def main() -> None:
         episode(env, WARM_UP_SEED, WARM_UP_STEPS, WARM_UP_TAKEOVER)
     for seed in range(args.episodes):
         for v, env in envs.items():
-            for active, ms in episode(env, seed, args.steps, args.takeover_at):
+            for active, ms in episode(env, seed, args.max_steps, args.takeover_at):
                 times[v][active].append(ms)
     summarise(times)
     for env in envs.values():

@@ -2,13 +2,13 @@
 
     .venv/bin/python examples/train_sb3_driver.py --timesteps 20000 --out outputs/ppo_state.zip
     .venv/bin/python examples/train_sb3_driver.py --obs both --timesteps 20000 --out outputs/ppo_both.zip
-    dsafe collect --driver sb3:outputs/ppo_state.zip --episodes 20 --out data/rl_human.zarr
+    dsafe collect --drivers sb3:outputs/ppo_state.zip --episodes 20 --out data/rl_human.zarr
 
 ``--obs state`` trains an MLP on the (5,) state; ``--obs both`` a
 MultiInputPolicy on the image and the state. An agent under-trained on
 purpose (a few ten thousand steps) is a useful imperfect "human": it weaves,
 stalls and leaves the road in ways the hand-written presets do not.
-Episodes are capped at --episode-steps to get more resets per budget.
+Episodes are capped at --max-steps to get more resets per budget.
 """
 
 from __future__ import annotations
@@ -45,14 +45,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--obs", choices=["state", "both"], default="state",
                    help="the policy's input: the state vector, or the state and the image")
     p.add_argument("--timesteps", type=int, default=20000, help="PPO environment steps")
-    p.add_argument("--episode-steps", type=int, default=300, help="step limit of an episode")
+    p.add_argument("--max-steps", type=int, default=300, help="step limit of an episode")
     p.add_argument("--seed", type=int, default=0, help="seed of PPO and of the tracks")
     p.add_argument("--out", default="outputs/ppo_driver.zip", help="where the trained model is saved")
     args = p.parse_args(argv)
     if args.timesteps < 64:
         raise SystemExit(f"--timesteps must be >= 64, got {args.timesteps}")
     torch.set_num_threads(1)
-    env = make_env(args.obs, args.episode_steps, args.seed)
+    env = make_env(args.obs, args.max_steps, args.seed)
     policy = "MlpPolicy" if args.obs == "state" else "MultiInputPolicy"
     model = PPO(policy, env, n_steps=min(1024, args.timesteps), batch_size=64, seed=args.seed, device="cpu",
                 verbose=0)
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     model.save(args.out)
     driver = SB3Driver.load(args.out)
     print(f"trained PPO ({policy}, obs={args.obs}) for {args.timesteps} steps in {time.perf_counter() - t0:.0f} s; "
-          f"saved {args.out}; loads as driver {driver.name!r} (dsafe collect --driver sb3:{args.out})")
+          f"saved {args.out}; loads as driver {driver.name!r} (dsafe collect --drivers sb3:{args.out})")
     return 0
 
 

@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--timesteps", type=int, default=4096, help="PPO environment steps")
-    p.add_argument("--episode-steps", type=int, default=300, help="step limit of an episode")
+    p.add_argument("--max-steps", type=int, default=300, help="step limit of an episode")
     p.add_argument("--seed", type=int, default=0, help="seed of PPO and of the tracks")
     p.add_argument("--evaluator", default=None, help="evaluator checkpoint (default: shipped)")
     p.add_argument("--copilot", default=None, help="copilot checkpoint (default: shipped)")
@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     ev = Evaluator.load(args.evaluator) if args.evaluator else None
     cp = Copilot.load(args.copilot) if args.copilot else None
     assisted = SharedAutonomyWrapper(
-        gym.make("DSafeCarRacing-v0", max_episode_steps=args.episode_steps), ev, cp,
+        gym.make("DSafeCarRacing-v0", max_episode_steps=args.max_steps), ev, cp,
         config=config,
     )
     env = StateObservation(assisted)
