@@ -5,7 +5,7 @@ or the store's episodes given by ``--episodes``), 8 plans are drawn with each sa
 ``DDIMSampler``, and the DDIM chain without its clip of ``x^0``) and their first action is compared
 with the expert's.
 Usage: ``python benchmarks/sampler_quality.py [--copilot ckpt] [--data data/copilot.zarr] [--sampler-steps 10]
-[--episodes 5 42]``
+[--episodes 5,42]``
 """
 
 from __future__ import annotations
@@ -23,6 +23,13 @@ from dsafe_agents.diffusion.sampler import DDIMSampler, DDPMSampler
 PLANS = 8  # plans drawn per window and sampler
 
 
+def _indices(text: str) -> list[int]:
+    try:
+        return [int(i) for i in text.split(",") if i.strip()]
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected comma-separated episode indices, got {text!r}") from e
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--copilot", default=None, help="copilot checkpoint (default: shipped)")
@@ -30,8 +37,9 @@ def main() -> None:
     parser.add_argument("--sampler-steps", type=int, default=SharedAutonomyConfig().sampler.steps,
                         help="strided reverse steps (default: the shipped sampler.steps)")
     parser.add_argument("--every", type=int, default=37, help="take every N-th window")
-    parser.add_argument("--episodes", type=int, nargs="+", default=None,
-                        help="episode indices of --data (default: the copilot's held-out episodes)")
+    parser.add_argument("--episodes", type=_indices, default=None, metavar="I[,I...]",
+                        help="comma-separated episode indices of --data, as dsafe eval takes them (default: the "
+                             "copilot's held-out episodes)")
     args = parser.parse_args()
     for name in ("sampler_steps", "every"):
         if getattr(args, name) < 1:
