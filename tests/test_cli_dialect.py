@@ -87,11 +87,9 @@ def test_every_command_spells_each_notion_one_way():
     (["fit-recovery-surrogate", "--out", "{tmp}/o.pt", "--seeds", "3"], "--seeds"),
     (["ablate", "--out", "{tmp}/o", "--steps", "2"], "--steps"),
 ])
-def test_the_retired_spellings_are_refused_by_name(tmp_path, capsys, argv, old):
-    with pytest.raises(SystemExit) as e:
-        main([a.replace("{tmp}", str(tmp_path)) for a in argv])
-    err = capsys.readouterr().err
-    assert e.value.code == 2 and f"unrecognized arguments: {old}" in err, err
+def test_the_retired_spellings_are_refused_by_name(tmp_path, usage_error, argv, old):
+    err = usage_error([a.replace("{tmp}", str(tmp_path)) for a in argv])  # "dsafe <command>: error: ..."
+    assert f"unrecognized arguments: {old}" in err, err
     assert list(tmp_path.iterdir()) == []
 
 

@@ -82,8 +82,10 @@ def human_presets(specs: tuple[str, ...], flag: str) -> tuple[str, ...]:
 def add_subcommand(sub: Any, parent: argparse.ArgumentParser, name: str, summary: str,
                    description: str) -> argparse.ArgumentParser:
     """A nested subcommand (``dsafe train encoder``) with its one-line ``summary`` and a ``description``."""
-    return sub.add_parser(name, help=summary, description=f"{summary[0].upper()}{summary[1:]}.\n\n{description}",
-                          formatter_class=parent.formatter_class, allow_abbrev=False)
+    p = sub.add_parser(name, help=summary, description=f"{summary[0].upper()}{summary[1:]}.\n\n{description}",
+                       formatter_class=parent.formatter_class, allow_abbrev=False)
+    p.set_defaults(_parser=p)
+    return p
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
