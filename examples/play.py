@@ -37,14 +37,9 @@ if TYPE_CHECKING:
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 
-def main(argv: list[str] | None = None) -> int:
-    import gymnasium as gym
-
-    import dsafe_env  # noqa: F401
-    from dsafe_agents.commands.collect import parse_env_kwargs
+def build_parser() -> argparse.ArgumentParser:
+    """The example's flags."""
     from dsafe_agents.controller.methods import METHODS
-    from dsafe_agents.data.rollout import run_episode
-    from dsafe_agents.data.store import DemoWriter
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--input", choices=["keyboard", "joystick"], default="keyboard", help="the human's device")
@@ -55,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--keep-partial", action="store_true", help="also record an episode ended with Escape")
     p.add_argument("--max-steps", type=int, default=None, help="end each episode after this many steps")
     p.add_argument("--assist", action="store_true", help="drive under the SharedAutonomyWrapper")
-    p.add_argument("--method", choices=list(METHODS), default="diffusion_safe", help="handover method with --assist")
+    p.add_argument("--method", choices=list(METHODS), default=None,
+                   help="handover method with --assist (default: the shipped configuration's)")
     p.add_argument("--evaluator", default=None, help="evaluator checkpoint for --assist (default: shipped)")
     p.add_argument("--copilot", default=None, help="copilot checkpoint for --assist (default: shipped)")
     p.add_argument("--scripted-keys", action="store_true",
@@ -66,6 +62,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="with --scripted-keys: no gas at or above this speed (world units/s; 0: no limit)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="overrides",
                    help="with --assist: override a SharedAutonomyConfig field by its dotted name (repeatable)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents.commands.collect import parse_env_kwargs
+    from dsafe_agents.data.rollout import run_episode
+    from dsafe_agents.data.store import DemoWriter
+
+    p = build_parser()
     args = p.parse_args(argv)
     for flag, value in (("--episodes", args.episodes), ("--max-steps", args.max_steps)):
         if value is not None and value < 1:
