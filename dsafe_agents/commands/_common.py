@@ -1,11 +1,15 @@
-"""What the commands share: the configuration flags, the models' flags and usage errors.
+"""What the commands share: the configuration, model and executor flags, the driver lists and usage errors.
 
 Every command that runs the shared-autonomy loop takes its configuration the same way:
 
 * ``--config FILE``: a (partial) configuration tree in JSON, e.g. the ``config.json`` a run wrote (its
   ``assist`` tree) or the one ``dsafe calibrate-trigger`` writes; fields it omits keep the shipped defaults;
 * ``--set NAME=VALUE`` (repeatable), applied after ``--config``: one field by its dotted name, the same
-  name as in Python (``SharedAutonomyConfig().override({"trigger.risk.threshold": 0.5})``).
+  name as in Python (``SharedAutonomyConfig().override({"trigger.recovery.lookahead": 4})``).
+
+Every command spells a notion one way: drivers as ``--drivers SPEC,SPEC`` (a human preset is ``human:<preset>``,
+:func:`driver_list`), a drive's length as ``--max-steps``, a count of drives as ``--episodes``, optimiser steps as
+``--train-steps``, a size preset as ``--budget NAME``; ``--backend local`` runs one worker.
 """
 
 from __future__ import annotations
