@@ -1,12 +1,24 @@
-"""The `dsafe` command line: --version, help text that shows each default once, usage errors with the prefix."""
+"""The `dsafe` command line: --version, help text that shows each default once, usage errors with the prefix.
+
+One CLI dialect: the same flag names and list syntax in every command, help without reST markup, flag defaults
+read from the library, and the bad inputs a new user tries ending in a usage error (exit 2), never a traceback or
+a store of idle data.
+"""
+
+from __future__ import annotations
 
 import argparse
+import ast
+import json
+import os
 import re
+from pathlib import Path
 
 import pytest
 
 import dsafe_agents
 from dsafe_agents.cli import HelpFormatter, build_parser, main
+from dsafe_agents.commands._common import driver_list, plain, workers_of
 
 
 def _parsers():
@@ -100,3 +112,167 @@ def test_usage_errors_exit_2_with_the_command_prefix(tmp_path, usage_error, argv
     err = usage_error([a.replace("{tmp}", str(tmp_path)) for a in argv])
     assert re.search(message, err), err
     assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+ROOT = Path(__file__).resolve().parent.parent
+# flags with one name everywhere: a list of drivers is --drivers SPEC,SPEC; a drive length --max-steps; a count of
+# drives --episodes; optimiser steps --train-steps; a preset size --budget NAME
+RETIRED = ("--driver", "--humans", "--drive-steps", "--bench-steps", "--steps", "--seeds", "--batch", "--quick")
+MARKUP = re.compile(r"``|:(mod|class|func|data|meth|attr|exc|obj):`")
+
+
+def _flag(parser: argparse.ArgumentParser, name: str) -> argparse.Action | None:
+    return next((a for a in parser._actions if name in a.option_strings), None)
+
+
+def test_no_help_shows_rest_markup_and_every_subcommand_has_a_description():
+    for name, parser in _parsers():
+        text = parser.format_help()
+        assert not MARKUP.search(text), f"{name}: {MARKUP.search(text).group(0)!r} in its --help"
+        if name != "dsafe":
+            assert parser.description, f"{name} has no description"
+
+
+def test_plain_strips_roles_and_literals():
+    assert plain(":class:`~dsafe_agents.a.B` and :func:`f <dsafe_agents.g>`") == "B and f"
+    assert plain("``--config`` FILE, :data:`TRIGGERS`") == "--config FILE, TRIGGERS"
+    assert plain("Examples::\n\n    dsafe x") == "Examples:\n\n    dsafe x"
+
+
+def test_config_fields_have_no_markup_and_the_method_lists_its_names(capsys):
+    from dsafe_agents.controller.methods import METHODS
+
+    assert main(["config", "--fields"]) == 0
+    text = capsys.readouterr().out
+    assert not MARKUP.search(text), MARKUP.search(text).group(0)
+    method = text[text.index("method (str)"):].splitlines()[1]
+    assert all(name in method for name in METHODS), method
+
+
+def test_every_command_spells_each_notion_one_way():
+    drivers = []
+    for name, parser in _parsers():
+        for old in RETIRED:
+            assert _flag(parser, old) is None, f"{name} still has {old}"
+        assert not parser.allow_abbrev, f"{name} takes abbreviated flags"
+        if (action := _flag(parser, "--drivers")) is not None:
+            assert action.type is driver_list and action.nargs is None, f"{name} --drivers is not SPEC,SPEC"
+            drivers.append(name)
+    assert {"dsafe collect", "dsafe benchmark", "dsafe calibrate-trigger", "dsafe fit-recovery-surrogate"} <= set(
+        drivers)
+
+
+@pytest.mark.parametrize("argv, old", [
+    (["collect", "--out", "{tmp}/o.zarr", "--driver", "expert"], "--driver"),
+    (["collect", "--out", "{tmp}/o.zarr", "--drivers", "expert", "human:novice"], "human:novice"),  # space-separated
+    (["benchmark", "--out", "{tmp}/o", "--humans", "distracted"], "--humans"),
+    (["benchmark", "--out", "{tmp}/o", "--drive-steps", "40"], "--drive-steps"),
+    (["demo", "--out", "{tmp}/o", "--bench-steps", "40"], "--bench-steps"),
+    (["train", "encoder", "--data", "a.zarr", "--out", "{tmp}/o", "--steps", "5"], "--steps"),
+    (["eval", "evaluator", "--checkpoint", "a.pt", "--data", "a.zarr", "--batch", "4"], "--batch"),
+    (["pipeline", "--out", "{tmp}/o", "--quick"], "--quick"),
+    (["fit-recovery-surrogate", "--out", "{tmp}/o.pt", "--seeds", "3"], "--seeds"),
+    (["ablate", "--out", "{tmp}/o", "--steps", "2"], "--steps"),
+])
+def test_the_retired_spellings_are_refused_by_name(tmp_path, usage_error, argv, old):
+    err = usage_error([a.replace("{tmp}", str(tmp_path)) for a in argv])  # "dsafe <command>: error: ..."
+    assert f"unrecognized arguments: {old}" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+SHORT_WINDOW = json.dumps({"render_mode": "human", "max_episode_steps": 5})
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["collect", "--out", "{tmp}/o.zarr", "--drivers", "distracted"], "is a human preset: spell it human:distracted"),
+    (["collect", "--out", "{tmp}/o.zarr", "--drivers", "expert,expret"], "unknown driver 'expret'"),
+    (["collect", "--out", "{tmp}/o.zarr", "--drivers", "keyboard"], "a person drives it in a window"),
+    (["collect", "--out", "{tmp}/o.zarr", "--drivers", "joystick"], "a person drives it in a window"),
+    (["collect", "--out", "{tmp}/o.zarr", "--drivers", "joystick", "--env-kwargs", SHORT_WINDOW],
+     "no joystick 0: 0 connected; connect a gamepad"),
+    (["collect", "--out", "{tmp}/o.zarr", "--drivers", "keyboard", "--env-kwargs", SHORT_WINDOW, "--workers", "2"],
+     "collect it with --backend local"),
+    (["benchmark", "--out", "{tmp}/o", "--handover-drivers", "expert"], "takes human presets only"),
+    (["benchmark", "--out", "{tmp}/o", "--handover-drivers", "aggressive"], "spell it human:aggressive"),
+    (["benchmark", "--out", "{tmp}/o", "--backend", "local", "--workers", "2"], "--workers must be 1"),
+    (["collect", "--out", "{tmp}/o.zarr", "--backend", "local", "--workers", "3"], "--workers must be 1"),
+])
+def test_bad_inputs_are_usage_errors_and_write_nothing(tmp_path, usage_error, argv, message):
+    err = usage_error([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    assert message in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_backend_local_runs_one_worker_without_workers_1():
+    parser = build_parser()
+    for command in (["benchmark"], ["calibrate-trigger", "--out", "o"], ["collect", "--out", "o.zarr"]):
+        args = parser.parse_args([*command, "--backend", "local"])
+        assert workers_of(args, command[0]) == 1, command
+    assert workers_of(parser.parse_args(["benchmark"]), "benchmark") == 2  # the drives' workers otherwise
+
+
+def _flag_defaults(path: Path) -> list[tuple[str, object]]:
+    """``(flag, literal default)`` of every ``add_argument`` call in ``path`` whose default is a number."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "add_argument" and node.args:
+            for kw in node.keywords:
+                if kw.arg == "default" and isinstance(kw.value, ast.Constant) \
+                        and isinstance(kw.value.value, (int, float)) and not isinstance(kw.value.value, bool):
+                    out.append((getattr(node.args[0], "value", "?"), kw.value.value))
+    return out
+
+
+# a number a flag may default to in the command itself: 0 (the part is off) and the flags whose value no library
+# function has a default for
+OWN_DEFAULTS = {("map_from_photo.py", "--resolution")}
+
+
+def test_no_command_repeats_a_library_default():
+    repeated = [f"{p.name} {flag}={value}" for p in sorted((ROOT / "dsafe_agents" / "commands").glob("*.py"))
+                for flag, value in _flag_defaults(p) if value != 0 and (p.name, flag) not in OWN_DEFAULTS]
+    assert not repeated, f"flags whose default is a literal, not the library's: {repeated}"
+
+
+def test_flag_defaults_are_the_library_defaults():
+    from dsafe_agents.baselines import BETConfig, LSTMGMMConfig
+    from dsafe_agents.copilot import CopilotConfig
+    from dsafe_agents.evaluation.benchmark import BenchmarkConfig
+    from dsafe_agents.evaluation.drives import DrivesConfig
+    from dsafe_agents.evaluator import EvaluatorConfig
+    from dsafe_agents.training import TrainConfig
+
+    parser = build_parser()
+    bench = parser.parse_args(["benchmark"])
+    assert (bench.seed, bench.max_steps, bench.episodes) == (DrivesConfig.seed, DrivesConfig.max_steps,
+                                                             DrivesConfig.episodes)
+    assert bench.handover_max_steps == BenchmarkConfig.max_steps
+    assert bench.handover_drivers == tuple(f"human:{h}" for h in BenchmarkConfig.humans)
+    for role, cfg in (("evaluator", EvaluatorConfig), ("copilot", CopilotConfig)):
+        args = parser.parse_args(["train", role, "--data", "a.zarr", "--out", "o"])
+        assert (args.t_obs, args.t_pred) == (cfg.t_obs, cfg.t_pred), role
+        assert (args.warmup_steps, args.val_every) == (TrainConfig.warmup_steps, TrainConfig.val_every)
+        assert (args.num_bins, args.num_modes) == (BETConfig.num_bins, LSTMGMMConfig.num_modes)
+
+
+def _play():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("play", ROOT / "examples" / "play.py")
+    play = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(play)
+    return play
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--input", "joystick"], "--input joystick: no joystick 0: 0 connected"),
+    (["--assist", "--method", "bogus"], "invalid choice: 'bogus'"),
+    (["--episodes", "0"], "--episodes must be >= 1, got 0"),
+    (["--env-kwargs", "{bad"], "--env-kwargs must be a JSON object"),
+])
+def test_play_example_bad_inputs_are_usage_errors(capsys, argv, message):
+    assert os.environ.get("SDL_VIDEODRIVER") == "dummy"  # no window, no pad
+    with pytest.raises(SystemExit) as e:
+        _play().main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and message in err, err
