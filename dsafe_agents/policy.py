@@ -398,7 +398,7 @@ class DiffusionPolicy(nn.Module):
         ``SharedAutonomyWrapper`` turns it on for its models (``runtime.backend`` of ``SharedAutonomyConfig``).
 
         With ``onnx`` the U-Net is exported to onnxruntime instead, one session for every batch size
-        (:func:`~dsafe_agents.diffusion.unet_onnx.onnx_unet`, ``runtime.backend=onnx``): 2-3× faster than the trace
+        (:func:`~dsafe_agents.diffusion.unet_onnx.onnx_unet`, ``runtime.backend=onnx``): 1.5-2× faster than the trace
         here, numbers within about 1e-6 of eager mode, and a copy of the weights, so the cache is rebuilt at every call
         of this method. Only calls on the CPU use it: networks placed on another device run the trace there.
         """

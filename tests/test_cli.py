@@ -276,3 +276,12 @@ def test_play_example_bad_inputs_are_usage_errors(capsys, argv, message):
         _play().main(argv)
     err = capsys.readouterr().err
     assert e.value.code == 2 and message in err, err
+
+
+def test_a_set_the_resolved_loop_never_reads_warns_by_name(capsys):
+    assert main(["config", "--set", "trigger.risk.threshold=0.5", "--set", "margin.clearance=0.4"]) == 0
+    err = capsys.readouterr().err
+    assert "--set trigger.risk.threshold changes nothing" in err and "recoverability" in err
+    assert "margin.clearance" not in err
+    assert main(["config", "--set", "trigger.kind=risk", "--set", "trigger.risk.threshold=0.5"]) == 0
+    assert "warning" not in capsys.readouterr().err

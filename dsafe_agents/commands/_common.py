@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -133,9 +134,12 @@ def resolve_config(args: argparse.Namespace, command: str) -> Any:
                 data = data["assist"]  # the config.json of a benchmark or calibration run
             cfg = SharedAutonomyConfig.from_dict(data)
         device = getattr(args, "device", None)
-        cfg = cfg.override(configuration.parse_assignments(
-            [*args.overrides, *([f"runtime.device={device}"] if device is not None else [])]))
+        overrides = configuration.parse_assignments(
+            [*args.overrides, *([f"runtime.device={device}"] if device is not None else [])])
+        cfg = cfg.override(overrides)
         resolve_device(cfg.runtime.device, "runtime.device")  # a GPU that is not there is named before any run
+        for name, why in cfg.unread(overrides).items():
+            print(f"dsafe {command}: warning: --set {name} changes nothing: {why}", file=sys.stderr)
         return cfg
     except ValueError as e:
         raise usage_error(command, e) from e
