@@ -33,8 +33,8 @@ from dsafe_agents.copilot import Copilot, CopilotConfig
 from dsafe_agents.diffusion import UNetConfig
 from dsafe_agents.diffusion.unet import Mish
 from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
+from dsafe_agents.loading import load_default_models
 from dsafe_agents.models.encoder import VisualAutoencoder
-from dsafe_agents.policies import load_default_models
 
 RUNTIMES = ("eager", "jit", "onnx")
 WARM_UP_CALLS = 3  # untimed calls before each timing

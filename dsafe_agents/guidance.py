@@ -44,8 +44,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from dsafe_agents.defaults import shipped_field
 from dsafe_agents.risk import rollout_positions
+from dsafe_agents.shipped import shipped_field
 
 SMOOTHNESS_STABILITY = 2.0  # μ times S's largest curvature must stay under this for a stable descent step
 SMOOTHNESS_CURVATURE = 10.0  # a bound on S's largest curvature in normalised units (Gershgorin, with margin)

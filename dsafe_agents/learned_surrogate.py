@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dsafe_agents.defaults import DEFAULTS_DIR, verify_shipped
+from dsafe_agents.shipped import DEFAULTS_DIR, verify_shipped
 from dsafe_env.kinematics import CONTROL_PERIOD
 
 FORMAT_VERSION = 1

@@ -21,8 +21,8 @@ from typing import Any
 
 import torch
 
+from dsafe_agents.diffusion.process import q_sample
 from dsafe_agents.diffusion.sampler import Sampler
-from dsafe_agents.diffusion.sampling import q_sample
 from dsafe_agents.guidance import Guidance, PaceTerm
 
 

@@ -34,8 +34,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from dsafe_agents.diffusion.process import Guidance, coef_at, epsilon_loss
 from dsafe_agents.diffusion.sampler import MAX_STEPS, DDIMSampler, DDPMSampler, Sampler
-from dsafe_agents.diffusion.sampling import Guidance, coef_at, epsilon_loss
 from dsafe_agents.diffusion.schedule import CosineSchedule
 from dsafe_agents.diffusion.unet import ConditionalUnet1D, UNetConfig
 from dsafe_agents.models.checkpoint import load_checkpoint, save_checkpoint
@@ -553,7 +553,7 @@ class DiffusionPolicy(nn.Module):
     @classmethod
     def load_default(cls) -> DiffusionPolicy:
         """The checkpoint shipped with the package (``dsafe_agents/defaults/<kind>.pt``, see ``dsafe ship``)."""
-        from dsafe_agents.defaults import DEFAULTS_DIR, verify_shipped
+        from dsafe_agents.shipped import DEFAULTS_DIR, verify_shipped
 
         if cls.KIND == DiffusionPolicy.KIND:
             raise ValueError("load_default needs a concrete kind: Evaluator.load_default() or Copilot.load_default()")

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dsafe_agents.defaults import shipped_field
+from dsafe_agents.shipped import shipped_field
 
 MAX_PER_UNIT = 10.0  # world units of margin per world unit of path (error_margin)
 MAX_MARGIN = 100.0  # world units; the tracks are about 13 units wide

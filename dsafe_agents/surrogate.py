@@ -26,7 +26,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from dsafe_agents.defaults import verify_shipped
+from dsafe_agents.shipped import verify_shipped
 from dsafe_env.kinematics import BicycleParams, bicycle_rollout, bicycle_rollout_vjp, model_state, steering_target
 
 FORMAT_VERSION = 1

@@ -22,9 +22,9 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 import torch
 
-from dsafe_agents.defaults import shipped_field
 from dsafe_agents.recovery import recovery_plans, steps_to_unrecoverable
 from dsafe_agents.risk import MarginConfig, ReplanContext, RiskAssessment, assess_risk
+from dsafe_agents.shipped import shipped_field
 
 MAX_SAMPLES = 1024  # evaluator samples per replan (memory: samples × t_pred × 2 floats, plus rollouts)
 MAX_DISTANCE = 100.0  # world units; the tracks are about 13 units wide

@@ -10,7 +10,6 @@ import torch
 import dsafe_env  # noqa: F401  (registers the envs)
 from dsafe_agents.controller import SharedAutonomyConfig
 from dsafe_agents.copilot import Copilot
-from dsafe_agents.defaults import DEFAULTS_DIR, verify_shipped
 from dsafe_agents.guidance import (
     Guidance,
     GuidanceConfig,
@@ -20,6 +19,7 @@ from dsafe_agents.guidance import (
     make_guidance,
     safety_cost,
 )
+from dsafe_agents.shipped import DEFAULTS_DIR, verify_shipped
 from dsafe_agents.surrogate import BicycleModel
 from dsafe_env import certificate, kinematics
 from dsafe_env.certificate import SafetyCertificate

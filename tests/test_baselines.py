@@ -16,7 +16,7 @@ from dsafe_agents.baselines import (
     focal_loss,
     kmeans,
 )
-from dsafe_agents.policies import load_baseline
+from dsafe_agents.loading import load_baseline
 from dsafe_agents.training import TrainConfig, WindowTensors, train_baseline
 
 T_OBS, T_PRED = 3, 4

@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from dsafe_agents.copilot import Copilot, CopilotConfig
-from dsafe_agents.defaults import DEFAULTS_DIR
 from dsafe_agents.diffusion import UNetConfig
 from dsafe_agents.evaluator import Evaluator
 from dsafe_agents.models import EncoderConfig, VisualAutoencoder
@@ -22,6 +21,7 @@ from dsafe_agents.models.checkpoint import (
     save_checkpoint,
 )
 from dsafe_agents.policy import POLICY_FORMAT, POLICY_FORMAT_VERSION
+from dsafe_agents.shipped import DEFAULTS_DIR
 
 FLIPPED = 64  # bytes flipped inside one weight, the case
 
@@ -144,7 +144,7 @@ def defaults_copy(tmp_path):
 def test_shipped_files_verify_against_the_manifest(defaults_copy):
     import json
 
-    from dsafe_agents.defaults import verify_shipped
+    from dsafe_agents.shipped import verify_shipped
 
     names = list(json.loads((defaults_copy / "manifest.json").read_text())["files"])
     assert {"evaluator.pt", "copilot.pt", "bicycle.json"} <= set(names)
@@ -156,7 +156,7 @@ def test_shipped_files_verify_against_the_manifest(defaults_copy):
 def test_a_corrupt_shipped_file_is_refused_with_both_digests(defaults_copy):
     import json
 
-    from dsafe_agents.defaults import sha256, verify_shipped
+    from dsafe_agents.shipped import sha256, verify_shipped
 
     files = json.loads((defaults_copy / "manifest.json").read_text())["files"]
     expected = files["evaluator.pt"]["sha256"]
@@ -176,7 +176,7 @@ def test_a_corrupt_shipped_file_is_refused_with_both_digests(defaults_copy):
 
 
 def test_shipped_check_needs_a_manifest_that_lists_the_file(defaults_copy):
-    from dsafe_agents.defaults import verify_shipped
+    from dsafe_agents.shipped import verify_shipped
 
     (defaults_copy / "extra.pt").write_bytes(b"x")
     with pytest.raises(ValueError, match=r"extra\.pt: not listed with a sha256 in .*manifest\.json"):

@@ -9,9 +9,9 @@ import torch
 
 import dsafe_env  # noqa: F401
 from dsafe_agents import SharedAutonomyConfig, SharedAutonomyWrapper
-from dsafe_agents.defaults import CONFIG_FILE, DEFAULTS_DIR, sha256
 from dsafe_agents.evaluation.shipping import quick_check
-from dsafe_agents.policies import load_default_models
+from dsafe_agents.loading import load_default_models
+from dsafe_agents.shipped import CONFIG_FILE, DEFAULTS_DIR, sha256
 
 
 @pytest.fixture(scope="module")
@@ -156,7 +156,7 @@ def test_every_field_of_the_shared_autonomy_tree_defaults_to_the_shipped_file():
     import functools
 
     from dsafe_agents.controller import SharedAutonomyConfig
-    from dsafe_agents.defaults import shipped
+    from dsafe_agents.shipped import shipped
 
     def leaves(cls, prefix=""):
         for f in dataclasses.fields(cls):

@@ -57,7 +57,7 @@ def test_training_on_the_cpu_device_is_the_default_training():
 def test_placed_networks_get_their_inputs_on_their_device():
     """Networks placed on the meta device (no data) run their forward there: the only error is copying the
     output back, so no input was left on the CPU and the rest of the policy stayed there."""
-    from dsafe_agents.policies import load_default_models
+    from dsafe_agents.loading import load_default_models
 
     ev, _, _ = load_default_models()
     ev.place_networks("meta")

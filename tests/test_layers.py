@@ -2,8 +2,8 @@
 
 Layers, from the bottom (``docs/architecture.md``)::
 
-    dsafe_env ← defaults/configuration/executors ← models, diffusion, surrogate, drivers, data
-              ← policies (evaluator, copilot, baselines, training)
+    dsafe_env ← shipped/configuration/executors ← models, diffusion, surrogate, drivers, data
+              ← policies (evaluator, copilot, baselines, training, loading)
               ← guidance, partial diffusion, risk, recovery, trigger ← controller, wrapper ← evaluation ← commands
 
 Every import counts, module-level or inside a function. ``make lint`` and ``make test`` run this file.
@@ -19,12 +19,12 @@ PACKAGES = ("dsafe_env", "dsafe_agents")
 FACADE_CONSTANTS = ("__version__",)  # plain values of the package facade, which imports nothing for them
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("dsafe_env",),
-    ("dsafe_agents.defaults", "dsafe_agents.configuration", "dsafe_agents.executors", "dsafe_agents.devices"),
+    ("dsafe_agents.shipped", "dsafe_agents.configuration", "dsafe_agents.executors", "dsafe_agents.devices"),
     ("dsafe_agents.models", "dsafe_agents.diffusion", "dsafe_agents.surrogate", "dsafe_agents.learned_surrogate",
      "dsafe_agents.drivers",
      "dsafe_agents.data"),
     ("dsafe_agents.policy", "dsafe_agents.evaluator", "dsafe_agents.copilot", "dsafe_agents.baselines",
-     "dsafe_agents.training", "dsafe_agents.policies"),
+     "dsafe_agents.training", "dsafe_agents.loading"),
     ("dsafe_agents.risk", "dsafe_agents.recovery", "dsafe_agents.guidance", "dsafe_agents.partial_diffusion",
      "dsafe_agents.trigger"),
     ("dsafe_agents.controller", "dsafe_agents.wrapper"),

@@ -13,9 +13,9 @@ from dsafe_agents.controller.config import RuntimeConfig
 from dsafe_agents.copilot import Copilot, CopilotConfig
 from dsafe_agents.diffusion import UNetConfig
 from dsafe_agents.evaluator import Evaluator, EvaluatorConfig
+from dsafe_agents.loading import load_policy
 from dsafe_agents.models import EncoderConfig, VisualAutoencoder
 from dsafe_agents.models.checkpoint import save_checkpoint
-from dsafe_agents.policies import load_policy
 from dsafe_agents.policy import Normalizer, state_features
 
 SMALL = {"cond_dim": 16, "obs_hidden": 32, "latent_dim": 8, "unet": UNetConfig(channels=(16, 32), n_groups=4)}

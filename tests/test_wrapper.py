@@ -247,7 +247,7 @@ def test_wrapped_env_passes_the_checkers_with_real_models(tiny_models):
 
 
 def test_missing_default_models_explain_how_to_pass_them(monkeypatch, tmp_path):
-    import dsafe_agents.policies as p
+    import dsafe_agents.loading as p
 
     monkeypatch.setattr(p, "DEFAULTS_DIR", tmp_path)
     with pytest.raises(FileNotFoundError, match="evaluator=Evaluator.load"):

@@ -28,8 +28,8 @@ DESCRIPTIONS = {
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dsafe_agents.evaluation.component_eval import SAMPLES
-    from dsafe_agents.evaluation.component_eval import ComponentEvalJob as Job
+    from dsafe_agents.evaluation.component_report import SAMPLES
+    from dsafe_agents.evaluation.component_report import ComponentEvalJob as Job
 
     sub = parser.add_subparsers(dest="model", metavar="MODEL", required=True)
     for kind in ("evaluator", "copilot"):
@@ -92,7 +92,7 @@ def _print_copilot(m: dict, args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from dsafe_agents.evaluation.component_eval import ComponentEvalJob, evaluate_component
+    from dsafe_agents.evaluation.component_report import ComponentEvalJob, evaluate_component
 
     torch.set_num_threads(threads_of(args, "eval"))
     f1 = {"f1_tracks": args.f1_tracks, "f1_trials": args.f1_trials, "f1_data": args.f1_data, "guided": args.guided} \

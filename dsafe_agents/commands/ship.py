@@ -20,7 +20,7 @@ from dsafe_agents.commands._common import add_config_arguments, resolve_config, 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dsafe_agents.defaults import DEFAULTS_DIR
+    from dsafe_agents.shipped import DEFAULTS_DIR
 
     parser.add_argument("--run", type=Path, default=None,
                         help="a `dsafe pipeline` run folder: ships its models, surrogate, trigger and manifest")

@@ -28,7 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
-from dsafe_agents.defaults import shipped_field
+from dsafe_agents.shipped import shipped_field
 from dsafe_env.kinematics import CONTROL_PERIOD
 
 PHASES = ("human", "handover", "copilot", "handback")

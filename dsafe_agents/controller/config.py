@@ -30,12 +30,12 @@ from dsafe_agents import configuration
 from dsafe_agents.controller.authority import AuthorityConfig
 from dsafe_agents.controller.methods import METHODS
 from dsafe_agents.controller.selection import SelectionConfig
-from dsafe_agents.defaults import shipped_field
 from dsafe_agents.devices import check_device
 from dsafe_agents.diffusion.sampler import SamplerConfig
 from dsafe_agents.guidance import GuidanceConfig
-from dsafe_agents.policies import SHIPPED_CHECKPOINTS, check_shipped_name, load_default_models
+from dsafe_agents.loading import SHIPPED_CHECKPOINTS, check_shipped_name, load_default_models
 from dsafe_agents.risk import MarginConfig
+from dsafe_agents.shipped import shipped_field
 from dsafe_agents.trigger import TriggerConfig
 
 MAX_T_EXEC = 100  # steps; the copilot's own plan horizon bounds it further
@@ -50,7 +50,7 @@ BACKENDS = ("eager", "jit", "onnx")  # how the U-Nets run at inference (RuntimeC
 class ModelsConfig:
     """The ``models`` section: the shipped checkpoints a loop loads when it is given no models of its own
     (``SharedAutonomyWrapper(env)``, ``SharedAutonomyController.default()``, the commands without ``--evaluator``
-    or ``--copilot``; :func:`~dsafe_agents.policies.load_default_models`).
+    or ``--copilot``; :func:`~dsafe_agents.loading.load_default_models`).
 
     Attributes:
         evaluator: ``evaluator.pt``, the teacher, sampled with the ``sampler`` section's chain, or

@@ -26,12 +26,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from dsafe_agents.defaults import shipped_field
 from dsafe_agents.diffusion.sampler import Sampler
 from dsafe_agents.guidance import Guidance, GuidanceConfig, PaceTerm, SmoothnessTerm, make_guidance
 from dsafe_agents.partial_diffusion import fit_horizon, guided_plan
 from dsafe_agents.recovery import moves, room_to_drive_on
 from dsafe_agents.risk import MarginConfig, ReplanContext, path_length, position_clearance, rollout_poses
+from dsafe_agents.shipped import shipped_field
 from dsafe_agents.trigger import MAX_SAMPLES
 
 MAX_CANDIDATES = 256

@@ -3,7 +3,7 @@
 Two chains sit behind one interface, :class:`Sampler`:
 
 * :class:`DDPMSampler`, the paper's ancestral chain: every step ``k = k_start .. 1`` is
-  :func:`~dsafe_agents.diffusion.sampling.reverse_step` (Eq. 7; Eq. 12 with guidance).
+  :func:`~dsafe_agents.diffusion.process.reverse_step` (Eq. 7; Eq. 12 with guidance).
 * :class:`DDIMSampler`, the strided chain (Song et al., 2021): it jumps from step ``k`` to ``k' < k``
   with the same ε-network, so a plan costs ``steps`` network calls instead of ``k_start``::
 
@@ -28,9 +28,9 @@ from typing import ClassVar, Protocol
 
 import torch
 
-from dsafe_agents.defaults import shipped_field
-from dsafe_agents.diffusion.sampling import EpsFn, Guidance, coef_at, reverse_step, tweedie_x0
+from dsafe_agents.diffusion.process import EpsFn, Guidance, coef_at, reverse_step, tweedie_x0
 from dsafe_agents.diffusion.schedule import CosineSchedule
+from dsafe_agents.shipped import shipped_field
 
 MAX_STEPS = 1000  # a bound on any chain's network calls per plan (the schedules here have K = 50)
 

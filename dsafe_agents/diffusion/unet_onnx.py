@@ -2,11 +2,11 @@
 
 :func:`onnx_unet` exports a :class:`~dsafe_agents.diffusion.unet.ConditionalUnet1D` to ONNX with a free batch
 axis and runs it with onnxruntime on a fixed number of threads. On the shipped models' small tensors it is
-1.5-2× faster than the ``torch.jit`` trace (``benchmarks/model_latency.py --runtimes eager,jit,onnx``). Its outputs agree with torch's to
-about 1e-6, not to the bit, and it holds a copy of the weights made at export. Sessions are kept per
-process by a fingerprint of the U-Net's structure and weights (:func:`weights_fingerprint`) and the plan
-shape, so controllers built on the same models export once (about 0.2 s per U-Net here), and a model whose
-weights change gets a new export.
+1.5-2× faster than the ``torch.jit`` trace (``benchmarks/model_latency.py --runtimes eager,jit,onnx``). Its
+outputs agree with torch's to about 1e-6, not to the bit, and it holds a copy of the weights made at export.
+Sessions are kept per process by a fingerprint of the U-Net's structure and weights
+(:func:`weights_fingerprint`) and the plan shape, so controllers built on the same models export once (about
+0.2 s per U-Net here), and a model whose weights change gets a new export.
 """
 
 from __future__ import annotations

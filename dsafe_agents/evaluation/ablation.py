@@ -278,7 +278,7 @@ class _Runner:
 
         from dsafe_agents.data.store import open_store
         from dsafe_agents.evaluation.component_metrics import copilot_trials, evaluator_metrics
-        from dsafe_agents.policies import load_policy
+        from dsafe_agents.loading import load_policy
         from dsafe_agents.training.jobs import write_json
 
         rec_path = self.out / "records" / f"{role}_{key}.json"

@@ -355,7 +355,7 @@ def _student_stage(config: PipelineConfig, paths: RunPaths, role: str, loader: C
 
 def _metric_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
     from dsafe_agents.controller import SharedAutonomyConfig
-    from dsafe_agents.evaluation.component_eval import ComponentEvalJob, evaluate_component
+    from dsafe_agents.evaluation.component_report import ComponentEvalJob, evaluate_component
 
     size, stages = config.sizes, []
     for role in ("evaluator", "copilot"):

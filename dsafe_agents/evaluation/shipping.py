@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from dsafe_agents.controller import SharedAutonomyConfig
-from dsafe_agents.defaults import sha256
 from dsafe_agents.guidance import GuidanceConfig
+from dsafe_agents.shipped import sha256
 
 CHECK_SEEDS = (900_001, 900_002, 900_003)
 CHECK_WARMUP = 40  # steps the expert drives before the check's windows are taken
@@ -117,7 +117,7 @@ def _file_entry(path: Path, source: Any) -> dict[str, Any]:
 
 def _students(students: dict[str, Path]) -> dict[str, tuple[Any, Path]]:
     """``{<role>_student.pt: (model, source)}`` for the students to ship, each loaded and checked to be one."""
-    from dsafe_agents.policies import ROLES, SHIPPED_CHECKPOINTS
+    from dsafe_agents.loading import ROLES, SHIPPED_CHECKPOINTS
 
     out = {}
     for role, path in students.items():
@@ -147,7 +147,7 @@ def ship(
     """Write the defaults folder ``out`` (module docstring) and return its manifest.
 
     ``students`` maps a role to the checkpoint of its few-step student (``dsafe train student``), shipped as
-    ``<role>_student.pt`` (the evaluator's: :data:`~dsafe_agents.policies.SHIPPED_CHECKPOINTS`).
+    ``<role>_student.pt`` (the evaluator's: :data:`~dsafe_agents.loading.SHIPPED_CHECKPOINTS`).
     ``recovery_surrogate`` is the learned surrogate of the recoverability check (``dsafe fit-recovery-surrogate``),
     shipped as ``recovery_surrogate.pt``. The ``models`` section of ``config`` and its
     ``trigger.recovery.surrogate`` may name only files shipped here. Every input is loaded and checked before

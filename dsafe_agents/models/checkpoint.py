@@ -8,7 +8,7 @@ and ``digest``, a sha256 per tensor (over its name, dtype, shape and bytes) and 
 plain (non-tensor) content; :func:`load_checkpoint` recomputes them and refuses a file whose
 content differs. A file without ``checkpoint_version`` is a version 1 checkpoint, written before
 the digest existed: it loads without this check (a shipped file has the manifest's sha256 for
-that, :func:`dsafe_agents.defaults.verify_shipped`). A version 2 file must carry a digest
+that, :func:`dsafe_agents.shipped.verify_shipped`). A version 2 file must carry a digest
 that matches.
 """
 

@@ -380,7 +380,7 @@ class StudentJob(TrainingJob):
 
 
 def _load_teacher(job: StudentJob) -> Any:
-    from dsafe_agents.policies import load_policy
+    from dsafe_agents.loading import load_policy
     from dsafe_agents.policy import DiffusionPolicy
     from dsafe_agents.training.distill import student_schedule
 

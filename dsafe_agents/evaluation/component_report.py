@@ -92,7 +92,7 @@ def evaluate_component(job: ComponentEvalJob) -> dict[str, Any]:
         FileNotFoundError: a missing checkpoint, store or surrogate file.
     """
     from dsafe_agents.evaluation.plots import plot_sampled_plans
-    from dsafe_agents.policies import load_policy
+    from dsafe_agents.loading import load_policy
     from dsafe_agents.surrogate import BicycleModel
 
     policy = load_policy(job.checkpoint, job.role)  # a baseline checkpoint is a drop-in replacement

@@ -9,9 +9,9 @@ from dsafe_agents.baselines.base import BaselinePolicy, is_baseline_checkpoint
 from dsafe_agents.baselines.bet import BehaviorTransformer
 from dsafe_agents.baselines.lstm_gmm import LSTMGMM
 from dsafe_agents.copilot import Copilot
-from dsafe_agents.defaults import DEFAULTS_DIR, shipped, verify_shipped
 from dsafe_agents.evaluator import Evaluator
 from dsafe_agents.policy import DiffusionPolicy
+from dsafe_agents.shipped import DEFAULTS_DIR, shipped, verify_shipped
 from dsafe_agents.surrogate import BicycleModel
 
 BASELINE_KINDS = (LSTMGMM, BehaviorTransformer)  # importing the classes registers their checkpoint kinds
