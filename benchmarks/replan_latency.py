@@ -62,8 +62,7 @@ def window(policy, state: np.ndarray, rng: np.random.Generator) -> dict:
     return w
 
 
-def main() -> None:
-    defaults = SharedAutonomyConfig()  # what the controller runs with
+def parse_args(defaults: SharedAutonomyConfig) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--evaluator", type=Path, default=None, help="evaluator checkpoint (default: fresh model)")
     parser.add_argument("--copilot", type=Path, default=None, help="copilot checkpoint (default: fresh model)")
@@ -77,6 +76,12 @@ def main() -> None:
     for name in ("repeats", "samples", "fast_steps", "threads"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    return args
+
+
+def main() -> None:
+    defaults = SharedAutonomyConfig()  # what the controller runs with
+    args = parse_args(defaults)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     ev = Evaluator.load(args.evaluator) if args.evaluator else Evaluator().eval()

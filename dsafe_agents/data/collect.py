@@ -69,6 +69,16 @@ def make_env(env_id: str, env_kwargs: dict | None) -> Any:
         raise ValueError(f"cannot make env {env_id!r} with kwargs {env_kwargs or {}!r}: {e}") from e
 
 
+def _built_drivers(drivers: list[Any]) -> tuple[list[Any], list[str]]:
+    """The driver objects of ``drivers`` (names or objects) and the name each is recorded under."""
+    from dsafe_agents.drivers import as_driver, driver_name, make_driver
+
+    if not drivers:
+        raise ValueError("at least one driver is needed")
+    built = [make_driver(d) if isinstance(d, str) else as_driver(d) for d in drivers]
+    return built, [d if isinstance(d, str) else driver_name(b) for d, b in zip(drivers, built, strict=True)]
+
+
 def collect(
     out: str | Path,
     drivers: list[Any],
@@ -115,17 +125,14 @@ def collect(
     """
     from tqdm import tqdm
 
-    from dsafe_agents.drivers import as_driver, driver_name, make_driver
+    from dsafe_agents.drivers import driver_name
 
     _check_counts(episodes=episodes, seed=seed, max_attempts=max_attempts, max_steps=max_steps)
     check_zarr_format(zarr_format)
     if starts not in STARTS:
         raise ValueError(f"starts must be one of {STARTS}, got {starts!r}")
     out = check_out_path(out)
-    if not drivers:
-        raise ValueError("at least one driver is needed")
-    built = [make_driver(d) if isinstance(d, str) else as_driver(d) for d in drivers]  # before touching the store
-    specs = [d if isinstance(d, str) else driver_name(b) for d, b in zip(drivers, built, strict=True)]
+    built, specs = _built_drivers(drivers)  # before touching the store
     if max_attempts is None:
         max_attempts = 20 * episodes
     executor = _checked_executor(executor, built)
