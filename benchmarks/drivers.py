@@ -17,13 +17,9 @@ The figures go into docs/results.md ("Drivers").
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
 import numpy as np
-
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 
 def main(argv: list[str] | None = None) -> int:

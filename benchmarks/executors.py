@@ -17,11 +17,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from typing import Any
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 SECONDS_PER_MINUTE = 60.0
