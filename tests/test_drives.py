@@ -71,9 +71,10 @@ def test_stalls_hand_backs_and_re_takes_are_counted_from_the_steps():
     held = np.array([False] * 3 + [True] * 22 + [False] * 3 + [True] * 2 + [False] * 7)
     out = after_takeover(speeds, held, takeovers=[3, 28])
     assert out["stalls"] == 1 and out["stall_steps"] == 12  # 1.2 s stopped while held; the 0.3 s stop is no stall
+    assert out["stall_starts"] == [5]
     assert out["handbacks"] == [25, 30] and out["retakes"] == 1  # taken again 0.3 s after the first hand-back
     unheld = after_takeover(np.zeros(20), np.zeros(20, dtype=bool), takeovers=[])
-    assert unheld == {"stalls": 0, "stall_steps": 0, "handbacks": [], "retakes": 0}  # standing alone is no stall
+    assert unheld == {"stalls": 0, "stall_steps": 0, "stall_starts": [], "handbacks": [], "retakes": 0}  # alone: none
 
 
 def test_drives_that_needed_help_are_held_to_the_experts_progress():
@@ -81,14 +82,14 @@ def test_drives_that_needed_help_are_held_to_the_experts_progress():
 
     ref = run_record(driver="expert", assisted=False, progress=0.8)
     helped = run_record(takeovers=[20], copilot=30, progress=0.6)
-    helped.update(stalls=1, stall_steps=15, handbacks=[50, 80], retakes=1)
+    helped.update(stalls=1, stall_steps=15, avoidable_stalls=1, handbacks=[50, 80], retakes=1)
     rec = join_runs(run_record(failure=40, assisted=False, progress=0.3), helped, reference=ref)
     assert rec["progress_reference"] == 0.8 and (rec["stalls"], rec["handbacks"], rec["retakes"]) == (1, 2, 1)
     s = summarise([rec])
     assert s["progress_needed_vs_reference"] == pytest.approx(0.75) and s["copilot_share_needed"] == pytest.approx(0.3)
     assert (s["stalled_drives"], s["stall_s"], s["takeovers_per_taken_drive"]) == (1, pytest.approx(1.5), 1.0)
     table = after_takeover_table([rec])
-    assert "| **all** | 1 | 75 % | 30.0 % | 1/1 (100 %) | 1.5 | 1.0 | 2 | 1/2 (50 %) |" in table
+    assert "| **all** | 1 | 75 % | 30.0 % | 1/1 (100 %) | 1.5 | 1/1 (100 %) | 1.0 | 2 | 1/2 (50 %) |" in table
 
 
 def test_failure_onset_is_the_last_lapse_or_swerve_in_the_window_before_a_failure_alone():
@@ -125,3 +126,24 @@ def test_a_drive_alone_records_the_onset_from_the_drivers_events():
         assert 0 <= (r["failure_step"] - r["onset_step"]) * CONTROL_PERIOD <= ONSET_WINDOW
     expert = drive("expert", 100_000, cfg)
     assert expert["failure_step"] is None and expert["onset_step"] is None
+
+
+def test_the_expert_witnesses_a_way_off_an_open_standstill_but_not_one_facing_a_block():
+    import gymnasium as gym
+    import numpy as np
+
+    import dsafe_env  # noqa: F401
+    from dsafe_agents.evaluation.drive_off import witness
+
+    env = gym.make("DSafeCarRacing-v0")
+    env.reset(seed=3)
+    u = env.unwrapped
+    k = 10  # a point of the centreline, facing along the road
+    open_pose = [*u.track_centerline[k], u.track_headings[k]]
+    ob = u.obstacles[0]
+    facing = [*(ob.center - (ob.length / 2 + 1.0) * np.array([np.cos(ob.heading), np.sin(ob.heading)])), ob.heading]
+    env.close()
+    clear = witness("expert", 3, open_pose)
+    assert clear["drive_off"] and clear["failure_step"] is None and clear["witnessed"]
+    blocked = witness("expert", 3, facing)  # a unit behind the block's middle, facing it: no way round, no reverse
+    assert not blocked["witnessed"]

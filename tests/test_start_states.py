@@ -85,10 +85,26 @@ def test_one_start_drives_end_to_end_with_the_shipped_models(tmp_path):
         assert r["steps"] == 3 and moved <= r["distance"] + 1e-4 and r["distance"] <= r["max_speed"] * 0.3 + 1e-4
         assert r["min_sdf"] <= r["sdf"] + 1e-4 and (r["min_sdf"] > 0 or r["failure_step"] in range(3))
         assert not r["drive_off"] or r["drive_off_s"] <= 0.3  # 3 steps: 0.3 s
+        assert isinstance(r["reference_drive_off"], bool) and r["reference_failure_step"] in (None, 0, 1, 2)
     table = ss.write_start_states_report(tmp_path, records, cfg, 1.0)
     body = json.loads((tmp_path / "start_states.json").read_text())
     assert body["records"] == records and body["config"]["assist"]["method"] == "copilot_only"
     assert body["summary"]["all"]["starts"] == 2 and "| **all** | 2 |" in table and "| angled |" not in table
+    witnessed = [r for r in records if r["reference_drive_off"] and r["reference_failure_step"] is None]
+    assert body["summary"]["all"]["witnessed"] == len(witnessed) and "Drive off where the expert does" in table
+    assert body["summary"]["all"]["drive_offs_witnessed"] == sum(r["drive_off"] for r in witnessed)
     assert (tmp_path / "start_states.md").read_text().endswith(table + "\n")
     assert not list(tmp_path.glob(".*.tmp"))
     assert math.isclose(sum(s["starts"] for k, s in body["summary"].items() if k != "all"), 2)
+
+
+def test_a_start_is_witnessed_only_when_the_expert_drives_off_without_failing():
+    records = [{"kind": "obstacle", "blocked": False, "drive_off": True, "drive_off_s": 1.0, "failure_step": None,
+                "stalled": False, "reference_drive_off": True, "reference_failure_step": None},
+               {"kind": "obstacle", "blocked": False, "drive_off": False, "drive_off_s": None, "failure_step": None,
+                "stalled": True, "reference_drive_off": True, "reference_failure_step": 12},  # the expert crashed
+               {"kind": "edge", "blocked": True, "drive_off": False, "drive_off_s": None, "failure_step": None,
+                "stalled": False, "reference_drive_off": False, "reference_failure_step": None}]
+    s = ss.summarise(records)
+    assert (s["open"], s["drive_offs"], s["witnessed"], s["drive_offs_witnessed"]) == (2, 1, 1, 1)
+    assert "| obstacle | 2 | 0/2 (0 %) | 1/2 (50 %) | 1/2 (50 %) | 1/1 (100 %) |" in ss.start_states_table(records)

@@ -20,7 +20,9 @@ shared-autonomy controller. A *failure* is the first step at which the car leave
   alone on the same seed over the same steps (the reference a drive that needed help is held to);
 * what happens after a takeover: *stalls* (the car below ``STALL_SPEED`` for ``STALL_TIME`` or more while the
   copilot holds it), *hand-backs* (authority back to the human) and *re-takes* (a takeover within
-  ``RETAKE_TIME`` of a hand-back).
+  ``RETAKE_TIME`` of a hand-back). A stall is *avoidable* when the ``REFERENCE`` driver, put at a standstill where
+  it began, drives off without failing (:func:`~dsafe_agents.evaluation.drive_off.witness`); the others are
+  where the road ahead is blocked for a car without reverse.
 
 Until the first takeover an assisted drive is the drive alone, step for step (the same actions on the
 same deterministic simulator), so a takeover on a drive that never needed one is a *false takeover*.
@@ -37,6 +39,7 @@ import numpy as np
 
 from dsafe_agents import configuration
 from dsafe_agents.controller import SharedAutonomyConfig
+from dsafe_agents.evaluation.drive_off import failed, witness
 from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
 from dsafe_env.kinematics import CONTROL_PERIOD
 
@@ -90,10 +93,6 @@ class DrivesConfig:
         return configuration.to_dict(self)
 
 
-def _failed(info: dict[str, Any]) -> bool:
-    return bool(info["sdf"] <= 0 or info["collision"])
-
-
 def failure_onset(failure: int, events: list[tuple[int, str]]) -> int | None:
     """The step at which the cause of a failure at step ``failure`` began: the last of the driver's ``events``
     (``(step, text)``, ``HumanDriver.events``) whose text starts with one of ``ONSET_EVENTS`` and which started at
@@ -121,28 +120,32 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
     human = make_driver(driver)
     obs, info = env.reset(seed=seed)
     human.reset(env, seed=seed)
-    failure, takeovers, speeds, held = None, [], [], []
+    failure, takeovers, speeds, held, poses = None, [], [], [], []
     start = time.perf_counter()
     for t in range(config.max_steps):
         obs, _, term, trunc, info = env.step(human.act(obs, info))
         speeds.append(float(info["speed"]))
+        poses.append(env.unwrapped.car_state()[:3])
         assist = info.get("assist")
         held.append(assist is not None and assist["phase"] != "human")
         if assist is not None and assist["triggered"]:
             takeovers.append(t)
-        if failure is None and _failed(info):
+        if failure is None and failed(info):
             failure = t
         if term or trunc or (stop_at_takeover and takeovers):
             break
     env.close()
+    wall_s = round(time.perf_counter() - start, 2)
     steps = len(speeds)
     onset = None if failure is None else failure_onset(failure, list(getattr(human, "events", ())))
+    after = after_takeover(np.array(speeds), np.array(held, dtype=bool), takeovers)
+    after["avoidable_stalls"] = sum(witness(REFERENCE, seed, poses[t], env_kwargs=config.env_kwargs)["witnessed"]
+                                    for t in after.pop("stall_starts"))
     return {"driver": driver, "seed": int(seed), "assisted": models is not None, "steps": steps,
             "failure_step": failure, "onset_step": onset, "progress": float(info["progress"]),
             "lap_complete": bool(info["lap_complete"]),
             "mean_speed": sum(speeds) / max(steps, 1), "takeovers": takeovers,
-            "copilot_steps": int(sum(held)), **after_takeover(np.array(speeds), np.array(held, dtype=bool), takeovers),
-            "wall_s": round(time.perf_counter() - start, 2)}
+            "copilot_steps": int(sum(held)), **after, "wall_s": wall_s}
 
 
 def after_takeover(speeds: np.ndarray, held: np.ndarray, takeovers: list[int]) -> dict[str, Any]:
@@ -150,18 +153,19 @@ def after_takeover(speeds: np.ndarray, held: np.ndarray, takeovers: list[int]) -
     the copilot held the car at each step, and the steps of its takeovers.
 
     Returns ``stalls`` (runs of ``STALL_TIME`` or more below ``STALL_SPEED`` with the copilot holding the car),
-    ``stall_steps`` (their steps in all), ``handbacks`` (the steps at which the human got the car back) and
-    ``retakes`` (hand-backs followed by a takeover within ``RETAKE_TIME``).
+    ``stall_steps`` (their steps in all), ``stall_starts`` (the first step of each), ``handbacks`` (the steps at
+    which the human got the car back) and ``retakes`` (hand-backs followed by a takeover within ``RETAKE_TIME``).
     """
     still = (speeds < STALL_SPEED) & held
     edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(np.int8), [0]])))
     runs = edges[1::2] - edges[::2]
-    long_runs = runs[runs * CONTROL_PERIOD >= STALL_TIME - 1e-9]
+    is_long = runs * CONTROL_PERIOD >= STALL_TIME - 1e-9
+    long_runs = runs[is_long]
     handbacks = [int(t) for t in np.flatnonzero(held[:-1] & ~held[1:]) + 1]
     window = int(round(RETAKE_TIME / CONTROL_PERIOD))
     retakes = sum(any(h <= t <= h + window for t in takeovers) for h in handbacks)
-    return {"stalls": int(len(long_runs)), "stall_steps": int(long_runs.sum()), "handbacks": handbacks,
-            "retakes": int(retakes)}
+    return {"stalls": int(len(long_runs)), "stall_steps": int(long_runs.sum()),
+            "stall_starts": [int(t) for t in edges[::2][is_long]], "handbacks": handbacks, "retakes": int(retakes)}
 
 
 def drive_job(job: tuple[str, int, DrivesConfig, bool, bool], models: tuple[Any, Any, Any]) -> dict[str, Any]:
@@ -214,6 +218,7 @@ def join_runs(alone: dict[str, Any], assisted: dict[str, Any], *, reference: dic
         "progress_reference": None if reference is None else reference["progress"],
         "speed_alone": alone["mean_speed"], "speed_assisted": assisted["mean_speed"],
         "stalls": assisted.get("stalls", 0), "stall_steps": assisted.get("stall_steps", 0),
+        "avoidable_stalls": assisted.get("avoidable_stalls"),
         "handbacks": len(assisted.get("handbacks", ())), "retakes": assisted.get("retakes", 0),
         "wall_s_assisted": assisted["wall_s"],
     }
@@ -241,6 +246,8 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
         "progress_needed_vs_reference": _mean(against_ref),
         "copilot_share_needed": _mean([r["copilot_share"] for r in needed]),
         "stalled_drives": sum(r.get("stalls", 0) > 0 for r in records),
+        "stalls": sum(r.get("stalls", 0) for r in records),
+        "avoidable_stalls": sum(r.get("avoidable_stalls") or 0 for r in records),
         "stall_s": CONTROL_PERIOD * sum(r.get("stall_steps", 0) for r in records),
         "taken_drives": len(taken), "takeovers_per_taken_drive": _mean(taken),
         "handbacks": sum(r.get("handbacks", 0) for r in records), "retakes": sum(r.get("retakes", 0) for r in records),
@@ -297,15 +304,16 @@ def after_takeover_table(records: list[dict[str, Any]]) -> str:
     the expert's on the same seed, the copilot's share of them, stalls, takeovers and re-takes."""
     lines = [f"| Driver | Needed help | Progress, needed drives, of the {REFERENCE}'s ↑ | "
              "Copilot share, needed drives ↓ | Drives with a stall ↓ | Stalled (s) ↓ | "
-             "Takeovers per drive taken over | Hand-backs | "
+             f"Stalls the {REFERENCE} drives off from ↓ | Takeovers per drive taken over | Hand-backs | "
              f"Re-takes ≤ {RETAKE_TIME:g} s ↓ |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, rs in _groups(records):
         s = summarise(rs)
         lines.append(f"| {name} | {s['needed']} | {_fmt(s['progress_needed_vs_reference'], '.0f', 100, ' %')} | "
                      f"{_fmt(s['copilot_share_needed'], '.1f', 100, ' %')} | "
                      f"{_pct(s['stalled_drives'], s['drives'])} | "
-                     f"{s['stall_s']:.1f} | {_fmt(s['takeovers_per_taken_drive'], '.1f')} | {s['handbacks']} | "
+                     f"{s['stall_s']:.1f} | {_pct(s['avoidable_stalls'], s['stalls'])} | "
+                     f"{_fmt(s['takeovers_per_taken_drive'], '.1f')} | {s['handbacks']} | "
                      f"{_pct(s['retakes'], s['handbacks'])} |")
     return "\n".join(lines)
 

@@ -7,13 +7,16 @@ and ``angled``, mixed evenly).
 From every start the guided copilot drives alone (``method = copilot_only``; the human's command is a
 dummy ``[0, 0]``) for ``steps`` steps (10 Hz). Per start the record says:
 
-* ``drive_off``: the car reached :data:`DRIVE_OFF_SPEED` (10 units/s) within the first 3 s, and
-  ``drive_off_s``, when it first reached it (None: never in the drive);
+* ``drive_off``: the car reached :data:`~dsafe_agents.evaluation.drive_off.DRIVE_OFF_SPEED` (10 units/s) within
+  the first 3 s, and ``drive_off_s``, when it first reached it (None: never in the drive);
 * ``failure_step``: the first step at which ``V <= 0`` or the car touched an obstacle (None: none);
 * ``max_speed``, ``distance`` (the path length, world units), ``end_pose``, ``min_sdf`` (the least ``V`` on
   the way), ``progress`` (the fraction of the lap's tiles visited), ``fallbacks`` (steps at which a model
   failure made the controller fall back) and ``stalled``: the car stood still (< 1 unit/s) for 1 s or more
-  after it first moved (``longest_stall_s``: the longest such stand-still).
+  after it first moved (``longest_stall_s``: the longest such stand-still);
+* ``reference_drive_off`` and ``reference_failure_step``: the same of the expert driving alone from the start
+  (:func:`reference_from`). A start the expert drives off from without failing is *witnessed*: the real car has a
+  way off it, which :func:`is_blocked`'s arcs of a point car do not prove.
 
 A start is *blocked* when the car cannot pull away from it without reversing, which CarRacing's car cannot do
 (:func:`is_blocked`: no arc of 8 units ahead, up to a full turn either way, stays on the drivable surface): an
@@ -34,17 +37,14 @@ import numpy as np
 from dsafe_agents import configuration
 from dsafe_agents.controller import SharedAutonomyConfig
 from dsafe_agents.data.starts import KINDS, off_nominal_starts
-from dsafe_agents.evaluation.drives import STALL_SPEED, STALL_TIME
+from dsafe_agents.evaluation.drive_off import DRIVE_OFF_STEPS, STEP_RATE, drive_off_step, failed, witness
+from dsafe_agents.evaluation.drives import REFERENCE, STALL_SPEED, STALL_TIME
 from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
-from dsafe_env.kinematics import CONTROL_PERIOD
 
 METHOD = "copilot_only"  # the copilot drives from the first step
 HUMAN_ACTION = (0.0, 0.0)  # the dummy human command: the copilot drives alone
-DRIVE_OFF_SPEED = 10.0  # world units/s a start must reach to count as driving off
-DRIVE_OFF_TIME = 3.0  # s within which it must reach it
 DRIVE_OFF_GOAL = 0.95  # fraction of the starts that are not blocked that must drive off (and none may fail)
 BLOCK_ROOM = 8.0  # world units of free arc ahead a standing car needs to pull away (is_blocked)
-STEP_RATE = round(1 / CONTROL_PERIOD)  # steps per second (10 Hz)
 
 
 @dataclass
@@ -102,10 +102,6 @@ def all_starts(config: StartStatesConfig) -> list[dict[str, Any]]:
 
 
 # ------------------------------------------------------------------ one drive
-def _failed(info: dict[str, Any]) -> bool:
-    return bool(info["sdf"] <= 0 or info["collision"])
-
-
 def longest_stall_steps(speeds: list[float]) -> int:
     """The longest run of steps below :data:`STALL_SPEED` after the car first reached it (0: none)."""
     moving, run, longest = False, 0, 0
@@ -118,6 +114,27 @@ def longest_stall_steps(speeds: list[float]) -> int:
     return longest
 
 
+def _drive(env: Any, act: Any, steps: int, reset: tuple[Any, dict[str, Any]]) -> dict[str, Any]:
+    """Drive ``env`` from its ``reset`` ``(obs, info)`` at a start with ``act(obs, info) -> action`` for at most
+    ``steps`` steps: the speeds (units/s, one per step), the first failing step, the path length, the least ``V``,
+    the last state and the last info."""
+    obs, info = reset
+    speeds, failure, distance, min_sdf = [], None, 0.0, float(info["sdf"])
+    state = env.unwrapped.car_state()
+    for t in range(steps):
+        obs, _, term, trunc, info = env.step(act(obs, info))
+        speeds.append(float(info["speed"]))
+        new = env.unwrapped.car_state()
+        distance, state = distance + float(np.linalg.norm(new[:2] - state[:2])), new
+        min_sdf = min(min_sdf, float(info["sdf"]))
+        if failure is None and failed(info):
+            failure = t
+        if term or trunc:
+            break
+    return {"speeds": speeds, "failure_step": failure, "distance": distance, "min_sdf": min_sdf, "state": state,
+            "info": info}
+
+
 def drive_from(start: dict[str, Any], config: StartStatesConfig, models: tuple[Any, Any, Any]) -> dict[str, Any]:
     """The copilot alone from ``start`` for ``config.steps`` steps; the start's record (module docstring)."""
     import gymnasium as gym
@@ -127,28 +144,25 @@ def drive_from(start: dict[str, Any], config: StartStatesConfig, models: tuple[A
 
     env = gym.make("DSafeCarRacing-v0", max_episode_steps=config.steps, **config.env_kwargs)
     env = SharedAutonomyWrapper(env, *models, config=config.assist)
-    _, info = env.reset(seed=start["track_seed"], options={"start_pose": start["pose"]})
+    reset = env.reset(seed=start["track_seed"], options={"start_pose": start["pose"]})
     blocked = is_blocked(env.unwrapped.certificate, start["pose"])
     human = np.array(HUMAN_ACTION)
-    speeds, failure, distance, min_sdf = [], None, 0.0, float(info["sdf"])
-    state = env.unwrapped.car_state()
     begin = time.perf_counter()
-    for t in range(config.steps):
-        _, _, term, trunc, info = env.step(human)
-        speeds.append(float(info["speed"]))
-        new = env.unwrapped.car_state()
-        distance, state = distance + float(np.linalg.norm(new[:2] - state[:2])), new
-        min_sdf = min(min_sdf, float(info["sdf"]))
-        if failure is None and _failed(info):
-            failure = t
-        if term or trunc:
-            break
+    run = _drive(env, lambda obs, info: human, config.steps, reset)
+    wall_s = round(time.perf_counter() - begin, 2)
     fallbacks = env.fallbacks
     env.close()
-    return {**start, "blocked": blocked, "steps": len(speeds), **speed_outcome(speeds), "failure_step": failure,
-            "min_sdf": min_sdf,
-            "distance": distance, "end_pose": [float(v) for v in state[:3]], "progress": float(info["progress"]),
-            "fallbacks": int(fallbacks), "wall_s": round(time.perf_counter() - begin, 2)}
+    return {**start, "blocked": blocked, "steps": len(run["speeds"]), **speed_outcome(run["speeds"]),
+            "failure_step": run["failure_step"], "min_sdf": run["min_sdf"], "distance": run["distance"],
+            "end_pose": [float(v) for v in run["state"][:3]], "progress": float(run["info"]["progress"]),
+            "fallbacks": int(fallbacks), "wall_s": wall_s, **reference_from(start, config)}
+
+
+def reference_from(start: dict[str, Any], config: StartStatesConfig) -> dict[str, Any]:
+    """The :data:`~dsafe_agents.evaluation.drives.REFERENCE` driver alone from ``start`` for ``config.steps`` steps
+    (:func:`~dsafe_agents.evaluation.drive_off.witness`): ``reference_drive_off`` and ``reference_failure_step``."""
+    run = witness(REFERENCE, start["track_seed"], start["pose"], steps=config.steps, env_kwargs=config.env_kwargs)
+    return {"reference_drive_off": run["drive_off"], "reference_failure_step": run["failure_step"]}
 
 
 def is_blocked(certificate: Any, pose: Any) -> bool:
@@ -166,9 +180,9 @@ def is_blocked(certificate: Any, pose: Any) -> bool:
 
 def speed_outcome(speeds: list[float]) -> dict[str, Any]:
     """What a drive's speeds (units/s, one per step) say: drive-off, its time (s), the top speed and stalls."""
-    first = next((t + 1 for t, v in enumerate(speeds) if v >= DRIVE_OFF_SPEED), None)  # steps to reach it
+    first = drive_off_step(speeds)
     stall = longest_stall_steps(speeds)
-    return {"drive_off": first is not None and first <= round(DRIVE_OFF_TIME * STEP_RATE),
+    return {"drive_off": first is not None and first <= DRIVE_OFF_STEPS,
             "drive_off_s": None if first is None else first / STEP_RATE, "max_speed": max(speeds, default=0.0),
             "longest_stall_s": stall / STEP_RATE, "stalled": stall >= round(STALL_TIME * STEP_RATE)}
 
@@ -199,12 +213,19 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
     n = len(records)
     open_starts = [r for r in records if not r.get("blocked", False)]
     offs = [r for r in open_starts if r["drive_off"]]
+    witnessed = [r for r in records if is_witnessed(r)]
     failures = sum(r["failure_step"] is not None for r in records)
     return {"starts": n, "blocked": n - len(open_starts), "open": len(open_starts), "drive_offs": len(offs),
+            "witnessed": len(witnessed), "drive_offs_witnessed": sum(r["drive_off"] for r in witnessed),
             "failures": failures,
             "drive_off_median_s": float(np.median([r["drive_off_s"] for r in offs])) if offs else None,
             "stalls": sum(r["stalled"] for r in open_starts),
             "goal_met": bool(open_starts and len(offs) >= DRIVE_OFF_GOAL * len(open_starts) and failures == 0)}
+
+
+def is_witnessed(record: dict[str, Any]) -> bool:
+    """Whether the reference driver drove off from the record's start without failing (:func:`reference_from`)."""
+    return bool(record.get("reference_drive_off")) and record.get("reference_failure_step") is None
 
 
 def _pct(n: int, d: int) -> str:
@@ -214,14 +235,17 @@ def _pct(n: int, d: int) -> str:
 def start_states_table(records: list[dict[str, Any]]) -> str:
     """The summary table, per kind and in all."""
     lines = ["| Start kind | Starts | Blocked (no way ahead) | Drive off (≥ 10 u/s in 3 s), not blocked ↑ | "
+             f"The {REFERENCE} drives off safely | Drive off where the {REFERENCE} does ↑ | "
              "Failures ↓ | Time to drive off, median (s) | Stalls (≥ 1 s), not blocked ↓ |",
-             "|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|"]
     groups = [(k, [r for r in records if r["kind"] == k]) for k in KINDS]
     for name, rs in [*[(k, rs) for k, rs in groups if rs], ("**all**", records)]:
         s = summarise(rs)
         median = "–" if s["drive_off_median_s"] is None else f"{s['drive_off_median_s']:.1f}"
         lines.append(f"| {name} | {s['starts']} | {_pct(s['blocked'], s['starts'])} | "
-                     f"{_pct(s['drive_offs'], s['open'])} | {_pct(s['failures'], s['starts'])} | {median} | "
+                     f"{_pct(s['drive_offs'], s['open'])} | {_pct(s['witnessed'], s['starts'])} | "
+                     f"{_pct(s['drive_offs_witnessed'], s['witnessed'])} | {_pct(s['failures'], s['starts'])} | "
+                     f"{median} | "
                      f"{_pct(s['stalls'], s['open'])} |")
     return "\n".join(lines)
 
