@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from dsafe_env.kinematics import CONTROL_PERIOD
 
 DRIVE_OFF_SPEED = 10.0  # world units/s a standing car must reach to count as driving off
@@ -37,11 +39,37 @@ def drives_off(speeds: list[float]) -> bool:
     return first is not None and first <= DRIVE_OFF_STEPS
 
 
+def found_way_off(drive_off: bool, failure_step: int | None) -> bool:
+    """Whether a drive from a standstill is a way off it: the car drove off and never failed."""
+    return bool(drive_off) and failure_step is None
+
+
+def drive_steps(env: Any, act: Any, steps: int, reset: tuple[Any, dict[str, Any]]) -> dict[str, Any]:
+    """Drive ``env`` from its ``reset`` ``(obs, info)`` with ``act(obs, info) -> action`` for at most ``steps``
+    steps: ``speeds`` (units/s, one per step), ``failure_step`` (the first failing step; None: none), ``distance``
+    (the path length, world units), ``min_sdf`` (the least ``V``), the last ``state`` and the last ``info``."""
+    obs, info = reset
+    speeds, failure, distance, min_sdf = [], None, 0.0, float(info["sdf"])
+    state = env.unwrapped.car_state()
+    for t in range(steps):
+        obs, _, term, trunc, info = env.step(act(obs, info))
+        speeds.append(float(info["speed"]))
+        new = env.unwrapped.car_state()
+        distance, state = distance + float(np.linalg.norm(new[:2] - state[:2])), new
+        min_sdf = min(min_sdf, float(info["sdf"]))
+        if failure is None and failed(info):
+            failure = t
+        if term or trunc:
+            break
+    return {"speeds": speeds, "failure_step": failure, "distance": distance, "min_sdf": min_sdf, "state": state,
+            "info": info}
+
+
 def witness(driver: str, track_seed: int, pose: Any, *, steps: int = DRIVE_OFF_STEPS,
             env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
     """``driver`` alone for ``steps`` steps from a standstill at ``pose`` ``[x, y, theta]`` on ``track_seed``:
     ``drive_off`` (:func:`drives_off`), ``failure_step`` (the first failing step; None: none) and ``witnessed``
-    (it drove off without failing)."""
+    (:func:`found_way_off`)."""
     import gymnasium as gym
 
     import dsafe_env  # noqa: F401
@@ -49,16 +77,9 @@ def witness(driver: str, track_seed: int, pose: Any, *, steps: int = DRIVE_OFF_S
 
     env = gym.make("DSafeCarRacing-v0", max_episode_steps=steps, **(env_kwargs or {}))
     human = make_driver(driver)
-    obs, info = env.reset(seed=int(track_seed), options={"start_pose": [float(v) for v in pose]})
+    reset = env.reset(seed=int(track_seed), options={"start_pose": [float(v) for v in pose]})
     human.reset(env, seed=int(track_seed))
-    speeds, failure = [], None
-    for t in range(steps):
-        obs, _, term, trunc, info = env.step(human.act(obs, info))
-        speeds.append(float(info["speed"]))
-        if failure is None and failed(info):
-            failure = t
-        if term or trunc:
-            break
+    run = drive_steps(env, human.act, steps, reset)
     env.close()
-    off = drives_off(speeds)
-    return {"drive_off": off, "failure_step": failure, "witnessed": off and failure is None}
+    off = drives_off(run["speeds"])
+    return {"drive_off": off, "failure_step": run["failure_step"], "witnessed": found_way_off(off, run["failure_step"])}

@@ -37,7 +37,14 @@ import numpy as np
 from dsafe_agents import configuration
 from dsafe_agents.controller import SharedAutonomyConfig
 from dsafe_agents.data.starts import KINDS, off_nominal_starts
-from dsafe_agents.evaluation.drive_off import DRIVE_OFF_STEPS, STEP_RATE, drive_off_step, failed, witness
+from dsafe_agents.evaluation.drive_off import (
+    DRIVE_OFF_STEPS,
+    STEP_RATE,
+    drive_off_step,
+    drive_steps,
+    found_way_off,
+    witness,
+)
 from dsafe_agents.evaluation.drives import REFERENCE, STALL_SPEED, STALL_TIME
 from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
 
@@ -114,27 +121,6 @@ def longest_stall_steps(speeds: list[float]) -> int:
     return longest
 
 
-def _drive(env: Any, act: Any, steps: int, reset: tuple[Any, dict[str, Any]]) -> dict[str, Any]:
-    """Drive ``env`` from its ``reset`` ``(obs, info)`` at a start with ``act(obs, info) -> action`` for at most
-    ``steps`` steps: the speeds (units/s, one per step), the first failing step, the path length, the least ``V``,
-    the last state and the last info."""
-    obs, info = reset
-    speeds, failure, distance, min_sdf = [], None, 0.0, float(info["sdf"])
-    state = env.unwrapped.car_state()
-    for t in range(steps):
-        obs, _, term, trunc, info = env.step(act(obs, info))
-        speeds.append(float(info["speed"]))
-        new = env.unwrapped.car_state()
-        distance, state = distance + float(np.linalg.norm(new[:2] - state[:2])), new
-        min_sdf = min(min_sdf, float(info["sdf"]))
-        if failure is None and failed(info):
-            failure = t
-        if term or trunc:
-            break
-    return {"speeds": speeds, "failure_step": failure, "distance": distance, "min_sdf": min_sdf, "state": state,
-            "info": info}
-
-
 def drive_from(start: dict[str, Any], config: StartStatesConfig, models: tuple[Any, Any, Any]) -> dict[str, Any]:
     """The copilot alone from ``start`` for ``config.steps`` steps; the start's record (module docstring)."""
     import gymnasium as gym
@@ -148,7 +134,7 @@ def drive_from(start: dict[str, Any], config: StartStatesConfig, models: tuple[A
     blocked = is_blocked(env.unwrapped.certificate, start["pose"])
     human = np.array(HUMAN_ACTION)
     begin = time.perf_counter()
-    run = _drive(env, lambda obs, info: human, config.steps, reset)
+    run = drive_steps(env, lambda obs, info: human, config.steps, reset)
     wall_s = round(time.perf_counter() - begin, 2)
     fallbacks = env.fallbacks
     env.close()
@@ -224,8 +210,8 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def is_witnessed(record: dict[str, Any]) -> bool:
-    """Whether the reference driver drove off from the record's start without failing (:func:`reference_from`)."""
-    return bool(record.get("reference_drive_off")) and record.get("reference_failure_step") is None
+    """Whether the reference driver found a way off the record's start (:func:`reference_from`)."""
+    return found_way_off(record.get("reference_drive_off", False), record.get("reference_failure_step"))
 
 
 def _pct(n: int, d: int) -> str:
