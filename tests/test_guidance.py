@@ -386,3 +386,19 @@ def test_a_plan_that_keeps_the_car_going_is_kept_before_one_that_only_passes_by_
     assert goes.safe and goes.recovery and float(goes.plan[0, 1]) == pytest.approx(0.6)  # pulls away
     stuck = plan(pull_away=500.0)  # no arc that long is clear anywhere: nothing keeps the car going
     assert stuck.safe and not stuck.recovery  # the copilot's own stop comes before a manoeuvre's
+
+
+def test_when_only_stopping_is_safe_the_kept_manoeuvre_keeps_the_steering_the_car_already_has():
+    from dsafe_agents.recovery import recovery_plans
+
+    swerve = GaussianCopilot(torch.tensor([[1.0, 1.0]] * 15), s=0.05)  # full lock at full throttle: off the road
+    family = recovery_plans(15, (-1.0, 0.0, 1.0), (-1.0,))  # brake, wheels held left, straight or right
+    slow = torch.tensor([0.0, 0.0, 0.0, 3.0, 0.0])
+
+    def kept(prev):
+        return certified_plan(request(swerve, slow, 1.0, None, PAPER, candidates=4, recoveries=family,
+                                      pull_away=8.0, prev_action=prev, generator=torch.Generator().manual_seed(0)))
+    for steer in (-1.0, 1.0):
+        plan = kept(np.array([steer, 0.0]))
+        assert plan.safe and plan.recovery and float(plan.plan[0, 1]) == -1.0  # it stops
+        assert float(plan.plan[0, 0]) == steer  # without swinging the wheels to the other lock

@@ -247,8 +247,10 @@ def _choose(plans: torch.Tensor, passing: torch.Tensor, clear: torch.Tensor, ref
 def _floor(q: PlanRequest, t_pred: int, best: tuple[float, torch.Tensor, float, float],
            stopping: CertifiedPlan | None, levels: int) -> CertifiedPlan:
     """What :func:`certified_plan` keeps when no copilot plan passes: the recovery manoeuvre that passes, keeps the
-    car going and gets farthest, else a copilot plan that passes by stopping, else the manoeuvre of largest clearance
-    that passes, else the safest plan of all."""
+    car going and gets farthest, else a copilot plan that passes by stopping, else the passing manoeuvre closest to
+    the car's last command held (:func:`choice_cost`; without ``prev_action``: the one of largest clearance), else
+    the safest plan of all. A stop that keeps the wheels where they are lets the next pull-away go on turning the way
+    the last one did; one that swings them to the other lock undoes it, and the car creeps straight at the obstacle."""
     if stopping is not None:
         stopping.levels_tried = levels
     if q.recoveries is None:
@@ -266,7 +268,10 @@ def _floor(q: PlanRequest, t_pred: int, best: tuple[float, torch.Tensor, float, 
     if stopping is not None:
         return stopping
     if bool(safe.any()):
-        return best_of(safe, clear, True)
+        if q.context.prev_action is None:
+            return best_of(safe, clear, True)
+        held = torch.as_tensor(q.context.prev_action, dtype=manoeuvres.dtype).expand(t_pred, 2)
+        return best_of(safe, -choice_cost(manoeuvres, held, t_pred), True)
     if float(clear.max()) > best[0]:
         return best_of(torch.ones_like(safe), clear, False)
     return CertifiedPlan(best[1], best[2], best[3], False, levels)
