@@ -258,7 +258,8 @@ def _mean(values: list[float]) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def _pct(n: int, d: int) -> str:
+def count_of(n: int, d: int) -> str:
+    """A table cell ``n/d (p %)``; ``–`` when there is nothing to count (``d = 0``)."""
     return f"{n}/{d} ({100 * n / d:.0f} %)" if d else "–"
 
 
@@ -290,10 +291,10 @@ def drives_table(records: list[dict[str, Any]]) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, rs in _groups(records):
         s = summarise(rs)
-        lines.append(f"| {name} | {s['drives']} | {s['needed']} | {_pct(s['prevented'], s['needed'])} | "
-                     f"{_pct(s['introduced'], s['drives'])} | {_pct(s['false_takeovers'], s['fine'])} | "
+        lines.append(f"| {name} | {s['drives']} | {s['needed']} | {count_of(s['prevented'], s['needed'])} | "
+                     f"{count_of(s['introduced'], s['drives'])} | {count_of(s['false_takeovers'], s['fine'])} | "
                      f"{_fmt(s['copilot_share_fine'], '.1f', 100, ' %')} | "
-                     f"{_pct(s['announced_in_time'], s['needed'])} | {_fmt(s['lead_median_s'], '.1f')} | "
+                     f"{count_of(s['announced_in_time'], s['needed'])} | {_fmt(s['lead_median_s'], '.1f')} | "
                      f"{_onset(s)} | "
                      f"{_fmt(s['progress_ratio_fine'], '.0f', 100, ' %')} |")
     return "\n".join(lines)
@@ -311,10 +312,10 @@ def after_takeover_table(records: list[dict[str, Any]]) -> str:
         s = summarise(rs)
         lines.append(f"| {name} | {s['needed']} | {_fmt(s['progress_needed_vs_reference'], '.0f', 100, ' %')} | "
                      f"{_fmt(s['copilot_share_needed'], '.1f', 100, ' %')} | "
-                     f"{_pct(s['stalled_drives'], s['drives'])} | "
-                     f"{s['stall_s']:.1f} | {_pct(s['avoidable_stalls'], s['stalls'])} | "
+                     f"{count_of(s['stalled_drives'], s['drives'])} | "
+                     f"{s['stall_s']:.1f} | {count_of(s['avoidable_stalls'], s['stalls'])} | "
                      f"{_fmt(s['takeovers_per_taken_drive'], '.1f')} | {s['handbacks']} | "
-                     f"{_pct(s['retakes'], s['handbacks'])} |")
+                     f"{count_of(s['retakes'], s['handbacks'])} |")
     return "\n".join(lines)
 
 

@@ -38,14 +38,14 @@ from dsafe_agents import configuration
 from dsafe_agents.controller import SharedAutonomyConfig
 from dsafe_agents.data.starts import KINDS, off_nominal_starts
 from dsafe_agents.evaluation.drive_off import (
-    DRIVE_OFF_STEPS,
     STEP_RATE,
     drive_off_step,
     drive_steps,
+    drives_off,
     found_way_off,
     witness,
 )
-from dsafe_agents.evaluation.drives import REFERENCE, STALL_SPEED, STALL_TIME
+from dsafe_agents.evaluation.drives import REFERENCE, STALL_SPEED, STALL_TIME, count_of
 from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
 
 METHOD = "copilot_only"  # the copilot drives from the first step
@@ -168,7 +168,7 @@ def speed_outcome(speeds: list[float]) -> dict[str, Any]:
     """What a drive's speeds (units/s, one per step) say: drive-off, its time (s), the top speed and stalls."""
     first = drive_off_step(speeds)
     stall = longest_stall_steps(speeds)
-    return {"drive_off": first is not None and first <= DRIVE_OFF_STEPS,
+    return {"drive_off": drives_off(speeds),
             "drive_off_s": None if first is None else first / STEP_RATE, "max_speed": max(speeds, default=0.0),
             "longest_stall_s": stall / STEP_RATE, "stalled": stall >= round(STALL_TIME * STEP_RATE)}
 
@@ -214,10 +214,6 @@ def is_witnessed(record: dict[str, Any]) -> bool:
     return found_way_off(record.get("reference_drive_off", False), record.get("reference_failure_step"))
 
 
-def _pct(n: int, d: int) -> str:
-    return f"{n}/{d} ({100 * n / d:.0f} %)" if d else "–"
-
-
 def start_states_table(records: list[dict[str, Any]]) -> str:
     """The summary table, per kind and in all."""
     lines = ["| Start kind | Starts | Blocked (no way ahead) | Drive off (≥ 10 u/s in 3 s), not blocked ↑ | "
@@ -228,11 +224,10 @@ def start_states_table(records: list[dict[str, Any]]) -> str:
     for name, rs in [*[(k, rs) for k, rs in groups if rs], ("**all**", records)]:
         s = summarise(rs)
         median = "–" if s["drive_off_median_s"] is None else f"{s['drive_off_median_s']:.1f}"
-        lines.append(f"| {name} | {s['starts']} | {_pct(s['blocked'], s['starts'])} | "
-                     f"{_pct(s['drive_offs'], s['open'])} | {_pct(s['witnessed'], s['starts'])} | "
-                     f"{_pct(s['drive_offs_witnessed'], s['witnessed'])} | {_pct(s['failures'], s['starts'])} | "
-                     f"{median} | "
-                     f"{_pct(s['stalls'], s['open'])} |")
+        lines.append(f"| {name} | {s['starts']} | {count_of(s['blocked'], s['starts'])} | "
+                     f"{count_of(s['drive_offs'], s['open'])} | {count_of(s['witnessed'], s['starts'])} | "
+                     f"{count_of(s['drive_offs_witnessed'], s['witnessed'])} | "
+                     f"{count_of(s['failures'], s['starts'])} | {median} | {count_of(s['stalls'], s['open'])} |")
     return "\n".join(lines)
 
 
