@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from dsafe_agents.evaluation.component_metrics import _unsafe_ahead, f1_scores, mean_std, trial_instants
+from dsafe_agents.evaluation.component_metrics import (
+    _unsafe_ahead,
+    f1_scores,
+    forecast_safety,
+    mean_std,
+    trial_instants,
+)
 from dsafe_agents.evaluator import min_ade_k, min_aoe_k
 
 
@@ -58,6 +64,34 @@ def tiny_store(tmp_path_factory):
     from conftest import centerline_store
 
     return centerline_store(tmp_path_factory.mktemp("store") / "tiny.zarr", episodes=3, max_steps=60)
+
+
+class _Root(dict):
+    attrs = {"env_id": "DSafeCarRacing-v0", "env_kwargs": {}}
+
+
+def test_forecast_safety_counts_false_alarms_on_safe_windows_and_catches_unsafe_ones():
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401  (registers the envs)
+
+    env = gym.make("DSafeCarRacing-v0")
+    env.reset(seed=3)
+    road = torch.as_tensor(env.unwrapped.track_centerline[:15], dtype=torch.float32)  # (T, 2) on the road
+    env.close()
+    away = road + 1000.0  # far off the map: V <= 0
+    # window 0: the recorded future stays on the road, 2 of 3 forecasts leave it (alarmed, a false alarm);
+    # window 1: the future stays, 1 of 3 leaves (not alarmed); window 2: the future leaves, all forecasts too
+    plans = torch.stack([torch.stack([away, away, road]), torch.stack([road, away, road]),
+                         torch.stack([away, away, away])])
+    future = torch.stack([road, road, away])
+    held = torch.stack([away, road, road])
+    m = forecast_safety(_Root({"meta/episode_seeds": np.array([3])}), np.zeros(3, dtype=int), plans, future,
+                        {"hold_last_action": held}, horizon=15)
+    assert (m["safe_windows"], m["unsafe_windows"]) == (2, 1)
+    assert m["false_alarms"] == 0.5 and m["alarm_recall"] == 1.0
+    assert m["forecast_exits_safe"] == pytest.approx(0.5)  # (2/3 + 1/3) / 2
+    assert m["hold_last_action_false_alarms"] == 0.5 and m["hold_last_action_alarm_recall"] == 0.0
 
 
 def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys, usage_error):

@@ -217,6 +217,7 @@ def test_train_and_eval_commands_on_a_tiny_store(tiny_store, tmp_path, capsys, u
     m = json.loads((out / "ev" / "eval_evaluator.json").read_text())
     assert (out / "ev" / "evaluator_samples.png").stat().st_size > 0
     assert m["windows"] == 6 and m["minADE_K"] >= 0 and m["minAOE_K"] >= 0 and m["episodes"] == info["val_episodes"]
+    assert m["safe_windows"] + m["unsafe_windows"] == m["windows"] and 0 <= m["forecast_exits_safe"] <= 1
     assert main(["eval", "copilot", "--checkpoint", str(out / "cop" / "copilot.pt"), *ev, "--samples", "3"]) == 0
     text = capsys.readouterr().out
     assert "collision rate" in text and "off-road rate" in text

@@ -69,6 +69,12 @@ def _print_evaluator(m: dict, args: argparse.Namespace) -> None:
           f"AOE {m['hold_last_action_AOE']:.3f} rad")
     print(f"against the recorded actions' own surrogate rollout (the evaluator's error alone): minADE-{k} "
           f"{m['minADE_K_vs_recorded_rollout']:.3f}, minAOE-{k} {m['minAOE_K_vs_recorded_rollout']:.3f} rad")
+    print(f"forecast safety over {m['alert_horizon']} steps, {m['safe_windows']} windows whose recorded future stays "
+          f"safe and {m['unsafe_windows']} whose does not: {m['forecast_exits_safe']:.1%} of the forecasts of a safe "
+          f"window leave the safe set; false alarms (most forecasts leave) {m['false_alarms']:.1%}, alarm recall "
+          f"{m['alarm_recall']:.1%}; holding the last action {m['hold_last_action_false_alarms']:.1%} / "
+          f"{m['hold_last_action_alarm_recall']:.1%}; the recorded actions {m['recorded_actions_false_alarms']:.1%} / "
+          f"{m['recorded_actions_alarm_recall']:.1%}")
     print(f"sampling time for one window x {k} samples ({m['threads']} thread(s)): {m['sample_time_s'] * 1e3:.1f} ms")
 
 

@@ -6,7 +6,8 @@ One implementation, used by ``dsafe eval`` and ``dsafe ablate`` (Tables I, II, I
 windows of the held-out episodes (:func:`test_windows`), sampled by :func:`sample_windows` and rolled out
 to poses through the surrogate; the mean over windows, with the spread over tracks (each episode is one
 track); the sampling time is one window's K samples. The recorded future actions rolled out through the
-same surrogate give the floor of the metric (``recorded_actions_ADE`` / ``_AOE``).
+same surrogate give the floor of the metric (``recorded_actions_ADE`` / ``_AOE``). :func:`forecast_safety` asks
+whether the forecasts are worth an alert: how often they leave the safe set where the recorded future does not.
 
 **Copilot** (Tables II, V), the definition used here. On each of ``tracks`` episodes of a
 *human* store (every episode is its own track: seed → track and obstacles), ``trials``
@@ -39,6 +40,8 @@ import numpy as np
 import torch
 
 DEFAULT_LATENT_CACHE = Path("runs/latent_cache")
+ALERT_HORIZON = 15  # steps (1.5 s) of a forecast an alert reads; the recorded actions' F_hat rollouts stay on the road
+ALARM_FRACTION = 0.5  # a window is alarmed when more than this fraction of its K forecasts leave the safe set
 
 
 def mean_std(values: Any) -> tuple[float, float]:
@@ -207,8 +210,57 @@ def evaluator_metrics(
         "sample_time_s": float(np.median(times)), "sample_time_s_std": float(np.std(times)),
         "threads": torch.get_num_threads(),
     }
+    refs = {"recorded_actions": rec[..., :2], "hold_last_action": hold[..., :2]}
+    out.update(forecast_safety(root, ep, poses[..., :2], fut[..., :2], refs))
     if rollouts:
         out["positions"] = {"plans_xy": poses[..., :2].numpy(), "future_xy": fut[..., :2].numpy(), "state": st.numpy()}
+    return out
+
+
+def leaves_safe_set(certificate: Any, positions: torch.Tensor, horizon: int) -> np.ndarray:
+    """Whether each rollout ``(..., T, 2)`` reaches ``V <= 0`` within its first ``horizon`` positions ``(...,)``."""
+    v = certificate.value_torch(torch.as_tensor(positions[..., :horizon, :], dtype=torch.float32))
+    return (v <= 0).any(dim=-1).numpy()
+
+
+def forecast_safety(root: Any, episodes: np.ndarray, plans_xy: torch.Tensor, future_xy: torch.Tensor,
+                    references: dict[str, torch.Tensor], *, horizon: int = ALERT_HORIZON) -> dict[str, Any]:
+    """Is the forecast worth an alert? Its exits from the safe set against the recorded future's, per test window.
+
+    A window is *safe* when the recorded future stays in ``V > 0`` for ``horizon`` steps, else *unsafe*; it is
+    *alarmed* when more than :data:`ALARM_FRACTION` of its forecasts ``plans_xy`` ``(N, K, T, 2)`` (surrogate
+    rollouts) leave the safe set within ``horizon`` steps. An alert read from the forecast raises false alarms on
+    the safe windows and catches the unsafe ones. ``references`` are single rollouts ``(N, T, 2)`` (the recorded
+    actions', the last command held), scored the same way. Each window's map is rebuilt from its episode's seed.
+    """
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401  (registers the envs)
+
+    seeds = np.asarray(root["meta/episode_seeds"][:])
+    env = gym.make(root.attrs.get("env_id", "DSafeCarRacing-v0"), **dict(root.attrs.get("env_kwargs", {}) or {}))
+    n = len(episodes)
+    exits, truth = np.zeros(plans_xy.shape[:2], dtype=bool), np.zeros(n, dtype=bool)
+    ref_exits = {name: np.zeros(n, dtype=bool) for name in references}
+    for e in sorted(set(episodes.tolist())):
+        rows = np.nonzero(episodes == e)[0]
+        env.reset(seed=int(seeds[e]))
+        cert = env.unwrapped.certificate
+        exits[rows] = leaves_safe_set(cert, plans_xy[rows], horizon)
+        truth[rows] = leaves_safe_set(cert, future_xy[rows], horizon)
+        for name, xy in references.items():
+            ref_exits[name][rows] = leaves_safe_set(cert, xy[rows], horizon)
+    env.close()
+    alarmed = exits.mean(axis=1) > ALARM_FRACTION
+
+    def rate(flags: np.ndarray, where: np.ndarray) -> float:
+        return float(flags[where].mean()) if where.any() else float("nan")
+
+    out = {"alert_horizon": horizon, "safe_windows": int((~truth).sum()), "unsafe_windows": int(truth.sum()),
+           "forecast_exits_safe": rate(exits.mean(axis=1), ~truth),
+           "false_alarms": rate(alarmed, ~truth), "alarm_recall": rate(alarmed, truth)}
+    for name, flags in ref_exits.items():
+        out[f"{name}_false_alarms"], out[f"{name}_alarm_recall"] = rate(flags, ~truth), rate(flags, truth)
     return out
 
 
