@@ -67,7 +67,7 @@ def tiny_store(tmp_path_factory):
 
 
 class _Root(dict):
-    attrs = {"env_id": "DSafeCarRacing-v0", "env_kwargs": {}}
+    attrs = {"env_id": "DSafeCarRacing-v0", "env_kwargs": {}, "drivers": [{"name": "a"}, {"name": "b"}]}
 
 
 def test_forecast_safety_counts_false_alarms_on_safe_windows_and_catches_unsafe_ones():
@@ -86,12 +86,15 @@ def test_forecast_safety_counts_false_alarms_on_safe_windows_and_catches_unsafe_
                          torch.stack([away, away, away])])
     future = torch.stack([road, road, away])
     held = torch.stack([away, road, road])
-    m = forecast_safety(_Root({"meta/episode_seeds": np.array([3])}), np.zeros(3, dtype=int), plans, future,
-                        {"hold_last_action": held}, horizon=15)
+    root = _Root({"meta/episode_seeds": np.array([3, 3]), "meta/episode_driver": np.array([0, 1])})
+    m = forecast_safety(root, np.array([0, 1, 1]), plans, future, {"hold_last_action": held}, horizon=15)
     assert (m["safe_windows"], m["unsafe_windows"]) == (2, 1)
     assert m["false_alarms"] == 0.5 and m["alarm_recall"] == 1.0
     assert m["forecast_exits_safe"] == pytest.approx(0.5)  # (2/3 + 1/3) / 2
     assert m["hold_last_action_false_alarms"] == 0.5 and m["hold_last_action_alarm_recall"] == 0.0
+    a = m["by_driver"]["a"]
+    assert a["safe_windows"] == 1 and a["false_alarms"] == 1.0 and math.isnan(a["alarm_recall"])
+    assert m["by_driver"]["b"] == {"safe_windows": 1, "false_alarms": 0.0, "alarm_recall": 1.0}
 
 
 def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys, usage_error):

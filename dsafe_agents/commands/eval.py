@@ -13,6 +13,7 @@ print the same figures for the recorded future actions as a reference. The metri
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from dsafe_agents.commands._common import add_subcommand, add_threads_argument, threads_of, usage_error
@@ -57,6 +58,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _pct(x: float) -> str:
+    return "-" if math.isnan(x) else f"{x:.1%}"
+
+
 def _print_evaluator(m: dict, args: argparse.Namespace) -> None:
     k = args.samples
     print(f"evaluator {args.checkpoint} on {m['windows']} windows of {len(m['episodes'])} episodes of {args.data}")
@@ -75,6 +80,10 @@ def _print_evaluator(m: dict, args: argparse.Namespace) -> None:
           f"{m['alarm_recall']:.1%}; holding the last action {m['hold_last_action_false_alarms']:.1%} / "
           f"{m['hold_last_action_alarm_recall']:.1%}; the recorded actions {m['recorded_actions_false_alarms']:.1%} / "
           f"{m['recorded_actions_alarm_recall']:.1%}")
+    by = m.get("by_driver", {})
+    if by:
+        print("false alarms / recall by driver (-: no such window): " + ", ".join(
+            f"{d} {_pct(v['false_alarms'])} / {_pct(v['alarm_recall'])}" for d, v in by.items()))
     print(f"sampling time for one window x {k} samples ({m['threads']} thread(s)): {m['sample_time_s'] * 1e3:.1f} ms")
 
 

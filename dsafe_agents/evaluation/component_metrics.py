@@ -261,6 +261,13 @@ def forecast_safety(root: Any, episodes: np.ndarray, plans_xy: torch.Tensor, fut
            "false_alarms": rate(alarmed, ~truth), "alarm_recall": rate(alarmed, truth)}
     for name, flags in ref_exits.items():
         out[f"{name}_false_alarms"], out[f"{name}_alarm_recall"] = rate(flags, ~truth), rate(flags, truth)
+    if "meta/episode_driver" in root:  # the store's drivers differ most: a breakdown by driver
+        names = [d["name"] for d in root.attrs.get("drivers", [])]
+        driver = np.asarray(root["meta/episode_driver"][:])[episodes]
+        out["by_driver"] = {names[d]: {"safe_windows": int((~truth[driver == d]).sum()),
+                                       "false_alarms": rate(alarmed, ~truth & (driver == d)),
+                                       "alarm_recall": rate(alarmed, truth & (driver == d))}
+                            for d in sorted(set(driver.tolist()))}
     return out
 
 
