@@ -62,6 +62,11 @@ def _pct(x: float) -> str:
     return "-" if math.isnan(x) else f"{x:.1%}"
 
 
+def _alarms(m: dict, prefix: str) -> str:
+    """``false alarms / recall`` of the entry ``prefix`` of a forecast-safety record."""
+    return f"{_pct(m[prefix + 'false_alarms'])} / {_pct(m[prefix + 'alarm_recall'])}"
+
+
 def _print_evaluator(m: dict, args: argparse.Namespace) -> None:
     k = args.samples
     print(f"evaluator {args.checkpoint} on {m['windows']} windows of {len(m['episodes'])} episodes of {args.data}")
@@ -75,15 +80,13 @@ def _print_evaluator(m: dict, args: argparse.Namespace) -> None:
     print(f"against the recorded actions' own surrogate rollout (the evaluator's error alone): minADE-{k} "
           f"{m['minADE_K_vs_recorded_rollout']:.3f}, minAOE-{k} {m['minAOE_K_vs_recorded_rollout']:.3f} rad")
     print(f"forecast safety over {m['alert_horizon']} steps, {m['safe_windows']} windows whose recorded future stays "
-          f"safe and {m['unsafe_windows']} whose does not: {m['forecast_exits_safe']:.1%} of the forecasts of a safe "
-          f"window leave the safe set; false alarms (most forecasts leave) {m['false_alarms']:.1%}, alarm recall "
-          f"{m['alarm_recall']:.1%}; holding the last action {m['hold_last_action_false_alarms']:.1%} / "
-          f"{m['hold_last_action_alarm_recall']:.1%}; the recorded actions {m['recorded_actions_false_alarms']:.1%} / "
-          f"{m['recorded_actions_alarm_recall']:.1%}")
+          f"safe and {m['unsafe_windows']} whose does not (-: no such window): {_pct(m['forecast_exits_safe'])} of "
+          f"the forecasts of a safe window leave the safe set; false alarms / recall (alarmed: most forecasts leave) "
+          f"{_alarms(m, '')}; holding the last action {_alarms(m, 'hold_last_action_')}; the recorded actions "
+          f"{_alarms(m, 'recorded_actions_')}")
     by = m.get("by_driver", {})
     if by:
-        print("false alarms / recall by driver (-: no such window): " + ", ".join(
-            f"{d} {_pct(v['false_alarms'])} / {_pct(v['alarm_recall'])}" for d, v in by.items()))
+        print("false alarms / recall by driver: " + ", ".join(f"{d} {_alarms(v, '')}" for d, v in by.items()))
     print(f"sampling time for one window x {k} samples ({m['threads']} thread(s)): {m['sample_time_s'] * 1e3:.1f} ms")
 
 

@@ -33,6 +33,7 @@ wall time of drawing one plan (with guidance where it is on), mean ± std over t
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,28 @@ def mean_std(values: Any) -> tuple[float, float]:
     v = np.asarray(values, dtype=np.float64).ravel()
     v = v[np.isfinite(v)]
     return (float(v.mean()), float(v.std())) if len(v) else (float("nan"), float("nan"))
+
+
+def store_env(root: Any) -> Any:
+    """The env a demonstration store was recorded in (its ``env_id`` and ``env_kwargs`` attributes)."""
+    import gymnasium as gym
+
+    import dsafe_env  # noqa: F401  (registers the envs)
+
+    return gym.make(root.attrs.get("env_id", "DSafeCarRacing-v0"), **dict(root.attrs.get("env_kwargs", {}) or {}))
+
+
+def episode_maps(root: Any, episodes: Any) -> Iterator[tuple[int, Any]]:
+    """``(e, env.unwrapped)`` for each episode index of ``episodes`` in turn, the env reset on its seed: the
+    episode's own track, obstacles and certificate."""
+    seeds = np.asarray(root["meta/episode_seeds"][:])
+    env = store_env(root)
+    try:
+        for e in episodes:
+            env.reset(seed=int(seeds[e]))
+            yield int(e), env.unwrapped
+    finally:
+        env.close()
 
 
 def f1_scores(predicted: Any, truth: Any) -> dict[str, float]:
@@ -233,24 +256,15 @@ def forecast_safety(root: Any, episodes: np.ndarray, plans_xy: torch.Tensor, fut
     the safe windows and catches the unsafe ones. ``references`` are single rollouts ``(N, T, 2)`` (the recorded
     actions', the last command held), scored the same way. Each window's map is rebuilt from its episode's seed.
     """
-    import gymnasium as gym
-
-    import dsafe_env  # noqa: F401  (registers the envs)
-
-    seeds = np.asarray(root["meta/episode_seeds"][:])
-    env = gym.make(root.attrs.get("env_id", "DSafeCarRacing-v0"), **dict(root.attrs.get("env_kwargs", {}) or {}))
     n = len(episodes)
     exits, truth = np.zeros(plans_xy.shape[:2], dtype=bool), np.zeros(n, dtype=bool)
     ref_exits = {name: np.zeros(n, dtype=bool) for name in references}
-    for e in sorted(set(episodes.tolist())):
+    for e, u in episode_maps(root, np.unique(episodes)):
         rows = np.nonzero(episodes == e)[0]
-        env.reset(seed=int(seeds[e]))
-        cert = env.unwrapped.certificate
-        exits[rows] = leaves_safe_set(cert, plans_xy[rows], horizon)
-        truth[rows] = leaves_safe_set(cert, future_xy[rows], horizon)
+        exits[rows] = leaves_safe_set(u.certificate, plans_xy[rows], horizon)
+        truth[rows] = leaves_safe_set(u.certificate, future_xy[rows], horizon)
         for name, xy in references.items():
-            ref_exits[name][rows] = leaves_safe_set(cert, xy[rows], horizon)
-    env.close()
+            ref_exits[name][rows] = leaves_safe_set(u.certificate, xy[rows], horizon)
     alarmed = exits.mean(axis=1) > ALARM_FRACTION
 
     def rate(flags: np.ndarray, where: np.ndarray) -> float:
@@ -283,9 +297,6 @@ def copilot_metrics(
     (rebuilt from its seed); the recorded expert actions give the reference. ``rollouts`` as in
     :func:`evaluator_metrics`.
     """
-    import gymnasium as gym
-
-    import dsafe_env  # noqa: F401  (registers the envs)
     from dsafe_agents.copilot import plan_safety
     from dsafe_agents.surrogate import BicycleModel
 
@@ -298,21 +309,16 @@ def copilot_metrics(
     with torch.no_grad():
         xy = dyn.rollout(st[:, None], plans.double(), prev[:, None])[..., :2].numpy()  # (N, K, T, 2)
         rec = dyn.rollout(st, wins.tensors["future_action"].double(), prev)[..., :2].numpy()
-    seeds = np.asarray(root["meta/episode_seeds"][:])
-    env = gym.make(root.attrs.get("env_id", "DSafeCarRacing-v0"), **dict(root.attrs.get("env_kwargs", {}) or {}))
-    margin = float(env.unwrapped.config.get("collision_margin", 1.2)) if hasattr(env.unwrapped, "config") else 1.2
     out: dict[str, list] = {"collision": [], "off_road": [], "rec_collision": [], "rec_off_road": []}
     ep_of = wins.episode.numpy()
-    for e in np.unique(ep_of):
-        env.reset(seed=int(seeds[e]))
-        u = env.unwrapped
+    for e, u in episode_maps(root, np.unique(ep_of)):
+        margin = float(u.config.get("collision_margin", 1.2)) if hasattr(u, "config") else 1.2
         sel = ep_of == e
         n, k, t, _ = xy[sel].shape
         for prefix, pts in (("", xy[sel].reshape(n * k, t, 2)), ("rec_", rec[sel])):
             safety = plan_safety(pts, u.road_mask, u.certificate, u.obstacles, margin)
             out[prefix + "collision"].append(safety["collision"])
             out[prefix + "off_road"].append(safety["off_road"])
-    env.close()
     coll, off, rcoll, roff = (np.concatenate(out[k]) for k in ("collision", "off_road", "rec_collision",
                                                                 "rec_off_road"))
     m = {
@@ -386,10 +392,8 @@ def copilot_trials(
     (:func:`~dsafe_agents.controller.selection.certified_plan`) at ρ = 1 with ``guidance`` (a ``GuidanceConfig``)
     and one candidate, the paper's single safety-guided sample (Eq. 6); otherwise ``policy.sample``.
     """
-    import gymnasium as gym
     from tqdm import tqdm
 
-    import dsafe_env  # noqa: F401  (registers the envs)
     from dsafe_agents.data.store import episode_ranges
     from dsafe_agents.data.windows import WindowDataset
     from dsafe_agents.risk import horizon_certificate
@@ -414,7 +418,7 @@ def copilot_trials(
     sdf_all = np.asarray(root["data/sdf"][: int(ranges[-1, 1])], dtype=np.float64)
     coll_all = np.asarray(root["data/collision"][: int(ranges[-1, 1])], dtype=bool)
     act_all = np.asarray(root["data/action"][: int(ranges[-1, 1])], dtype=np.float64)
-    env = gym.make(root.attrs.get("env_id", "DSafeCarRacing-v0"), **dict(root.attrs.get("env_kwargs", {}) or {}))
+    env = store_env(root)
     g = torch.Generator().manual_seed(seed)
     rec: dict[str, list] = {k: [] for k in ("track", "t", "predicted", "off_road", "collision", "time", "min_v",
                                             "replay_err", "risky")}
