@@ -16,10 +16,12 @@ With --assist the env is wrapped in SharedAutonomyWrapper (shipped models, or
 --set NAME=VALUE overrides, e.g. --set trigger.recovery.lookahead=8): the window draws
 the predicted human plan and its shadow car (orange) and the copilot plan
 (blue) while assistance is active, and its title shows the phase, the risk
-score and rho. --scripted-keys presses the arrow keys from a script instead of a
-person (a driver's command, by default the careful preset's, turned into key
-presses posted as pygame key events to the same keyboard driver, with no gas
-above --script-max-speed), so a keyboard drive can be repeated, alone or with
+score and rho; an alert (dsafe_agents.alert) shows as an amber banner with the
+predicted time to failure, with a beep where pygame's mixer works.
+--scripted-keys presses the arrow keys from a script instead of a person (a
+driver's command, by default the careful preset's, turned into key presses
+posted as pygame key events to the same keyboard driver, with no gas above
+--script-max-speed), so a keyboard drive can be repeated, alone or with
 --assist; with --assist it prints the takeovers, the copilot's share of the
 steps and the frame rate achieved.
 """
@@ -211,6 +213,44 @@ class KeyedDriver:
         return self.driver.act(obs, info)
 
 
+class AlertHUD:
+    """The alert on the window: an amber banner with the predicted time to failure and the alert's probability
+    while one is raised, and a short beep when it is raised, where pygame's mixer works."""
+
+    BEEP_HZ, BEEP_S, RATE = 880.0, 0.15, 22050
+
+    def __init__(self, pygame) -> None:
+        import numpy as np
+
+        from dsafe_agents.evaluation.plots import ALERT_COLOUR, alert_text
+
+        self.pg, self.raised, self.colour, self.text = pygame, False, ALERT_COLOUR, alert_text
+        try:
+            pygame.mixer.init(frequency=self.RATE, size=-16, channels=1)
+            t = np.arange(int(self.RATE * self.BEEP_S)) / self.RATE
+            wave = (0.3 * 32767 * np.sin(2 * np.pi * self.BEEP_HZ * t)).astype(np.int16)
+            self.beep = pygame.mixer.Sound(buffer=wave.tobytes())
+        except pygame.error:  # no audio device (e.g. headless): the banner alone
+            self.beep = None
+        pygame.font.init()
+        self.font = pygame.font.Font(None, 28)
+
+    def show(self, assist: dict) -> None:
+        """Draw the banner for this step's ``info["assist"]`` and beep when the alert is newly raised."""
+        raised = assist.get("alert") is not None
+        if raised and not self.raised and self.beep is not None:
+            self.beep.play()
+        self.raised = raised
+        surface = self.pg.display.get_surface()
+        if not raised or surface is None:
+            return
+        text = self.font.render(self.text(assist), True, (0, 0, 0))
+        rect = self.pg.Rect(0, 0, surface.get_width(), text.get_height() + 8)
+        surface.fill(self.colour, rect)
+        surface.blit(text, (8, 4))
+        self.pg.display.update(rect)
+
+
 def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAutonomyConfig, driver,
                   script: ScriptedKeys | None = None) -> int:
     """Drive by hand (``driver``: the keyboard or the pad) under the shared-autonomy wrapper, with its plans drawn
@@ -223,6 +263,7 @@ def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAuto
     import dsafe_env  # noqa: F401
     from dsafe_agents import SharedAutonomyWrapper
     from dsafe_agents.copilot import Copilot
+    from dsafe_agents.evaluation.plots import alert_text
     from dsafe_agents.evaluator import Evaluator
 
     if script is not None:
@@ -231,6 +272,7 @@ def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAuto
     cp = Copilot.load(args.copilot) if args.copilot else None
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0", render_mode="human", **env_kwargs), ev, cp,
                                 method=args.method, config=config)
+    alert = AlertHUD(pygame)
     for k in range(args.episodes):
         obs, info = env.reset(seed=args.seed + k)
         driver.reset(env, seed=args.seed + k)
@@ -242,7 +284,8 @@ def play_assisted(args: argparse.Namespace, env_kwargs: dict, config: SharedAuto
             a = info["assist"]
             takeovers, assisted = takeovers + bool(a["triggered"]), assisted + bool(a["active"])
             env.draw_plans(a)
-            pygame.display.set_caption(f"{a['phase']}  risk {a['risk']:.2f}  rho {a['rho']:.2f}")
+            alert.show(a)
+            pygame.display.set_caption(f"{a['phase']}  risk {a['risk']:.2f}  rho {a['rho']:.2f}  {alert_text(a)}")
             steps += 1
             assisted_time += (time.perf_counter() - frame_start) if a["active"] else 0.0
             done = term or trunc or (args.max_steps is not None and steps >= args.max_steps)

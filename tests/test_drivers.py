@@ -103,6 +103,40 @@ def test_a_lapse_with_drift_lets_the_held_steering_wander():
     assert np.std(np.diff(steers["drift"][1:])) > 0.05  # a random walk of 0.5 per square root of a second
 
 
+def _drive_alerted(env, driver, seed, *, alert_from, steps):
+    """Drive ``steps`` steps, with an alert in ``info["assist"]`` from step ``alert_from`` on (None: never)."""
+    obs, info = env.reset(seed=seed)
+    driver.reset(env, seed=seed)
+    actions = []
+    for t in range(steps):
+        if alert_from is not None and t >= alert_from:
+            info = {**info, "assist": {"alert": {"probability": 0.9, "time_to_failure_s": 2.0}}}
+        actions.append(driver.act(obs, info))
+        obs, _, term, trunc, info = env.step(actions[-1])
+        if term or trunc:
+            break
+    return np.array(actions)
+
+
+def test_a_responsive_driver_drives_as_its_preset_until_alerted_and_recovers_a_reaction_time_after(env):
+    assert {"dozing_responsive", "obstacle_blind_responsive", "speeding_responsive"} <= set(PRESETS)
+    plain = _drive_alerted(env, HumanDriver("dozing"), 0, alert_from=None, steps=200)
+    unalerted = _drive_alerted(env, HumanDriver("dozing_responsive"), 0, alert_from=None, steps=200)
+    np.testing.assert_array_equal(plain, unalerted)  # without an alert, exactly the preset
+    dozing = HumanDriver("dozing_responsive")
+    _drive_alerted(env, dozing, 0, alert_from=10, steps=200)
+    alerted = [what for t, what in dozing.events if what.startswith("alerted")]
+    assert len(alerted) == 1  # the first alert starts the reaction; later ones change nothing
+    attentive_at = int(alerted[0].split()[-1])
+    assert 10 + 5 <= attentive_at <= 10 + 15  # 0.5-1.5 s after the alert
+    assert not [t for t, what in dozing.events if what.startswith("lapse") and t >= attentive_at]
+    blind = HumanDriver("obstacle_blind_responsive")
+    _drive_alerted(env, blind, 3, alert_from=None, steps=5)
+    assert not np.any(blind.plan.offsets)
+    _drive_alerted(env, blind, 3, alert_from=0, steps=20)
+    assert np.any(blind.plan.offsets)  # attentive: the path now swerves round the obstacles
+
+
 def test_human_driver_is_reproducible_from_the_seed(env):
     a = run_episode(env, HumanDriver("novice"), 3, record=True, max_steps=150)
     b = run_episode(env, HumanDriver("novice"), 3, record=True, max_steps=150)
@@ -140,7 +174,7 @@ def test_presets_cover_the_required_names():
 
 @pytest.mark.parametrize(
     "kwargs", [{"reaction_delay": -1}, {"steer_noise": -0.1}, {"late_obstacle_prob": 1.5}, {"lapse_duration": (2, 1)},
-               {"speed_scale": 0.0}, {"lapse_drift": -0.1}]
+               {"speed_scale": 0.0}, {"lapse_drift": -0.1}, {"alert_reaction": (2, 1)}]
 )
 def test_human_config_validation(kwargs):
     with pytest.raises(ValueError, match=next(iter(kwargs))):

@@ -4,7 +4,8 @@ Layers, from the bottom (``docs/architecture.md``)::
 
     dsafe_env ← shipped/configuration/executors ← models, diffusion, surrogate, drivers, data
               ← policies (evaluator, copilot, baselines, training, loading)
-              ← guidance, partial diffusion, risk, recovery, trigger ← controller, wrapper ← evaluation ← commands
+              ← guidance, partial diffusion, risk, recovery, trigger, alert ← controller, wrapper
+              ← evaluation ← commands
 
 Every import counts, module-level or inside a function. ``make lint`` and ``make test`` run this file.
 """
@@ -26,7 +27,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("dsafe_agents.policy", "dsafe_agents.evaluator", "dsafe_agents.copilot", "dsafe_agents.baselines",
      "dsafe_agents.training", "dsafe_agents.loading"),
     ("dsafe_agents.risk", "dsafe_agents.recovery", "dsafe_agents.guidance", "dsafe_agents.partial_diffusion",
-     "dsafe_agents.trigger"),
+     "dsafe_agents.trigger", "dsafe_agents.alert"),
     ("dsafe_agents.controller", "dsafe_agents.wrapper"),
     ("dsafe_agents.evaluation",),
     ("dsafe_agents.commands", "dsafe_agents.cli"),

@@ -33,7 +33,7 @@ def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     calibrated = json.loads((out / "trigger" / "config.json").read_text())
     assert calibrated["trigger"]["kind"] == "recoverability" and calibrated["trigger"]["recovery"]["lookahead"] == 2
     assert calibrated["trigger"]["recovery"]["surrogate"] == str(out / "recovery_surrogate.pt")  # the run's own
-    assert "| **all** | 9 |" in manifest["metrics"]["drives"]  # nine drivers, one seed each
+    assert "| **all** | 12 |" in manifest["metrics"]["drives"]  # twelve drivers, one seed each
     assert manifest["stages"]["train encoder"]["argv"][:2] == ["train", "encoder"]  # each stage's command line
     assert "| diffusion_safe |" in manifest["metrics"]["table_iii"]
     assert manifest["stages"]["distil evaluator student"]["argv"][:2] == ["train", "student"]

@@ -30,6 +30,7 @@ PINNED = {
     "t_exec": 2,  # the step indices below assume a replan every 2 steps over a 4-replan ramp
     "authority.ramp_replans": 4,
     "sampler.kind": "ddpm",  # the fakes' exact noise prediction: the full chain
+    "alert.enabled": False,  # its samples would change what the tests count (tests/test_alert.py)
 }
 
 
@@ -214,12 +215,12 @@ def test_the_wrapper_runs_its_models_through_jit_traces_unless_told_not_to(tiny_
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
                                 config=SharedAutonomyConfig().override({**settings, "runtime.backend": "jit"}))
     # traced at construction for the shapes the replans use: the evaluator's samples for the human plan (the shipped
-    # trigger draws none itself), the copilot's candidates
-    intents = SharedAutonomyConfig().selection.intent_samples
-    assert [key[0][0] for key in ev._jit] == [intents] and [key[0][0] for key in cp._jit] == [8]
+    # trigger draws none itself) and for the alert, the copilot's candidates
+    intents = {SharedAutonomyConfig().selection.intent_samples, SharedAutonomyConfig().alert.samples}
+    assert {key[0][0] for key in ev._jit} == intents and [key[0][0] for key in cp._jit] == [8]
     takeover = lambda t, e: t == 1 and e.request_takeover()  # noqa: E731
     traced = run(env, 6, seed=3, on_step=takeover)
-    assert len(ev._jit) == 1 and len(cp._jit) == 1  # the replans used those traces, no other shape
+    assert len(ev._jit) == len(intents) and len(cp._jit) == 1  # the replans used those traces, no other shape
     env = SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ev, cp, BicycleModel(),
                                 config=SharedAutonomyConfig().override({**settings, "runtime.backend": "eager"}))
     assert ev._jit is None and cp._jit is None

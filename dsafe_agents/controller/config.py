@@ -12,7 +12,8 @@ from ``dsafe_agents/defaults/config.json``, which ``dsafe ship`` writes with the
 ``dsafe config`` prints the resolved tree.
 
 Sections: ``trigger`` (when assistance starts, :mod:`dsafe_agents.trigger`), ``margin`` (how far inside the safe set
-the trigger's check, the plan selection and the guidance stay, :class:`~dsafe_agents.risk.MarginConfig`),
+the trigger's check, the plan selection and the guidance stay, :class:`~dsafe_agents.risk.MarginConfig`), ``alert``
+(the driver's warning, :mod:`dsafe_agents.alert`),
 ``authority`` (the ρ ramp and hand-back, :mod:`~dsafe_agents.controller.authority`), ``guidance`` (the copilot's
 guidance terms, :mod:`dsafe_agents.guidance`), ``selection`` (the human plan and the certified copilot plan,
 :mod:`~dsafe_agents.controller.selection`), ``sampler`` (the reverse chain, :mod:`dsafe_agents.diffusion.sampler`),
@@ -27,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from dsafe_agents import configuration
+from dsafe_agents.alert import AlertConfig
 from dsafe_agents.controller.authority import AuthorityConfig
 from dsafe_agents.controller.methods import METHODS
 from dsafe_agents.controller.selection import SelectionConfig
@@ -111,7 +113,7 @@ class SharedAutonomyConfig:
         method: a name of :data:`~dsafe_agents.controller.methods.METHODS` (``diffusion_safe`` is the paper's).
         t_exec: steps executed between two replanning instants, 1..100 and at most the copilot's t_pred.
         seed: seed of the decision's random draws when ``reset`` gets no seed (0 .. 2**63 - 1).
-        trigger, margin, authority, guidance, selection, sampler, runtime, models: the sections.
+        trigger, margin, alert, authority, guidance, selection, sampler, runtime, models: the sections.
     """
 
     method: str = shipped_field("method")
@@ -119,6 +121,7 @@ class SharedAutonomyConfig:
     seed: int = shipped_field("seed")
     trigger: TriggerConfig = field(default_factory=TriggerConfig)
     margin: MarginConfig = field(default_factory=MarginConfig)
+    alert: AlertConfig = field(default_factory=AlertConfig)
     authority: AuthorityConfig = field(default_factory=AuthorityConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
@@ -135,7 +138,8 @@ class SharedAutonomyConfig:
         s = self.seed
         if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= MAX_SEED:
             raise ValueError(f"seed must be an integer in 0..2**63-1, got {s!r}")
-        for name, cls in (("trigger", TriggerConfig), ("margin", MarginConfig), ("authority", AuthorityConfig),
+        for name, cls in (("trigger", TriggerConfig), ("margin", MarginConfig), ("alert", AlertConfig),
+                          ("authority", AuthorityConfig),
                           ("guidance", GuidanceConfig),
                           ("selection", SelectionConfig), ("sampler", SamplerConfig), ("runtime", RuntimeConfig),
                           ("models", ModelsConfig)):

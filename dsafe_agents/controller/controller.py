@@ -12,7 +12,8 @@ Every ``t_exec`` steps (a replanning instant) the controller
 
 1. samples ``N`` human-intent plans from the evaluator on its windows (Eq. 1, 8), when the trigger or
    the handover needs them;
-2. asks the trigger for a verdict (Eq. 3-4 for the paper's, :mod:`dsafe_agents.trigger`);
+2. asks the trigger for a verdict (Eq. 3-4 for the paper's, :mod:`dsafe_agents.trigger`) and, while the human
+   drives, reads the alert from the samples (:mod:`dsafe_agents.alert`; it changes no action);
 3. advances the authority schedule (the ρ ramp and hand-back, :mod:`~dsafe_agents.controller.authority`);
 4. while assistance is active, plans with the safety-guided copilot from the partially noised human plan
    (Eq. 12-13, Alg. 1), keeping a plan that passes the horizon certificate
@@ -36,6 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dsafe_agents.alert import AlertMonitor, failure_forecast
 from dsafe_agents.controller.config import SharedAutonomyConfig
 from dsafe_agents.controller.history import ObservationHistory
 from dsafe_agents.controller.methods import make_method
@@ -68,6 +70,10 @@ class AssistInfo:
         plan_certificate: the kept plan's horizon certificate (Eq. 3, world units; None: no plan).
         plan_rho: the ρ the kept plan was partially diffused from (None: no plan).
         fallback: why a model failure was bypassed at this step (None: no failure).
+        alert: the raised alert, ``{"probability", "time_to_failure_s"}`` (None: none is raised;
+            :mod:`dsafe_agents.alert`).
+        alert_probability: the alert's failure probability at the last replan (None: not computed, e.g. while
+            the copilot holds the car).
     """
 
     active: bool
@@ -80,6 +86,12 @@ class AssistInfo:
     plan_certificate: float | None
     plan_rho: float | None
     fallback: str | None
+    alert: dict[str, float] | None = None
+    alert_probability: float | None = None
+
+    def __getitem__(self, name: str) -> Any:
+        """``assist["alert"]`` reads the field as ``info["assist"]["alert"]`` does."""
+        return getattr(self, name)
 
     def to_dict(self) -> dict[str, Any]:
         """The fields by name, as ``info["assist"]`` holds them."""
@@ -114,6 +126,7 @@ class SharedAutonomyController:
         self.method = make_method(cfg.method)
         self.trigger = cfg.trigger.build(cfg.margin)
         self.trigger.check_models(evaluator)
+        self.alerts = AlertMonitor(cfg.alert)
         self.authority = self.method.schedule(cfg.authority, cfg.t_exec)
         self.guidance = self.method.guidance(cfg.guidance)
         self.selection = self.method.selection(cfg.selection)
@@ -154,16 +167,16 @@ class SharedAutonomyController:
         ``DiffusionPolicy.enable_jit``).
 
         Past ``eager``, the shapes the replans use (the evaluator's samples: the trigger's N, or
-        ``selection.intent_samples`` when the trigger draws none; the copilot's candidates) are traced
+        ``selection.intent_samples`` when the trigger draws none, and the alert's; the copilot's candidates) are traced
         now: the first handover is when a traced call's start-up cost would hurt. Models without jit support
         are left alone.
         """
         with torch_threads(self.config.runtime.threads):  # an onnxruntime session takes the decision's threads
-            intents = self.config.trigger.samples or self.selection.intent_samples
-            for model, batch in ((self.evaluator, intents), (self.copilot, self.selection.candidates)):
+            intents = {self.config.trigger.samples or self.selection.intent_samples, self._alert_samples()} - {0}
+            for model, batches in ((self.evaluator, intents), (self.copilot, {self.selection.candidates})):
                 if hasattr(model, "enable_jit"):
                     model.enable_jit(backend != "eager", onnx=backend == "onnx")
-                if hasattr(model, "warm_up_jit"):
+                for batch in batches if hasattr(model, "warm_up_jit") else ():
                     model.warm_up_jit(batch)
 
     # ------------------------------------------------------------------ state
@@ -171,6 +184,8 @@ class SharedAutonomyController:
         self.history.reset()
         self.trigger.reset()
         self.authority.reset()
+        self.alerts.reset()
+        self._alert_probability: float | None = None
         self._t = 0
         self._plan: np.ndarray | None = None
         self._plan_step = 0
@@ -249,6 +264,7 @@ class SharedAutonomyController:
             if self.trigger.needs_intent:
                 intent = self._sample_intent(a_h, self.config.trigger.samples)
             fire = self._assess(context, a_h, intent)
+            self._read_alert(context, a_h, intent)
         except Exception as e:  # a model failure must never stop the car safely being driven
             fallback = f"evaluator: {type(e).__name__}: {e}"
             fire = self.phase != "human"  # keep the current phase; do not trigger on a failure
@@ -268,6 +284,24 @@ class SharedAutonomyController:
             fallback = fallback or f"copilot: {type(e).__name__}: {e}"
             self._plan = None
         return triggered, fallback
+
+    def _alert_samples(self) -> int:
+        """Evaluator samples the alert draws per replan beyond the trigger's (0: it reads the trigger's or none)."""
+        alert = self.config.alert
+        return alert.samples if alert.enabled and alert.samples != self.config.trigger.samples else 0
+
+    def _read_alert(self, context: ReplanContext, a_h: np.ndarray, intent: torch.Tensor | None) -> None:
+        """While the human drives, the alert from this replan's samples (the trigger's when it drew as many)."""
+        alert = self.config.alert
+        if not alert.enabled or self.phase != "human":
+            self.alerts.reset()
+            self._alert_probability = None
+            return
+        if intent is None or len(intent) != alert.samples:
+            intent = self._sample_intent(a_h, alert.samples)
+        p, ttf = failure_forecast(intent, context, horizon=alert.horizon, depth=alert.depth)
+        self._alert_probability = round(p, 4)
+        self.alerts.update(p, ttf)
 
     def _sample_intent(self, a_h: np.ndarray, n: int) -> torch.Tensor:
         """``n`` human-intent plans of the evaluator (Eq. 1); the one closest to the command becomes the human plan."""
@@ -334,6 +368,8 @@ class SharedAutonomyController:
             plan_certificate=None if self._kept is None else self._kept.certificate,
             plan_rho=None if self._kept is None else self._kept.rho,
             fallback=fallback,
+            alert=None if self.alerts.alert is None else self.alerts.alert.to_dict(),
+            alert_probability=self._alert_probability,
         )
 
     def context(self) -> dict[str, Any]:

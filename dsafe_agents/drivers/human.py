@@ -21,7 +21,13 @@ Each factor is one field of :class:`HumanConfig`:
   it, so the swerve around it is short and sharp (or too late);
 * **abrupt swerves** (out-of-distribution behaviour): at a rate of
   ``swerve_rate`` per second a steering pulse of ``swerve_magnitude`` for
-  ``swerve_duration`` seconds, in a random direction.
+  ``swerve_duration`` seconds, in a random direction;
+* **answering alerts**: with ``alert_reaction`` set, a reaction time drawn
+  from that range (s) after the first alert the driver sees
+  (``info["assist"]["alert"]``, :mod:`dsafe_agents.alert`) the impairments
+  end for the rest of the drive: no more lapses or swerves, every obstacle
+  seen and avoided, the speed profile at most the expert's. Without an alert
+  the driver drives exactly as without the field.
 
 Every random draw comes from a generator seeded by the episode seed, so a
 (preset, seed) pair always drives the same way. :data:`PRESETS` holds the
@@ -32,6 +38,8 @@ Three presets are *persistent* impairments, which outlast any one intervention: 
 never sees the obstacles and follows the centre line (``PlanConfig.avoid_obstacles = False``),
 ``dozing`` dozes off for 1.5-3.5 s at a time with the command held and the steering drifting, and
 ``speeding`` drives every bend far too fast. No dataset or calibration of the project contains them.
+Each has a ``_responsive`` twin (:data:`RESPONSIVE`) that answers alerts after 0.5-1.5 s, the range the
+take-over literature reports for alerted drivers in urgent cases.
 """
 
 from __future__ import annotations
@@ -69,6 +77,8 @@ class HumanConfig:
         swerve_rate: abrupt swerves per second (>= 0).
         swerve_magnitude: steering added during a swerve (in (0, 2]).
         swerve_duration: seconds a swerve lasts (> 0).
+        alert_reaction: ``(min, max)`` seconds from the first alert to the end of the impairments, drawn
+            uniformly (0 <= min <= max); None: the driver ignores alerts.
         expert: the underlying path follower's configuration.
     """
 
@@ -86,6 +96,7 @@ class HumanConfig:
     swerve_rate: float = 0.0
     swerve_magnitude: float = 0.6
     swerve_duration: float = 0.4
+    alert_reaction: tuple[float, float] | None = None
     expert: ExpertConfig = field(default_factory=ExpertConfig)
 
     def __post_init__(self) -> None:
@@ -108,6 +119,12 @@ class HumanConfig:
             raise ValueError(
                 f"HumanConfig.lapse_duration must be (min, max) with 0 <= min <= max, got {self.lapse_duration!r}"
             )
+        if self.alert_reaction is not None:
+            self.alert_reaction = tuple(float(v) for v in self.alert_reaction)
+            lo, hi = self.alert_reaction if len(self.alert_reaction) == 2 else (-1.0, -2.0)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"HumanConfig.alert_reaction must be None or (min, max) seconds with "
+                                 f"0 <= min <= max, got {self.alert_reaction!r}")
         if not 0 <= self.prediction <= 1:
             raise ValueError(f"HumanConfig.prediction must be in [0, 1], got {self.prediction!r}")
         if not 0 <= self.late_obstacle_prob <= 1:
@@ -143,6 +160,9 @@ PRESETS: dict[str, HumanConfig] = {
     "speeding": HumanConfig(reaction_delay=1, steer_noise=0.02, speed_scale=1.6),
 }
 PERSISTENT = ("obstacle_blind", "dozing", "speeding")  # the presets whose impairment outlasts an intervention
+ALERT_REACTION = (0.5, 1.5)  # s: alerted drivers' take-over reaction times in urgent cases
+RESPONSIVE = tuple(f"{name}_responsive" for name in PERSISTENT)  # the persistent presets that answer alerts
+PRESETS.update({f"{name}_responsive": replace(PRESETS[name], alert_reaction=ALERT_REACTION) for name in PERSISTENT})
 
 
 def preset(name: str, **overrides: Any) -> HumanConfig:
@@ -196,6 +216,29 @@ class HumanDriver:
         self._step = 0
         self._prev_state = None
         self.events = [(0, f"late obstacle {i}") for i in self.late_obstacles]
+        # a generator of its own, so that a driver that is never alerted draws exactly what it would without the field
+        self._alert_rng = np.random.default_rng(None if seed is None else [int(seed), 0x414C54])  # "ALT"
+        self._attentive_at: int | None = None
+        self._speed_scale: float | None = cfg.speed_scale  # None once the driver is attentive
+
+    def _answer_alert(self, t: int, info: dict | None) -> bool:
+        """Whether the impairments have ended at step ``t``: a reaction time after the first alert seen."""
+        cfg = self.config
+        if cfg.alert_reaction is None:
+            return False
+        alert = ((info or {}).get("assist") or {}).get("alert")
+        if self._attentive_at is None and alert is not None:
+            self._attentive_at = t + int(round(self._alert_rng.uniform(*cfg.alert_reaction) / DT))
+            self.events.append((t, f"alerted, attentive from step {self._attentive_at}"))
+        if self._attentive_at is None or t < self._attentive_at:
+            return False
+        if self._speed_scale is not None:  # the first attentive step
+            attentive = replace(cfg.expert.plan, avoid_obstacles=True)
+            self.plan = Plan(self.map, attentive, react_distance=np.full(len(self.map.obstacles), np.inf))
+            self._speed_scale = None
+            self.late_obstacles = []
+        self._lapse_left = self._swerve_left = 0
+        return True
 
     def _predict(self, state: np.ndarray, steps: float) -> np.ndarray:
         """The driver's internal model: where the car will be ``steps`` ahead (constant velocity and turn rate)."""
@@ -216,17 +259,19 @@ class HumanDriver:
         rng = self.rng
         t = self._step
         self._step += 1
+        attentive = self._answer_alert(t, info)
         state = np.asarray(obs["state"], dtype=np.float64)
         seen = self._predict(state, cfg.reaction_delay * cfg.prediction)
-        steer, a_v, _ = self._expert.command(seen, self.plan, cfg.lookahead_scale, cfg.speed_scale)
+        speed_scale = min(cfg.speed_scale, 1.0) if attentive else cfg.speed_scale
+        steer, a_v, _ = self._expert.command(seen, self.plan, cfg.lookahead_scale, speed_scale)
         a = 1.0 / cfg.noise_tau * DT
         self._noise += -a * self._noise + cfg.steer_noise * np.sqrt(2 * a) * rng.standard_normal()
         self._queue.append(np.array([steer + self._noise, a_v]))
         decided = self._queue[0]
-        if self._lapse_left == 0 and rng.random() < cfg.lapse_rate * DT:
+        if self._lapse_left == 0 and rng.random() < cfg.lapse_rate * DT and not attentive:
             self._lapse_left = max(int(round(rng.uniform(*cfg.lapse_duration) / DT)), 1)
             self.events.append((t, f"lapse {self._lapse_left} steps"))
-        if self._swerve_left == 0 and rng.random() < cfg.swerve_rate * DT:
+        if self._swerve_left == 0 and rng.random() < cfg.swerve_rate * DT and not attentive:
             self._swerve_left = max(int(round(cfg.swerve_duration / DT)), 1)
             self._swerve_dir = float(rng.choice([-1.0, 1.0]))
             self.events.append((t, f"swerve {'right' if self._swerve_dir > 0 else 'left'}"))

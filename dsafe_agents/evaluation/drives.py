@@ -39,12 +39,14 @@ import numpy as np
 
 from dsafe_agents import configuration
 from dsafe_agents.controller import SharedAutonomyConfig
+from dsafe_agents.evaluation.alerts import alert_fields, alert_intervals, summarise_alerts
 from dsafe_agents.evaluation.drive_off import failed, witness
 from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
 from dsafe_env.kinematics import CONTROL_PERIOD
 
 DRIVERS = ("expert", "human:careful", "human:average", "human:novice", "human:distracted", "human:aggressive",
-           "human:obstacle_blind", "human:dozing", "human:speeding")
+           "human:obstacle_blind", "human:dozing", "human:speeding", "human:obstacle_blind_responsive",
+           "human:dozing_responsive", "human:speeding_responsive")
 REFERENCE = "expert"  # the driver whose progress alone a drive that needed help is held to
 LEAD_GOAL = 0.5  # s: a failure counts as announced in time when the first takeover is at least this early
 STALL_SPEED = 1.0  # world units/s: below this the car stands still
@@ -121,6 +123,7 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
     obs, info = env.reset(seed=seed)
     human.reset(env, seed=seed)
     failure, takeovers, speeds, held, poses = None, [], [], [], []
+    alerted, alert_p, rho = [], [], 0.0
     start = time.perf_counter()
     for t in range(config.max_steps):
         obs, _, term, trunc, info = env.step(human.act(obs, info))
@@ -130,6 +133,10 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
         held.append(assist is not None and assist["phase"] != "human")
         if assist is not None and assist["triggered"]:
             takeovers.append(t)
+        if assist is not None:
+            alert_p.append(assist.get("alert_probability"))
+            rho += assist["rho"] if assist["phase"] != "human" else 0.0
+            alerted.append(assist.get("alert") is not None)
         if failure is None and failed(info):
             failure = t
         if term or trunc or (stop_at_takeover and takeovers):
@@ -145,7 +152,8 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
             "failure_step": failure, "onset_step": onset, "progress": float(info["progress"]),
             "lap_complete": bool(info["lap_complete"]),
             "mean_speed": sum(speeds) / max(steps, 1), "takeovers": takeovers,
-            "copilot_steps": int(sum(held)), **after, "wall_s": wall_s}
+            "copilot_steps": int(sum(held)), "rho_steps": round(rho, 3), "alerts": alert_intervals(alerted),
+            "alert_probability": alert_p, **after, "wall_s": wall_s}
 
 
 def after_takeover(speeds: np.ndarray, held: np.ndarray, takeovers: list[int]) -> dict[str, Any]:
@@ -220,7 +228,8 @@ def join_runs(alone: dict[str, Any], assisted: dict[str, Any], *, reference: dic
         "stalls": assisted.get("stalls", 0), "stall_steps": assisted.get("stall_steps", 0),
         "avoidable_stalls": assisted.get("avoidable_stalls"),
         "handbacks": len(assisted.get("handbacks", ())), "retakes": assisted.get("retakes", 0),
-        "wall_s_assisted": assisted["wall_s"],
+        "wall_s_assisted": assisted["wall_s"], **alert_fields(alone, assisted),
+        "alert_probability": assisted.get("alert_probability", []),
     }
 
 
@@ -319,6 +328,22 @@ def after_takeover_table(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def alerts_table(records: list[dict[str, Any]]) -> str:
+    """The alert's table (:mod:`~dsafe_agents.evaluation.alerts`), per driver and in all."""
+    lines = ["| Driver | Alerted, fine drives ↓ | Cause ≥ 1 s ahead: alerted ≥ 1 s ahead ↑ | Alert lead, median (s) | "
+             "Prevented with no takeover ↑ | Takeovers with no alert ↓ | ρ-weighted share, fine drives ↓ |",
+             "|---|---|---|---|---|---|---|"]
+    for name, rs in _groups(records):
+        s = summarise_alerts(rs)
+        lead = "–" if s["alert_lead_median_s"] is None else f"{s['alert_lead_median_s']:.1f}"
+        share = "–" if s["rho_share_fine"] is None else f"{100 * s['rho_share_fine']:.1f} %"
+        lines.append(f"| {name} | {count_of(s['false_alerts'], s['fine'])} | "
+                     f"{count_of(s['early_alerts'], s['long_onsets'])} | {lead} | "
+                     f"{count_of(s['prevented_without_takeover'], s['needed'])} | "
+                     f"{count_of(s['emergencies'], s['takeovers'])} | {share} |")
+    return "\n".join(lines)
+
+
 def write_drives_report(out: Any, records: list[dict[str, Any]], config: DrivesConfig, wall_s: float) -> str:
     """Write ``drives.json``, ``drives.csv`` and ``drives.md`` (the primary table and the after-takeover table) into
     ``out``; returns both tables."""
@@ -328,7 +353,8 @@ def write_drives_report(out: Any, records: list[dict[str, Any]], config: DrivesC
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    table = (drives_table(records) + "\n\nAfter the takeover:\n\n" + after_takeover_table(records))
+    table = (drives_table(records) + "\n\nAfter the takeover:\n\n" + after_takeover_table(records)
+             + "\n\nAlerts:\n\n" + alerts_table(records))
     seeds = f"{config.seed}..{config.seed + config.episodes - 1}"
     header = (f"`dsafe benchmark` drives: {config.episodes} track seeds ({seeds}) per driver, {config.max_steps} "
               f"steps (10 Hz) each, every drive against the same driver alone; {wall_s / 60:.1f} min\n\n")
@@ -338,7 +364,8 @@ def write_drives_report(out: Any, records: list[dict[str, Any]], config: DrivesC
         tmp.replace(out / name)
     tmp = out / ".drives.csv.tmp"
     with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=sorted({k for r in records for k in r}))
+        w = csv.DictWriter(f, fieldnames=sorted({k for r in records for k in r} - {"alert_probability"}),
+                           extrasaction="ignore")  # the per-step probabilities stay in drives.json
         w.writeheader()
         w.writerows(records)
     tmp.replace(out / "drives.csv")

@@ -191,23 +191,33 @@ def plot_command_traces(traces: dict[str, dict[str, Any]], out_dir: Path, title:
 
 
 def caption_frame(frame: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-    """``frame`` with a caption strip on top: phase, ρ, the trigger's score, and the human's command beside the
-    executed one (``[steer, longitudinal]``), so that a viewer sees when and how control passed."""
+    """``frame`` with a caption strip on top: phase, ρ, the trigger's score, the alert (in amber while raised) and
+    the human's command beside the executed one (``[steer, longitudinal]``), so that a viewer sees when and how
+    control passed."""
     from PIL import Image, ImageDraw
 
     a = info["assist"]
     human, executed = np.asarray(info["human_action"]), np.asarray(info["executed_action"])
-    lines = (f"{a['phase']:8s}  rho {a['rho']:.2f}  score {a['risk']:.2f}",
+    lines = (f"{a['phase']:8s}  rho {a['rho']:.2f}  score {a['risk']:.2f}  {alert_text(a)}",
              f"human    steer {human[0]:+.2f}  long {human[1]:+.2f}",
              f"executed steer {executed[0]:+.2f}  long {executed[1]:+.2f}")
     strip = CAPTION_LINE_PX * len(lines) + 4
     image = Image.new("RGB", (frame.shape[1], frame.shape[0] + strip), (0, 0, 0))
     image.paste(Image.fromarray(np.ascontiguousarray(frame[..., :3])), (0, strip))
     draw = ImageDraw.Draw(image)
-    colour = (90, 160, 255) if a["active"] else (255, 255, 255)
+    colour = (90, 160, 255) if a["active"] else ALERT_COLOUR if a.get("alert") else (255, 255, 255)
     for i, text in enumerate(lines):
         draw.text((4, 2 + CAPTION_LINE_PX * i), text, fill=colour)
     return np.asarray(image)
+
+
+ALERT_COLOUR = (255, 176, 0)  # amber: the driver is warned
+
+
+def alert_text(assist: dict[str, Any]) -> str:
+    """The alert as a HUD line: ``ALERT 1.2 s (p 0.87)`` while one is raised, else ``""``."""
+    alert = assist.get("alert")
+    return "" if not alert else f"ALERT {alert['time_to_failure_s']:.1f} s (p {alert['probability']:.2f})"
 
 
 def write_gif(frames: list[np.ndarray], path: Path, fps: int = 10, max_side: int = 480) -> Path:
