@@ -8,10 +8,12 @@ of the env's own step (physics and rendering, which a real car does not spend) i
 Side by side, on the same seeds and interleaved episode by episode, one wrapper per variant (each the
 shipped config with the variant's overrides, then ``--set``):
 
-* ``shipped``: the shipped configuration (the recoverability trigger: no evaluator call while the human
-  drives; the U-Nets on onnxruntime; while ρ < 1 the handover's human plan from ``selection.intent_samples``
-  samples of the evaluator's 2-step student, ``models.evaluator=evaluator_student.pt``; the guidance's
-  rollout, adjoint and certificate as compiled loops);
+* ``shipped``: the shipped configuration (the recoverability trigger; while the human drives, the alert's
+  ``alert.samples`` evaluator samples; the U-Nets on onnxruntime; while ρ < 1 the handover's human plan from
+  ``selection.intent_samples`` samples of the evaluator's 2-step student, ``models.evaluator=evaluator_student.pt``;
+  the guidance's rollout, adjoint and certificate as compiled loops);
+* ``no_alert``: the shipped configuration without the alert (``alert.enabled=false``: no evaluator call while
+  the human drives);
 * ``teachers``: the teachers' 10-step path: the evaluator teacher on its 10-step chain, 15 samples for the
   human plan, the U-Nets on torch jit traces (``models.evaluator=evaluator.pt``, ``runtime.backend=jit``,
   ``selection.intent_samples=15``);
@@ -26,7 +28,7 @@ Printed per variant and phase: steps, median, p95 and max decision time and the 
 control period; then each variant's median and p95 over the shipped one's.
 
 Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--max-steps 80] [--takeover-at 20]
-[--variants shipped,teachers,torch_jit,risk_trigger,eager,paper_chain] [--set selection.candidates=4]``
+[--variants shipped,no_alert,teachers,torch_jit,risk_trigger,eager,paper_chain] [--set selection.candidates=4]``
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ PAPER_GUIDANCE = {**{f"guidance.{name}": value for name, value in asdict(Guidanc
 TEACHERS = {"models.evaluator": "evaluator.pt", "models.copilot": "copilot.pt"}
 VARIANTS: dict[str, dict[str, object]] = {
     SHIPPED: {},
+    "no_alert": {"alert.enabled": False},
     "teachers": {**TEACHERS, "runtime.backend": "jit", "selection.intent_samples": 15},
     "torch_jit": {"runtime.backend": "jit"},
     "risk_trigger": {"trigger.kind": "risk"},

@@ -39,8 +39,9 @@ class AlertConfig:
             the evaluator is sampled only when the trigger or the handover needs it).
         samples: evaluator plans drawn per replan, 1..1024.
         horizon: steps (0.1 s) of each plan that are read, at least 1 (an evaluator's shorter plans are read whole).
-        level: the failure probability at which the alert is raised, in (0, 1] (calibrated on drives that
-            never fail: ``dsafe benchmark``'s alert curve).
+        level: the failure probability at which the alert is raised, in (0, 1]. Calibrated on validation drives
+            (``dsafe benchmark --seed 50000 ...``, then ``python benchmarks/alert_curve.py RUN --hold H --budget
+            0.1``): with ``hold``, the level that alerts the most failures on at most 10 % of the fine drives.
         hold: replans in a row the probability must stay at or above ``level``, 1..100.
         depth: a plan counts as leaving the safe set once it is this far past its boundary, ``V <= -depth``
             (world units, 0..100): open-loop forecasts drift, and one that only grazes the boundary is no

@@ -60,9 +60,18 @@ def test_bad_alert_settings_are_refused_by_name(field, value):
         AlertConfig(**{field: value})
 
 
-def _wrapped(**alert):
+class NoisyEvaluator(ScriptedEvaluator):
+    """The scripted plans with a little noise from the generator it is given, as a diffusion model draws."""
+
+    def sample(self, obs_window, action_window=None, n=15, generator=None, *, sampler=None):
+        plans = super().sample(obs_window, action_window, n, generator, sampler=sampler)
+        return plans + 0.01 * torch.randn(plans.shape, generator=generator)
+
+
+def _wrapped(evaluator=None, **alert):
     config = SharedAutonomyConfig().override({"trigger.auto": False, **{f"alert.{k}": v for k, v in alert.items()}})
-    return SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), ScriptedEvaluator(steer=1.0, throttle=1.0, t_pred=30),
+    evaluator = evaluator or ScriptedEvaluator(steer=1.0, throttle=1.0, t_pred=30)
+    return SharedAutonomyWrapper(gym.make("DSafeCarRacing-v0"), evaluator,
                                  GaussianCopilot(torch.tensor([[0.0, 0.2]] * 15), s=0.2, K=10), BicycleModel(),
                                  config=config)
 
@@ -83,6 +92,22 @@ def test_the_wrapper_reports_the_alert_and_it_costs_the_driver_no_control():
     np.testing.assert_array_equal([i["executed_action"] for i in trace], np.float32([[0.0, 0.3]] * len(trace)))
     off = _drive(_wrapped(enabled=False))
     assert all(i["assist"]["alert"] is None and i["assist"]["alert_probability"] is None for i in off)
+
+
+def test_the_alert_draws_from_its_own_stream_so_the_copilot_drives_as_without_it():
+    def drive(**alert):
+        env = _wrapped(NoisyEvaluator(steer=1.0, throttle=1.0, t_pred=30), **alert)
+        env.reset(seed=0)
+        out = []
+        for t in range(16):
+            if t == 4:
+                env.request_takeover()
+            out.append(env.step(np.array([0.0, 0.3], np.float32))[4])
+        return out
+
+    watched, unwatched = drive(level=0.5, horizon=30, depth=0.0), drive(enabled=False)
+    assert any(i["assist"]["alert"] for i in watched) and any(i["assist"]["active"] for i in watched)
+    np.testing.assert_array_equal([i["executed_action"] for i in watched], [i["executed_action"] for i in unwatched])
 
 
 def test_alert_intervals_and_the_drive_level_scoring():
@@ -123,3 +148,13 @@ def test_the_alerts_table_counts_false_alerts_early_alerts_and_emergencies():
             "alert_lead_s": None, "rho_share": 0.0}
     row = next(line for line in alerts_table([failing, fine]).splitlines() if line.startswith("| human:dozing"))
     assert row == "| human:dozing | 1/1 (100 %) | 1/1 (100 %) | 1.5 | 0/1 (0 %) | 1/2 (50 %) | 0.0 % |"
+
+
+def test_the_calibrated_level_is_the_lowest_within_the_false_alert_budget():
+    from dsafe_agents.evaluation.alerts import calibrated_level
+
+    fine = [{"needed": False, "failure_alone": None, "first_takeover": None, "alert_probability": [p]}
+            for p in (0.3, 0.5, 0.7, 0.9)]
+    assert calibrated_level(fine, false_alert_budget=0.25) == pytest.approx(0.75)  # only the 0.9 drive is alerted
+    assert calibrated_level(fine, false_alert_budget=0.0) == pytest.approx(0.95)
+    assert calibrated_level([{**fine[0], "alert_probability": [1.0]}], false_alert_budget=0.0) is None

@@ -132,7 +132,9 @@ def _seeds(seed: int, episodes: int) -> str:
 def _run(args: argparse.Namespace, drives, cfg, models, figures) -> None:
     import time
 
+    from dsafe_agents.evaluation.alerts import alert_curve
     from dsafe_agents.evaluation.drives import run_drives, write_drives_report
+    from dsafe_agents.evaluation.plots import plot_alert_curve
 
     if drives is not None:
         print(f"drives: {', '.join(drives.drivers)} on {_seeds(drives.seed, drives.episodes)}, "
@@ -141,6 +143,10 @@ def _run(args: argparse.Namespace, drives, cfg, models, figures) -> None:
         records = run_drives(drives, models, sweep_options(args, "benchmark", "drives"))
         table = write_drives_report(args.out, records, drives, time.perf_counter() - t0)
         print("\nShared autonomy on whole drives, each against the same driver alone:\n" + table)
+        if figures:
+            alert = drives.assist.alert
+            points = alert_curve(records, hold=alert.hold)
+            plot_alert_curve(points, level=alert.level, path=args.out / "alert_curve.png")
     if cfg is not None:
         handovers(args, cfg, models, figures)
 

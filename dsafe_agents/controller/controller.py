@@ -52,6 +52,7 @@ from dsafe_env.validation import check_action
 
 BRAKE_STRAIGHT = np.array([0.0, -1.0], dtype=np.float32)
 SEED_STRIDE = 7919  # a prime: episode seed s and config seed c give the generator seed s + 7919 (c + 1)
+ALERT_STREAM = 104_729  # the alert's generator is seeded this far (a prime) from the decision's
 
 
 @dataclass(frozen=True)
@@ -136,6 +137,7 @@ class SharedAutonomyController:
         self.history = ObservationHistory([evaluator, copilot])
         self._recoveries = cfg.trigger.recovery.manoeuvres() if self.selection.recovery else None
         self._generator = torch.Generator()
+        self._alert_generator = torch.Generator()  # the alert's own draws leave the copilot's stream as it was
         self.fallbacks = 0
         self.place_networks(cfg.runtime.device)
         self.set_backend(cfg.runtime.backend)
@@ -206,7 +208,9 @@ class SharedAutonomyController:
             raise TypeError(f"certificate must be a safety certificate with value_torch(), got "
                             f"{type(certificate).__name__}")
         cfg = self.config
-        self._generator.manual_seed(cfg.seed if seed is None else int(seed) + SEED_STRIDE * (cfg.seed + 1))
+        generator_seed = cfg.seed if seed is None else int(seed) + SEED_STRIDE * (cfg.seed + 1)
+        self._generator.manual_seed(generator_seed)
+        self._alert_generator.manual_seed(generator_seed + ALERT_STREAM)
         self.certificate = certificate
         self._reset_state()
 
@@ -298,20 +302,24 @@ class SharedAutonomyController:
             self._alert_probability = None
             return
         if intent is None or len(intent) != alert.samples:
-            intent = self._sample_intent(a_h, alert.samples)
+            intent = self._draw_intent(alert.samples, self._alert_generator)
         p, ttf = failure_forecast(intent, context, horizon=alert.horizon, depth=alert.depth)
         self._alert_probability = round(p, 4)
         self.alerts.update(p, ttf)
 
     def _sample_intent(self, a_h: np.ndarray, n: int) -> torch.Tensor:
         """``n`` human-intent plans of the evaluator (Eq. 1); the one closest to the command becomes the human plan."""
+        plans = self._draw_intent(n, self._generator)
+        self._human_plan = human_reference(plans, a_h, self.config.selection)
+        return plans
+
+    def _draw_intent(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        """``n`` human-intent plans ``(n, t_pred, 2)`` of the evaluator on the current windows (Eq. 1)."""
         w, acts = self.history.window(self.evaluator, with_actions=True)
-        plans = self.evaluator.sample(w, acts, n=n, generator=self._generator,
-                                      sampler=self.samplers["evaluator"])
+        plans = self.evaluator.sample(w, acts, n=n, generator=generator, sampler=self.samplers["evaluator"])
         plans = torch.as_tensor(plans, dtype=torch.float32)
         if not torch.isfinite(plans).all():
             raise FloatingPointError("evaluator returned non-finite plans")
-        self._human_plan = human_reference(plans, a_h, self.config.selection)
         return plans
 
     def _assess(self, context: ReplanContext, a_h: np.ndarray, intent: torch.Tensor | None) -> bool:

@@ -27,7 +27,7 @@ from dsafe_env.kinematics import CONTROL_PERIOD
 
 EARLY = 1.0  # s: the lead an alert needs to count as early, and the onset a failure needs to be announceable so
 EMERGENCY_WINDOW = 3.0  # s: a takeover with no alert this long before it is an emergency
-CURVE_LEVELS = tuple(np.round(np.linspace(0.2, 1.0, 17), 3))  # the alert levels of the lead/false-alert curve
+CURVE_LEVELS = tuple(float(v) for v in np.round(np.linspace(0.2, 1.0, 17), 3))  # the levels of the alert curve
 
 
 def alert_intervals(active: list[bool]) -> list[list[int]]:
@@ -103,8 +103,10 @@ def alert_curve(records: list[dict[str, Any]], *, levels: tuple[float, ...] = CU
     alerted (``false_alerts``), the share of the failures whose cause began ``EARLY`` or more before them alerted
     ``EARLY`` ahead (``early_alerts``), the share of all failures alerted at all and their median lead.
 
-    ``records`` need ``alert_probability`` (drives-benchmark records).
+    ``records`` need ``alert_probability`` (drives-benchmark records); drives of drivers that answer alerts are left
+    out (their drives depend on the alert).
     """
+    records = [r for r in records if not r.get("answers_alerts")]
     fine = [r for r in records if not r["needed"]]
     needed = [r for r in records if r["needed"]]
     points = []
@@ -118,3 +120,22 @@ def alert_curve(records: list[dict[str, Any]], *, levels: tuple[float, ...] = CU
                        "early_alerts": early / max(long, 1), "alerted": len(leads) / max(len(needed), 1),
                        "lead_median_s": float(np.median(list(leads.values()))) if leads else None})
     return points
+
+
+def alert_curve_table(points: list[dict[str, Any]], *, level: float) -> str:
+    """:func:`alert_curve`'s points as a table, the row of the configured ``level`` in bold."""
+    lines = [f"| Alert level | Alerted, fine drives ↓ | Cause ≥ {EARLY:g} s ahead: alerted ≥ {EARLY:g} s ahead ↑ | "
+             "Failures alerted | Alert lead, median (s) |", "|---|---|---|---|---|"]
+    for p in points:
+        lead = "–" if p["lead_median_s"] is None else f"{p['lead_median_s']:.1f}"
+        mark = "**" if abs(p["level"] - level) < 1e-9 else ""
+        lines.append(f"| {mark}{p['level']:.2f}{mark} | {100 * p['false_alerts']:.0f} % | "
+                     f"{100 * p['early_alerts']:.0f} % | {100 * p['alerted']:.0f} % | {lead} |")
+    return "\n".join(lines)
+
+
+def calibrated_level(records: list[dict[str, Any]], *, false_alert_budget: float, hold: int = 1) -> float | None:
+    """The lowest level of ``CURVE_LEVELS`` whose alert, with ``hold``, raises on at most ``false_alert_budget`` of
+    the fine drives of ``records`` (validation drives; the alert's calibration); None when no level does."""
+    fits = [p["level"] for p in alert_curve(records, hold=hold) if p["false_alerts"] <= false_alert_budget + 1e-9]
+    return min(fits, default=None)

@@ -39,7 +39,13 @@ import numpy as np
 
 from dsafe_agents import configuration
 from dsafe_agents.controller import SharedAutonomyConfig
-from dsafe_agents.evaluation.alerts import alert_fields, alert_intervals, summarise_alerts
+from dsafe_agents.evaluation.alerts import (
+    alert_curve,
+    alert_curve_table,
+    alert_fields,
+    alert_intervals,
+    summarise_alerts,
+)
 from dsafe_agents.evaluation.drive_off import failed, witness
 from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
 from dsafe_env.kinematics import CONTROL_PERIOD
@@ -150,6 +156,7 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
                                     for t in after.pop("stall_starts"))
     return {"driver": driver, "seed": int(seed), "assisted": models is not None, "steps": steps,
             "failure_step": failure, "onset_step": onset, "progress": float(info["progress"]),
+            "answers_alerts": getattr(getattr(human, "config", None), "alert_reaction", None) is not None,
             "lap_complete": bool(info["lap_complete"]),
             "mean_speed": sum(speeds) / max(steps, 1), "takeovers": takeovers,
             "copilot_steps": int(sum(held)), "rho_steps": round(rho, 3), "alerts": alert_intervals(alerted),
@@ -228,7 +235,8 @@ def join_runs(alone: dict[str, Any], assisted: dict[str, Any], *, reference: dic
         "stalls": assisted.get("stalls", 0), "stall_steps": assisted.get("stall_steps", 0),
         "avoidable_stalls": assisted.get("avoidable_stalls"),
         "handbacks": len(assisted.get("handbacks", ())), "retakes": assisted.get("retakes", 0),
-        "wall_s_assisted": assisted["wall_s"], **alert_fields(alone, assisted),
+        "wall_s_assisted": assisted["wall_s"], "answers_alerts": assisted.get("answers_alerts", False),
+        **alert_fields(alone, assisted),
         "alert_probability": assisted.get("alert_probability", []),
     }
 
@@ -335,18 +343,16 @@ def alerts_table(records: list[dict[str, Any]]) -> str:
              "|---|---|---|---|---|---|---|"]
     for name, rs in _groups(records):
         s = summarise_alerts(rs)
-        lead = "–" if s["alert_lead_median_s"] is None else f"{s['alert_lead_median_s']:.1f}"
-        share = "–" if s["rho_share_fine"] is None else f"{100 * s['rho_share_fine']:.1f} %"
         lines.append(f"| {name} | {count_of(s['false_alerts'], s['fine'])} | "
-                     f"{count_of(s['early_alerts'], s['long_onsets'])} | {lead} | "
+                     f"{count_of(s['early_alerts'], s['long_onsets'])} | {_fmt(s['alert_lead_median_s'], '.1f')} | "
                      f"{count_of(s['prevented_without_takeover'], s['needed'])} | "
-                     f"{count_of(s['emergencies'], s['takeovers'])} | {share} |")
+                     f"{count_of(s['emergencies'], s['takeovers'])} | {_fmt(s['rho_share_fine'], '.1f', 100, ' %')} |")
     return "\n".join(lines)
 
 
 def write_drives_report(out: Any, records: list[dict[str, Any]], config: DrivesConfig, wall_s: float) -> str:
-    """Write ``drives.json``, ``drives.csv`` and ``drives.md`` (the primary table and the after-takeover table) into
-    ``out``; returns both tables."""
+    """Write ``drives.json``, ``drives.csv``, ``drives.md`` (the primary, after-takeover and alert tables) and
+    ``alert_curve.md`` (:func:`~dsafe_agents.evaluation.alerts.alert_curve`) into ``out``; returns the three tables."""
     import csv
     import json
     from pathlib import Path
@@ -358,7 +364,10 @@ def write_drives_report(out: Any, records: list[dict[str, Any]], config: DrivesC
     seeds = f"{config.seed}..{config.seed + config.episodes - 1}"
     header = (f"`dsafe benchmark` drives: {config.episodes} track seeds ({seeds}) per driver, {config.max_steps} "
               f"steps (10 Hz) each, every drive against the same driver alone; {wall_s / 60:.1f} min\n\n")
-    for name, text in (("drives.json", json.dumps(records, indent=1)), ("drives.md", header + table + "\n")):
+    alert = config.assist.alert
+    curve = alert_curve_table(alert_curve(records, hold=alert.hold), level=alert.level)
+    for name, text in (("drives.json", json.dumps(records, indent=1)), ("drives.md", header + table + "\n"),
+                       ("alert_curve.md", header + curve + "\n")):
         tmp = out / f".{name}.tmp"
         tmp.write_text(text)
         tmp.replace(out / name)

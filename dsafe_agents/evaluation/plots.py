@@ -1,5 +1,5 @@
-"""Figures of the handover benchmark: ρ sweeps (Fig. 4b, 5a), ρ_min trade-off (Fig. 5b), command traces
-(Fig. 10) and a handover episode as a GIF (Fig. 6, 9).
+"""Figures of the benchmark: ρ sweeps (Fig. 4b, 5a), ρ_min trade-off (Fig. 5b), command traces (Fig. 10), a
+handover episode as a GIF (Fig. 6, 9) and the alert's lead against its false alerts.
 
 The ρ sweep replans from the situations recorded at each trigger of the
 benchmark: for every ρ it runs partial diffusion from the recorded human
@@ -162,9 +162,9 @@ def plot_tradeoff(rows: list[dict[str, Any]], chosen: dict[str, Any] | None, out
 
 
 def plot_command_traces(traces: dict[str, dict[str, Any]], out_dir: Path, title: str) -> Path:
-    """Fig. 10: steering and longitudinal commands over the handover window, one line per method."""
+    """Fig. 10: steering and longitudinal commands and ρ around the handover window, one line per method."""
     plt = _plt()
-    fig, axes = plt.subplots(2, 1, figsize=(6, 4.5), sharex=True)
+    fig, (*axes, rho_ax) = plt.subplots(3, 1, figsize=(6, 6), sharex=True)
     colors = {"diffusion_safe": "tab:blue", "simple_blend": "tab:orange", "hard_switch": "tab:green",
               "no_guidance": "tab:purple"}
     for method, tr in traces.items():
@@ -174,6 +174,7 @@ def plot_command_traces(traces: dict[str, dict[str, Any]], out_dir: Path, title:
         t = (np.arange(lo, hi) - s) * 0.1
         for d, ax in enumerate(axes):
             ax.plot(t, ex[lo:hi, d], color=colors.get(method), label=method)
+        rho_ax.plot(t, np.asarray(tr["rho"])[lo:hi], color=colors.get(method))
         axes[0].axvline((e - s) * 0.1, color=colors.get(method), ls=":", lw=0.8)
     hum = np.asarray(next(iter(traces.values()))["human"])
     s, e = next(iter(traces.values()))["window"]
@@ -183,11 +184,36 @@ def plot_command_traces(traces: dict[str, dict[str, Any]], out_dir: Path, title:
         ax.axvline(0, color="k", lw=0.8)
     axes[0].set_ylabel("steering a_s")
     axes[1].set_ylabel("longitudinal a_v")
-    axes[1].set_xlabel("time from trigger (s); dotted: ρ reaches 1")
+    rho_ax.set_ylabel("ρ")
+    rho_ax.axvline(0, color="k", lw=0.8)
+    rho_ax.set_xlabel("time from trigger (s); dotted: ρ reaches 1")
     axes[0].legend(fontsize=7, loc="best")
     axes[0].set_title(title)
     fig.tight_layout()
     return _save(fig, out_dir / "command_traces.png")
+
+
+def plot_alert_curve(points: list[dict[str, Any]], *, level: float, path: Path) -> Path:
+    """Lead against false alerts as the alert level varies (:func:`~dsafe_agents.evaluation.alerts.alert_curve`):
+    the share of fine drives alerted on x, the share of the failures whose cause began 1 s or more before them
+    alerted 1 s ahead and the median lead on y, the configured ``level`` marked."""
+    plt = _plt()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.6))
+    x = [100 * p["false_alerts"] for p in points]
+    for ax, key, scale, label in ((left, "early_alerts", 100, "alerted ≥ 1 s ahead (% of causes ≥ 1 s ahead)"),
+                                  (right, "lead_median_s", 1, "alert lead, median (s)")):
+        y = [np.nan if p[key] is None else scale * p[key] for p in points]
+        ax.plot(x, y, "o-", ms=3)
+        shipped = [i for i, p in enumerate(points) if abs(p["level"] - level) < 1e-9]
+        for i in shipped:
+            ax.plot(x[i], y[i], "r*", ms=12, label=f"shipped level {level:g}")
+        ax.set_xlabel("fine drives alerted (%)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    left.legend(fontsize=8, loc="best")
+    fig.suptitle("The alert: lead against false alerts, one point per alert level", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
 
 
 def caption_frame(frame: np.ndarray, info: dict[str, Any]) -> np.ndarray:

@@ -29,6 +29,8 @@ from dsafe_agents.evaluation.benchmark import (
 from dsafe_agents.evaluation.sweeps import SweepOptions
 from dsafe_agents.policy import own_chain
 
+TRACED_METHODS = ("diffusion_safe", "hard_switch", "simple_blend")  # the methods of the command-trace figure
+
 
 def _atomic_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
@@ -115,22 +117,23 @@ def write_figures(out: Path, config: BenchmarkConfig, models: tuple[Any, Any, An
 
 def _command_traces(out: Path, config: BenchmarkConfig, models: tuple[Any, Any, Any],
                     records: list[dict[str, Any]]) -> list[Path]:
-    """Fig. 10's command traces of one handover both methods triggered on, and its GIF."""
+    """Fig. 10's command traces (steering, longitudinal, ρ) of one handover that each of ``TRACED_METHODS`` triggered
+    on, and diffusion_safe's GIF of it."""
     from dsafe_agents.evaluation import plots
 
     def triggered(method: str) -> set:
         return {(r["human"], r["seed"]) for r in records if r["method"] == method and r["triggered"]}
 
-    pairs = triggered("diffusion_safe") & triggered("simple_blend")
+    pairs = set.intersection(*(triggered(m) for m in TRACED_METHODS))
     if not pairs:
         return []
     human, seed = sorted(pairs)[0]
     traces, written = {}, []
-    for m in ("diffusion_safe", "simple_blend"):
+    for m in TRACED_METHODS:
         res = assisted_episode(m, human, seed, models, config, render=(m == "diffusion_safe"))
         rec = res["record"]
         traces[m] = {"executed": res["trace"]["executed"], "human": res["trace"]["human"],
-                     "window": (rec["trigger_step"], rec["window_end"])}
+                     "rho": res["trace"]["rho"], "window": (rec["trigger_step"], rec["window_end"])}
         if m == "diffusion_safe":
             s, e = rec["trigger_step"], rec["window_end"]
             written.append(plots.write_gif(res["frames"][max(0, s - 20): e + 25], out / "handover.gif"))
