@@ -296,58 +296,61 @@ def _groups(records: list[dict[str, Any]]) -> list[tuple[str, list[dict[str, Any
     return [*by_driver, ("**all**", records)]
 
 
+def _table(header: list[str], records: list[dict[str, Any]], cells: Any) -> str:
+    """A per-driver table: a ``Driver`` column and ``header``, one row per driver and one for all, each row's cells
+    ``cells(records of the group)``."""
+    lines = ["| " + " | ".join(["Driver", *header]) + " |", "|" + "---|" * (len(header) + 1)]
+    lines += ["| " + " | ".join([name, *cells(rs)]) + " |" for name, rs in _groups(records)]
+    return "\n".join(lines)
+
+
 def drives_table(records: list[dict[str, Any]]) -> str:
     """The primary table: every drive against the same driver alone on the same seed, per driver and in all.
 
     *Failure onset* is the median onset (module docstring) before the failures alone that have one, and in
     brackets how many of the failures alone have one.
     """
-    lines = ["| Driver | Drives | Fail alone | Prevented ↑ | Introduced ↓ | False takeovers ↓ | Copilot share, "
-             "fine drives ↓ | Announced ≥ 0.5 s ↑ | Lead, median (s) | Failure onset, median (s) | "
-             "Progress, fine drives ↑ |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for name, rs in _groups(records):
+    def cells(rs: list[dict[str, Any]]) -> list[str]:
         s = summarise(rs)
-        lines.append(f"| {name} | {s['drives']} | {s['needed']} | {count_of(s['prevented'], s['needed'])} | "
-                     f"{count_of(s['introduced'], s['drives'])} | {count_of(s['false_takeovers'], s['fine'])} | "
-                     f"{_fmt(s['copilot_share_fine'], '.1f', 100, ' %')} | "
-                     f"{count_of(s['announced_in_time'], s['needed'])} | {_fmt(s['lead_median_s'], '.1f')} | "
-                     f"{_onset(s)} | "
-                     f"{_fmt(s['progress_ratio_fine'], '.0f', 100, ' %')} |")
-    return "\n".join(lines)
+        return [str(s["drives"]), str(s["needed"]), count_of(s["prevented"], s["needed"]),
+                count_of(s["introduced"], s["drives"]), count_of(s["false_takeovers"], s["fine"]),
+                _fmt(s["copilot_share_fine"], ".1f", 100, " %"), count_of(s["announced_in_time"], s["needed"]),
+                _fmt(s["lead_median_s"], ".1f"), _onset(s), _fmt(s["progress_ratio_fine"], ".0f", 100, " %")]
+
+    header = ["Drives", "Fail alone", "Prevented ↑", "Introduced ↓", "False takeovers ↓",
+              "Copilot share, fine drives ↓", "Announced ≥ 0.5 s ↑", "Lead, median (s)",
+              "Failure onset, median (s)", "Progress, fine drives ↑"]
+    return _table(header, records, cells)
 
 
 def after_takeover_table(records: list[dict[str, Any]]) -> str:
     """What happens after a takeover, per driver and in all: the progress of the drives that needed help against
     the expert's on the same seed, the copilot's share of them, stalls, takeovers and re-takes."""
-    lines = [f"| Driver | Needed help | Progress, needed drives, of the {REFERENCE}'s ↑ | "
-             "Copilot share, needed drives ↓ | Drives with a stall ↓ | Stalled (s) ↓ | "
-             f"Stalls the {REFERENCE} drives off from ↓ | Takeovers per drive taken over | Hand-backs | "
-             f"Re-takes ≤ {RETAKE_TIME:g} s ↓ |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, rs in _groups(records):
+    def cells(rs: list[dict[str, Any]]) -> list[str]:
         s = summarise(rs)
-        lines.append(f"| {name} | {s['needed']} | {_fmt(s['progress_needed_vs_reference'], '.0f', 100, ' %')} | "
-                     f"{_fmt(s['copilot_share_needed'], '.1f', 100, ' %')} | "
-                     f"{count_of(s['stalled_drives'], s['drives'])} | "
-                     f"{s['stall_s']:.1f} | {count_of(s['avoidable_stalls'], s['stalls'])} | "
-                     f"{_fmt(s['takeovers_per_taken_drive'], '.1f')} | {s['handbacks']} | "
-                     f"{count_of(s['retakes'], s['handbacks'])} |")
-    return "\n".join(lines)
+        return [str(s["needed"]), _fmt(s["progress_needed_vs_reference"], ".0f", 100, " %"),
+                _fmt(s["copilot_share_needed"], ".1f", 100, " %"), count_of(s["stalled_drives"], s["drives"]),
+                f"{s['stall_s']:.1f}", count_of(s["avoidable_stalls"], s["stalls"]),
+                _fmt(s["takeovers_per_taken_drive"], ".1f"), str(s["handbacks"]),
+                count_of(s["retakes"], s["handbacks"])]
+
+    header = ["Needed help", f"Progress, needed drives, of the {REFERENCE}'s ↑", "Copilot share, needed drives ↓",
+              "Drives with a stall ↓", "Stalled (s) ↓", f"Stalls the {REFERENCE} drives off from ↓",
+              "Takeovers per drive taken over", "Hand-backs", f"Re-takes ≤ {RETAKE_TIME:g} s ↓"]
+    return _table(header, records, cells)
 
 
 def alerts_table(records: list[dict[str, Any]]) -> str:
     """The alert's table (:mod:`~dsafe_agents.evaluation.alerts`), per driver and in all."""
-    lines = ["| Driver | Alerted, fine drives ↓ | Cause ≥ 1 s ahead: alerted ≥ 1 s ahead ↑ | Alert lead, median (s) | "
-             "Prevented with no takeover ↑ | Takeovers with no alert ↓ | ρ-weighted share, fine drives ↓ |",
-             "|---|---|---|---|---|---|---|"]
-    for name, rs in _groups(records):
+    def cells(rs: list[dict[str, Any]]) -> list[str]:
         s = summarise_alerts(rs)
-        lines.append(f"| {name} | {count_of(s['false_alerts'], s['fine'])} | "
-                     f"{count_of(s['early_alerts'], s['long_onsets'])} | {_fmt(s['alert_lead_median_s'], '.1f')} | "
-                     f"{count_of(s['prevented_without_takeover'], s['needed'])} | "
-                     f"{count_of(s['emergencies'], s['takeovers'])} | {_fmt(s['rho_share_fine'], '.1f', 100, ' %')} |")
-    return "\n".join(lines)
+        return [count_of(s["false_alerts"], s["fine"]), count_of(s["early_alerts"], s["long_onsets"]),
+                _fmt(s["alert_lead_median_s"], ".1f"), count_of(s["prevented_without_takeover"], s["needed"]),
+                count_of(s["emergencies"], s["takeovers"]), _fmt(s["rho_share_fine"], ".1f", 100, " %")]
+
+    header = ["Alerted, fine drives ↓", "Cause ≥ 1 s ahead: alerted ≥ 1 s ahead ↑", "Alert lead, median (s)",
+              "Prevented with no takeover ↑", "Takeovers with no alert ↓", "ρ-weighted share, fine drives ↓"]
+    return _table(header, records, cells)
 
 
 def write_drives_report(out: Any, records: list[dict[str, Any]], config: DrivesConfig, wall_s: float) -> str:
