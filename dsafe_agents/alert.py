@@ -101,7 +101,12 @@ def failure_forecast(plans: torch.Tensor, context: ReplanContext, *, horizon: in
 
 
 class AlertMonitor:
-    """The alert's state over a drive: raised after ``hold`` replans in a row at or above ``level``."""
+    """The alert's state over a drive: raised after ``hold`` replans in a row at or above ``level``.
+
+    Attributes:
+        probability: the failure probability of the last replan (None: none read since the last reset).
+        alert: the raised alert (None: none).
+    """
 
     def __init__(self, config: AlertConfig) -> None:
         self.config = config
@@ -109,14 +114,22 @@ class AlertMonitor:
 
     def reset(self) -> None:
         self._run = 0
+        self.probability: float | None = None
         self.alert: Alert | None = None
 
+    def count(self, probability: float | None) -> bool:
+        """Count one replan's failure probability (None: not read, which breaks the run); whether the alert is
+        raised after it."""
+        above = probability is not None and probability >= self.config.level
+        self._run = self._run + 1 if above else 0
+        return self._run >= self.config.hold
+
     def update(self, probability: float, time_to_failure_s: float | None) -> Alert | None:
-        """The alert after one replan's forecast (``failure_forecast``'s pair); None when it is not raised."""
-        if probability >= self.config.level and time_to_failure_s is not None:
-            self._run += 1
-        else:
-            self._run = 0
-        raised = self._run >= self.config.hold
-        self.alert = Alert(round(probability, 4), round(time_to_failure_s, 2)) if raised else None
+        """The alert after one replan's forecast (``failure_forecast``'s pair); None when it is not raised.
+
+        A probability at or above ``level`` (> 0) has some plan leave, so ``time_to_failure_s`` is then a number.
+        """
+        self.probability = round(probability, 4)
+        raised = self.count(probability)
+        self.alert = Alert(self.probability, round(time_to_failure_s, 2)) if raised else None
         return self.alert

@@ -187,7 +187,6 @@ class SharedAutonomyController:
         self.trigger.reset()
         self.authority.reset()
         self.alerts.reset()
-        self._alert_probability: float | None = None
         self._t = 0
         self._plan: np.ndarray | None = None
         self._plan_step = 0
@@ -268,10 +267,15 @@ class SharedAutonomyController:
             if self.trigger.needs_intent:
                 intent = self._sample_intent(a_h, self.config.trigger.samples)
             fire = self._assess(context, a_h, intent)
-            self._read_alert(context, a_h, intent)
         except Exception as e:  # a model failure must never stop the car safely being driven
             fallback = f"evaluator: {type(e).__name__}: {e}"
             fire = self.phase != "human"  # keep the current phase; do not trigger on a failure
+        else:
+            try:  # the alert is the driver's: its failure leaves the trigger's verdict as it is
+                self._read_alert(context, intent)
+            except Exception as e:
+                self.alerts.reset()
+                fallback = f"alert: {type(e).__name__}: {e}"
         if self._takeover_requested:
             fire, self._takeover_requested = True, False
         triggered = self.authority.update(fire, self._risk)
@@ -294,18 +298,15 @@ class SharedAutonomyController:
         alert = self.config.alert
         return alert.samples if alert.enabled and alert.samples != self.config.trigger.samples else 0
 
-    def _read_alert(self, context: ReplanContext, a_h: np.ndarray, intent: torch.Tensor | None) -> None:
+    def _read_alert(self, context: ReplanContext, intent: torch.Tensor | None) -> None:
         """While the human drives, the alert from this replan's samples (the trigger's when it drew as many)."""
         alert = self.config.alert
         if not alert.enabled or self.phase != "human":
             self.alerts.reset()
-            self._alert_probability = None
             return
         if intent is None or len(intent) != alert.samples:
             intent = self._draw_intent(alert.samples, self._alert_generator)
-        p, ttf = failure_forecast(intent, context, horizon=alert.horizon, depth=alert.depth)
-        self._alert_probability = round(p, 4)
-        self.alerts.update(p, ttf)
+        self.alerts.update(*failure_forecast(intent, context, horizon=alert.horizon, depth=alert.depth))
 
     def _sample_intent(self, a_h: np.ndarray, n: int) -> torch.Tensor:
         """``n`` human-intent plans of the evaluator (Eq. 1); the one closest to the command becomes the human plan."""
@@ -377,7 +378,7 @@ class SharedAutonomyController:
             plan_rho=None if self._kept is None else self._kept.rho,
             fallback=fallback,
             alert=None if self.alerts.alert is None else self.alerts.alert.to_dict(),
-            alert_probability=self._alert_probability,
+            alert_probability=self.alerts.probability,
         )
 
     def context(self) -> dict[str, Any]:

@@ -114,23 +114,23 @@ class HumanConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"HumanConfig.{name} must be a non-negative number, got {v!r}")
-        lo, hi = self.lapse_duration if len(self.lapse_duration) == 2 else (-1.0, -2.0)
-        if not 0 <= lo <= hi:
-            raise ValueError(
-                f"HumanConfig.lapse_duration must be (min, max) with 0 <= min <= max, got {self.lapse_duration!r}"
-            )
+        _check_span("lapse_duration", self.lapse_duration)
         if self.alert_reaction is not None:
             self.alert_reaction = tuple(float(v) for v in self.alert_reaction)
-            lo, hi = self.alert_reaction if len(self.alert_reaction) == 2 else (-1.0, -2.0)
-            if not 0 <= lo <= hi:
-                raise ValueError(f"HumanConfig.alert_reaction must be None or (min, max) seconds with "
-                                 f"0 <= min <= max, got {self.alert_reaction!r}")
+            _check_span("alert_reaction", self.alert_reaction, "None or ")
         if not 0 <= self.prediction <= 1:
             raise ValueError(f"HumanConfig.prediction must be in [0, 1], got {self.prediction!r}")
         if not 0 <= self.late_obstacle_prob <= 1:
             raise ValueError(f"HumanConfig.late_obstacle_prob must be in [0, 1], got {self.late_obstacle_prob!r}")
         if not 0 < self.swerve_magnitude <= 2:
             raise ValueError(f"HumanConfig.swerve_magnitude must be in (0, 2], got {self.swerve_magnitude!r}")
+
+
+def _check_span(name: str, span: tuple[float, ...], allowed: str = "") -> None:
+    """ValueError unless ``span`` is ``(min, max)`` seconds with 0 <= min <= max."""
+    lo, hi = span if len(span) == 2 else (-1.0, -2.0)
+    if not 0 <= lo <= hi:
+        raise ValueError(f"HumanConfig.{name} must be {allowed}(min, max) with 0 <= min <= max, got {span!r}")
 
 
 PRESETS: dict[str, HumanConfig] = {
@@ -219,7 +219,7 @@ class HumanDriver:
         # a generator of its own, so that a driver that is never alerted draws exactly what it would without the field
         self._alert_rng = np.random.default_rng(None if seed is None else [int(seed), 0x414C54])  # "ALT"
         self._attentive_at: int | None = None
-        self._speed_scale: float | None = cfg.speed_scale  # None once the driver is attentive
+        self._attentive = False
 
     def _answer_alert(self, t: int, info: dict | None) -> bool:
         """Whether the impairments have ended at step ``t``: a reaction time after the first alert seen."""
@@ -232,10 +232,10 @@ class HumanDriver:
             self.events.append((t, f"alerted, attentive from step {self._attentive_at}"))
         if self._attentive_at is None or t < self._attentive_at:
             return False
-        if self._speed_scale is not None:  # the first attentive step
+        if not self._attentive:  # the first attentive step: every obstacle seen from afar and avoided
             attentive = replace(cfg.expert.plan, avoid_obstacles=True)
             self.plan = Plan(self.map, attentive, react_distance=np.full(len(self.map.obstacles), np.inf))
-            self._speed_scale = None
+            self._attentive = True
             self.late_obstacles = []
         self._lapse_left = self._swerve_left = 0
         return True

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from dsafe_agents.alert import AlertConfig, AlertMonitor
 from dsafe_env.kinematics import CONTROL_PERIOD
 
 EARLY = 1.0  # s: the lead an alert needs to count as early, and the onset a failure needs to be announceable so
@@ -74,20 +75,18 @@ def summarise_alerts(records: list[dict[str, Any]]) -> dict[str, Any]:
         "fine": len(fine), "needed": len(needed), "false_alerts": sum(r.get("false_alert", False) for r in fine),
         "early_alerts": early, "long_onsets": long, "alert_lead_median_s": float(np.median(leads)) if leads else None,
         "prevented_without_takeover": sum(r.get("prevented_without_takeover", False) for r in needed),
-        "takeovers": sum(r["takeovers"] for r in records), "emergencies": sum(r.get("emergencies", 0) for r in records),
+        "takeovers": sum(r.get("takeovers", 0) for r in records),
+        "emergencies": sum(r.get("emergencies", 0) for r in records),
         "rho_share_fine": float(np.mean([r.get("rho_share", 0.0) for r in fine])) if fine else None,
     }
 
 
 def first_reaching(probabilities: list[float | None], level: float, hold: int, until: int | None) -> int | None:
-    """The first step at which ``probabilities`` (per step, None: not computed) have been at or above ``level`` on
-    ``hold`` steps in a row, before step ``until`` (None: the whole drive); None when they never are."""
-    run = 0
-    for t, p in enumerate(probabilities[:until]):
-        run = run + 1 if p is not None and p >= level else 0
-        if run >= hold:
-            return t
-    return None
+    """The first step at which ``probabilities`` (per step, None: not computed) raise the alert at ``level`` with
+    ``hold`` (:class:`~dsafe_agents.alert.AlertMonitor`), before step ``until`` (None: the whole drive); None when
+    they never do."""
+    monitor = AlertMonitor(AlertConfig(level=level, hold=hold))
+    return next((t for t, p in enumerate(probabilities[:until]) if monitor.count(p)), None)
 
 
 def _first_alert(record: dict[str, Any], level: float, hold: int) -> int | None:
@@ -107,18 +106,18 @@ def alert_curve(records: list[dict[str, Any]], *, levels: tuple[float, ...] = CU
     out (their drives depend on the alert).
     """
     records = [r for r in records if not r.get("answers_alerts")]
-    fine = [r for r in records if not r["needed"]]
-    needed = [r for r in records if r["needed"]]
     points = []
     for level in levels:
-        firsts = {id(r): _first_alert(r, float(level), hold) for r in records}
-        leads = {id(r): (r["failure_alone"] - firsts[id(r)]) * CONTROL_PERIOD for r in needed
-                 if firsts[id(r)] is not None}
-        early, long = early_alerts([{**r, "alert_lead_s": leads.get(id(r))} for r in needed])
-        points.append({"level": float(level),
-                       "false_alerts": sum(firsts[id(r)] is not None for r in fine) / max(len(fine), 1),
-                       "early_alerts": early / max(long, 1), "alerted": len(leads) / max(len(needed), 1),
-                       "lead_median_s": float(np.median(list(leads.values()))) if leads else None})
+        replayed = []
+        for r in records:
+            t = _first_alert(r, float(level), hold)
+            lead = None if t is None or not r["needed"] else (r["failure_alone"] - t) * CONTROL_PERIOD
+            replayed.append({**r, "alert_lead_s": lead, "false_alert": not r["needed"] and t is not None})
+        s = summarise_alerts(replayed)
+        alerted = sum(r["alert_lead_s"] is not None for r in replayed)
+        points.append({"level": float(level), "false_alerts": s["false_alerts"] / max(s["fine"], 1),
+                       "early_alerts": s["early_alerts"] / max(s["long_onsets"], 1),
+                       "alerted": alerted / max(s["needed"], 1), "lead_median_s": s["alert_lead_median_s"]})
     return points
 
 

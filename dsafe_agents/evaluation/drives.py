@@ -39,6 +39,7 @@ import numpy as np
 
 from dsafe_agents import configuration
 from dsafe_agents.controller import SharedAutonomyConfig
+from dsafe_agents.drivers.human import PERSISTENT, RESPONSIVE
 from dsafe_agents.evaluation.alerts import (
     alert_curve,
     alert_curve_table,
@@ -51,8 +52,7 @@ from dsafe_agents.evaluation.sweeps import SweepOptions, run_sweep
 from dsafe_env.kinematics import CONTROL_PERIOD
 
 DRIVERS = ("expert", "human:careful", "human:average", "human:novice", "human:distracted", "human:aggressive",
-           "human:obstacle_blind", "human:dozing", "human:speeding", "human:obstacle_blind_responsive",
-           "human:dozing_responsive", "human:speeding_responsive")
+           *(f"human:{name}" for name in (*PERSISTENT, *RESPONSIVE)))
 REFERENCE = "expert"  # the driver whose progress alone a drive that needed help is held to
 LEAD_GOAL = 0.5  # s: a failure counts as announced in time when the first takeover is at least this early
 STALL_SPEED = 1.0  # world units/s: below this the car stands still
