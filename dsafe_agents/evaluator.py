@@ -22,11 +22,14 @@ class EvaluatorConfig(PolicyConfig):
         t_obs: observation / past-action window (paper: 20).
         t_pred: predicted human-intent horizon (paper: 30).
         use_action_history: condition on A^H_t (paper: yes; Table I "w/o action" sets False).
+        obs_step_dim: each step's features through a shared 32-wide layer before the window's MLP (Table I
+            "flat window" sets 0, the paper's MLP over the flattened window).
     """
 
     t_obs: int = 20
     t_pred: int = 30
     use_action_history: bool = True
+    obs_step_dim: int = 32
 
 
 class Evaluator(DiffusionPolicy):

@@ -91,6 +91,8 @@ class PolicyConfig(WindowFeatures):
         num_diffusion_steps: K (paper: 50).
         cond_dim: size of the conditioning vector C from the observation encoder.
         obs_hidden: hidden width of the observation-encoder MLP.
+        obs_step_dim: width of the layer the observation encoder applies to each step before the MLP (0: none, the
+            window flattened as it is; :class:`~dsafe_agents.models.obs_encoder.ObservationEncoder`).
         clip_sample: clamp the final plan to the training action range ([-1, 1] normalised).
         unet: the 1-D U-Net's architecture.
         distilled_steps: None for a model trained by ε-prediction (any chain samples it); for a few-step student
@@ -108,6 +110,7 @@ class PolicyConfig(WindowFeatures):
     num_diffusion_steps: int = 50
     cond_dim: int = 128
     obs_hidden: int = 256
+    obs_step_dim: int = 0
     clip_sample: bool = True
     unet: UNetConfig = field(default_factory=UNetConfig)
     distilled_steps: int | None = None
@@ -117,6 +120,9 @@ class PolicyConfig(WindowFeatures):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        v = self.obs_step_dim
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ValueError(f"obs_step_dim must be an integer >= 0, got {v!r}")
         d = self.distilled_steps
         if d is not None and (isinstance(d, bool) or not isinstance(d, int) or not 1 <= d <= MAX_STEPS):
             raise ValueError(f"distilled_steps must be None or an integer in 1..{MAX_STEPS}, got {d!r}")
@@ -127,6 +133,13 @@ class PolicyConfig(WindowFeatures):
         d = asdict(self)
         d["unet"]["channels"] = list(d["unet"]["channels"])
         return d
+
+    # what a checkpoint written before a field existed was trained with
+    BEFORE_FIELD: ClassVar[dict[str, Any]] = {"obs_step_dim": 0}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]):
+        return super().from_dict({**cls.BEFORE_FIELD, **d})
 
 
 def own_chain(model: Any) -> Sampler | None:
@@ -232,7 +245,8 @@ class DiffusionPolicy(nn.Module):
         if not isinstance(cfg, self.CONFIG_CLS):
             raise ValueError(f"{type(self).__name__} needs a {self.CONFIG_CLS.__name__}, got {type(cfg).__name__}")
         self.schedule = CosineSchedule(cfg.num_diffusion_steps)
-        self.obs_encoder = ObservationEncoder(cfg.t_obs, cfg.feature_dim, cfg.cond_dim, cfg.obs_hidden)
+        self.obs_encoder = ObservationEncoder(cfg.t_obs, cfg.feature_dim, cfg.cond_dim, cfg.obs_hidden,
+                                              step_dim=cfg.obs_step_dim)
         self.unet = ConditionalUnet1D(ACTION_DIM, cfg.cond_dim, cfg.unet)
         if encoder is not None and encoder.config.latent_dim != cfg.latent_dim:
             raise ValueError(f"encoder latent_dim {encoder.config.latent_dim} != config latent_dim {cfg.latent_dim}")

@@ -120,6 +120,27 @@ def test_save_load_round_trips_samples(tmp_path, evaluator, copilot):
     assert isinstance(load_policy(pc), Copilot) and isinstance(load_policy(p), Evaluator)
 
 
+def test_the_evaluators_per_step_layer_and_checkpoints_from_before_it(tmp_path, copilot):
+    assert EvaluatorConfig().obs_step_dim == 32 and CopilotConfig().obs_step_dim == 0
+    with pytest.raises(ValueError, match="obs_step_dim must be an integer >= 0, got -1"):
+        EvaluatorConfig(obs_step_dim=-1)
+    stepped = Evaluator(EvaluatorConfig(t_obs=6, t_pred=9, **SMALL, obs_step_dim=4))
+    flat = Evaluator(EvaluatorConfig(t_obs=6, t_pred=9, **SMALL, obs_step_dim=0))
+    # each step's 16 features → 4 through one layer shared by the 6 steps, then the MLP over 6 × 4
+    assert stepped.obs_encoder.net[0].in_features == 6 * 4 and flat.obs_encoder.net[0].in_features == 6 * 16
+    assert stepped.sample(window(6), n=2).shape == (2, 9, 2)
+    # a checkpoint whose config has no obs_step_dim was written before the field: a flat window
+    p = copilot.save(tmp_path / "co.pt")
+    raw = torch.load(p, weights_only=True)
+    del raw["config"]["obs_step_dim"]
+    save_checkpoint(raw, tmp_path / "old.pt")
+    old = Copilot.load(tmp_path / "old.pt")
+    assert old.config.obs_step_dim == 0 and old.obs_encoder.step is None
+    w = window(4, actions=False)
+    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    assert torch.equal(old.sample(w, n=2, generator=g()), copilot.sample(w, n=2, generator=g()))
+
+
 def test_bad_checkpoints_name_the_file(tmp_path, evaluator, copilot):
     p = evaluator.save(tmp_path / "ev.pt")
     with pytest.raises(ValueError, match=r"ev\.pt.*'evaluator'.*expected 'copilot'"):

@@ -37,6 +37,10 @@ def test_quick_pipeline_builds_every_stage_and_resumes(tmp_path, capsys):
     assert manifest["stages"]["train encoder"]["argv"][:2] == ["train", "encoder"]  # each stage's command line
     assert "| diffusion_safe |" in manifest["metrics"]["table_iii"]
     assert manifest["stages"]["distil evaluator student"]["argv"][:2] == ["train", "student"]
+    # the evaluator ends on its best validation weights, the copilot on its last
+    assert "--keep-best" in manifest["stages"]["train evaluator"]["argv"]
+    assert "--keep-best" not in manifest["stages"]["train copilot"]["argv"]
+    assert json.loads((out / "evaluator" / "metrics.json").read_text())["best_step"] > 0
     assert manifest["stages"]["drives benchmark"]["argv"][manifest["stages"]["drives benchmark"]["argv"].index(
         "--evaluator") + 1].endswith("evaluator_student/student.pt")  # the benchmarks run the shipped choice
     for path in ("encoder/encoder.pt", "copilot/copilot.pt", "evaluator/evaluator.pt", "bicycle.json",

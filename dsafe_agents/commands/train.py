@@ -117,6 +117,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--no-vision", action="store_true", help="ablation: no visual latent z")
         if kind == "evaluator":
             p.add_argument("--no-action-history", action="store_true", help="ablation: no past human actions")
+        p.add_argument("--obs-step-dim", type=int, default=_default(ccls, "obs_step_dim"),
+                       help="width of the observation encoder's per-step layer, 0 for none")
         p.add_argument("--channels", type=int, nargs="+", default=list(_default(PolicyJob, "channels")),
                        help="U-Net channels per level")
         add_backbone_arguments(p)  # --model diffusion|lstm_gmm|bet
@@ -178,7 +180,8 @@ def _run_policy(args: argparse.Namespace) -> int:
             role=args.model, data=args.data, encoder=args.encoder, t_obs=args.t_obs, t_pred=args.t_pred,
             use_position=not args.no_position, use_vision=not args.no_vision,
             use_action_history=(not args.no_action_history) if args.model == "evaluator" else None,
-            channels=tuple(args.channels), backbone=args.backbone, num_modes=args.num_modes, num_bins=args.num_bins,
+            obs_step_dim=args.obs_step_dim, channels=tuple(args.channels), backbone=args.backbone,
+            num_modes=args.num_modes, num_bins=args.num_bins,
             latent_cache=args.latent_cache, **_run_settings(args))
     except ValueError as e:
         raise usage_error("train", e) from e

@@ -101,6 +101,9 @@ BENCH_HUMANS = ("distracted", "aggressive", "novice")
 FORCED_LEAD = 0.4  # s: the handover-under-imminent-danger table hands over this long before the unassisted failure
 COPILOT_SEED, EVAL_SEED = 1000, 2000  # first collection seeds of the datasets (plus the pipeline's seed)
 RECOVERY_SEED = 5000  # first track seed of D_copilot's recoveries from off-nominal starts (plus the pipeline's seed)
+# roles trained to the EMA weights of their lowest validation loss: the evaluator's (from step ~4000 of 8000 on D_eval,
+# its validation loss rises again)
+KEEP_BEST = ("evaluator",)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -296,15 +299,15 @@ def _model_stages(config: PipelineConfig, paths: RunPaths) -> list[Stage]:
         _recovery_surrogate_stage(config, paths),
     ]
     for role, loader in (("copilot", Copilot.load), ("evaluator", Evaluator.load)):
-        ckpt, data = paths.policy(role), paths.data_of(role)
+        ckpt, data, best = paths.policy(role), paths.data_of(role), role in KEEP_BEST
         job = PolicyJob(role=role, data=data, encoder=enc, out=ckpt.parent, latent_cache=cache,
                         train=TrainConfig(**{**POLICY_TRAINING, "steps": size.policy_steps, "seed": s,
-                                             "progress": False, "device": config.device}))
+                                             "keep_best": best, "progress": False, "device": config.device}))
         stages.append(Stage(f"train {role}", lambda c=ckpt, ld=loader: loads(c, ld),
                             lambda j=job: train_policy_job(j),
                             ["train", role, "--data", str(data), "--encoder", str(enc), "--out", str(ckpt.parent),
                              "--train-steps", str(size.policy_steps), "--seed", str(s), "--latent-cache", str(cache),
-                             "--device", config.device, "--no-progress"]))
+                             *(["--keep-best"] if best else []), "--device", config.device, "--no-progress"]))
     stages.append(_student_stage(config, paths, "evaluator", Evaluator.load))
     return stages
 

@@ -137,6 +137,7 @@ class PolicyJob(TrainingJob):
         t_obs / t_pred: observation window and plan horizon (None: the role's, 20/30 and 10/15).
         use_position / use_vision: ablation switches (drop the position p from the state / the latent z).
         use_action_history: condition on past human actions (None: the role's; the copilot never does).
+        obs_step_dim: the observation encoder's per-step layer width, 0 for none (None: the role's).
         channels: U-Net channels per level (diffusion).
         backbone: ``"diffusion"``, ``"lstm_gmm"`` or ``"bet"``.
         num_modes / num_bins: LSTM-GMM mixture components / BET k-means action bins.
@@ -152,6 +153,7 @@ class PolicyJob(TrainingJob):
     use_position: bool = True
     use_vision: bool = True
     use_action_history: bool | None = None
+    obs_step_dim: int | None = None
     channels: tuple[int, ...] = (32, 64)
     backbone: str = "diffusion"
     num_modes: int = 5
@@ -274,7 +276,8 @@ def _policy_config(job: PolicyJob, encoder: Any) -> Any:
     from dsafe_agents.diffusion import UNetConfig
 
     _, ccls = _roles()[job.role]
-    given = {"t_obs": job.t_obs, "t_pred": job.t_pred, "use_action_history": job.use_action_history}
+    given = {"t_obs": job.t_obs, "t_pred": job.t_pred, "use_action_history": job.use_action_history,
+             "obs_step_dim": job.obs_step_dim}
     return ccls(use_position=job.use_position, use_vision=job.use_vision,
                 latent_dim=encoder.config.latent_dim if encoder else 128, unet=UNetConfig(channels=job.channels),
                 **{k: v for k, v in given.items() if v is not None})
