@@ -11,8 +11,9 @@ import torch  # noqa: E402
 TINY_UNET = {"channels": (8, 16), "n_groups": 4}
 
 
-def centerline_store(path, *, episodes: int, max_steps: int):
-    """A demonstration store at ``path`` of ``episodes`` drives of the centreline driver (seeds 0..), with images."""
+def centerline_store(path, *, episodes: int, max_steps: int, seed: int = 0):
+    """A demonstration store at ``path`` of ``episodes`` drives of the centreline driver (seeds ``seed``..), with
+    images."""
     import gymnasium as gym
 
     import dsafe_env  # noqa: F401
@@ -23,8 +24,8 @@ def centerline_store(path, *, episodes: int, max_steps: int):
     env = gym.make("DSafeCarRacing-v0")
     w = DemoWriter.open(path, "DSafeCarRacing-v0", {})
     d, s = w.driver_index("centerline", {}), w.collection_index({"test": 1})
-    for seed in range(episodes):
-        w.append(run_episode(env, CenterlineDriver(), seed, record=True, max_steps=max_steps), d, s)
+    for ep_seed in range(seed, seed + episodes):
+        w.append(run_episode(env, CenterlineDriver(), ep_seed, record=True, max_steps=max_steps), d, s)
     env.close()
     return path
 

@@ -161,3 +161,26 @@ def test_ablate_and_eval_end_to_end(tiny_store, tmp_path, capsys, usage_error):
     assert "store not found" in usage_error(["ablate", "--out", bad, "--eval-data", str(tmp_path / "no.zarr"),
                                              "--copilot-data", str(tiny_store)])
     assert not (tmp_path / "bad").exists()
+
+
+def test_ablate_measures_evaluators_on_every_episode_of_a_test_store(tiny_store, tmp_path):
+    from conftest import centerline_store
+
+    from dsafe_agents.cli import main
+
+    test = centerline_store(tmp_path / "test.zarr", episodes=2, max_steps=60, seed=500)
+    out = tmp_path / "abl"
+    missing = tmp_path / "none.zarr"
+    base = ["ablate", "--out", str(out), "--eval-data", str(tiny_store), "--copilot-data", str(missing),
+            "--train-steps", "2", "--batch-size", "8", "--encoder-steps", "2", "--encoder-images", "40",
+            "--eval-windows", "4", "--tables", "4", "--no-progress"]
+    # Table IV reads no expert store, so a missing one is no error; a missing test store is
+    with pytest.raises(SystemExit):
+        main([*base, "--test-data", str(missing)])
+    assert main([*base, "--test-data", str(test)]) == 0
+    ours = json.loads((out / "records" / "evaluator_diffusion_default.json").read_text())
+    assert ours["episodes"] == [0, 1] and ours["tracks"] == 2  # every test episode, none of the training store's
+    assert json.loads((out / "ablate.json").read_text())["config"]["test_data"] == str(test)
+    md = (out / "tables.md").read_text()
+    held = f"| Held command | {ours['hold_last_action_ADE']:.2f} | {ours['hold_last_action_AOE']:.2f} | 0 |"
+    assert held in md and md.index("| BET |") < md.index(held)

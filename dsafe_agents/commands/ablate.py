@@ -2,15 +2,15 @@
 
 ``dsafe ablate --out runs/ablate_quick --budget quick`` trains, with one budget for every
 variant: the visual encoder; the evaluator variants of Table I (default 20/30, w/o position,
-w/o action, w/o vision, observation 15/25, prediction 25/35) on ``--eval-data``; the copilot
+w/o action, w/o vision, a flat window, observation 15/25, prediction 25/35) on ``--eval-data``; the copilot
 variants of Table II (default 10/15, w/o position, w/o vision, observation 5/15, prediction
 10/20) on ``--copilot-data``; and LSTM-GMM and BET in both roles (Tables IV, V), all as the
 jobs of ``dsafe train`` (so the same data, horizons, split, optimiser and seed). Then it
 measures each with ``dsafe_agents/evaluation/component_metrics.py`` (evaluators: minADE-K / minAOE-K
-on the held-out episodes of ``--eval-data``; copilots: F1 / collision / off-road by simulator
-execution on ``--tracks`` tracks of ``--eval-data`` × ``--trials``), and writes one JSON record per
-variant under ``OUT/records/``, ``OUT/tables.md`` (the four Markdown tables) and ``OUT/ablate.json``
-(config, budget, wall times). Finished stages are reused when the command is run again
+on the held-out episodes of ``--eval-data``, or on every episode of ``--test-data``; copilots: F1 /
+collision / off-road by simulator execution on ``--tracks`` tracks of ``--eval-data`` × ``--trials``),
+and writes one JSON record per variant under ``OUT/records/``, ``OUT/tables.md`` (the four Markdown
+tables) and ``OUT/ablate.json`` (config, budget, wall times). Finished stages are reused when the command is run again
 (``dsafe_agents/evaluation/ablation.py``). ``--workers N`` (``--backend processes|ray``) trains and
 measures N checkpoints at once, after the shared encoder.
 """
@@ -36,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-data", type=Path, default=AblationConfig.eval_data, help="human store (evaluator)")
     parser.add_argument("--copilot-data", type=Path, default=AblationConfig.copilot_data,
                         help="expert store (copilot)")
+    parser.add_argument("--test-data", type=Path, default=None,
+                        help="store whose every episode gives evaluator test windows (default: the held-out episodes "
+                             "of --eval-data)")
     parser.add_argument("--tables", nargs="+", choices=TABLES, default=list(TABLES), help="which tables")
     parser.add_argument("--no-guided", action="store_true",
                         help="copilot tables with unguided diffusion plans only (without it: guided, and the default "
@@ -59,10 +62,11 @@ def run(args: argparse.Namespace) -> int:
         config = AblationConfig(
             out=args.out, budget=args.budget,
             overrides={k: getattr(args, k) for k in OVERRIDES if getattr(args, k) is not None},
-            eval_data=args.eval_data, copilot_data=args.copilot_data, tables=tuple(args.tables),
+            eval_data=args.eval_data, copilot_data=args.copilot_data, test_data=args.test_data,
+            tables=tuple(args.tables),
             guided=not args.no_guided, dynamics=args.dynamics, fit_dynamics=args.fit_dynamics, seed=args.seed,
             progress=not args.no_progress)
-        for p in (config.eval_data, config.copilot_data):
+        for p in config.stores:
             if not p.exists():
                 raise ValueError(f"store not found: {p}")
     except ValueError as e:

@@ -97,7 +97,7 @@ class Variant:
 
     name: str
     label: str
-    switches: dict[str, bool]
+    switches: dict[str, Any]
     t_obs: int
     t_pred: int
 
@@ -107,6 +107,7 @@ EVALUATOR_VARIANTS = (
     Variant("no_position", "w/o position", {"use_position": False}, 20, 30),
     Variant("no_action", "w/o action", {"use_action_history": False}, 20, 30),
     Variant("no_vision", "w/o vis.", {"use_vision": False}, 20, 30),
+    Variant("flat_window", "flat window", {"obs_step_dim": 0}, 20, 30),
     Variant("obs15", "Abl. Obs 1", {}, 15, 30),
     Variant("obs25", "Abl. Obs 2", {}, 25, 30),
     Variant("pred25", "Abl. Pred 1", {}, 20, 25),
@@ -134,6 +135,8 @@ class AblationConfig:
         budget: name of the budget preset in :data:`BUDGETS`.
         overrides: budget fields of :data:`OVERRIDES` replaced in the preset (e.g. ``{"steps": 3000}``).
         eval_data / copilot_data: the human store (evaluators, copilot trials) and the expert store (copilots).
+        test_data: a store of drives no model trains on whose every episode gives evaluator test windows (Tables
+            I, IV; e.g. other drivers and seeds); None: the held-out episodes of ``eval_data``.
         tables: which of :data:`TABLES` to make.
         guided: copilot tables with safety-guided plans (and the default copilot also unguided); False: unguided.
         dynamics: bicycle-model JSON of F_hat for rollouts, the certificate check and guidance
@@ -149,6 +152,7 @@ class AblationConfig:
     overrides: dict[str, int] = field(default_factory=dict)
     eval_data: Path = Path("data/eval.zarr")
     copilot_data: Path = Path("data/copilot.zarr")
+    test_data: Path | None = None
     tables: tuple[str, ...] = TABLES
     guided: bool = True
     dynamics: Path | None = None
@@ -160,6 +164,8 @@ class AblationConfig:
     def __post_init__(self) -> None:
         for name in ("out", "eval_data", "copilot_data"):
             object.__setattr__(self, name, Path(getattr(self, name)))
+        if self.test_data is not None:
+            object.__setattr__(self, "test_data", Path(self.test_data))
         object.__setattr__(self, "tables", tuple(self.tables))
         if self.budget not in BUDGETS:
             raise ValueError(f"budget must be one of {sorted(BUDGETS)}, got {self.budget!r}")
@@ -170,6 +176,17 @@ class AblationConfig:
         if bad or not self.tables:
             raise ValueError(f"tables must be some of {TABLES}, got {self.tables!r}")
         self.resolved_budget()  # a bad override is refused here, by name
+
+    @property
+    def training_stores(self) -> tuple[Path, ...]:
+        """The stores the chosen tables train on: the human store, and the expert store for Tables II and V."""
+        copilot = (self.copilot_data,) if {"2", "5"} & set(self.tables) else ()
+        return tuple(dict.fromkeys((self.eval_data, *copilot)))
+
+    @property
+    def stores(self) -> tuple[Path, ...]:
+        """Every store the chosen tables read: :attr:`training_stores` and ``test_data``."""
+        return tuple(dict.fromkeys((*self.training_stores, *([] if self.test_data is None else [self.test_data]))))
 
     def resolved_budget(self) -> AblationBudget:
         """The preset with the overrides applied."""
@@ -182,8 +199,9 @@ class AblationConfig:
         for k in OVERRIDES:
             if k in self.overrides:
                 argv += [override_flag(k), str(self.overrides[k])]
-        argv += ["--eval-data", str(self.eval_data), "--copilot-data", str(self.copilot_data), "--tables",
-                 *self.tables, "--seed", str(self.seed)]
+        argv += ["--eval-data", str(self.eval_data), "--copilot-data", str(self.copilot_data)]
+        argv += [] if self.test_data is None else ["--test-data", str(self.test_data)]
+        argv += ["--tables", *self.tables, "--seed", str(self.seed)]
         if self.fit_dynamics:
             argv.append("--fit-dynamics")
         elif self.dynamics:
@@ -200,7 +218,8 @@ class AblationConfig:
             (str(self.dynamics) if self.dynamics else "BicycleModel.default()")
         return {"command": self.command(), "budget_name": self.budget, "budget": asdict(self.resolved_budget()),
                 "tables": list(self.tables), "guided": self.guided, "seed": self.seed,
-                "eval_data": str(self.eval_data), "copilot_data": str(self.copilot_data), "dynamics": dynamics,
+                "eval_data": str(self.eval_data), "copilot_data": str(self.copilot_data),
+                "test_data": None if self.test_data is None else str(self.test_data), "dynamics": dynamics,
                 "trial_guidance": asdict(TRIAL_GUIDANCE),
                 "torch_threads": self.threads, "torch": torch.__version__,
                 "machine": platform.processor() or platform.machine()}
@@ -247,7 +266,7 @@ class _Runner:
             train = self._train_config(steps=self.b.encoder_steps, batch_size=min(ENCODER_MAX_BATCH,
                                                                                  self.b.batch_size),
                                        lr=ENCODER_TRAINING["lr"])
-            train_encoder_job(EncoderJob(data=(self.c.eval_data, self.c.copilot_data), out=path.parent,
+            train_encoder_job(EncoderJob(data=self.c.training_stores, out=path.parent,
                                          max_images=self.b.encoder_images, train=train))
             self.walls["train/encoder"] = time.perf_counter() - t0
         return path
@@ -285,14 +304,15 @@ class _Runner:
         if rec_path.is_file():
             return json.loads(rec_path.read_text())
         model = load_policy(ckpt, role)
-        root = open_store(self.c.eval_data)
+        test = self.c.test_data if role == "evaluator" and self.c.test_data is not None else None
+        root = open_store(test or self.c.eval_data)
         t0 = time.perf_counter()
         torch.manual_seed(self.c.seed)
         common = {"seed": self.c.seed, "latent_cache": self.cache, "dynamics": self.dynamics,
                   "progress": self.c.progress}
         if role == "evaluator":
-            m = evaluator_metrics(model, self.c.eval_data, root, windows=self.b.eval_windows,
-                                  samples=self.b.samples, episodes="val", **common)
+            m = evaluator_metrics(model, test or self.c.eval_data, root, windows=self.b.eval_windows,
+                                  samples=self.b.samples, episodes="val" if test is None else "all", **common)
         else:
             m = copilot_trials(model, self.c.eval_data, root, tracks=self.b.tracks, trials=self.b.trials,
                                guided=guided, guidance=TRIAL_GUIDANCE, **common)
@@ -375,6 +395,10 @@ def _baseline_tables(recs: dict[str, dict], guided: bool) -> list[str]:
             r = recs.get(f"evaluator_{key}")
             if r:
                 out.append(_evaluator_row(label, None, r))
+        ours = recs.get("evaluator_diffusion_default")
+        if ours:  # the constant-command extrapolation, on the same windows and surrogate
+            out.append(f"| Held command | {_pm(ours['hold_last_action_ADE'])} | {_pm(ours['hold_last_action_AOE'])} "
+                       "| 0 |")
         out.append("")
     if any(k.startswith("copilot_") and "diffusion" not in k for k in recs):
         out += ["**Table V: copilot, diffusion against the baselines** (10/15; baselines sample plainly, they have "
@@ -475,7 +499,7 @@ def _warm_latent_cache(r: _Runner) -> None:
     from dsafe_agents.training.data import store_latents
 
     encoder = VisualAutoencoder.load(r.encoder())
-    for store in dict.fromkeys((r.c.eval_data, r.c.copilot_data)):
+    for store in r.c.stores:
         store_latents(encoder, open_store(store), store, r.cache, r.c.progress)
 
 
@@ -498,7 +522,7 @@ def run_ablation(config: AblationConfig, *, executor: Any = "local") -> dict[str
 
     from dsafe_agents.executors import as_executor, run_jobs
 
-    for p in (config.eval_data, config.copilot_data):
+    for p in config.stores:
         if not p.exists():
             raise FileNotFoundError(f"store not found: {p}")
     executor = as_executor(executor)
