@@ -58,6 +58,8 @@ def test_run_drives_joins_both_runs_of_every_drive(tiny_models, tmp_path):
     assert [(r["driver"], r["seed"]) for r in records] == [("expert", 100_000), ("human:aggressive", 100_000)]
     table = write_drives_report(tmp_path, records, cfg, 1.0)
     assert json.loads((tmp_path / "drives.json").read_text()) == records and "| expert | 1 |" in table
+    assert "Steering jumps > 0.5 outside emergencies (all)" in table
+    assert all(0 <= r["steer_jumps_emergency"] <= r["steer_jumps"] for r in records)
     with pytest.raises(ValueError, match="unknown driver"):
         DrivesConfig(drivers=("nobody",))
 
@@ -75,6 +77,25 @@ def test_stalls_hand_backs_and_re_takes_are_counted_from_the_steps():
     assert out["handbacks"] == [25, 30] and out["retakes"] == 1  # taken again 0.3 s after the first hand-back
     unheld = after_takeover(np.zeros(20), np.zeros(20, dtype=bool), takeovers=[])
     assert unheld == {"stalls": 0, "stall_steps": 0, "stall_starts": [], "handbacks": [], "retakes": 0}  # alone: none
+
+
+def test_steering_jumps_count_the_copilots_and_excuse_emergency_holds():
+    import numpy as np
+
+    from dsafe_agents.evaluation.drives import steering_jumps
+
+    steer = np.zeros(60)
+    steer[2] = 0.9  # the driver's own jump, the copilot not holding the car: not counted
+    steer[6:9] = [-0.8, 0.0, 0.4]  # two jumps (0 → -0.8 → 0) in a hold from step 5; 0 → 0.4 is within 0.5
+    steer[46:49] = [0.7, 0.0, -0.3]  # two jumps in a hold from step 45
+    held = np.zeros(60, dtype=bool)
+    held[5:10] = True
+    held[45:48] = True
+    # an alert was up just before the first takeover; none in the 3 s before the second: its hold is excused
+    out = steering_jumps(steer, held, takeovers=[5, 45], alerts=[[0, 4]])
+    assert out == {"steer_jumps": 4, "steer_jumps_emergency": 2}
+    assert steering_jumps(steer, held, [5, 45], [])["steer_jumps_emergency"] == 4  # both emergencies
+    assert steering_jumps(steer, np.zeros(60, dtype=bool), [], []) == {"steer_jumps": 0, "steer_jumps_emergency": 0}
 
 
 def test_drives_that_needed_help_are_held_to_the_experts_progress():

@@ -37,7 +37,9 @@ def alert_intervals(active: list[bool]) -> list[list[int]]:
     return [[int(a), int(b)] for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
-def _announced(takeover: int, intervals: list[list[int]]) -> bool:
+def announced(takeover: int, intervals: list[list[int]]) -> bool:
+    """Whether an alert (``intervals``, ``[first, last]`` steps) was up within ``EMERGENCY_WINDOW`` before the
+    takeover step: a takeover that was not is a shield emergency."""
     window = int(round(EMERGENCY_WINDOW / CONTROL_PERIOD))
     return any(start <= takeover and end >= takeover - window for start, end in intervals)
 
@@ -52,7 +54,7 @@ def alert_fields(alone: dict[str, Any], assisted: dict[str, Any]) -> dict[str, A
     return {
         "alerted": bool(intervals), "alert_lead_s": lead,
         "false_alert": f_alone is None and bool(intervals),
-        "emergencies": sum(not _announced(t, intervals) for t in takeovers),
+        "emergencies": sum(not announced(t, intervals) for t in takeovers),
         "prevented_without_takeover": f_alone is not None and assisted["failure_step"] is None and not takeovers,
         "rho_share": assisted.get("rho_steps", 0.0) / max(assisted["steps"], 1),
     }

@@ -22,7 +22,10 @@ shared-autonomy controller. A *failure* is the first step at which the car leave
   copilot holds it), *hand-backs* (authority back to the human) and *re-takes* (a takeover within
   ``RETAKE_TIME`` of a hand-back). A stall is *avoidable* when the ``REFERENCE`` driver, put at a standstill where
   it began, drives off without failing (:func:`~dsafe_agents.evaluation.drive_off.witness`); the others are
-  where the road ahead is blocked for a car without reverse.
+  where the road ahead is blocked for a car without reverse;
+* *steering jumps*: steps at which the executed steering changed by more than ``STEER_STEP`` while the copilot
+  held some authority, and how many of them fell in a hold that began with a shield emergency (a takeover no
+  alert announced, :func:`~dsafe_agents.evaluation.alerts.announced`).
 
 Until the first takeover an assisted drive is the drive alone, step for step (the same actions on the
 same deterministic simulator), so a takeover on a drive that never needed one is a *false takeover*.
@@ -45,6 +48,7 @@ from dsafe_agents.evaluation.alerts import (
     alert_curve_table,
     alert_fields,
     alert_intervals,
+    announced,
     summarise_alerts,
 )
 from dsafe_agents.evaluation.drive_off import failed, witness
@@ -58,6 +62,7 @@ LEAD_GOAL = 0.5  # s: a failure counts as announced in time when the first takeo
 STALL_SPEED = 1.0  # world units/s: below this the car stands still
 STALL_TIME = 1.0  # s: standing still this long while the copilot holds the car is a stall
 RETAKE_TIME = 1.0  # s: a takeover this soon after a hand-back is a re-take
+STEER_STEP = 0.5  # executed steering may change by at most this per step (0.1 s), except in shield emergencies
 ONSET_EVENTS = ("lapse", "swerve")  # the first word of the driver's events that can begin a failure
 ONSET_WINDOW = 3.0  # s: an event that started longer than this before a failure is not its onset
 
@@ -128,11 +133,13 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
     human = make_driver(driver)
     obs, info = env.reset(seed=seed)
     human.reset(env, seed=seed)
-    failure, takeovers, speeds, held, poses = None, [], [], [], []
+    failure, takeovers, speeds, held, poses, steer = None, [], [], [], [], []
     alerted, alert_p, rho = [], [], 0.0
     start = time.perf_counter()
     for t in range(config.max_steps):
-        obs, _, term, trunc, info = env.step(human.act(obs, info))
+        action = human.act(obs, info)
+        obs, _, term, trunc, info = env.step(action)
+        steer.append(float(np.asarray(info.get("executed_action", action))[0]))
         speeds.append(float(info["speed"]))
         poses.append(env.unwrapped.car_state()[:3])
         assist = info.get("assist")
@@ -152,6 +159,7 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
     steps = len(speeds)
     onset = None if failure is None else failure_onset(failure, list(getattr(human, "events", ())))
     after = after_takeover(np.array(speeds), np.array(held, dtype=bool), takeovers)
+    alerts = alert_intervals(alerted)
     after["avoidable_stalls"] = sum(witness(REFERENCE, seed, poses[t], env_kwargs=config.env_kwargs)["witnessed"]
                                     for t in after.pop("stall_starts"))
     return {"driver": driver, "seed": int(seed), "assisted": models is not None, "steps": steps,
@@ -159,8 +167,9 @@ def drive(driver: str, seed: int, config: DrivesConfig, models: tuple[Any, Any, 
             "answers_alerts": getattr(getattr(human, "config", None), "alert_reaction", None) is not None,
             "lap_complete": bool(info["lap_complete"]),
             "mean_speed": sum(speeds) / max(steps, 1), "takeovers": takeovers,
-            "copilot_steps": int(sum(held)), "rho_steps": round(rho, 3), "alerts": alert_intervals(alerted),
-            "alert_probability": alert_p, **after, "wall_s": wall_s}
+            "copilot_steps": int(sum(held)), "rho_steps": round(rho, 3), "alerts": alerts,
+            "alert_probability": alert_p, **after,
+            **steering_jumps(np.array(steer), np.array(held, dtype=bool), takeovers, alerts), "wall_s": wall_s}
 
 
 def after_takeover(speeds: np.ndarray, held: np.ndarray, takeovers: list[int]) -> dict[str, Any]:
@@ -181,6 +190,27 @@ def after_takeover(speeds: np.ndarray, held: np.ndarray, takeovers: list[int]) -
     retakes = sum(any(h <= t <= h + window for t in takeovers) for h in handbacks)
     return {"stalls": int(len(long_runs)), "stall_steps": int(long_runs.sum()),
             "stall_starts": [int(t) for t in edges[::2][is_long]], "handbacks": handbacks, "retakes": int(retakes)}
+
+
+def steering_jumps(steer: np.ndarray, held: np.ndarray, takeovers: list[int], alerts: list[list[int]],
+                   ) -> dict[str, int]:
+    """The steering jumps of one drive (module docstring) from its executed steering and whether the copilot held the
+    car at each step, its takeover steps and its alert intervals.
+
+    Returns ``steer_jumps`` (steps whose steering differs from the step before by more than ``STEER_STEP``, the
+    copilot holding the car at one of the two) and ``steer_jumps_emergency`` (those from an emergency takeover to the
+    hand-back that ends its hold).
+    """
+    n = len(steer)
+    if n < 2:
+        return {"steer_jumps": 0, "steer_jumps_emergency": 0}
+    jumps = np.flatnonzero((np.abs(np.diff(steer)) > STEER_STEP + 1e-9) & (held[1:] | held[:-1])) + 1
+    emergency = np.zeros(n, dtype=bool)
+    for t in takeovers:
+        if not announced(t, alerts):
+            back = np.flatnonzero(~held[t + 1:])
+            emergency[t:(t + 2 + int(back[0])) if len(back) else n] = True
+    return {"steer_jumps": int(len(jumps)), "steer_jumps_emergency": int(emergency[jumps].sum())}
 
 
 def drive_job(job: tuple[str, int, DrivesConfig, bool, bool], models: tuple[Any, Any, Any]) -> dict[str, Any]:
@@ -235,6 +265,8 @@ def join_runs(alone: dict[str, Any], assisted: dict[str, Any], *, reference: dic
         "stalls": assisted.get("stalls", 0), "stall_steps": assisted.get("stall_steps", 0),
         "avoidable_stalls": assisted.get("avoidable_stalls"),
         "handbacks": len(assisted.get("handbacks", ())), "retakes": assisted.get("retakes", 0),
+        "steer_jumps": assisted.get("steer_jumps", 0),
+        "steer_jumps_emergency": assisted.get("steer_jumps_emergency", 0),
         "wall_s_assisted": assisted["wall_s"], "answers_alerts": assisted.get("answers_alerts", False),
         **alert_fields(alone, assisted),
         "alert_probability": assisted.get("alert_probability", []),
@@ -268,6 +300,8 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
         "stall_s": CONTROL_PERIOD * sum(r.get("stall_steps", 0) for r in records),
         "taken_drives": len(taken), "takeovers_per_taken_drive": _mean(taken),
         "handbacks": sum(r.get("handbacks", 0) for r in records), "retakes": sum(r.get("retakes", 0) for r in records),
+        "steer_jumps": sum(r.get("steer_jumps", 0) for r in records),
+        "steer_jumps_emergency": sum(r.get("steer_jumps_emergency", 0) for r in records),
     }
 
 
@@ -325,18 +359,20 @@ def drives_table(records: list[dict[str, Any]]) -> str:
 
 def after_takeover_table(records: list[dict[str, Any]]) -> str:
     """What happens after a takeover, per driver and in all: the progress of the drives that needed help against
-    the expert's on the same seed, the copilot's share of them, stalls, takeovers and re-takes."""
+    the expert's on the same seed, the copilot's share of them, stalls, takeovers, re-takes and steering jumps."""
     def cells(rs: list[dict[str, Any]]) -> list[str]:
         s = summarise(rs)
         return [str(s["needed"]), _fmt(s["progress_needed_vs_reference"], ".0f", 100, " %"),
                 _fmt(s["copilot_share_needed"], ".1f", 100, " %"), count_of(s["stalled_drives"], s["drives"]),
                 f"{s['stall_s']:.1f}", count_of(s["avoidable_stalls"], s["stalls"]),
                 _fmt(s["takeovers_per_taken_drive"], ".1f"), str(s["handbacks"]),
-                count_of(s["retakes"], s["handbacks"])]
+                count_of(s["retakes"], s["handbacks"]),
+                f"{s['steer_jumps'] - s['steer_jumps_emergency']} ({s['steer_jumps']})"]
 
     header = ["Needed help", f"Progress, needed drives, of the {REFERENCE}'s ↑", "Copilot share, needed drives ↓",
               "Drives with a stall ↓", "Stalled (s) ↓", f"Stalls the {REFERENCE} drives off from ↓",
-              "Takeovers per drive taken over", "Hand-backs", f"Re-takes ≤ {RETAKE_TIME:g} s ↓"]
+              "Takeovers per drive taken over", "Hand-backs", f"Re-takes ≤ {RETAKE_TIME:g} s ↓",
+              f"Steering jumps > {STEER_STEP:g} outside emergencies (all) ↓"]
     return _table(header, records, cells)
 
 
