@@ -114,6 +114,8 @@ class PolicyConfig(WindowFeatures):
     clip_sample: bool = True
     unet: UNetConfig = field(default_factory=UNetConfig)
     distilled_steps: int | None = None
+    # what a checkpoint written before a field existed was trained with
+    BEFORE_FIELD: ClassVar[dict[str, Any]] = {"obs_step_dim": 0}
 
     def __post_init__(self) -> None:
         for name in ("t_obs", "t_pred", "latent_dim", "num_diffusion_steps", "cond_dim", "obs_hidden"):
@@ -133,9 +135,6 @@ class PolicyConfig(WindowFeatures):
         d = asdict(self)
         d["unet"]["channels"] = list(d["unet"]["channels"])
         return d
-
-    # what a checkpoint written before a field existed was trained with
-    BEFORE_FIELD: ClassVar[dict[str, Any]] = {"obs_step_dim": 0}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]):

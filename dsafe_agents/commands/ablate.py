@@ -10,8 +10,8 @@ measures each with ``dsafe_agents/evaluation/component_metrics.py`` (evaluators:
 on the held-out episodes of ``--eval-data``, or on every episode of ``--test-data``; copilots: F1 /
 collision / off-road by simulator execution on ``--tracks`` tracks of ``--eval-data`` × ``--trials``),
 and writes one JSON record per variant under ``OUT/records/``, ``OUT/tables.md`` (the four Markdown
-tables) and ``OUT/ablate.json`` (config, budget, wall times). Finished stages are reused when the command is run again
-(``dsafe_agents/evaluation/ablation.py``). ``--workers N`` (``--backend processes|ray``) trains and
+tables) and ``OUT/ablate.json`` (config, budget, wall times). Finished stages are reused when the command
+is run again (``dsafe_agents/evaluation/ablation.py``). ``--workers N`` (``--backend processes|ray``) trains and
 measures N checkpoints at once, after the shared encoder.
 """
 

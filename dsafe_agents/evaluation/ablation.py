@@ -179,14 +179,16 @@ class AblationConfig:
 
     @property
     def training_stores(self) -> tuple[Path, ...]:
-        """The stores the chosen tables train on: the human store, and the expert store for Tables II and V."""
-        copilot = (self.copilot_data,) if {"2", "5"} & set(self.tables) else ()
+        """The stores the run trains on: the human store, and the expert store for Tables II and V or
+        ``fit_dynamics``."""
+        copilot = (self.copilot_data,) if self.fit_dynamics or {"2", "5"} & set(self.tables) else ()
         return tuple(dict.fromkeys((self.eval_data, *copilot)))
 
     @property
     def stores(self) -> tuple[Path, ...]:
-        """Every store the chosen tables read: :attr:`training_stores` and ``test_data``."""
-        return tuple(dict.fromkeys((*self.training_stores, *([] if self.test_data is None else [self.test_data]))))
+        """Every store the run reads: :attr:`training_stores` and ``test_data``."""
+        test = () if self.test_data is None else (self.test_data,)
+        return tuple(dict.fromkeys((*self.training_stores, *test)))
 
     def resolved_budget(self) -> AblationBudget:
         """The preset with the overrides applied."""
@@ -246,7 +248,7 @@ class _Runner:
         path = self.out / "bicycle_fitted.json"
         if not path.is_file():
             t0 = time.perf_counter()
-            fit_surrogate_job(SurrogateJob(data=(self.c.eval_data, self.c.copilot_data), out=path,
+            fit_surrogate_job(SurrogateJob(data=self.c.training_stores, out=path,
                                            fit=FitConfig(seed=self.c.seed), progress=self.c.progress))
             self.walls["fit-dynamics"] = time.perf_counter() - t0
         return path
@@ -304,7 +306,7 @@ class _Runner:
         if rec_path.is_file():
             return json.loads(rec_path.read_text())
         model = load_policy(ckpt, role)
-        test = self.c.test_data if role == "evaluator" and self.c.test_data is not None else None
+        test = self.c.test_data if role == "evaluator" else None
         root = open_store(test or self.c.eval_data)
         t0 = time.perf_counter()
         torch.manual_seed(self.c.seed)
