@@ -17,6 +17,7 @@ shipped config with the variant's overrides, then ``--set``):
 * ``teachers``: the teachers' 10-step path: the evaluator teacher on its 10-step chain, 15 samples for the
   human plan, the U-Nets on torch jit traces (``models.evaluator=evaluator.pt``, ``runtime.backend=jit``,
   ``selection.intent_samples=15``);
+* ``free_steering``: plans and recovery manoeuvres whose steering may jump (``trigger.recovery.steer_rate=null``);
 * ``torch_jit``: the shipped configuration with the U-Nets on their torch jit traces (``runtime.backend=jit``);
 * ``risk_trigger``: the paper's risk trigger on the shipped models (``trigger.kind=risk``: 15 evaluator
   samples at every replan);
@@ -28,7 +29,8 @@ Printed per variant and phase: steps, median, p95 and max decision time and the 
 control period; then each variant's median and p95 over the shipped one's.
 
 Usage: ``python benchmarks/wrapper_step.py [--episodes 3] [--max-steps 80] [--takeover-at 20]
-[--variants shipped,no_alert,teachers,torch_jit,risk_trigger,eager,paper_chain] [--set selection.candidates=4]``
+[--variants shipped,no_alert,free_steering,teachers,torch_jit,risk_trigger,eager,paper_chain]
+[--set selection.candidates=4]``
 """
 
 from __future__ import annotations
@@ -63,6 +65,7 @@ TEACHERS = {"models.evaluator": "evaluator.pt", "models.copilot": "copilot.pt"}
 VARIANTS: dict[str, dict[str, object]] = {
     SHIPPED: {},
     "no_alert": {"alert.enabled": False},
+    "free_steering": {"trigger.recovery.steer_rate": None},
     "teachers": {**TEACHERS, "runtime.backend": "jit", "selection.intent_samples": 15},
     "torch_jit": {"runtime.backend": "jit"},
     "risk_trigger": {"trigger.kind": "risk"},

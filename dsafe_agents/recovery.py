@@ -53,6 +53,30 @@ def recovery_plans(horizon: int, steers: tuple[float, ...], longitudinals: tuple
     return torch.stack(plans).float().contiguous()
 
 
+def limit_steering(plans: torch.Tensor, start: Any, max_step: float | None, *,
+                   free: torch.Tensor | None = None) -> torch.Tensor:
+    """``plans`` ``(..., T, 2)`` with each step's steering moved at most ``max_step`` from the step before, starting
+    from the steering ``start`` (a scalar or ``(...)``) of the step before the first; the longitudinal commands are
+    kept. Steps where ``free`` ``(..., T)`` is true keep their steering and are what the next step starts from (the
+    human's held commands). ``max_step=None`` returns ``plans`` unchanged.
+
+    CarRacing turns its front wheels towards the commanded angle at a bounded rate, so a command that jumps from one
+    lock to the other is not executed faster than a steering ramp, and it is the jerk that makes a takeover abrupt.
+    """
+    if max_step is None:
+        return plans
+    steer = plans[..., 0]
+    prev = torch.as_tensor(start, dtype=plans.dtype).expand(steer.shape[:-1])
+    out = []
+    for k in range(steer.shape[-1]):
+        s = torch.minimum(torch.maximum(steer[..., k], prev - max_step), prev + max_step)
+        if free is not None:
+            s = torch.where(free[..., k], steer[..., k], s)
+        out.append(s)
+        prev = s
+    return torch.stack([torch.stack(out, dim=-1), plans[..., 1]], dim=-1)
+
+
 def room_to_drive_on(certificate: Any, poses: torch.Tensor, margin: float, length: float) -> torch.Tensor:
     """Whether a car at each pose ``(..., 3)`` ``[x, y, theta]`` can pull away: some arc of ``length`` world units
     ahead of it, from a full turn to either side (CarRacing's turning circle, :data:`TURN_RADIUS`) to straight
@@ -98,6 +122,7 @@ def held_then_recover(actions: Any, recoveries: torch.Tensor, max_held: int) -> 
 def steps_to_unrecoverable(
     certificate: Any, dynamics: Any, states: Any, actions: Any, recoveries: torch.Tensor, *, max_held: int,
     margin: MarginConfig, prev_actions: Any = None, substeps: int = 1, pull_away: float | None = None,
+    steer_rate: float | None = None,
 ) -> np.ndarray:
     """For each of ``R`` situations, the fewest held steps of its command after which no recovery manoeuvre is
     certified; -1 where every number of held steps up to ``max_held`` leaves one.
@@ -108,13 +133,20 @@ def steps_to_unrecoverable(
     from the start up to ``margin.clearance``). ``substeps`` > 1 reads ``V`` at that many points along each step's
     path and keeps the lowest (:func:`path_values`). With ``pull_away`` only the manoeuvres that end with room to
     drive on count (:func:`room_to_drive_on`: an arc of that many world units ahead of the end pose clear by
-    ``margin.clearance``). Returns an int array ``(R,)``.
+    ``margin.clearance``). With ``steer_rate`` each manoeuvre's steering moves at most that much per step from the
+    command before it (:func:`limit_steering`; the executed one, ``prev_actions``, when nothing is held). Returns an
+    int array ``(R,)``.
     """
     states = torch.as_tensor(states, dtype=torch.float32).reshape(-1, 5)
     r = states.shape[0]
     plans = held_then_recover(actions, recoveries, max_held)  # (R, n, B, total, 2)
     _, n, b, total, _ = plans.shape
     prev = None if prev_actions is None else torch.as_tensor(prev_actions, dtype=torch.float32).reshape(r, 1, 1, 2)
+    if steer_rate is not None:
+        before = torch.as_tensor(actions, dtype=torch.float32).reshape(r, 1, 1, 2) if prev is None else prev
+        start = before[..., 0].expand(r, n, b)
+        held = (torch.arange(total)[None, :] < torch.arange(n)[:, None]).reshape(1, n, 1, total)
+        plans = limit_steering(plans, start, steer_rate, free=held.expand(r, n, b, total))
     with torch.no_grad():
         poses = dynamics.rollout(states.reshape(r, 1, 1, 5), plans, prev)
         pos = poses[..., :2]

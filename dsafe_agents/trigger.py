@@ -136,6 +136,10 @@ class RecoverySettings:
         release_lookahead: while the copilot holds the car, its hand-back needs the human's command, held for up
             to this many steps, to leave a recovery (0..100 steps; never fewer than ``lookahead``): the driver's own
             command must be safe over a longer horizon than the one that fires.
+        steer_rate: the most a manoeuvre's steering command moves per step, from the car's last command (0 < r <= 2;
+            :func:`~dsafe_agents.recovery.limit_steering`); the plan selection limits the copilot's plans the same
+            way, so that what the trigger counted on and what is executed both turn the wheel gradually. None: the
+            manoeuvres jump to their steering at once.
     """
 
     lookahead: int = shipped_field("trigger.recovery.lookahead")
@@ -147,6 +151,7 @@ class RecoverySettings:
     phased: tuple[tuple[float, int, float], ...] = shipped_field("trigger.recovery.phased")
     pull_away: float | None = shipped_field("trigger.recovery.pull_away")
     release_lookahead: int = shipped_field("trigger.recovery.release_lookahead")
+    steer_rate: float | None = shipped_field("trigger.recovery.steer_rate")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "steers", tuple(float(x) for x in self.steers))
@@ -158,6 +163,8 @@ class RecoverySettings:
         if self.pull_away is not None:
             _check_range("trigger.recovery.pull_away", self.pull_away, MAX_DISTANCE, "world units")
         _check_int("trigger.recovery.release_lookahead", self.release_lookahead, 0, MAX_LOOKAHEAD)
+        if self.steer_rate is not None and (isinstance(self.steer_rate, bool) or not 0 < self.steer_rate <= 2):
+            raise ValueError(f"trigger.recovery.steer_rate must be None or in (0, 2] per step, got {self.steer_rate!r}")
         _check_int("trigger.recovery.lookahead", self.lookahead, 0, MAX_LOOKAHEAD)
         _check_int("trigger.recovery.horizon", self.horizon, 1, MAX_LOOKAHEAD)
         _check_int("trigger.recovery.substeps", self.substeps, 1, 20)
@@ -314,7 +321,8 @@ class RecoverabilityTrigger(RiskTrigger):
         horizon = max(rec.release_lookahead, rec.lookahead) if situation.assisting else rec.lookahead
         held = int(steps_to_unrecoverable(c.certificate, c.checker, c.state, situation.human_action, self.manoeuvres,
                                           max_held=horizon, margin=self.margin, prev_actions=c.prev_action,
-                                          substeps=rec.substeps, pull_away=rec.pull_away)[0])
+                                          substeps=rec.substeps, pull_away=rec.pull_away,
+                                          steer_rate=rec.steer_rate)[0])
         score = recovery_score(held, horizon)
         return TriggerResult(score, self.config.auto and 0 <= held <= rec.lookahead)
 

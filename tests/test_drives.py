@@ -96,6 +96,8 @@ def test_steering_jumps_count_the_copilots_and_excuse_emergency_holds():
     assert out == {"steer_jumps": 4, "steer_jumps_emergency": 2}
     assert steering_jumps(steer, held, [5, 45], [])["steer_jumps_emergency"] == 4  # both emergencies
     assert steering_jumps(steer, np.zeros(60, dtype=bool), [], []) == {"steer_jumps": 0, "steer_jumps_emergency": 0}
+    ramp = np.array([0.1, np.float32(0.1) + np.float32(0.5), 1.0], np.float32).astype(float)  # reads 0.50000002
+    assert steering_jumps(ramp, np.ones(3, dtype=bool), [0], [[0, 0]])["steer_jumps"] == 0
 
 
 def test_drives_that_needed_help_are_held_to_the_experts_progress():

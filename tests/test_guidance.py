@@ -402,3 +402,20 @@ def test_when_only_stopping_is_safe_the_kept_manoeuvre_keeps_the_steering_the_ca
         plan = kept(np.array([steer, 0.0]))
         assert plan.safe and plan.recovery and float(plan.plan[0, 1]) == -1.0  # it stops
         assert float(plan.plan[0, 0]) == steer  # without swinging the wheels to the other lock
+
+
+def test_with_a_steering_rate_every_kept_plan_turns_the_wheel_gradually_from_the_last_command():
+    from dsafe_agents.recovery import recovery_plans
+
+    flick = GaussianCopilot(torch.tensor([[0.6, 0.0]] * 2 + [[0.0, 0.0]] * 13), s=0.02)  # a flick right, then straight
+    family = recovery_plans(15, (-1.0, 0.0, 1.0), (-1.0, 0.0))
+    prev = np.array([-0.8, 0.0])  # the wheels are near left lock
+    slow = torch.tensor([0.0, 0.0, 0.0, 5.0, 0.0])
+    free = certified_plan(request(flick, slow, 1.0, None, PAPER, candidates=4, recoveries=family, prev_action=prev,
+                                  generator=torch.Generator().manual_seed(0)))
+    assert not free.recovery and abs(float(free.plan[0, 0]) - prev[0]) > 1.0  # as drawn: a jump of 1.4
+    kept = certified_plan(request(flick, slow, 1.0, None, PAPER, candidates=4, recoveries=family, prev_action=prev,
+                                  steer_rate=0.5, generator=torch.Generator().manual_seed(0)))
+    steer = np.concatenate([[prev[0]], kept.plan[:, 0].numpy()])
+    assert kept.safe and not kept.recovery and np.abs(np.diff(steer)).max() <= 0.5 + 1e-6
+    assert float(kept.plan[0, 0]) == pytest.approx(-0.3, abs=1e-6)  # towards the copilot's flick, by the rate

@@ -108,7 +108,7 @@ def test_the_check_rolls_its_manoeuvres_through_the_named_surrogate(tmp_path):
     result = trig.assess(Situation(0, context, np.array([0.0, 0.5])))
     bound = LearnedSurrogate.named(rec.surrogate).bind(cert, yaw_rate(prev, state))
     held = steps_to_unrecoverable(cert, bound, state, [0.0, 0.5], rec.manoeuvres(), max_held=3, margin=margin,
-                                  substeps=rec.substeps, pull_away=rec.pull_away)[0]
+                                  substeps=rec.substeps, pull_away=rec.pull_away, steer_rate=rec.steer_rate)[0]
     assert result.fire == (held >= 0)
     assert rec.check_dynamics(dyn, cert, state, prev).model is bound.model
     assert RecoverySettings(surrogate=None).check_dynamics(dyn, cert, state, prev) is dyn

@@ -59,7 +59,7 @@ def test_the_recoverability_trigger_fires_within_its_lookahead_and_its_score_dec
     steers, longs = (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0)
     for lookahead, fires in ((held - 1, False), (held, True)):
         recovery = RecoverySettings(lookahead=lookahead, horizon=15, steers=steers, longitudinals=longs,
-                                    phased=(), pull_away=None)
+                                    phased=(), pull_away=None, steer_rate=None)
         trig = TriggerConfig(kind="recoverability", auto=True, recovery=recovery).build(margin())
         assert isinstance(trig, RecoverabilityTrigger) and not trig.needs_intent
         res = trig.assess(Situation(0, ReplanContext(heading_out, cert, dyn), np.array([0.0, 0.5])))
@@ -157,7 +157,7 @@ def test_the_hand_back_judges_the_humans_command_over_the_release_lookahead():
     held = int(steps_to_unrecoverable(cert, dyn, heading_out, [0.0, 0.5], MANOEUVRES, max_held=10, margin=margin())[0])
     steers, longs = (-1.0, -0.5, 0.0, 0.5, 1.0), (-1.0, 0.0)
     recovery = RecoverySettings(lookahead=held - 1, release_lookahead=held + 2, horizon=15, steers=steers,
-                                longitudinals=longs, phased=(), pull_away=None)
+                                longitudinals=longs, phased=(), pull_away=None, steer_rate=None)
     trig = TriggerConfig(kind="recoverability", auto=True, recovery=recovery).build(margin())
     human = Situation(0, ReplanContext(heading_out, cert, dyn), np.array([0.0, 0.5]))
     assisting = Situation(0, ReplanContext(heading_out, cert, dyn), np.array([0.0, 0.5]), assisting=True)
@@ -170,6 +170,34 @@ def test_the_hand_back_judges_the_humans_command_over_the_release_lookahead():
 def test_the_new_recovery_settings_are_bounded_by_name():
     for name, value in (("phased", ((0.3, 101, 0.0),)), ("phased", ((2.0, 3, 0.0),)), ("phased", ((0.3, 3),)),
                         ("pull_away", -1.0), ("pull_away", "far"), ("release_lookahead", -1),
-                        ("release_lookahead", 101)):
+                        ("release_lookahead", 101), ("steer_rate", 0.0), ("steer_rate", 3.0), ("steer_rate", True)):
         with pytest.raises(ValueError, match=f"trigger.recovery.{name}"):
             RecoverySettings(**{name: value})
+
+
+def test_limit_steering_moves_the_wheel_at_most_the_rate_per_step_and_leaves_free_steps_alone():
+    from dsafe_agents.recovery import limit_steering
+
+    plans = torch.tensor([[[1.0, 0.2], [1.0, 0.2], [-1.0, -1.0], [-1.0, -1.0]]])
+    limited = limit_steering(plans, -0.5, 0.5)
+    torch.testing.assert_close(limited[..., 0], torch.tensor([[0.0, 0.5, 0.0, -0.5]]))
+    torch.testing.assert_close(limited[..., 1], plans[..., 1])  # the pedals are untouched
+    held = limit_steering(plans, -0.5, 0.5, free=torch.tensor([[True, True, False, False]]))
+    torch.testing.assert_close(held[..., 0], torch.tensor([[1.0, 1.0, 0.5, 0.0]]))  # the ramp starts after them
+    assert limit_steering(plans, -0.5, None) is plans
+    torch.testing.assert_close(limit_steering(plans, 0.0, 2.0), plans)  # a rate of 2 spans the whole range
+
+
+def test_a_steering_rate_never_makes_a_state_recoverable_for_longer():
+    cert, dyn = straight_road(), BicycleModel()
+    states = torch.tensor([[0.0, y, th, 20.0, 0.0] for y, th in ((0.0, 0.0), (2.0, 0.3), (-2.0, -0.4), (3.0, 0.5))])
+    go = [[0.0, 0.5]] * 4
+    prev = [[-1.0, 0.5]] * 4  # the wheels at the opposite lock: a swerve back takes a few steps
+    free = steps_to_unrecoverable(cert, dyn, states, go, MANOEUVRES, max_held=10, margin=margin(), prev_actions=prev)
+    ramped = steps_to_unrecoverable(cert, dyn, states, go, MANOEUVRES, max_held=10, margin=margin(),
+                                    prev_actions=prev, steer_rate=0.5)
+    never = lambda h: np.where(h < 0, 99, h)  # noqa: E731
+    assert (never(ramped) <= never(free)).all()
+    assert (never(ramped) < never(free)).any()  # and on some of them the ramp is the reason it comes sooner
+    np.testing.assert_array_equal(steps_to_unrecoverable(cert, dyn, states, go, MANOEUVRES, max_held=10,
+                                                         margin=margin(), prev_actions=prev, steer_rate=2.0), free)

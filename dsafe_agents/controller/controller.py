@@ -344,7 +344,7 @@ class SharedAutonomyController:
         request = PlanRequest(
             self.copilot, w, context, rho, None if rho >= 1.0 else torch.as_tensor(self._human_plan),
             self.guidance, self.samplers["copilot"], sel, self.config.margin, recoveries=self._recoveries,
-            generator=self._generator, substeps=rec.substeps, pull_away=rec.pull_away,
+            generator=self._generator, substeps=rec.substeps, pull_away=rec.pull_away, steer_rate=rec.steer_rate,
         )
         self._kept = certified_plan(request)  # never keeps a non-finite plan (raises when every candidate is one)
         if sel.escalate:

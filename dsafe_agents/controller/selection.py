@@ -29,7 +29,7 @@ import torch
 from dsafe_agents.diffusion.sampler import Sampler
 from dsafe_agents.guidance import Guidance, GuidanceConfig, PaceTerm, SmoothnessTerm, make_guidance
 from dsafe_agents.partial_diffusion import fit_horizon, guided_plan
-from dsafe_agents.recovery import moves, room_to_drive_on
+from dsafe_agents.recovery import limit_steering, moves, room_to_drive_on
 from dsafe_agents.risk import MarginConfig, ReplanContext, path_length, position_clearance, rollout_poses
 from dsafe_agents.shipped import shipped_field
 from dsafe_agents.trigger import MAX_SAMPLES
@@ -118,6 +118,9 @@ class PlanRequest:
         pull_away: a plan that passes and keeps the car going (it moves the car, :func:`~dsafe_agents.recovery.moves`,
             and ends with an arc of this many world units clear ahead, :func:`~dsafe_agents.recovery.room_to_drive_on`)
             is kept before one that stops the car or leaves it stuck (None: no preference).
+        steer_rate: every plan's steering, the recovery manoeuvres' included, is limited to move at most this much per
+            step from the executed command before it (:func:`~dsafe_agents.recovery.limit_steering`) before it is
+            checked, so the plan checked is the plan executed (None: as drawn).
     """
 
     copilot: Any
@@ -134,6 +137,15 @@ class PlanRequest:
     generator: torch.Generator | None = field(default=None, repr=False)
     substeps: int = 1
     pull_away: float | None = None
+    steer_rate: float | None = None
+
+    def limited(self, plans: torch.Tensor) -> torch.Tensor:
+        """``plans`` with their steering limited to ``steer_rate`` per step from the last executed command (as drawn
+        without ``steer_rate`` or a last command)."""
+        prev = self.context.prev_action
+        if self.steer_rate is None or prev is None:
+            return plans
+        return limit_steering(plans, float(np.asarray(prev)[0]), self.steer_rate)
 
     def condition_and_guidance(self) -> tuple[Any, Guidance]:
         """The copilot's encoded observation window and the guidance of this replan (Eq. 5, 12)."""
@@ -210,8 +222,9 @@ def certified_plan(request: PlanRequest) -> CertifiedPlan:
     stopping: CertifiedPlan | None = None  # the first plan that passes only by stopping the car
     for i, (level, emergency) in enumerate(levels, start=1):
         human = q.human_plan if level < 1.0 else None
-        plans = guided_plan(q.copilot, cond, emergency_guide if emergency else guidance, level, human_plan=human,
-                            generator=q.generator, n=q.selection.candidates, sampler=q.sampler).detach()
+        plans = q.limited(guided_plan(q.copilot, cond, emergency_guide if emergency else guidance, level,
+                                      human_plan=human, generator=q.generator, n=q.selection.candidates,
+                                      sampler=q.sampler).detach())
         finite = torch.isfinite(plans).flatten(1).all(dim=1)
         if not bool(finite.any()):
             raise FloatingPointError("copilot returned a non-finite plan")
@@ -255,7 +268,7 @@ def _floor(q: PlanRequest, t_pred: int, best: tuple[float, torch.Tensor, float, 
         stopping.levels_tried = levels
     if q.recoveries is None:
         return stopping or CertifiedPlan(best[1], best[2], best[3], False, levels)
-    manoeuvres = fit_horizon(q.recoveries, t_pred)
+    manoeuvres = q.limited(fit_horizon(q.recoveries, t_pred))
     r, clear, going, path = q.check_plans(manoeuvres, with_path=True)
     safe = clear > 0
 

@@ -63,6 +63,7 @@ STALL_SPEED = 1.0  # world units/s: below this the car stands still
 STALL_TIME = 1.0  # s: standing still this long while the copilot holds the car is a stall
 RETAKE_TIME = 1.0  # s: a takeover this soon after a hand-back is a re-take
 STEER_STEP = 0.5  # executed steering may change by at most this per step (0.1 s), except in shield emergencies
+ACTION_RESOLUTION = 1e-6  # actions are float32: a change of exactly STEER_STEP may read a few 1e-8 over it
 ONSET_EVENTS = ("lapse", "swerve")  # the first word of the driver's events that can begin a failure
 ONSET_WINDOW = 3.0  # s: an event that started longer than this before a failure is not its onset
 
@@ -204,7 +205,7 @@ def steering_jumps(steer: np.ndarray, held: np.ndarray, takeovers: list[int], al
     n = len(steer)
     if n < 2:
         return {"steer_jumps": 0, "steer_jumps_emergency": 0}
-    jumps = np.flatnonzero((np.abs(np.diff(steer)) > STEER_STEP + 1e-9) & (held[1:] | held[:-1])) + 1
+    jumps = np.flatnonzero((np.abs(np.diff(steer)) > STEER_STEP + ACTION_RESOLUTION) & (held[1:] | held[:-1])) + 1
     emergency = np.zeros(n, dtype=bool)
     for t in takeovers:
         if not announced(t, alerts):
