@@ -143,9 +143,7 @@ class PlanRequest:
         """``plans`` with their steering limited to ``steer_rate`` per step from the last executed command (as drawn
         without ``steer_rate`` or a last command)."""
         prev = self.context.prev_action
-        if self.steer_rate is None or prev is None:
-            return plans
-        return limit_steering(plans, float(np.asarray(prev)[0]), self.steer_rate)
+        return plans if prev is None else limit_steering(plans, float(np.asarray(prev)[0]), self.steer_rate)
 
     def condition_and_guidance(self) -> tuple[Any, Guidance]:
         """The copilot's encoded observation window and the guidance of this replan (Eq. 5, 12)."""
