@@ -69,7 +69,7 @@ def limit_steering(plans: torch.Tensor, start: Any, max_step: float | None, *,
     prev = torch.as_tensor(start, dtype=plans.dtype).expand(steer.shape[:-1])
     out = []
     for k in range(steer.shape[-1]):
-        s = torch.minimum(torch.maximum(steer[..., k], prev - max_step), prev + max_step)
+        s = torch.clamp(steer[..., k], prev - max_step, prev + max_step)
         if free is not None:
             s = torch.where(free[..., k], steer[..., k], s)
         out.append(s)

@@ -30,6 +30,7 @@ MAX_SAMPLES = 1024  # evaluator samples per replan (memory: samples × t_pred ×
 MAX_DISTANCE = 100.0  # world units; the tracks are about 13 units wide
 MAX_HORIZON = 1000  # steps; the evaluator's own t_pred bounds it further
 MAX_LOOKAHEAD = 100  # steps (10 s)
+MAX_STEER_STEP = 2.0  # steering spans [-1, 1]: a larger step per step limits nothing
 MAX_MANOEUVRES = 32  # steering (and longitudinal) values of the recovery manoeuvres
 
 
@@ -163,8 +164,11 @@ class RecoverySettings:
         if self.pull_away is not None:
             _check_range("trigger.recovery.pull_away", self.pull_away, MAX_DISTANCE, "world units")
         _check_int("trigger.recovery.release_lookahead", self.release_lookahead, 0, MAX_LOOKAHEAD)
-        if self.steer_rate is not None and (isinstance(self.steer_rate, bool) or not 0 < self.steer_rate <= 2):
-            raise ValueError(f"trigger.recovery.steer_rate must be None or in (0, 2] per step, got {self.steer_rate!r}")
+        rate = self.steer_rate
+        if rate is not None and (isinstance(rate, bool) or not isinstance(rate, (int, float))
+                                 or not 0 < rate <= MAX_STEER_STEP):
+            raise ValueError(f"trigger.recovery.steer_rate must be None or in (0, {MAX_STEER_STEP:g}] per step, "
+                             f"got {rate!r}")
         _check_int("trigger.recovery.lookahead", self.lookahead, 0, MAX_LOOKAHEAD)
         _check_int("trigger.recovery.horizon", self.horizon, 1, MAX_LOOKAHEAD)
         _check_int("trigger.recovery.substeps", self.substeps, 1, 20)
