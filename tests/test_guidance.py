@@ -10,11 +10,13 @@ import torch
 from fakes import GaussianCopilot
 
 from dsafe_agents.controller.selection import (
+    CertifiedPlan,
     PlanRequest,
     SelectionConfig,
     certified_plan,
     choice_cost,
     escalation_levels,
+    shifted,
 )
 from dsafe_agents.diffusion.sampler import DDIMSampler, DDPMSampler, strided_steps
 from dsafe_agents.guidance import GuidanceConfig, SmoothnessTerm, guidance_weight, make_guidance, safety_cost
@@ -402,6 +404,36 @@ def test_when_only_stopping_is_safe_the_kept_manoeuvre_keeps_the_steering_the_ca
         plan = kept(np.array([steer, 0.0]))
         assert plan.safe and plan.recovery and float(plan.plan[0, 1]) == -1.0  # it stops
         assert float(plan.plan[0, 0]) == steer  # without swinging the wheels to the other lock
+
+
+def test_a_kept_plan_shifted_keeps_its_remaining_actions_and_repeats_its_last():
+    plan = torch.arange(10.0).reshape(5, 2)
+    kept = CertifiedPlan(plan, 0.65, 1.5, True, 2, recovery=True)
+    tail = shifted(kept, 2)
+    torch.testing.assert_close(tail.plan, torch.tensor([[4.0, 5.0], [6.0, 7.0], [8.0, 9.0], [8.0, 9.0], [8.0, 9.0]]))
+    assert (tail.rho, tail.recovery) == (0.65, True)
+    torch.testing.assert_close(shifted(kept, 0).plan, plan)
+    torch.testing.assert_close(shifted(kept, 99).plan, plan[-1:].expand(5, 2))  # at most its last action
+
+
+def test_when_no_fresh_plan_keeps_the_car_going_the_last_replans_plan_is_driven_on_while_it_passes():
+    from dsafe_agents.recovery import recovery_plans
+
+    swerve = GaussianCopilot(torch.tensor([[1.0, 1.0]] * 15), s=0.05)  # full lock at full throttle: off the road
+    family = recovery_plans(15, (0.0,), (-1.0,))  # the floor: brake straight, which stops the car
+    moving = torch.tensor([0.0, 0.0, 0.0, 10.0, 0.0])
+    coast = CertifiedPlan(torch.tensor([[0.0, 0.0]] * 15), 1.0, 4.0, True, 1)  # certified one replan ago
+    off_road = CertifiedPlan(torch.tensor([[1.0, 1.0]] * 15), 1.0, 4.0, True, 1)
+
+    def kept(previous):
+        return certified_plan(request(swerve, moving, 1.0, None, PAPER, candidates=4, recoveries=family,
+                                      pull_away=8.0, previous=previous, generator=torch.Generator().manual_seed(0)))
+    stops = kept(None)
+    assert stops.recovery and float(stops.plan[0, 1]) == -1.0  # no backup: the manoeuvre brakes
+    goes = kept(coast)
+    assert goes.safe and not goes.recovery and goes.certificate > 0
+    torch.testing.assert_close(goes.plan, coast.plan)  # the backup still passes and keeps the car going
+    assert kept(off_road).recovery  # a backup that no longer passes is not kept
 
 
 def test_with_a_steering_rate_every_kept_plan_turns_the_wheel_gradually_from_the_last_command():

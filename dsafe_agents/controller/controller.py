@@ -41,7 +41,7 @@ from dsafe_agents.alert import AlertMonitor, failure_forecast
 from dsafe_agents.controller.config import SharedAutonomyConfig
 from dsafe_agents.controller.history import ObservationHistory
 from dsafe_agents.controller.methods import make_method
-from dsafe_agents.controller.selection import CertifiedPlan, PlanRequest, certified_plan, human_reference
+from dsafe_agents.controller.selection import CertifiedPlan, PlanRequest, certified_plan, human_reference, shifted
 from dsafe_agents.devices import resolve_device
 from dsafe_agents.policy import own_chain
 from dsafe_agents.risk import ReplanContext, RiskAssessment
@@ -345,6 +345,7 @@ class SharedAutonomyController:
             self.copilot, w, context, rho, None if rho >= 1.0 else torch.as_tensor(self._human_plan),
             self.guidance, self.samplers["copilot"], sel, self.config.margin, recoveries=self._recoveries,
             generator=self._generator, substeps=rec.substeps, pull_away=rec.pull_away, steer_rate=rec.steer_rate,
+            previous=None if self._kept is None or self._plan is None else shifted(self._kept, self._plan_step),
         )
         self._kept = certified_plan(request)  # never keeps a non-finite plan (raises when every candidate is one)
         if sel.escalate:

@@ -13,9 +13,11 @@ rollout clears the margin, those that keep the car going (``trigger.recovery.pul
 closest to the human plan (the least intervention that is safe) or, at ρ = 1, to the candidates' mean (the copilot's
 typical plan, not merely its safest, which would brake). When no candidate at the ramp's ρ is safe, ``escalate`` tries
 ρ halfway to 1, then ρ = 1; with smoothness or pace guidance, an emergency level (the last ρ again, without those
-terms) comes last, so that a smooth or paced plan is never the reason the car cannot brake. When no level has a safe
-plan, the safest plan of all is kept, the recovery manoeuvres of :mod:`dsafe_agents.recovery` included when
-``recovery`` is on.
+terms) comes last, so that a smooth or paced plan is never the reason the car cannot brake. When no level has a plan
+that passes and keeps the car going, the plan kept at the last replan, shifted to start now (:func:`shifted`), is
+checked again: a swerve certified one replan ago that still passes is driven on, as a model-predictive shield keeps
+its backup plan, instead of a fresh draw's brake that stops the car in front of the obstacle. Failing that, the
+safest plan of all is kept, the recovery manoeuvres of :mod:`dsafe_agents.recovery` included when ``recovery`` is on.
 """
 
 from __future__ import annotations
@@ -121,6 +123,8 @@ class PlanRequest:
         steer_rate: every plan's steering, the recovery manoeuvres' included, is limited to move at most this much per
             step from the executed command before it (:func:`~dsafe_agents.recovery.limit_steering`) before it is
             checked, so the plan checked is the plan executed (None: as drawn).
+        previous: the plan kept at the last replan, shifted to start at this step (:func:`shifted`; None: none, as
+            at a takeover), checked again when no fresh plan passes and keeps the car going.
     """
 
     copilot: Any
@@ -138,6 +142,7 @@ class PlanRequest:
     substeps: int = 1
     pull_away: float | None = None
     steer_rate: float | None = None
+    previous: CertifiedPlan | None = None
 
     def limited(self, plans: torch.Tensor) -> torch.Tensor:
         """``plans`` with their steering limited to ``steer_rate`` per step from the last executed command (as drawn
@@ -188,6 +193,15 @@ class CertifiedPlan:
     safe: bool  # the rollout clears the margin (``certificate > margin`` with a constant margin)
     levels_tried: int  # levels sampled before one had a safe candidate (or all; the emergency level counts)
     recovery: bool = False  # the plan is a recovery manoeuvre, not a copilot plan
+
+
+def shifted(kept: CertifiedPlan, steps: int) -> CertifiedPlan:
+    """``kept`` as it stands ``steps`` steps after it was kept: its remaining actions, the last one repeated to fill
+    its horizon again (the receding horizon's backup plan, :attr:`PlanRequest.previous`)."""
+    plan = kept.plan
+    steps = min(max(int(steps), 0), len(plan) - 1)
+    tail = torch.cat([plan[steps:], plan[-1:].expand(steps, -1)])
+    return CertifiedPlan(tail, kept.rho, kept.certificate, kept.safe, kept.levels_tried, kept.recovery)
 
 
 def escalation_levels(rho: float, escalate: bool) -> list[float]:
@@ -257,13 +271,19 @@ def _choose(plans: torch.Tensor, passing: torch.Tensor, clear: torch.Tensor, ref
 
 def _floor(q: PlanRequest, t_pred: int, best: tuple[float, torch.Tensor, float, float],
            stopping: CertifiedPlan | None, levels: int) -> CertifiedPlan:
-    """What :func:`certified_plan` keeps when no copilot plan passes: the recovery manoeuvre that passes, keeps the
-    car going and gets farthest, else a copilot plan that passes by stopping, else the passing manoeuvre closest to
+    """What :func:`certified_plan` keeps when no copilot plan passes: the last replan's plan shifted to now
+    (``q.previous``) when it still passes and keeps the car going, else the recovery manoeuvre that does and gets
+    farthest, else a copilot plan that passes by stopping, else the passing manoeuvre closest to
     the car's last command held (:func:`choice_cost`; without ``prev_action``: the one of largest clearance), else
     the safest plan of all. A stop that keeps the wheels where they are lets the next pull-away go on turning the way
     the last one did; one that swings them to the other lock undoes it, and the car creeps straight at the obstacle."""
     if stopping is not None:
         stopping.levels_tried = levels
+    if q.previous is not None:
+        plan = q.limited(q.previous.plan[None])
+        r, clear, going = q.check_plans(plan)
+        if bool(clear[0] > 0 and going[0]):
+            return CertifiedPlan(plan[0], q.previous.rho, float(r[0]), True, levels, q.previous.recovery)
     if q.recoveries is None:
         return stopping or CertifiedPlan(best[1], best[2], best[3], False, levels)
     manoeuvres = q.limited(fit_horizon(q.recoveries, t_pred))
