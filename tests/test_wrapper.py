@@ -352,6 +352,25 @@ def test_a_plan_escalated_to_full_authority_does_not_undo_a_hand_back(monkeypatc
     assert phases[-1] == "human" and phases.index("human", phases.index("handback")) > phases.index("handback")
 
 
+def test_each_replan_while_assisting_is_handed_the_last_kept_plan_shifted_to_now(monkeypatch):
+    import dsafe_agents.controller.controller as controller_module
+    from dsafe_agents.controller.selection import shifted
+
+    real, seen = controller_module.certified_plan, []
+
+    def spy(request):
+        kept = real(request)
+        seen.append((request.previous, kept))
+        return kept
+    monkeypatch.setattr(controller_module, "certified_plan", spy)
+    env = wrapped(trigger__auto=False)
+    run(env, 8, on_step=lambda t, e: t == 0 and e.request_takeover())
+    t_exec = PINNED["t_exec"]
+    assert len(seen) >= 3 and seen[0][0] is None  # a takeover starts without a backup plan
+    for (_, before), (previous, _) in zip(seen, seen[1:], strict=False):
+        torch.testing.assert_close(previous.plan, shifted(before, t_exec).plan)  # one replan later
+
+
 def test_each_method_plans_with_its_own_guidance_and_selection():
     from dsafe_agents.controller.methods import make_method
     from dsafe_agents.guidance import GuidanceConfig
