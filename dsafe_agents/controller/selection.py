@@ -22,7 +22,7 @@ safest plan of all is kept, the recovery manoeuvres of :mod:`dsafe_agents.recove
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -197,11 +197,11 @@ class CertifiedPlan:
 
 def shifted(kept: CertifiedPlan, steps: int) -> CertifiedPlan:
     """``kept`` as it stands ``steps`` steps after it was kept: its remaining actions, the last one repeated to fill
-    its horizon again (the receding horizon's backup plan, :attr:`PlanRequest.previous`)."""
+    its horizon again (the receding horizon's backup plan, :attr:`PlanRequest.previous`). The other fields are those
+    it was kept with: :func:`certified_plan` checks the shifted plan again before it keeps it."""
     plan = kept.plan
     steps = min(max(int(steps), 0), len(plan) - 1)
-    tail = torch.cat([plan[steps:], plan[-1:].expand(steps, -1)])
-    return CertifiedPlan(tail, kept.rho, kept.certificate, kept.safe, kept.levels_tried, kept.recovery)
+    return replace(kept, plan=torch.cat([plan[steps:], plan[-1:].expand(steps, -1)]))
 
 
 def escalation_levels(rho: float, escalate: bool) -> list[float]:
